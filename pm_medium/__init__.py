@@ -1,0 +1,23 @@
+"""pm_medium: gaseous media stored as particle maps, for Mitsuba 3.
+
+After N. Adabala and S. Manohar, "Gaseous Volume Visualization Using Particle Maps" (EG 1999).
+Layers, left to right: particles (I/O, validation) -> particle map (kd-tree, queries) ->
+Mitsuba plugins (medium, integrator) -> tools (voxelise, compare, command line).
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from ._env import check_llvm, require_variant  # noqa: E402
+from .particles import load_particles, validate_positions  # noqa: E402
+
+
+def __getattr__(name):
+    # ParticleMap needs mitsuba/drjit; import lazily so loading particles stays cheap.
+    if name == "ParticleMap":
+        from .particlemap import ParticleMap
+        return ParticleMap
+    raise AttributeError(f"module 'pm_medium' has no attribute {name!r}")
+
+
+__all__ = ["load_particles", "validate_positions", "ParticleMap", "check_llvm", "require_variant"]

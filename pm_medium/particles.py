@@ -1,0 +1,234 @@
+"""Loading and validating particle positions for particle-map media.
+
+A particle set is an ``(N, 3)`` array of float32 world-space positions (scene units, y up), one row
+per particle. :func:`load_particles` reads one from a file, chosen by extension (case-insensitive):
+
+========  ==========================================================================
+``.npy``  a single ``(N, 3)`` array
+``.npz``  an archive holding an ``(N, 3)`` array named ``positions``
+``.ply``  a ``vertex`` element with scalar ``x``, ``y``, ``z`` properties (ascii or binary)
+``.csv``  comma-separated ``x,y,z`` rows, optionally preceded by one header line
+========  ==========================================================================
+
+:func:`validate_positions` applies the same checks to an in-memory array. Bad input is never
+repaired: no row is dropped and no value is clamped. Every problem raises ``ValueError`` (or
+``FileNotFoundError`` for a missing file) with a message that names the source and says exactly
+what is wrong, because a silently damaged particle map only shows up later as a wrong image.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["SUPPORTED_EXTENSIONS", "load_particles", "validate_positions"]
+
+SUPPORTED_EXTENSIONS = (".csv", ".npy", ".npz", ".ply")
+
+# Errors numpy / plyfile raise for unreadable or corrupt files; re-raised as ValueError naming the file.
+_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, UnicodeDecodeError)
+
+
+def _fmt_row(row: np.ndarray) -> str:
+    # str() of a numpy scalar prints its shortest round-trip form ('0.1', 'nan', 'inf').
+    return "(" + ", ".join(str(v) for v in row) + ")"
+
+
+def validate_positions(array, source: str = "positions") -> np.ndarray:
+    """Check particle positions and return them as a new C-contiguous float32 array.
+
+    Parameters
+    ----------
+    array:
+        Array-like of shape ``(N, 3)``, N >= 1: x, y, z positions in scene units. Any real numeric
+        dtype (float16/32/64, integers) is accepted and converted to float32.
+    source:
+        Where the data came from (a file path, a variable name); it starts every error message.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(N, 3)``, dtype float32, C-contiguous, never a view of ``array``.
+
+    Raises
+    ------
+    ValueError
+        If the data is not numeric, is not ``(N, 3)``, has zero rows, contains NaN or Inf, or holds
+        finite values too large for float32 (they would turn into inf on conversion).
+    """
+    try:
+        arr = np.asarray(array)
+    except ValueError as exc:  # e.g. a ragged nested list
+        raise ValueError(f"{source}: cannot be read as an (N, 3) array: {exc}") from None
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"{source}: positions must be real numbers, found dtype {arr.dtype}; "
+                         "expected an (N, 3) array of floats")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        hint = " (transposed? rows must be particles)" if arr.ndim == 2 and arr.shape[0] == 3 else ""
+        raise ValueError(f"{source}: expected an array of shape (N, 3), found shape {arr.shape}{hint}")
+    n = arr.shape[0]
+    if n == 0:
+        raise ValueError(f"{source}: contains zero particles (shape {arr.shape}); at least one is needed")
+
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise ValueError(f"{source}: {int(bad.sum())} of {n} rows contain NaN or Inf; the first is "
+                         f"row {first}: {_fmt_row(arr[first])}")
+
+    with np.errstate(over="ignore"):  # overflow is detected below, with a better message
+        out = np.array(arr, dtype=np.float32, order="C", copy=True)
+    # Input was all finite, so any inf now is a float64 (or wider) value beyond float32's range.
+    over = np.isinf(out).any(axis=1)
+    if over.any():
+        first = int(np.argmax(over))
+        raise ValueError(f"{source}: {int(over.sum())} of {n} rows hold values too large for float32 "
+                         f"(|v| > {np.finfo(np.float32).max}; they would become inf); the first is "
+                         f"row {first}: {_fmt_row(arr[first])}")
+    return out
+
+
+def load_particles(path: str | os.PathLike) -> np.ndarray:
+    """Read particle positions from a ``.npy``, ``.npz``, ``.ply`` or ``.csv`` file.
+
+    Parameters
+    ----------
+    path:
+        File path (``str`` or ``os.PathLike``); the format is chosen by its extension,
+        case-insensitively. See the module docstring for what each format must contain.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(N, 3)``, dtype float32, C-contiguous: positions in scene units.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the extension is unsupported, the file cannot be parsed, or its contents fail the
+        checks of :func:`validate_positions`; the message names the file and the problem.
+    """
+    name = os.fsdecode(os.fspath(path))
+    p = Path(name)
+    if not p.exists():
+        raise FileNotFoundError(errno.ENOENT, "particle file not found", name)
+    if p.is_dir():
+        raise ValueError(f"{name}: is a directory, not a particle file")
+    ext = p.suffix.lower()
+    readers = {".npy": _read_npy, ".npz": _read_npz, ".ply": _read_ply, ".csv": _read_csv}
+    if ext not in readers:
+        what = f"unknown extension {p.suffix!r}" if ext else "no file extension"
+        raise ValueError(f"{name}: {what}; supported particle formats: {', '.join(SUPPORTED_EXTENSIONS)}")
+    return validate_positions(readers[ext](p, name), source=name)
+
+
+def _read_npy(p: Path, name: str) -> np.ndarray:
+    try:
+        data = np.load(p, allow_pickle=False)  # no pickles: untrusted files must not run code
+    except _READ_ERRORS as exc:
+        raise ValueError(f"{name}: cannot read as .npy: {exc}") from None
+    if not isinstance(data, np.ndarray):  # np.load sniffs the content, so a zip gives an NpzFile
+        data.close()
+        raise ValueError(f"{name}: is an .npz archive, not a single .npy array")
+    return data
+
+
+def _read_npz(p: Path, name: str) -> np.ndarray:
+    try:
+        data = np.load(p, allow_pickle=False)
+    except _READ_ERRORS as exc:
+        raise ValueError(f"{name}: cannot read as .npz: {exc}") from None
+    if isinstance(data, np.ndarray):
+        raise ValueError(f"{name}: is a single .npy array, not an .npz archive")
+    with data:
+        if "positions" not in data.files:
+            found = ", ".join(repr(k) for k in data.files) or "none"
+            raise ValueError(f"{name}: .npz has no array named 'positions'; arrays found: {found}")
+        try:
+            return data["positions"]
+        except _READ_ERRORS as exc:
+            raise ValueError(f"{name}: cannot read array 'positions': {exc}") from None
+
+
+def _read_ply(p: Path, name: str) -> np.ndarray:
+    from plyfile import PlyData, PlyListProperty, PlyParseError
+
+    try:
+        ply = PlyData.read(str(p))
+    except (PlyParseError, *_READ_ERRORS) as exc:
+        raise ValueError(f"{name}: cannot parse PLY: {exc}") from None
+    elements = [e.name for e in ply.elements]
+    if "vertex" not in elements:
+        raise ValueError(f"{name}: PLY has no 'vertex' element; elements found: "
+                         f"{', '.join(map(repr, elements)) or 'none'}")
+    vertex = ply["vertex"]
+    props = {prop.name: prop for prop in vertex.properties}
+    missing = [c for c in "xyz" if c not in props]
+    if missing:
+        raise ValueError(f"{name}: PLY 'vertex' element lacks propert{'y' if len(missing) == 1 else 'ies'} "
+                         f"{', '.join(missing)}; properties found: {', '.join(props) or 'none'}")
+    lists = [c for c in "xyz" if isinstance(props[c], PlyListProperty)]
+    if lists:
+        raise ValueError(f"{name}: PLY vertex propert{'y' if len(lists) == 1 else 'ies'} "
+                         f"{', '.join(lists)} must be scalar, not list properties")
+    data = vertex.data
+    # Stack as float64 so mixed property types (e.g. double x, float y) are all kept exactly.
+    return np.stack([np.asarray(data[c], dtype=np.float64) for c in "xyz"], axis=1)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_csv(p: Path, name: str) -> np.ndarray:
+    try:
+        text = p.read_text(encoding="utf-8-sig")  # -sig: a spreadsheet's BOM would break line 1
+    except _READ_ERRORS as exc:
+        raise ValueError(f"{name}: cannot read as UTF-8 text: {exc}") from None
+    lines = text.splitlines()
+    first = next((i for i, line in enumerate(lines) if line.strip()), None)
+    if first is None:
+        raise ValueError(f"{name}: contains zero particles (the CSV file is empty)")
+    # A header is a first line with no numeric field at all; "1,2,oops" is a bad data row instead,
+    # so a typo in row 1 is reported rather than silently skipped as a "header".
+    header = [f.strip().strip("\"'").lower() for f in lines[first].split(",")]
+    has_header = not any(_is_number(f) for f in header)
+    start = first + 1 if has_header else first
+    body = lines[start:]
+    if not any(line.strip() for line in body):
+        raise ValueError(f"{name}: contains zero particles (the CSV has a header line but no data rows)")
+    try:
+        data = np.loadtxt(body, delimiter=",", comments=None, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {_diagnose_csv(lines, start, exc)}") from None
+    if has_header and data.shape[1] == 3 and sorted(header) == ["x", "y", "z"]:
+        # Honour a header that names the columns in another order rather than swap axes silently.
+        data = data[:, [header.index(c) for c in "xyz"]]
+    return data
+
+
+def _diagnose_csv(lines: list[str], start: int, exc: Exception) -> str:
+    """Say which line (1-based, as an editor counts) of a CSV numpy could not parse, and why."""
+    ncols = None
+    for i in range(start, len(lines)):  # error path only, so a plain Python scan is fine
+        line = lines[i]
+        if not line.strip():
+            continue
+        fields = line.split(",")
+        if ncols is None:
+            ncols = len(fields)
+        for j, field in enumerate(fields, 1):
+            if not _is_number(field):
+                return f"line {i + 1}, column {j}: {field.strip()!r} is not a number (line: {line!r})"
+        if len(fields) != ncols:
+            return f"line {i + 1} has {len(fields)} columns, but earlier rows have {ncols} (line: {line!r})"
+    return f"cannot parse CSV: {exc}"
