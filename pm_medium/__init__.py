@@ -12,12 +12,28 @@ from ._env import check_llvm, require_variant  # noqa: E402
 from .particles import load_particles, validate_positions  # noqa: E402
 
 
+def register() -> None:
+    """Register the ``particlemap`` medium and ``lowalbedo`` integrator for the current variant."""
+    from .plugins import register as _register
+    _register()
+
+
+def load_dict(scene: dict, **kwargs):
+    """``mi.load_dict`` with the plugins registered; numpy ``positions`` are accepted."""
+    from .plugins import load_dict as _load_dict
+    return _load_dict(scene, **kwargs)
+
+
 def __getattr__(name):
     # ParticleMap needs mitsuba/drjit; import lazily so loading particles stays cheap.
     if name == "ParticleMap":
         from .particlemap import ParticleMap
         return ParticleMap
+    if name == "ParticleDensity":
+        from .density import ParticleDensity
+        return ParticleDensity
     raise AttributeError(f"module 'pm_medium' has no attribute {name!r}")
 
 
-__all__ = ["load_particles", "validate_positions", "ParticleMap", "check_llvm", "require_variant"]
+__all__ = ["load_particles", "validate_positions", "ParticleMap", "ParticleDensity", "register",
+           "load_dict", "check_llvm", "require_variant"]

@@ -118,6 +118,7 @@ class ParticleMap:
             points: ``mi.Point3f`` of query points (or (M, 3) numpy), particle coordinates.
             k: neighbour count, 1..64 and at most N.
             max_radius: only particles closer than this count (strictly); bounds the search.
+                A scalar, or an ``mi.Float`` per lane.
             active: optional ``mi.Bool`` mask; inactive lanes return ``inf``.
 
         Returns:
@@ -126,23 +127,29 @@ class ParticleMap:
             ``d_nearest`` is ``inf`` where none does.
         """
         k = self._check_k(k)
-        max_radius = float(max_radius)
-        if not max_radius > 0.0:  # also catches NaN
-            raise ValueError(f"knn: max_radius must be > 0, got {max_radius!r}")
+        if isinstance(max_radius, (int, float, np.floating, np.integer)):
+            max_radius = float(max_radius)
+            if not max_radius > 0.0:  # also catches NaN
+                raise ValueError(f"knn: max_radius must be > 0, got {max_radius!r}")
         q = _as_point3f(points)
         if _reorder_queries(q):
+            w = dr.width(q)
             dest = _coherent_order(q, self.bbox)
-            qs = dr.zeros(mi.Point3f, dr.width(q))
+            qs = dr.zeros(mi.Point3f, w)
             dr.scatter(qs, q, dest)
-            act = dr.zeros(mi.Bool, dr.width(q))
-            dr.scatter(act, mi.Bool(active) | dr.zeros(mi.Bool, dr.width(q)), dest)
+            act = dr.zeros(mi.Bool, w)
+            dr.scatter(act, mi.Bool(active) | dr.zeros(mi.Bool, w), dest)
+            if not isinstance(max_radius, float):
+                rs = dr.zeros(mi.Float, w)
+                dr.scatter(rs, mi.Float(max_radius) + dr.zeros(mi.Float, w), dest)
+                max_radius = rs
             d_near, d_kth = self._knn(qs, k, max_radius, act)
             dr.eval(d_near, d_kth)  # one loop kernel for both; two gathers would trace it twice
             return dr.gather(mi.Float, d_near, dest), dr.gather(mi.Float, d_kth, dest)
         return self._knn(q, k, max_radius, active)
 
     def _knn(self, q, k, max_radius, active):
-        r2max = max_radius * max_radius
+        r2max = dr.square(max_radius) if not isinstance(max_radius, float) else max_radius * max_radius
         n = self.n
         # All loop state is derived from the query's width (NOTES: width-1 state next to width-N
         # queries gives wrong lanes at top level; inside a symbolic call dr.width is 1 anyway).

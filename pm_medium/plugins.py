@@ -1,0 +1,46 @@
+"""Registration of pm_medium's Mitsuba plugins, in one place."""
+from __future__ import annotations
+
+import mitsuba as mi
+
+from ._env import require_variant
+
+_REGISTERED: set[str] = set()
+
+
+def register() -> None:
+    """Register ``particlemap`` (medium) and ``lowalbedo`` (integrator) for the current variant.
+
+    Call after ``mi.set_variant(...)``; calling it again (also after switching variants) is
+    harmless. Raises RuntimeError when no vectorised variant is set.
+    """
+    variant = require_variant()
+    if variant in _REGISTERED:
+        return
+    from .media.particlemap import medium_class
+
+    cls = medium_class()
+    mi.register_medium("particlemap", lambda props: cls(props))
+    try:
+        from .integrators.lowalbedo import integrator_class
+    except ImportError:  # integrator not available in this build
+        pass
+    else:
+        icls = integrator_class()
+        mi.register_integrator("lowalbedo", lambda props: icls(props))
+    _REGISTERED.add(variant)
+
+
+def load_dict(scene: dict, **kwargs):
+    """``mi.load_dict`` that also accepts numpy arrays for ``positions`` (converted to TensorXf)."""
+    import numpy as np
+
+    def convert(node):
+        if isinstance(node, dict):
+            return {k: (mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
+                        if k == "positions" and isinstance(v, np.ndarray) else convert(v))
+                    for k, v in node.items()}
+        return node
+
+    register()
+    return mi.load_dict(convert(scene), **kwargs)

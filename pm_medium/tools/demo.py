@@ -1,0 +1,66 @@
+"""The main job's demo: load particle files, build their particle maps, report what a user wants.
+
+    python -m pm_medium.tools.demo [FILES...] [-m VARIANT]
+
+With no files, every particle set in the repository's ``scenes/`` is used.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+SCENES = Path(__file__).resolve().parents[2] / "scenes"
+
+
+def describe(path: Path) -> str:
+    """Load one particle file, build its map, and return a one-paragraph report."""
+    import numpy as np
+
+    from ..particlemap import ParticleMap
+    from ..particles import load_particles
+
+    t0 = time.perf_counter()
+    pts = load_particles(path)
+    t_load = time.perf_counter() - t0
+    pm = ParticleMap(pts, source=str(path))
+    lo, hi = np.asarray(pm.bbox.min), np.asarray(pm.bbox.max)
+    # Mean spacing: the cube root of the volume per particle (what the kNN radius scales with).
+    _, d_second = pm.knn(pts[: min(len(pts), 4096)], 2)  # the first is the particle itself
+    spacing = float(np.median(np.asarray(d_second)))
+    return (f"{path.name}: {pm.n} particles\n"
+            f"  bounds     [{lo[0]:+.3f}, {lo[1]:+.3f}, {lo[2]:+.3f}] .. "
+            f"[{hi[0]:+.3f}, {hi[1]:+.3f}, {hi[2]:+.3f}]\n"
+            f"  load       {t_load * 1e3:.1f} ms\n"
+            f"  build      {pm.build_seconds * 1e3:.1f} ms (kd-tree + upload)\n"
+            f"  memory     {pm.nbytes / 2**20:.2f} MiB on the device ({pm.nbytes // pm.n} B/particle)\n"
+            f"  spacing    {spacing:.4f} (median distance to the nearest other particle)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pm-demo", description=__doc__.split("\n")[0])
+    ap.add_argument("files", nargs="*", type=Path, help="particle files (.npy .npz .ply .csv)")
+    ap.add_argument("-m", "--variant", default="llvm_ad_rgb", help="Mitsuba variant")
+    args = ap.parse_args(argv)
+    import mitsuba as mi
+
+    mi.set_variant(args.variant)
+    from .._env import require_variant
+    require_variant()
+    files = args.files or sorted(SCENES.glob("*.npy"))
+    if not files:
+        print(f"no particle files given and none in {SCENES}", file=sys.stderr)
+        return 2
+    print(f"pm_medium demo, variant {mi.variant()}")
+    for f in files:
+        try:
+            print(describe(f))
+        except (ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
