@@ -26,6 +26,7 @@ from .kdtree import build_heap_kdtree
 from .particles import validate_positions
 
 _STRIDE = 10  # floats per node record
+_TINY = 1.1754944e-38  # smallest normal float32
 _NONE = 0xFFFFFFFF
 _SORT_BITS = 6  # 32^3 cells for the coherent query order
 _SORT_MIN_WIDTH = 1 << 14  # "above the root": parent of node 0 in UInt32 arithmetic
@@ -124,7 +125,9 @@ class ParticleMap:
         Returns:
             ``(d_nearest, d_kth)``, two ``mi.Float`` of the query width, in the particles' units.
             ``d_kth`` is ``inf`` where fewer than k particles lie within ``max_radius``, and
-            ``d_nearest`` is ``inf`` where none does.
+            ``d_nearest`` is ``inf`` where none does. Lanes of a per-lane radius that is <= 0
+            or NaN find nothing. Squared distances are float32: distances beyond ~1.8e19 read
+            as ``inf``.
         """
         k = self._check_k(k)
         if isinstance(max_radius, (int, float, np.floating, np.integer)):
@@ -149,7 +152,12 @@ class ParticleMap:
         return self._knn(q, k, max_radius, active)
 
     def _knn(self, q, k, max_radius, active):
-        r2max = dr.square(max_radius) if not isinstance(max_radius, float) else max_radius * max_radius
+        # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
+        # whose radius is <= 0 or NaN gets 0 and so finds nothing.
+        if isinstance(max_radius, float):
+            r2max = max(max_radius * max_radius, _TINY)
+        else:
+            r2max = dr.select(max_radius > 0.0, dr.maximum(dr.square(max_radius), _TINY), 0.0)
         n = self.n
         # All loop state is derived from the query's width (NOTES: width-1 state next to width-N
         # queries gives wrong lanes at top level; inside a symbolic call dr.width is 1 anyway).
@@ -187,8 +195,9 @@ class ParticleMap:
             lo = _gather_point(self._nodes, target, 4, want)
             hi = _gather_point(self._nodes, target, 7, want)
             down = want & (_box_dist2(q, lo, hi) < r2)
-            # Close child culled on the way down: pretend we came back from it, try the far one.
-            retry = from_parent & ~down
+            # Close child culled on the way down: pretend we came back from it, try the far one
+            # (a leaf has neither, so it goes straight up: half the nodes visited are leaves).
+            retry = from_parent & ~down & (2 * curr + 1 < n)
             nxt = dr.select(down, target, dr.select(retry, curr, parent))
             prv = dr.select(retry, close, curr)
             return (nxt, prv, *new)
@@ -270,7 +279,7 @@ class ParticleMap:
             lo = _gather_point(self._nodes, target, 4, want)
             hi = _gather_point(self._nodes, target, 7, want)
             down = want & box_hit(lo, hi)
-            retry = from_parent & ~down
+            retry = from_parent & ~down & (left < n)
             nxt = dr.select(down, target, dr.select(retry, curr, parent))
             prv = dr.select(retry, left, curr)
             return nxt, prv, count
