@@ -41,7 +41,8 @@ def spiral(n: int = 20_000, rng: np.random.Generator | None = None) -> np.ndarra
     angle = 2.0 * np.pi * 2.5 * t
     radius = 0.3 + 0.45 * t
     centre = np.stack([radius * np.cos(angle), -0.75 + 1.5 * t, radius * np.sin(angle)], axis=1)
-    width = 0.015 + 0.11 * np.sin(np.pi * t) ** 1.5
+    # Thin enough that eq. 4's falloff at the default k2 = 30 (1/k2 = 0.033) keeps the arm's shape.
+    width = 0.01 + 0.045 * np.sin(np.pi * t) ** 1.5
     return (centre + width[:, None] * rng.standard_normal((n, 3))).astype(np.float32)
 
 

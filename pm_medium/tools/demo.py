@@ -1,8 +1,9 @@
-"""The main job's demo: load particle files, build their particle maps, report what a user wants.
+"""The main job's demo: particle maps of the scene particle sets, then a render of the spiral.
 
-    python -m pm_medium.tools.demo [FILES...] [-m VARIANT]
+    python -m pm_medium.tools.demo [FILES...] [-m VARIANT] [--no-render] [--spp N] [-o OUT]
 
-With no files, every particle set in the repository's ``scenes/`` is used.
+With no files, every particle set in the repository's ``scenes/`` is described (count, bounds,
+build time, memory), then ``scenes/spiral.xml`` is rendered to ``out/spiral.exr`` and ``.png``.
 """
 from __future__ import annotations
 
@@ -41,8 +42,14 @@ def describe(path: Path) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pm-demo", description=__doc__.split("\n")[0])
     ap.add_argument("files", nargs="*", type=Path, help="particle files (.npy .npz .ply .csv)")
-    ap.add_argument("-m", "--variant", default="llvm_ad_rgb", help="Mitsuba variant")
+    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
+                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
+    ap.add_argument("--no-render", action="store_true", help="only describe the particle maps")
+    ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the demo render")
+    ap.add_argument("-o", "--output", type=Path, default=Path("out/spiral.exr"))
     args = ap.parse_args(argv)
+    from .cli import default_variant, main as render_main
+    args.variant = args.variant or default_variant()
     import mitsuba as mi
 
     mi.set_variant(args.variant)
@@ -59,7 +66,11 @@ def main(argv=None) -> int:
         except (ValueError, FileNotFoundError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
-    return 0
+    if args.no_render or args.files:
+        return 0
+    print(f"rendering {SCENES / 'spiral.xml'} ({args.spp} spp) ...", flush=True)
+    return render_main([str(SCENES / "spiral.xml"), "-o", str(args.output), "-m", args.variant,
+                        "--spp", str(args.spp)])
 
 
 if __name__ == "__main__":
