@@ -103,7 +103,7 @@ def read_parameters(props) -> dict:
     out = {}
     if has_file:
         fname = str(props["filename"])
-        resolved = Path(str(mi.Thread.thread().file_resolver().resolve(fname)))
+        resolved = Path(str(mi.file_resolver().resolve(fname)))
         out["source"] = str(resolved)
         out["positions"] = load_particles(resolved)
     else:
@@ -200,8 +200,8 @@ def medium_class():
             dr.make_opaque(self.scale, self._majorant, self.albedo)
 
         def traverse(self, callback):
-            callback.put_parameter("scale", self.scale, mi.ParamFlags.NonDifferentiable)
-            callback.put_parameter("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
+            callback.put("scale", self.scale, mi.ParamFlags.NonDifferentiable)
+            callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
 
         def get_majorant(self, mei, active=True):
             return mi.UnpolarizedSpectrum(self._majorant)
