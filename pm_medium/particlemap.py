@@ -84,6 +84,7 @@ class ParticleMap:
         self.build_seconds = time.perf_counter() - t0
         lo, hi = tree.lo[0], tree.hi[0]
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
+        self._spacing = None
         self.perm = tree.perm  # input index of each node's particle (host, for tools and tests)
 
     @property
@@ -94,6 +95,17 @@ class ParticleMap:
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
         return np.asarray(self._nodes).reshape(self.n, _STRIDE)[:, 0:3].copy()
+
+    def spacing(self) -> float:
+        """Mean particle spacing: the median distance from a particle to its nearest other one
+        (over up to 4096 evenly picked particles), world units; 0 for a single particle."""
+        if self.n < 2:
+            return 0.0
+        if self._spacing is None:
+            pts = self.positions_numpy()[:: max(1, self.n // 4096)]
+            _, d2 = self.knn(pts, 2)  # the nearest is the particle itself
+            self._spacing = float(np.median(np.asarray(d2)))
+        return self._spacing
 
     def __repr__(self):
         b = self.bbox

@@ -8,9 +8,7 @@
     <default name="scale" value="20"/>
     <default name="integrator" value="volpath"/>
 
-    <integrator type="$integrator">
-        <integer name="max_depth" value="8"/>
-    </integrator>
+    <integrator type="$integrator"/>
 
     <sensor type="perspective">
         <float name="fov" value="38"/>

@@ -187,6 +187,7 @@ def medium_class():
                                            w1=p["w1"], resolution=p["resolution"], eps=EPS,
                                            use_grid=p["use_grid"], bounded=p["bounded"])
             self.bbox = self.density.bbox
+            self.spacing = self.pmap.spacing()  # now: integrators read it while tracing
             self._aabb = mi.BoundingBox3f(mi.ScalarPoint3f(self.bbox.min), mi.ScalarPoint3f(self.bbox.max))
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)

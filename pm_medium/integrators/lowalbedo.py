@@ -1,0 +1,396 @@
+"""The ``lowalbedo`` integrator: the paper's low-albedo brightness integral (eq. 1-4) in Mitsuba."""
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+
+from ..equations import logistic
+
+_DOC = r"""
+Low-albedo particle-map integrator (:monosp:`lowalbedo`)
+--------------------------------------------------------
+
+.. list-table::
+   :header-rows: 1
+
+ * - Parameter
+   - Type
+   - Description
+   - Default
+ * - attenuation
+   - |string|
+   - ``sigmoid``: the paper's attenuation, exp(-tau f(count)) with the particle count of a
+     cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by ray
+     marching the medium's own density (a physically consistent single-scattering renderer).
+   - sigmoid
+ * - k1
+   - |float|
+   - Slope of eq. 3's logistic function, f(x) = 2 / (1 + exp(-k1 x)) - 1 (> 0). The paper: small
+     for many particles, large for few.
+   - 0.1
+ * - radius
+   - |float|
+   - Cylinder radius of the range search, world units (> 0). Default: for each medium, its
+     particles' median nearest-neighbour distance (the mean particle spacing).
+   - auto
+ * - tau
+   - |float|
+   - tau of eq. 1 and 2 (>= 0): attenuation exp(-tau f(count)), so never more than 1 - exp(-tau).
+   - 1
+ * - steps
+   - |int|
+   - March points per ray segment inside a medium (>= 1), jittered per sample.
+   - 64
+ * - step_size
+   - |float|
+   - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing.
+   - 0
+ * - shadow_steps
+   - |int|
+   - March points of a shadow ray's optical depth in ``beer`` mode (>= 1).
+   - 16
+ * - max_segments
+   - |int|
+   - Null (medium boundary) surfaces an eye ray may cross (>= 1).
+   - 8
+ * - hide_emitters
+   - |bool|
+   - Hide directly visible emitters.
+   - false
+
+Each eye ray is followed through the scene across null-BSDF surfaces (medium boundaries). Inside a
+``particlemap`` medium it is marched: at each point p, as in the paper's step 4, (a) the eye
+attenuation from the particles in a cylinder around the ray between the medium's entry and p,
+kept as a running sum over each step's slab; (b) the light from an emitter sampled by Mitsuba's
+emitter sampling, shadowed by surfaces and attenuated the same way along the path from p to the
+light, times the medium's phase function; (c) the density at p from eq. 4 as sigma_s =
+albedo * scale * rho. Their product times the step length is summed along the ray. Opaque
+surfaces are shaded with direct illumination (emitter and BSDF sampling with MIS, like Mitsuba's
+``direct``), attenuated by the gas towards the light and towards the eye.
+
+Reading of eq. 1: the paper says of the attenuation integral "This term is evaluated from the
+particle map by performing a cylindrical range search on it ... This number is transformed into a
+value usable in the equation (1) by using [eq. 3]", and step 4a: "Use the obtained value in place
+of the integral in the first term of the brightness equation." So the count, through eq. 3,
+replaces the optical-depth integral: the factor is exp(-tau f(count)). With several media along a
+ray, each medium's factor multiplies.
+"""
+
+ATTENUATION_MODES = ("sigmoid", "beer")
+
+
+def _fail(name, value, why):
+    raise ValueError(f"lowalbedo: parameter '{name}' = {value!r} {why}")
+
+
+def read_parameters(props) -> dict:
+    """Validate a ``lowalbedo`` Properties object; every bad value names itself."""
+    keys = set(props.keys())
+
+    def num(name, default):
+        if name not in keys:
+            return default
+        v = props[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            _fail(name, v, "must be a number")
+        return float(v)
+
+    def integer(name, default):
+        if name not in keys:
+            return default
+        v = props[name]
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(name, v, "must be an integer")
+        return int(v)
+
+    p = {}
+    p["attenuation"] = str(props["attenuation"]) if "attenuation" in keys else "sigmoid"
+    if p["attenuation"] not in ATTENUATION_MODES:
+        _fail("attenuation", p["attenuation"], f"is not one of {', '.join(ATTENUATION_MODES)}")
+    p["k1"] = k1 = num("k1", 0.1)
+    if not (k1 > 0 and math.isfinite(k1)):
+        _fail("k1", k1, "must be finite and > 0")
+    p["radius"] = radius = num("radius", None) if "radius" in keys else None
+    if radius is not None and not (radius > 0 and math.isfinite(radius)):
+        _fail("radius", radius, "must be finite and > 0")
+    p["tau"] = tau = num("tau", 1.0)
+    if not (tau >= 0 and math.isfinite(tau)):
+        _fail("tau", tau, "must be finite and >= 0")
+    p["steps"] = steps = integer("steps", 64)
+    if steps < 1:
+        _fail("steps", steps, "must be >= 1")
+    p["step_size"] = ss = num("step_size", 0.0)
+    if not (ss >= 0 and math.isfinite(ss)):
+        _fail("step_size", ss, "must be finite and >= 0 (0: use steps)")
+    p["shadow_steps"] = sh = integer("shadow_steps", 16)
+    if sh < 1:
+        _fail("shadow_steps", sh, "must be >= 1")
+    p["max_segments"] = ms = integer("max_segments", 8)
+    if ms < 1:
+        _fail("max_segments", ms, "must be >= 1")
+    p["hide_emitters"] = bool(props["hide_emitters"]) if "hide_emitters" in keys else False
+    return p
+
+
+def mis_weight(pdf_a, pdf_b):
+    """Power heuristic (beta = 2), 0 where both pdfs vanish."""
+    a2, b2 = dr.square(pdf_a), dr.square(pdf_b)
+    return dr.select(a2 > 0, a2 / (a2 + b2), 0.0)
+
+
+def sigmoid_transmittance(count, k1, tau):
+    """Eq. 1/2 as read with eq. 3: exp(-tau f(count)), in (exp(-tau), 1]."""
+    return dr.exp(-tau * logistic(mi.Float(count), k1))
+
+
+_CLASSES: dict[str, type] = {}
+
+
+def integrator_class():
+    """The ``lowalbedo`` SamplingIntegrator class for the current variant (made once per variant)."""
+    variant = mi.variant()
+    if variant in _CLASSES:
+        return _CLASSES[variant]
+    from ..media.particlemap import medium_class
+
+    medium_cls = medium_class()
+
+    class LowAlbedoIntegrator(mi.SamplingIntegrator):
+        __doc__ = _DOC
+
+        def __init__(self, props):
+            mi.SamplingIntegrator.__init__(self, props)
+            p = read_parameters(props)
+            self.mode = p["attenuation"]
+            self.k1, self.tau, self.radius = p["k1"], p["tau"], p["radius"]
+            self.steps, self.step_size = p["steps"], p["step_size"]
+            self.shadow_steps, self.max_segments = p["shadow_steps"], p["max_segments"]
+            self.hide_emitters = p["hide_emitters"]
+
+        # -- scene set-up (Python, at trace time) -------------------------------------------
+
+        def media(self, scene):
+            """The scene's particlemap media (shape interiors/exteriors and sensor media)."""
+            found = []
+            cands = []
+            for s in scene.shapes():
+                cands += [s.interior_medium(), s.exterior_medium()]
+            for sensor in scene.sensors():
+                cands.append(sensor.get_medium())
+            for m in cands:
+                if isinstance(m, medium_cls) and all(m is not f for f in found):
+                    found.append(m)
+            return found
+
+        def radius_for(self, m) -> float:
+            return self.radius if self.radius is not None else max(m.spacing, 1e-6)
+
+        # -- attenuation along a straight segment inside one medium ------------------------
+
+        def segment_transmittance(self, sampler, m, ray, t_end, active):
+            """Attenuation by medium ``m`` along ``ray`` over [0, t_end] (Float, per lane)."""
+            hit, t0, t1 = m._aabb.ray_intersect(ray)
+            t0 = dr.maximum(t0, 0.0)
+            t1 = dr.minimum(t1, t_end)
+            active = active & hit & (t1 > t0)
+            if self.mode == "sigmoid":
+                count = m.pmap.count_in_cylinder(ray.o, ray.d, t0, t1, self.radius_for(m), active)
+                return dr.select(active, sigmoid_transmittance(count, self.k1, self.tau), 1.0)
+            # beer: exp(-sum sigma_t * dt) over jittered shadow_steps points
+            n = self.shadow_steps
+            dt = (t1 - t0) / n
+            xi = sampler.next_1d(active)
+            i = dr.zeros(mi.UInt32, dr.width(t0))
+            depth = dr.zeros(mi.Float, dr.width(t0))
+
+            def cond(i, depth):
+                return active & (i < n)
+
+            def body(i, depth):
+                p = ray(t0 + (mi.Float(i) + xi) * dt)
+                sigma_t = m.scale * m.density.eval(p, active)
+                return i + 1, depth + sigma_t * dt
+
+            i, depth = dr.while_loop((i, depth), cond, body, labels=("i", "depth"),
+                                     label="lowalbedo.shadow_march")
+            return dr.select(active, dr.exp(-depth), 1.0)
+
+        @dr.syntax
+        def transmit(self, scene, sampler, ray, medium, max_dist, active):
+            """Follow ``ray`` through null surfaces up to ``max_dist``; attenuation of every
+            particlemap medium crossed. Returns (T, si, blocked): si is the first non-null hit
+            (invalid on escape); blocked where that hit lies before ``max_dist``."""
+            media = self.media(scene)
+            active = mi.Bool(active)
+            T = dr.select(active, mi.Float(1.0), 0.0)
+            travelled = mi.Float(0.0)
+            si = dr.zeros(mi.SurfaceInteraction3f)
+            blocked = mi.Bool(False)
+            seg = mi.UInt32(0)
+            ray = mi.Ray3f(ray)
+            medium = mi.MediumPtr(medium)
+            while active:
+                remaining = max_dist - travelled
+                ray.maxt = remaining
+                si = scene.ray_intersect(ray, active)
+                t_end = dr.minimum(si.t, remaining)
+                for m in media:  # a Python loop over the scene's few media, unrolled at trace time
+                    in_m = active & (medium == mi.MediumPtr(m))
+                    T[in_m] = T * self.segment_transmittance(sampler, m, ray, t_end, in_m)
+                bsdf = si.bsdf(ray)
+                null = active & si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+                blocked |= active & si.is_valid() & ~null
+                crossing = null & si.is_medium_transition()
+                medium[crossing] = si.target_medium(ray.d)
+                travelled[null] = travelled + si.t
+                ray[null] = si.spawn_ray(ray.d)
+                seg += 1
+                active &= null & (seg < 2 * self.max_segments) & (T > 0.0)
+            return T, si, blocked
+
+        # -- light at a point ----------------------------------------------------------------
+
+        def light_in_medium(self, scene, sampler, mei, medium, phase, active):
+            """Emitter-sampled light arriving at ``mei`` times the phase function (Spectrum)."""
+            ds, em_w = scene.sample_emitter_direction(mei, sampler.next_2d(active), False, active)
+            active &= ds.pdf != 0.0
+            ray = mei.spawn_ray_to(ds.p)
+            T, _, blocked = self.transmit(scene, sampler, ray, medium, ray.maxt, active)
+            ctx = mi.PhaseFunctionContext(sampler)
+            ph, _ = phase.eval_pdf(ctx, mei, ds.d, active)
+            return dr.select(active & ~blocked, em_w * ph * T, 0.0)
+
+        @dr.syntax
+        def march(self, scene, sampler, m, ray, t_end, active):
+            """Paper's step 4 along one medium segment. Returns (L, T_exit)."""
+            hit, t0, t1 = m._aabb.ray_intersect(ray)
+            t0 = dr.maximum(t0, 0.0)
+            t1 = dr.minimum(t1, t_end)
+            active = mi.Bool(active) & hit & (t1 > t0)
+            length = dr.select(active, t1 - t0, 0.0)
+            if dr.hint(self.step_size > 0, mode="scalar"):
+                n = mi.UInt32(dr.maximum(dr.ceil(length / self.step_size), 1.0))
+            else:
+                n = mi.UInt32(self.steps)
+            dt = length / mi.Float(n)
+            xi = sampler.next_1d(active)  # one jitter per segment: stratified march points
+            radius = self.radius_for(m)
+            ptr = mi.MediumPtr(m)
+            phase = m.phase_function()
+            L = mi.Spectrum(0.0)
+            count = mi.UInt32(0)
+            depth = mi.Float(0.0)
+            t_prev = mi.Float(t0)
+            i = mi.UInt32(0)
+            mei = dr.zeros(mi.MediumInteraction3f)
+            mei.wi = -ray.d
+            mei.sh_frame = mi.Frame3f(mei.wi)
+            mei.time = ray.time
+            mei.wavelengths = ray.wavelengths
+            mei.medium = ptr
+            while active & (i < n):
+                t = t0 + (mi.Float(i) + xi) * dt
+                p = ray(t)
+                rho = m.density.eval(p, active)
+                sigma_t = m.scale * rho
+                # (a) eye attenuation from the entry to p
+                if dr.hint(self.mode == "sigmoid", mode="scalar"):
+                    count += m.pmap.count_in_cylinder(ray.o, ray.d, t_prev, t, radius, active)
+                    T_eye = sigmoid_transmittance(count, self.k1, self.tau)
+                else:
+                    T_eye = dr.exp(-(depth + sigma_t * (t - t_prev)))
+                    depth += sigma_t * dt  # midpoint-style quadrature of the optical depth
+                t_prev = t
+                # (b) light at p times the phase function, only where there is gas
+                lit = active & (rho > 0.0)
+                mei.p = p
+                mei.t = t
+                Ls = mi.Spectrum(0.0)
+                if lit:
+                    Ls = self.light_in_medium(scene, sampler, mei, ptr, phase, lit)
+                # (c) density as sigma_s; the product, summed along the ray
+                sigma_s = m.albedo * sigma_t
+                L += dr.select(lit, T_eye * sigma_s * Ls * dt, 0.0)
+                i += 1
+            if dr.hint(self.mode == "sigmoid", mode="scalar"):
+                count += m.pmap.count_in_cylinder(ray.o, ray.d, t_prev, t1, radius, active)
+                T_exit = sigmoid_transmittance(count, self.k1, self.tau)
+            else:
+                T_exit = dr.exp(-depth)
+            return L, dr.select(active, T_exit, 1.0)
+
+        # -- surfaces ------------------------------------------------------------------------
+
+        def direct_surface(self, scene, sampler, si, ray, medium, active):
+            """Direct illumination at an opaque surface, emitter + BSDF sampling with MIS."""
+            ctx = mi.BSDFContext()
+            bsdf = si.bsdf(ray)
+            active_e = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            ds, em_w = scene.sample_emitter_direction(si, sampler.next_2d(active_e), False, active_e)
+            active_e &= ds.pdf != 0.0
+            sray = si.spawn_ray_to(ds.p)
+            m_e = dr.select(si.is_medium_transition(), si.target_medium(ds.d), medium)
+            T_e, _, blocked = self.transmit(scene, sampler, sray, m_e, sray.maxt, active_e)
+            wo = si.to_local(ds.d)
+            f_e, pdf_b = bsdf.eval_pdf(ctx, si, wo, active_e)
+            w_e = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, pdf_b))
+            L = dr.select(active_e & ~blocked, em_w * f_e * w_e * T_e, 0.0)
+
+            bs, f_b = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)
+            active_b = active & (bs.pdf > 0.0)
+            bray = si.spawn_ray(si.to_world(bs.wo))
+            m_b = dr.select(si.is_medium_transition(), si.target_medium(bray.d), medium)
+            T_b, si_b, _ = self.transmit(scene, sampler, bray, m_b, dr.inf, active_b)
+            emitter = si_b.emitter(scene)
+            active_b &= emitter != None  # noqa: E711 -- Dr.Jit pointer comparison
+            ds_b = mi.DirectionSample3f(scene, si_b, si)
+            delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+            pdf_e = scene.pdf_emitter_direction(si, ds_b, active_b & ~delta)
+            w_b = dr.select(delta, 1.0, mis_weight(bs.pdf, pdf_e))
+            L += dr.select(active_b, f_b * emitter.eval(si_b, active_b) * w_b * T_b, 0.0)
+            return L
+
+        # -- eye rays ------------------------------------------------------------------------
+
+        @dr.syntax
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            media = self.media(scene)
+            ray = mi.Ray3f(ray)
+            active = mi.Bool(active)
+            medium = dr.select(active, mi.MediumPtr(medium), dr.zeros(mi.MediumPtr))
+            L = mi.Spectrum(0.0)
+            T = mi.Float(1.0)
+            seg = mi.UInt32(0)
+            while active:
+                si = scene.ray_intersect(ray, active)
+                for m in media:  # a Python loop over the scene's few media, unrolled at trace time
+                    in_m = active & (medium == mi.MediumPtr(m))
+                    Lm, Tm = self.march(scene, sampler, m, ray, si.t, in_m)
+                    L[in_m] = L + T * Lm
+                    T[in_m] = T * Tm
+                bsdf = si.bsdf(ray)
+                null = active & si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+                final = active & ~null
+                emitter = si.emitter(scene)
+                seen = final & (emitter != None)  # noqa: E711
+                if dr.hint(self.hide_emitters, mode="scalar"):
+                    seen &= False
+                L[seen] = L + T * emitter.eval(si, seen)
+                opaque = final & si.is_valid()
+                if opaque:
+                    L[opaque] = L + T * self.direct_surface(scene, sampler, si, ray, medium, opaque)
+                crossing = null & si.is_medium_transition()
+                medium[crossing] = si.target_medium(ray.d)
+                ray[null] = si.spawn_ray(ray.d)
+                seg += 1
+                active &= null & (seg < self.max_segments) & (T > 0.0)
+            return L, mi.Bool(True), []
+
+        def to_string(self):
+            return (f"LowAlbedoIntegrator[attenuation = {self.mode}, k1 = {self.k1}, "
+                    f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}]")
+
+    _CLASSES[variant] = LowAlbedoIntegrator
+    return LowAlbedoIntegrator
