@@ -7,6 +7,7 @@
     <default name="k2" value="30"/>
     <default name="scale" value="20"/>
     <default name="integrator" value="volpath"/>
+    <!-- the paper's renderer: -D integrator=lowalbedo -->
 
     <integrator type="$integrator"/>
 
