@@ -22,7 +22,7 @@ import mitsuba as mi
 import numpy as np
 
 from ._env import require_variant
-from .kdtree import build_heap_kdtree
+from .kdtree_jit import build_heap_kdtree_jit
 from .particles import validate_positions
 
 _STRIDE = 10  # floats per node record
@@ -70,7 +70,7 @@ class ParticleMap:
         require_variant()
         pts = validate_positions(positions, source=source)
         t0 = time.perf_counter()
-        tree = build_heap_kdtree(pts)
+        tree = build_heap_kdtree_jit(pts)
         self.n = int(pts.shape[0])
         # One 40-byte record per node, (x, y, z, axis, lo xyz, hi xyz): a visit touches one cache
         # line instead of ten arrays, which decides speed once the tree outgrows the caches.

@@ -310,7 +310,13 @@ def machine_info(variant):
                 break
     except OSError:
         pass
-    return {"cpu_count": os.cpu_count(),
+    import subprocess
+    try:
+        git = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
+                             capture_output=True, text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        git = None
+    return {"git": git, "cpu_count": os.cpu_count(),
             "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "cpu_model": cpu, "platform": platform.platform(), "python": platform.python_version(),
             "variant": variant, "drjit_threads": dr.thread_count(),

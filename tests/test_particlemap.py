@@ -755,3 +755,20 @@ def test_llvm_ad_mono_variant():
     finally:
         mi.set_variant(prev)
     assert mi.variant() == "llvm_ad_rgb"
+
+
+# -- the Dr.Jit build is the numpy build, fused ---------------------------------------------------
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
+def test_jit_build_equals_numpy_build(n):
+    """ParticleMap builds with kdtree_jit; the numpy build is the readable reference. Same input,
+    same argsort: the trees must be identical, node for node (ties included: rounded points)."""
+    from pm_medium.kdtree import build_heap_kdtree
+    from pm_medium.kdtree_jit import build_heap_kdtree_jit
+
+    rng = np.random.default_rng(n)
+    for p in (rng.random((n, 3)).astype(np.float32),
+              np.round(rng.random((n, 3)) * 3).astype(np.float32)):
+        a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
+        for field in ("points", "dim", "lo", "hi", "perm"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)

@@ -1,0 +1,127 @@
+"""The same left-balanced kd-tree build as ``kdtree.build_heap_kdtree``, as Dr.Jit kernels.
+
+Each level's stable partitions are a few fused kernels (gathers, an exclusive prefix sum, a
+scatter) instead of some forty numpy passes: the build is memory-bound, and fusing the passes is
+what makes 1M particles a fraction of a second. Per-level scalars are opaque, so the kernels are
+compiled once and reused by every level and every later build. The numpy version stays as the
+readable reference; tests check that both build the same tree.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .kdtree import HeapKDTree, subtree_sizes
+
+_L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
+
+
+def _relabel(order, cols, side, ids, pos):
+    """Rename particles by their in-order position (their place in order[0]).
+
+    Gathers by particle label (side, coordinates) are then local to each subtree's range instead
+    of spread over the whole array: below the top levels they hit the caches. Measured 1.6 s ->
+    see the benchmark for 1M particles.
+    """
+    UInt = mi.UInt32
+    old = order[0]
+    inv = dr.zeros(UInt, dr.width(old))
+    dr.scatter(inv, pos, old)  # inv[old label] = new label
+    order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
+    cols = [dr.gather(mi.Float, c, old) for c in cols]
+    side = dr.gather(UInt, side, old)
+    ids = dr.gather(UInt, ids, old)
+    dr.eval(order, cols, side, ids)
+    return order, cols, side, ids
+
+
+def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
+    """Build the left-balanced kd-tree of ``points`` ((N, 3) float32, N >= 1) with Dr.Jit.
+
+    Returns the same ``HeapKDTree`` (numpy arrays) as ``build_heap_kdtree``.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    n = int(pts.shape[0])
+    UInt = mi.UInt32
+    U64 = dr.uint64_array_t(UInt)
+    cols = [mi.Float(np.ascontiguousarray(pts[:, d])) for d in range(3)]
+    order = [UInt(np.argsort(pts[:, d]).astype(np.uint32)) for d in range(3)]
+    pos = dr.arange(UInt, n)
+    node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
+    side = dr.zeros(UInt, n)  # per particle
+    placed = dr.zeros(mi.Bool, n)  # per position
+
+    dim = np.zeros(n, np.uint8)
+    lo = np.empty((n, 3), np.float32)
+    hi = np.empty((n, 3), np.float32)
+    median_pos = np.empty(n, np.int64)
+
+    ids = dr.arange(UInt, n)  # input index of each particle label
+    start_np = np.zeros(1, np.int64)
+    base = 0
+    level = 0
+    while base < n:
+        if level % 3 == 2:  # relabel particles by in-order position: see _relabel
+            order, cols, side, ids = _relabel(order, cols, side, ids, pos)
+        level += 1
+        nodes = np.arange(base, min(2 * base + 1, n))
+        size = subtree_sizes(nodes, n)
+        left = subtree_sizes(2 * nodes + 1, n)
+        mid_np = start_np + left
+        start, last = UInt(start_np.astype(np.uint32)), UInt((start_np + size - 1).astype(np.uint32))
+        for d in range(3):  # subtree bounds: first and last of each range in the d-order
+            lo[nodes, d] = np.asarray(dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)))
+            hi[nodes, d] = np.asarray(dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)))
+        split_np = np.argmax(hi[nodes] - lo[nodes], axis=1)
+        dim[nodes] = split_np
+        median_pos[nodes] = mid_np
+        if 2 * base + 1 >= n:
+            break
+        mid, split = UInt(mid_np.astype(np.uint32)), UInt(split_np.astype(np.uint32))
+        base_o = dr.opaque(UInt, base)
+
+        # Side of each active particle, read in the order of its node's split axis.
+        act = ~placed
+        ln = dr.select(act, node_of_pos - base_o, 0)
+        m_p = dr.gather(UInt, mid, ln)
+        ax = dr.gather(UInt, split, ln)
+        part = dr.select(ax == 0, dr.gather(UInt, order[0], pos),
+                         dr.select(ax == 1, dr.gather(UInt, order[1], pos), dr.gather(UInt, order[2], pos)))
+        rel = dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R))
+        dr.scatter(side, UInt(rel), part, act)
+        dr.eval(side)
+
+        # Stable partition of each order around the medians: ranks from exclusive prefix sums.
+        s0 = dr.gather(UInt, start, ln)
+        for d in range(3):
+            s = dr.gather(UInt, side, order[d])
+            is_l, is_r = s == _L, s == _R
+            # One exclusive scan counts both sides: left in the low 32 bits, right in the high.
+            c = dr.prefix_sum(U64(is_l) | (U64(is_r) << 32))
+            dr.eval(c)
+            c0 = dr.gather(U64, c, s0)
+            cl = UInt(c & 0xFFFFFFFF) - UInt(c0 & 0xFFFFFFFF)
+            cr = UInt(c >> 32) - UInt(c0 >> 32)
+            new = dr.select(is_l, s0 + cl, dr.select(is_r, m_p + 1 + cr, m_p))
+            new = dr.select(act, new, pos)
+            reordered = dr.zeros(UInt, n)
+            dr.scatter(reordered, order[d], new)
+            order[d] = reordered
+            dr.eval(order[d])
+
+        # Next level: left of a median -> child 2i+1, right -> 2i+2; the median is placed.
+        node = node_of_pos
+        node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1,
+                                dr.select(act & (pos > m_p), 2 * node + 2, node))
+        now = act & (pos == m_p)
+        placed = placed | now
+        dr.scatter(side, _PLACED, dr.gather(UInt, order[0], pos), now)
+        dr.eval(node_of_pos, placed, side)
+        nxt = np.arange(2 * base + 1, min(4 * base + 3, n))
+        parent_local = (nxt - 1) // 2 - base
+        start_np = np.where(nxt % 2 == 0, mid_np[parent_local] + 1, start_np[parent_local])
+        base = 2 * base + 1
+
+    perm = np.asarray(dr.gather(UInt, ids, order[0])).astype(np.int64)[median_pos]
+    return HeapKDTree(points=pts[perm], dim=dim, lo=lo, hi=hi, perm=perm)
