@@ -26,9 +26,26 @@ EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
 _RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
 
 
+def _hash01(p):
+    """A uniform number in [0, 1) from the bits of a point (murmur3's 32-bit finaliser)."""
+    bits = [dr.reinterpret_array(mi.UInt32, c) for c in (p.x, p.y, p.z)]
+    h = bits[0] ^ (bits[1] * 0x9E3779B9) ^ (bits[2] * 0x85EBCA6B)
+    h ^= h >> 16
+    h *= 0x85EBCA6B
+    h ^= h >> 13
+    h *= 0xC2B2AE35
+    h ^= h >> 16
+    return mi.Float(h >> 8) * (1.0 / (1 << 24))
+
+
 def default_resolution(n_particles: int) -> int:
-    """Grid cells along the box's longest axis for ``n_particles``: about 2 N^(1/3), 16..128."""
-    return int(min(128, max(16, round(2.0 * n_particles ** (1.0 / 3.0)))))
+    """Grid cells along the box's longest axis for ``n_particles``: about 3.5 N^(1/3), 32..128.
+
+    Finer cells bound eq. 4 more tightly, so fewer thinned lookups search (spiral, 20k: mean
+    bound/max 0.060 at 54 cells, 0.045 at 96, 0.041 at 128) at a build cost of one kNN per cell
+    (0.06 s, 0.57 s, 0.97 s there).
+    """
+    return int(min(128, max(32, round(3.5 * n_particles ** (1.0 / 3.0)))))
 
 
 class ParticleDensity:
@@ -135,6 +152,27 @@ class ParticleDensity:
             radius = self.radius
         d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=radius, active=active)
         return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
+
+    def eval_thinned(self, p, active=True):
+        """An unbiased, cheaper estimate of rho for delta and ratio tracking (mi.Float).
+
+        In a cell whose bound is U, the search runs only with probability q = U / max_bound
+        (decided by a hash of the point, which is itself random under tracking) and returns
+        rho / q, else 0. Its mean is rho; it never exceeds max_bound, since rho <= U. Under
+        volpath's tracking against the majorant scale * max_bound this is delta tracking with the
+        grid's local bounds as majorants: real collisions are distributed exactly as before,
+        but only a fraction q of the tentative ones pays for a search.
+        """
+        active = mi.Bool(active)
+        if not self.use_grid or self.max_bound <= 0.0:
+            return self.eval(p, active)
+        idx, inside = self.cell_index(p)
+        active &= inside
+        upper = dr.gather(mi.Float, self._upper, idx, active)
+        q = dr.minimum(upper * (1.0 / self.max_bound), 1.0)
+        keep = active & (_hash01(p) < q)
+        rho = self.eval(p, keep)
+        return dr.select(keep & (q > 0.0), rho / q, 0.0)
 
     def eval_numpy(self, points) -> np.ndarray:
         """Convenience: eq. 4 at (M, 3) world points -> (M,) float32 numpy."""

@@ -146,6 +146,28 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
 
 
+def test_thinned_lookup_is_unbiased_and_bounded(gas):
+    """eval_thinned (what volpath sees) searches in a fraction q = U/max of lookups and returns
+    rho/q there: its mean over many random points must equal the exact mean, each value within
+    [0, max_bound], and far fewer points may search. Tolerance: 4 standard errors of the mean of
+    the difference, estimated from the same samples (the check fails for a 10% scale error)."""
+    med = medium(gas)
+    dens = med.density
+    rng = np.random.default_rng(5)
+    # points near the gas, where the bound is between negligible and the maximum
+    pts = (np.repeat(gas, 200, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 200, 3))).astype(np.float32)
+    exact = dens.eval_numpy(pts).astype(np.float64)
+    thin = np.asarray(dens.eval_thinned(P3(pts)), np.float64)
+    assert thin.min() >= 0.0 and thin.max() <= dens.max_bound * (1 + 1e-6)
+    diff = thin - exact
+    se = diff.std() / np.sqrt(len(diff))
+    assert abs(diff.mean()) < 4 * se, (diff.mean(), se)
+    assert abs(0.9 * thin.mean() - exact.mean()) > 4 * se  # the test has power
+    box = box_points(rng, dens.bbox, 100_000)  # where tracking's tentative collisions fall
+    q = np.asarray(dens.upper_bound(P3(box)), np.float64) / dens.max_bound
+    assert q.mean() < 0.25, q.mean()  # most tentative collisions do not search
+
+
 # -- 3. renders against each other and against Mitsuba's grid medium --------------------------------
 
 RES, SPP = 24, 64

@@ -58,7 +58,7 @@ Particle map medium (:monosp:`particlemap`)
    - 0.75
  * - majorant_resolution
    - |int|
-   - Cells along the longest axis of the upper-bound grid (>= 1): about 2 N^(1/3), 16..128.
+   - Cells along the longest axis of the upper-bound grid (1..512): about 3.5 N^(1/3), 32..128.
    -
  * - (Nested plugin)
    - |phase|
@@ -71,7 +71,10 @@ of the particle map. The medium's box is the particles' bounds padded by R = ln(
 falls below 1e-4 of its peak; the density neglected outside it and by the bounded searches is below
 1e-4 * scale in sigma_t, everywhere. Lookups in cells of a coarse upper-bound grid where the bound
 itself is negligible cost one gather; the grid's largest bound times ``scale`` is the majorant
-(never below the true sigma_t).
+(never below the true sigma_t). Under Mitsuba's trackers (volpath, volpathmis, prbvolpath) a lookup
+in a cell with bound U searches only with probability U / max and returns sigma_t scaled up by
+the inverse: an unbiased sigma_t that is delta tracking against the grid's local bounds, so most
+tentative collisions cost one gather and a hash.
 
 .. code-block:: xml
 
@@ -151,6 +154,7 @@ def read_parameters(props) -> dict:
     out["to_world"] = props["to_world"] if "to_world" in keys else None
     out["use_grid"] = bool(props["use_grid"]) if "use_grid" in keys else True
     out["bounded"] = bool(props["bounded"]) if "bounded" in keys else True
+    out["thinned"] = bool(props["thinned"]) if "thinned" in keys else True
     return out
 
 
@@ -187,7 +191,8 @@ def medium_class():
                                            w1=p["w1"], resolution=p["resolution"], eps=EPS,
                                            use_grid=p["use_grid"], bounded=p["bounded"])
             self.bbox = self.density.bbox
-            self.spacing = self.pmap.spacing()  # now: integrators read it while tracing
+            self.spacing = self.pmap.spacing()
+            self.thinned = p["thinned"]  # now: integrators read it while tracing
             self._aabb = mi.BoundingBox3f(mi.ScalarPoint3f(self.bbox.min), mi.ScalarPoint3f(self.bbox.max))
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
@@ -208,7 +213,9 @@ def medium_class():
             return mi.UnpolarizedSpectrum(self._majorant)
 
         def get_scattering_coefficients(self, mei, active=True):
-            rho = self.density.eval(mei.p, active)
+            # Tracking only needs an unbiased sigma_t below the majorant: thin by the grid bound.
+            rho = (self.density.eval_thinned(mei.p, active) if self.thinned
+                   else self.density.eval(mei.p, active))
             sigma_t = mi.UnpolarizedSpectrum(self.scale * rho)
             sigma_s = self.albedo * sigma_t
             sigma_n = mi.UnpolarizedSpectrum(self._majorant) - sigma_t
