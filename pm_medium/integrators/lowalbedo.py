@@ -23,7 +23,8 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
    - |string|
    - ``sigmoid``: the paper's attenuation, exp(-tau f(count)) with the particle count of a
      cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by ray
-     marching the medium's own density (a physically consistent single-scattering renderer).
+     marching the medium's own density along eye rays and ratio tracking along shadow rays (a
+     physically consistent single-scattering renderer).
    - sigmoid
  * - k1
    - |float|
@@ -47,10 +48,6 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
    - |float|
    - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing.
    - 0
- * - shadow_steps
-   - |int|
-   - March points of a shadow ray's optical depth in ``beer`` mode (>= 1).
-   - 16
  * - max_segments
    - |int|
    - Null (medium boundary) surfaces an eye ray may cross (>= 1).
@@ -124,9 +121,6 @@ def read_parameters(props) -> dict:
     p["step_size"] = ss = num("step_size", 0.0)
     if not (ss >= 0 and math.isfinite(ss)):
         _fail("step_size", ss, "must be finite and >= 0 (0: use steps)")
-    p["shadow_steps"] = sh = integer("shadow_steps", 16)
-    if sh < 1:
-        _fail("shadow_steps", sh, "must be >= 1")
     p["max_segments"] = ms = integer("max_segments", 8)
     if ms < 1:
         _fail("max_segments", ms, "must be >= 1")
@@ -166,7 +160,7 @@ def integrator_class():
             self.mode = p["attenuation"]
             self.k1, self.tau, self.radius = p["k1"], p["tau"], p["radius"]
             self.steps, self.step_size = p["steps"], p["step_size"]
-            self.shadow_steps, self.max_segments = p["shadow_steps"], p["max_segments"]
+            self.max_segments = p["max_segments"]
             self.hide_emitters = p["hide_emitters"]
 
         # -- scene set-up (Python, at trace time) -------------------------------------------
@@ -198,24 +192,28 @@ def integrator_class():
             if self.mode == "sigmoid":
                 count = m.pmap.count_in_cylinder(ray.o, ray.d, t0, t1, self.radius_for(m), active)
                 return dr.select(active, sigmoid_transmittance(count, self.k1, self.tau), 1.0)
-            # beer: exp(-sum sigma_t * dt) over jittered shadow_steps points
-            n = self.shadow_steps
-            dt = (t1 - t0) / n
-            xi = sampler.next_1d(active)
-            i = dr.zeros(mi.UInt32, dr.width(t0))
-            depth = dr.zeros(mi.Float, dr.width(t0))
+            # beer: ratio tracking against the medium's majorant with its thinned lookups, an
+            # unbiased exp(-integral sigma_t) whose tentative collisions mostly cost a gather.
+            mu = m._majorant
+            t = mi.Float(t0)
+            T = mi.Float(1.0)
+            alive = mi.Bool(active) & (mu > 0.0)
 
-            def cond(i, depth):
-                return active & (i < n)
+            def cond(sampler, t, T, alive):
+                return alive
 
-            def body(i, depth):
-                p = ray(t0 + (mi.Float(i) + xi) * dt)
-                sigma_t = m.scale * m.density.eval(p, active)
-                return i + 1, depth + sigma_t * dt
+            def body(sampler, t, T, alive):
+                t = t - dr.log(1.0 - sampler.next_1d(alive)) / mu
+                alive &= t < t1
+                sigma_t = m.scale * m.density.eval_thinned(ray(t), alive)
+                T = dr.select(alive, T * (1.0 - sigma_t / mu), T)
+                return sampler, t, T, alive
 
-            i, depth = dr.while_loop((i, depth), cond, body, labels=("i", "depth"),
-                                     label="lowalbedo.shadow_march")
-            return dr.select(active, dr.exp(-depth), 1.0)
+            # The sampler is loop state: its counter advances inside the loop.
+            _, t, T, alive = dr.while_loop((sampler, t, T, alive), cond, body,
+                                           labels=("sampler", "t", "T", "alive"),
+                                           label="lowalbedo.ratio_tracking")
+            return dr.select(active, T, 1.0)
 
         @dr.syntax
         def transmit(self, scene, sampler, ray, medium, max_dist, active):
