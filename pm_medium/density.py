@@ -111,9 +111,17 @@ class ParticleDensity:
         # so this bound (within exp(k2 h) on the second term) is tight; refining it with
         # subcells was tried and gained under 5% on the scenes here.
         self.max_bound = float(upper.max()) if upper.size else 0.0
+        # Start node per cell: the deepest subtree holding every particle within the search
+        # radius of any point of the cell, so searches skip the tree's top levels.
+        start = np.zeros(len(search), np.uint32)
+        live = search > 0
+        half = 0.5 * self.cell
+        grow = (search[live] * _RADIUS_MARGIN)[:, None] + half[None, :]
+        start[live] = self.pmap.start_nodes(centres[live] - grow, centres[live] + grow)
         self._upper = mi.Float(self.upper_np)
         self._search = mi.Float(search.astype(np.float32))
-        dr.eval(self._upper, self._search)
+        self._start = mi.UInt32(start)
+        dr.eval(self._upper, self._search, self._start)
         self._lo = mi.ScalarPoint3f(self.bbox.min)
         self._inv_cell = mi.ScalarVector3f((1.0 / self.cell).tolist())
         self._res = mi.ScalarVector3i([int(v) for v in self.res])
@@ -148,9 +156,10 @@ class ParticleDensity:
         if self.use_grid:
             radius = dr.gather(mi.Float, self._search, idx, active)
             active &= radius > 0.0  # cells whose bound is below eps: nothing worth finding
+            start = dr.gather(mi.UInt32, self._start, idx, active)
         else:
-            radius = self.radius
-        d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=radius, active=active)
+            radius, start = self.radius, None
+        d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=radius, active=active, start=start)
         return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
 
     def eval_thinned(self, p, active=True):

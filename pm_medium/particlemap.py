@@ -86,6 +86,7 @@ class ParticleMap:
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
         self.perm = tree.perm  # input index of each node's particle (host, for tools and tests)
+        self.tree = tree  # host copy (numpy), for building per-cell start nodes
 
     @property
     def nbytes(self) -> int:
@@ -124,7 +125,29 @@ class ParticleMap:
             raise ValueError(f"knn: k={k} is larger than the particle count N={self.n}")
         return k
 
-    def knn(self, points, k: int, max_radius: float = math.inf, active=True):
+    def start_nodes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Deepest node whose subtree holds every particle inside each box [lo, hi] ((M, 3)).
+
+        Descends while a box lies strictly on one side of a node's split plane: the node's own
+        particle (on the plane) and all of the other side are then outside the box. A kNN
+        bounded by a ball inside such a box can start its walk there. Returns (M,) uint32.
+        """
+        t = self.tree
+        node = np.zeros(len(lo), np.int64)
+        live = np.ones(len(lo), bool)
+        while live.any():  # one pass per tree level, vectorised over boxes
+            i = node[live]
+            d = t.dim[i].astype(np.int64)
+            split = t.points[i, d]
+            go_l = hi[live, d] < split
+            go_r = lo[live, d] > split
+            child = 2 * i + 1 + go_r
+            move = (go_l | go_r) & (child < self.n)
+            node[np.nonzero(live)[0][move]] = child[move]
+            live[np.nonzero(live)[0][~move]] = False
+        return node.astype(np.uint32)
+
+    def knn(self, points, k: int, max_radius: float = math.inf, active=True, start=None):
         """Distances to the nearest and the k-th nearest particle of each query point.
 
         Args:
@@ -133,6 +156,8 @@ class ParticleMap:
             max_radius: only particles closer than this count (strictly); bounds the search.
                 A scalar, or an ``mi.Float`` per lane.
             active: optional ``mi.Bool`` mask; inactive lanes return ``inf``.
+            start: optional per-lane ``mi.UInt32`` node to start from (see ``start_nodes``):
+                the caller vouches that its subtree holds every particle within max_radius.
 
         Returns:
             ``(d_nearest, d_kth)``, two ``mi.Float`` of the query width, in the particles' units.
@@ -158,12 +183,16 @@ class ParticleMap:
                 rs = dr.zeros(mi.Float, w)
                 dr.scatter(rs, mi.Float(max_radius) + dr.zeros(mi.Float, w), dest)
                 max_radius = rs
-            d_near, d_kth = self._knn(qs, k, max_radius, act)
+            if start is not None:
+                st = dr.zeros(mi.UInt32, w)
+                dr.scatter(st, mi.UInt32(start) + dr.zeros(mi.UInt32, w), dest)
+                start = st
+            d_near, d_kth = self._knn(qs, k, max_radius, act, start)
             dr.eval(d_near, d_kth)  # one loop kernel for both; two gathers would trace it twice
             return dr.gather(mi.Float, d_near, dest), dr.gather(mi.Float, d_kth, dest)
-        return self._knn(q, k, max_radius, active)
+        return self._knn(q, k, max_radius, active, start)
 
-    def _knn(self, q, k, max_radius, active):
+    def _knn(self, q, k, max_radius, active, start=None):
         # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
         # whose radius is <= 0 or NaN gets 0 and so finds nothing.
         if isinstance(max_radius, float):
@@ -176,12 +205,14 @@ class ParticleMap:
         zero_u = dr.zeros(mi.UInt32, dr.width(q))
         zero_f = dr.zeros(mi.Float, dr.width(q))
         best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
-        curr = zero_u
-        prev = zero_u + _NONE
+        # The walk starts at `start` (default: the root) and ends on stepping above it.
+        curr = zero_u if start is None else zero_u + start
+        stop = _parent(curr)
+        prev = stop
         active = mi.Bool(active) & (zero_u == 0)
 
         def cond(curr, prev, *best):
-            return active & (curr != _NONE)
+            return active & (curr != stop)
 
         def body(curr, prev, *best):
             valid = curr < n
