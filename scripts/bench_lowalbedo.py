@@ -38,13 +38,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchinfo  # noqa: E402  (scripts/ is not a package)
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENE_DIR = ROOT / "scenes"
@@ -284,40 +285,7 @@ def bench_equal_error(args, tqdm):
 # -- report ----------------------------------------------------------------------------------
 
 def machine_info(variant):
-    import drjit as dr
-    import matplotlib
-    import mitsuba as mi
-
-    cpu = platform.processor() or ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import subprocess
-    try:
-        git = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                             capture_output=True, text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        git = None
-    try:
-        import pm_medium
-        pmv = pm_medium.__version__
-    except Exception:  # noqa: BLE001
-        pmv = None
-    try:
-        load = list(os.getloadavg())
-    except OSError:
-        load = None
-    return {"git": git, "cpu_count": os.cpu_count(),
-            "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "cpu_model": cpu, "platform": platform.platform(), "python": platform.python_version(),
-            "variant": variant, "drjit_threads": dr.thread_count(), "loadavg_at_end": load,
-            "llvm": ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else None,
-            "versions": {"mitsuba": mi.__version__, "drjit": dr.__version__, "numpy": np.__version__,
-                         "matplotlib": matplotlib.__version__, "pm_medium": pmv}}
+    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'matplotlib'))
 
 
 def frames_table(frames):

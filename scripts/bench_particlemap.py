@@ -27,13 +27,14 @@ import argparse
 import itertools
 import json
 import math
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchinfo  # noqa: E402  (scripts/ is not a package)
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -296,35 +297,7 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
 # -- report ----------------------------------------------------------------------------------
 
 def machine_info(variant):
-    import drjit as dr
-    import mitsuba as mi
-    import pykdtree
-    import scipy
-    from importlib.metadata import version
-
-    cpu = platform.processor() or ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import subprocess
-    try:
-        git = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                             capture_output=True, text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        git = None
-    return {"git": git, "cpu_count": os.cpu_count(),
-            "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "cpu_model": cpu, "platform": platform.platform(), "python": platform.python_version(),
-            "variant": variant, "drjit_threads": dr.thread_count(),
-            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-            "versions": {"mitsuba": mi.__version__, "drjit": dr.__version__,
-                         "scipy": scipy.__version__,
-                         "pykdtree": getattr(pykdtree, "__version__", None) or version("pykdtree"),
-                         "numpy": np.__version__}}
+    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'scipy', 'pykdtree'))
 
 
 def fmt_s(v):

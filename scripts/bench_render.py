@@ -42,12 +42,14 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchinfo  # noqa: E402  (scripts/ is not a package)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -159,7 +161,6 @@ def agreement(img, ref):
 
 def bench_scene(name, path, args, tqdm):
     import drjit as dr
-    import mitsuba as mi
     import pm_medium
     from pm_medium.tools.voxelise import voxelise
 
@@ -254,30 +255,7 @@ def bench_scene(name, path, args, tqdm):
 # -- report ----------------------------------------------------------------------------------
 
 def machine_info(variant):
-    import drjit as dr
-    import matplotlib
-    import mitsuba as mi
-
-    cpu = platform.processor() or ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        import pm_medium
-        pmv = pm_medium.__version__
-    except Exception:  # noqa: BLE001
-        pmv = None
-    return {"cpu_count": os.cpu_count(),
-            "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "cpu_model": cpu, "platform": platform.platform(), "python": platform.python_version(),
-            "variant": variant, "drjit_threads": dr.thread_count(),
-            "llvm": ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else None,
-            "versions": {"mitsuba": mi.__version__, "drjit": dr.__version__, "numpy": np.__version__,
-                         "matplotlib": matplotlib.__version__, "pm_medium": pmv}}
+    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'matplotlib'))
 
 
 def targets(results):

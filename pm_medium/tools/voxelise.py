@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import time
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
