@@ -280,27 +280,14 @@ class ParticleMap:
         t_max = mi.Float(t_max) + dr.zeros(mi.Float, w)
         r2 = radius * radius
         n = self.n
-        # Slab test against boxes grown by the radius: a conservative cull (the grown box holds
-        # every point within `radius` of the box), exact per-particle test below.
-        inv_d = dr.rcp(d)
+        # Slab test against boxes grown by the radius: a conservative cull, exact per-particle
+        # test below.
         active = mi.Bool(active) & (zero_u == 0) & (t_min <= t_max)
 
         def box_hit(lo, hi):
-            lo = lo - radius
-            hi = hi + radius
-            t0 = (lo - o) * inv_d
-            t1 = (hi - o) * inv_d
-            near = dr.minimum(t0, t1)
-            far = dr.maximum(t0, t1)
-            # A zero direction component: inside the slab or not, whatever t.
-            for a in range(3):
-                par = d[a] == 0.0
-                inside = (o[a] >= lo[a]) & (o[a] <= hi[a])
-                near[a] = dr.select(par, dr.select(inside, -dr.inf, dr.inf), near[a])
-                far[a] = dr.select(par, dr.select(inside, dr.inf, -dr.inf), far[a])
-            tn = dr.maximum(dr.max(near), t_min)
-            tf = dr.minimum(dr.min(far), t_max)
-            return tn <= tf
+            # Boxes grown by the radius hold every point within `radius` of the box.
+            tn, tf = ray_box(o, d, lo - radius, hi + radius)
+            return dr.maximum(tn, t_min) <= dr.minimum(tf, t_max)
 
         def cond(curr, prev, count):
             return active & (curr != _NONE)
@@ -330,6 +317,26 @@ class ParticleMap:
         _, _, count = dr.while_loop(state=(zero_u, zero_u + _NONE, zero_u), cond=cond, body=body,
                                     labels=("curr", "prev", "count"), label="pm_medium.cylinder")
         return count
+
+
+def ray_box(o, d, lo, hi):
+    """Slab test: the parameter interval (t_near, t_far) of the line o + t d inside [lo, hi].
+
+    Empty when t_near > t_far. A zero direction component keeps the whole line (inside the
+    slab) or none of it. Pure Dr.Jit, so it works in every variant (Mitsuba 3.9's
+    ``BoundingBox3f.ray_intersect`` rejects its own arguments after a variant switch).
+    """
+    inv_d = dr.rcp(d)
+    t0 = (lo - o) * inv_d
+    t1 = (hi - o) * inv_d
+    near = dr.minimum(t0, t1)
+    far = dr.maximum(t0, t1)
+    for a in range(3):
+        par = d[a] == 0.0
+        inside = (o[a] >= lo[a]) & (o[a] <= hi[a])
+        near[a] = dr.select(par, dr.select(inside, -dr.inf, dr.inf), near[a])
+        far[a] = dr.select(par, dr.select(inside, dr.inf, -dr.inf), far[a])
+    return dr.max(near), dr.min(far)
 
 
 def _morton_cell(q, bbox: mi.ScalarBoundingBox3f, bits: int = _SORT_BITS):

@@ -185,7 +185,7 @@ def integrator_class():
 
         def segment_transmittance(self, sampler, m, ray, t_end, active):
             """Attenuation by medium ``m`` along ``ray`` over [0, t_end] (Float, per lane)."""
-            hit, t0, t1 = m._aabb.ray_intersect(ray)
+            hit, t0, t1 = m.ray_interval(ray)
             t0 = dr.maximum(t0, 0.0)
             t1 = dr.minimum(t1, t_end)
             active = active & hit & (t1 > t0)
@@ -263,7 +263,7 @@ def integrator_class():
         @dr.syntax
         def march(self, scene, sampler, m, ray, t_end, active):
             """Paper's step 4 along one medium segment. Returns (L, T_exit)."""
-            hit, t0, t1 = m._aabb.ray_intersect(ray)
+            hit, t0, t1 = m.ray_interval(ray)
             t0 = dr.maximum(t0, 0.0)
             t1 = dr.minimum(t1, t_end)
             active = mi.Bool(active) & hit & (t1 > t0)
@@ -298,8 +298,9 @@ def integrator_class():
                     count += m.pmap.count_in_cylinder(ray.o, ray.d, t_prev, t, radius, active)
                     T_eye = sigmoid_transmittance(count, self.k1, self.tau)
                 else:
-                    T_eye = dr.exp(-(depth + sigma_t * (t - t_prev)))
-                    depth += sigma_t * dt  # midpoint-style quadrature of the optical depth
+                    # Optical depth to p: full steps before it, then xi of its own step.
+                    T_eye = dr.exp(-(depth + sigma_t * xi * dt))
+                    depth += sigma_t * dt
                 t_prev = t
                 # (b) light at p times the phase function, only where there is gas
                 lit = active & (rho > 0.0)

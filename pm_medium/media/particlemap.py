@@ -9,7 +9,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..density import EPS, ParticleDensity, default_resolution
-from ..particlemap import MAX_K, ParticleMap
+from ..particlemap import MAX_K, ParticleMap, ray_box
 from ..particles import load_particles, validate_positions
 
 _DOC = r"""
@@ -193,7 +193,8 @@ def medium_class():
             self.bbox = self.density.bbox
             self.spacing = self.pmap.spacing()
             self.thinned = p["thinned"]  # now: integrators read it while tracing
-            self._aabb = mi.BoundingBox3f(mi.ScalarPoint3f(self.bbox.min), mi.ScalarPoint3f(self.bbox.max))
+            self._lo = mi.ScalarPoint3f(self.bbox.min)
+            self._hi = mi.ScalarPoint3f(self.bbox.max)
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
             self.parameters_changed()
@@ -222,7 +223,13 @@ def medium_class():
             return sigma_s, sigma_n, sigma_t
 
         def intersect_aabb(self, ray):
-            return self._aabb.ray_intersect(ray)
+            return self.ray_interval(ray)
+
+        def ray_interval(self, ray):
+            """(hit, t_near, t_far) of the line of ``ray`` through the medium's box, unclipped,
+            as Mitsuba's ``BoundingBox3f.ray_intersect`` returns it (callers clip to the ray)."""
+            tn, tf = ray_box(ray.o, ray.d, self._lo, self._hi)
+            return tn <= tf, tn, tf
 
         def to_string(self):
             d = self.density
