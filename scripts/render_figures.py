@@ -108,7 +108,7 @@ def main(argv=None):
     strip([images["spiral_grid32"], images["spiral_volpath"], images["spiral_lowalbedo"]],
           ["gridvolume 32^3 (texture based), volpath 1-scatter", "particlemap, volpath 1-scatter",
            "particlemap, lowalbedo (the paper)"], args.out / "fig1_spiral.png",
-          "Figure 1: spiral-shaped gas; the particle map keeps detail the grid loses")
+          "Figure 1: spiral-shaped gas, voxelised grid vs particle map (k2 = 30)")
     strip([images["smoke_k2_100"], images["smoke_k2_30"]], ["k2 = 100", "k2 = 30"],
           args.out / "fig2_smoke_trails.png", "Figure 2: trails of smoke, lowalbedo (100k particles)")
     strip([images["eg99"]], ['"EG 99", 8200 particles'], args.out / "fig3_eg99.png",
