@@ -960,3 +960,56 @@ def test_mono_variant_after_rgb():
         pm_medium.register()
     check_mono_against_rgb(mono, rgb)
     assert mi.variant() == "llvm_ad_rgb"
+
+
+# -- every kind of Mitsuba emitter lights the gas --------------------------------------------------
+
+EMITTERS = {
+    "point": {"type": "point", "position": [1.5, 2.0, 1.0], "intensity": 8.0},
+    "spot": {"type": "spot", "to_world": None, "intensity": 20.0, "cutoff_angle": 30.0},
+    "directional": {"type": "directional", "direction": [-1.0, -1.0, -0.5], "irradiance": 3.0},
+    "area": {"type": "rectangle", "emitter": {"type": "area", "radiance": 6.0}},
+    "constant": {"type": "constant", "radiance": 1.0},
+    "envmap": {"type": "envmap"},
+}
+
+
+def emitter_dict(name):
+    e = dict(EMITTERS[name])
+    if name == "spot":
+        e["to_world"] = T4().look_at(origin=[1.5, 2.0, 1.0], target=[0, 0, 0], up=[0, 1, 0])
+    if name == "area":
+        e["to_world"] = T4().look_at(origin=[0.5, 2.0, 0.5], target=[0, 0, 0], up=[0, 0, 1])
+    if name == "envmap":  # a small HDR sky: brighter above the horizon
+        sky = np.ones((8, 16, 3), np.float32) * 0.2
+        sky[:4] = 2.0
+        e["bitmap"] = mi.Bitmap(sky)
+    return e
+
+
+@pytest.mark.parametrize("mode", ["sigmoid", "beer"])
+@pytest.mark.parametrize("name", sorted(EMITTERS))
+def test_every_emitter_lights_the_gas(name, mode):
+    """Through emitter sampling each emitter type scatters light off the gas: the gas region is
+    brighter with albedo 0.9 than with albedo 0 (same seed), and every image is finite.
+    Measured (4x4 centre pixels, 64 spp): the lit gas is 0.033 (point, beer) to 1.78 (envmap,
+    sigmoid) against 0 for the light-only emitters and about half for the background-filling
+    ones, so the margin (0.01 + 20% of the dark value) fails only if the gas is not lit."""
+    gas = blobs(21, 1500)
+    imgs = []
+    for albedo in (0.0, 0.9):
+        scene = pm_medium.load_dict({
+            "type": "scene",
+            "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
+            "sensor": {"type": "perspective", "fov": 35,
+                       "to_world": T4().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": 64}},
+            "light": emitter_dict(name),
+            "box": {"type": "cube", "to_world": T4().scale(0.9), "bsdf": {"type": "null"},
+                    "interior": {"type": "particlemap", "positions": gas, "scale": 10.0,
+                                 "albedo": albedo}}})
+        imgs.append(render_checked(scene, seed=3))
+    centre = (slice(4, 8), slice(4, 8))
+    dark, lit = imgs[0][centre].mean(), imgs[1][centre].mean()
+    assert lit > dark + 0.01 + 0.2 * max(dark, 0.0), (name, mode, dark, lit)
