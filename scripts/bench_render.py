@@ -371,6 +371,45 @@ def plot(results, info, args, path):
     plt.close(fig)
 
 
+def write_outputs(results, info, args, runtime, partial):
+    """Write docs/bench_render.json and .png for the scenes done so far; return the targets."""
+    tg = targets(results)
+    args.out.mkdir(parents=True, exist_ok=True)
+    clean = [{k: v for k, v in s.items() if not k.startswith("_")} for s in results]
+    out = {"machine": info, "quick": args.quick, "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+           "settings": {"res": args.res, "spp": args.spp, "max_depth": args.max_depth,
+                        "integrator": "volpath", "repeats": args.repeats, "warmup_spp": args.warmup_spp,
+                        "naive_spp": args.naive_spp, "skip_naive": args.skip_naive, "scale": args.scale,
+                        "albedo": ALBEDO, "env_radiance": ENV_RADIANCE, "sun_irradiance": SUN_IRRADIANCE,
+                        "sun_direction": SUN_DIRECTION, "reference": REF},
+           "runtime_seconds": runtime, "partial": partial,
+           "scenes_requested": list(args.scenes),
+           "notes": ["timed region: np.asarray(mi.render(scene, spp)); best of repeats, after a warm-up "
+                     "render at warmup_spp that compiles the kernels (first_render_seconds, "
+                     "compile_seconds = Dr.Jit codegen + backend time of that render; disk-cache hits "
+                     "make it small); timed_render_cache_misses should be 0",
+                     "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
+                     "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total",
+                     "extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
+                     "spp_rendered; its agreement numbers are for the lower-spp image",
+                     "ratio_vs_grid128_total = total / total(gridvolume 128^3); "
+                     "speedup_vs_naive = total(naive) / total",
+                     "agreement vs gridvolume 128^3 at the same seed: rel_mean_diff = (mean - mean_ref) "
+                     "/ mean_ref, rmse over all pixels and channels, rel_rmse = rmse / mean_ref; "
+                     "noise_floor: the reference rendered with another seed",
+                     "homogeneous: sigma_t = particlemap majorant everywhere in the box, a timing "
+                     "floor only; its image is a different picture",
+                     "loadavg_1min_after_runs: the 1-minute load average after each timed render "
+                     "(this benchmark alone gives about drjit_threads; more means other work shared "
+                     "the CPUs)",
+                     "voxelise_seconds: best of repeats after a warm-up voxelisation at 8^3 "
+                     "(voxelise_warmup_seconds)"],
+           "scenes": clean, "targets": tg}
+    (args.out / "bench_render.json").write_text(json.dumps(out, indent=2))
+    plot(results, info, args, args.out / "bench_render.png")
+    return tg
+
+
 # -- main ------------------------------------------------------------------------------------
 
 def main(argv=None):
@@ -405,46 +444,14 @@ def main(argv=None):
     from tqdm import tqdm
 
     t_start = time.perf_counter()
+    info = machine_info(args.variant)
+    info["repeats"] = args.repeats
     results = []
     for name in tqdm(args.scenes, desc="scenes", unit="scene"):
         results.append(bench_scene(name, SCENES[name], args, tqdm))
-    runtime = time.perf_counter() - t_start
-
-    info = machine_info(args.variant)
-    info["repeats"] = args.repeats
-    tg = targets(results)
-    args.out.mkdir(parents=True, exist_ok=True)
-    clean = [{k: v for k, v in s.items() if not k.startswith("_")} for s in results]
-    out = {"machine": info, "quick": args.quick, "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
-           "settings": {"res": args.res, "spp": args.spp, "max_depth": args.max_depth,
-                        "integrator": "volpath", "repeats": args.repeats, "warmup_spp": args.warmup_spp,
-                        "naive_spp": args.naive_spp, "skip_naive": args.skip_naive, "scale": args.scale,
-                        "albedo": ALBEDO, "env_radiance": ENV_RADIANCE, "sun_irradiance": SUN_IRRADIANCE,
-                        "sun_direction": SUN_DIRECTION, "reference": REF},
-           "runtime_seconds": runtime,
-           "notes": ["timed region: np.asarray(mi.render(scene, spp)); best of repeats, after a warm-up "
-                     "render at warmup_spp that compiles the kernels (first_render_seconds, "
-                     "compile_seconds = Dr.Jit codegen + backend time of that render; disk-cache hits "
-                     "make it small); timed_render_cache_misses should be 0",
-                     "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
-                     "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total",
-                     "extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
-                     "spp_rendered; its agreement numbers are for the lower-spp image",
-                     "ratio_vs_grid128_total = total / total(gridvolume 128^3); "
-                     "speedup_vs_naive = total(naive) / total",
-                     "agreement vs gridvolume 128^3 at the same seed: rel_mean_diff = (mean - mean_ref) "
-                     "/ mean_ref, rmse over all pixels and channels, rel_rmse = rmse / mean_ref; "
-                     "noise_floor: the reference rendered with another seed",
-                     "homogeneous: sigma_t = particlemap majorant everywhere in the box, a timing "
-                     "floor only; its image is a different picture",
-                     "loadavg_1min_after_runs: the 1-minute load average after each timed render "
-                     "(this benchmark alone gives about drjit_threads; more means other work shared "
-                     "the CPUs)",
-                     "voxelise_seconds: best of repeats after a warm-up voxelisation at 8^3 "
-                     "(voxelise_warmup_seconds)"],
-           "scenes": clean, "targets": tg}
-    (args.out / "bench_render.json").write_text(json.dumps(out, indent=2))
-    plot(results, info, args, args.out / "bench_render.png")
+        # Written after every scene, so a run cut short keeps what it finished.
+        runtime = time.perf_counter() - t_start
+        tg = write_outputs(results, info, args, runtime, partial=len(results) < len(args.scenes))
 
     v = info["versions"]
     print(f"\n{info['cpu_model']}, {info['cpu_count']} CPUs; {args.variant}; mitsuba {v['mitsuba']}, "
