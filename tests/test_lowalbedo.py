@@ -321,7 +321,7 @@ def test_no_particles_no_attenuation():
 def test_sigmoid_never_below_exp_minus_tau(tau):
     """Albedo 0 (pure attenuation): the sky seen through the gas is never darker than
     exp(-tau) * the sky, and reaches it where the gas is dense and k1 large."""
-    spp, res, radius = 16, 24, 0.03
+    spp, radius = 16, 0.03
     floor = math.exp(-tau)
     ratios = {}
     for k1 in (0.01, 1000.0):
