@@ -126,15 +126,7 @@ def scene_medium(scene):
 
 # -- timing ----------------------------------------------------------------------------------
 
-def history_compile():
-    """(compile seconds, JIT kernels, cache misses, disk-cache hits) from Dr.Jit's kernel history."""
-    import drjit as dr
-
-    jit = [e for e in dr.kernel_history() if e.get("type") == dr.KernelType.JIT]
-    comp = sum(e.get("codegen_time", 0.0) + e.get("backend_time", 0.0) for e in jit) / 1e3  # ms -> s
-    misses = sum(1 for e in jit if not e.get("cache_hit"))
-    disk = sum(1 for e in jit if e.get("cache_disk"))
-    return comp, len(jit), misses, disk
+history_compile = benchinfo.history_compile
 
 
 def render(scene, spp, seed=0):
