@@ -504,3 +504,21 @@ def test_register_without_variant_fails():
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode != 0
     assert "set_variant" in r.stderr, r.stderr
+
+
+# -- Mitsuba's other volumetric integrators ------------------------------------------------------
+
+def test_volpathmis_and_prbvolpath_render_the_medium():
+    """volpathmis and prbvolpath (forward) render the particlemap medium like volpath: finite,
+    same image mean. Measured on this scene (16x16, 64 spp, 4 seeds each): means 0.4522, 0.4517,
+    0.4501 with seed-to-seed std 0.0018, 0.0012, 0.0029; the tolerance, 0.015 (5x the largest
+    std of a single render), fails for a 4% change in brightness."""
+    root = Path(__file__).resolve().parents[1]
+    means = {}
+    for integ in ("volpath", "volpathmis", "prbvolpath"):
+        scene = mi.load_file(str(root / "scenes" / "eg99.xml"), res="16", spp="64", integrator=integ)
+        img = np.asarray(mi.render(scene, seed=7))
+        assert np.isfinite(img).all()
+        means[integ] = float(img.mean())
+    assert abs(means["volpathmis"] - means["volpath"]) < 0.015, means
+    assert abs(means["prbvolpath"] - means["volpath"]) < 0.015, means
