@@ -431,14 +431,7 @@ def main(argv=None):
     args.lo_spp = args.lo_spp or [1, 2, 4, 8, 16]
     args.vp_spp = args.vp_spp or [2 ** i for i in range(7 if q else 9)]
 
-    import drjit as dr
-    import mitsuba as mi
-    mi.set_variant(args.variant)
-    mi.set_log_level(mi.LogLevel.Warn)  # no Mitsuba progress output
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    sys.path.insert(0, str(ROOT))
-    import pm_medium
-    pm_medium.register()
+    benchinfo.setup_renderer(args.variant)
     from tqdm import tqdm
 
     t_start = time.perf_counter()

@@ -425,14 +425,7 @@ def main(argv=None):
     if args.naive_spp is not None and args.naive_spp >= args.spp:
         args.naive_spp = None
 
-    import drjit as dr
-    import mitsuba as mi
-    mi.set_variant(args.variant)
-    mi.set_log_level(mi.LogLevel.Warn)  # no Mitsuba progress output
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    sys.path.insert(0, str(ROOT))
-    import pm_medium
-    pm_medium.register()
+    benchinfo.setup_renderer(args.variant)
     from tqdm import tqdm
 
     t_start = time.perf_counter()

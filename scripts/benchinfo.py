@@ -61,3 +61,18 @@ def history_compile():
     misses = sum(1 for e in jit if not e.get("cache_hit"))
     disk = sum(1 for e in jit if e.get("cache_disk"))
     return comp, len(jit), misses, disk
+
+
+def setup_renderer(variant: str) -> None:
+    """Select ``variant``, silence Mitsuba's progress, record kernel history, register plugins."""
+    import sys
+
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant(variant)
+    mi.set_log_level(mi.LogLevel.Warn)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    sys.path.insert(0, str(ROOT))
+    import pm_medium
+    pm_medium.register()
