@@ -6,6 +6,7 @@ import math
 import drjit as dr
 import mitsuba as mi
 
+from .._params import Params
 from ..equations import logistic
 
 _DOC = r"""
@@ -78,53 +79,32 @@ ray, each medium's factor multiplies.
 ATTENUATION_MODES = ("sigmoid", "beer")
 
 
-def _fail(name, value, why):
-    raise ValueError(f"lowalbedo: parameter '{name}' = {value!r} {why}")
-
-
 def read_parameters(props) -> dict:
     """Validate a ``lowalbedo`` Properties object; every bad value names itself."""
-    keys = set(props.keys())
-
-    def num(name, default):
-        if name not in keys:
-            return default
-        v = props[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            _fail(name, v, "must be a number")
-        return float(v)
-
-    def integer(name, default):
-        if name not in keys:
-            return default
-        v = props[name]
-        if isinstance(v, bool) or not isinstance(v, int):
-            _fail(name, v, "must be an integer")
-        return int(v)
-
+    prm = Params("lowalbedo", props)
     p = {}
-    p["attenuation"] = str(props["attenuation"]) if "attenuation" in keys else "sigmoid"
+    p["attenuation"] = str(props["attenuation"]) if "attenuation" in prm else "sigmoid"
     if p["attenuation"] not in ATTENUATION_MODES:
-        _fail("attenuation", p["attenuation"], f"is not one of {', '.join(ATTENUATION_MODES)}")
-    p["k1"] = k1 = num("k1", 0.1)
+        prm.fail("attenuation", p["attenuation"], f"is not one of {', '.join(ATTENUATION_MODES)}")
+    p["k1"] = k1 = prm.number("k1", 0.1)
     if not (k1 > 0 and math.isfinite(k1)):
-        _fail("k1", k1, "must be finite and > 0")
-    p["radius"] = radius = num("radius", None) if "radius" in keys else None
+        prm.fail("k1", k1, "must be finite and > 0")
+    p["radius"] = radius = prm.number("radius", None)
     if radius is not None and not (radius > 0 and math.isfinite(radius)):
-        _fail("radius", radius, "must be finite and > 0")
-    p["tau"] = tau = num("tau", 1.0)
+        prm.fail("radius", radius, "must be finite and > 0")
+    p["tau"] = tau = prm.number("tau", 1.0)
     if not (tau >= 0 and math.isfinite(tau)):
-        _fail("tau", tau, "must be finite and >= 0")
-    p["steps"] = steps = integer("steps", 64)
+        prm.fail("tau", tau, "must be finite and >= 0")
+    p["steps"] = steps = prm.integer("steps", 64)
     if steps < 1:
-        _fail("steps", steps, "must be >= 1")
-    p["step_size"] = ss = num("step_size", 0.0)
+        prm.fail("steps", steps, "must be >= 1")
+    p["step_size"] = ss = prm.number("step_size", 0.0)
     if not (ss >= 0 and math.isfinite(ss)):
-        _fail("step_size", ss, "must be finite and >= 0 (0: use steps)")
-    p["max_segments"] = ms = integer("max_segments", 8)
+        prm.fail("step_size", ss, "must be finite and >= 0 (0: use steps)")
+    p["max_segments"] = ms = prm.integer("max_segments", 8)
     if ms < 1:
-        _fail("max_segments", ms, "must be >= 1")
-    p["hide_emitters"] = bool(props["hide_emitters"]) if "hide_emitters" in keys else False
+        prm.fail("max_segments", ms, "must be >= 1")
+    p["hide_emitters"] = prm.flag("hide_emitters", False)
     return p
 
 

@@ -8,6 +8,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._params import Params
 from ..density import EPS, ParticleDensity, default_resolution
 from ..particlemap import MAX_K, ParticleMap, ray_box
 from ..particles import load_particles, validate_positions
@@ -87,21 +88,15 @@ tentative collisions cost one gather and a hash.
 """
 
 
-def _fail(name, value, why, where=""):
-    raise ValueError(f"particlemap{where}: parameter '{name}' = {value!r} {why}")
-
-
 def read_parameters(props) -> dict:
     """Validate a ``particlemap`` Properties object; return plain Python values.
 
     Every bad value raises ``ValueError`` naming the parameter and the value.
     """
-    keys = set(props.keys())
-    pid = props.id() if hasattr(props, "id") and props.id() else ""
-    where = f" '{pid}'" if pid else ""
-    has_file, has_pos = "filename" in keys, "positions" in keys
+    prm = Params("particlemap", props)
+    has_file, has_pos = "filename" in prm, "positions" in prm
     if has_file == has_pos:
-        raise ValueError(f"particlemap{where}: give exactly one of 'filename' and 'positions' "
+        raise ValueError(f"{prm.where}: give exactly one of 'filename' and 'positions' "
                          f"(got {'both' if has_file else 'neither'})")
     out = {}
     if has_file:
@@ -114,47 +109,36 @@ def read_parameters(props) -> dict:
         out["source"] = "positions"
         out["positions"] = validate_positions(np.asarray(pos), source="particlemap 'positions'")
 
-    def get(name, default, kind):
-        if name not in keys:
-            return default
-        v = props[name]
-        if kind is int:
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                _fail(name, v, "must be an integer", where)
-            return int(v)
-        if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
-            return float(v)
-        _fail(name, v, "must be a number", where)
-
     n = out["positions"].shape[0]
-    out["neighbors"] = nb = get("neighbors", 8, int)
+    out["neighbors"] = nb = prm.integer("neighbors", 8)
     if nb < 1 or nb > min(MAX_K, n):
-        _fail("neighbors", nb, f"must be in [1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})", where)
-    out["k2"] = k2 = get("k2", 30.0, float)
+        prm.fail("neighbors", nb, f"must be in [1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})")
+    out["k2"] = k2 = prm.number("k2", 30.0)
     if not (k2 > 0 and math.isfinite(k2)):
-        _fail("k2", k2, "must be finite and > 0", where)
-    out["w1"] = w1 = get("w1", 0.5, float)
+        prm.fail("k2", k2, "must be finite and > 0")
+    out["w1"] = w1 = prm.number("w1", 0.5)
     if not 0.0 <= w1 <= 1.0:
-        _fail("w1", w1, "must lie in [0, 1]", where)
-    out["scale"] = scale = get("scale", 1.0, float)
+        prm.fail("w1", w1, "must lie in [0, 1]")
+    out["scale"] = scale = prm.number("scale", 1.0)
     if not (scale >= 0 and math.isfinite(scale)):
-        _fail("scale", scale, "must be finite and >= 0", where)
-    alb = props["albedo"] if "albedo" in keys else 0.75
+        prm.fail("scale", scale, "must be finite and >= 0")
+    alb = props["albedo"] if "albedo" in prm else 0.75
     if isinstance(alb, (int, float)) and not isinstance(alb, bool):
         alb = [float(alb)] * 3
     elif isinstance(alb, mi.Texture) or not hasattr(alb, "__len__"):
-        _fail("albedo", alb, "must be a float or an RGB value (textures are not supported)", where)
+        prm.fail("albedo", alb, "must be a float or an RGB value (textures are not supported)")
     alb = [float(a) for a in alb]
     if len(alb) != 3 or not all(0.0 <= a <= 1.0 for a in alb):
-        _fail("albedo", alb, "must lie in [0, 1]", where)
+        prm.fail("albedo", alb, "must lie in [0, 1]")
     out["albedo"] = alb
-    out["resolution"] = res = get("majorant_resolution", default_resolution(n), int)
+    out["resolution"] = res = prm.integer("majorant_resolution", default_resolution(n))
     if res < 1 or res > 512:
-        _fail("majorant_resolution", res, "must be in [1, 512]", where)
-    out["to_world"] = props["to_world"] if "to_world" in keys else None
-    out["use_grid"] = bool(props["use_grid"]) if "use_grid" in keys else True
-    out["bounded"] = bool(props["bounded"]) if "bounded" in keys else True
-    out["thinned"] = bool(props["thinned"]) if "thinned" in keys else True
+        prm.fail("majorant_resolution", res, "must be in [1, 512]")
+    out["to_world"] = props["to_world"] if "to_world" in prm else None
+    # Reference modes for tests and benchmarks (undocumented): the naive and exact lookups.
+    out["use_grid"] = prm.flag("use_grid", True)
+    out["bounded"] = prm.flag("bounded", True)
+    out["thinned"] = prm.flag("thinned", True)
     return out
 
 
