@@ -152,7 +152,10 @@ class ParticleDensity:
             d_near, d_far = self.pmap.knn(p, self.neighbors, active=active)
             return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
         idx, inside = self.cell_index(p)
-        active &= inside
+        return self._eval_in_cell(p, idx, active & inside)
+
+    def _eval_in_cell(self, p, idx, active):
+        """Eq. 4 at ``p`` whose grid cell ``idx`` the caller has found (bounded modes)."""
         if self.use_grid:
             radius = dr.gather(mi.Float, self._search, idx, active)
             active &= radius > 0.0  # cells whose bound is below eps: nothing worth finding
@@ -180,7 +183,7 @@ class ParticleDensity:
         upper = dr.gather(mi.Float, self._upper, idx, active)
         q = dr.minimum(upper * (1.0 / self.max_bound), 1.0)
         keep = active & (_hash01(p) < q)
-        rho = self.eval(p, keep)
+        rho = self._eval_in_cell(p, idx, keep)
         return dr.select(keep & (q > 0.0), rho / q, 0.0)
 
     def eval_numpy(self, points) -> np.ndarray:
