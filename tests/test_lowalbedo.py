@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 import pm_medium
 from pm_medium.integrators.lowalbedo import sigmoid_transmittance
+from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, render_checked, statistics
 
 
 def T4():
@@ -40,48 +41,6 @@ def blobs(seed, n, k=3, sigma=0.08, spread=0.2):
 @pytest.fixture(scope="module", autouse=True)
 def registered(mitsuba_variant):
     pm_medium.register()
-
-
-def render_checked(scene, **kw):
-    img = np.asarray(mi.render(scene, **kw), np.float64)
-    assert np.all(np.isfinite(img)), "render has NaN/Inf"
-    return img
-
-
-# Per-sample variance floor, as in test_medium / mitsuba.python.testing: pixels that only ever see
-# the constant background have zero sample variance, and rim pixels where few samples meet the gas
-# underestimate theirs.
-VAR_FLOOR = 1e-4
-Z_PIXEL, MAX_FRAC = 4.0, 0.01  # per-pixel |z| > 4 in at most 1% of pixels
-Z_MEAN = 4.0  # image means agree to 4 standard errors
-
-
-def moments(scene, seed, spp):
-    """(mean Y, variance of the mean Y) per pixel, from the ``moment`` integrator (box filter)."""
-    img = render_checked(scene, seed=seed)
-    m1, m2 = img[..., 4], img[..., 7]  # channels: RGB, nested.XYZ, m2_nested.XYZ
-    return m1, np.maximum(m2 - m1 * m1, VAR_FLOOR) / spp
-
-
-def combine(runs):
-    m = np.mean([r[0] for r in runs], axis=0)
-    v = np.sum([r[1] for r in runs], axis=0) / len(runs) ** 2
-    return m, v
-
-
-def statistics(a, b, mask=None):
-    """(fraction of pixels with |z| > Z_PIXEL, z of the mean difference, rms z) over ``mask``."""
-    (ma, va), (mb, vb) = a, b
-    if mask is not None:
-        ma, va, mb, vb = ma[mask], va[mask], mb[mask], vb[mask]
-    z = np.abs(ma - mb) / np.sqrt(va + vb)
-    z_mean = (ma.mean() - mb.mean()) / (math.sqrt(va.sum() + vb.sum()) / ma.size)
-    return float((z > Z_PIXEL).mean()), float(z_mean), float(np.sqrt(np.mean(z * z)))
-
-
-def agree(a, b, mask=None):
-    frac, z_mean, _ = statistics(a, b, mask)
-    return frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN
 
 
 def film(w, h=None, pixel_format="rgb"):

@@ -9,7 +9,6 @@ Every render in this file is checked to be finite.
 """
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ from scipy.spatial import cKDTree
 import pm_medium
 from pm_medium.density import EPS
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
+from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, render_checked, statistics
 
 ROUND = 1e-6  # float32 rounding allowance on rho in [0, 1] (measured: <= 1.3e-7)
 
@@ -172,11 +172,8 @@ def test_thinned_lookup_is_unbiased_and_bounded(gas):
 
 RES, SPP = 24, 64
 SCALE, ALBEDO = 15.0, 0.75
-# Per-sample variance floor, as mitsuba.python.testing uses: pixels that only ever see the
-# constant background have zero sample variance (their moment estimate is float noise).
-VAR_FLOOR = 1e-4
-Z_PIXEL, MAX_FRAC = 4.0, 0.01  # per-pixel z above 4 allowed in at most 1% of pixels (5 of 576)
-Z_MEAN = 4.0  # the image means must agree to 4 standard errors
+# Thresholds (render_stats): per-pixel z above 4 in at most 1% of pixels (5 of 576 here), image
+# means within 4 standard errors; justified by the measurements below.
 
 
 def camera(origin, fov=30.0, res=RES, spp=SPP):
@@ -195,38 +192,6 @@ def moment_scene(interior):
             "sun": {"type": "directional", "direction": [0.3, -1, -1],
                     "irradiance": {"type": "rgb", "value": 4.0}},
             "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": interior}}
-
-
-def render_checked(scene, **kw):
-    img = np.asarray(mi.render(scene, **kw), np.float64)
-    assert np.all(np.isfinite(img)), "render has NaN/Inf"
-    return img
-
-
-def moments(scene, seed):
-    """(mean Y, variance of the mean Y) per pixel, from the moment integrator (box filter)."""
-    img = render_checked(scene, seed=seed)
-    m1, m2 = img[..., 4], img[..., 7]  # channels: RGB, nested.XYZ, m2_nested.XYZ
-    return m1, np.maximum(m2 - m1 * m1, VAR_FLOOR) / SPP
-
-
-def combine(runs):
-    m = np.mean([r[0] for r in runs], axis=0)
-    v = np.sum([r[1] for r in runs], axis=0) / len(runs) ** 2
-    return m, v
-
-
-def statistics(a, b):
-    """(fraction of pixels with z > Z_PIXEL, z of the image-mean difference, rms z)."""
-    (ma, va), (mb, vb) = a, b
-    z = np.abs(ma - mb) / np.sqrt(va + vb)
-    z_mean = (ma.mean() - mb.mean()) / (math.sqrt(va.sum() + vb.sum()) / ma.size)
-    return float((z > Z_PIXEL).mean()), float(z_mean), float(np.sqrt(np.mean(z * z)))
-
-
-def agree(a, b):
-    frac, z_mean, _ = statistics(a, b)
-    return frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN
 
 
 # Noise measured on this scene (24x24, 64 spp, 1500 particles, scale 15, luminance Y, llvm_ad_rgb):
@@ -250,11 +215,11 @@ def renders(gas):
     seed = 0
     for name, med in configs.items():
         scene = pm_medium.load_dict(moment_scene(med))
-        out[name] = [moments(scene, seed := seed + 1) for _ in range(2)]
+        out[name] = [moments(scene, seed := seed + 1, SPP) for _ in range(2)]
     ref_medium = medium(gas, scale=SCALE, albedo=ALBEDO)
     grid, bbox, _ = voxelise(ref_medium.density, 128)
     scene = mi.load_dict(moment_scene(grid_medium_dict(grid, bbox, SCALE, ALBEDO)))
-    out["grid128"] = [moments(scene, seed := seed + 1) for _ in range(2)]
+    out["grid128"] = [moments(scene, seed := seed + 1, SPP) for _ in range(2)]
     return out
 
 
