@@ -9,7 +9,10 @@ inequality (the k-th neighbour distance is 1-Lipschitz), for every x in the cell
 
 The first two give an upper bound U of eq. 4 over the cell (a tight majorant, and cells with
 U <= eps need no search at all); the last bounds the search radius of any lookup in the cell, so
-dense cells search a small ball from the start. Searches never go beyond R = ln(1/eps)/k2, where
+dense cells search a small ball from the start. Cells where lookups are frequent also keep the K
+nearest particles of their centre: a lookup there tests those K (fewer, with an early exit) and
+needs the tree only when a certificate (below) fails, which makes lookups inside a renderer's
+kernel 2-3x cheaper, at about 4 K bytes per such cell. Searches never go beyond R = ln(1/eps)/k2, where
 both terms of eq. 4 are below eps. The neglected density is therefore below ``eps`` (default 1e-4)
 of eq. 4's peak of 1, everywhere.
 """
@@ -20,9 +23,14 @@ import mitsuba as mi
 import numpy as np
 
 from .equations import density, negligible_radius
-from .particlemap import ParticleMap
+from .particlemap import ParticleMap, _reorder_queries
 
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
+CANDIDATES = 48  # default particles stored per cell for certified lookups (0: none)
+MAX_CANDIDATES = 63  # the table build asks the tree for K + 1 <= 64 neighbours
+TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
+_CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
+_WALK_SLACK = 1.0 + 1e-5  # a radius just above a found k-th distance keeps that neighbour
 _RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
 
 
@@ -48,6 +56,16 @@ def default_resolution(n_particles: int) -> int:
     return int(min(128, max(32, round(3.5 * n_particles ** (1.0 / 3.0)))))
 
 
+def default_candidates(neighbors: int) -> int:
+    """Table size K for ``neighbors``: 48, at least ``neighbors``; 0 when that exceeds 63.
+
+    On the smoke plume (100k particles, 128 x 16 spp volpath) K = 32, 48, 63 gave 5.4, 4.4 and
+    4.1 s against 11.8 s without tables; 48 certifies 94% of the lookups that search.
+    """
+    k = max(CANDIDATES, int(neighbors))
+    return k if k <= MAX_CANDIDATES else 0
+
+
 class ParticleDensity:
     """The density rho(x) of eq. 4 (values in [0, 1]) over a particle map, in world space.
 
@@ -60,6 +78,9 @@ class ParticleDensity:
         eps: neglected fraction of the peak; sets the padding and the search radius.
         use_grid: False disables the grid's early-out and per-cell radius (reference mode).
         bounded: False searches without any radius (the naive reference); implies no grid.
+        candidates: K, particles kept per busy grid cell for table lookups (0: tree only;
+            else neighbors..63; None: ``default_candidates``); about 4 K bytes per such cell
+            (see ``_build_table``).
 
     Attributes:
         bbox: ``mi.ScalarBoundingBox3f``, the particles' bounds padded by R = ln(1/eps)/k2:
@@ -67,11 +88,12 @@ class ParticleDensity:
         radius: R, world units.
         res: grid resolution (3 ints, x y z).
         max_bound: the largest cell upper bound, a conservative max of rho over the box.
+        table_cells, table_bytes: cells with a candidate table, and the tables' device bytes.
     """
 
     def __init__(self, pmap: ParticleMap, neighbors: int = 8, k2: float = 30.0, w1: float = 0.5,
                  resolution: int | None = None, eps: float = EPS, use_grid: bool = True,
-                 bounded: bool = True):
+                 bounded: bool = True, candidates: int | None = None):
         self.pmap = pmap
         self.neighbors = pmap._check_k(neighbors)
         self.k2, self.w1, self.eps = float(k2), float(w1), float(eps)
@@ -84,7 +106,15 @@ class ParticleDensity:
         longest = int(resolution or default_resolution(pmap.n))
         self.res = np.maximum(1, np.ceil(longest * ext / ext.max()).astype(int))
         self.cell = ext / self.res
+        if candidates is None:
+            candidates = default_candidates(self.neighbors)
+        if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or not (
+                candidates == 0 or self.neighbors <= candidates <= MAX_CANDIDATES):
+            raise ValueError(f"candidates={candidates!r} must be 0 (no tables) or an integer in "
+                             f"[neighbors={self.neighbors}, {MAX_CANDIDATES}]")
+        self.candidates = int(candidates) if self.use_grid else 0
         self._build_grid()
+        self._build_table()
 
     # -- grid ---------------------------------------------------------------------------------
 
@@ -119,17 +149,74 @@ class ParticleDensity:
         grow = (search[live] * _RADIUS_MARGIN)[:, None] + half[None, :]
         start[live] = self.pmap.start_nodes(centres[live] - grow, centres[live] + grow)
         self._upper = mi.Float(self.upper_np)
-        self._search = mi.Float(search.astype(np.float32))
+        self._search_np = search.astype(np.float32)
+        self._search = mi.Float(self._search_np)
         self._start = mi.UInt32(start)
         dr.eval(self._upper, self._search, self._start)
         self._lo = mi.ScalarPoint3f(self.bbox.min)
         self._inv_cell = mi.ScalarVector3f((1.0 / self.cell).tolist())
+        self._cell = mi.ScalarVector3f(self.cell.tolist())
         self._res = mi.ScalarVector3i([int(v) for v in self.res])
+
+    def _build_table(self):
+        """Per-cell candidate tables: the K nearest particles of each cell's centre.
+
+        For a point x at distance r from its cell's centre c, every particle outside the table
+        is at least D - r from x, D being the centre's (K+1)-th neighbour distance. So when the
+        k-th nearest table particle is closer than D - r, the table's k nearest are the true
+        ones (the *certificate*) and the lookup needs no tree walk: K distance tests at most,
+        in sorted order with an early exit. Points the table cannot certify search the tree.
+        Only cells holding most of the searches get a table (bound >= TABLE_MIN_Q of the
+        max: over 95% of them on the scenes here), which keeps its memory near 4 K bytes per
+        such cell.
+        """
+        self.table_cells = 0
+        self.table_bytes = 0
+        K = min(self.candidates, self.pmap.n)
+        if K < self.neighbors or self.max_bound <= 0.0:
+            self.candidates = 0
+            return
+        search = self._search_np
+        cells = np.nonzero((search > 0) & (self.upper_np >= TABLE_MIN_Q * self.max_bound))[0]
+        self.table_cells = len(cells)
+        if len(cells) == 0:
+            self.candidates = 0
+            return
+        h = 0.5 * float(np.linalg.norm(self.cell))
+        reach = float(search[cells].max()) + h  # nothing farther can matter to any lookup
+        ids, dist = self.pmap.nearest(self._centres(cells), min(K + 1, self.pmap.n), max_radius=reach)
+        # D: every particle outside the table is at least this far from the centre.
+        cert = dist[:, K] if K < self.pmap.n else np.full(len(cells), np.inf, np.float32)
+        cert = np.where(np.isfinite(cert), cert, reach).astype(np.float32)
+        table = ids[:, :K].copy()
+        table[table == 0xFFFFFFFF] = self.pmap.n  # a far sentinel particle: never inserted
+        slot = np.full(len(search), 0xFFFFFFFF, np.uint32)
+        slot[cells] = np.arange(len(cells), dtype=np.uint32)
+        pos = np.zeros((self.pmap.n + 1, 4), np.float32)
+        pos[:-1, :3] = self.pmap.positions_numpy()
+        pos[-1, :3] = 1e18
+        self._table = mi.UInt32(table.ravel())
+        self._cert = mi.Float(cert)
+        self._slot = mi.UInt32(slot)
+        self._pos4 = mi.Float(pos.ravel())
+        dr.eval(self._table, self._cert, self._slot, self._pos4)
+        self._abs_slack = 1e-5 * float(self.cell.min())
+        self.candidates = K
+        self.table_bytes = table.nbytes + cert.nbytes + slot.nbytes + pos.nbytes
+
+    def _centres(self, cells):
+        """(M, 3) float32 world centres of grid cells ``cells`` (flat indices, x fastest)."""
+        rx, ry, _ = (int(v) for v in self.res)
+        ijk = np.stack([cells % rx, (cells // rx) % ry, cells // (rx * ry)], 1).astype(np.float64)
+        return (np.asarray(self.bbox.min, np.float64) + (ijk + 0.5) * self.cell).astype(np.float32)
+
+    def cell_coords(self, p):
+        """Integer grid coordinates (mi.Vector3i, unclamped) of world points ``p``."""
+        return mi.Vector3i(dr.floor((p - self._lo) * self._inv_cell))
 
     def cell_index(self, p):
         """(UInt32 cell index, Bool inside box) of world points ``p`` (mi.Point3f)."""
-        rel = (p - self._lo) * self._inv_cell
-        c = mi.Vector3i(dr.floor(rel))
+        c = self.cell_coords(p)
         inside = dr.all((c >= 0) & (c < self._res))
         c = dr.clip(c, 0, self._res - 1)
         idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
@@ -156,14 +243,74 @@ class ParticleDensity:
 
     def _eval_in_cell(self, p, idx, active):
         """Eq. 4 at ``p`` whose grid cell ``idx`` the caller has found (bounded modes)."""
-        if self.use_grid:
-            radius = dr.gather(mi.Float, self._search, idx, active)
-            active &= radius > 0.0  # cells whose bound is below eps: nothing worth finding
-            start = dr.gather(mi.UInt32, self._start, idx, active)
-        else:
-            radius, start = self.radius, None
-        d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=radius, active=active, start=start)
+        if not self.use_grid:
+            d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=self.radius, active=active)
+            return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
+        radius = dr.gather(mi.Float, self._search, idx, active)
+        active &= radius > 0.0  # cells whose bound is below eps: nothing worth finding
+        walk, walk_radius = active, radius
+        # Wide direct calls walk the tree in Morton order (ParticleMap.knn), which beats the
+        # tables there; tables are for lookups traced into a kernel (media, integrators).
+        use_table = self.candidates and not _reorder_queries(p)
+        if use_table:
+            ok, t_near, t_far = self._table_knn(p, idx, radius, active)
+            walk = active & ~ok
+            # The table's k-th distance already bounds the true one: walk only that ball.
+            walk_radius = dr.select(dr.isfinite(t_far), dr.minimum(radius, t_far * _WALK_SLACK), radius)
+        start = dr.gather(mi.UInt32, self._start, idx, walk)
+        d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=walk_radius, active=walk, start=start)
+        if use_table:
+            d_near = dr.select(ok, t_near, d_near)
+            d_far = dr.select(ok, t_far, d_far)
         return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
+
+    def _table_knn(self, p, idx, radius, active):
+        """kNN from the cell's candidate table: (certified mask, d_nearest, d_kth).
+
+        Same answer as ``ParticleMap.knn`` with the cell's radius wherever the mask is set
+        (same float32 distances, same strict insertion), see ``_build_table``.
+        """
+        k, K = self.neighbors, self.candidates
+        slot = dr.gather(mi.UInt32, self._slot, idx, active)
+        has = active & (slot != 0xFFFFFFFF)
+        c = self._lo + (mi.Vector3f(self.cell_coords(p)) + 0.5) * self._cell
+        # r, rounded up: float32 centres and norms may differ from the build's by an ulp or so.
+        rx = dr.norm(p - c) * (1.0 + 1e-5) + self._abs_slack
+        r2max = dr.maximum(dr.square(radius), 1.1754944e-38)
+        zero_u = dr.zeros(mi.UInt32, dr.width(slot))
+        base = slot * K
+
+        def candidate(j):
+            i = dr.gather(mi.UInt32, self._table, base + j, has)
+            rec = dr.gather(mi.Array4f, self._pos4, i, has)
+            return mi.Point3f(rec[0], rec[1], rec[2])
+
+        best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
+
+        def cond(j, *best):
+            return has & (j < K)
+
+        def body(j, *best):
+            s = candidate(j)
+            d2 = dr.squared_norm(s - p)
+            ins = d2 < best[k - 1]
+            new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
+            for m in range(1, k):
+                new.append(dr.select(ins, dr.minimum(best[m], dr.maximum(best[m - 1], d2)), best[m]))
+            # Sorted by distance to c: every later candidate is >= |s - c| - r from p.
+            lb = (dr.norm(s - c) - rx) * _CERT_SLACK
+            done = (lb > 0.0) & (dr.square(lb) > new[k - 1])
+            return (dr.select(done, K, j + 1), *new)
+
+        state = dr.while_loop(state=(zero_u,) + best, cond=cond, body=body,
+                              labels=("j",) + tuple(f"best{m}" for m in range(k)),
+                              label="pm_medium.table_knn")
+        best = state[1:]
+        margin = (dr.gather(mi.Float, self._cert, slot, has) - rx) * _CERT_SLACK
+        ok = has & (margin > 0.0) & (best[k - 1] < dr.square(margin))
+        d_near = dr.select(has & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
+        d_kth = dr.select(has & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
+        return ok, d_near, d_kth
 
     def eval_thinned(self, p, active=True):
         """An unbiased, cheaper estimate of rho for delta and ratio tracking (mi.Float).

@@ -193,6 +193,38 @@ class ParticleMap:
         return self._knn(q, k, max_radius, active, start)
 
     def _knn(self, q, k, max_radius, active, start=None):
+        (best, r2max), _ = self._walk(q, k, max_radius, active, start, with_index=False)
+        d_near = dr.select(active & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
+        d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
+        return d_near, d_kth
+
+    def nearest(self, points, k: int, max_radius: float = math.inf, chunk: int = 1 << 16):
+        """The k nearest particles of each query point, with their distances (host arrays).
+
+        For building lookup tables, not for kernels. Args as for ``knn`` (scalar radius).
+
+        Returns:
+            ``(index, dist)``: (M, k) uint32 node indices (into ``positions_numpy()``; 0xFFFFFFFF
+            where fewer than k particles lie within ``max_radius``) and (M, k) float32 distances,
+            ascending (``inf`` where missing).
+        """
+        k = self._check_k(k)
+        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        idx = np.empty((len(pts), k), np.uint32)
+        dist = np.empty((len(pts), k), np.float32)
+        for a in range(0, len(pts), chunk):  # bounded memory: 2k state variables per lane
+            q = _as_point3f(pts[a:a + chunk])
+            (best, r2max), ids = self._walk(q, k, float(max_radius), True, None, with_index=True)
+            found = [b < r2max for b in best]
+            d = [dr.select(f, dr.sqrt(b), dr.inf) for f, b in zip(found, best)]
+            i = [dr.select(f, j, _NONE) for f, j in zip(found, ids)]
+            dr.eval(d, i)
+            dist[a:a + chunk] = np.stack([np.asarray(x) for x in d], 1)
+            idx[a:a + chunk] = np.stack([np.asarray(x) for x in i], 1)
+        return idx, dist
+
+    def _walk(self, q, k, max_radius, active, start, with_index):
+        """The kNN walk: ((best squared distances ascending, r2max), node indices or None)."""
         # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
         # whose radius is <= 0 or NaN gets 0 and so finds nothing.
         if isinstance(max_radius, float):
@@ -205,16 +237,19 @@ class ParticleMap:
         zero_u = dr.zeros(mi.UInt32, dr.width(q))
         zero_f = dr.zeros(mi.Float, dr.width(q))
         best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
+        ids = tuple(zero_u + _NONE for _ in range(k)) if with_index else ()
         # The walk starts at `start` (default: the root) and ends on stepping above it.
         curr = zero_u if start is None else zero_u + start
         stop = _parent(curr)
         prev = stop
         active = mi.Bool(active) & (zero_u == 0)
+        nb = len(ids)
 
-        def cond(curr, prev, *best):
+        def cond(curr, prev, *st):
             return active & (curr != stop)
 
-        def body(curr, prev, *best):
+        def body(curr, prev, *st):
+            best, ids = st[:k], st[k:]
             valid = curr < n
             p = _gather_point(self._nodes, curr, 0, valid)
             axis = dr.gather(mi.Float, self._nodes, curr * _STRIDE + 3, valid)
@@ -223,9 +258,22 @@ class ParticleMap:
             # Process the node's particle on the way down: insert into the sorted k-best list.
             d2 = dr.squared_norm(p - q)
             ins = from_parent & (d2 < best[k - 1])
-            new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
-            for j in range(1, k):
-                new.append(dr.select(ins, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
+            if nb:  # with indices: a select network that moves each pair together
+                new, nid = [], []
+                for j in range(k):
+                    here = ins & (d2 < best[j])
+                    if j == 0:
+                        new.append(dr.select(here, d2, best[0]))
+                        nid.append(dr.select(here, curr, ids[0]))
+                    else:
+                        shift = ins & (d2 < best[j - 1])
+                        new.append(dr.select(shift, best[j - 1], dr.select(here, d2, best[j])))
+                        nid.append(dr.select(shift, ids[j - 1], dr.select(here, curr, ids[j])))
+            else:
+                new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
+                for j in range(1, k):
+                    new.append(dr.select(ins, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
+                nid = []
             r2 = new[k - 1]
             # Close child: the side of the split plane the query lies on.
             diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
@@ -243,15 +291,12 @@ class ParticleMap:
             retry = from_parent & ~down & (2 * curr + 1 < n)
             nxt = dr.select(down, target, dr.select(retry, curr, parent))
             prv = dr.select(retry, close, curr)
-            return (nxt, prv, *new)
+            return (nxt, prv, *new, *nid)
 
-        state = dr.while_loop(state=(curr, prev) + best, cond=cond, body=body,
-                              labels=("curr", "prev") + tuple(f"best{j}" for j in range(k)),
-                              label="pm_medium.knn")
-        best = state[2:]
-        d_near = dr.select(active & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
-        d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
-        return d_near, d_kth
+        labels = ("curr", "prev") + tuple(f"best{j}" for j in range(k)) + tuple(f"id{j}" for j in range(nb))
+        state = dr.while_loop(state=(curr, prev) + best + ids, cond=cond, body=body,
+                              labels=labels, label="pm_medium.knn")
+        return (state[2:2 + k], r2max), (state[2 + k:] if nb else None)
 
     def count_in_cylinder(self, origin, direction, t_min, t_max, radius: float, active=True):
         """Number of particles in a finite cylinder around each ray (the paper's range search).

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -126,6 +127,62 @@ def test_density_outside_box_negligible(gas):
     ref = eq4_reference(gas, shell, med.density.neighbors, med.density.k2, med.density.w1)
     assert ref.max() < EPS
     assert np.all(med.density.eval_numpy(shell) == 0.0)
+
+
+# -- 1b. candidate tables (the lookups traced into renders) ---------------------------------------
+
+def traced_eval(density, pts):
+    """Eq. 4 at ``pts`` traced into a symbolic call, as inside a renderer's kernel: the path
+    that uses the candidate tables (wide direct calls walk the tree in Morton order instead)."""
+    out = dr.switch(dr.zeros(mi.UInt32, len(pts)), [lambda q: density.eval(q)], P3(pts))
+    return np.asarray(out, np.float64)
+
+
+def table_points(rng, density, world, m=6000):
+    """Box points, particles, jittered particles, and centres and corners of cells with tables
+    (r = 0, where the table is exact, and the largest r, where its certificate fails most)."""
+    cells = np.nonzero(np.asarray(density._slot) != 0xFFFFFFFF)[0]
+    cells = cells[rng.integers(0, len(cells), min(m, len(cells)))]
+    centres = density._centres(cells).astype(np.float64)
+    corners = centres + 0.5 * density.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
+    pts = np.concatenate([box_points(rng, density.bbox, 3 * m), world, centres, corners,
+                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
+    lo, hi = np.asarray(density.bbox.min), np.asarray(density.bbox.max)
+    return pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+
+
+@pytest.mark.parametrize("k, cand, n", [(8, 8, 1500), (8, 48, 1500), (8, 63, 1500), (1, 12, 1500),
+                                        (20, 20, 1500), (8, 48, 20)])
+def test_table_lookups_equal_tree_walks(k, cand, n):
+    """With tables the lookup must give the tree walk's float32 answer exactly, and eq. 4 (from
+    cKDTree) within EPS; both the certified and the fall-back path must have run."""
+    world = blobs(99 + n, n)
+    rng = np.random.default_rng(k + cand)
+    tab = medium(world, neighbors=k, candidates=cand).density
+    tree = medium(world, neighbors=k, candidates=0).density
+    assert tab.candidates == min(cand, n) and tree.candidates == 0 and tab.table_cells > 0
+    pts = table_points(rng, tab, world)
+    got = traced_eval(tab, pts)
+    np.testing.assert_array_equal(got, traced_eval(tree, pts))
+    err = got - eq4_reference(world, pts, k, tab.k2, tab.w1)
+    assert np.abs(err).max() <= EPS and err.max() <= ROUND
+    # Which path answered: the certificate's verdict per lane (lanes in cells with a table).
+    q = P3(pts)
+    idx, inside = tab.cell_index(q)
+    radius = dr.gather(mi.Float, tab._search, idx)
+    has = inside & (radius > 0) & (dr.gather(mi.UInt32, tab._slot, idx) != 0xFFFFFFFF)
+    ok = np.asarray(tab._table_knn(q, idx, radius, has)[0])
+    share = ok.sum() / max(1, np.asarray(has).sum())
+    assert share > 0.3, share  # the tables answer most lookups in their cells
+    if n > cand:
+        assert share < 1.0, share  # and the certificate does refuse some (corners, K = k)
+
+
+def test_candidates_default_and_memory(gas):
+    d = medium(gas).density
+    assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 4
+    assert medium(gas, neighbors=50).density.candidates == 50  # at least neighbors
+    assert medium(gas, neighbors=64).density.candidates == 0  # tables hold at most 63
 
 
 # -- 2. majorant --------------------------------------------------------------------------------
@@ -392,6 +449,10 @@ BAD = [
     ({"neighbors": 21}, r"'neighbors' = 21"),
     ({"albedo": 1.5}, r"'albedo' = \[1\.5"),
     ({"albedo": {"type": "rgb", "value": [0.5, 1.2, 0.5]}}, r"'albedo' = \[0\.5, 1\.2"),
+    ({"candidates": 5}, r"'candidates' = 5 must be 0 or in \[neighbors=8, 63\]"),
+    ({"candidates": 64}, r"'candidates' = 64"),
+    ({"candidates": -1}, r"'candidates' = -1"),
+    ({"candidates": 1.5}, r"'candidates' = 1\.5 must be an integer"),
 ]
 
 

@@ -772,3 +772,27 @@ def test_jit_build_equals_numpy_build(n):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
         for field in ("points", "dim", "lo", "hi", "perm"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
+@pytest.mark.parametrize("k, r", [(1, math.inf), (9, math.inf), (49, math.inf), (33, 0.08), (64, 0.05)])
+def test_nearest_indices_match_ckdtree(k, r):
+    """``nearest`` (the table builder's query): the k nearest node indices and distances, against
+    cKDTree on the same float32 points; missing neighbours (beyond r) are NONE / inf."""
+    rng = np.random.default_rng(k)
+    pts = uniform(rng, 3000)
+    pm = ParticleMap(pts)
+    q = np.concatenate([uniform(rng, 2000), pts[:500]]).astype(np.float32)
+    idx, dist = pm.nearest(q, k, r, chunk=1500)  # several chunks
+    node_pts = pm.positions_numpy().astype(np.float64)
+    d, i = cKDTree(node_pts).query(q.astype(np.float64), k=k, distance_upper_bound=r)
+    d, i = d.reshape(len(q), k), i.reshape(len(q), k)
+    found = np.isfinite(d)
+    np.testing.assert_array_equal(np.isfinite(dist), found)
+    assert np.all(idx[~found] == 0xFFFFFFFF)
+    np.testing.assert_allclose(dist[found], d[found], rtol=1e-6, atol=1e-7)
+    assert np.all(np.diff(np.where(found, dist, 1e30), axis=1) >= 0)  # ascending
+    # Indices may differ only between particles at (float32-)equal distances.
+    same = idx[found].astype(np.int64) == i[found]
+    ours = np.linalg.norm(node_pts[idx[found].astype(np.int64)] - q[np.nonzero(found)[0]], axis=1)
+    np.testing.assert_allclose(ours[~same], d[found][~same], rtol=1e-6, atol=1e-7)
+    assert same.mean() > 0.999

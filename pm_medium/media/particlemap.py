@@ -9,7 +9,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._params import Params
-from ..density import EPS, ParticleDensity, default_resolution
+from ..density import EPS, MAX_CANDIDATES, ParticleDensity, default_candidates, default_resolution
 from ..particlemap import MAX_K, ParticleMap, ray_box
 from ..particles import load_particles, validate_positions
 
@@ -61,6 +61,12 @@ Particle map medium (:monosp:`particlemap`)
    - |int|
    - Cells along the longest axis of the upper-bound grid (1..512): about 3.5 N^(1/3), 32..128.
    -
+ * - candidates
+   - |int|
+   - Particles kept per busy grid cell for fast lookups without a tree walk: 0 (none, least
+     memory) or neighbors..63. Memory is about 4 bytes times this per busy cell (spiral, 20k
+     particles: 27 MB at 48; smoke plume, 100k: 51 MB); results are identical.
+   - 48 (at least neighbors)
  * - (Nested plugin)
    - |phase|
    - Phase function (``isotropic``, ``hg``, ``rayleigh``, ...).
@@ -134,6 +140,9 @@ def read_parameters(props) -> dict:
     out["resolution"] = res = prm.integer("majorant_resolution", default_resolution(n))
     if res < 1 or res > 512:
         prm.fail("majorant_resolution", res, "must be in [1, 512]")
+    out["candidates"] = cand = prm.integer("candidates", default_candidates(nb))
+    if not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
+        prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
     out["to_world"] = props["to_world"] if "to_world" in prm else None
     # Reference modes for tests and benchmarks (undocumented): the naive and exact lookups.
     out["use_grid"] = prm.flag("use_grid", True)
@@ -173,7 +182,8 @@ def medium_class():
             self.pmap = ParticleMap(world, source=p["source"])
             self.density = ParticleDensity(self.pmap, neighbors=p["neighbors"], k2=p["k2"],
                                            w1=p["w1"], resolution=p["resolution"], eps=EPS,
-                                           use_grid=p["use_grid"], bounded=p["bounded"])
+                                           use_grid=p["use_grid"], bounded=p["bounded"],
+                                           candidates=p["candidates"])
             self.bbox = self.density.bbox
             self.spacing = self.pmap.spacing()
             self.thinned = p["thinned"]  # now: integrators read it while tracing
