@@ -30,6 +30,7 @@ CANDIDATES = 48  # default particles stored per cell for certified lookups (0: n
 MAX_CANDIDATES = 63  # the table build asks the tree for K + 1 <= 64 neighbours
 TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
 _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
+_STEP = 4  # table candidates tested per loop step (indices read as one packet)
 _WALK_SLACK = 1.0 + 1e-5  # a radius just above a found k-th distance keeps that neighbour
 _RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
 
@@ -189,6 +190,9 @@ class ParticleDensity:
         cert = dist[:, K] if K < self.pmap.n else np.full(len(cells), np.inf, np.float32)
         cert = np.where(np.isfinite(cert), cert, reach).astype(np.float32)
         table = ids[:, :K].copy()
+        if K % _STEP:  # lookups read candidates _STEP at a time
+            pad = np.full((len(cells), _STEP - K % _STEP), 0xFFFFFFFF, np.uint32)
+            table = np.concatenate([table, pad], 1)
         table[table == 0xFFFFFFFF] = self.pmap.n  # a far sentinel particle: never inserted
         slot = np.full(len(search), 0xFFFFFFFF, np.uint32)
         slot[cells] = np.arange(len(cells), dtype=np.uint32)
@@ -201,6 +205,7 @@ class ParticleDensity:
         self._pos4 = mi.Float(pos.ravel())
         dr.eval(self._table, self._cert, self._slot, self._pos4)
         self._abs_slack = 1e-5 * float(self.cell.min())
+        self._steps = table.shape[1] // _STEP
         self.candidates = K
         self.table_bytes = table.nbytes + cert.nbytes + slot.nbytes + pos.nbytes
 
@@ -278,29 +283,37 @@ class ParticleDensity:
         rx = dr.norm(p - c) * (1.0 + 1e-5) + self._abs_slack
         r2max = dr.maximum(dr.square(radius), 1.1754944e-38)
         zero_u = dr.zeros(mi.UInt32, dr.width(slot))
-        base = slot * K
 
-        def candidate(j):
-            i = dr.gather(mi.UInt32, self._table, base + j, has)
+        def position(i):
             rec = dr.gather(mi.Array4f, self._pos4, i, has)
             return mi.Point3f(rec[0], rec[1], rec[2])
 
-        best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
-
-        def cond(j, *best):
-            return has & (j < K)
-
-        def body(j, *best):
-            s = candidate(j)
+        def insert(best, s):
             d2 = dr.squared_norm(s - p)
             ins = d2 < best[k - 1]
             new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
             for m in range(1, k):
                 new.append(dr.select(ins, dr.minimum(best[m], dr.maximum(best[m - 1], d2)), best[m]))
+            return new
+
+        best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
+        steps = self._steps
+        ids_t = {2: mi.Array2u, 4: mi.Array4u}[_STEP]
+
+        def cond(j, *best):
+            return has & (j < steps)
+
+        def body(j, *best):
+            # _STEP candidates per step, their indices in one packet load.
+            ids = dr.gather(ids_t, self._table, slot * steps + j, has)
+            new = best
+            for m in range(_STEP):
+                s = position(ids[m])
+                new = insert(new, s)
             # Sorted by distance to c: every later candidate is >= |s - c| - r from p.
             lb = (dr.norm(s - c) - rx) * _CERT_SLACK
             done = (lb > 0.0) & (dr.square(lb) > new[k - 1])
-            return (dr.select(done, K, j + 1), *new)
+            return (dr.select(done, steps, j + 1), *new)
 
         state = dr.while_loop(state=(zero_u,) + best, cond=cond, body=body,
                               labels=("j",) + tuple(f"best{m}" for m in range(k)),

@@ -124,6 +124,12 @@ def scene_medium(scene):
     raise RuntimeError("no medium in the scene")
 
 
+def density_bytes(med):
+    """Device bytes a particlemap medium holds: tree, bound grid (3 values per cell), tables."""
+    d = med.density
+    return int(med.pmap.nbytes + 12 * int(np.prod(d.res)) + d.table_bytes)
+
+
 # -- timing ----------------------------------------------------------------------------------
 
 history_compile = benchinfo.history_compile
@@ -175,6 +181,7 @@ def bench_scene(name, path, args, tqdm):
     med = scene_medium(scenes[PM])
     density = med.density  # the loaded scene's own density object
     majorant = float(med._majorant[0])
+    comps[PM]["device_bytes"] = density_bytes(med)
     assert np.allclose(np.asarray(med.bbox.min), np.asarray(bbox.min)), "bbox mismatch"
 
     # Voxelise: a small warm-up compiles the lookup kernel; then best of --repeats per resolution.
@@ -188,7 +195,7 @@ def bench_scene(name, path, args, tqdm):
             g, _, t = voxelise(density, res)
             best = min(best, t)
         grids[kind] = g
-        comps[kind].update(voxelise_seconds=best, grid_shape_zyx=list(g.shape),
+        comps[kind].update(voxelise_seconds=best, device_bytes=int(g.size) * 4, grid_shape_zyx=list(g.shape),
                            voxelise_warmup_seconds=t_vwarm, voxelise_warmup_compile_seconds=v_comp)
     for kind in comps:
         if kind == PM:
@@ -196,6 +203,8 @@ def bench_scene(name, path, args, tqdm):
         kw = ({"grid": grids[kind], "bbox": bbox} if kind in GRID_RES else
               {"majorant": majorant} if kind == HOMO else {})
         scenes[kind], comps[kind]["scene_load_seconds"] = load(kind, **kw)
+        if kind == NAIVE:
+            comps[kind]["device_bytes"] = density_bytes(scene_medium(scenes[kind]))
 
     # Warm-up: one render at tiny spp per competitor compiles its kernels (reused at any spp).
     for kind in tqdm(list(comps), desc=f"{name}: warm-up", unit="medium", leave=False):
@@ -277,18 +286,20 @@ def targets(results):
 def summary_table(results):
     head = (f"{'scene':<7} {'medium':<18} {'spp':>4} {'voxel s':>8} {'render s':>9} {'total s':>9} "
             f"{'vs g128':>8} {'vs naive':>9} {'1st rndr s':>10} {'compile s':>9} {'rel mean':>9} "
-            f"{'rel RMSE':>9}")
+            f"{'rel RMSE':>9} {'MiB':>6}")
     lines = [head, "-" * len(head)]
     for s in results:
         for k, c in s["competitors"].items():
             ag = c["agreement_vs_gridvolume_128"]
             vx = c.get("voxelise_seconds")
             sn = c["speedup_vs_naive"]
+            mib = f"{c['device_bytes'] / 2**20:.1f}" if "device_bytes" in c else "-"
             lines.append(
                 f"{s['scene']:<7} {k:<18} {c['spp_rendered']:>4} {'-' if vx is None else f'{vx:.2f}':>8} "
                 f"{c['render_seconds']:>9.2f} {c['total_seconds']:>9.2f} {c['ratio_vs_grid128_total']:>7.2f}x "
                 f"{'-' if sn is None else f'{sn:.1f}x':>9} {c['first_render_seconds']:>10.2f} "
                 f"{c['compile_seconds']:>9.2f} {ag['rel_mean_diff']:>+9.3f} {ag['rel_rmse']:>9.3f}"
+                f" {mib:>6}"
                 + ("  extrapolated" if c["extrapolated"] else "")
                 + ("  (floor; different image)" if k == HOMO else ""))
         nf = s["noise_floor"]
@@ -380,7 +391,8 @@ def write_outputs(results, info, args, runtime, partial):
                      "render at warmup_spp that compiles the kernels (first_render_seconds, "
                      "compile_seconds = Dr.Jit codegen + backend time of that render; disk-cache hits "
                      "make it small); timed_render_cache_misses should be 0",
-                     "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
+                     "device_bytes: what the medium holds on the device (particlemap: kd-tree + bound grid + candidate tables; gridvolume: its float32 grid)",
+        "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
                      "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total",
                      "extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
                      "spp_rendered; its agreement numbers are for the lower-spp image",

@@ -81,7 +81,10 @@ itself is negligible cost one gather; the grid's largest bound times ``scale`` i
 (never below the true sigma_t). Under Mitsuba's trackers (volpath, volpathmis, prbvolpath) a lookup
 in a cell with bound U searches only with probability U / max and returns sigma_t scaled up by
 the inverse: an unbiased sigma_t that is delta tracking against the grid's local bounds, so most
-tentative collisions cost one gather and a hash.
+tentative collisions cost one gather and a hash. The lookups that do search use the busy cells'
+candidate tables (``candidates``) and need the tree only when the table cannot certify the answer:
+inside a renderer's SIMD packets every lane waits for the slowest search, so short, uniform
+searches decide the speed.
 
 .. code-block:: xml
 
