@@ -23,7 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from .equations import density, negligible_radius
-from .particlemap import ParticleMap, _reorder_queries
+from .particlemap import ParticleMap, _reorder_queries, insert_sorted
 
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
 CANDIDATES = 48  # default particles stored per cell for certified lookups (0: none)
@@ -168,7 +168,7 @@ class ParticleDensity:
         ones (the *certificate*) and the lookup needs no tree walk: K distance tests at most,
         in sorted order with an early exit. Points the table cannot certify search the tree.
         Only cells holding most of the searches get a table (bound >= TABLE_MIN_Q of the
-        max: over 95% of them on the scenes here), which keeps its memory near 4 K bytes per
+        max: 97-98% of them on the spiral and the plume), which keeps its memory near 4 K bytes per
         such cell.
         """
         self.table_cells = 0
@@ -275,7 +275,7 @@ class ParticleDensity:
         Same answer as ``ParticleMap.knn`` with the cell's radius wherever the mask is set
         (same float32 distances, same strict insertion), see ``_build_table``.
         """
-        k, K = self.neighbors, self.candidates
+        k = self.neighbors
         slot = dr.gather(mi.UInt32, self._slot, idx, active)
         has = active & (slot != 0xFFFFFFFF)
         c = self._lo + (mi.Vector3f(self.cell_coords(p)) + 0.5) * self._cell
@@ -289,12 +289,8 @@ class ParticleDensity:
             return mi.Point3f(rec[0], rec[1], rec[2])
 
         def insert(best, s):
-            d2 = dr.squared_norm(s - p)
-            ins = d2 < best[k - 1]
-            new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
-            for m in range(1, k):
-                new.append(dr.select(ins, dr.minimum(best[m], dr.maximum(best[m - 1], d2)), best[m]))
-            return new
+            d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
+            return insert_sorted(best, d2, d2 < best[k - 1])
 
         best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
         steps = self._steps

@@ -43,6 +43,15 @@ def _gather_point(nodes, idx, offset, active):
     return mi.Point3f(*(dr.gather(mi.Float, nodes, base + a, active) for a in range(3)))
 
 
+def insert_sorted(best, d2, mask):
+    """Insert ``d2`` into the ascending list ``best`` (k values; the largest drops out) where
+    ``mask`` is set: a min/max network, no branches. Returns the new list."""
+    new = [dr.select(mask, dr.minimum(best[0], d2), best[0])]
+    for j in range(1, len(best)):
+        new.append(dr.select(mask, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
+    return new
+
+
 def _box_dist2(q, lo, hi):
     """Squared distance from points ``q`` to boxes [lo, hi] (0 inside)."""
     d = dr.maximum(dr.maximum(lo - q, q - hi), 0.0)
@@ -270,10 +279,7 @@ class ParticleMap:
                         new.append(dr.select(shift, best[j - 1], dr.select(here, d2, best[j])))
                         nid.append(dr.select(shift, ids[j - 1], dr.select(here, curr, ids[j])))
             else:
-                new = [dr.select(ins, dr.minimum(best[0], d2), best[0])]
-                for j in range(1, k):
-                    new.append(dr.select(ins, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
-                nid = []
+                new, nid = insert_sorted(best, d2, ins), []
             r2 = new[k - 1]
             # Close child: the side of the split plane the query lies on.
             diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
