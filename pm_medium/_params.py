@@ -2,6 +2,8 @@
 and the value (shared by the medium and the integrator)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -28,6 +30,13 @@ class Params:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             self.fail(name, v, "must be a number")
         return float(v)
+
+    def positive(self, name, default, zero_ok=False, hint=""):
+        """A finite float > 0 (>= 0 if ``zero_ok``), or ``default`` when absent (not checked)."""
+        v = self.number(name, default)
+        if v is not None and not ((v >= 0 if zero_ok else v > 0) and math.isfinite(v)):
+            self.fail(name, v, f"must be finite and {'>=' if zero_ok else '>'} 0{hint}")
+        return v
 
     def integer(self, name, default):
         """An int, or ``default`` when absent."""

@@ -1,7 +1,6 @@
 """The ``lowalbedo`` integrator: the paper's low-albedo brightness integral (eq. 1-4) in Mitsuba."""
 from __future__ import annotations
 
-import math
 
 import drjit as dr
 import mitsuba as mi
@@ -86,21 +85,13 @@ def read_parameters(props) -> dict:
     p["attenuation"] = str(props["attenuation"]) if "attenuation" in prm else "sigmoid"
     if p["attenuation"] not in ATTENUATION_MODES:
         prm.fail("attenuation", p["attenuation"], f"is not one of {', '.join(ATTENUATION_MODES)}")
-    p["k1"] = k1 = prm.number("k1", 0.1)
-    if not (k1 > 0 and math.isfinite(k1)):
-        prm.fail("k1", k1, "must be finite and > 0")
-    p["radius"] = radius = prm.number("radius", None)
-    if radius is not None and not (radius > 0 and math.isfinite(radius)):
-        prm.fail("radius", radius, "must be finite and > 0")
-    p["tau"] = tau = prm.number("tau", 1.0)
-    if not (tau >= 0 and math.isfinite(tau)):
-        prm.fail("tau", tau, "must be finite and >= 0")
+    p["k1"] = prm.positive("k1", 0.1)
+    p["radius"] = prm.positive("radius", None)
+    p["tau"] = prm.positive("tau", 1.0, zero_ok=True)
     p["steps"] = steps = prm.integer("steps", 64)
     if steps < 1:
         prm.fail("steps", steps, "must be >= 1")
-    p["step_size"] = ss = prm.number("step_size", 0.0)
-    if not (ss >= 0 and math.isfinite(ss)):
-        prm.fail("step_size", ss, "must be finite and >= 0 (0: use steps)")
+    p["step_size"] = prm.positive("step_size", 0.0, zero_ok=True, hint=" (0: use steps)")
     p["max_segments"] = ms = prm.integer("max_segments", 8)
     if ms < 1:
         prm.fail("max_segments", ms, "must be >= 1")

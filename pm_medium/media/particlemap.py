@@ -1,7 +1,6 @@
 """The ``particlemap`` medium plugin: eq. 4 density from a particle map, inside any Mitsuba scene."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import drjit as dr
@@ -122,15 +121,11 @@ def read_parameters(props) -> dict:
     out["neighbors"] = nb = prm.integer("neighbors", 8)
     if nb < 1 or nb > min(MAX_K, n):
         prm.fail("neighbors", nb, f"must be in [1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})")
-    out["k2"] = k2 = prm.number("k2", 30.0)
-    if not (k2 > 0 and math.isfinite(k2)):
-        prm.fail("k2", k2, "must be finite and > 0")
+    out["k2"] = prm.positive("k2", 30.0)
     out["w1"] = w1 = prm.number("w1", 0.5)
     if not 0.0 <= w1 <= 1.0:
         prm.fail("w1", w1, "must lie in [0, 1]")
-    out["scale"] = scale = prm.number("scale", 1.0)
-    if not (scale >= 0 and math.isfinite(scale)):
-        prm.fail("scale", scale, "must be finite and >= 0")
+    out["scale"] = prm.positive("scale", 1.0, zero_ok=True)
     alb = props["albedo"] if "albedo" in prm else 0.75
     if isinstance(alb, (int, float)) and not isinstance(alb, bool):
         alb = [float(alb)] * 3
