@@ -114,18 +114,13 @@ class ParticleDensity:
             raise ValueError(f"candidates={candidates!r} must be 0 (no tables) or an integer in "
                              f"[neighbors={self.neighbors}, {MAX_CANDIDATES}]")
         self.candidates = int(candidates) if self.use_grid else 0
-        self._build_grid()
-        self._build_table()
+        self._build_table(self._build_grid())
 
     # -- grid ---------------------------------------------------------------------------------
 
     def _build_grid(self):
-        rx, ry, rz = (int(v) for v in self.res)
-        lo = np.asarray(self.bbox.min, np.float64)
-        # Cell centres, x fastest (index = (z * ry + y) * rx + x).
-        z, y, x = np.meshgrid(np.arange(rz), np.arange(ry), np.arange(rx), indexing="ij")
-        centres = np.stack([x.ravel(), y.ravel(), z.ravel()], 1).astype(np.float64)
-        centres = (lo + (centres + 0.5) * self.cell).astype(np.float32)
+        """The bound grid: per cell the bound U, the search radius and the start node."""
+        centres = self._centres(np.arange(int(np.prod(self.res))))
         h = 0.5 * float(np.linalg.norm(self.cell)) * _RADIUS_MARGIN
         dn, dk = self.pmap.knn(centres, self.neighbors, max_radius=self.radius + h)
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
@@ -150,16 +145,17 @@ class ParticleDensity:
         grow = (search[live] * _RADIUS_MARGIN)[:, None] + half[None, :]
         start[live] = self.pmap.start_nodes(centres[live] - grow, centres[live] + grow)
         self._upper = mi.Float(self.upper_np)
-        self._search_np = search.astype(np.float32)
-        self._search = mi.Float(self._search_np)
+        search = search.astype(np.float32)
+        self._search = mi.Float(search)
         self._start = mi.UInt32(start)
         dr.eval(self._upper, self._search, self._start)
         self._lo = mi.ScalarPoint3f(self.bbox.min)
         self._inv_cell = mi.ScalarVector3f((1.0 / self.cell).tolist())
         self._cell = mi.ScalarVector3f(self.cell.tolist())
         self._res = mi.ScalarVector3i([int(v) for v in self.res])
+        return search  # per-cell search radii (host, float32), for the tables
 
-    def _build_table(self):
+    def _build_table(self, search):
         """Per-cell candidate tables: the K nearest particles of each cell's centre.
 
         For a point x at distance r from its cell's centre c, every particle outside the table
@@ -177,7 +173,6 @@ class ParticleDensity:
         if K < self.neighbors or self.max_bound <= 0.0:
             self.candidates = 0
             return
-        search = self._search_np
         cells = np.nonzero((search > 0) & (self.upper_np >= TABLE_MIN_Q * self.max_bound))[0]
         self.table_cells = len(cells)
         if len(cells) == 0:
