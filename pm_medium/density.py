@@ -60,8 +60,10 @@ def default_resolution(n_particles: int) -> int:
 def default_candidates(neighbors: int) -> int:
     """Table size K for ``neighbors``: 48, at least ``neighbors``; 0 when that exceeds 63.
 
-    On the smoke plume (100k particles, 128 x 16 spp volpath) K = 32, 48, 63 gave 5.4, 4.4 and
-    4.1 s against 11.8 s without tables; 48 certifies 94% of the lookups that search.
+    Chosen by an exploratory sweep on the smoke plume (100k particles, volpath at 128 x 128, 16
+    spp; ad-hoc timings, not a benchmark in scripts/): with one candidate per loop step K = 32,
+    48, 63 took 5.4, 4.4 and 4.1 s against 11.8 s without tables; with four per step 48 and 60
+    took 3.74 and 3.69 s, so more than 48 buys little. 48 certifies 94% of the searching lookups.
     """
     k = max(CANDIDATES, int(neighbors))
     return k if k <= MAX_CANDIDATES else 0
