@@ -1,8 +1,9 @@
 """pm_medium: gaseous media stored as particle maps, for Mitsuba 3.
 
 After N. Adabala and S. Manohar, "Gaseous Volume Visualization Using Particle Maps" (EG 1999).
-Layers, left to right: particles (I/O, validation) -> particle map (kd-tree, queries) ->
-Mitsuba plugins (medium, integrator) -> tools (voxelise, compare, command line).
+Layers, left to right: particles (I/O, validation) -> kdtree (the particle map: builds, one
+traversal, queries) -> density (bound grid, candidate tables, eq. 4) -> media / integrators
+(Mitsuba plugins) -> tools (voxelise, command line). Imports point left only.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ def load_dict(scene: dict, **kwargs):
 def __getattr__(name):
     # ParticleMap needs mitsuba/drjit; import lazily so loading particles stays cheap.
     if name == "ParticleMap":
-        from .particlemap import ParticleMap
+        from .kdtree import ParticleMap
         return ParticleMap
     if name == "ParticleDensity":
         from .density import ParticleDensity

@@ -48,4 +48,12 @@ class Params:
         return int(v)
 
     def flag(self, name, default: bool) -> bool:
+        """A bool, or ``default`` when absent."""
         return bool(self.props[name]) if name in self.keys else default
+
+    def choice(self, name, default: str, allowed) -> str:
+        """One of the strings ``allowed``, or ``default`` when absent."""
+        v = str(self.props[name]) if name in self.keys else default
+        if v not in allowed:
+            self.fail(name, v, f"is not one of {', '.join(allowed)}")
+        return v

@@ -619,12 +619,14 @@ def conv_render_beer(steps, spp, seed):
     return render_checked(pm_medium.load_dict(scene), seed=seed)[..., :3]
 
 
-# Beer mode (16x16 sun scene, bias-dominated): reference 256 steps, 64 spp; two such references
-# differ by RMSE 1.6e-3. Measured RMSE at 16 spp for 2, 8, 32 steps: 0.031-0.034, 0.016-0.017,
-# 0.0053-0.0057 (ratios 2.0 and 2.8-3.2; two seeds).
+# Beer mode (16x16 sun scene): the step count's bias (exp of a marched optical depth) must show
+# above the noise, so every render takes 256 spp. Reference 256 steps, 256 spp; two such
+# references differ by RMSE 7.2e-4. Measured RMSE for 2, 8, 32 steps, three seeds: 0.0094-0.0114,
+# 0.0022, 0.0010-0.0012 (ratios 4.3-5.2 and 1.9-2.3; the last near the noise floor of ~7e-4).
+# At 16 spp the noise (~4e-3) hid the 8 -> 32 step gain and the ratio depended on the seed.
 def test_converges_with_steps_beer():
-    ref = conv_render_beer(256, 64, seed=100)
-    errs = [rmse(conv_render_beer(s, 16, seed=s), ref) for s in (2, 8, 32)]
+    ref = conv_render_beer(256, 256, seed=100)
+    errs = [rmse(conv_render_beer(s, 256, seed=s), ref) for s in (2, 8, 32)]
     assert errs[0] > 1.5 * errs[1] and errs[1] > 1.5 * errs[2], errs
 
 

@@ -93,8 +93,8 @@ def test_density_matches_eq4(gas, k, k2, w1, transformed):
         kw["to_world"] = t
         m4 = to_world_matrix(t)
         world = (gas.astype(np.float64) @ m4[:3, :3].T + m4[:3, 3]).astype(np.float32)
-    meds = {"grid": medium(gas, **kw), "nogrid": medium(gas, use_grid=False, **kw),
-            "naive": medium(gas, bounded=False, **kw)}
+    meds = {"grid": medium(gas, **kw), "nogrid": medium(gas, lookup="nogrid", **kw),
+            "naive": medium(gas, lookup="naive", **kw)}
     bbox = meds["grid"].density.bbox
     # Uniform over the box, all particles (where rho peaks), and points close to particles.
     pts = np.concatenate([box_points(rng, bbox, 20000), world,
@@ -141,10 +141,10 @@ def traced_eval(density, pts):
 def table_points(rng, density, world, m=6000):
     """Box points, particles, jittered particles, and centres and corners of cells with tables
     (r = 0, where the table is exact, and the largest r, where its certificate fails most)."""
-    cells = np.nonzero(np.asarray(density._slot) != 0xFFFFFFFF)[0]
+    cells = np.nonzero(density.table.slot_np != 0xFFFFFFFF)[0]
     cells = cells[rng.integers(0, len(cells), min(m, len(cells)))]
-    centres = density._centres(cells).astype(np.float64)
-    corners = centres + 0.5 * density.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
+    centres = density.grid.centres(cells).astype(np.float64)
+    corners = centres + 0.5 * density.grid.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
     pts = np.concatenate([box_points(rng, density.bbox, 3 * m), world, centres, corners,
                           world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
     lo, hi = np.asarray(density.bbox.min), np.asarray(density.bbox.max)
@@ -168,10 +168,10 @@ def test_table_lookups_equal_tree_walks(k, cand, n):
     assert np.abs(err).max() <= EPS and err.max() <= ROUND
     # Which path answered: the certificate's verdict per lane (lanes in cells with a table).
     q = P3(pts)
-    idx, inside = tab.cell_index(q)
-    radius = dr.gather(mi.Float, tab._search, idx)
-    has = inside & (radius > 0) & (dr.gather(mi.UInt32, tab._slot, idx) != 0xFFFFFFFF)
-    ok = np.asarray(tab._table_knn(q, idx, radius, has)[0])
+    idx, inside = tab.grid.cell_index(q)
+    radius = tab.grid.search_radius(idx)
+    has = inside & (radius > 0) & mi.Bool(tab.table.slot_np[np.asarray(idx)] != 0xFFFFFFFF)
+    ok = np.asarray(tab.table.knn(q, idx, radius, has)[0])
     share = ok.sum() / max(1, np.asarray(has).sum())
     assert share > 0.3, share  # the tables answer most lookups in their cells
     if n > cand:
@@ -196,7 +196,7 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     ref = eq4_reference(gas, pts, k, k2, w1)
     majorant = np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()
     assert np.all(majorant >= scale * ref.max() * (1 - ROUND)), (majorant, scale * ref.max())
-    assert float(med._majorant[0]) == pytest.approx(scale * med.density.max_bound, rel=1e-6)
+    assert float(med.majorant[0]) == pytest.approx(scale * med.density.max_bound, rel=1e-6)
     ub = np.asarray(med.density.upper_bound(P3(pts)), np.float64)
     # The grid is stored as float32: allow its rounding (relative 6e-8) and nothing more.
     worst = np.argmin(ub - ref * (1 - ROUND))
@@ -223,6 +223,30 @@ def test_thinned_lookup_is_unbiased_and_bounded(gas):
     box = box_points(rng, dens.bbox, 100_000)  # where tracking's tentative collisions fall
     q = np.asarray(dens.upper_bound(P3(box)), np.float64) / dens.max_bound
     assert q.mean() < 0.25, q.mean()  # most tentative collisions do not search
+
+
+def test_thinned_lookup_takes_the_callers_random_numbers(gas):
+    """With ``sample`` given (an integrator's sampler), thinning decides by it, not the hash:
+    u = 0 always searches (rho / q), u = 1 never does, and uniform u is unbiased as above."""
+    med = medium(gas, scale=3.0)
+    dens = med.density
+    rng = np.random.default_rng(6)
+    pts = (np.repeat(gas, 100, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 100, 3))).astype(np.float32)
+    p = P3(pts)
+    exact = dens.eval_numpy(pts).astype(np.float64)
+    q = np.minimum(np.asarray(dens.upper_bound(p), np.float64) / dens.max_bound, 1.0)
+    zeros, ones = mi.Float(np.zeros(len(pts), np.float32)), mi.Float(np.ones(len(pts), np.float32))
+    always = np.asarray(dens.eval_thinned(p, sample=zeros), np.float64)
+    np.testing.assert_allclose(always[q > 0] * q[q > 0], exact[q > 0], rtol=1e-5, atol=1e-7)
+    assert np.all(np.asarray(dens.eval_thinned(p, sample=ones)) == 0.0)
+    u = mi.Float(rng.random(len(pts)).astype(np.float32))
+    thin = np.asarray(med.sigma_t(p, thinned=True, sample=u), np.float64) / 3.0
+    diff = thin - exact
+    assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(len(diff)), diff.mean()
+    # The reference lookups never thin: sigma_t(thinned=True) is then the exact value.
+    ref = medium(gas, scale=3.0, lookup="exact")
+    np.testing.assert_array_equal(np.asarray(ref.sigma_t(p, thinned=True, sample=ones)),
+                                  np.asarray(ref.sigma_t(p)))
 
 
 # -- 3. renders against each other and against Mitsuba's grid medium --------------------------------
@@ -266,8 +290,8 @@ def moment_scene(interior):
 @pytest.fixture(scope="module")
 def renders(gas):
     base = {"type": "particlemap", "positions": gas, "scale": SCALE, "albedo": ALBEDO}
-    configs = {"default": base, "nogrid": {**base, "use_grid": False},
-               "naive": {**base, "bounded": False}, "double": {**base, "scale": 2 * SCALE}}
+    configs = {"default": base, "exact": {**base, "lookup": "exact"}, "nogrid": {**base, "lookup": "nogrid"},
+               "naive": {**base, "lookup": "naive"}, "double": {**base, "scale": 2 * SCALE}}
     out = {}
     seed = 0
     for name, med in configs.items():
@@ -289,7 +313,7 @@ def test_render_noise_model(renders):
     assert combine(renders["default"])[0].mean() > 0.06  # the gas is visible above 0.05 background
 
 
-@pytest.mark.parametrize("other", ["nogrid", "naive", "grid128"])
+@pytest.mark.parametrize("other", ["exact", "nogrid", "naive", "grid128"])
 def test_render_agrees(renders, other):
     a, b = combine(renders["default"]), combine(renders[other])
     assert agree(a, b), statistics(a, b)
@@ -413,7 +437,7 @@ def test_xml_two_media(tmp_path):
     </scene>"""
     (tmp_path / "scene.xml").write_text(xml)
     scene = mi.load_file(str(tmp_path / "scene.xml"))
-    media = {s.interior_medium().pmap.n for s in scene.shapes()}
+    media = {s.interior_medium().particle_map.n for s in scene.shapes()}
     assert media == {700, 400}
     img = render_checked(scene, seed=4)[..., :3].mean(-1)
     bg = 0.05
@@ -432,7 +456,7 @@ def test_load_string(gas, tmp_path):
         <medium type="particlemap" name="interior">
           <string name="filename" value="%s"/><float name="scale" value="5"/>
         </medium></shape></scene>""" % (tmp_path / "g.npy"))
-    assert scene.shapes()[0].interior_medium().pmap.n == len(gas)
+    assert scene.shapes()[0].interior_medium().particle_map.n == len(gas)
 
 
 # -- 5. bad parameters ---------------------------------------------------------------------------
@@ -453,6 +477,8 @@ BAD = [
     ({"candidates": 64}, r"'candidates' = 64"),
     ({"candidates": -1}, r"'candidates' = -1"),
     ({"candidates": 1.5}, r"'candidates' = 1\.5 must be an integer"),
+    ({"lookup": "fast"}, r"'lookup' = 'fast' is not one of thinned, exact, nogrid, naive"),
+    ({"lookup": "use_grid"}, r"'lookup' = 'use_grid' is not one of"),
 ]
 
 
@@ -497,14 +523,14 @@ def plain_scene(gas, spp=32):
 def test_traverse_scale_albedo(gas):
     scene = pm_medium.load_dict(plain_scene(gas))
     med = scene.shapes()[0].interior_medium()
-    pmap, maj = med.pmap, float(np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()[0])
+    pmap, maj = med.particle_map, float(np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()[0])
     params = mi.traverse(scene)
     assert "gas.scale" in params and "gas.albedo" in params
     before = render_checked(scene, seed=5)[..., :3].mean()
     # Bright background (0.5) behind the gas: more extinction darkens the image.
     params["gas.scale"] = 2 * SCALE
     params.update()
-    assert med.pmap is pmap
+    assert med.particle_map is pmap
     maj2 = float(np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()[0])
     assert maj2 == pytest.approx(2 * maj, rel=1e-6)
     after = render_checked(scene, seed=5)[..., :3].mean()
@@ -513,7 +539,7 @@ def test_traverse_scale_albedo(gas):
     params.update()
     dark = render_checked(scene, seed=5)[..., :3].mean()
     assert dark < after - 0.01, (after, dark)
-    assert med.pmap is pmap
+    assert med.particle_map is pmap
 
 
 # -- 7. registration -------------------------------------------------------------------------------
@@ -521,7 +547,7 @@ def test_traverse_scale_albedo(gas):
 def test_register_twice_harmless(gas):
     pm_medium.register()
     pm_medium.register()
-    assert medium(gas[:100]).pmap.n == 100
+    assert medium(gas[:100]).particle_map.n == 100
 
 
 def test_register_without_variant_fails():

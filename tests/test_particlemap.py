@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from pm_medium.kdtree import build_heap_kdtree
-from pm_medium.particlemap import MAX_K, ParticleMap
+from pm_medium.kdtree import MAX_K, ParticleMap
 
 RTOL = 2e-6  # float32 distance: a handful of correctly rounded ops, each <= 6e-8 relative
 ATOL = 1e-7
@@ -764,7 +764,7 @@ def test_jit_build_equals_numpy_build(n):
     """ParticleMap builds with kdtree_jit; the numpy build is the readable reference. Same input,
     same argsort: the trees must be identical, node for node (ties included: rounded points)."""
     from pm_medium.kdtree import build_heap_kdtree
-    from pm_medium.kdtree_jit import build_heap_kdtree_jit
+    from pm_medium.kdtree import build_heap_kdtree_jit
 
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32),

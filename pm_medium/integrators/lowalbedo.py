@@ -1,7 +1,6 @@
 """The ``lowalbedo`` integrator: the paper's low-albedo brightness integral (eq. 1-4) in Mitsuba."""
 from __future__ import annotations
 
-
 import drjit as dr
 import mitsuba as mi
 
@@ -9,53 +8,51 @@ from .._params import Params
 from ..equations import logistic
 
 _DOC = r"""
+.. _integrator-lowalbedo:
+
 Low-albedo particle-map integrator (:monosp:`lowalbedo`)
 --------------------------------------------------------
 
-.. list-table::
-   :header-rows: 1
+.. pluginparameters::
 
- * - Parameter
-   - Type
-   - Description
-   - Default
  * - attenuation
    - |string|
-   - ``sigmoid``: the paper's attenuation, exp(-tau f(count)) with the particle count of a
-     cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by ray
-     marching the medium's own density along eye rays and ratio tracking along shadow rays (a
-     physically consistent single-scattering renderer).
-   - sigmoid
+   - ``sigmoid``: the paper's attenuation, exp(-tau f(count)), with the particle count of a
+     cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by
+     marching the medium's density along eye rays and ratio tracking along shadow rays (a
+     physically consistent single-scattering renderer) (Default: ``sigmoid``).
+
  * - k1
    - |float|
-   - Slope of eq. 3's logistic function, f(x) = 2 / (1 + exp(-k1 x)) - 1 (> 0). The paper: small
-     for many particles, large for few.
-   - 0.1
+   - Slope of eq. 3's logistic function, f(x) = 2 / (1 + exp(-k1 x)) - 1, > 0. The paper: small
+     for many particles, large for few (Default: 0.1).
+
  * - radius
    - |float|
-   - Cylinder radius of the range search, world units (> 0). Default: for each medium, its
-     particles' median nearest-neighbour distance (the mean particle spacing).
-   - auto
+   - Cylinder radius of the range search, world units, > 0 (Default: for each medium, its
+     particles' median nearest-neighbour distance, the medium's ``default_radius``).
+
  * - tau
    - |float|
-   - tau of eq. 1 and 2 (>= 0): attenuation exp(-tau f(count)), so never more than 1 - exp(-tau).
-   - 1
+   - tau of eq. 1 and 2, >= 0: attenuation exp(-tau f(count)), so never more than
+     1 - exp(-tau) (Default: 1).
+
  * - steps
    - |int|
-   - March points per ray segment inside a medium (>= 1), jittered per sample.
-   - 64
+   - March points per ray segment inside a medium, >= 1, jittered per sample (Default: 64).
+
  * - step_size
    - |float|
-   - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing.
-   - 0
+   - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing
+     (Default: 0).
+
  * - max_segments
    - |int|
-   - Null (medium boundary) surfaces an eye ray may cross (>= 1).
-   - 8
+   - Null (medium boundary) surfaces an eye ray may cross, >= 1 (Default: 8).
+
  * - hide_emitters
    - |bool|
-   - Hide directly visible emitters.
-   - false
+   - Hide directly visible emitters (Default: false).
 
 Each eye ray is followed through the scene across null-BSDF surfaces (medium boundaries). Inside a
 ``particlemap`` medium it is marched: at each point p, as in the paper's step 4, (a) the eye
@@ -65,7 +62,8 @@ emitter sampling, shadowed by surfaces and attenuated the same way along the pat
 light, times the medium's phase function; (c) the density at p from eq. 4 as sigma_s =
 albedo * scale * rho. Their product times the step length is summed along the ray. Opaque
 surfaces are shaded with direct illumination (emitter and BSDF sampling with MIS, like Mitsuba's
-``direct``), attenuated by the gas towards the light and towards the eye.
+``direct``), attenuated by the gas towards the light and towards the eye. Other media along a ray
+are crossed without attenuation: the paper's renderer knows only particle maps.
 
 Reading of eq. 1: the paper says of the attenuation integral "This term is evaluated from the
 particle map by performing a cylindrical range search on it ... This number is transformed into a
@@ -73,6 +71,30 @@ value usable in the equation (1) by using [eq. 3]", and step 4a: "Use the obtain
 of the integral in the first term of the brightness equation." So the count, through eq. 3,
 replaces the optical-depth integral: the factor is exp(-tau f(count)). With several media along a
 ray, each medium's factor multiplies.
+
+The integrator reaches each medium only through its public interface (``sigma_t``,
+``majorant``, ``count_in_cylinder``, ``default_radius``, ``ray_interval``, ``albedo``,
+``phase_function``).
+
+.. tabs::
+
+    .. code-tab:: xml
+        :name: lst-lowalbedo
+
+        <integrator type="lowalbedo">
+            <string name="attenuation" value="sigmoid"/>
+            <float name="k1" value="0.1"/>
+            <integer name="steps" value="64"/>
+        </integrator>
+
+    .. code-tab:: python
+
+        'integrator': {
+            'type': 'lowalbedo',
+            'attenuation': 'sigmoid',
+            'k1': 0.1,
+            'steps': 64,
+        }
 """
 
 ATTENUATION_MODES = ("sigmoid", "beer")
@@ -82,9 +104,7 @@ def read_parameters(props) -> dict:
     """Validate a ``lowalbedo`` Properties object; every bad value names itself."""
     prm = Params("lowalbedo", props)
     p = {}
-    p["attenuation"] = str(props["attenuation"]) if "attenuation" in prm else "sigmoid"
-    if p["attenuation"] not in ATTENUATION_MODES:
-        prm.fail("attenuation", p["attenuation"], f"is not one of {', '.join(ATTENUATION_MODES)}")
+    p["attenuation"] = prm.choice("attenuation", "sigmoid", ATTENUATION_MODES)
     p["k1"] = prm.positive("k1", 0.1)
     p["radius"] = prm.positive("radius", None)
     p["tau"] = prm.positive("tau", 1.0, zero_ok=True)
@@ -150,7 +170,7 @@ def integrator_class():
             return found
 
         def radius_for(self, m) -> float:
-            return self.radius if self.radius is not None else max(m.spacing, 1e-6)
+            return self.radius if self.radius is not None else max(m.default_radius, 1e-6)
 
         # -- attenuation along a straight segment inside one medium ------------------------
 
@@ -161,11 +181,11 @@ def integrator_class():
             t1 = dr.minimum(t1, t_end)
             active = active & hit & (t1 > t0)
             if self.mode == "sigmoid":
-                count = m.pmap.count_in_cylinder(ray.o, ray.d, t0, t1, self.radius_for(m), active)
+                count = m.count_in_cylinder(ray, t0, t1, self.radius_for(m), active)
                 return dr.select(active, sigmoid_transmittance(count, self.k1, self.tau), 1.0)
             # beer: ratio tracking against the medium's majorant with its thinned lookups, an
             # unbiased exp(-integral sigma_t) whose tentative collisions mostly cost a gather.
-            mu = m._majorant
+            mu = m.majorant
             t = mi.Float(t0)
             T = mi.Float(1.0)
             alive = mi.Bool(active) & (mu > 0.0)
@@ -176,7 +196,7 @@ def integrator_class():
             def body(sampler, t, T, alive):
                 t = t - dr.log(1.0 - sampler.next_1d(alive)) / mu
                 alive &= t < t1
-                sigma_t = m.scale * m.density.eval_thinned(ray(t), alive)
+                sigma_t = m.sigma_t(ray(t), alive, thinned=True, sample=sampler.next_1d(alive))
                 T = dr.select(alive, T * (1.0 - sigma_t / mu), T)
                 return sampler, t, T, alive
 
@@ -262,11 +282,10 @@ def integrator_class():
             while active & (i < n):
                 t = t0 + (mi.Float(i) + xi) * dt
                 p = ray(t)
-                rho = m.density.eval(p, active)
-                sigma_t = m.scale * rho
+                sigma_t = m.sigma_t(p, active)
                 # (a) eye attenuation from the entry to p
                 if dr.hint(self.mode == "sigmoid", mode="scalar"):
-                    count += m.pmap.count_in_cylinder(ray.o, ray.d, t_prev, t, radius, active)
+                    count += m.count_in_cylinder(ray, t_prev, t, radius, active)
                     T_eye = sigmoid_transmittance(count, self.k1, self.tau)
                 else:
                     # Optical depth to p: full steps before it, then xi of its own step.
@@ -274,7 +293,7 @@ def integrator_class():
                     depth += sigma_t * dt
                 t_prev = t
                 # (b) light at p times the phase function, only where there is gas
-                lit = active & (rho > 0.0)
+                lit = active & (sigma_t > 0.0)
                 mei.p = p
                 mei.t = t
                 Ls = mi.Spectrum(0.0)
@@ -285,7 +304,7 @@ def integrator_class():
                 L += dr.select(lit, T_eye * sigma_s * Ls * dt, 0.0)
                 i += 1
             if dr.hint(self.mode == "sigmoid", mode="scalar"):
-                count += m.pmap.count_in_cylinder(ray.o, ray.d, t_prev, t1, radius, active)
+                count += m.count_in_cylinder(ray, t_prev, t1, radius, active)
                 T_exit = sigmoid_transmittance(count, self.k1, self.tau)
             else:
                 T_exit = dr.exp(-depth)

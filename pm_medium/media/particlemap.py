@@ -9,91 +9,132 @@ import numpy as np
 
 from .._params import Params
 from ..density import EPS, MAX_CANDIDATES, ParticleDensity, default_candidates, default_resolution
-from ..particlemap import MAX_K, ParticleMap, ray_box
+from ..geometry import ray_box
+from ..kdtree import MAX_K, ParticleMap
 from ..particles import load_particles, validate_positions
 
 _DOC = r"""
+.. _medium-particlemap:
+
 Particle map medium (:monosp:`particlemap`)
 -------------------------------------------
 
-.. list-table::
-   :header-rows: 1
+.. pluginparameters::
 
- * - Parameter
-   - Type
-   - Description
-   - Default
  * - filename
    - |string|
-   - Particle file (.npy, .npz with ``positions``, .ply, .csv), resolved like Mitsuba's own file
-     names (relative to the scene file). Exactly one of ``filename`` and ``positions``.
-   -
+   - Particle file (``.npy``, ``.npz`` with ``positions``, ``.ply``, ``.csv``), resolved like
+     Mitsuba's own file names (relative to the scene file). Exactly one of ``filename`` and
+     ``positions``.
+
  * - positions
-   - tensor (N, 3)
-   - Particle positions from Python (``mi.TensorXf``; ``pm_medium.load_dict`` also takes numpy).
-   -
+   - |tensor|
+   - (N, 3) particle positions from Python (``mi.TensorXf``; ``pm_medium.load_dict`` also takes
+     a numpy array).
+
  * - to_world
    - |transform|
-   - Particle coordinates to world space (applied once, before the kd-tree is built).
-   - identity
+   - Particle coordinates to world space, applied once before the kd-tree is built
+     (Default: identity).
+
  * - neighbors
    - |int|
-   - N of eq. 4: d_farthest is the distance to the N-th nearest particle (1..64).
-   - 8
+   - N of eq. 4: d_farthest is the distance to the N-th nearest particle, 1..64 and at most the
+     particle count (Default: 8).
+
  * - k2
    - |float|
-   - Falloff of eq. 4, in inverse world units (> 0).
-   - 30
+   - Falloff of eq. 4, inverse world units, > 0 (Default: 30).
+
  * - w1
    - |float|
-   - Weight of the nearest-particle term of eq. 4, in [0, 1]; w2 = 1 - w1.
-   - 0.5
+   - Weight of eq. 4's nearest-particle term, in [0, 1]; w2 = 1 - w1 (Default: 0.5).
+
  * - scale
    - |float|
-   - Extinction: sigma_t = scale * rho, rho in [0, 1] from eq. 4 (>= 0). |exposed|
-   - 1
+   - Extinction: sigma_t = scale * rho, with rho in [0, 1] from eq. 4; >= 0 (Default: 1).
+   - |exposed|
+
  * - albedo
    - |float| or |spectrum|
-   - Single-scattering albedo in [0, 1]: sigma_s = albedo * sigma_t. |exposed|
-   - 0.75
+   - Single-scattering albedo in [0, 1]: sigma_s = albedo * sigma_t (Default: 0.75).
+   - |exposed|
+
  * - majorant_resolution
    - |int|
-   - Cells along the longest axis of the upper-bound grid (1..512): about 3.5 N^(1/3), 32..128.
-   -
+   - Cells along the longest axis of the bound grid, 1..512 (Default: about 3.5 N^(1/3),
+     between 32 and 128).
+
  * - candidates
    - |int|
-   - Particles kept per busy grid cell for fast lookups without a tree walk: 0 (none, least
-     memory) or neighbors..63. Memory is about 4 bytes times this per busy cell (spiral, 20k
-     particles: 27 MB at 48; smoke plume, 100k: 51 MB); results are identical.
-   - 48 (at least neighbors)
+   - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
+     memory) or neighbors..63. About 4 bytes per candidate per busy cell; results are identical
+     (Default: 48, at least ``neighbors``).
+
+ * - lookup
+   - |string|
+   - How density lookups are answered; the last three are validation and benchmarking modes.
+     ``thinned``: under Mitsuba's trackers a lookup in a cell with bound U searches only with
+     probability U / max and returns sigma_t divided by it (unbiased, cheaper).
+     ``exact``: every lookup uses the bound grid and searches (no thinning).
+     ``nogrid``: every lookup searches a ball of radius ln(1e4)/k2 from the tree's root.
+     ``naive``: every lookup is an unbounded kNN (Default: ``thinned``).
+
  * - (Nested plugin)
    - |phase|
-   - Phase function (``isotropic``, ``hg``, ``rayleigh``, ...).
-   - isotropic
+   - Phase function (Default: ``isotropic``).
 
 The density at a point x is the paper's eq. 4,
 rho(x) = w1 exp(-k2 d_nearest(x)) + w2 exp(-k2 d_farthest(x)), from an N-nearest-neighbour search
-of the particle map. The medium's box is the particles' bounds padded by R = ln(1e4)/k2, where eq. 4
-falls below 1e-4 of its peak; the density neglected outside it and by the bounded searches is below
-1e-4 * scale in sigma_t, everywhere. Lookups in cells of a coarse upper-bound grid where the bound
-itself is negligible cost one gather; the grid's largest bound times ``scale`` is the majorant
-(never below the true sigma_t). Under Mitsuba's trackers (volpath, volpathmis, prbvolpath) a lookup
-in a cell with bound U searches only with probability U / max and returns sigma_t scaled up by
-the inverse: an unbiased sigma_t that is delta tracking against the grid's local bounds, so most
-tentative collisions cost one gather and a hash. The lookups that do search use the busy cells'
-candidate tables (``candidates``) and need the tree only when the table cannot certify the answer:
-inside a renderer's SIMD packets every lane waits for the slowest search, so short, uniform
-searches decide the speed.
+of the particle map. The medium's box is the particles' bounds padded by R = ln(1e4)/k2, where
+eq. 4 falls below 1e-4 of its peak; the density neglected outside it and by the bounded searches
+is below 1e-4 * scale in sigma_t, everywhere. A coarse bound grid holds an upper bound of eq. 4
+per cell: lookups where the bound is negligible cost one gather, and its largest bound times
+``scale`` is the majorant (never below the true sigma_t). Mitsuba 3.9 tracks against that one
+global majorant and lets a Python medium override neither ``sample_interaction`` nor
+``transmittance_eval_pdf``, so ``thinned`` lookups bring the grid's local bounds into its
+tracking: most tentative collisions cost a gather and a hash. Lookups that do search take the
+answer from the busy cells' candidate tables when it can be certified, and walk the tree only
+otherwise: inside a renderer's SIMD packets every lane waits for the slowest search, so short,
+uniform searches decide the speed.
 
-.. code-block:: xml
+Integrators reach the medium through its public interface (used by ``lowalbedo``):
+``sigma_t(p, active, thinned, sample)``, ``majorant``, ``count_in_cylinder(ray, t_min, t_max,
+radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``bbox``,
+``albedo``, ``scale``, ``particle_map``, ``density`` and ``nbytes``.
 
-    <medium type="particlemap" id="gas">
-        <string name="filename" value="spiral.npy"/>
-        <float name="scale" value="40"/>
-        <rgb name="albedo" value="0.9, 0.9, 0.9"/>
-        <phase type="hg"><float name="g" value="0.3"/></phase>
-    </medium>
+.. tabs::
+
+    .. code-tab:: xml
+        :name: lst-particlemap
+
+        <medium type="particlemap" id="gas">
+            <string name="filename" value="spiral.npy"/>
+            <float name="scale" value="40"/>
+            <rgb name="albedo" value="0.9, 0.9, 0.9"/>
+            <phase type="hg">
+                <float name="g" value="0.3"/>
+            </phase>
+        </medium>
+        <shape type="cube">
+            <bsdf type="null"/>
+            <ref name="interior" id="gas"/>
+        </shape>
+
+    .. code-tab:: python
+
+        'gas': {
+            'type': 'particlemap',
+            'positions': mi.TensorXf(positions),  # (N, 3)
+            'scale': 40.0,
+            'albedo': {'type': 'rgb', 'value': [0.9, 0.9, 0.9]},
+            'phase': {'type': 'hg', 'g': 0.3},
+        }
 """
+
+LOOKUP_MODES = ("thinned", "exact", "nogrid", "naive")
+# The density's search for each lookup mode; thinning is the medium's choice on top of "grid".
+_SEARCH = {"thinned": "grid", "exact": "grid", "nogrid": "nogrid", "naive": "naive"}
 
 
 def read_parameters(props) -> dict:
@@ -142,10 +183,7 @@ def read_parameters(props) -> dict:
     if not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
         prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
     out["to_world"] = props["to_world"] if "to_world" in prm else None
-    # Reference modes for tests and benchmarks (undocumented): the naive and exact lookups.
-    out["use_grid"] = prm.flag("use_grid", True)
-    out["bounded"] = prm.flag("bounded", True)
-    out["thinned"] = prm.flag("thinned", True)
+    out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
     return out
 
 
@@ -176,20 +214,65 @@ def medium_class():
             self.m_is_homogeneous = False
             self.m_has_spectral_extinction = False
             self.source = p["source"]
+            self.lookup = p["lookup"]
             world = _to_world(p["positions"], p["to_world"])
-            self.pmap = ParticleMap(world, source=p["source"])
-            self.density = ParticleDensity(self.pmap, neighbors=p["neighbors"], k2=p["k2"],
+            self.particle_map = ParticleMap(world, source=p["source"])
+            self.density = ParticleDensity(self.particle_map, neighbors=p["neighbors"], k2=p["k2"],
                                            w1=p["w1"], resolution=p["resolution"], eps=EPS,
-                                           use_grid=p["use_grid"], bounded=p["bounded"],
-                                           candidates=p["candidates"])
+                                           search=_SEARCH[self.lookup], candidates=p["candidates"])
             self.bbox = self.density.bbox
-            self.spacing = self.pmap.spacing()
-            self.thinned = p["thinned"]  # now: integrators read it while tracing
+            self.default_radius = self.particle_map.spacing()
             self._lo = mi.ScalarPoint3f(self.bbox.min)
             self._hi = mi.ScalarPoint3f(self.bbox.max)
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
             self.parameters_changed()
+
+        # -- the interface for integrators ---------------------------------------------------
+
+        @property
+        def bound_grid(self):
+            """The ``BoundGrid`` of eq. 4 (local majorants of rho, world units)."""
+            return self.density.grid
+
+        @property
+        def nbytes(self) -> int:
+            """Device bytes held by the medium: tree, bound grid and candidate tables."""
+            return self.particle_map.nbytes + self.density.nbytes
+
+        def sigma_t(self, p, active=True, thinned=False, sample=None):
+            """Extinction at world points ``p`` (``mi.Float``, inverse world units).
+
+            With ``thinned`` an unbiased estimate for trackers, never above ``majorant``: in
+            lookup mode ``thinned`` it searches with probability U / max (deciding with
+            ``sample``, an ``mi.Float`` in [0, 1) from the caller's sampler; None: a hash of
+            ``p``); in the reference modes it is the exact value.
+            """
+            if thinned and self.lookup == "thinned":
+                rho = self.density.eval_thinned(p, active, sample)
+            else:
+                rho = self.density.eval(p, active)
+            return self.scale * rho
+
+        @property
+        def majorant(self):
+            """Global majorant of ``sigma_t`` (opaque ``mi.Float``): scale * the largest bound."""
+            return self._majorant
+
+        def count_in_cylinder(self, ray, t_min, t_max, radius=None, active=True):
+            """Particles within ``radius`` (world units; None: ``default_radius``) of ``ray``'s
+            axis with ray parameter in [t_min, t_max] (``mi.UInt32``): the paper's range search.
+            ``ray.d`` must be unit length."""
+            r = self.default_radius if radius is None else radius
+            return self.particle_map.count_in_cylinder(ray.o, ray.d, t_min, t_max, r, active)
+
+        def ray_interval(self, ray):
+            """(hit, t_near, t_far) of the line of ``ray`` through the medium's box, unclipped,
+            as Mitsuba's ``BoundingBox3f.ray_intersect`` returns it (callers clip to the ray)."""
+            tn, tf = ray_box(ray.o, ray.d, self._lo, self._hi)
+            return tn <= tf, tn, tf
+
+        # -- Mitsuba's Medium interface ------------------------------------------------------
 
         # Majorant: the grid's largest upper bound of eq. 4, times scale. Opaque, so changing
         # scale through mi.traverse does not recompile kernels.
@@ -206,10 +289,9 @@ def medium_class():
             return mi.UnpolarizedSpectrum(self._majorant)
 
         def get_scattering_coefficients(self, mei, active=True):
-            # Tracking only needs an unbiased sigma_t below the majorant: thin by the grid bound.
-            rho = (self.density.eval_thinned(mei.p, active) if self.thinned
-                   else self.density.eval(mei.p, active))
-            sigma_t = mi.UnpolarizedSpectrum(self.scale * rho)
+            # Tracking needs only an unbiased sigma_t below the majorant. Mitsuba passes no
+            # sampler here, so thinning decides by the hash of the (random) position.
+            sigma_t = mi.UnpolarizedSpectrum(self.sigma_t(mei.p, active, thinned=True))
             sigma_s = self.albedo * sigma_t
             sigma_n = mi.UnpolarizedSpectrum(self._majorant) - sigma_t
             return sigma_s, sigma_n, sigma_t
@@ -217,18 +299,13 @@ def medium_class():
         def intersect_aabb(self, ray):
             return self.ray_interval(ray)
 
-        def ray_interval(self, ray):
-            """(hit, t_near, t_far) of the line of ``ray`` through the medium's box, unclipped,
-            as Mitsuba's ``BoundingBox3f.ray_intersect`` returns it (callers clip to the ray)."""
-            tn, tf = ray_box(ray.o, ray.d, self._lo, self._hi)
-            return tn <= tf, tn, tf
-
         def to_string(self):
             d = self.density
-            return (f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.pmap.n},\n"
+            return (f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.particle_map.n},\n"
                     f"  neighbors = {d.neighbors}, k2 = {d.k2}, w1 = {d.w1},\n"
                     f"  scale = {self.scale[0]}, majorant = {self._majorant[0]},\n"
-                    f"  bbox = {self.bbox},\n  grid = {tuple(int(v) for v in d.res)}\n]")
+                    f"  lookup = {self.lookup}, bbox = {self.bbox},\n"
+                    f"  grid = {tuple(int(v) for v in d.res)}\n]")
 
     _CLASSES[variant] = ParticleMapMedium
     return ParticleMapMedium

@@ -19,7 +19,7 @@ def describe(path: Path) -> str:
     """Load one particle file, build its map, and return a one-paragraph report."""
     import numpy as np
 
-    from ..particlemap import ParticleMap
+    from ..kdtree import ParticleMap
     from ..particles import load_particles
 
     t0 = time.perf_counter()
@@ -27,9 +27,7 @@ def describe(path: Path) -> str:
     t_load = time.perf_counter() - t0
     pm = ParticleMap(pts, source=str(path))
     lo, hi = np.asarray(pm.bbox.min), np.asarray(pm.bbox.max)
-    # Mean spacing: the cube root of the volume per particle (what the kNN radius scales with).
-    _, d_second = pm.knn(pts[: min(len(pts), 4096)], 2)  # the first is the particle itself
-    spacing = float(np.median(np.asarray(d_second)))
+    spacing = pm.spacing()  # the median nearest-neighbour distance (lowalbedo's default radius)
     return (f"{path.name}: {pm.n} particles\n"
             f"  bounds     [{lo[0]:+.3f}, {lo[1]:+.3f}, {lo[2]:+.3f}] .. "
             f"[{hi[0]:+.3f}, {hi[1]:+.3f}, {hi[2]:+.3f}]\n"

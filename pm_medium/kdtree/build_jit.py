@@ -1,4 +1,4 @@
-"""The same left-balanced kd-tree build as ``kdtree.build_heap_kdtree``, as Dr.Jit kernels.
+"""The same left-balanced kd-tree build as ``build.build_heap_kdtree``, as Dr.Jit kernels.
 
 Each level's stable partitions are a few fused kernels (gathers, an exclusive prefix sum, a
 scatter) instead of some forty numpy passes: the build is memory-bound, and fusing the passes is
@@ -12,7 +12,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .kdtree import HeapKDTree, subtree_sizes
+from .build import HeapKDTree, subtree_sizes
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
 
@@ -21,8 +21,7 @@ def _relabel(order, cols, side, ids, pos):
     """Rename particles by their in-order position (their place in order[0]).
 
     Gathers by particle label (side, coordinates) are then local to each subtree's range instead
-    of spread over the whole array: below the top levels they hit the caches. Measured 1.6 s ->
-    see the benchmark for 1M particles.
+    of spread over the whole array: below the top levels they hit the caches.
     """
     UInt = mi.UInt32
     old = order[0]

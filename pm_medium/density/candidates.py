@@ -1,0 +1,141 @@
+"""Certified candidate tables: kNN lookups inside kernels without a tree walk.
+
+Inside a renderer's kernel a SIMD packet of lanes waits for its slowest lane's search, so what
+counts is a short, uniform search. Each busy cell of the bound grid keeps the K nearest particles
+of its centre c, sorted by distance to c. For a point x at distance r from c, every particle
+outside the table is at least D - r from x, D being the centre's (K+1)-th neighbour distance. So
+when the k-th nearest table particle is closer than D - r, the table's k nearest are the true ones
+(the *certificate*) and the lookup needs no tree walk: K distance tests at most, in sorted order
+with an early exit. Points the table cannot certify search the tree, within the ball the table
+already found.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..kdtree import NONE, TINY, ParticleMap, insert_sorted
+from .bound_grid import BoundGrid
+
+CANDIDATES = 48  # default particles stored per cell (0: no tables)
+MAX_CANDIDATES = 63  # the build asks the tree for K + 1 <= 64 neighbours
+TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
+STEP = 4  # candidates tested per loop step (their indices read as one packet)
+_CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
+
+
+def default_candidates(neighbors: int) -> int:
+    """Table size K for ``neighbors``: 48, at least ``neighbors``; 0 when that exceeds 63.
+
+    Larger tables certify more lookups and cost 4 bytes per candidate per busy cell; beyond 48
+    the gain in render time was small on the smoke plume (see bench_render for the figures with
+    and without tables).
+    """
+    k = max(CANDIDATES, int(neighbors))
+    return k if k <= MAX_CANDIDATES else 0
+
+
+class CandidateTable:
+    """The K nearest particles of the centres of a bound grid's busy cells, with certificates.
+
+    Build with ``CandidateTable.build`` (None when no cell needs a table). Only cells that hold
+    most of the searches get one: a bound of at least ``TABLE_MIN_Q`` of the grid's maximum.
+
+    Attributes:
+        candidates: K, particles per table.
+        cells: number of cells with a table.
+        slot_np: (grid cells,) uint32 numpy, each cell's table row (0xFFFFFFFF: none).
+        nbytes: device bytes (tables, certificates, slots and the particles' positions).
+    """
+
+    def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
+        self.neighbors, self.candidates, self.cells = int(neighbors), int(K), len(cells)
+        self.grid = grid
+        reach = float(grid.search_np[cells].max()) + grid.half_diagonal  # nothing farther matters
+        ids, dist = pmap.nearest(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
+        # D: every particle outside the table is at least this far from the centre.
+        cert = dist[:, K] if K < pmap.n else np.full(len(cells), np.inf, np.float32)
+        cert = np.where(np.isfinite(cert), cert, reach).astype(np.float32)
+        table = ids[:, :K].copy()
+        if K % STEP:  # lookups read candidates STEP at a time
+            pad = np.full((len(cells), STEP - K % STEP), NONE, np.uint32)
+            table = np.concatenate([table, pad], 1)
+        table[table == NONE] = pmap.n  # a far sentinel particle: never inserted
+        self.slot_np = np.full(grid.size, NONE, np.uint32)
+        self.slot_np[cells] = np.arange(len(cells), dtype=np.uint32)
+        pos = np.zeros((pmap.n + 1, 4), np.float32)
+        pos[:-1, :3] = pmap.positions_numpy()
+        pos[-1, :3] = 1e18
+        self._table = mi.UInt32(table.ravel())
+        self._cert = mi.Float(cert)
+        self._slot = mi.UInt32(self.slot_np)
+        self._pos4 = mi.Float(pos.ravel())
+        dr.eval(self._table, self._cert, self._slot, self._pos4)
+        self._abs_slack = 1e-5 * float(grid.cell.min())
+        self._steps = table.shape[1] // STEP
+        self.nbytes = table.nbytes + cert.nbytes + self.slot_np.nbytes + pos.nbytes
+
+    @classmethod
+    def build(cls, pmap: ParticleMap, grid: BoundGrid, neighbors: int, candidates: int):
+        """The tables of ``grid``'s busy cells with ``candidates`` particles each, or None when
+        ``candidates`` (capped at the particle count) is below ``neighbors`` or no cell is busy."""
+        K = min(int(candidates), pmap.n)
+        if K < neighbors or grid.max_bound <= 0.0:
+            return None
+        cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
+        return cls(pmap, grid, neighbors, K, cells) if len(cells) else None
+
+    def knn(self, p, idx, radius, active):
+        """kNN of world points ``p`` from their cell's table: (certified, d_nearest, d_kth).
+
+        Args:
+            p: ``mi.Point3f`` world points; ``idx``: their cells (``BoundGrid.cell_index``);
+            radius: ``mi.Float`` search radius of each lane (the cell's); active: ``mi.Bool``.
+
+        Returns:
+            ``mi.Bool`` certified lanes and two ``mi.Float`` distances (world units): the same
+            answer as ``ParticleMap.knn`` with ``radius`` wherever the mask is set (same float32
+            distances, same strict insertion).
+        """
+        k = self.neighbors
+        slot = dr.gather(mi.UInt32, self._slot, idx, active)
+        has = active & (slot != NONE)
+        c = self.grid.cell_centre(p)
+        # r, rounded up: float32 centres and norms may differ from the build's by an ulp or so.
+        rx = dr.norm(p - c) * (1.0 + 1e-5) + self._abs_slack
+        r2max = dr.maximum(dr.square(radius), TINY)
+        zero_u = dr.zeros(mi.UInt32, dr.width(slot))
+        steps = self._steps
+        ids_t = {2: mi.Array2u, 4: mi.Array4u}[STEP]
+
+        def position(i):
+            rec = dr.gather(mi.Array4f, self._pos4, i, has)
+            return mi.Point3f(rec[0], rec[1], rec[2])
+
+        def cond(j, *best):
+            return has & (j < steps)
+
+        def body(j, *best):
+            # STEP candidates per step, their indices in one packet load.
+            ids = dr.gather(ids_t, self._table, slot * steps + j, has)
+            new = best
+            for m in range(STEP):
+                s = position(ids[m])
+                d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
+                new = insert_sorted(new, d2, d2 < new[k - 1])
+            # Sorted by distance to c: every later candidate is >= |s - c| - r from p.
+            lb = (dr.norm(s - c) - rx) * _CERT_SLACK
+            done = (lb > 0.0) & (dr.square(lb) > new[k - 1])
+            return (dr.select(done, steps, j + 1), *new)
+
+        best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
+        state = dr.while_loop(state=(zero_u,) + best, cond=cond, body=body,
+                              labels=("j",) + tuple(f"best{m}" for m in range(k)),
+                              label="pm_medium.table_knn")
+        best = state[1:]
+        margin = (dr.gather(mi.Float, self._cert, slot, has) - rx) * _CERT_SLACK
+        ok = has & (margin > 0.0) & (best[k - 1] < dr.square(margin))
+        d_near = dr.select(has & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
+        d_kth = dr.select(has & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
+        return ok, d_near, d_kth

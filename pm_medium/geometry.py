@@ -1,0 +1,83 @@
+"""Geometry helpers shared by the kd-tree, the density grid and the plugins (pure Dr.Jit).
+
+Nothing here knows about particles: points, boxes, rays and the Morton order of grid cells.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+SORT_BITS = 6  # 32^3 cells for the coherent query order
+SORT_MIN_WIDTH = 1 << 14  # direct calls at least this wide are reordered (see reorder_queries)
+
+
+def as_point3f(x):
+    """``mi.Point3f`` from a Dr.Jit 3-vector or an (M, 3) / (3,) numpy array."""
+    if isinstance(x, np.ndarray):
+        a = np.asarray(x, dtype=np.float32)
+        if a.ndim == 1 and a.shape == (3,):
+            return mi.Point3f(*(float(v) for v in a))
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise ValueError(f"query points must have shape (M, 3), got {a.shape}")
+        return mi.Point3f(*(np.ascontiguousarray(a[:, d]) for d in range(3)))
+    return mi.Point3f(x)
+
+
+def box_dist2(q, lo, hi):
+    """Squared distance from points ``q`` to boxes [lo, hi] (0 inside)."""
+    d = dr.maximum(dr.maximum(lo - q, q - hi), 0.0)
+    return dr.squared_norm(d)
+
+
+def ray_box(o, d, lo, hi):
+    """Slab test: the parameter interval (t_near, t_far) of the line o + t d inside [lo, hi].
+
+    Empty when t_near > t_far. A zero direction component keeps the whole line (inside the
+    slab) or none of it. Pure Dr.Jit, so it works in every variant (Mitsuba 3.9's
+    ``BoundingBox3f.ray_intersect`` rejects its own arguments after a variant switch).
+    """
+    inv_d = dr.rcp(d)
+    t0 = (lo - o) * inv_d
+    t1 = (hi - o) * inv_d
+    near = dr.minimum(t0, t1)
+    far = dr.maximum(t0, t1)
+    for a in range(3):
+        par = d[a] == 0.0
+        inside = (o[a] >= lo[a]) & (o[a] <= hi[a])
+        near[a] = dr.select(par, dr.select(inside, -dr.inf, dr.inf), near[a])
+        far[a] = dr.select(par, dr.select(inside, dr.inf, -dr.inf), far[a])
+    return dr.max(near), dr.min(far)
+
+
+def morton_cell(q, bbox: mi.ScalarBoundingBox3f, bits: int = SORT_BITS):
+    """Morton index (UInt32, ``3*bits`` bits) of the grid cell of ``q`` over ``bbox``, clamped."""
+    res = 1 << bits
+    extent = dr.maximum(mi.ScalarVector3f(bbox.extents()), 1e-30)
+    rel = (q - mi.ScalarPoint3f(bbox.min)) / extent
+    code = dr.zeros(mi.UInt32, dr.width(q))
+    for a in range(3):
+        c = mi.UInt32(dr.clip(mi.Int32(dr.floor(rel[a] * res)), 0, res - 1))
+        for b in range(bits):  # interleave the bits of the three cell coordinates
+            code |= ((c >> b) & 1) << (3 * b + a)
+    return code
+
+
+def coherent_order(q, bbox):
+    """Destination slot of each query when queries are grouped by Morton cell (counting sort).
+
+    Neighbouring lanes of a SIMD packet then walk the same part of a tree and share its cache
+    lines. Only at top level; inside a symbolic call lanes cannot be reordered.
+    """
+    cell = morton_cell(q, bbox)
+    counts = dr.zeros(mi.UInt32, 1 << (3 * SORT_BITS))
+    rank = dr.scatter_inc(counts, cell)
+    dr.eval(rank)  # a scatter_inc result must be materialised before other kernels use it
+    start = dr.prefix_sum(counts)  # exclusive
+    return dr.gather(mi.UInt32, start, cell) + rank
+
+
+def reorder_queries(q) -> bool:
+    """Whether a query of width ``dr.width(q)`` should be reordered: a large direct call, not
+    one traced inside a symbolic call or loop (where lanes cannot move)."""
+    return (not dr.flag(dr.JitFlag.SymbolicScope)) and dr.width(q) >= SORT_MIN_WIDTH

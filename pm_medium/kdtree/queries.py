@@ -1,0 +1,294 @@
+"""The particle map: particles in a left-balanced kd-tree, with Dr.Jit queries.
+
+Both queries are array programs over many query points at once, each the one stack-free walk of
+``traversal.walk`` with its own visit and cull: kNN culls subtrees whose box is farther than the
+current k-th distance, the cylinder count those whose box (grown by the radius) the ray segment
+misses. Culling by subtree boxes rather than split planes alone is what keeps queries far from a
+clustered gas cheap: a split plane says little about where a subtree's particles are.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._env import require_variant
+from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
+from ..particles import validate_positions
+from .build_jit import build_heap_kdtree_jit
+from .traversal import AXIS, HI, LO, POINT, STRIDE, insert_sorted, walk
+
+TINY = 1.1754944e-38  # smallest normal float32: a squared radius never rounds to 0
+NONE = 0xFFFFFFFF  # "no particle" index
+MAX_K = 64
+
+
+def check_k(k, n: int) -> int:
+    """``k`` as an int if it is a valid neighbour count for ``n`` particles (1..MAX_K, <= n),
+    else ValueError naming the value."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise ValueError(f"knn: k must be an integer, got {k!r}")
+    k = int(k)
+    if k < 1 or k > MAX_K:
+        raise ValueError(f"knn: k={k} is outside [1, {MAX_K}]")
+    if k > n:
+        raise ValueError(f"knn: k={k} is larger than the particle count N={n}")
+    return k
+
+
+class ParticleMap:
+    """Particles stored in a kd-tree, answering kNN and cylinder-count queries on the device.
+
+    Args:
+        positions: particle positions, (N, 3) array-like (float32 after validation), in the
+            particles' own coordinates.
+
+    Requires a vectorised Mitsuba variant (``llvm_*`` or ``cuda_*``) to be set; the tree lives in
+    that variant's arrays. Device memory is 40 bytes per particle: position (12), split axis (4),
+    subtree box (24), packed in one record per node.
+
+    Attributes:
+        n: number of particles.
+        bbox: ``mi.ScalarBoundingBox3f`` of the particles.
+        build_seconds: wall time of the tree build (host) and upload.
+    """
+
+    def __init__(self, positions, source: str = "positions"):
+        require_variant()
+        pts = validate_positions(positions, source=source)
+        t0 = time.perf_counter()
+        tree = build_heap_kdtree_jit(pts)
+        self.n = int(pts.shape[0])
+        # One 40-byte record per node, (x, y, z, axis, lo xyz, hi xyz): a visit touches one cache
+        # line instead of ten arrays, which decides speed once the tree outgrows the caches.
+        rec = np.empty((self.n, STRIDE), np.float32)
+        rec[:, POINT:POINT + 3] = tree.points
+        rec[:, AXIS] = tree.dim
+        rec[:, LO:LO + 3] = tree.lo
+        rec[:, HI:HI + 3] = tree.hi
+        self._nodes = mi.Float(rec.ravel())
+        dr.eval(self._nodes)
+        self.build_seconds = time.perf_counter() - t0
+        lo, hi = tree.lo[0], tree.hi[0]
+        self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
+        self._spacing = None
+        self.perm = tree.perm  # input index of each node's particle (host, for tools and tests)
+        self.tree = tree  # host copy (numpy), for building per-cell start nodes
+
+    @property
+    def nbytes(self) -> int:
+        """Device bytes held by the tree."""
+        return self.n * STRIDE * 4
+
+    def positions_numpy(self) -> np.ndarray:
+        """(N, 3) float32 particle positions in node (heap) order."""
+        return np.asarray(self._nodes).reshape(self.n, STRIDE)[:, POINT:POINT + 3].copy()
+
+    def spacing(self) -> float:
+        """Mean particle spacing: the median distance from a particle to its nearest other one
+        (over up to 4096 evenly picked particles), world units; 0 for a single particle."""
+        if self.n < 2:
+            return 0.0
+        if self._spacing is None:
+            pts = self.positions_numpy()[:: max(1, self.n // 4096)]
+            _, d2 = self.knn(pts, 2)  # the nearest is the particle itself
+            self._spacing = float(np.median(np.asarray(d2)))
+        return self._spacing
+
+    def __repr__(self):
+        b = self.bbox
+        return (f"ParticleMap(n={self.n}, bbox=[{list(b.min)}, {list(b.max)}], "
+                f"memory={self.nbytes / 2**20:.1f} MiB)")
+
+    # -- queries -----------------------------------------------------------------------------
+
+    def check_k(self, k) -> int:
+        """``k`` as an int if it is a valid neighbour count for this map (see ``check_k``)."""
+        return check_k(k, self.n)
+
+    def start_nodes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Deepest node whose subtree holds every particle inside each box [lo, hi] ((M, 3)).
+
+        Descends while a box lies strictly on one side of a node's split plane: the node's own
+        particle (on the plane) and all of the other side are then outside the box. A kNN
+        bounded by a ball inside such a box can start its walk there. Returns (M,) uint32.
+        """
+        t = self.tree
+        node = np.zeros(len(lo), np.int64)
+        live = np.ones(len(lo), bool)
+        while live.any():  # one pass per tree level, vectorised over boxes
+            i = node[live]
+            d = t.dim[i].astype(np.int64)
+            split = t.points[i, d]
+            go_l = hi[live, d] < split
+            go_r = lo[live, d] > split
+            child = 2 * i + 1 + go_r
+            move = (go_l | go_r) & (child < self.n)
+            node[np.nonzero(live)[0][move]] = child[move]
+            live[np.nonzero(live)[0][~move]] = False
+        return node.astype(np.uint32)
+
+    def knn(self, points, k: int, max_radius: float = math.inf, active=True, start=None):
+        """Distances to the nearest and the k-th nearest particle of each query point.
+
+        Args:
+            points: ``mi.Point3f`` of query points (or (M, 3) numpy), particle coordinates.
+            k: neighbour count, 1..64 and at most N.
+            max_radius: only particles closer than this count (strictly); bounds the search.
+                A scalar, or an ``mi.Float`` per lane.
+            active: optional ``mi.Bool`` mask; inactive lanes return ``inf``.
+            start: optional per-lane ``mi.UInt32`` node to start from (see ``start_nodes``):
+                the caller vouches that its subtree holds every particle within max_radius.
+
+        Returns:
+            ``(d_nearest, d_kth)``, two ``mi.Float`` of the query width, in the particles' units.
+            ``d_kth`` is ``inf`` where fewer than k particles lie within ``max_radius``, and
+            ``d_nearest`` is ``inf`` where none does. Lanes of a per-lane radius that is <= 0
+            or NaN find nothing. Squared distances are float32: distances beyond ~1.8e19 read
+            as ``inf``.
+        """
+        k = self.check_k(k)
+        if isinstance(max_radius, (int, float, np.floating, np.integer)):
+            max_radius = float(max_radius)
+            if not max_radius > 0.0:  # also catches NaN
+                raise ValueError(f"knn: max_radius must be > 0, got {max_radius!r}")
+        q = as_point3f(points)
+        if reorder_queries(q):
+            w = dr.width(q)
+            dest = coherent_order(q, self.bbox)
+            qs = dr.zeros(mi.Point3f, w)
+            dr.scatter(qs, q, dest)
+            act = dr.zeros(mi.Bool, w)
+            dr.scatter(act, mi.Bool(active) | dr.zeros(mi.Bool, w), dest)
+            if not isinstance(max_radius, float):
+                rs = dr.zeros(mi.Float, w)
+                dr.scatter(rs, mi.Float(max_radius) + dr.zeros(mi.Float, w), dest)
+                max_radius = rs
+            if start is not None:
+                st = dr.zeros(mi.UInt32, w)
+                dr.scatter(st, mi.UInt32(start) + dr.zeros(mi.UInt32, w), dest)
+                start = st
+            d_near, d_kth = self._knn(qs, k, max_radius, act, start)
+            dr.eval(d_near, d_kth)  # one loop kernel for both; two gathers would trace it twice
+            return dr.gather(mi.Float, d_near, dest), dr.gather(mi.Float, d_kth, dest)
+        return self._knn(q, k, max_radius, active, start)
+
+    def _knn(self, q, k, max_radius, active, start=None):
+        (best, r2max), _ = self._walk(q, k, max_radius, active, start, with_index=False)
+        d_near = dr.select(active & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
+        d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
+        return d_near, d_kth
+
+    def nearest(self, points, k: int, max_radius: float = math.inf, chunk: int = 1 << 16):
+        """The k nearest particles of each query point, with their distances (host arrays).
+
+        For building lookup tables, not for kernels. Args as for ``knn`` (scalar radius).
+
+        Returns:
+            ``(index, dist)``: (M, k) uint32 node indices (into ``positions_numpy()``; 0xFFFFFFFF
+            where fewer than k particles lie within ``max_radius``) and (M, k) float32 distances,
+            ascending (``inf`` where missing).
+        """
+        k = self.check_k(k)
+        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        idx = np.empty((len(pts), k), np.uint32)
+        dist = np.empty((len(pts), k), np.float32)
+        for a in range(0, len(pts), chunk):  # bounded memory: 2k state variables per lane
+            q = as_point3f(pts[a:a + chunk])
+            (best, r2max), ids = self._walk(q, k, float(max_radius), True, None, with_index=True)
+            found = [b < r2max for b in best]
+            d = [dr.select(f, dr.sqrt(b), dr.inf) for f, b in zip(found, best)]
+            i = [dr.select(f, j, NONE) for f, j in zip(found, ids)]
+            dr.eval(d, i)
+            dist[a:a + chunk] = np.stack([np.asarray(x) for x in d], 1)
+            idx[a:a + chunk] = np.stack([np.asarray(x) for x in i], 1)
+        return idx, dist
+
+    def _walk(self, q, k, max_radius, active, start, with_index):
+        """The kNN walk: ((best squared distances ascending, r2max), node indices or None)."""
+        # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
+        # whose radius is <= 0 or NaN gets 0 and so finds nothing.
+        if isinstance(max_radius, float):
+            r2max = max(max_radius * max_radius, TINY)
+        else:
+            r2max = dr.select(max_radius > 0.0, dr.maximum(dr.square(max_radius), TINY), 0.0)
+        # All loop state is derived from the query's width (NOTES: width-1 state next to width-N
+        # queries gives wrong lanes at top level; inside a symbolic call dr.width is 1 anyway).
+        zero_u = dr.zeros(mi.UInt32, dr.width(q))
+        zero_f = dr.zeros(mi.Float, dr.width(q))
+        best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
+        ids = tuple(zero_u + NONE for _ in range(k)) if with_index else ()
+        nodes = self._nodes
+
+        def visit(curr, p, arrived, *st):
+            # The node's particle, on the way down: into the sorted k-best list.
+            best, ids = st[:k], st[k:]
+            d2 = dr.squared_norm(p - q)
+            ins = arrived & (d2 < best[k - 1])
+            if with_index:
+                new, nid = insert_sorted(best, d2, ins, ids, curr)
+                return (*new, *nid)
+            return insert_sorted(best, d2, ins)
+
+        def cull(lo, hi, *st):
+            return box_dist2(q, lo, hi) < st[k - 1]
+
+        def close_right(curr, p):
+            # The close child is on the query's side of the split plane.
+            axis = dr.gather(mi.Float, nodes, curr * STRIDE + AXIS, curr < self.n)
+            diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
+            return mi.UInt32(dr.select(diff >= 0.0, 1, 0))
+
+        labels = tuple(f"best{j}" for j in range(k)) + tuple(f"id{j}" for j in range(len(ids)))
+        state = walk(nodes, self.n, best + ids, visit, cull, close_right, start,
+                     mi.Bool(active) & (zero_u == 0), labels=labels, label="pm_medium.knn")
+        return (state[:k], r2max), (state[k:] if with_index else None)
+
+    def count_in_cylinder(self, origin, direction, t_min, t_max, radius: float, active=True):
+        """Number of particles in a finite cylinder around each ray (the paper's range search).
+
+        A particle p counts when its distance to the ray's axis is below ``radius`` and its
+        projection ``t = dot(p - origin, direction)`` lies in ``[t_min, t_max]``.
+
+        Args:
+            origin, direction: ``mi.Point3f`` / ``mi.Vector3f`` (or (M, 3) numpy); ``direction``
+                must be unit length. Particle coordinates.
+            t_min, t_max: ``mi.Float`` (or scalars), per lane; an empty range counts nothing.
+            radius: cylinder radius (scalar, > 0), particle units.
+            active: optional ``mi.Bool`` mask; inactive lanes count 0.
+
+        Returns:
+            ``mi.UInt32`` counts, of the query width.
+        """
+        radius = float(radius)
+        if not radius > 0.0 or math.isinf(radius):
+            raise ValueError(f"count_in_cylinder: radius must be finite and > 0, got {radius!r}")
+        o = as_point3f(origin)
+        d = mi.Vector3f(as_point3f(direction))
+        w = max(dr.width(o), dr.width(d), dr.width(t_min), dr.width(t_max))
+        zero_u = dr.zeros(mi.UInt32, w)
+        t_min = mi.Float(t_min) + dr.zeros(mi.Float, w)
+        t_max = mi.Float(t_max) + dr.zeros(mi.Float, w)
+        r2 = radius * radius
+        n = self.n
+        active = mi.Bool(active) & (zero_u == 0) & (t_min <= t_max)
+
+        def visit(curr, p, arrived, count):
+            v = p - o
+            t = dr.dot(v, d)
+            perp = v - t * d
+            inside = arrived & (t >= t_min) & (t <= t_max) & (dr.squared_norm(perp) < r2)
+            return (dr.select(inside, count + 1, count),)
+
+        def cull(lo, hi, count):
+            # Slab test against the box grown by the radius, which holds every point within
+            # `radius` of the box: conservative; the visit tests each particle exactly.
+            tn, tf = ray_box(o, d, lo - radius, hi + radius)
+            return dr.maximum(tn, t_min) <= dr.minimum(tf, t_max)
+
+        (count,) = walk(self._nodes, n, (zero_u,), visit, cull, active=active, labels=("count",),
+                        label="pm_medium.cylinder")
+        return count

@@ -1,0 +1,120 @@
+"""The one stack-free traversal of a left-balanced kd-tree, and the sorted k-best insertion.
+
+I. Wald, "A Stack-Free Traversal Algorithm for Left-Balanced k-d Trees" (2022): nodes are in
+heap order (children of i at 2i+1 and 2i+2), so the walk needs no stack, only ``(curr, prev)``.
+Arriving at a node from its parent we *visit* its particle and go to the close child; back from
+the close child we go to the far child; back from the far child we go up; the walk ends on
+stepping above its start node. A child is entered only if the query's *cull* test accepts its
+subtree's bounding box. Every query (kNN, cylinder counts) is this walk with its own visit and
+cull, as in Wald's cudaKDTree, so it needs no ``dr.alloc_local`` and compiles inside a Mitsuba
+medium's methods (symbolic virtual calls) as well as at top level.
+
+Device layout of a node (``STRIDE`` float32 values, one record per node so a visit touches one
+cache line): particle x y z, split axis, subtree box lo xyz, hi xyz.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+STRIDE = 10  # float32 values per node record
+POINT, AXIS, LO, HI = 0, 3, 4, 7  # offsets in a node record
+
+
+def parent(i):
+    """Heap parent of node ``i``; the parent of the root is 0xFFFFFFFF in UInt32 arithmetic."""
+    return ((i + 1) >> 1) - 1
+
+
+def gather_point(nodes, idx, offset, active):
+    """``mi.Point3f`` stored at ``offset`` in the records of nodes ``idx``."""
+    base = idx * STRIDE + offset
+    return mi.Point3f(*(dr.gather(mi.Float, nodes, base + a, active) for a in range(3)))
+
+
+def insert_sorted(best, d2, mask, ids=None, new_id=None):
+    """Insert ``d2`` into the ascending list ``best`` (k values; the largest drops out) where
+    ``mask`` is set. Returns the new list, or ``(list, ids)`` when ``ids`` (the index of each
+    entry) are kept beside the distances.
+
+    Without ids it is a min/max network, no branches; with ids a select network that moves each
+    (distance, index) pair together. Both give the same distances.
+    """
+    if ids is None:
+        new = [dr.select(mask, dr.minimum(best[0], d2), best[0])]
+        for j in range(1, len(best)):
+            new.append(dr.select(mask, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
+        return new
+    new, nid = [], []
+    for j in range(len(best)):
+        here = mask & (d2 < best[j])
+        if j == 0:
+            new.append(dr.select(here, d2, best[0]))
+            nid.append(dr.select(here, new_id, ids[0]))
+        else:
+            shift = mask & (d2 < best[j - 1])
+            new.append(dr.select(shift, best[j - 1], dr.select(here, d2, best[j])))
+            nid.append(dr.select(shift, ids[j - 1], dr.select(here, new_id, ids[j])))
+    return new, nid
+
+
+def walk(nodes, n: int, state: tuple, visit, cull, close_right=None, start=None, active=True,
+         labels=(), label="pm_medium.kdtree.walk"):
+    """Walk the tree ``nodes`` (``n`` node records, see the module docstring) for every lane.
+
+    Args:
+        nodes: ``mi.Float`` node records.
+        n: node count.
+        state: tuple of per-lane Dr.Jit arrays, the query's own loop state; its width sets the
+            walk's width (all of it must be full width: see NOTES on width-1 loop state).
+        visit: ``visit(curr, p, mask, *state) -> state``, called every step; ``mask`` is set on
+            the step that arrives at node ``curr`` from its parent, whose particle is ``p``.
+        cull: ``cull(lo, hi, *state) -> Bool``: True where a subtree with box [lo, hi] may
+            still hold an answer, given the state after the visit.
+        close_right: ``close_right(curr, p) -> UInt32`` 1 where the right child is the close
+            one (visited first); None visits left children first.
+        start: optional per-lane ``mi.UInt32`` node to start from (default: the root).
+        active: ``mi.Bool`` lanes that walk at all.
+
+    Returns:
+        The final ``state``.
+    """
+    zero_u = dr.zeros(mi.UInt32, dr.width(state[0]))
+    curr = zero_u if start is None else zero_u + start
+    stop = parent(curr)
+    active = mi.Bool(active) & (zero_u == 0)
+    k = len(state)
+
+    def cond(curr, prev, *st):
+        return active & (curr != stop)
+
+    def body(curr, prev, *st):
+        valid = curr < n
+        p = gather_point(nodes, curr, POINT, valid)
+        par = parent(curr)
+        from_parent = prev == par
+        st = tuple(visit(curr, p, from_parent, *st))
+        if close_right is None:
+            close = 2 * curr + 1
+            far = close + 1
+        else:
+            right = close_right(curr, p)
+            close = 2 * curr + 1 + right
+            far = 2 * curr + 2 - right
+        from_close = prev == close
+        target = dr.select(from_parent, close, far)
+        want = (from_parent | from_close) & (target < n)
+        lo = gather_point(nodes, target, LO, want)
+        hi = gather_point(nodes, target, HI, want)
+        down = want & cull(lo, hi, *st)
+        # Close child culled on the way down: pretend we came back from it, try the far one
+        # (a leaf has neither, so it goes straight up: half the nodes visited are leaves).
+        retry = from_parent & ~down & (2 * curr + 1 < n)
+        nxt = dr.select(down, target, dr.select(retry, curr, par))
+        prv = dr.select(retry, close, curr)
+        return (nxt, prv, *st)
+
+    labels = ("curr", "prev") + tuple(labels or (f"s{j}" for j in range(k)))
+    out = dr.while_loop(state=(curr, stop) + tuple(state), cond=cond, body=body, labels=labels,
+                        label=label)
+    return out[2:]
