@@ -8,7 +8,8 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from pm_medium.tools import cli, demo
+import pm_medium
+from pm_medium.tools import cli, demo, exr
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,7 +22,38 @@ def scene_dir(tmp_path):
 
 
 def read_exr(path):
+    """pm-render's output as Mitsuba's own reader sees it."""
     return np.asarray(mi.Bitmap(str(path)))
+
+
+@pytest.fixture
+def renders(monkeypatch):
+    """The tensors mi.render returns inside pm-render, as float32 numpy arrays."""
+    seen = []
+    render = mi.render
+
+    def spy(*args, **kwargs):
+        img = render(*args, **kwargs)
+        seen.append(np.array(img, dtype=np.float32))
+        return img
+
+    monkeypatch.setattr(mi, "render", spy)
+    return seen
+
+
+TINY = """<scene version="3.0.0">
+    <default name="pf" value="rgb"/>
+    {integrator}
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="2"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="6"/><integer name="height" value="4"/>
+            <string name="pixel_format" value="$pf"/></film>
+    </sensor>
+    <shape type="sphere"><bsdf type="diffuse"/></shape>
+    <emitter type="constant"/>
+</scene>
+"""
 
 
 def test_render_writes_exr_and_png(scene_dir, mitsuba_variant):
@@ -31,6 +63,76 @@ def test_render_writes_exr_and_png(scene_dir, mitsuba_variant):
     assert rc == 0
     img = read_exr(out)
     assert img.shape[:2] == (12, 12) and np.isfinite(img).all() and img.mean() > 0
+    assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_exr_is_the_render_with_its_settings(scene_dir, mitsuba_variant, renders):
+    """The EXR holds the render bit for bit, under the film's channel names, and its header
+    says how it was made (read back through read_exr)."""
+    out = scene_dir / "eg.exr"
+    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
+                     "-D", "res=12", "-D", "k2=60", "--spp", "2", "--seed", "5", "-q"]) == 0
+    img, names, header = exr.read_exr(out)
+    assert names == ["R", "G", "B"]
+    assert len(renders) == 1 and img.shape == renders[0].shape == (12, 12, 3)
+    assert np.array_equal(img.view(np.uint32), renders[0].view(np.uint32))
+    assert header["scene"] == str((scene_dir / "eg99.xml").resolve())
+    assert header["variant"] == mitsuba_variant
+    assert (header["spp"], header["seed"]) == (2, 5)
+    assert header["integrator"].startswith("LowAlbedoIntegrator[")
+    assert header["defines"] == "res=12 k2=60"
+    assert header["pm_medium_version"] == pm_medium.__version__
+    assert header["mitsuba_version"] == mi.__version__
+    assert isinstance(header["render_seconds"], float) and header["render_seconds"] > 0
+    # The scene's own sample count when --spp is not given.
+    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
+                     "-D", "res=8", "-D", "spp=3", "-q"]) == 0
+    img, _, header = exr.read_exr(out)
+    assert header["spp"] == 3 and (header["seed"], header["defines"]) == (0, "res=8 spp=3")
+    assert np.array_equal(img.view(np.uint32), renders[1].view(np.uint32))
+
+
+@pytest.mark.parametrize("pf, names", [
+    ("rgb", ["R", "G", "B", "nested.X", "nested.Y", "nested.Z",
+             "m2_nested.X", "m2_nested.Y", "m2_nested.Z"]),
+    ("luminance_alpha", ["Y", "A", "nested.X", "nested.Y", "nested.Z",
+                         "m2_nested.X", "m2_nested.Y", "m2_nested.Z"]),
+])
+def test_moment_film_channels_keep_their_names(tmp_path, mitsuba_variant, renders, pf, names):
+    """A film with more channels than colour (the moment integrator) is written whole, under the
+    names Mitsuba gives them, with a PNG of its colour channels."""
+    scene = tmp_path / "moment.xml"
+    scene.write_text(TINY.format(integrator='<integrator type="moment">'
+                                            '<integrator type="path" name="nested"/></integrator>'))
+    out = tmp_path / "m.exr"
+    assert cli.main([str(scene), "-o", str(out), "-m", mitsuba_variant, "-D", f"pf={pf}",
+                     "-q"]) == 0
+    img, got, header = exr.read_exr(out)
+    assert got == names
+    assert np.array_equal(img.view(np.uint32), renders[0].view(np.uint32))
+    assert header["spp"] == 2
+    assert out.with_suffix(".png").stat().st_size > 0
+    theirs = mi.Bitmap(str(out))  # Mitsuba reads the same, in its own (canonical) order
+    assert [f.name for f in theirs.struct_()] == exr.canonical_order(names)
+
+
+def test_aov_film_is_written_whole(tmp_path, mitsuba_variant, renders):
+    """The aov integrator returns fewer channels than its film holds: the EXR holds all the
+    film's channels, as Mitsuba's Film.write saves them: the render's AOVs bit for bit, its
+    colour to float rounding (the film's develop() divides by the weights in its own order)."""
+    scene = tmp_path / "aov.xml"
+    scene.write_text(TINY.format(integrator='<integrator type="aov">'
+                                            '<string name="aovs" value="dd.y:depth,nn:sh_normal"/>'
+                                            '<integrator type="path" name="i"/></integrator>'))
+    out = tmp_path / "a.exr"
+    assert cli.main([str(scene), "-o", str(out), "-m", mitsuba_variant, "-q"]) == 0
+    img, names, _ = exr.read_exr(out)
+    assert names == ["R", "G", "B", "i.R", "i.G", "i.B", "i.A", "dd.y.T", "nn.X", "nn.Y", "nn.Z"]
+    render = renders[0]
+    assert render.shape[2] == 7  # R, G, B, dd.y.T, nn.X, nn.Y, nn.Z
+    assert np.array_equal(img[:, :, 7:].view(np.uint32), render[:, :, 3:].view(np.uint32))
+    np.testing.assert_allclose(img[:, :, :3], render[:, :, :3], rtol=1e-6)
+    assert np.array_equal(img[:, :, 3:6], img[:, :, :3])  # the nested integrator's own copy
     assert out.with_suffix(".png").stat().st_size > 0
 
 
