@@ -35,20 +35,14 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import benchinfo  # noqa: E402  (scripts/ is not a package)
+import harness
+from harness import render, rmse
 
-ROOT = Path(__file__).resolve().parent.parent
-SCENE_DIR = ROOT / "scenes"
 SCENES = {"spiral": ("spiral.xml", {"scale": "8"}),
           "smoke_trails": ("smoke_trails.xml", {}),
           "eg99": ("eg99.xml", {})}
@@ -62,30 +56,6 @@ SEED_PLATEAU = 2_000_000   # lowalbedo high-spp (plateau) passes
 REF_PASS_SPP = 128         # reference rendered in passes of at most this many spp (memory)
 
 
-# -- timing ----------------------------------------------------------------------------------
-
-history_compile = benchinfo.history_compile
-
-
-def render(scene, spp, seed, integrator=None):
-    """One timed render: (wall seconds, image as numpy, kernel-history compile info)."""
-    import drjit as dr
-    import mitsuba as mi
-
-    dr.kernel_history()  # clear
-    dr.sync_thread()
-    kw = {} if integrator is None else {"integrator": integrator}
-    t0 = time.perf_counter()
-    img = np.asarray(mi.render(scene, spp=spp, seed=seed, **kw))
-    secs = time.perf_counter() - t0
-    return secs, img, history_compile()
-
-
-def rmse(img, ref):
-    d = img.astype(np.float64) - ref.astype(np.float64)
-    return float(np.sqrt(np.mean(d * d)))
-
-
 # -- part 1: frame times ---------------------------------------------------------------------
 
 def bench_frames(args, tqdm):
@@ -96,7 +66,7 @@ def bench_frames(args, tqdm):
     for name in tqdm(args.scenes, desc="frames", unit="scene"):
         fname, extra = SCENES[name]
         t0 = time.perf_counter()
-        scene = mi.load_file(str(SCENE_DIR / fname), res=str(args.frame_res), spp="1",
+        scene = mi.load_file(str(harness.SCENES / fname), res=str(args.frame_res), spp="1",
                              integrator="lowalbedo", **extra)
         dr.sync_thread()
         load_s = time.perf_counter() - t0
@@ -132,8 +102,7 @@ def bench_frames(args, tqdm):
 def time_points(scene, integ, spps, repeats, tqdm, label, ref, seed0):
     """Best-of-``repeats`` time and RMSE (first run's image) vs ``ref`` per spp; order rotated."""
     pts = {s: {"spp": s, "runs": [], "cache_misses": 0} for s in spps}
-    jobs = [(r, s) for r in range(repeats) for s in (spps[r % len(spps):] + spps[:r % len(spps)])]
-    for r, s in tqdm(jobs, desc=f"{label}", unit="render", leave=False):
+    for r, s in tqdm(harness.rotation(spps, repeats), desc=f"{label}", unit="render", leave=False):
         secs, img, (_, _, miss, _) = render(scene, s, seed=seed0 + r, integrator=integ)
         p = pts[s]
         p["runs"].append(secs)
@@ -204,7 +173,7 @@ def bench_equal_error(args, tqdm):
     fname, extra = SCENES["spiral"]
     defines = {"res": str(args.eq_res), "spp": "1", "integrator": "volpath",
                "scale": str(args.eq_scale)}
-    scene = mi.load_file(str(SCENE_DIR / fname), **defines)
+    scene = mi.load_file(str(harness.SCENES / fname), **defines)
     dr.sync_thread()
     lo = mi.load_dict({"type": "lowalbedo", "attenuation": "beer", "steps": STEPS})
     vp = mi.load_dict({"type": "volpath", "max_depth": 2})
@@ -276,55 +245,62 @@ def bench_equal_error(args, tqdm):
 
 # -- report ----------------------------------------------------------------------------------
 
-def machine_info(variant):
-    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'matplotlib'))
-
-
 def frames_table(frames):
-    head = (f"{'scene':<13} {'res':>7} {'spp':>3} {'steps':>5} {'load s':>7} {'warm-up s':>9} "
-            f"{'compile s':>9} {'best s':>8} {'@512 est s':>10} {'target':>7}  result")
-    lines = [head, "-" * len(head)]
+    cols = [("scene", -13), ("res", 7), ("spp", 3), ("steps", 5), ("load s", 7), ("warm-up s", 9),
+            ("compile s", 9), ("best s", 8), ("@512 est s", 10), ("target", 7), (" result", 0)]
+    rows = []
     for f in frames:
         est = f["seconds_at_512_estimated"]
-        lines.append(f"{f['scene']:<13} {f['res']:>3}x{f['res']:<3} {f['spp']:>3} {f['steps']:>5} "
-                     f"{f['scene_load_seconds']:>7.2f} {f['warmup_render_seconds']:>9.2f} "
-                     f"{f['compile_seconds']:>9.2f} {f['render_seconds']:>8.3f} "
-                     f"{'-' if est is None else f'{est:.2f}':>10} {f['target_seconds']:>6.0f}s  "
-                     f"{'PASS' if f['pass'] else 'FAIL'}"
-                     + ("" if est is None else " (est.)"))
-    return "\n".join(lines)
+        rows.append([f["scene"], f"{f['res']}x{f['res']}", str(f["spp"]), str(f["steps"]),
+                     f"{f['scene_load_seconds']:.2f}", f"{f['warmup_render_seconds']:.2f}",
+                     f"{f['compile_seconds']:.2f}", f"{f['render_seconds']:.3f}",
+                     "-" if est is None else f"{est:.2f}", f"{f['target_seconds']:.0f}s",
+                     " " + ("PASS" if f["pass"] else "FAIL") + ("" if est is None else " (est.)")])
+    return harness.table(cols, rows)
+
+
+def frame_targets(frames):
+    """The per-scene frame-time targets, for printing (the JSON has them in ``frames``)."""
+    out = []
+    for f in frames:
+        est = f["seconds_at_512_estimated"]
+        t = f["render_seconds"] if est is None else est
+        how = "" if est is None else f" (estimate: {f['res']}x{f['res']} time x {(TARGET_RES / f['res']) ** 2:g})"
+        out.append(harness.target(f"{TARGET_RES}x{TARGET_RES} frame in <= {TARGET_SECONDS:g} s", f["pass"],
+                                  f"{t:.2f} s{how}", scene=f["scene"]))
+    return out
 
 
 def eq_table(eq):
-    head = (f"{'integrator':<20} {'spp':>4} {'seconds':>9} {'RMSE':>9} {'rel RMSE':>9} "
-            f"{'volpath s @ same RMSE':>22} {'speed-up':>9}")
-    lines = [head, "-" * len(head)]
+    cols = [("integrator", -20), ("spp", 4), ("seconds", 9), ("RMSE", 9), ("rel RMSE", 9),
+            ("volpath s @ same RMSE", 22), ("speed-up", 9)]
+
+    def row(name, p):
+        return [name, str(p["spp"]), f"{p['seconds']:.3f}", f"{p['rmse']:.5f}", f"{p['rel_rmse']:.4f}"]
+
+    rows = []
     for p in eq["lowalbedo"]:
         how = {"interpolated": "", "extrapolated": " (extrap.)", "at_most": " (<=, vp 1spp)"}[p["volpath_how"]]
-        lines.append(f"{LO:<20} {p['spp']:>4} {p['seconds']:>9.3f} {p['rmse']:>9.5f} {p['rel_rmse']:>9.4f} "
-                     f"{p['volpath_seconds_same_rmse']:>9.3f}{how:<13} {p['speedup_vs_volpath']:>8.2f}x")
-    for p in eq["volpath"]:
-        lines.append(f"{VP:<20} {p['spp']:>4} {p['seconds']:>9.3f} {p['rmse']:>9.5f} {p['rel_rmse']:>9.4f}")
+        rows.append(row(LO, p) + [f"{p['volpath_seconds_same_rmse']:>9.3f}{how:<13}",
+                                  f"{p['speedup_vs_volpath']:.2f}x"])
+    rows += [row(VP, p) for p in eq["volpath"]]
     r, pl = eq["reference"], eq["lowalbedo_plateau"]
-    lines.append(f"reference: {VP}, {r['spp']} spp ({r['passes']} passes), {r['seconds']:.1f} s; "
-                 f"its own noise ~ RMSE {r['noise_rmse_estimate']:.5f} (rel {r['noise_rel_rmse_estimate']:.4f})")
+    rows.append(f"reference: {VP}, {r['spp']} spp ({r['passes']} passes), {r['seconds']:.1f} s; "
+                f"its own noise ~ RMSE {r['noise_rmse_estimate']:.5f} (rel {r['noise_rel_rmse_estimate']:.4f})")
     m = pl["measured"]
     if m:
-        lines.append(f"lowalbedo beer quadrature bias (untimed {m['spp']} spp render): bias RMSE ~ "
-                     f"{m['bias_rmse_estimate']:.5f} (rel {m['rel_bias_rmse_estimate']:.4f}), image mean "
-                     f"{m['mean_rel_diff']:+.4f} rel; its RMSE vs this reference levels off at ~ "
-                     f"{m['rmse_floor_vs_this_reference']:.5f} (rel {m['rel_rmse_floor_vs_this_reference']:.4f})")
+        rows.append(f"lowalbedo beer quadrature bias (untimed {m['spp']} spp render): bias RMSE ~ "
+                    f"{m['bias_rmse_estimate']:.5f} (rel {m['rel_bias_rmse_estimate']:.4f}), image mean "
+                    f"{m['mean_rel_diff']:+.4f} rel; its RMSE vs this reference levels off at ~ "
+                    f"{m['rmse_floor_vs_this_reference']:.5f} (rel {m['rel_rmse_floor_vs_this_reference']:.4f})")
     f = pl["fit"]
-    lines.append(f"  fit MSE = p^2 + c/spp over the timed points: p = {f['rmse_plateau_vs_reference']:.5f} "
-                 f"(bias ~ {f['bias_rmse_estimate']:.5f}; rough where noise dominates)")
-    return "\n".join(lines)
+    rows.append(f"  fit MSE = p^2 + c/spp over the timed points: p = {f['rmse_plateau_vs_reference']:.5f} "
+                f"(bias ~ {f['bias_rmse_estimate']:.5f}; rough where noise dominates)")
+    return harness.table(cols, rows)
 
 
 def plot(frames, eq, info, args, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = harness.pyplot()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(15, 6.4), constrained_layout=True,
                                  gridspec_kw={"width_ratios": [1, 1.35]})
     # (1) frame times
@@ -387,13 +363,10 @@ def plot(frames, eq, info, args, path):
         bx.legend(fontsize=8, loc="lower left")
         bx.set_title(f"Equal error, beer mode: spiral (scale {args.eq_scale:g}) at {args.eq_res}x{args.eq_res} "
                      f"(not 512); dotted: volpath time at the same RMSE", fontsize=10)
-    v = info["versions"]
     fig.suptitle(f"pm_medium lowalbedo benchmark{'  [QUICK]' if args.quick else ''}\n"
-                 f"{info['cpu_model']}, {info['cpu_count']} CPUs, variant {info['variant']}; "
-                 f"mitsuba {v['mitsuba']}, drjit {v['drjit']}; kernel compilation excluded from timed "
+                 f"{harness.describe(info, chart=True)}; kernel compilation excluded from timed "
                  f"renders (warm-up render first)", fontsize=11)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    harness.save_figure(fig, path, dpi=100)
 
 
 # -- main ------------------------------------------------------------------------------------
@@ -403,8 +376,7 @@ def spp_list(s):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap = harness.arg_parser(__doc__)
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: 128x128 frames, eq-res 32, ref-spp 64, volpath up to 64 spp, 1 repeat")
     ap.add_argument("--repeats", type=int, default=None, help="best of this many timed renders (default 2; quick 1)")
@@ -420,7 +392,6 @@ def main(argv=None):
     ap.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
     ap.add_argument("--skip-frames", action="store_true", help="skip part 1")
     ap.add_argument("--skip-equal-error", action="store_true", help="skip part 2")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs")
     args = ap.parse_args(argv)
     q = args.quick
     args.repeats = args.repeats or (1 if q else 2)
@@ -431,7 +402,7 @@ def main(argv=None):
     args.lo_spp = args.lo_spp or [1, 2, 4, 8, 16]
     args.vp_spp = args.vp_spp or [2 ** i for i in range(7 if q else 9)]
 
-    benchinfo.setup_renderer(args.variant)
+    harness.setup(args.variant)
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -439,11 +410,10 @@ def main(argv=None):
     eq = None if args.skip_equal_error else bench_equal_error(args, tqdm)
     runtime = time.perf_counter() - t_start
 
-    info = machine_info(args.variant)
+    info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "matplotlib"))
     info["repeats"] = args.repeats
-    args.out.mkdir(parents=True, exist_ok=True)
     eq_clean = None if eq is None else {k: v for k, v in eq.items() if not k.startswith("_")}
-    out = {"machine": info, "quick": q, "command": " ".join([Path(sys.argv[0]).name] + (argv or sys.argv[1:])),
+    out = {"machine": info, "quick": q, "command": harness.command_line(argv),
            "settings": {"repeats": args.repeats, "frame_res": args.frame_res, "frame_spp": 1,
                         "frame_steps": STEPS, "frame_attenuation": "sigmoid", "scenes": args.scenes,
                         "target_res": TARGET_RES, "target_seconds": TARGET_SECONDS,
@@ -471,12 +441,11 @@ def main(argv=None):
                      "timed points: a spp value first seen may compile a kernel (Dr.Jit specialises on "
                      "spp; the disk cache keeps it); best of repeats >= 2 hides it, cache_misses shows it"],
            "frames": frames, "equal_error": eq_clean}
-    (args.out / "bench_lowalbedo.json").write_text(json.dumps(out, indent=2))
-    plot(frames, eq, info, args, args.out / "bench_lowalbedo.png")
+    paths = args.out / "bench_lowalbedo.json", args.out / "bench_lowalbedo.png"
+    harness.write_json(paths[0], out)
+    plot(frames, eq, info, args, paths[1])
 
-    v = info["versions"]
-    print(f"\n{info['cpu_model']}, {info['cpu_count']} CPUs; {args.variant}; mitsuba {v['mitsuba']}, "
-          f"drjit {v['drjit']}; best of {args.repeats}{'  [QUICK]' if q else ''}")
+    print(f"\n{harness.describe(info)}; best of {args.repeats}{'  [QUICK]' if q else ''}")
     if frames:
         print(f"\n(1) lowalbedo sigmoid, {STEPS} steps, 1 spp, {args.frame_res}x{args.frame_res}; "
               f"target {TARGET_SECONDS:g} s per {TARGET_RES}x{TARGET_RES} frame")
@@ -486,20 +455,12 @@ def main(argv=None):
               f"(smaller than the {TARGET_RES}x{TARGET_RES} frames)")
         print(eq_table(eq))
     print()
-    for f in frames:
-        est = "" if f["seconds_at_512_estimated"] is None else \
-            f" (estimate: {f['res']}x{f['res']} time x {(TARGET_RES / f['res']) ** 2:g})"
-        t = f["render_seconds"] if f["seconds_at_512_estimated"] is None else f["seconds_at_512_estimated"]
-        print(f"{'PASS' if f['pass'] else 'FAIL'}  [{f['scene']}] {TARGET_RES}x{TARGET_RES} frame in "
-              f"<= {TARGET_SECONDS:g} s: {t:.2f} s{est}")
+    harness.print_targets(frame_targets(frames))
     miss = [f["scene"] for f in frames if f["timed_render_cache_misses"]]
     if eq:
         miss += [f"{n} {p['spp']} spp" for n, pts in ((LO, eq["lowalbedo"]), (VP, eq["volpath"]))
                  for p in pts if p["cache_misses"]]
-    if miss:
-        print("note: kernels compiled inside timed renders for " + ", ".join(miss))
-    print(f"\nruntime {runtime:.1f} s; wrote {args.out / 'bench_lowalbedo.json'} and "
-          f"{args.out / 'bench_lowalbedo.png'}")
+    harness.finish(runtime, paths, miss)
 
 
 if __name__ == "__main__":

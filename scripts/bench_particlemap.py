@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Benchmark the particle map against scipy's cKDTree and pykdtree, side by side in one run.
 
-A benchmark, not a test: it times the competitors interleaved (one warm-up call each, then the
-best of ``--repeats`` runs, competitors rotated within every repeat so machine noise hits all
-alike) and reports speed-ups ``t_competitor / t_ours``. Cases:
+A benchmark, not a test: each case times the competitors as ``harness.best_of`` does (a warm-up
+call each, then the best of ``--repeats`` runs, competitors rotated within every repeat) and
+reports speed-ups ``t_competitor / t_ours``. Cases:
 
 1. build of N = 10k, 100k, 1M uniform points in [0, 1]^3 (and ours' bytes per particle);
 2. kNN (k = 8, 32) for 1M queries: uniform points / uniform queries, and two clustered gases
@@ -23,22 +23,16 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import benchinfo  # noqa: E402  (scripts/ is not a package)
-
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
-import make_particles  # noqa: E402  (scripts/ is not a package)
+import harness
+import make_particles
+from harness import best_of
 
 SEED = 2024
 K2 = 30.0
@@ -48,27 +42,6 @@ CYL_EPS = 1e-3  # relative radius tolerance for float32 surface flips in the cou
 RTOL = 1e-4
 
 OURS, CK, PK = "ours", "cKDTree", "pykdtree"
-
-
-# -- timing ----------------------------------------------------------------------------------
-
-def time_interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
-    """Warm up each callable once, then best-of-``repeats`` wall times, competitors interleaved.
-
-    Each callable does its whole job (Dr.Jit ones evaluate and sync inside) and returns its result.
-    Returns ``(best seconds per name, result of the last call per name)``.
-    """
-    names = list(fns)
-    results = {n: fns[n]() for n in names}  # warm-up: Dr.Jit compiles kernels on first use
-    best = {n: math.inf for n in names}
-    for r in range(repeats):
-        order = names[r % len(names):] + names[:r % len(names)]  # rotate who goes first
-        for n in order:
-            results[n] = None  # drop the previous result before timing (memory)
-            t0 = time.perf_counter()
-            results[n] = fns[n]()
-            best[n] = min(best[n], time.perf_counter() - t0)
-    return best, results
 
 
 def speedups(seconds: dict) -> dict:
@@ -127,7 +100,7 @@ def case_build(n, rng, repeats):
         internal.append(pm.build_seconds)
         return pm
 
-    secs, res = time_interleaved({OURS: ours, CK: lambda: cKDTree(p64),
+    secs, res = best_of({OURS: ours, CK: lambda: cKDTree(p64),
                                   PK: lambda: KDTree(p, leafsize=16)}, repeats)
     pm = res[OURS]
     return {"case": f"build N={n:,}", "kind": "build", "n": n, "seconds": secs,
@@ -163,7 +136,7 @@ def case_knn(name, points, queries, k, bound, repeats):
         dr.sync_thread()
         return dn, dk
 
-    secs, res = time_interleaved({
+    secs, res = best_of({
         OURS: ours,
         CK: lambda: ck.query(q64, k, workers=-1, distance_upper_bound=ub)[0],
         # squared distances skip pykdtree's sqrt pass (its fastest setting); rooted below, untimed
@@ -263,7 +236,7 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
         dr.sync_thread()
         return c
 
-    secs, res = time_interleaved({
+    secs, res = best_of({
         OURS: ours,
         CK: lambda: scipy_cylinder_counts(ck, p64, ob, db, t_max, CYL_RADIUS)}, repeats)
     counts = np.asarray(res[OURS]).astype(np.int64)
@@ -296,8 +269,7 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
 
 # -- report ----------------------------------------------------------------------------------
 
-def machine_info(variant):
-    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'scipy', 'pykdtree'))
+PACKAGES = ("mitsuba", "drjit", "scipy", "pykdtree", "numpy")
 
 
 def fmt_s(v):
@@ -309,14 +281,12 @@ def fmt_x(v):
 
 
 def summary_table(cases):
-    head = f"{'case':<30} {'ours s':>9} {'cKDTree s':>10} {'pykdtree s':>10} {'vs cKDTree':>11} {'vs pykdtree':>12}  agree"
-    lines = [head, "-" * len(head)]
-    for c in cases:
-        s, x = c["seconds"], c["speedup"]
-        lines.append(f"{c['case']:<30} {fmt_s(s[OURS]):>9} {fmt_s(s[CK]):>10} {fmt_s(s.get(PK)):>10} "
-                     f"{fmt_x(x.get('vs_cKDTree')):>11} {fmt_x(x.get('vs_pykdtree')):>12}  "
-                     f"{'yes' if c['agree'] else 'NO'}")
-    return "\n".join(lines)
+    cols = [("case", -30), ("ours s", 9), ("cKDTree s", 10), ("pykdtree s", 10),
+            ("vs cKDTree", 11), ("vs pykdtree", 12), (" agree", 0)]
+    return harness.table(cols, [
+        [c["case"], fmt_s(c["seconds"][OURS]), fmt_s(c["seconds"][CK]), fmt_s(c["seconds"].get(PK)),
+         fmt_x(c["speedup"].get("vs_cKDTree")), fmt_x(c["speedup"].get("vs_pykdtree")),
+         " yes" if c["agree"] else " NO"] for c in cases])
 
 
 def targets(cases, n_big):
@@ -326,47 +296,41 @@ def targets(cases, n_big):
     build = [c for c in cases if c["kind"] == "build" and c["n"] == n_big]
     out = []
 
-    def line(name, ok, detail):
-        out.append({"target": name, "pass": bool(ok), "detail": detail})
+    def each(xs):
+        return ", ".join(f"{k}: {v:.2f}x" for k, v in xs.items())
 
     if uni:
         x = uni[0]["speedup"]["vs_cKDTree"]
-        line("kNN k=8 uniform >= 3x cKDTree", x >= 3.0, f"{x:.2f}x")
+        out.append(harness.target("kNN k=8 uniform >= 3x cKDTree", x >= 3.0, f"{x:.2f}x"))
     if clu:
         xs = {c["case"]: c["speedup"]["vs_cKDTree"] for c in clu}
-        line("kNN k=8 clustered >= 5x cKDTree (every clustered k=8 case)", min(xs.values()) >= 5.0,
-             ", ".join(f"{k}: {v:.2f}x" for k, v in xs.items()))
-    both = uni + clu
-    if both:
-        xs = {c["case"]: c["speedup"]["vs_pykdtree"] for c in both}
-        line("kNN k=8 ahead of pykdtree (uniform and clustered)", min(xs.values()) > 1.0,
-             ", ".join(f"{k}: {v:.2f}x" for k, v in xs.items()))
+        out.append(harness.target("kNN k=8 clustered >= 5x cKDTree (every clustered k=8 case)",
+                                  min(xs.values()) >= 5.0, each(xs)))
+    if uni + clu:
+        xs = {c["case"]: c["speedup"]["vs_pykdtree"] for c in uni + clu}
+        out.append(harness.target("kNN k=8 ahead of pykdtree (uniform and clustered)",
+                                  min(xs.values()) > 1.0, each(xs)))
     if build:
         s = build[0]["seconds"]
         ratio = s[OURS] / s[CK]
-        line(f"build N={n_big:,} within 1.5x of cKDTree build", ratio <= 1.5,
-             f"ours {s[OURS]:.3f} s / cKDTree {s[CK]:.3f} s = {ratio:.2f}x the time")
+        out.append(harness.target(f"build N={n_big:,} within 1.5x of cKDTree build", ratio <= 1.5,
+                                  f"ours {s[OURS]:.3f} s / cKDTree {s[CK]:.3f} s = {ratio:.2f}x the time"))
     return out
 
 
 def plot(cases, info, path, quick):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = harness.pyplot()
     q = [c for c in cases if c["kind"] != "build"]
     b = [c for c in cases if c["kind"] == "build"]
     fig = plt.figure(figsize=(15, 9.5), constrained_layout=True)
     gs = fig.add_gridspec(2, 2, height_ratios=[1.25, 1], width_ratios=[1.4, 1])
+
+    def pk_x(c):  # pykdtree's speed-up over cKDTree
+        return c["seconds"][CK] / c["seconds"][PK] if c["seconds"].get(PK) else None
+
     ax = fig.add_subplot(gs[0, :])
-    xs = np.arange(len(q))
-    w = 0.38
-    ours = [c["speedup"]["vs_cKDTree"] for c in q]
-    pk = [c["seconds"][CK] / c["seconds"][PK] if c["seconds"].get(PK) else np.nan for c in q]
-    b1 = ax.bar(xs - w / 2, ours, w, label="ours (ParticleMap)", color="tab:blue")
-    b2 = ax.bar(xs + w / 2, pk, w, label="pykdtree", color="tab:orange")
-    ax.bar_label(b1, fmt="%.1f", fontsize=8, padding=1)
-    ax.bar_label(b2, labels=["" if np.isnan(v) else f"{v:.1f}" for v in pk], fontsize=8, padding=1)
+    xs = harness.grouped_bars(ax, [("ours (ParticleMap)", [c["speedup"]["vs_cKDTree"] for c in q], "tab:blue"),
+                                   ("pykdtree", [pk_x(c) for c in q], "tab:orange")], 0.38, "{:.1f}")
     ax.axhline(1.0, color="k", lw=1, ls="--", label="cKDTree (1x)")
     ax.set_yscale("log")
     ax.set_xticks(xs, [c["case"].replace(" r<", "\nr<") + ("" if c["agree"] else "\n(DISAGREE)")
@@ -378,12 +342,9 @@ def plot(cases, info, path, quick):
     ax.grid(axis="y", which="both", alpha=0.3)
 
     ax2 = fig.add_subplot(gs[1, 0])
-    xb = np.arange(len(b))
-    w = 0.27
-    for i, (n, col) in enumerate([(OURS, "tab:blue"), (CK, "tab:green"), (PK, "tab:orange")]):
-        vals = [c["seconds"][n] for c in b]
-        bars = ax2.bar(xb + (i - 1) * w, vals, w, label=n, color=col)
-        ax2.bar_label(bars, fmt="%.3g", fontsize=8, padding=1)
+    xb = harness.grouped_bars(ax2, [(n, [c["seconds"][n] for c in b], col) for n, col in
+                                    ((OURS, "tab:blue"), (CK, "tab:green"), (PK, "tab:orange"))],
+                              0.27, "{:.3g}")
     ax2.set_yscale("log")
     ax2.set_xticks(xb, [f"N={c['n']:,}" for c in b])
     ax2.set_ylabel("build time (s, best of repeats)")
@@ -392,10 +353,8 @@ def plot(cases, info, path, quick):
     ax2.grid(axis="y", which="both", alpha=0.3)
 
     ax3 = fig.add_subplot(gs[1, 1])
-    bx = [c["speedup"]["vs_cKDTree"] for c in b]
-    px = [c["seconds"][CK] / c["seconds"][PK] for c in b]
-    ax3.bar(xb - 0.2, bx, 0.4, label="ours", color="tab:blue")
-    ax3.bar(xb + 0.2, px, 0.4, label="pykdtree", color="tab:orange")
+    bx, px = [c["speedup"]["vs_cKDTree"] for c in b], [pk_x(c) for c in b]
+    harness.grouped_bars(ax3, [("ours", bx, "tab:blue"), ("pykdtree", px, "tab:orange")], 0.4)
     ax3.axhline(1.0, color="k", lw=1, ls="--", label="cKDTree (1x)")
     ax3.axhline(1 / 1.5, color="tab:red", lw=1, ls=":", label="target: 1/1.5x")
     ax3.set_yscale("log")
@@ -408,28 +367,19 @@ def plot(cases, info, path, quick):
     ax3.legend(fontsize=9, ncol=2, loc="upper left")
     ax3.grid(axis="y", which="both", alpha=0.3)
 
-    v = info["versions"]
     fig.suptitle(f"pm_medium ParticleMap vs cKDTree vs pykdtree{'  [QUICK, sizes /10]' if quick else ''}\n"
-                 f"{info['cpu_model']}, {info['cpu_count']} CPUs, variant {info['variant']}; "
-                 f"mitsuba {v['mitsuba']}, drjit {v['drjit']}, scipy {v['scipy']}, "
-                 f"pykdtree {v['pykdtree']}, numpy {v['numpy']}; best of {info['repeats']}",
-                 fontsize=11)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+                 f"{harness.describe(info, PACKAGES, chart=True)}; best of {info['repeats']}", fontsize=11)
+    harness.save_figure(fig, path, dpi=110)
 
 
 # -- main ------------------------------------------------------------------------------------
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap = harness.arg_parser(__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="shrink every size 10x (smoke run)")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs")
     args = ap.parse_args(argv)
-
-    import mitsuba as mi
-    mi.set_variant(args.variant)
+    harness.setup(args.variant, renderer=False)
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -459,41 +409,36 @@ def main(argv=None):
                        + json.dumps({k: v for k, v in c.items() if k.startswith(("agree", "mism", "rays_not"))})
                        + "\n" + "!" * 78)
 
-    info = machine_info(args.variant)
+    info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "scipy", "pykdtree"))
     info["repeats"] = args.repeats
     tg = targets(cases, builds[-1])
     runtime = time.perf_counter() - t_start
-    args.out.mkdir(parents=True, exist_ok=True)
-    result = {"machine": info, "quick": args.quick, "max_radius": MAX_RADIUS, "k2": K2,
-              "cylinder_radius": CYL_RADIUS, "rtol": RTOL, "runtime_seconds": runtime,
-              "notes": ["speed-up = t_competitor / t_ours (>1: ours faster)",
-                        "ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
-                        "dr.sync_thread; returns only d_nearest, d_kth (no indices)",
-                        "cKDTree: float64 data/queries (converted outside timing), workers=-1; "
-                        "returns k distances and indices",
-                        "pykdtree: float32 data/queries, leafsize=16, sqr_dists=True; OpenMP",
-                        "cylinder cKDTree: query_ball_point baseline on a ray subset, seconds "
-                        "scaled to all rays"],
-              "cases": cases, "targets": tg}
-    (args.out / "bench_particlemap.json").write_text(json.dumps(result, indent=2))
-    plot(cases, info, args.out / "bench_particlemap.png", args.quick)
+    paths = args.out / "bench_particlemap.json", args.out / "bench_particlemap.png"
+    harness.write_json(paths[0], {
+        "machine": info, "quick": args.quick, "max_radius": MAX_RADIUS, "k2": K2,
+        "cylinder_radius": CYL_RADIUS, "rtol": RTOL, "runtime_seconds": runtime,
+        "notes": ["speed-up = t_competitor / t_ours (>1: ours faster)",
+                  "ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
+                  "dr.sync_thread; returns only d_nearest, d_kth (no indices)",
+                  "cKDTree: float64 data/queries (converted outside timing), workers=-1; "
+                  "returns k distances and indices",
+                  "pykdtree: float32 data/queries, leafsize=16, sqr_dists=True; OpenMP",
+                  "cylinder cKDTree: query_ball_point baseline on a ray subset, seconds "
+                  "scaled to all rays"],
+        "cases": cases, "targets": tg})
+    plot(cases, info, paths[1], args.quick)
 
-    v = info["versions"]
-    print(f"\n{info['cpu_model']}, {info['cpu_count']} CPUs; {args.variant}; mitsuba {v['mitsuba']}, "
-          f"drjit {v['drjit']}, scipy {v['scipy']}, pykdtree {v['pykdtree']}, numpy {v['numpy']}"
-          f"{'  [QUICK]' if args.quick else ''}")
+    print(f"\n{harness.describe(info, PACKAGES)}{'  [QUICK]' if args.quick else ''}")
     print(summary_table(cases))
     for c in cases:
         if c["kind"] == "build":
             print(f"  ours {c['case']}: {c['ours_bytes_per_particle']:.0f} bytes/particle")
     print()
-    for t in tg:
-        print(f"{'PASS' if t['pass'] else 'FAIL'}  {t['target']}: {t['detail']}")
+    harness.print_targets(tg)
     bad = [c["case"] for c in cases if not c["agree"]]
     if bad:
         print("!!! RESULTS DISAGREE in: " + ", ".join(bad))
-    print(f"\nruntime {runtime:.1f} s; wrote {args.out / 'bench_particlemap.json'} and "
-          f"{args.out / 'bench_particlemap.png'}")
+    harness.finish(runtime, paths)
 
 
 if __name__ == "__main__":

@@ -16,11 +16,12 @@ Scenes: the spiral (``scenes/spiral.npy``, 20k particles) and the smoke plume
 (``scenes/smoke_trails.npy``, 100k), each the interior of a null-BSDF cube sized to the medium's
 box over a diffuse floor, lit by a constant environment and a directional light.
 
-Timing: every competitor renders once at ``--warmup-spp`` first (Dr.Jit compiles its kernels
-then; that first render's wall time and the kernel compile time are reported separately), then
-the best of ``--repeats`` timed renders, competitors rotated within each repeat. The timed region
-is ``np.asarray(mi.render(...))``. The naive mode may be rendered at ``--naive-spp`` and its time
-scaled linearly to ``--spp`` (marked "extrapolated"). Scene loading (kd-tree and majorant grid
+Timing (``harness.render``, ``harness.rotation``): every competitor renders once at
+``--warmup-spp`` first (Dr.Jit compiles its kernels then; that first render's wall time and the
+kernel compile time are reported separately), then the best of ``--repeats`` timed renders,
+competitors rotated within each repeat. The timed region is ``np.asarray(mi.render(...))``.
+The naive mode may be rendered at ``--naive-spp`` and its time scaled linearly to ``--spp``
+(marked "extrapolated"). Scene loading (kd-tree and majorant grid
 build, shared by the particlemap and voxelised media) is reported but not part of any total.
 
 Image agreement is measured against the 128^3 gridvolume: relative mean difference and RMSE
@@ -38,22 +39,16 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import benchinfo  # noqa: E402  (scripts/ is not a package)
+import harness
+from harness import ROOT, history_compile, render
 
-ROOT = Path(__file__).resolve().parent.parent
-
-SCENES = {"spiral": ROOT / "scenes" / "spiral.npy", "plume": ROOT / "scenes" / "smoke_trails.npy"}
+SCENES = {"spiral": harness.SCENES / "spiral.npy", "plume": harness.SCENES / "smoke_trails.npy"}
 PM, NAIVE, G64, G128, HOMO = "particlemap", "particlemap naive", "gridvolume 64^3", "gridvolume 128^3", "homogeneous"
 COMPETITORS = (PM, NAIVE, G64, G128, HOMO)
 GRID_RES = {G64: 64, G128: 128}
@@ -130,28 +125,10 @@ def density_bytes(med):
     return int(med.pmap.nbytes + 12 * int(np.prod(d.res)) + d.table_bytes)
 
 
-# -- timing ----------------------------------------------------------------------------------
-
-history_compile = benchinfo.history_compile
-
-
-def render(scene, spp, seed=0):
-    """One timed render: wall seconds, image (numpy), and the kernel-history compile info."""
-    import drjit as dr
-    import mitsuba as mi
-
-    dr.kernel_history()  # clear
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    img = np.asarray(mi.render(scene, spp=spp, seed=seed))
-    secs = time.perf_counter() - t0
-    return secs, img, history_compile()
-
-
 def agreement(img, ref):
-    d = img.astype(np.float64) - ref.astype(np.float64)
+    """Image agreement with ``ref``: relative mean difference, RMSE and RMSE / the ref's mean."""
     m = float(ref.mean())
-    rmse = float(np.sqrt(np.mean(d * d)))
+    rmse = harness.rmse(img, ref)
     return {"rel_mean_diff": float(img.mean() - m) / m, "rmse": rmse, "rel_rmse": rmse / m}
 
 
@@ -214,15 +191,13 @@ def bench_scene(name, path, args, tqdm):
                            first_render_cache_misses=miss, first_render_disk_cache_hits=disk)
 
     # Timed renders: best of --repeats, order rotated per repeat.
-    names = list(comps)
     images = {}
-    jobs = [(r, k) for r in range(args.repeats)
-            for k in names[r % len(names):] + names[:r % len(names)]]
-    for kind in names:
+    for kind in comps:
         spp = args.naive_spp if (kind == NAIVE and args.naive_spp) else args.spp
         comps[kind].update(spp_rendered=spp, render_runs=[], timed_render_cache_misses=0,
                            loadavg_1min_after_runs=[])
-    for r, kind in tqdm(jobs, desc=f"{name}: timed", unit="render", leave=False):
+    for _, kind in tqdm(harness.rotation(comps, args.repeats), desc=f"{name}: timed", unit="render",
+                        leave=False):
         c = comps[kind]
         images[kind] = None
         secs, images[kind], (_, _, miss, _) = render(scenes[kind], c["spp_rendered"])
@@ -255,70 +230,54 @@ def bench_scene(name, path, args, tqdm):
 
 # -- report ----------------------------------------------------------------------------------
 
-def machine_info(variant):
-    return benchinfo.machine_info(variant, ('mitsuba', 'drjit', 'numpy', 'matplotlib'))
-
-
 def targets(results):
     out = []
     for s in results:
         c = s["competitors"]
         pm, ref = c[PM], c[REF]
         ratio = pm["total_seconds"] / ref["total_seconds"]
-        out.append({"scene": s["scene"], "target": f"particlemap within {TARGET_VS_GRID:g}x of 128^3 "
-                    "gridvolume time (voxelisation included)", "pass": bool(ratio <= TARGET_VS_GRID),
-                    "value": ratio,
-                    "detail": f"particlemap {pm['total_seconds']:.2f} s / gridvolume-128 "
-                              f"{ref['total_seconds']:.2f} s (voxelise {ref['voxelise_seconds']:.2f} + "
-                              f"render {ref['render_seconds']:.2f}) = {ratio:.2f}x the time"})
+        out.append(harness.target(
+            f"particlemap within {TARGET_VS_GRID:g}x of 128^3 gridvolume time (voxelisation included)",
+            ratio <= TARGET_VS_GRID, scene=s["scene"], value=ratio,
+            detail=f"particlemap {pm['total_seconds']:.2f} s / gridvolume-128 {ref['total_seconds']:.2f} s "
+                   f"(voxelise {ref['voxelise_seconds']:.2f} + render {ref['render_seconds']:.2f}) = "
+                   f"{ratio:.2f}x the time"))
         if NAIVE in c:
             nv = c[NAIVE]
             x = nv["total_seconds"] / pm["total_seconds"]
             ex = f" (extrapolated from {nv['spp_rendered']} spp)" if nv["extrapolated"] else ""
-            out.append({"scene": s["scene"], "target": f"particlemap at least {TARGET_VS_NAIVE:g}x "
-                        "faster than naive", "pass": bool(x >= TARGET_VS_NAIVE), "value": x,
-                        "extrapolated": nv["extrapolated"],
-                        "detail": f"naive {nv['total_seconds']:.2f} s{ex} / particlemap "
-                                  f"{pm['total_seconds']:.2f} s = {x:.1f}x"})
+            out.append(harness.target(
+                f"particlemap at least {TARGET_VS_NAIVE:g}x faster than naive", x >= TARGET_VS_NAIVE,
+                scene=s["scene"], value=x, extrapolated=nv["extrapolated"],
+                detail=f"naive {nv['total_seconds']:.2f} s{ex} / particlemap {pm['total_seconds']:.2f} s "
+                       f"= {x:.1f}x"))
     return out
 
 
 def summary_table(results):
-    head = (f"{'scene':<7} {'medium':<18} {'spp':>4} {'voxel s':>8} {'render s':>9} {'total s':>9} "
-            f"{'vs g128':>8} {'vs naive':>9} {'1st rndr s':>10} {'compile s':>9} {'rel mean':>9} "
-            f"{'rel RMSE':>9} {'MiB':>6}")
-    lines = [head, "-" * len(head)]
+    cols = [("scene", -7), ("medium", -18), ("spp", 4), ("voxel s", 8), ("render s", 9), ("total s", 9),
+            ("vs g128", 8), ("vs naive", 9), ("1st rndr s", 10), ("compile s", 9), ("rel mean", 9),
+            ("rel RMSE", 9), ("MiB", 6)]
+    rows = []
     for s in results:
         for k, c in s["competitors"].items():
-            ag = c["agreement_vs_gridvolume_128"]
-            vx = c.get("voxelise_seconds")
-            sn = c["speedup_vs_naive"]
-            mib = f"{c['device_bytes'] / 2**20:.1f}" if "device_bytes" in c else "-"
-            lines.append(
-                f"{s['scene']:<7} {k:<18} {c['spp_rendered']:>4} {'-' if vx is None else f'{vx:.2f}':>8} "
-                f"{c['render_seconds']:>9.2f} {c['total_seconds']:>9.2f} {c['ratio_vs_grid128_total']:>7.2f}x "
-                f"{'-' if sn is None else f'{sn:.1f}x':>9} {c['first_render_seconds']:>10.2f} "
-                f"{c['compile_seconds']:>9.2f} {ag['rel_mean_diff']:>+9.3f} {ag['rel_rmse']:>9.3f}"
-                f" {mib:>6}"
-                + ("  extrapolated" if c["extrapolated"] else "")
-                + ("  (floor; different image)" if k == HOMO else ""))
+            ag, vx, sn = c["agreement_vs_gridvolume_128"], c.get("voxelise_seconds"), c["speedup_vs_naive"]
+            rows.append([s["scene"], k, str(c["spp_rendered"]), "-" if vx is None else f"{vx:.2f}",
+                         f"{c['render_seconds']:.2f}", f"{c['total_seconds']:.2f}",
+                         f"{c['ratio_vs_grid128_total']:.2f}x", "-" if sn is None else f"{sn:.1f}x",
+                         f"{c['first_render_seconds']:.2f}", f"{c['compile_seconds']:.2f}",
+                         f"{ag['rel_mean_diff']:+.3f}", f"{ag['rel_rmse']:.3f}",
+                         f"{c['device_bytes'] / 2**20:.1f}" if "device_bytes" in c else "-",
+                         "  extrapolated" if c["extrapolated"] else "",
+                         "  (floor; different image)" if k == HOMO else ""])
         nf = s["noise_floor"]
-        lines.append(f"{s['scene']:<7} {'(noise: g128 seed 1 vs 0)':<27} rel mean {nf['rel_mean_diff']:+.3f}, "
-                     f"rel RMSE {nf['rel_rmse']:.3f}")
-    return "\n".join(lines)
-
-
-def tonemap(img):
-    rgb = np.clip(img[..., :3], 0.0, None)
-    srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
-    return np.clip(srgb, 0.0, 1.0)
+        rows.append(f"{s['scene']:<7} {'(noise: g128 seed 1 vs 0)':<27} rel mean {nf['rel_mean_diff']:+.3f}, "
+                    f"rel RMSE {nf['rel_rmse']:.3f}")
+    return harness.table(cols, rows)
 
 
 def plot(results, info, args, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = harness.pyplot()
     ns = len(results)
     ncomp = max(len(s["competitors"]) for s in results)
     fig = plt.figure(figsize=(max(7.2 * ns, 11.0), 10.5), constrained_layout=True)
@@ -341,8 +300,7 @@ def plot(results, info, args, path):
             if c["extrapolated"]:
                 lab += f"\nextrapolated\nfrom {c['spp_rendered']} spp"
             ax.text(i, c["total_seconds"] * 1.12, lab, ha="center", va="bottom", fontsize=8)
-        ref_t = comps[REF]["total_seconds"]
-        ax.axhline(ref_t * TARGET_VS_GRID, color="tab:green", ls=":", lw=1.2,
+        ax.axhline(comps[REF]["total_seconds"] * TARGET_VS_GRID, color="tab:green", ls=":", lw=1.2,
                    label=f"target: {TARGET_VS_GRID:g}x gridvolume-128 total")
         if NAIVE in comps:
             ax.axhline(comps[NAIVE]["total_seconds"] / TARGET_VS_NAIVE, color="tab:red", ls=":", lw=1.2,
@@ -359,27 +317,23 @@ def plot(results, info, args, path):
         sub = gs[1, j].subgridspec(1, ncomp)
         for i, k in enumerate(ks):
             a = fig.add_subplot(sub[0, i])
-            a.imshow(tonemap(s["_images"][k]), interpolation="nearest")
+            a.imshow(harness.srgb(s["_images"][k]), interpolation="nearest")
             a.set_xticks([])
             a.set_yticks([])
             ag = comps[k]["agreement_vs_gridvolume_128"]
             a.set_title(f"{k}\n{comps[k]['spp_rendered']} spp, rel RMSE {ag['rel_rmse']:.2f}", fontsize=7)
-    v = info["versions"]
     fig.suptitle(f"pm_medium render benchmark: volpath max_depth {args.max_depth}, {args.res}x{args.res}, "
                  f"{args.spp} spp{'  [QUICK]' if args.quick else ''}\n"
-                 f"{info['cpu_model']}, {info['cpu_count']} CPUs, variant {info['variant']}; "
-                 f"mitsuba {v['mitsuba']}, drjit {v['drjit']}; kernel compilation excluded "
+                 f"{harness.describe(info, chart=True)}; kernel compilation excluded "
                  f"(warm-up render first)", fontsize=11)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    harness.save_figure(fig, path, dpi=100)
 
 
 def write_outputs(results, info, args, runtime, partial):
     """Write docs/bench_render.json and .png for the scenes done so far; return the targets."""
     tg = targets(results)
-    args.out.mkdir(parents=True, exist_ok=True)
     clean = [{k: v for k, v in s.items() if not k.startswith("_")} for s in results]
-    out = {"machine": info, "quick": args.quick, "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+    out = {"machine": info, "quick": args.quick, "command": harness.command_line(),
            "settings": {"res": args.res, "spp": args.spp, "max_depth": args.max_depth,
                         "integrator": "volpath", "repeats": args.repeats, "warmup_spp": args.warmup_spp,
                         "naive_spp": args.naive_spp, "skip_naive": args.skip_naive, "scale": args.scale,
@@ -391,8 +345,9 @@ def write_outputs(results, info, args, runtime, partial):
                      "render at warmup_spp that compiles the kernels (first_render_seconds, "
                      "compile_seconds = Dr.Jit codegen + backend time of that render; disk-cache hits "
                      "make it small); timed_render_cache_misses should be 0",
-                     "device_bytes: what the medium holds on the device (particlemap: kd-tree + bound grid + candidate tables; gridvolume: its float32 grid)",
-        "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
+                     "device_bytes: what the medium holds on the device (particlemap: kd-tree + bound "
+                     "grid + candidate tables; gridvolume: its float32 grid)",
+                     "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
                      "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total",
                      "extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
                      "spp_rendered; its agreement numbers are for the lower-spp image",
@@ -409,7 +364,7 @@ def write_outputs(results, info, args, runtime, partial):
                      "voxelise_seconds: best of repeats after a warm-up voxelisation at 8^3 "
                      "(voxelise_warmup_seconds)"],
            "scenes": clean, "targets": tg}
-    (args.out / "bench_render.json").write_text(json.dumps(out, indent=2))
+    harness.write_json(args.out / "bench_render.json", out)
     plot(results, info, args, args.out / "bench_render.png")
     return tg
 
@@ -417,8 +372,7 @@ def write_outputs(results, info, args, runtime, partial):
 # -- main ------------------------------------------------------------------------------------
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap = harness.arg_parser(__doc__)
     ap.add_argument("--res", type=int, default=None, help="image width = height (default 256; quick 64)")
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (default 64; quick 4)")
     ap.add_argument("--quick", action="store_true", help="64x64, 4 spp (smoke run)")
@@ -430,18 +384,17 @@ def main(argv=None):
                     help="render the naive mode at this spp and scale its time to --spp (extrapolated)")
     ap.add_argument("--scale", type=float, default=35.0, help="particlemap scale (sigma_t = scale * rho)")
     ap.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
-    ap.add_argument("--out", type=Path, default=ROOT / "docs")
     args = ap.parse_args(argv)
     args.res = args.res or (64 if args.quick else 256)
     args.spp = args.spp or (4 if args.quick else 64)
     if args.naive_spp is not None and args.naive_spp >= args.spp:
         args.naive_spp = None
 
-    benchinfo.setup_renderer(args.variant)
+    harness.setup(args.variant)
     from tqdm import tqdm
 
     t_start = time.perf_counter()
-    info = machine_info(args.variant)
+    info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "matplotlib"))
     info["repeats"] = args.repeats
     results = []
     for name in tqdm(args.scenes, desc="scenes", unit="scene"):
@@ -450,19 +403,14 @@ def main(argv=None):
         runtime = time.perf_counter() - t_start
         tg = write_outputs(results, info, args, runtime, partial=len(results) < len(args.scenes))
 
-    v = info["versions"]
-    print(f"\n{info['cpu_model']}, {info['cpu_count']} CPUs; {args.variant}; mitsuba {v['mitsuba']}, "
-          f"drjit {v['drjit']}; {args.res}x{args.res}, {args.spp} spp, volpath max_depth "
+    print(f"\n{harness.describe(info)}; {args.res}x{args.res}, {args.spp} spp, volpath max_depth "
           f"{args.max_depth}, best of {args.repeats}{'  [QUICK]' if args.quick else ''}")
     print(summary_table(results))
     print()
-    for t in tg:
-        print(f"{'PASS' if t['pass'] else 'FAIL'}  [{t['scene']}] {t['target']}: {t['detail']}")
-    miss = [(s["scene"], k) for s in results for k, c in s["competitors"].items()
-            if c["timed_render_cache_misses"]]
-    if miss:
-        print("note: kernels compiled inside timed renders for " + ", ".join(f"{a}/{b}" for a, b in miss))
-    print(f"\nruntime {runtime:.1f} s; wrote {args.out / 'bench_render.json'} and {args.out / 'bench_render.png'}")
+    harness.print_targets(tg)
+    harness.finish(runtime, [args.out / "bench_render.json", args.out / "bench_render.png"],
+                   [f"{s['scene']}/{k}" for s in results for k, c in s["competitors"].items()
+                    if c["timed_render_cache_misses"]])
 
 
 if __name__ == "__main__":
