@@ -86,7 +86,7 @@ def agree_kth(ours, ref):
 
 def case_build(n, rng, repeats):
     import drjit as dr
-    from pm_medium.particlemap import ParticleMap
+    from pm_medium.kdtree import ParticleMap
     from pykdtree.kdtree import KDTree
     from scipy.spatial import cKDTree
 
@@ -118,7 +118,7 @@ def knn_cases(name, points, queries, ks, bounded_too, repeats):
 
 def case_knn(name, points, queries, k, bound, repeats):
     import drjit as dr
-    from pm_medium.particlemap import ParticleMap
+    from pm_medium.kdtree import ParticleMap
     from pykdtree.kdtree import KDTree
     from scipy.spatial import cKDTree
 
@@ -220,7 +220,7 @@ def scipy_cylinder_counts(ck, points64, o, d, t_max, radius, chunk=250, check_ra
 def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
     import drjit as dr
     import mitsuba as mi
-    from pm_medium.particlemap import ParticleMap
+    from pm_medium.kdtree import ParticleMap
     from scipy.spatial import cKDTree
 
     pm = ParticleMap(points)

@@ -5,7 +5,7 @@ A benchmark, not a test: one run renders the same scene (camera, lights, spp, ``
 integrator) with five media in place of the gas and times them side by side:
 
 1. ``particlemap``: default settings (upper-bound grid, bounded kNN searches);
-2. ``particlemap naive``: ``use_grid=False, bounded=False`` (an unbounded kNN per lookup);
+2. ``particlemap naive``: ``lookup="naive"`` (no grid, an unbounded kNN per lookup);
 3. / 4. the same density voxelised (``pm_medium.tools.voxelise`` of the scene's own medium
    ``.density``) into ``heterogeneous`` + ``gridvolume`` at 64^3 and 128^3; voxelisation is
    timed apart and ``total = voxelise + render``;
@@ -71,7 +71,7 @@ def medium_dict(kind, positions, scale, grid=None, bbox=None, majorant=None):
         return {"type": "particlemap", "positions": positions, "scale": scale, "albedo": ALBEDO}
     if kind == NAIVE:
         return {"type": "particlemap", "positions": positions, "scale": scale, "albedo": ALBEDO,
-                "use_grid": False, "bounded": False}
+                "lookup": "naive"}
     if kind in GRID_RES:
         return grid_medium_dict(grid, bbox, scale, albedo=ALBEDO)
     if kind == HOMO:
@@ -119,12 +119,6 @@ def scene_medium(scene):
     raise RuntimeError("no medium in the scene")
 
 
-def density_bytes(med):
-    """Device bytes a particlemap medium holds: tree, bound grid (3 values per cell), tables."""
-    d = med.density
-    return int(med.pmap.nbytes + 12 * int(np.prod(d.res)) + d.table_bytes)
-
-
 def agreement(img, ref):
     """Image agreement with ``ref``: relative mean difference, RMSE and RMSE / the ref's mean."""
     m = float(ref.mean())
@@ -157,8 +151,8 @@ def bench_scene(name, path, args, tqdm):
     scenes[PM], comps[PM]["scene_load_seconds"] = load(PM)
     med = scene_medium(scenes[PM])
     density = med.density  # the loaded scene's own density object
-    majorant = float(med._majorant[0])
-    comps[PM]["device_bytes"] = density_bytes(med)
+    majorant = float(med.majorant[0])
+    comps[PM]["device_bytes"] = med.nbytes
     assert np.allclose(np.asarray(med.bbox.min), np.asarray(bbox.min)), "bbox mismatch"
 
     # Voxelise: a small warm-up compiles the lookup kernel; then best of --repeats per resolution.
@@ -181,7 +175,7 @@ def bench_scene(name, path, args, tqdm):
               {"majorant": majorant} if kind == HOMO else {})
         scenes[kind], comps[kind]["scene_load_seconds"] = load(kind, **kw)
         if kind == NAIVE:
-            comps[kind]["device_bytes"] = density_bytes(scene_medium(scenes[kind]))
+            comps[kind]["device_bytes"] = scene_medium(scenes[kind]).nbytes
 
     # Warm-up: one render at tiny spp per competitor compiles its kernels (reused at any spp).
     for kind in tqdm(list(comps), desc=f"{name}: warm-up", unit="medium", leave=False):
