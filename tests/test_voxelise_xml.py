@@ -1,0 +1,158 @@
+"""``write_grid_scene``: a scene file's particlemap medium rewritten as heterogeneous + gridvolume.
+
+The rewritten XML must render what the dict-built ``grid_medium_dict`` scene renders (same grid,
+placement, scale, albedo and phase), and its .vol file must load back into ``mi.VolumeGrid`` as
+exactly the grid that was voxelised.
+"""
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import pm_medium
+from pm_medium.tools.voxelise import grid_medium_dict, write_grid_scene
+
+RES, SPP, GRID = 32, 16, 24
+ALBEDO = (0.9, 0.8, 0.7)
+G = 0.4
+SCALE = 25.0
+SUN = [0.3, -1.0, -0.4]
+# The gas box is off-centre and not a cube, so a wrong translate or per-axis scale would show.
+CENTRE, HALF = np.array([0.25, -0.15, 0.1]), np.array([0.55, 0.3, 0.4])
+
+
+def _particles(n=3000, seed=5):
+    rng = np.random.default_rng(seed)
+    blobs = rng.normal(CENTRE + HALF * rng.uniform(-0.5, 0.5, (4, 3))[:, None, :], 0.08, (4, n // 4, 3))
+    return np.clip(blobs.reshape(-1, 3), CENTRE - HALF, CENTRE + HALF).astype(np.float32)
+
+
+def _xml(npy: str) -> str:
+    """A small scene: the particlemap (scale as a parameter) in a null cube, lit by a sun and a sky."""
+    s = " ".join
+    return f"""<scene version="3.0.0">
+    <default name="scale" value="1"/>
+    <integrator type="volpath"><integer name="max_depth" value="4"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0.6, 0.9, 2.6" target="0.2, -0.1, 0.1" up="0, 1, 0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="{SPP}"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="{RES}"/><integer name="height" value="{RES}"/>
+            <rfilter type="box"/></film>
+    </sensor>
+    <medium type="particlemap" id="gas">
+        <string name="filename" value="{npy}"/>
+        <float name="k2" value="40"/>
+        <float name="scale" value="$scale"/>
+        <rgb name="albedo" value="{s(f'{a},' for a in ALBEDO)[:-1]}"/>
+        <phase type="hg"><float name="g" value="{G}"/></phase>
+    </medium>
+    <shape type="cube">
+        <transform name="to_world"><scale value="{s(f'{h * 1.1},' for h in HALF)[:-1]}"/>
+            <translate value="{s(f'{c},' for c in CENTRE)[:-1]}"/></transform>
+        <bsdf type="null"/>
+        <ref name="interior" id="gas"/>
+    </shape>
+    <emitter type="directional"><vector name="direction" value="{s(f'{d},' for d in SUN)[:-1]}"/>
+        <rgb name="irradiance" value="3"/></emitter>
+    <emitter type="constant"><rgb name="radiance" value="0.3"/></emitter>
+</scene>
+"""
+
+
+def _dict_scene(medium: dict) -> dict:
+    """The same scene as ``_xml`` written as a dict, ``medium`` in the cube."""
+    T = mi.ScalarTransform4f
+    return {
+        "type": "scene",
+        "integrator": {"type": "volpath", "max_depth": 4},
+        "sensor": {"type": "perspective", "fov": 40.0,
+                   "to_world": T().look_at(origin=[0.6, 0.9, 2.6], target=[0.2, -0.1, 0.1], up=[0, 1, 0]),
+                   "sampler": {"type": "independent", "sample_count": SPP},
+                   "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}}},
+        "cube": {"type": "cube", "to_world": T().translate(CENTRE.tolist()).scale((HALF * 1.1).tolist()),
+                 "bsdf": {"type": "null"}, "interior": medium},
+        "sun": {"type": "directional", "direction": SUN, "irradiance": {"type": "rgb", "value": 3.0}},
+        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 0.3}},
+    }
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """(scene dir, rewritten XML, .vol, grid, bbox), written once for the module."""
+    pm_medium.register()
+    d = tmp_path_factory.mktemp("gridscene")
+    np.save(d / "gas.npy", _particles())
+    (d / "scene.xml").write_text(_xml("gas.npy"))
+    out = d / "out" / "scene_grid.xml"  # another directory: relative names must still resolve
+    grid, bbox = write_grid_scene(d / "scene.xml", out, GRID, defines={"scale": SCALE})
+    return d, out, out.with_suffix(".vol"), grid, bbox
+
+
+def _render(scene, seed):
+    img = np.asarray(mi.render(scene, seed=seed), np.float64)
+    assert np.all(np.isfinite(img))
+    return img
+
+
+def test_rewritten_xml_structure(written):
+    _, out, vol, grid, bbox = written
+    root = ET.parse(out).getroot()
+    assert not [m for m in root.iter("medium") if m.get("type") == "particlemap"]
+    (med,) = root.iter("medium")
+    assert med.get("type") == "heterogeneous" and med.get("id") == "gas"
+    assert float(med.find("float[@name='scale']").get("value")) == SCALE
+    (v,) = med.iter("volume")
+    assert v.get("name") == "sigma_t" and v.get("type") == "gridvolume"
+    assert (out.parent / v.find("string[@name='filename']").get("value")).resolve() == vol.resolve()
+    assert med.find("phase").get("type") == "hg"
+    ext = np.asarray(bbox.extents())  # GRID cells along the longest axis, the others in proportion
+    assert grid.shape[::-1] == tuple(int(v) for v in np.ceil(GRID * ext / ext.max()))
+
+
+def test_vol_round_trips_exactly(written):
+    _, _, vol, grid, bbox = written
+    vg = mi.VolumeGrid(str(vol))
+    assert list(vg.size()) == [grid.shape[2], grid.shape[1], grid.shape[0]] and vg.channel_count() == 1
+    np.testing.assert_array_equal(np.array(vg), grid)  # bit for bit
+    header = np.frombuffer(vol.read_bytes()[24:48], "<f4")
+    np.testing.assert_array_equal(header, np.array(list(bbox.min) + list(bbox.max), np.float32))
+
+
+def test_rewritten_xml_renders_like_the_dict_grid_scene(written):
+    _, out, _, grid, bbox = written
+    xml_scene = mi.load_file(str(out))
+    phase = {"type": "hg", "g": G}
+    dict_scene = mi.load_dict(_dict_scene(grid_medium_dict(grid, bbox, SCALE, ALBEDO, phase=phase)))
+    d0, d1, x2 = _render(dict_scene, 0), _render(dict_scene, 1), _render(xml_scene, 2)
+    noise = np.sqrt(np.mean((d1 - d0) ** 2))  # seed-to-seed RMSE of the dict scene
+    assert noise > 0
+    # Tolerances from the seed-to-seed noise, measured over 40 seed triples of this scene (32x32,
+    # 16 spp, noise RMSE about 5% of the image mean): with independent seeds, x2 - d0 has the
+    # spread of d1 - d0 when the scenes agree, and RMSE(x2, d0) / RMSE(d1, d0) ranged 0.88-1.13
+    # (allowed: 1.25; the grid's to_world at half size gave 1.32-1.89). The image means differed
+    # by at most 3.7 "standard errors" from the per-pixel spread (their spread was 1.7 of them,
+    # pixel noise not being quite independent; allowed: 6).
+    assert np.sqrt(np.mean((x2 - d0) ** 2)) < 1.25 * noise
+    se_mean = np.std(d1 - d0) / np.sqrt(d0.size)
+    assert abs(x2.mean() - d0.mean()) < 6.0 * se_mean
+    # At the same seed both scenes draw the same samples, so what is left is float rounding of the
+    # two ways of building the transforms: measured 1e-6 of the noise (allowed: 0.01). This one
+    # sees small errors too: the grid moved by one voxel gave 0.97 of the noise here, while the
+    # independent-seed checks above cannot tell it from noise at this size.
+    x0 = _render(xml_scene, 0)
+    assert np.sqrt(np.mean((x0 - d0) ** 2)) < 0.01 * noise
+
+
+def test_needs_exactly_one_particlemap(tmp_path):
+    pm_medium.register()
+    np.save(tmp_path / "gas.npy", _particles())
+    text = _xml("gas.npy")
+    (tmp_path / "two.xml").write_text(text.replace(
+        '<shape type="cube">', '<medium type="particlemap" id="gas2"><string name="filename" value="gas.npy"/>'
+        '</medium><shape type="cube"><ref name="exterior" id="gas2"/>', 1))
+    with pytest.raises(ValueError, match="exactly one particlemap"):
+        write_grid_scene(tmp_path / "two.xml", tmp_path / "o.xml", 8)
