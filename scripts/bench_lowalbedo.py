@@ -38,9 +38,8 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 import harness
+import numpy as np
 from harness import render, rmse
 
 SCENES = {"spiral": ("spiral.xml", {"scale": "8"}),
@@ -170,7 +169,7 @@ def bench_equal_error(args, tqdm):
     import drjit as dr
     import mitsuba as mi
 
-    fname, extra = SCENES["spiral"]
+    fname, _extra = SCENES["spiral"]
     defines = {"res": str(args.eq_res), "spp": "1", "integrator": "volpath",
                "scale": str(args.eq_scale)}
     scene = mi.load_file(str(harness.SCENES / fname), **defines)
@@ -423,23 +422,23 @@ def main(argv=None):
                         "seed_measured": SEED_MEASURED,
                         "seed_reference": SEED_REF, "ref_pass_spp": REF_PASS_SPP},
            "runtime_seconds": runtime,
-           "notes": ["timed region: np.asarray(mi.render(...)); best of repeats after a warm-up render "
+           "notes": [("timed region: np.asarray(mi.render(...)); best of repeats after a warm-up render "
                      "(compile_seconds = Dr.Jit codegen + backend time of the warm-up; disk-cache hits "
-                     "make it small); timed_render_cache_misses / cache_misses should be 0",
-                     "frames: mi.load_file(scene, res, spp='1', integrator='lowalbedo'[, scale='8' for "
+                     "make it small); timed_render_cache_misses / cache_misses should be 0"),
+                     ("frames: mi.load_file(scene, res, spp='1', integrator='lowalbedo'[, scale='8' for "
                      "spiral]); lowalbedo defaults: attenuation sigmoid, steps 64; scene_load_seconds "
-                     "(particle map build) not in any time",
-                     "equal error: RMSE over all pixels and channels vs a volpath max_depth=2 reference "
+                     "(particle map build) not in any time"),
+                     ("equal error: RMSE over all pixels and channels vs a volpath max_depth=2 reference "
                      "rendered with other seeds; rel = / reference mean; the reference's own noise "
-                     "(estimated from its two halves) adds in quadrature to every RMSE alike",
-                     "volpath_seconds_same_rmse: log-log interpolation between measured volpath points; "
+                     "(estimated from its two halves) adds in quadrature to every RMSE alike"),
+                     ("volpath_seconds_same_rmse: log-log interpolation between measured volpath points; "
                      "'extrapolated' beyond its lowest RMSE with t ~ rmse^-2; 'at_most' when volpath's "
-                     "cheapest point already has lower RMSE (its time, an upper bound)",
+                     "cheapest point already has lower RMSE (its time, an upper bound)"),
                      "speedup_vs_volpath = volpath_seconds_same_rmse / lowalbedo seconds",
-                     "lowalbedo beer is biased by its finite eye-ray quadrature (steps), so its "
-                     "RMSE levels off: lowalbedo_plateau.measured (untimed high-spp render) and .fit",
-                     "timed points: a spp value first seen may compile a kernel (Dr.Jit specialises on "
-                     "spp; the disk cache keeps it); best of repeats >= 2 hides it, cache_misses shows it"],
+                     ("lowalbedo beer is biased by its finite eye-ray quadrature (steps), so its "
+                     "RMSE levels off: lowalbedo_plateau.measured (untimed high-spp render) and .fit"),
+                     ("timed points: a spp value first seen may compile a kernel (Dr.Jit specialises on "
+                     "spp; the disk cache keeps it); best of repeats >= 2 hides it, cache_misses shows it")],
            "frames": frames, "equal_error": eq_clean}
     paths = args.out / "bench_lowalbedo.json", args.out / "bench_lowalbedo.png"
     harness.write_json(paths[0], out)

@@ -28,10 +28,9 @@ import json
 import math
 import time
 
-import numpy as np
-
 import harness
 import make_particles
+import numpy as np
 from harness import best_of
 
 SEED = 2024
@@ -86,9 +85,10 @@ def agree_kth(ours, ref):
 
 def case_build(n, rng, repeats):
     import drjit as dr
-    from pm_medium.kdtree import ParticleMap
     from pykdtree.kdtree import KDTree
     from scipy.spatial import cKDTree
+
+    from pm_medium.kdtree import ParticleMap
 
     p = uniform(n, rng)
     p64 = p.astype(np.float64)  # cKDTree works in float64; convert outside its timing
@@ -118,9 +118,10 @@ def knn_cases(name, points, queries, ks, bounded_too, repeats):
 
 def case_knn(name, points, queries, k, bound, repeats):
     import drjit as dr
-    from pm_medium.kdtree import ParticleMap
     from pykdtree.kdtree import KDTree
     from scipy.spatial import cKDTree
+
+    from pm_medium.kdtree import ParticleMap
 
     pm = ParticleMap(points)
     ck = cKDTree(points.astype(np.float64))
@@ -220,8 +221,9 @@ def scipy_cylinder_counts(ck, points64, o, d, t_max, radius, chunk=250, check_ra
 def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
     import drjit as dr
     import mitsuba as mi
-    from pm_medium.kdtree import ParticleMap
     from scipy.spatial import cKDTree
+
+    from pm_medium.kdtree import ParticleMap
 
     pm = ParticleMap(points)
     p64 = points.astype(np.float64)
@@ -418,13 +420,13 @@ def main(argv=None):
         "machine": info, "quick": args.quick, "max_radius": MAX_RADIUS, "k2": K2,
         "cylinder_radius": CYL_RADIUS, "rtol": RTOL, "runtime_seconds": runtime,
         "notes": ["speed-up = t_competitor / t_ours (>1: ours faster)",
-                  "ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
-                  "dr.sync_thread; returns only d_nearest, d_kth (no indices)",
-                  "cKDTree: float64 data/queries (converted outside timing), workers=-1; "
-                  "returns k distances and indices",
+                  ("ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
+                  "dr.sync_thread; returns only d_nearest, d_kth (no indices)"),
+                  ("cKDTree: float64 data/queries (converted outside timing), workers=-1; "
+                  "returns k distances and indices"),
                   "pykdtree: float32 data/queries, leafsize=16, sqr_dists=True; OpenMP",
-                  "cylinder cKDTree: query_ball_point baseline on a ray subset, seconds "
-                  "scaled to all rays"],
+                  ("cylinder cKDTree: query_ball_point baseline on a ray subset, seconds "
+                  "scaled to all rays")],
         "cases": cases, "targets": tg})
     plot(cases, info, paths[1], args.quick)
 

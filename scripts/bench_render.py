@@ -43,9 +43,8 @@ import math
 import os
 import time
 
-import numpy as np
-
 import harness
+import numpy as np
 from harness import ROOT, history_compile, render
 
 SCENES = {"spiral": harness.SCENES / "spiral.npy", "plume": harness.SCENES / "smoke_trails.npy"}
@@ -130,6 +129,7 @@ def agreement(img, ref):
 
 def bench_scene(name, path, args, tqdm):
     import drjit as dr
+
     import pm_medium
     from pm_medium.tools.voxelise import voxelise
 
@@ -168,14 +168,14 @@ def bench_scene(name, path, args, tqdm):
         grids[kind] = g
         comps[kind].update(voxelise_seconds=best, device_bytes=int(g.size) * 4, grid_shape_zyx=list(g.shape),
                            voxelise_warmup_seconds=t_vwarm, voxelise_warmup_compile_seconds=v_comp)
-    for kind in comps:
+    for kind, c in comps.items():
         if kind == PM:
             continue
         kw = ({"grid": grids[kind], "bbox": bbox} if kind in GRID_RES else
               {"majorant": majorant} if kind == HOMO else {})
-        scenes[kind], comps[kind]["scene_load_seconds"] = load(kind, **kw)
+        scenes[kind], c["scene_load_seconds"] = load(kind, **kw)
         if kind == NAIVE:
-            comps[kind]["device_bytes"] = scene_medium(scenes[kind]).nbytes
+            c["device_bytes"] = scene_medium(scenes[kind]).nbytes
 
     # Warm-up: one render at tiny spp per competitor compiles its kernels (reused at any spp).
     for kind in tqdm(list(comps), desc=f"{name}: warm-up", unit="medium", leave=False):
@@ -186,10 +186,9 @@ def bench_scene(name, path, args, tqdm):
 
     # Timed renders: best of --repeats, order rotated per repeat.
     images = {}
-    for kind in comps:
+    for kind, c in comps.items():
         spp = args.naive_spp if (kind == NAIVE and args.naive_spp) else args.spp
-        comps[kind].update(spp_rendered=spp, render_runs=[], timed_render_cache_misses=0,
-                           loadavg_1min_after_runs=[])
+        c.update(spp_rendered=spp, render_runs=[], timed_render_cache_misses=0, loadavg_1min_after_runs=[])
     for _, kind in tqdm(harness.rotation(comps, args.repeats), desc=f"{name}: timed", unit="render",
                         leave=False):
         c = comps[kind]
@@ -215,7 +214,7 @@ def bench_scene(name, path, args, tqdm):
     for c in comps.values():
         c["ratio_vs_grid128_total"] = c["total_seconds"] / t_ref
         c["speedup_vs_naive"] = t_naive / c["total_seconds"] if t_naive else None
-    return {"scene": name, "file": str(path.relative_to(ROOT)), "particles": int(len(positions)),
+    return {"scene": name, "file": str(path.relative_to(ROOT)), "particles": len(positions),
             "bbox": [list(map(float, bbox.min)), list(map(float, bbox.max))], "majorant": majorant,
             "density_grid": [int(v) for v in density.res], "spp": args.spp, "res": args.res,
             "noise_floor": agreement(ref2, ref), "competitors": comps,
@@ -335,28 +334,28 @@ def write_outputs(results, info, args, runtime, partial):
                         "sun_direction": SUN_DIRECTION, "reference": REF},
            "runtime_seconds": runtime, "partial": partial,
            "scenes_requested": list(args.scenes),
-           "notes": ["timed region: np.asarray(mi.render(scene, spp)); best of repeats, after a warm-up "
+           "notes": [("timed region: np.asarray(mi.render(scene, spp)); best of repeats, after a warm-up "
                      "render at warmup_spp that compiles the kernels (first_render_seconds, "
                      "compile_seconds = Dr.Jit codegen + backend time of that render; disk-cache hits "
-                     "make it small); timed_render_cache_misses should be 0",
-                     "device_bytes: what the medium holds on the device (particlemap: kd-tree + bound "
-                     "grid + candidate tables; gridvolume: its float32 grid)",
-                     "total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
-                     "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total",
-                     "extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
-                     "spp_rendered; its agreement numbers are for the lower-spp image",
-                     "ratio_vs_grid128_total = total / total(gridvolume 128^3); "
-                     "speedup_vs_naive = total(naive) / total",
-                     "agreement vs gridvolume 128^3 at the same seed: rel_mean_diff = (mean - mean_ref) "
+                     "make it small); timed_render_cache_misses should be 0"),
+                     ("device_bytes: what the medium holds on the device (particlemap: kd-tree + bound "
+                     "grid + candidate tables; gridvolume: its float32 grid)"),
+                     ("total_seconds = render_seconds + voxelise_seconds (gridvolume only); "
+                     "scene_load_seconds (kd-tree / majorant grid / grid upload) is not in any total"),
+                     ("extrapolated: rendered at spp_rendered, render_seconds = measured * spp / "
+                     "spp_rendered; its agreement numbers are for the lower-spp image"),
+                     ("ratio_vs_grid128_total = total / total(gridvolume 128^3); "
+                     "speedup_vs_naive = total(naive) / total"),
+                     ("agreement vs gridvolume 128^3 at the same seed: rel_mean_diff = (mean - mean_ref) "
                      "/ mean_ref, rmse over all pixels and channels, rel_rmse = rmse / mean_ref; "
-                     "noise_floor: the reference rendered with another seed",
-                     "homogeneous: sigma_t = particlemap majorant everywhere in the box, a timing "
-                     "floor only; its image is a different picture",
-                     "loadavg_1min_after_runs: the 1-minute load average after each timed render "
+                     "noise_floor: the reference rendered with another seed"),
+                     ("homogeneous: sigma_t = particlemap majorant everywhere in the box, a timing "
+                     "floor only; its image is a different picture"),
+                     ("loadavg_1min_after_runs: the 1-minute load average after each timed render "
                      "(this benchmark alone gives about drjit_threads; more means other work shared "
-                     "the CPUs)",
-                     "voxelise_seconds: best of repeats after a warm-up voxelisation at 8^3 "
-                     "(voxelise_warmup_seconds)"],
+                     "the CPUs)"),
+                     ("voxelise_seconds: best of repeats after a warm-up voxelisation at 8^3 "
+                     "(voxelise_warmup_seconds)")],
            "scenes": clean, "targets": tg}
     harness.write_json(args.out / "bench_render.json", out)
     plot(results, info, args, args.out / "bench_render.png")
