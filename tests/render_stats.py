@@ -54,3 +54,11 @@ def agree(a, b, mask=None):
     """Two renders agree within noise: few outlier pixels and image means within Z_MEAN."""
     frac, z_mean, _ = statistics(a, b, mask)
     return frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN
+
+
+def assert_seed_noise(a, b, rms_low, label=()):
+    """Two seeds of one configuration pass the agreement check (the variance estimate is not too
+    small), and their z statistic has roughly unit scale: ``rms_low`` < rms z < 1.5."""
+    frac, z_mean, rms = statistics(a, b)
+    assert frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN, (*label, frac, z_mean, rms)
+    assert rms_low < rms < 1.5, (*label, rms)
