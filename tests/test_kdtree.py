@@ -1,7 +1,9 @@
-"""Tests for pm_medium.kdtree and pm_medium.particlemap against references we did not write.
+"""Tests for pm_medium.kdtree: the numpy build (``build``), the Dr.Jit build (``build_jit``) and
+``ParticleMap``'s queries (``queries``), against references we did not write.
 
 * Tree structure: walked with numpy over the heap layout (children of i are 2i+1, 2i+2).
-* kNN: ``scipy.spatial.cKDTree.query`` in float64 on the same float32 points.
+* The Dr.Jit build: the numpy build, node for node.
+* kNN and ``nearest``: ``scipy.spatial.cKDTree.query`` in float64 on the same float32 points.
 * Cylinder counts: a brute-force numpy count in float64.
 
 Every query runs three ways: a direct call, a call under ``dr.switch`` (a symbolic call, which is
@@ -25,8 +27,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from pm_medium.kdtree import build_heap_kdtree
-from pm_medium.kdtree import MAX_K, ParticleMap
+from pm_medium.kdtree import MAX_K, ParticleMap, build_heap_kdtree, build_heap_kdtree_jit
+
+from helpers import P3, V3, scatter_around
 
 RTOL = 2e-6  # float32 distance: a handful of correctly rounded ops, each <= 6e-8 relative
 ATOL = 1e-7
@@ -42,9 +45,7 @@ def uniform(rng, n=N_MAIN):
 
 
 def clustered(rng, n=N_MAIN, blobs=4, sigma=0.01):
-    centres = rng.random((blobs, 3))
-    which = rng.integers(0, blobs, n)
-    return (centres[which] + rng.normal(0.0, sigma, (n, 3))).astype(np.float32)
+    return scatter_around(rng, rng.random((blobs, 3)), n, sigma).astype(np.float32)
 
 
 def filament(rng, n=N_MAIN):
@@ -72,10 +73,15 @@ def line_diag(rng, n=N_MAIN):
     return np.stack([t, t, t], axis=1)
 
 
+def repeated(rng, copies, distinct=20):
+    """(base, p): ``distinct`` random points, and ``copies`` copies of each in random order."""
+    base = rng.random((distinct, 3)).astype(np.float32)
+    p = np.repeat(base, copies, axis=0)
+    return base, p[rng.permutation(len(p))]
+
+
 def duplicates(rng, n=N_MAIN):
-    base = rng.random((20, 3)).astype(np.float32)
-    p = np.repeat(base, n // 20, axis=0)
-    return p[rng.permutation(len(p))]
+    return repeated(rng, n // 20)[1]
 
 
 DATASETS = {f.__name__: f for f in (uniform, clustered, filament, plane, line_axis, line_diag,
@@ -95,16 +101,6 @@ def make_queries(rng, pts, m_box=300, m_near=100, m_exact=100, m_far=100):
 
 
 # -- Dr.Jit glue -----------------------------------------------------------------------------------
-
-def P3(a):
-    a = np.asarray(a, np.float32)
-    return mi.Point3f(*(np.ascontiguousarray(a[:, d]) for d in range(3)))
-
-
-def V3(a):
-    a = np.asarray(a, np.float32)
-    return mi.Vector3f(*(np.ascontiguousarray(a[:, d]) for d in range(3)))
-
 
 def knn_call(pm, q, k, r, mode):
     m = len(q)
@@ -435,9 +431,7 @@ def test_knn_single_particle():
 
 def test_knn_duplicates_exact_zero():
     """50 copies of 20 points, queried at the points: the 50 nearest are all at distance 0."""
-    rng = np.random.default_rng(4)
-    base = rng.random((20, 3)).astype(np.float32)
-    p = np.repeat(base, 50, axis=0)[rng.permutation(1000)]
+    base, p = repeated(np.random.default_rng(4), 50)
     pm = ParticleMap(p)
     for k, modes in ((32, MODES), (50, ("direct",)), (51, ("direct",))):
         dn, dk = check_knn(pm, p, base, k, math.inf, modes=modes)
@@ -642,9 +636,7 @@ def test_cylinder_scalar_t_and_broadcast():
 
 def test_cylinder_duplicates_exact():
     """A ray straight through a point with 50 copies counts all 50 (or more, never fewer)."""
-    rng = np.random.default_rng(11)
-    base = rng.random((20, 3)).astype(np.float32)
-    p = np.repeat(base, 50, axis=0)[rng.permutation(1000)]
+    base, p = repeated(np.random.default_rng(11), 50)
     pm = ParticleMap(p)
     o = base - np.array([0.5, 0, 0], np.float32)
     d = np.tile(np.array([[1, 0, 0]], np.float32), (20, 1))
@@ -761,11 +753,8 @@ def test_llvm_ad_mono_variant():
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
 def test_jit_build_equals_numpy_build(n):
-    """ParticleMap builds with kdtree_jit; the numpy build is the readable reference. Same input,
+    """ParticleMap builds with build_jit; the numpy build is the readable reference. Same input,
     same argsort: the trees must be identical, node for node (ties included: rounded points)."""
-    from pm_medium.kdtree import build_heap_kdtree
-    from pm_medium.kdtree import build_heap_kdtree_jit
-
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32),
               np.round(rng.random((n, 3)) * 3).astype(np.float32)):
