@@ -1,9 +1,11 @@
-"""Tests for the ``particlemap`` medium plugin against references we did not write.
+"""Tests for the ``particlemap`` medium plugin (pm_medium.media.particlemap) against references
+we did not write. Its density is tested in test_density.py.
 
-* Density: eq. 4 from ``scipy.spatial.cKDTree`` kNN distances, in float64.
 * Renders: Mitsuba's own ``volpath`` (inside the ``moment`` integrator, for per-pixel variances),
-  and Mitsuba's ``heterogeneous`` + ``gridvolume`` medium holding the voxelised density.
+  for every lookup mode, and Mitsuba's ``heterogeneous`` + ``gridvolume`` medium holding the
+  voxelised density; ``volpathmis`` and ``prbvolpath`` against ``volpath``.
 * Scenes: loaded through Mitsuba's XML parser (``mi.load_string`` / ``mi.load_file``).
+* Parameters: the messages of bad ones, ``mi.traverse`` updates, plugin registration.
 
 Every render in this file is checked to be finite.
 """
@@ -13,243 +15,20 @@ import subprocess
 import sys
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 import pm_medium
-from pm_medium.density import EPS
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
-from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, render_checked, statistics
 
-ROUND = 1e-6  # float32 rounding allowance on rho in [0, 1] (measured: <= 1.3e-7)
+from helpers import blobs, constant_emitter, directional_emitter, medium, null_cube, perspective
+from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
-
-# -- data ------------------------------------------------------------------------------------------
-
-def blobs(seed, n, k=4, sigma=0.05, spread=0.3):
-    """``n`` particles in ``k`` Gaussian blobs (sigma ``sigma``) centred in [-spread, spread]^3."""
-    rng = np.random.default_rng(seed)
-    centres = rng.uniform(-spread, spread, (k, 3))
-    return (centres[rng.integers(0, k, n)] + rng.normal(0.0, sigma, (n, 3))).astype(np.float32)
+pytestmark = pytest.mark.usefixtures("registered")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered(mitsuba_variant):
-    pm_medium.register()
-
-
-@pytest.fixture(scope="module")
-def gas():
-    return blobs(1234, 1500)
-
-
-def P3(a):
-    a = np.asarray(a, np.float32)
-    return mi.Point3f(*(np.ascontiguousarray(a[:, d]) for d in range(3)))
-
-
-def eq4_reference(particles, points, k, k2, w1):
-    """Eq. 4 in float64 from cKDTree distances (float32 inputs, as the medium sees them)."""
-    tree = cKDTree(np.asarray(particles, np.float32).astype(np.float64))
-    d, _ = tree.query(np.asarray(points, np.float32).astype(np.float64), k=k)
-    d = d.reshape(len(points), -1)
-    return w1 * np.exp(-k2 * d[:, 0]) + (1.0 - w1) * np.exp(-k2 * d[:, -1])
-
-
-def medium(positions, **kw):
-    return pm_medium.load_dict({"type": "particlemap", "positions": positions, **kw})
-
-
-def box_points(rng, bbox, m):
-    lo, hi = np.asarray(bbox.min, np.float64), np.asarray(bbox.max, np.float64)
-    return rng.uniform(lo, hi, (m, 3)).astype(np.float32)
-
-
-def to_world_matrix(t):
-    return np.array(t.matrix, np.float64).reshape(4, 4)
-
-
-# -- 1. density against eq. 4 ----------------------------------------------------------------------
-
-PARAMS = [  # (neighbors, k2, w1, to_world?)
-    (8, 30.0, 0.5, False),
-    (3, 60.0, 0.2, False),
-    (20, 15.0, 0.9, False),
-    (1, 30.0, 0.5, False),
-    (8, 30.0, 0.5, True),
-]
-
-
-@pytest.mark.parametrize("k, k2, w1, transformed", PARAMS)
-def test_density_matches_eq4(gas, k, k2, w1, transformed):
-    rng = np.random.default_rng(k * 1000 + int(k2))
-    kw = dict(neighbors=k, k2=k2, w1=w1)
-    world = gas
-    if transformed:
-        t = mi.ScalarTransform4f().translate([0.3, -0.2, 0.1]).rotate([0, 1, 0], 30).scale(1.5)
-        kw["to_world"] = t
-        m4 = to_world_matrix(t)
-        world = (gas.astype(np.float64) @ m4[:3, :3].T + m4[:3, 3]).astype(np.float32)
-    meds = {"grid": medium(gas, **kw), "nogrid": medium(gas, lookup="nogrid", **kw),
-            "naive": medium(gas, lookup="naive", **kw)}
-    bbox = meds["grid"].density.bbox
-    # Uniform over the box, all particles (where rho peaks), and points close to particles.
-    pts = np.concatenate([box_points(rng, bbox, 20000), world,
-                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
-    lo, hi = np.asarray(bbox.min), np.asarray(bbox.max)
-    pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
-    ref = eq4_reference(world, pts, k, k2, w1)
-    for name, med in meds.items():
-        got = med.density.eval_numpy(pts).astype(np.float64)
-        err = got - ref
-        assert np.all(np.isfinite(got)), name
-        assert np.abs(err).max() <= EPS, (name, np.abs(err).max())
-        assert err.max() <= ROUND, f"{name}: density above eq. 4 by {err.max():.3g}"
-        if name == "naive":
-            assert np.abs(err).max() <= ROUND, np.abs(err).max()
-    naive = meds["naive"].density.eval_numpy(pts).astype(np.float64)
-    for name in ("grid", "nogrid"):
-        diff = meds[name].density.eval_numpy(pts) - naive
-        assert np.abs(diff).max() <= EPS + ROUND and diff.max() <= ROUND, name
-
-
-def test_density_outside_box_negligible(gas):
-    """Outside the padded box the density is dropped; eq. 4 must be below EPS there."""
-    med = medium(gas)
-    b = med.density.bbox
-    lo, hi = np.asarray(b.min, np.float64), np.asarray(b.max, np.float64)
-    rng = np.random.default_rng(7)
-    u = rng.normal(size=(4000, 3))
-    shell = 0.5 * (lo + hi) + u / np.abs(u).max(1, keepdims=True) * (0.5 * (hi - lo) + 1e-3)
-    ref = eq4_reference(gas, shell, med.density.neighbors, med.density.k2, med.density.w1)
-    assert ref.max() < EPS
-    assert np.all(med.density.eval_numpy(shell) == 0.0)
-
-
-# -- 1b. candidate tables (the lookups traced into renders) ---------------------------------------
-
-def traced_eval(density, pts):
-    """Eq. 4 at ``pts`` traced into a symbolic call, as inside a renderer's kernel: the path
-    that uses the candidate tables (wide direct calls walk the tree in Morton order instead)."""
-    out = dr.switch(dr.zeros(mi.UInt32, len(pts)), [lambda q: density.eval(q)], P3(pts))
-    return np.asarray(out, np.float64)
-
-
-def table_points(rng, density, world, m=6000):
-    """Box points, particles, jittered particles, and centres and corners of cells with tables
-    (r = 0, where the table is exact, and the largest r, where its certificate fails most)."""
-    cells = np.nonzero(density.table.slot_np != 0xFFFFFFFF)[0]
-    cells = cells[rng.integers(0, len(cells), min(m, len(cells)))]
-    centres = density.grid.centres(cells).astype(np.float64)
-    corners = centres + 0.5 * density.grid.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
-    pts = np.concatenate([box_points(rng, density.bbox, 3 * m), world, centres, corners,
-                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
-    lo, hi = np.asarray(density.bbox.min), np.asarray(density.bbox.max)
-    return pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
-
-
-@pytest.mark.parametrize("k, cand, n", [(8, 8, 1500), (8, 48, 1500), (8, 63, 1500), (1, 12, 1500),
-                                        (20, 20, 1500), (8, 48, 20)])
-def test_table_lookups_equal_tree_walks(k, cand, n):
-    """With tables the lookup must give the tree walk's float32 answer exactly, and eq. 4 (from
-    cKDTree) within EPS; both the certified and the fall-back path must have run."""
-    world = blobs(99 + n, n)
-    rng = np.random.default_rng(k + cand)
-    tab = medium(world, neighbors=k, candidates=cand).density
-    tree = medium(world, neighbors=k, candidates=0).density
-    assert tab.candidates == min(cand, n) and tree.candidates == 0 and tab.table_cells > 0
-    pts = table_points(rng, tab, world)
-    got = traced_eval(tab, pts)
-    np.testing.assert_array_equal(got, traced_eval(tree, pts))
-    err = got - eq4_reference(world, pts, k, tab.k2, tab.w1)
-    assert np.abs(err).max() <= EPS and err.max() <= ROUND
-    # Which path answered: the certificate's verdict per lane (lanes in cells with a table).
-    q = P3(pts)
-    idx, inside = tab.grid.cell_index(q)
-    radius = tab.grid.search_radius(idx)
-    has = inside & (radius > 0) & mi.Bool(tab.table.slot_np[np.asarray(idx)] != 0xFFFFFFFF)
-    ok = np.asarray(tab.table.knn(q, idx, radius, has)[0])
-    share = ok.sum() / max(1, np.asarray(has).sum())
-    assert share > 0.3, share  # the tables answer most lookups in their cells
-    if n > cand:
-        assert share < 1.0, share  # and the certificate does refuse some (corners, K = k)
-
-
-def test_candidates_default_and_memory(gas):
-    d = medium(gas).density
-    assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 4
-    assert medium(gas, neighbors=50).density.candidates == 50  # at least neighbors
-    assert medium(gas, neighbors=64).density.candidates == 0  # tables hold at most 63
-
-
-# -- 2. majorant --------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("k, k2, w1", [(8, 30.0, 0.5), (3, 60.0, 0.2), (1, 30.0, 0.5)])
-def test_majorant_bounds_density(gas, k, k2, w1):
-    scale = 17.0
-    med = medium(gas, neighbors=k, k2=k2, w1=w1, scale=scale)
-    rng = np.random.default_rng(11)
-    pts = np.concatenate([box_points(rng, med.density.bbox, 200_000), gas])
-    ref = eq4_reference(gas, pts, k, k2, w1)
-    majorant = np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()
-    assert np.all(majorant >= scale * ref.max() * (1 - ROUND)), (majorant, scale * ref.max())
-    assert float(med.majorant[0]) == pytest.approx(scale * med.density.max_bound, rel=1e-6)
-    ub = np.asarray(med.density.upper_bound(P3(pts)), np.float64)
-    # The grid is stored as float32: allow its rounding (relative 6e-8) and nothing more.
-    worst = np.argmin(ub - ref * (1 - ROUND))
-    assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
-
-
-def test_thinned_lookup_is_unbiased_and_bounded(gas):
-    """eval_thinned (what volpath sees) searches in a fraction q = U/max of lookups and returns
-    rho/q there: its mean over many random points must equal the exact mean, each value within
-    [0, max_bound], and far fewer points may search. Tolerance: 4 standard errors of the mean of
-    the difference, estimated from the same samples (the check fails for a 10% scale error)."""
-    med = medium(gas)
-    dens = med.density
-    rng = np.random.default_rng(5)
-    # points near the gas, where the bound is between negligible and the maximum
-    pts = (np.repeat(gas, 200, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 200, 3))).astype(np.float32)
-    exact = dens.eval_numpy(pts).astype(np.float64)
-    thin = np.asarray(dens.eval_thinned(P3(pts)), np.float64)
-    assert thin.min() >= 0.0 and thin.max() <= dens.max_bound * (1 + 1e-6)
-    diff = thin - exact
-    se = diff.std() / np.sqrt(len(diff))
-    assert abs(diff.mean()) < 4 * se, (diff.mean(), se)
-    assert abs(0.9 * thin.mean() - exact.mean()) > 4 * se  # the test has power
-    box = box_points(rng, dens.bbox, 100_000)  # where tracking's tentative collisions fall
-    q = np.asarray(dens.upper_bound(P3(box)), np.float64) / dens.max_bound
-    assert q.mean() < 0.25, q.mean()  # most tentative collisions do not search
-
-
-def test_thinned_lookup_takes_the_callers_random_numbers(gas):
-    """With ``sample`` given (an integrator's sampler), thinning decides by it, not the hash:
-    u = 0 always searches (rho / q), u = 1 never does, and uniform u is unbiased as above."""
-    med = medium(gas, scale=3.0)
-    dens = med.density
-    rng = np.random.default_rng(6)
-    pts = (np.repeat(gas, 100, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 100, 3))).astype(np.float32)
-    p = P3(pts)
-    exact = dens.eval_numpy(pts).astype(np.float64)
-    q = np.minimum(np.asarray(dens.upper_bound(p), np.float64) / dens.max_bound, 1.0)
-    zeros, ones = mi.Float(np.zeros(len(pts), np.float32)), mi.Float(np.ones(len(pts), np.float32))
-    always = np.asarray(dens.eval_thinned(p, sample=zeros), np.float64)
-    np.testing.assert_allclose(always[q > 0] * q[q > 0], exact[q > 0], rtol=1e-5, atol=1e-7)
-    assert np.all(np.asarray(dens.eval_thinned(p, sample=ones)) == 0.0)
-    u = mi.Float(rng.random(len(pts)).astype(np.float32))
-    thin = np.asarray(med.sigma_t(p, thinned=True, sample=u), np.float64) / 3.0
-    diff = thin - exact
-    assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(len(diff)), diff.mean()
-    # The reference lookups never thin: sigma_t(thinned=True) is then the exact value.
-    ref = medium(gas, scale=3.0, lookup="exact")
-    np.testing.assert_array_equal(np.asarray(ref.sigma_t(p, thinned=True, sample=ones)),
-                                  np.asarray(ref.sigma_t(p)))
-
-
-# -- 3. renders against each other and against Mitsuba's grid medium --------------------------------
+# -- 1. renders against each other and against Mitsuba's grid medium --------------------------------
 
 RES, SPP = 24, 64
 SCALE, ALBEDO = 15.0, 0.75
@@ -257,22 +36,15 @@ SCALE, ALBEDO = 15.0, 0.75
 # means within 4 standard errors; justified by the measurements below.
 
 
-def camera(origin, fov=30.0, res=RES, spp=SPP):
-    return {"type": "perspective", "fov": fov,
-            "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=[0, 0, 0], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb",
-                     "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": spp}}
-
-
 def moment_scene(interior):
+    """volpath in the moment integrator; the gas (a medium dict) in a null cube, lit by a dim
+    environment and the sun."""
     return {"type": "scene",
             "integrator": {"type": "moment", "nested": {"type": "volpath", "max_depth": 16}},
-            "sensor": camera([0, 0, 2.6]),
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.05}},
-            "sun": {"type": "directional", "direction": [0.3, -1, -1],
-                    "irradiance": {"type": "rgb", "value": 4.0}},
-            "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": interior}}
+            "sensor": perspective([0, 0, 2.6], [0, 0, 0], RES, SPP),
+            "env": constant_emitter(0.05),
+            "sun": directional_emitter([0.3, -1, -1], 4.0),
+            "cube": null_cube(interior)}
 
 
 # Noise measured on this scene (24x24, 64 spp, 1500 particles, scale 15, luminance Y, llvm_ad_rgb):
@@ -306,10 +78,7 @@ def renders(gas):
 
 def test_render_noise_model(renders):
     """Two seeds of one configuration pass the check: the variance estimate is not too small."""
-    a, b = renders["default"]
-    frac, z_mean, rms = statistics(a, b)
-    assert frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN, (frac, z_mean, rms)
-    assert 0.3 < rms < 1.5, rms  # sanity: the z statistic has roughly unit scale
+    assert_seed_noise(*renders["default"], rms_low=0.3)
     assert combine(renders["default"])[0].mean() > 0.06  # the gas is visible above 0.05 background
 
 
@@ -326,7 +95,7 @@ def test_render_detects_wrong_scale(renders):
     assert not agree(g, b), statistics(g, b)
 
 
-# -- 4. XML scenes -----------------------------------------------------------------------------------
+# -- 2. XML scenes -----------------------------------------------------------------------------------
 
 BOX_OBJ = "\n".join(["v -1 -1 -1", "v 1 -1 -1", "v 1 1 -1", "v -1 1 -1",
                      "v -1 -1 1", "v 1 -1 1", "v 1 1 1", "v -1 1 1",
@@ -341,6 +110,21 @@ SHAPES = {
            '<ref name="interior" id="gas"/></shape>',
 }
 
+def xml_sensor(fov, origin, width, height, sensor_medium=""):
+    """A perspective sensor looking at the origin, 16 spp, an RGB film with a box filter."""
+    return f"""<sensor type="perspective">
+    <float name="fov" value="{fov}"/>
+    <transform name="to_world"><lookat origin="{origin}" target="0,0,0" up="0,1,0"/></transform>
+    {sensor_medium}
+    <film type="hdrfilm"><integer name="width" value="{width}"/><integer name="height" value="{height}"/>
+      <string name="pixel_format" value="rgb"/><rfilter type="box"/></film>
+    <sampler type="independent"><integer name="sample_count" value="16"/></sampler>
+  </sensor>"""
+
+
+XML_LIGHTS = """<emitter type="constant"><rgb name="radiance" value="0.05"/></emitter>
+  <emitter type="directional"><vector name="direction" value="0,-1,-1"/><rgb name="irradiance" value="4"/></emitter>"""
+
 XML = """<scene version="3.0.0">
   <medium type="particlemap" id="gas">
     <string name="filename" value="gas.npy"/>
@@ -349,16 +133,8 @@ XML = """<scene version="3.0.0">
     {phase}
   </medium>
   <integrator type="volpath"><integer name="max_depth" value="16"/></integrator>
-  <sensor type="perspective">
-    <float name="fov" value="40"/>
-    <transform name="to_world"><lookat origin="{origin}" target="0,0,0" up="0,1,0"/></transform>
-    {sensor_medium}
-    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
-      <string name="pixel_format" value="rgb"/><rfilter type="box"/></film>
-    <sampler type="independent"><integer name="sample_count" value="16"/></sampler>
-  </sensor>
-  <emitter type="constant"><rgb name="radiance" value="0.05"/></emitter>
-  <emitter type="directional"><vector name="direction" value="0,-1,-1"/><rgb name="irradiance" value="4"/></emitter>
+  {sensor}
+  {lights}
   {shape}
 </scene>"""
 
@@ -371,8 +147,9 @@ def xml_dir(tmp_path):
 
 
 def load_xml(directory, shape="cube", origin="0,0,3", sensor_medium="", phase=""):
-    (directory / "scene.xml").write_text(XML.format(shape=SHAPES[shape], origin=origin,
-                                                    sensor_medium=sensor_medium, phase=phase))
+    (directory / "scene.xml").write_text(XML.format(
+        phase=phase, sensor=xml_sensor(40, origin, 16, 16, sensor_medium), lights=XML_LIGHTS,
+        shape=SHAPES[shape]))
     return mi.load_file(str(directory / "scene.xml"))
 
 
@@ -412,7 +189,7 @@ def test_xml_phase_functions(xml_dir, phase):
 def test_xml_two_media(tmp_path):
     np.save(tmp_path / "a.npy", blobs(21, 700, k=2, sigma=0.05, spread=0.15))
     np.save(tmp_path / "b.npy", blobs(22, 400, k=3, sigma=0.05, spread=0.15))
-    xml = """<scene version="3.0.0">
+    xml = f"""<scene version="3.0.0">
       <medium type="particlemap" id="left">
         <string name="filename" value="a.npy"/><float name="scale" value="25"/>
         <transform name="to_world"><translate x="-0.9"/></transform>
@@ -422,14 +199,8 @@ def test_xml_two_media(tmp_path):
         <transform name="to_world"><translate x="0.9"/></transform>
       </medium>
       <integrator type="volpath"/>
-      <sensor type="perspective"><float name="fov" value="50"/>
-        <transform name="to_world"><lookat origin="0,0,4" target="0,0,0" up="0,1,0"/></transform>
-        <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="16"/>
-          <string name="pixel_format" value="rgb"/><rfilter type="box"/></film>
-        <sampler type="independent"><integer name="sample_count" value="16"/></sampler>
-      </sensor>
-      <emitter type="constant"><rgb name="radiance" value="0.05"/></emitter>
-      <emitter type="directional"><vector name="direction" value="0,-1,-1"/><rgb name="irradiance" value="4"/></emitter>
+      {xml_sensor(50, "0,0,4", 32, 16)}
+      {XML_LIGHTS}
       <shape type="cube"><transform name="to_world"><scale value="0.7"/><translate x="-0.9"/></transform>
         <bsdf type="null"/><ref name="interior" id="left"/></shape>
       <shape type="cube"><transform name="to_world"><scale value="0.7"/><translate x="0.9"/></transform>
@@ -459,7 +230,7 @@ def test_load_string(gas, tmp_path):
     assert scene.shapes()[0].interior_medium().particle_map.n == len(gas)
 
 
-# -- 5. bad parameters ---------------------------------------------------------------------------
+# -- 3. bad parameters ---------------------------------------------------------------------------
 
 SMALL = blobs(3, 20)
 
@@ -508,16 +279,15 @@ def test_good_rgb_albedo_accepted():
     assert np.allclose(np.asarray(med.albedo).ravel(), [0.5, 0.2, 1.0])
 
 
-# -- 6. scene parameters ----------------------------------------------------------------------------
+# -- 4. scene parameters ----------------------------------------------------------------------------
 
 def plain_scene(gas, spp=32):
     return {"type": "scene", "integrator": {"type": "volpath", "max_depth": 16},
             "gas": {"type": "particlemap", "positions": gas, "scale": SCALE},
-            "sensor": camera([0, 0, 2.6], res=16, spp=spp),
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.5}},
-            "sun": {"type": "directional", "direction": [0.3, -1, -1],
-                    "irradiance": {"type": "rgb", "value": 1.0}},
-            "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "gas"}}}
+            "sensor": perspective([0, 0, 2.6], [0, 0, 0], 16, spp),
+            "env": constant_emitter(0.5),
+            "sun": directional_emitter([0.3, -1, -1], 1.0),
+            "cube": null_cube("gas")}
 
 
 def test_traverse_scale_albedo(gas):
@@ -542,7 +312,7 @@ def test_traverse_scale_albedo(gas):
     assert med.particle_map is pmap
 
 
-# -- 7. registration -------------------------------------------------------------------------------
+# -- 5. registration -------------------------------------------------------------------------------
 
 def test_register_twice_harmless(gas):
     pm_medium.register()
@@ -558,7 +328,7 @@ def test_register_without_variant_fails():
     assert "set_variant" in r.stderr, r.stderr
 
 
-# -- Mitsuba's other volumetric integrators ------------------------------------------------------
+# -- 6. Mitsuba's other volumetric integrators ------------------------------------------------------
 
 def test_volpathmis_and_prbvolpath_render_the_medium():
     """volpathmis and prbvolpath (forward) render the particlemap medium like volpath: finite,

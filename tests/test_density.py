@@ -1,0 +1,211 @@
+"""Tests for pm_medium.density (the bound grid, the candidate tables, ``ParticleDensity``'s exact
+and thinned lookups), reached through the ``particlemap`` medium, against references we did not
+write.
+
+* Eq. 4: ``scipy.spatial.cKDTree`` kNN distances in float64 (``helpers.eq4_reference``), for the
+  default, ``nogrid`` and ``naive`` lookups, with and without ``to_world``; outside the padded box,
+  eq. 4 itself must be below ``EPS``.
+* Candidate tables: the tree walk's float32 answer, bit for bit, under a symbolic call (as inside
+  a renderer's kernel), and eq. 4 from cKDTree.
+* Majorant and per-cell upper bounds: the cKDTree eq. 4 at 200k points and at every particle.
+* Thinned lookups: the exact lookups' mean over many points (unbiased), within [0, max_bound],
+  deciding by the caller's random numbers when given them.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from pm_medium.density import EPS
+
+from helpers import P3, T4, blobs, box_bounds, box_points, eq4_reference, medium
+
+pytestmark = pytest.mark.usefixtures("registered")
+
+ROUND = 1e-6  # float32 rounding allowance on rho in [0, 1] (measured: <= 1.3e-7)
+
+
+def to_world_matrix(t):
+    return np.array(t.matrix, np.float64).reshape(4, 4)
+
+
+def inside(pts, bbox):
+    """The rows of ``pts`` inside ``bbox`` (its faces included)."""
+    lo, hi = np.asarray(bbox.min), np.asarray(bbox.max)
+    return pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+
+
+# -- 1. density against eq. 4 ----------------------------------------------------------------------
+
+PARAMS = [  # (neighbors, k2, w1, to_world?)
+    (8, 30.0, 0.5, False),
+    (3, 60.0, 0.2, False),
+    (20, 15.0, 0.9, False),
+    (1, 30.0, 0.5, False),
+    (8, 30.0, 0.5, True),
+]
+
+
+@pytest.mark.parametrize("k, k2, w1, transformed", PARAMS)
+def test_density_matches_eq4(gas, k, k2, w1, transformed):
+    rng = np.random.default_rng(k * 1000 + int(k2))
+    kw = dict(neighbors=k, k2=k2, w1=w1)
+    world = gas
+    if transformed:
+        t = T4().translate([0.3, -0.2, 0.1]).rotate([0, 1, 0], 30).scale(1.5)
+        kw["to_world"] = t
+        m4 = to_world_matrix(t)
+        world = (gas.astype(np.float64) @ m4[:3, :3].T + m4[:3, 3]).astype(np.float32)
+    meds = {"grid": medium(gas, **kw), "nogrid": medium(gas, lookup="nogrid", **kw),
+            "naive": medium(gas, lookup="naive", **kw)}
+    bbox = meds["grid"].density.bbox
+    # Uniform over the box, all particles (where rho peaks), and points close to particles.
+    pts = np.concatenate([box_points(rng, bbox, 20000), world,
+                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
+    pts = inside(pts, bbox)
+    ref = eq4_reference(world, pts, k, k2, w1)
+    for name, med in meds.items():
+        got = med.density.eval_numpy(pts).astype(np.float64)
+        err = got - ref
+        assert np.all(np.isfinite(got)), name
+        assert np.abs(err).max() <= EPS, (name, np.abs(err).max())
+        assert err.max() <= ROUND, f"{name}: density above eq. 4 by {err.max():.3g}"
+        if name == "naive":
+            assert np.abs(err).max() <= ROUND, np.abs(err).max()
+    naive = meds["naive"].density.eval_numpy(pts).astype(np.float64)
+    for name in ("grid", "nogrid"):
+        diff = meds[name].density.eval_numpy(pts) - naive
+        assert np.abs(diff).max() <= EPS + ROUND and diff.max() <= ROUND, name
+
+
+def test_density_outside_box_negligible(gas):
+    """Outside the padded box the density is dropped; eq. 4 must be below EPS there."""
+    med = medium(gas)
+    lo, hi = box_bounds(med.density.bbox)
+    rng = np.random.default_rng(7)
+    u = rng.normal(size=(4000, 3))
+    shell = 0.5 * (lo + hi) + u / np.abs(u).max(1, keepdims=True) * (0.5 * (hi - lo) + 1e-3)
+    ref = eq4_reference(gas, shell, med.density.neighbors, med.density.k2, med.density.w1)
+    assert ref.max() < EPS
+    assert np.all(med.density.eval_numpy(shell) == 0.0)
+
+
+# -- 2. candidate tables (the lookups traced into renders) -----------------------------------------
+
+def traced_eval(density, pts):
+    """Eq. 4 at ``pts`` traced into a symbolic call, as inside a renderer's kernel: the path
+    that uses the candidate tables (wide direct calls walk the tree in Morton order instead)."""
+    out = dr.switch(dr.zeros(mi.UInt32, len(pts)), [lambda q: density.eval(q)], P3(pts))
+    return np.asarray(out, np.float64)
+
+
+def table_points(rng, density, world, m=6000):
+    """Box points, particles, jittered particles, and centres and corners of cells with tables
+    (r = 0, where the table is exact, and the largest r, where its certificate fails most)."""
+    cells = np.nonzero(density.table.slot_np != 0xFFFFFFFF)[0]
+    cells = cells[rng.integers(0, len(cells), min(m, len(cells)))]
+    centres = density.grid.centres(cells).astype(np.float64)
+    corners = centres + 0.5 * density.grid.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
+    pts = np.concatenate([box_points(rng, density.bbox, 3 * m), world, centres, corners,
+                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
+    return inside(pts, density.bbox)
+
+
+@pytest.mark.parametrize("k, cand, n", [(8, 8, 1500), (8, 48, 1500), (8, 63, 1500), (1, 12, 1500),
+                                        (20, 20, 1500), (8, 48, 20)])
+def test_table_lookups_equal_tree_walks(k, cand, n):
+    """With tables the lookup must give the tree walk's float32 answer exactly, and eq. 4 (from
+    cKDTree) within EPS; both the certified and the fall-back path must have run."""
+    world = blobs(99 + n, n)
+    rng = np.random.default_rng(k + cand)
+    tab = medium(world, neighbors=k, candidates=cand).density
+    tree = medium(world, neighbors=k, candidates=0).density
+    assert tab.candidates == min(cand, n) and tree.candidates == 0 and tab.table_cells > 0
+    pts = table_points(rng, tab, world)
+    got = traced_eval(tab, pts)
+    np.testing.assert_array_equal(got, traced_eval(tree, pts))
+    err = got - eq4_reference(world, pts, k, tab.k2, tab.w1)
+    assert np.abs(err).max() <= EPS and err.max() <= ROUND
+    # Which path answered: the certificate's verdict per lane (lanes in cells with a table).
+    q = P3(pts)
+    idx, inside = tab.grid.cell_index(q)
+    radius = tab.grid.search_radius(idx)
+    has = inside & (radius > 0) & mi.Bool(tab.table.slot_np[np.asarray(idx)] != 0xFFFFFFFF)
+    ok = np.asarray(tab.table.knn(q, idx, radius, has)[0])
+    share = ok.sum() / max(1, np.asarray(has).sum())
+    assert share > 0.3, share  # the tables answer most lookups in their cells
+    if n > cand:
+        assert share < 1.0, share  # and the certificate does refuse some (corners, K = k)
+
+
+def test_candidates_default_and_memory(gas):
+    d = medium(gas).density
+    assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 4
+    assert medium(gas, neighbors=50).density.candidates == 50  # at least neighbors
+    assert medium(gas, neighbors=64).density.candidates == 0  # tables hold at most 63
+
+
+# -- 3. majorant and thinning ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("k, k2, w1", [(8, 30.0, 0.5), (3, 60.0, 0.2), (1, 30.0, 0.5)])
+def test_majorant_bounds_density(gas, k, k2, w1):
+    scale = 17.0
+    med = medium(gas, neighbors=k, k2=k2, w1=w1, scale=scale)
+    rng = np.random.default_rng(11)
+    pts = np.concatenate([box_points(rng, med.density.bbox, 200_000), gas])
+    ref = eq4_reference(gas, pts, k, k2, w1)
+    majorant = np.asarray(med.get_majorant(mi.MediumInteraction3f())).ravel()
+    assert np.all(majorant >= scale * ref.max() * (1 - ROUND)), (majorant, scale * ref.max())
+    assert float(med.majorant[0]) == pytest.approx(scale * med.density.max_bound, rel=1e-6)
+    ub = np.asarray(med.density.upper_bound(P3(pts)), np.float64)
+    # The grid is stored as float32: allow its rounding (relative 6e-8) and nothing more.
+    worst = np.argmin(ub - ref * (1 - ROUND))
+    assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
+
+
+def test_thinned_lookup_is_unbiased_and_bounded(gas):
+    """eval_thinned (what volpath sees) searches in a fraction q = U/max of lookups and returns
+    rho/q there: its mean over many random points must equal the exact mean, each value within
+    [0, max_bound], and far fewer points may search. Tolerance: 4 standard errors of the mean of
+    the difference, estimated from the same samples (the check fails for a 10% scale error)."""
+    med = medium(gas)
+    dens = med.density
+    rng = np.random.default_rng(5)
+    # points near the gas, where the bound is between negligible and the maximum
+    pts = (np.repeat(gas, 200, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 200, 3))).astype(np.float32)
+    exact = dens.eval_numpy(pts).astype(np.float64)
+    thin = np.asarray(dens.eval_thinned(P3(pts)), np.float64)
+    assert thin.min() >= 0.0 and thin.max() <= dens.max_bound * (1 + 1e-6)
+    diff = thin - exact
+    se = diff.std() / np.sqrt(len(diff))
+    assert abs(diff.mean()) < 4 * se, (diff.mean(), se)
+    assert abs(0.9 * thin.mean() - exact.mean()) > 4 * se  # the test has power
+    box = box_points(rng, dens.bbox, 100_000)  # where tracking's tentative collisions fall
+    q = np.asarray(dens.upper_bound(P3(box)), np.float64) / dens.max_bound
+    assert q.mean() < 0.25, q.mean()  # most tentative collisions do not search
+
+
+def test_thinned_lookup_takes_the_callers_random_numbers(gas):
+    """With ``sample`` given (an integrator's sampler), thinning decides by it, not the hash:
+    u = 0 always searches (rho / q), u = 1 never does, and uniform u is unbiased as above."""
+    med = medium(gas, scale=3.0)
+    dens = med.density
+    rng = np.random.default_rng(6)
+    pts = (np.repeat(gas, 100, axis=0) + rng.normal(scale=0.05, size=(len(gas) * 100, 3))).astype(np.float32)
+    p = P3(pts)
+    exact = dens.eval_numpy(pts).astype(np.float64)
+    q = np.minimum(np.asarray(dens.upper_bound(p), np.float64) / dens.max_bound, 1.0)
+    zeros, ones = mi.Float(np.zeros(len(pts), np.float32)), mi.Float(np.ones(len(pts), np.float32))
+    always = np.asarray(dens.eval_thinned(p, sample=zeros), np.float64)
+    np.testing.assert_allclose(always[q > 0] * q[q > 0], exact[q > 0], rtol=1e-5, atol=1e-7)
+    assert np.all(np.asarray(dens.eval_thinned(p, sample=ones)) == 0.0)
+    u = mi.Float(rng.random(len(pts)).astype(np.float32))
+    thin = np.asarray(med.sigma_t(p, thinned=True, sample=u), np.float64) / 3.0
+    diff = thin - exact
+    assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(len(diff)), diff.mean()
+    # The reference lookups never thin: sigma_t(thinned=True) is then the exact value.
+    ref = medium(gas, scale=3.0, lookup="exact")
+    np.testing.assert_array_equal(np.asarray(ref.sigma_t(p, thinned=True, sample=ones)),
+                                  np.asarray(ref.sigma_t(p)))
