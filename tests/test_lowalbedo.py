@@ -21,52 +21,15 @@ from scipy.spatial import cKDTree
 
 import pm_medium
 from pm_medium.integrators.lowalbedo import sigmoid_transmittance
-from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, render_checked, statistics
 
+from helpers import (T4, blobs, box_bounds, constant_emitter, directional_emitter, eq4, film,
+                     independent, look_at, medium, null_cube, orthographic, perspective, rgb)
+from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
-def T4():
-    return mi.ScalarTransform4f()
+pytestmark = pytest.mark.usefixtures("registered")
 
 
 # -- helpers ---------------------------------------------------------------------------------------
-
-def blobs(seed, n, k=3, sigma=0.08, spread=0.2):
-    """``n`` particles in ``k`` Gaussian blobs centred in [-spread, spread]^3, clipped to [-0.5, 0.5]^3."""
-    rng = np.random.default_rng(seed)
-    centres = rng.uniform(-spread, spread, (k, 3))
-    pts = centres[rng.integers(0, k, n)] + rng.normal(0.0, sigma, (n, 3))
-    return np.clip(pts, -0.5, 0.5).astype(np.float32)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def registered(mitsuba_variant):
-    pm_medium.register()
-
-
-def film(w, h=None, pixel_format="rgb"):
-    return {"type": "hdrfilm", "width": w, "height": h or w, "pixel_format": pixel_format,
-            "rfilter": {"type": "box"}}
-
-
-def perspective(origin, target, res, spp, fov=30.0, h=None, **extra):
-    return {"type": "perspective", "fov": fov, "film": film(res, h),
-            "to_world": T4().look_at(origin=origin, target=target, up=[0, 1, 0]),
-            "sampler": {"type": "independent", "sample_count": spp}, **extra}
-
-
-def orthographic(origin, target, half, res, spp):
-    """Parallel rays along target - origin; the film covers [-half, half]^2 around the axis."""
-    return {"type": "orthographic", "film": film(res),
-            "to_world": T4().look_at(origin=origin, target=target, up=[0, 1, 0]) @ T4().scale([half, half, 1]),
-            "sampler": {"type": "independent", "sample_count": spp}}
-
-
-def null_cube(interior="gas", to_world=None):
-    d = {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": interior}}
-    if to_world is not None:
-        d["to_world"] = to_world
-    return d
-
 
 def slab(o, d, lo, hi):
     """Ray/box slab test on (M, 3) rays: (t_near, t_far); hit where t_near <= t_far."""
@@ -90,14 +53,10 @@ def sensor_rays(sensor, res, sub=3):
     return o, d
 
 
-def box_of(medium, pad=0.0):
-    return (np.asarray(medium.bbox.min, np.float64) - pad, np.asarray(medium.bbox.max, np.float64) + pad)
-
-
 # -- 1. beer mode against volpath (max_depth = 2: single scattering) ------------------------------
 
 BEER_RES, VP_SPP, LA_SPP = 16, 256, 16
-BEER_GAS = dict(seed=1, n=1500)
+BEER_GAS = dict(seed=1, n=1500, k=3, sigma=0.08, spread=0.2, clip=0.5)
 BEER_SCALE, BEER_ALBEDO = 15.0, 0.8
 
 
@@ -105,9 +64,8 @@ def sun_scene(nested, spp, scale=BEER_SCALE, gas=None, res=BEER_RES):
     """Camera outside; constant environment (seen through the gas) and a directional light."""
     return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
             "sensor": perspective([0, 0, 3], [0, 0, 0], res, spp, fov=28),
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.2}},
-            "sun": {"type": "directional", "direction": [0.5, -1, -0.5],
-                    "irradiance": {"type": "rgb", "value": 4.0}},
+            "env": constant_emitter(0.2),
+            "sun": directional_emitter([0.5, -1, -0.5], 4.0),
             "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS) if gas is None else gas,
                     "scale": scale, "albedo": BEER_ALBEDO},
             "cube": null_cube()}
@@ -117,15 +75,14 @@ def floor_scene(nested, spp, scale=BEER_SCALE):
     """A point light and a diffuse floor under the gas (shadowed by it), seen from above."""
     return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
             "sensor": perspective([0, 1.2, 3], [0, -0.3, 0], BEER_RES, spp, fov=40),
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.1}},
-            "light": {"type": "point", "position": [0.6, 1.8, 0.4],
-                      "intensity": {"type": "rgb", "value": 8.0}},
+            "env": constant_emitter(0.1),
+            "light": {"type": "point", "position": [0.6, 1.8, 0.4], "intensity": rgb(8.0)},
             "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": scale,
                     "albedo": BEER_ALBEDO},
             "cube": null_cube(),
             "floor": {"type": "rectangle",
                       "to_world": T4().translate([0, -1.05, 0]).rotate([1, 0, 0], -90).scale(2.5),
-                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}}}
+                      "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)}}}
 
 
 def beer(steps):
@@ -163,10 +120,7 @@ def beer_renders():
 
 def test_beer_noise_model(beer_renders):
     for name in ("volpath", "beer256", "floor_volpath", "floor_beer256"):
-        a, b = beer_renders[name]
-        frac, z_mean, rms = statistics(a, b)
-        assert frac <= MAX_FRAC and abs(z_mean) <= Z_MEAN, (name, frac, z_mean, rms)
-        assert 0.2 < rms < 1.5, (name, rms)
+        assert_seed_noise(*beer_renders[name], rms_low=0.2, label=(name,))
     m = combine(beer_renders["volpath"])[0]
     assert m.max() > 0.25 and m.min() < 0.17  # the gas both scatters light and attenuates the sky
 
@@ -213,7 +167,7 @@ def test_sigmoid_transmittance_bounds(k1, tau):
         assert got[1] < 1.0
 
 
-ZERO_GAS = dict(seed=11, n=600, k=2, sigma=0.05, spread=0.15)
+ZERO_GAS = dict(seed=11, n=600, k=2, sigma=0.05, spread=0.15, clip=0.5)
 BG = 0.5
 
 
@@ -223,9 +177,8 @@ def zero_scene(spp, integrator=None, gas=True, albedo=0.0, half=0.9, res=24, **g
     scene = {"type": "scene",
              "integrator": integrator or {"type": "lowalbedo"},
              "sensor": orthographic([0, 0, 3], [0, 0, 0], half, res, spp),
-             "env": {"type": "constant", "radiance": {"type": "rgb", "value": BG}},
-             "light": {"type": "point", "position": [1.5, 1.5, 1.5],
-                       "intensity": {"type": "rgb", "value": 5.0}}}
+             "env": constant_emitter(BG),
+             "light": {"type": "point", "position": [1.5, 1.5, 1.5], "intensity": rgb(5.0)}}
     if gas:
         scene["gas"] = {"type": "particlemap", "positions": blobs(**ZERO_GAS), "albedo": albedo,
                         "scale": 20.0, **gas_kw}
@@ -259,7 +212,7 @@ def test_no_particles_no_attenuation():
     med = scene.shapes()[0].interior_medium()
     lit = render_checked(scene, seed=2)[..., :3]
     o, d = sensor_rays(scene.sensors()[0], res, sub=3)
-    lo, hi = box_of(med, pad=1e-3)
+    lo, hi = box_bounds(med.bbox, pad=1e-3)
     tn, tf = slab(o, d, lo, hi)
     misses = np.all(tn > tf, axis=-1)
     assert 40 < misses.sum() < res * res - 100, misses.sum()
@@ -310,8 +263,7 @@ def ray_scene(integrator, spp=RAY_SPP, res=1, moment=True):
     return {"type": "scene",
             "integrator": {"type": "moment", "nested": integrator} if moment else integrator,
             "sensor": orthographic(RAY_ORIGIN.tolist(), RAY_TARGET.tolist(), 1e-5, res, spp),
-            "light": {"type": "point", "position": LIGHT_POS.tolist(),
-                      "intensity": {"type": "rgb", "value": LIGHT_I}},
+            "light": {"type": "point", "position": LIGHT_POS.tolist(), "intensity": rgb(LIGHT_I)},
             "gas": {"type": "particlemap", "positions": ray_gas(), "scale": RAY_SCALE,
                     "albedo": RAY_ALBEDO, "k2": RAY_K2, "w1": RAY_W1, "neighbors": RAY_NB},
             "cube": null_cube()}
@@ -335,8 +287,7 @@ class RayReference:
         self.s0, self.s1 = float(t0[0]), float(t1[0])
 
     def rho(self, pts):
-        d, _ = self.tree.query(pts, k=RAY_NB)
-        return RAY_W1 * np.exp(-RAY_K2 * d[:, 0]) + (1 - RAY_W1) * np.exp(-RAY_K2 * d[:, -1])
+        return eq4(self.tree, pts, RAY_NB, RAY_K2, RAY_W1)
 
     def light(self, p):
         w = LIGHT_POS - p
@@ -411,7 +362,7 @@ class RayReference:
 def ray_ref():
     scene = pm_medium.load_dict(ray_scene({"type": "lowalbedo"}, spp=1))
     med = scene.shapes()[0].interior_medium()
-    ref = RayReference(box_of(med))
+    ref = RayReference(box_bounds(med.bbox))
     # The film's rays are the one ray of the reference (to the 1e-5 footprint).
     ray, _ = scene.sensors()[0].sample_ray(0.0, 0.5, mi.Point2f([0.0, 0.5, 1.0], [0.0, 0.5, 1.0]),
                                            mi.Point2f(0.5, 0.5))
@@ -479,7 +430,7 @@ def degenerate_cases():
     plane = rng.uniform(-0.4, 0.4, (400, 3)).astype(np.float32)
     plane[:, 2] = 0.0  # all particles on the plane z = 0, facing the camera
     dup = np.repeat(np.array([[0.1, -0.1, 0.0]], np.float32), 50, axis=0)
-    g = blobs(7, 500)
+    g = blobs(7, 500, k=3, sigma=0.08, spread=0.2, clip=0.5)
     return {
         "single_particle": (np.array([[0.0, 0.0, 0.0]], np.float32), {"neighbors": 1}),
         "plane": (plane, {}),
@@ -496,9 +447,8 @@ def degenerate_scene(positions, mode, sensor, **gas_kw):
             "sensor": sensor,
             "gas": {"type": "particlemap", "positions": positions, "scale": 20.0, **gas_kw},
             "cube": null_cube(),
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.2}},
-            "sun": {"type": "directional", "direction": [0.2, -1, -0.4],
-                    "irradiance": {"type": "rgb", "value": 3.0}},
+            "env": constant_emitter(0.2),
+            "sun": directional_emitter([0.2, -1, -0.4], 3.0),
             "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
                       "to_world": T4().translate([0, -1.5, 0]).rotate([1, 0, 0], -90).scale(4)}}
 
@@ -537,9 +487,8 @@ def test_camera_inside_matches_volpath():
         return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
                 "sensor": perspective([0.05, 0.0, 0.25], [0, 0, -1], 8, spp, fov=60,
                                       medium={"type": "ref", "id": "gas"}),
-                "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.2}},
-                "sun": {"type": "directional", "direction": [0.5, -1, -0.5],
-                        "irradiance": {"type": "rgb", "value": 4.0}},
+                "env": constant_emitter(0.2),
+                "sun": directional_emitter([0.5, -1, -0.5], 4.0),
                 "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": 6.0,
                         "albedo": BEER_ALBEDO},
                 "cube": null_cube()}
@@ -555,16 +504,16 @@ def test_camera_inside_matches_volpath():
 def test_grazing_rays_finite(mode):
     """Single exact rays (radiancemeters) along the cube's top face, along its edge, along the
     medium box's top face and edge, and one straight through a particle."""
-    gas = blobs(7, 500)
-    med = pm_medium.load_dict({"type": "particlemap", "positions": gas})
-    lo, hi = box_of(med)
+    gas = blobs(7, 500, k=3, sigma=0.08, spread=0.2, clip=0.5)
+    med = medium(gas)
+    lo, hi = box_bounds(med.bbox)
     rays = [([-3.0, 1.0, 0.0], [1, 0, 0]), ([-3.0, 1.0, 1.0], [1, 0, 0]),
             ([-3.0, float(hi[1]), 0.0], [1, 0, 0]), ([-3.0, float(hi[1]), float(hi[2])], [1, 0, 0]),
             ([0.0, float(lo[1]), 3.0], [0, 0, -1]), ([*gas[0, :2].tolist(), 3.0], [0, 0, -1])]
     scene = degenerate_scene(gas, mode, perspective([0, 1, 3], [0, 1, 0], 8, 4, fov=40))
     for i, (o, d) in enumerate(rays):
         scene[f"meter{i}"] = {"type": "radiancemeter", "origin": o, "direction": d,
-                              "film": film(1), "sampler": {"type": "independent", "sample_count": 64}}
+                              "film": film(1), "sampler": independent(64)}
     scene = pm_medium.load_dict(scene)
     for i in range(len(scene.sensors())):
         img = render_checked(scene, sensor=i, seed=i)
@@ -640,23 +589,23 @@ BACK_L = 1.0
 
 
 def surf_gas():
-    return blobs(21, 800, k=2, sigma=0.06, spread=0.1)
+    return blobs(21, 800, k=2, sigma=0.06, spread=0.1, clip=0.5)
 
 
 def surf_scene(nested, spp, gas=True):
     scene = {"type": "scene", "integrator": {"type": "moment", "nested": nested},
              "sensor": perspective([0, 0.6, 3.4], [0, -0.45, 0], SURF_RES, spp, fov=50),
-             "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.05}},
+             "env": constant_emitter(0.05),
              "top": {"type": "rectangle",
                      "to_world": T4().translate(TOP["centre"].tolist()).rotate([1, 0, 0], 90).scale(TOP["half"]),
-                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 32.0}}},
+                     "emitter": {"type": "area", "radiance": rgb(32.0)}},
              "back": {"type": "rectangle",
                       "to_world": T4().translate(BACK["centre"].tolist()).scale([*BACK["half"], 1]),
-                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
-                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": BACK_L}}},
+                      "bsdf": {"type": "diffuse", "reflectance": rgb(0.0)},
+                      "emitter": {"type": "area", "radiance": rgb(BACK_L)}},
              "floor": {"type": "rectangle",
                        "to_world": T4().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(3),
-                       "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}}}
+                       "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)}}}
     if gas:
         scene["gas"] = {"type": "particlemap", "positions": surf_gas(), "scale": 20.0, "albedo": 0.3}
         scene["cube"] = null_cube(to_world=T4().scale(0.75))
@@ -743,7 +692,7 @@ def surf_renders():
     la = pm_medium.load_dict(surf_scene(integ, 32))
     di = pm_medium.load_dict(surf_scene({"type": "direct"}, 128, gas=False))
     med = next(s.interior_medium() for s in la.shapes() if s.interior_medium() is not None)
-    masks = surf_masks(la.sensors()[0], box_of(med))
+    masks = surf_masks(la.sensors()[0], box_bounds(med.bbox))
     return (combine([moments(la, s, 32) for s in (1, 2)]),
             combine([moments(di, s, 128) for s in (3, 4)]), masks)
 
@@ -779,13 +728,12 @@ def two_media_scene(which, mode, spp):
     scene = {"type": "scene", "integrator": {"type": "moment", "nested": {
                  "type": "lowalbedo", "attenuation": mode, "steps": 32, "k1": 0.1, "tau": 1.5}},
              "sensor": perspective([0, 0, 4], [0, 0, 0], 32, spp, fov=45, h=16),
-             "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.1}},
-             "sun": {"type": "directional", "direction": [0.5, -1, -0.5],
-                     "irradiance": {"type": "rgb", "value": 4.0}}}
+             "env": constant_emitter(0.1),
+             "sun": directional_emitter([0.5, -1, -0.5], 4.0)}
     for name, x, seed in (("left", -0.8, 31), ("right", 0.8, 32)):
         if name in which:
             scene[name] = {"type": "particlemap", "scale": 20.0, "albedo": 0.8,
-                           "positions": blobs(seed, 600, k=2, sigma=0.05, spread=0.15) * 1.2
+                           "positions": blobs(seed, 600, k=2, sigma=0.05, spread=0.15, clip=0.5) * 1.2
                            + np.float32([x, 0, 0])}
             scene[name + "_cube"] = null_cube(name, T4().translate([x, 0, 0]).scale(0.6))
     return pm_medium.load_dict(scene)
@@ -844,40 +792,37 @@ def test_good_parameters(extra):
 
 # -- 9. another variant ----------------------------------------------------------------------------------
 
-MONO_SCRIPT = r"""
-import json, sys
-import mitsuba as mi
-mi.set_variant("llvm_ad_mono")
-sys.path.insert(0, sys.argv[1])
-import numpy as np, pm_medium
-from test_lowalbedo import sun_scene
-pm_medium.register()
-out = {}
-for mode in ("sigmoid", "beer"):
-    scene = sun_scene(None, 64, res=8)
-    scene["integrator"] = {"type": "lowalbedo", "attenuation": mode, "steps": 32}
-    img = np.asarray(mi.render(pm_medium.load_dict(scene), seed=1), np.float64)
-    out[mode] = img.mean(-1).tolist()
-print("RESULT " + json.dumps(out))
-"""
-
-
-def mono_rgb_renders(modes=("sigmoid", "beer")):
+def variant_renders():
+    """Both attenuation modes on the 8x8 sun scene (64 spp, 32 steps, seed 1) in the current
+    variant: mode -> the (8, 8) image's mean over its channels."""
     out = {}
-    for mode in modes:
+    for mode in ("sigmoid", "beer"):
         scene = sun_scene(None, 64, res=8)
         scene["integrator"] = {"type": "lowalbedo", "attenuation": mode, "steps": 32}
         out[mode] = render_checked(pm_medium.load_dict(scene), seed=1).mean(-1)
     return out
 
 
-def check_mono_against_rgb(mono, rgb):
-    for mode in rgb:
+MONO_SCRIPT = r"""
+import json, sys
+import mitsuba as mi
+mi.set_variant("llvm_ad_mono")
+sys.path.insert(0, sys.argv[1])
+import pm_medium
+from test_lowalbedo import variant_renders
+pm_medium.register()
+print("RESULT " + json.dumps({mode: img.tolist() for mode, img in variant_renders().items()}))
+"""
+
+
+def check_mono_against_rgb(mono, rgb_imgs):
+    for mode in rgb_imgs:
         m = np.asarray(mono[mode], np.float64)
         assert np.all(np.isfinite(m)), mode
-        assert m.shape == rgb[mode].shape == (8, 8)
+        assert m.shape == rgb_imgs[mode].shape == (8, 8)
         # Grey scene, same seed: measured identical to float rounding (rel. 1e-7).
-        assert np.abs(m - rgb[mode]).max() <= 1e-4 * rgb[mode].max(), (mode, np.abs(m - rgb[mode]).max())
+        assert np.abs(m - rgb_imgs[mode]).max() <= 1e-4 * rgb_imgs[mode].max(), (
+            mode, np.abs(m - rgb_imgs[mode]).max())
 
 
 def test_mono_variant_fresh_process():
@@ -892,7 +837,7 @@ def test_mono_variant_fresh_process():
                        text=True, timeout=300, cwd=here.parent)
     assert r.returncode == 0, r.stderr[-3000:]
     mono = json.loads(r.stdout.rsplit("RESULT ", 1)[1])  # after any coloured log lines
-    check_mono_against_rgb(mono, mono_rgb_renders())
+    check_mono_against_rgb(mono, variant_renders())
 
 
 def test_mono_variant_after_rgb():
@@ -907,19 +852,15 @@ def test_mono_variant_after_rgb():
     a plain mi.BoundingBox3f(...).ray_intersect(mi.Ray3f(...)) in mono after rgb fails the same
     way. In a fresh process mono works (test_mono_variant_fresh_process).
     """
-    rgb = mono_rgb_renders()
-    mono = {}
+    rgb_imgs = variant_renders()
     try:
         mi.set_variant("llvm_ad_mono")
         pm_medium.register()
-        for mode in ("sigmoid", "beer"):
-            scene = sun_scene(None, 64, res=8)
-            scene["integrator"] = {"type": "lowalbedo", "attenuation": mode, "steps": 32}
-            mono[mode] = render_checked(pm_medium.load_dict(scene), seed=1).mean(-1)
+        mono = variant_renders()
     finally:
         mi.set_variant("llvm_ad_rgb")
         pm_medium.register()
-    check_mono_against_rgb(mono, rgb)
+    check_mono_against_rgb(mono, rgb_imgs)
     assert mi.variant() == "llvm_ad_rgb"
 
 
@@ -938,9 +879,9 @@ EMITTERS = {
 def emitter_dict(name):
     e = dict(EMITTERS[name])
     if name == "spot":
-        e["to_world"] = T4().look_at(origin=[1.5, 2.0, 1.0], target=[0, 0, 0], up=[0, 1, 0])
+        e["to_world"] = look_at([1.5, 2.0, 1.0], [0, 0, 0])
     if name == "area":
-        e["to_world"] = T4().look_at(origin=[0.5, 2.0, 0.5], target=[0, 0, 0], up=[0, 0, 1])
+        e["to_world"] = look_at([0.5, 2.0, 0.5], [0, 0, 0], up=[0, 0, 1])
     if name == "envmap":  # a small HDR sky: brighter above the horizon
         sky = np.ones((8, 16, 3), np.float32) * 0.2
         sky[:4] = 2.0
@@ -956,16 +897,13 @@ def test_every_emitter_lights_the_gas(name, mode):
     Measured (4x4 centre pixels, 64 spp): the lit gas is 0.033 (point, beer) to 1.78 (envmap,
     sigmoid) against 0 for the light-only emitters and about half for the background-filling
     ones, so the margin (0.01 + 20% of the dark value) fails only if the gas is not lit."""
-    gas = blobs(21, 1500)
+    gas = blobs(21, 1500, k=3, sigma=0.08, spread=0.2, clip=0.5)
     imgs = []
     for albedo in (0.0, 0.9):
         scene = pm_medium.load_dict({
             "type": "scene",
             "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
-            "sensor": {"type": "perspective", "fov": 35,
-                       "to_world": T4().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
-                       "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}},
-                       "sampler": {"type": "independent", "sample_count": 64}},
+            "sensor": perspective([0, 0, 3], [0, 0, 0], 12, 64, fov=35),
             "light": emitter_dict(name),
             "box": {"type": "cube", "to_world": T4().scale(0.9), "bsdf": {"type": "null"},
                     "interior": {"type": "particlemap", "positions": gas, "scale": 10.0,
