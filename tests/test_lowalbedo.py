@@ -1,14 +1,19 @@
-"""Tests for the ``lowalbedo`` integrator against references we did not write.
+"""Tests for the ``lowalbedo`` integrator (pm_medium.integrators.lowalbedo) against references we
+did not write.
 
 * ``beer`` mode: Mitsuba's own ``volpath`` (max_depth=2: single scattering), per-pixel variances
-  from Mitsuba's ``moment`` integrator wrapping each.
+  from Mitsuba's ``moment`` integrator wrapping each; also with the camera inside the gas.
 * The paper's factors (eq. 1-4, step 4a-c): a brute-force numpy evaluation of the same discrete
-  sum on one ray (cylinder counts over all particles, eq. 4 from ``scipy.spatial.cKDTree``).
+  sum on one ray (cylinder counts over all particles, eq. 4 from ``scipy.spatial.cKDTree``), and
+  convergence to it in steps and samples.
 * Surfaces: Mitsuba's ``direct`` integrator on the scene without the gas.
 * Properties of the sigmoid attenuation that hold exactly (no particles: no attenuation; never
   below exp(-tau)).
+* Degenerate gases and grazing rays (finite images), two media, every Mitsuba emitter type,
+  bad parameters, and llvm_ad_mono against llvm_ad_rgb.
 
-Every render in this file is checked to be finite.
+The particle sets are ``helpers.blobs(..., clip=0.5)``: inside the medium's unit cube. Every
+render in this file is checked to be finite.
 """
 from __future__ import annotations
 
@@ -29,7 +34,7 @@ from render_stats import agree, assert_seed_noise, combine, moments, render_chec
 pytestmark = pytest.mark.usefixtures("registered")
 
 
-# -- helpers ---------------------------------------------------------------------------------------
+# -- ray geometry ----------------------------------------------------------------------------------
 
 def slab(o, d, lo, hi):
     """Ray/box slab test on (M, 3) rays: (t_near, t_far); hit where t_near <= t_far."""
@@ -96,9 +101,8 @@ def beer(steps):
 #   * lowalbedo beer, 256 steps, 16 spp: its sample variance is tiny (one jitter per segment;
 #     emitter selection and ratio tracking add little), so the variance floor (1e-4 per sample)
 #     sets its per-pixel standard error, 2.5e-3; seed vs seed z_mean -0.9 to 0.2, rms z 0.46-0.63.
-#   * volpath vs lowalbedo beer 256 steps: z_mean -0.4, -0.2, 2.1 (sun), 1.1, -0.1, -0.1 (floor,
-#     lowalbedo 64 spp); no pixel above z = 4. The remaining march bias at 256 steps is about one
-#     standard error (the fix proposed in test_single_ray_beer moves z_mean by 0.9).
+#   * volpath vs lowalbedo beer 256 steps, this fixture's seeds: z_mean -0.45 (sun), -0.75 (floor,
+#     lowalbedo 64 spp); no pixel above z = 4.
 #   * Power: volpath with the scale doubled against lowalbedo: image-mean z -13.6 to -15.3, 6-8% of
 #     pixels above z = 4 (asserted below as a disagreement).
 @pytest.fixture(scope="module")
@@ -137,11 +141,12 @@ def test_beer_detects_wrong_scale(beer_renders):
 
 
 def test_beer_matches_volpath_few_steps(beer_renders):
-    """A stratified march is consistent: at 16 steps its bias should still be below this noise.
+    """A stratified march is consistent: at 16 steps its bias is still below this noise.
 
-    Measured: z_mean +9.6 (lowalbedo's image mean 0.2017 against volpath's 0.2046: the in-scattered
-    light 1.4% of the image too dark). With the eye attenuation at march point i >= 1 computed
-    from the depth up to that point (the fix in test_single_ray_beer's docstring): z_mean -0.75.
+    Measured: z_mean -1.2 (lowalbedo's image mean 0.2051 against volpath's 0.2046). This is the
+    render-level check of the eye attenuation that test_single_ray_beer checks on one ray: with
+    each march point's optical depth taken one whole step too far (as the march once did), z_mean
+    was +9.6, the in-scattered light 1.4% of the image too dark.
     """
     a, b = combine(beer_renders["volpath"]), combine(beer_renders["beer16"])
     assert agree(a, b), statistics(a, b)
@@ -332,14 +337,14 @@ class RayReference:
         return g
 
     def beer(self, steps, m=256, shadow_points=128):
-        """Beer mode's discrete sum: eye depth up to each march point from the points before it
-        plus sigma_t at the point times its distance from its stratum's start; light attenuated
-        by exp(-optical depth to the box's exit), by a midpoint rule (ratio tracking, which the
-        integrator uses, is unbiased for it)."""
+        """Beer mode's discrete sum ("stratum"): eye depth up to each march point from the points
+        before it plus sigma_t at the point times its distance from its stratum's start; light
+        attenuated by exp(-optical depth to the box's exit), by a midpoint rule (ratio tracking,
+        which the integrator uses, is unbiased for it)."""
         xi = (np.arange(m) + 0.5) / m
         dt = (self.s1 - self.s0) / steps
         depth = np.zeros(m)
-        g = {"stratum": np.zeros(m), "as_coded": np.zeros(m)}
+        g = {"stratum": np.zeros(m), "step_beyond": np.zeros(m)}
         for i in range(steps):
             t = self.s0 + (i + xi) * dt
             p = self.o + t[:, None] * self.d
@@ -352,8 +357,9 @@ class RayReference:
             t_light = np.exp(-sig.sum(1) * dts)
             ls = LIGHT_I / dist ** 2 * t_light / (4 * np.pi) * RAY_ALBEDO * sigma_t * dt
             g["stratum"] += np.exp(-(depth + sigma_t * xi * dt)) * ls
-            # What lowalbedo.py computes: sigma_t * (t - t_prev), i.e. * dt for i >= 1.
-            g["as_coded"] += np.exp(-(depth + sigma_t * (xi if i == 0 else 1.0) * dt)) * ls
+            # The wrong depth a march once used, sigma_t * (t - t_prev) = sigma_t dt for i >= 1
+            # (one whole step beyond the point): test_single_ray_beer's message shows this sum.
+            g["step_beyond"] += np.exp(-(depth + sigma_t * (xi if i == 0 else 1.0) * dt)) * ls
             depth += sigma_t * dt
         return g
 
@@ -411,16 +417,18 @@ def test_single_ray_beer(ray_ref, steps):
     """Beer mode: the eye attenuation at march point t_i = t0 + (i + xi) dt must be
     exp(-(sum_{j<i} sigma_j dt + sigma_i xi dt)), the depth up to t_i.
 
-    BUG (lowalbedo.py, march, beer branch): it uses sigma_t * (t - t_prev), and t - t_prev is
-    dt, not xi * dt, for every point after the first: the depth one whole stratum beyond t_i.
-    steps=1 agrees; at steps=2 and 4 the pixel is half the reference (it matches the as-coded
-    sum instead, within 1 standard error).
+    Measured: z = 1.5, -0.87, -0.61 for steps 1, 2, 4. A march that takes sigma_t * (t - t_prev)
+    instead, the depth one whole step beyond t_i for every point after the first (as the beer
+    branch once did), gives the "step_beyond" sum: equal to the reference at steps=1, half of it
+    at 2 and 4, where the pixel is 52 and 80 standard errors from it. The failure message shows
+    that sum, so a return of that error is recognisable.
     """
     g = ray_ref.beer(steps)
     got, se = pixel_moments(pm_medium.load_dict(ray_scene(beer(steps))), seed=10 + steps)
-    ref, coded = g["stratum"].mean(), g["as_coded"].mean()
+    ref, beyond = g["stratum"].mean(), g["step_beyond"].mean()
     z = (got - ref) / se
-    assert abs(z) < 4.0, f"got {got:.6g}, reference {ref:.6g} (z = {z:.1f}); as-coded sum {coded:.6g}"
+    assert abs(z) < 4.0, (f"got {got:.6g}, reference {ref:.6g} (z = {z:.1f}); "
+                          f"one-step-beyond sum {beyond:.6g}")
 
 
 # -- 4. degenerate inputs: never NaN/Inf ------------------------------------------------------------
@@ -480,8 +488,9 @@ def test_camera_inside_matches_volpath():
     """Beer mode with the camera inside the gas (sensor medium): the march starts at the lens.
 
     Noise: 8x8, volpath 256 spp / lowalbedo 64 spp, two seeds each; the variance floor dominates
-    lowalbedo's per-pixel standard error (9e-4). Measured over four sets of seeds: z_mean 0.9 to
-    1.8 (0.2-1.0 with the beer fix of test_single_ray_beer), no pixel above z = 4.
+    lowalbedo's per-pixel standard error (9e-4). Measured with this test's seeds: z_mean 1.1, no
+    pixel above z = 4 (with the march's old one-step-beyond depth, see test_single_ray_beer, four
+    sets of seeds gave z_mean 0.9 to 1.8).
     """
     def scene(nested, spp):
         return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
@@ -841,16 +850,14 @@ def test_mono_variant_fresh_process():
 
 
 def test_mono_variant_after_rgb():
-    """Switching to llvm_ad_mono in a process that already rendered llvm_ad_rgb (as this test
-    session has), then back.
+    """Switching to llvm_ad_mono in a process that has already rendered llvm_ad_rgb, then back:
+    mono renders both modes and matches llvm_ad_rgb, and the session's variant is restored.
 
-    BUG: fails on mi.BoundingBox3f.ray_intersect (ParticleMapMedium._aabb, used by the
-    integrator's march/segment_transmittance and by the medium's intersect_aabb, so volpath fails
-    too): "ray_intersect(): incompatible function arguments ... Invoked with types:
-    mitsuba.BoundingBox3f, mitsuba.Ray3f". The llvm_ad_rgb and llvm_ad_mono variants share the
-    BoundingBox3f binding, whose ray_intersect takes the first-loaded variant's Ray3f only;
-    a plain mi.BoundingBox3f(...).ray_intersect(mi.Ray3f(...)) in mono after rgb fails the same
-    way. In a fresh process mono works (test_mono_variant_fresh_process).
+    A regression test for the variant switch: the two variants share Mitsuba's BoundingBox3f
+    binding, whose ray_intersect accepts only the first-loaded variant's Ray3f ("incompatible
+    function arguments"), so the medium's box test is its own slab test
+    (``ParticleMapMedium.ray_interval``, ``pm_medium.geometry.ray_box``), which this exercises
+    through the integrator's march and shadow rays.
     """
     rgb_imgs = variant_renders()
     try:
