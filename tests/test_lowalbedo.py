@@ -105,6 +105,7 @@ def beer(steps):
 #     lowalbedo 64 spp); no pixel above z = 4.
 #   * Power: volpath with the scale doubled against lowalbedo: image-mean z -13.6 to -15.3, 6-8% of
 #     pixels above z = 4 (asserted below as a disagreement).
+# Cost: 12 renders, 5-6 s on 2 cores; every test that uses them is marked slow.
 @pytest.fixture(scope="module")
 def beer_renders():
     vp = {"type": "volpath", "max_depth": 2}
@@ -122,6 +123,7 @@ def beer_renders():
     return out
 
 
+@pytest.mark.slow
 def test_beer_noise_model(beer_renders):
     for name in ("volpath", "beer256", "floor_volpath", "floor_beer256"):
         assert_seed_noise(*beer_renders[name], rms_low=0.2, label=(name,))
@@ -129,17 +131,20 @@ def test_beer_noise_model(beer_renders):
     assert m.max() > 0.25 and m.min() < 0.17  # the gas both scatters light and attenuates the sky
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", ["", "floor_"])
 def test_beer_matches_volpath(beer_renders, scene):
     a, b = combine(beer_renders[scene + "volpath"]), combine(beer_renders[scene + "beer256"])
     assert agree(a, b), statistics(a, b)
 
 
+@pytest.mark.slow
 def test_beer_detects_wrong_scale(beer_renders):
     a, b = combine(beer_renders["volpath_2x"]), combine(beer_renders["beer256"])
     assert not agree(a, b), statistics(a, b)
 
 
+@pytest.mark.slow
 def test_beer_matches_volpath_few_steps(beer_renders):
     """A stratified march is consistent: at 16 steps its bias is still below this noise.
 
@@ -394,7 +399,7 @@ def pixel_moments(scene, seed, spp=RAY_SPP):
 # [-0.85, 0.65] over the 6 cases; each wrong factor ("no_eye", ...) is off by |z| >= 26. The
 # reference's own error (a midpoint grid of 2048 jitters on a piecewise smooth g) is below
 # 1.8e-4 relative, < 0.02 standard errors (2048 against 8192 grid points).
-@pytest.mark.parametrize("steps", [1, 3, 8])
+@pytest.mark.parametrize("steps", [1, 3, pytest.param(8, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("k1", [0.01, 0.1])
 def test_single_ray_sigmoid(ray_ref, steps, k1):
     tau, radius = 1.5, 0.03
@@ -541,7 +546,7 @@ def ray_grid(steps, spp, seed):
 
 
 @pytest.fixture(scope="module")
-def ray_converged(ray_ref):
+def ray_converged(ray_ref):  # 2-2.5 s: its tests are marked slow
     """The ray's converged pixel: the numpy expectation (sigmoid mode's mean is the same at any
     step count, since each march point's count is exact), checked against a 64-step, 4096-spp
     render of it."""
@@ -561,11 +566,13 @@ def rmse(a, b):
 # three seeds: steps 2, 8, 32 at 64 spp: 0.016-0.018, 0.0017-0.0019, 2.3e-4-2.5e-4 (ratios
 # 6.9-10); spp 4, 16, 64 at 8 steps: 0.0069-0.0071, 0.0034-0.0035, 0.0018-0.0019 (ratios
 # 1.85-2.1, 1/sqrt(spp)). An RMSE over 256 pixels is uncertain by ~4.4%, a ratio of two by ~6%.
+@pytest.mark.slow
 def test_converges_with_steps_sigmoid(ray_converged):
     errs = [rmse(ray_grid(s, 64, seed=s), ray_converged) for s in (2, 8, 32)]
     assert errs[0] > 3 * errs[1] and errs[1] > 3 * errs[2], errs
 
 
+@pytest.mark.slow
 def test_converges_with_spp_sigmoid(ray_converged):
     errs = [rmse(ray_grid(8, s, seed=s + 1), ray_converged) for s in (4, 16, 64)]
     assert errs[0] > 1.5 * errs[1] and errs[1] > 1.5 * errs[2], errs
@@ -582,6 +589,7 @@ def conv_render_beer(steps, spp, seed):
 # references differ by RMSE 7.2e-4. Measured RMSE for 2, 8, 32 steps, three seeds: 0.0094-0.0114,
 # 0.0022, 0.0010-0.0012 (ratios 4.3-5.2 and 1.9-2.3; the last near the noise floor of ~7e-4).
 # At 16 spp the noise (~4e-3) hid the 8 -> 32 step gain and the ratio depended on the seed.
+@pytest.mark.slow
 def test_converges_with_steps_beer():
     ref = conv_render_beer(256, 256, seed=100)
     errs = [rmse(conv_render_beer(s, 256, seed=s), ref) for s in (2, 8, 32)]

@@ -59,6 +59,7 @@ def moment_scene(interior):
 #     it leaves room for noise. test_render_noise_model re-measures seed-vs-seed on every run.
 #   * Power: scale doubled gives image-mean z = -18 against the default (and against grid128);
 #     test_render_detects_wrong_scale asserts it is rejected.
+# Cost: 12 renders, 4-8 s on 2 cores; every test that uses them is marked slow.
 @pytest.fixture(scope="module")
 def renders(gas):
     base = {"type": "particlemap", "positions": gas, "scale": SCALE, "albedo": ALBEDO}
@@ -76,18 +77,21 @@ def renders(gas):
     return out
 
 
+@pytest.mark.slow
 def test_render_noise_model(renders):
     """Two seeds of one configuration pass the check: the variance estimate is not too small."""
     assert_seed_noise(*renders["default"], rms_low=0.3)
     assert combine(renders["default"])[0].mean() > 0.06  # the gas is visible above 0.05 background
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("other", ["exact", "nogrid", "naive", "grid128"])
 def test_render_agrees(renders, other):
     a, b = combine(renders["default"]), combine(renders[other])
     assert agree(a, b), statistics(a, b)
 
 
+@pytest.mark.slow
 def test_render_detects_wrong_scale(renders):
     a, b = combine(renders["default"]), combine(renders["double"])
     assert not agree(a, b), statistics(a, b)
