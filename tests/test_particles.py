@@ -1,4 +1,9 @@
-"""Tests for pm_medium.particles: format round trips, and a precise error for every kind of bad input."""
+"""Tests for pm_medium.particles: format round trips, and a precise error for every kind of bad input.
+
+* Round trips: files written by tools we did not write (numpy's ``save``/``savez``/``savetxt``,
+  ``plyfile`` in binary and ASCII) must load back bit for bit as (N, 3) float32.
+* Errors: each message names the file (or the in-memory source) and what is wrong with it.
+"""
 from __future__ import annotations
 
 import re
@@ -62,6 +67,20 @@ def assert_bits_equal(got, want):
 
 def message(excinfo) -> str:
     return str(excinfo.value)
+
+
+def load_error(path) -> str:
+    """The message of the ValueError that ``load_particles(path)`` must raise."""
+    with pytest.raises(ValueError) as e:
+        load_particles(path)
+    return message(e)
+
+
+def text_file_error(tmp_path, name, text):
+    """(path, message of load_particles' ValueError) for a file ``name`` holding ``text``."""
+    path = tmp_path / name
+    path.write_text(text)
+    return path, load_error(path)
 
 
 # -- round trips ---------------------------------------------------------------------------------------
@@ -146,9 +165,7 @@ def test_directory(tmp_path):
 def test_unknown_extension(tmp_path, fname, problem):
     path = tmp_path / fname
     path.write_text("1,2,3\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg and problem in msg
     for ext in SUPPORTED_EXTENSIONS:
         assert ext in msg
@@ -159,9 +176,7 @@ def test_unknown_extension(tmp_path, fname, problem):
 def test_wrong_shape_npy(tmp_path, shape):
     path = tmp_path / "shape.npy"
     np.save(path, np.zeros(shape, np.float32))
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg and str(shape) in msg and "(N, 3)" in msg
 
 
@@ -171,11 +186,8 @@ def test_transposed_hint():
 
 
 def test_wrong_shape_csv(tmp_path):
-    path = tmp_path / "four.csv"
-    path.write_text("1,2,3,4\n5,6,7,8\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "(2, 4)" in message(e) and "(N, 3)" in message(e)
+    path, msg = text_file_error(tmp_path, "four.csv", "1,2,3,4\n5,6,7,8\n")
+    assert str(path) in msg and "(2, 4)" in msg and "(N, 3)" in msg
 
 
 @pytest.mark.parametrize("fmt", ["npy", "npz", "ply-binary-le", "ply-ascii", "csv-header"])
@@ -183,9 +195,8 @@ def test_zero_particles(tmp_path, fmt):
     ext, write = WRITERS[fmt]
     path = tmp_path / f"empty{ext}"
     write(path, np.zeros((0, 3), np.float32))
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "zero particles" in message(e)
+    msg = load_error(path)
+    assert str(path) in msg and "zero particles" in msg
 
 
 def test_zero_particles_empty_csv(tmp_path):
@@ -205,9 +216,7 @@ def test_nan_and_inf(tmp_path, fmt):
     ext, write = WRITERS[fmt]
     path = tmp_path / f"bad{ext}"
     write(path, a)
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg
     assert "3 of 10 rows contain NaN or Inf" in msg
     assert "row 3: (1.5, nan, 2.0)" in msg
@@ -226,69 +235,49 @@ def test_float64_overflowing_float32(tmp_path):
     a[4] = [1.0, -1.0e39, 2.0]
     a[5] = [1.0e300, 0.0, 0.0]
     np.save(path, a)
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg and "too large for float32" in msg
     assert "2 of 6 rows" in msg and "row 4: (1.0, -1e+39, 2.0)" in msg
 
 
 def test_non_numeric_csv(tmp_path):
-    path = tmp_path / "typo.csv"
-    path.write_text("x,y,z\n1,2,3\n4,abc,6\n7,8,9\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    path, msg = text_file_error(tmp_path, "typo.csv", "x,y,z\n1,2,3\n4,abc,6\n7,8,9\n")
     assert str(path) in msg and "line 3, column 2" in msg and "'abc' is not a number" in msg
 
 
 def test_non_numeric_first_line_is_not_taken_for_a_header(tmp_path):
-    path = tmp_path / "typo1.csv"
-    path.write_text("1,2,oops\n4,5,6\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "line 1, column 3" in message(e) and "'oops'" in message(e)
+    path, msg = text_file_error(tmp_path, "typo1.csv", "1,2,oops\n4,5,6\n")
+    assert str(path) in msg and "line 1, column 3" in msg and "'oops'" in msg
 
 
 def test_second_header_line_is_an_error(tmp_path):
-    path = tmp_path / "twoheaders.csv"
-    path.write_text("x,y,z\npx,py,pz\n1,2,3\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "line 2, column 1" in message(e) and "'px'" in message(e)
+    path, msg = text_file_error(tmp_path, "twoheaders.csv", "x,y,z\npx,py,pz\n1,2,3\n")
+    assert str(path) in msg and "line 2, column 1" in msg and "'px'" in msg
 
 
 def test_csv_ragged_rows(tmp_path):
-    path = tmp_path / "ragged.csv"
-    path.write_text("1,2,3\n4,5,6\n7,8\n")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "line 3 has 2 columns" in message(e)
+    path, msg = text_file_error(tmp_path, "ragged.csv", "1,2,3\n4,5,6\n7,8\n")
+    assert str(path) in msg and "line 3 has 2 columns" in msg
 
 
 def test_npz_without_positions(tmp_path):
     path = tmp_path / "other.npz"
     np.savez(path, points=POINTS, colors=POINTS)
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg and "'positions'" in msg and "'points'" in msg and "'colors'" in msg
 
 
 def test_ply_without_vertex_element(tmp_path):
     path = tmp_path / "novertex.ply"
     write_ply(path, POINTS, element="point")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "no 'vertex' element" in message(e) and "'point'" in message(e)
+    msg = load_error(path)
+    assert str(path) in msg and "no 'vertex' element" in msg and "'point'" in msg
 
 
 def test_ply_vertex_without_z(tmp_path):
     path = tmp_path / "noz.ply"
     write_ply(path, POINTS, props=("x", "y", "w"))
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    msg = message(e)
+    msg = load_error(path)
     assert str(path) in msg and "lacks property z" in msg and "x, y, w" in msg
 
 
@@ -298,18 +287,16 @@ def test_ply_list_property(tmp_path):
     v["x"], v["y"] = 1.0, 2.0
     v["z"] = [np.array([1.0], "f4"), np.array([2.0, 3.0], "f4")]
     PlyData([PlyElement.describe(v, "vertex", val_types={"z": "f4"})]).write(str(path))
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and re.search(r"propert\w+ z must be scalar", message(e))
+    msg = load_error(path)
+    assert str(path) in msg and re.search(r"propert\w+ z must be scalar", msg)
 
 
 @pytest.mark.parametrize("ext", [".npy", ".npz", ".ply"])
 def test_corrupt_file(tmp_path, ext):
     path = tmp_path / f"garbage{ext}"
     path.write_bytes(b"this is not a particle file\x00\xff")
-    with pytest.raises(ValueError) as e:
-        load_particles(path)
-    assert str(path) in message(e) and "cannot" in message(e)
+    msg = load_error(path)
+    assert str(path) in msg and "cannot" in msg
 
 
 def test_npz_named_npy(tmp_path):
