@@ -33,8 +33,11 @@ def __getattr__(name):
     if name == "ParticleDensity":
         from .density import ParticleDensity
         return ParticleDensity
+    if name in ("voxelize", "Voxelization"):
+        from .tools import voxelise
+        return getattr(voxelise, name)
     raise AttributeError(f"module 'pm_medium' has no attribute {name!r}")
 
 
 __all__ = ["load_particles", "validate_positions", "ParticleMap", "ParticleDensity", "register",
-           "load_dict", "check_llvm", "require_variant"]
+           "load_dict", "check_llvm", "require_variant", "voxelize", "Voxelization"]

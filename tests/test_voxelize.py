@@ -1,0 +1,240 @@
+"""``pm_medium.voxelize`` and the ``.vol`` writer.
+
+The voxeliser is checked against eq. 4 evaluated from ``scipy.spatial.cKDTree`` (a reference we
+did not write) at cell centres computed here from Mitsuba's gridvolume convention; the .vol files
+against Mitsuba's own reader (``mi.VolumeGrid(path)``) and its ``gridvolume`` plugin loaded from
+a scene file.
+"""
+from __future__ import annotations
+
+import math
+
+import mitsuba as mi
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import pm_medium
+from pm_medium.tools.voxelise import grid_medium_dict, read_vol, voxelise, write_vol
+
+pytestmark = pytest.mark.usefixtures("registered")
+
+K, K2, W1 = 6, 35.0, 0.4
+EPS = 1e-4  # the density's documented cut-off: exact to within 1e-4 of the peak, never above
+
+
+def _particles(seed=7, n=1500):
+    """Two elongated blobs in a box that is far from a cube (so the axes cannot be confused)."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal([0.3, -0.1, 0.2], [0.25, 0.05, 0.1], (n // 2, 3))
+    b = rng.normal([-0.2, 0.1, -0.1], [0.08, 0.04, 0.15], (n - n // 2, 3))
+    return np.concatenate([a, b]).astype(np.float32)
+
+
+def _centres(bbox, res):
+    """World cell centres in (z, y, x) order: gridvolume's sample (i, j, k) sits at
+    min + (i + 0.5, j + 0.5, k + 0.5) * extents / res (written out here, not taken from the
+    package)."""
+    lo, hi = np.array(bbox.min, np.float64), np.array(bbox.max, np.float64)
+    axes = [lo[a] + (np.arange(res[a]) + 0.5) * (hi[a] - lo[a]) / res[a] for a in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    return np.stack([x, y, z], -1).reshape(-1, 3)
+
+
+def _eq4(pts, q):
+    d, _ = cKDTree(pts.astype(np.float64)).query(q, k=K)
+    return W1 * np.exp(-K2 * d[:, 0]) + (1 - W1) * np.exp(-K2 * d[:, -1])
+
+
+@pytest.fixture(scope="module")
+def pts():
+    return _particles()
+
+
+@pytest.fixture(scope="module")
+def medium(pts, registered):
+    return pm_medium.load_dict({"type": "particlemap", "positions": pts, "neighbors": K,
+                                "k2": K2, "w1": W1, "scale": 12.5,
+                                "albedo": {"type": "rgb", "value": [0.9, 0.7, 0.5]}})
+
+
+def test_matches_ckdtree_eq4_at_cell_centres_non_cubic(pts):
+    res = (23, 9, 14)  # (x, y, z), none equal, none in proportion to the box
+    v = pm_medium.voxelize(pts, res, neighbors=K, k2=K2, w1=W1)
+    assert v.grid.shape == (14, 9, 23) and v.grid.dtype == np.float32
+    assert v.resolution == res and v.cells == 23 * 9 * 14
+    # The medium's box: the particles' bounds padded by R = ln(1/eps) / k2 (float32 rounding).
+    pad = math.log(1 / EPS) / K2
+    np.testing.assert_allclose(np.array(v.bbox.min), pts.min(0) - pad, atol=1e-5)
+    np.testing.assert_allclose(np.array(v.bbox.max), pts.max(0) + pad, atol=1e-5)
+    ref = _eq4(pts, _centres(v.bbox, res)).reshape(v.grid.shape)
+    err = ref - v.grid
+    # Never above eq. 4 (beyond float32 rounding of values <= 1), never more than eps below.
+    assert err.min() > -2e-6 and err.max() <= EPS + 2e-6
+    assert ref.max() > 0.3 and np.mean(np.abs(err)) < 1e-5  # a real signal, mostly exact
+
+
+def test_int_resolution_is_the_longest_axis(pts):
+    v = pm_medium.voxelize(pts, 20, neighbors=K, k2=K2, w1=W1)
+    ext = np.array(v.bbox.extents(), np.float64)
+    assert v.resolution[int(np.argmax(ext))] == 20
+    assert v.resolution == tuple(math.ceil(20 * e / ext.max()) for e in ext)
+    assert len(set(v.resolution)) == 3  # the box is not a cube: three different counts
+
+
+def test_medium_and_array_agree_and_memory_figures(pts, medium):
+    vm = pm_medium.voxelize(medium, (12, 7, 9))
+    va = pm_medium.voxelize(pts, (12, 7, 9), neighbors=K, k2=K2, w1=W1)
+    np.testing.assert_array_equal(vm.grid, va.grid)  # same eq. 4, same box, same cells
+    assert (vm.neighbors, vm.k2, vm.w1) == (K, K2, W1)
+    assert vm.scale == 12.5 and vm.albedo == pytest.approx((0.9, 0.7, 0.5))
+    assert va.scale is None and va.albedo is None
+    assert vm.nbytes == 4 * 12 * 7 * 9 == vm.grid.nbytes
+    assert vm.particles == len(pts) and vm.particle_map_nbytes == medium.particle_map.nbytes
+    assert vm.particle_map_nbytes == 40 * len(pts)  # 40 B per particle (README)
+    assert vm.medium_nbytes == medium.nbytes
+    assert vm.seconds > 0 and va.build_seconds > 0 and vm.build_seconds == 0
+    # The older call returns the same grid.
+    grid, bbox, secs = voxelise(medium.density, (12, 7, 9))
+    np.testing.assert_array_equal(grid, vm.grid)
+    assert secs > 0 and list(bbox.min) == list(vm.bbox.min)
+    assert "12x7x9 cells" in vm.summary() and "MiB" in vm.summary()
+
+
+def test_gridvolume_puts_samples_at_the_cell_centres(medium):
+    """Mitsuba's own gridvolume, placed as grid_medium_dict places it, returns the grid's values
+    at our cell centres and trilinear blends between them: the convention matches."""
+    v = pm_medium.voxelize(medium, (10, 6, 8))
+    d = v.medium_dict()["sigma_t"]
+    vol = mi.load_dict(d)
+    c = _centres(v.bbox, v.resolution)
+    si = mi.SurfaceInteraction3f()
+    si.p = mi.Point3f(*(c[:, a].astype(np.float32) for a in range(3)))
+    got = np.asarray(vol.eval(si))[0].reshape(v.grid.shape)
+    np.testing.assert_allclose(got, v.grid, atol=2e-6)
+    # Half-way between two neighbours along x: their mean.
+    i, j, k = 3, 2, 4
+    lo, ext = np.array(v.bbox.min), np.array(v.bbox.extents())
+    p = lo + (np.array([i + 1.0, j + 0.5, k + 0.5])) * ext / np.array(v.resolution)
+    si.p = mi.Point3f(*(float(x) for x in p))
+    mid = float(np.asarray(vol.eval(si))[0][0])
+    assert mid == pytest.approx(0.5 * (v.grid[k, j, i] + v.grid[k, j, i + 1]), abs=2e-6)
+
+
+def test_progress_bar(pts, capsys):
+    pm_medium.voxelize(pts, (16, 8, 8), neighbors=K, k2=K2, w1=W1, progress=True, chunk=128)
+    err = capsys.readouterr().err
+    assert "voxelize" in err and "100%" in err and "cell" in err
+    pm_medium.voxelize(pts, (16, 8, 8), neighbors=K, k2=K2, w1=W1, progress=False, chunk=128)
+    assert capsys.readouterr().err == ""
+
+
+def test_exported_lazily():
+    assert "voxelize" in pm_medium.__all__ and "Voxelization" in pm_medium.__all__
+    assert pm_medium.voxelize.__module__ == "pm_medium.tools.voxelise"
+
+
+def test_bad_arguments_are_named(pts, medium, tmp_path):
+    with pytest.raises(ValueError, match="missing neighbors, k2, w1.*k2=30"):
+        pm_medium.voxelize(pts, 8)
+    with pytest.raises(ValueError, match="missing w1"):
+        pm_medium.voxelize(pts, 8, neighbors=8, k2=30)
+    with pytest.raises(ValueError, match="k2 given, but the medium brings its own"):
+        pm_medium.voxelize(medium, 8, k2=10)
+    for bad in (0, -3, 5000, 2.5, True, (4, 4), (4, 0, 4), "8"):
+        with pytest.raises(ValueError, match="resolution="):
+            pm_medium.voxelize(medium, bad)
+    with pytest.raises(ValueError, match="'k2' = -1"):
+        pm_medium.voxelize(pts, 8, neighbors=8, k2=-1, w1=0.5)
+    with pytest.raises(ValueError, match="'neighbors' = 0"):
+        pm_medium.voxelize(pts, 8, neighbors=0, k2=30, w1=0.5)
+    with pytest.raises(ValueError, match="'w1' = 2"):
+        pm_medium.voxelize(pts, 8, neighbors=8, k2=30, w1=2)
+    with pytest.raises(ValueError, match="bbox="):
+        pm_medium.voxelize(medium, 8, bbox=([0, 0, 0], [1, -1, 1]))
+    np.save(tmp_path / "p.npy", pts)  # a file path works like the array
+    v = pm_medium.voxelize(tmp_path / "p.npy", (5, 4, 3), neighbors=K, k2=K2, w1=W1)
+    assert v.grid.shape == (3, 4, 5) and v.source.endswith("p.npy")
+
+
+# -- .vol files --------------------------------------------------------------------------------
+
+def _grid(seed=0, shape=(5, 7, 11)):
+    rng = np.random.default_rng(seed)
+    g = rng.random(shape, dtype=np.float32)
+    g.flat[:4] = [0.0, 1e-30, 3.4e38, -2.5]  # edge values survive bit for bit
+    return g
+
+
+BOX = ([-1.5, 0.25, 2.0], [0.5, 1.0, 7.0])  # (min, max), as write_vol takes it
+
+
+def test_vol_round_trip_through_volumegrid(tmp_path):
+    g = _grid()
+    path = write_vol(tmp_path / "g.vol", g, BOX)
+    vg = mi.VolumeGrid(str(path))
+    assert list(vg.size()) == [11, 7, 5] and vg.channel_count() == 1
+    np.testing.assert_array_equal(np.array(vg), g)  # one channel: (z, y, x)
+    back, (lo, hi) = read_vol(path)
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, g)
+    np.testing.assert_array_equal(lo, [-1.5, 0.25, 2.0])
+    np.testing.assert_array_equal(hi, [0.5, 1.0, 7.0])
+    # Mitsuba's own writer gives back our file byte for byte (header with its box included),
+    # and writes a grid made in memory (over the unit cube) exactly as write_vol does.
+    vg.write(str(tmp_path / "theirs.vol"))
+    assert (tmp_path / "theirs.vol").read_bytes() == path.read_bytes()
+    mi.VolumeGrid(g).write(str(tmp_path / "unit_theirs.vol"))
+    ours = write_vol(tmp_path / "unit_ours.vol", g, ([0, 0, 0], [1, 1, 1]))
+    assert (tmp_path / "unit_theirs.vol").read_bytes() == ours.read_bytes()
+    # Several channels: interleaved per cell, as Mitsuba reads them.
+    g3 = np.random.default_rng(1).random((3, 4, 2, 3), dtype=np.float32)
+    vg3 = mi.VolumeGrid(str(write_vol(tmp_path / "g3.vol", g3, BOX)))
+    assert vg3.channel_count() == 3
+    np.testing.assert_array_equal(np.array(vg3), g3)
+    assert not list(tmp_path.glob(".*tmp"))  # the atomic write leaves nothing behind
+
+
+def test_vol_round_trip_through_a_scene_file(tmp_path):
+    g = _grid(3, (4, 6, 9))
+    write_vol(tmp_path / "g.vol", g, BOX)
+    (tmp_path / "s.xml").write_text("""<scene version="3.0.0">
+        <medium type="heterogeneous" id="smoke">
+            <volume name="sigma_t" type="gridvolume">
+                <string name="filename" value="g.vol"/>
+                <string name="filter_type" value="nearest"/>
+            </volume>
+        </medium>
+        <shape type="cube"><bsdf type="null"/><ref name="interior" id="smoke"/></shape>
+    </scene>""")
+    scene = mi.load_file(str(tmp_path / "s.xml"))
+    params = mi.traverse(scene)
+    names = params.keys()
+    (key,) = [k for k in names if k.endswith("sigma_t.data")]
+    data = np.array(params[key])
+    assert data.shape == (4, 6, 9, 1)
+    np.testing.assert_array_equal(data[..., 0], g)
+
+
+def test_vol_writer_refuses_bad_grids(tmp_path):
+    with pytest.raises(ValueError, match="non-finite"):
+        write_vol(tmp_path / "a.vol", np.full((2, 2, 2), np.nan), BOX)
+    with pytest.raises(ValueError, match=r"\(z, y, x\)"):
+        write_vol(tmp_path / "a.vol", np.zeros((2, 2)), BOX)
+    with pytest.raises(ValueError, match="max > min"):
+        write_vol(tmp_path / "a.vol", np.zeros((2, 2, 2)), ([0, 0, 0], [1, 0, 1]))
+    assert not (tmp_path / "a.vol").exists()
+    (tmp_path / "x.vol").write_bytes(b"VOL\x03" + bytes(10))
+    with pytest.raises(ValueError, match="x.vol"):
+        read_vol(tmp_path / "x.vol")
+
+
+def test_grid_medium_dict_from_voxelization_renders(medium):
+    """The Voxelization's medium dict carries the medium's scale and albedo into Mitsuba."""
+    v = pm_medium.voxelize(medium, 8)
+    d = v.medium_dict()
+    assert d["scale"] == 12.5 and d["albedo"]["value"] == pytest.approx([0.9, 0.7, 0.5])
+    het = mi.load_dict(d)
+    assert "heterogeneous" in str(het).lower()
+    ref = grid_medium_dict(v.grid, v.bbox, 12.5, v.albedo)
+    assert ref["scale"] == d["scale"]
