@@ -168,3 +168,107 @@ def test_demo_describes_particle_maps(capsys, mitsuba_variant):
     assert demo.main(["--no-render", "-m", mitsuba_variant, str(ROOT / "scenes" / "eg99.npy")]) == 0
     out = capsys.readouterr().out
     assert "8200 particles" in out and "B/particle" in out and "build" in out
+
+
+# -- pm-render --passes: progress by passes, the same estimate -------------------------------------
+
+@pytest.fixture
+def render_calls(monkeypatch):
+    """(image, kwargs) of every mi.render call inside pm-render."""
+    seen = []
+    render = mi.render
+
+    def spy(*args, **kwargs):
+        img = render(*args, **kwargs)
+        seen.append((np.array(img, dtype=np.float64), kwargs))
+        return img
+
+    monkeypatch.setattr(mi, "render", spy)
+    return seen
+
+
+def test_passes_average_independent_renders(scene_dir, mitsuba_variant, render_calls, capsys):
+    """--passes 4: four renders of 4 spp with four different seeds, the EXR their mean, the
+    split in the header, and a progress bar over the samples on stderr."""
+    out = scene_dir / "p4.exr"
+    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
+                     "-D", "res=12", "--spp", "16", "--passes", "4", "--seed", "3"]) == 0
+    err = capsys.readouterr().err
+    assert "16/16" in err and "spp" in err and "pass 4/4" in err  # the bar reached the end
+    assert [kw["spp"] for _, kw in render_calls] == [4, 4, 4, 4]
+    seeds = [kw["seed"] for _, kw in render_calls]
+    assert seeds[0] == 3 and len(set(seeds)) == 4
+    img, _, header = exr.read_exr(out)
+    np.testing.assert_allclose(img, np.mean([r for r, _ in render_calls], axis=0), rtol=1e-6,
+                               atol=1e-7)
+    assert (header["spp"], header["passes"], header["pass_spp"]) == (16, 4, "4,4,4,4")
+    # Uneven splits: sizes differ by one at most and add up.
+    render_calls.clear()
+    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
+                     "-D", "res=12", "--spp", "10", "--passes", "4", "-q"]) == 0
+    assert [kw["spp"] for _, kw in render_calls] == [3, 3, 2, 2]
+    img, _, header = exr.read_exr(out)
+    w = np.array([3, 3, 2, 2]) / 10
+    np.testing.assert_allclose(img, np.tensordot(w, [r for r, _ in render_calls], 1), rtol=1e-6,
+                               atol=1e-7)
+    assert capsys.readouterr().err == ""  # -q: no bar
+
+
+def test_passes_render_the_same_image_within_noise(scene_dir, mitsuba_variant):
+    """Four passes against one render of the same samples, with a second one-pass render (another
+    seed) as the noise level. Tolerances measured over 30 seeds of this scene (24x24, 16 spp):
+    RMSE(4 passes, 1 pass) / RMSE(1 pass, 1 pass) was 0.86-1.21 (mean 1.01, sd 0.09; allowed
+    1.35), and passes that reuse one seed gave 1.42-1.79; the mean difference over its 4x4-block
+    standard error had |z| <= 2.7 (sd 1.3; allowed 5)."""
+    from pm_medium.tools.metrics import block_mean_se
+
+    def render(passes, seed):
+        out = scene_dir / f"r{passes}_{seed}.exr"
+        assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
+                         "-D", "res=24", "-D", "k2=60", "--spp", "16", "--passes", str(passes),
+                         "--seed", str(seed), "-q"]) == 0
+        return exr.read_exr(out)[0].astype(np.float64)
+
+    one, four, other = render(1, 11), render(4, 11), render(1, 111)
+    noise = np.sqrt(np.mean((other - one) ** 2))
+    assert noise > 0 and not np.array_equal(one, four)
+    assert np.sqrt(np.mean((four - one) ** 2)) < 1.35 * noise
+    m, se = block_mean_se((four - one).mean(axis=2), 4)
+    assert abs(m) < 5 * se
+
+
+def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
+    """Auto mode: a first (probe) pass, then equal passes sized by its time; at most three pass
+    sizes (each size is a kernel compile); small renders stay one pass."""
+    from pm_medium.tools import render as R
+    pm_medium.register()
+    scene = mi.load_file(str(scene_dir / "eg99.xml"), res="8")
+    assert R.render_passes(scene, 12, progress=False).pass_spp == [12]  # 768 samples: one pass
+    monkeypatch.setattr(R, "PROBE_SAMPLES", 64 * 2)  # two spp of an 8x8 film
+    r = R.render_passes(scene, 23, progress=False, target_seconds=1e-9)
+    assert r.pass_spp[0] == 2 and sum(r.pass_spp) == 23 and len(r.pass_spp) > 2
+    assert len(set(r.pass_spp)) <= 3 and min(r.pass_spp[1:]) >= 2
+    assert len(set(r.pass_seeds)) == len(r.pass_seeds) and r.pass_seeds[0] == 0
+    assert r.seconds == pytest.approx(sum(r.pass_seconds)) and r.pixels.dtype == np.float32
+    r = R.render_passes(scene, 23, progress=False, target_seconds=1e9)  # a fast machine
+    assert r.pass_spp == [2, 21]
+
+
+def test_pass_seeds_never_collide():
+    from pm_medium.tools.render import pass_seed, split_samples
+    seeds = {pass_seed(s, i) for s in range(50) for i in range(1, 200)}
+    assert len(seeds) == 50 * 199 and min(seeds) >= 2**20 and max(seeds) < 2**31
+    assert pass_seed(7, 0) == 7
+    assert split_samples(7, 3) == [3, 2, 2]
+    with pytest.raises(ValueError, match="passes"):
+        split_samples(3, 4)
+
+
+def test_bad_passes(scene_dir, mitsuba_variant, capsys):
+    for bad in ("0", "-2", "many"):
+        with pytest.raises(SystemExit):
+            cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "--passes", bad, "-q"])
+        assert "--passes" in capsys.readouterr().err
+    assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-D", "res=8",
+                     "--spp", "4", "--passes", "5", "-q"]) == 2
+    assert "--passes 5 is more than the 4 samples" in capsys.readouterr().err

@@ -1,9 +1,17 @@
 """``pm-render``: render a Mitsuba scene that uses pm_medium's plugins, like ``mitsuba`` does.
 
     pm-render SCENE.xml [-o OUT.exr] [-m VARIANT] [-D key=value ...] [--spp N] [--seed S]
+              [--passes N|auto] [-q]
 
 Writes OpenEXR (linear float32, the film's channels under the film's names, the render settings
 in the header: see ``render_attributes``) and a tone-mapped sRGB PNG beside it.
+
+Progress: a JIT render is one kernel and prints nothing while it runs, so the samples are
+rendered in passes (``pm_medium.tools.render.render_passes``: independent seeds, averaged into
+one estimate, the same in expectation as one render) under a tqdm bar with an ETA. The default,
+``--passes auto``, keeps a render of about a second as one pass and splits a longer one into
+passes of about 3 s (timed on a small first pass); ``--passes N`` gives exactly N passes and the
+same image on every run (``--passes 1`` is one ``mi.render``).
 """
 from __future__ import annotations
 
@@ -13,6 +21,17 @@ import time
 from pathlib import Path
 
 from .exr import write_exr
+from .render import film_output, render_passes
+
+__all__ = [
+    "default_variant",
+    "film_output",
+    "main",
+    "parse_defines",
+    "parse_passes",
+    "preview",
+    "render_attributes",
+]
 
 
 def default_variant() -> str:
@@ -25,53 +44,43 @@ def default_variant() -> str:
     return "cuda_ad_rgb" if cuda else "llvm_ad_rgb"
 
 
-def parse_defines(items) -> dict:
+def parse_defines(items, prog: str = "pm-render") -> dict:
     out = {}
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SystemExit(f"pm-render: -D expects key=value, got {item!r}")
+            raise SystemExit(f"{prog}: -D expects key=value, got {item!r}")
         out[key] = value
     return out
 
 
-def film_output(scene, img):
-    """The render ``img`` (tensor or array) as (H, W, C) float32 pixels, and their C channel names.
-
-    The names are those of the film's developed ``Bitmap`` (R, G, B for an RGB film; Y; X, Y, Z;
-    with ``A``; and for the ``moment`` integrator or AOVs the layer names, such as nested.X).
-    Where the film holds more channels than the render returned (Mitsuba 3.9's ``aov``
-    integrator returns its AOVs without the nested integrator's own copy of its colour), the
-    pixels are the film's ``develop()``, all its channels, the ones Mitsuba's ``Film.write``
-    saves.
-    """
-    import numpy as np
-
-    def hwc(a):
-        a = np.asarray(a, dtype=np.float32)
-        return a[:, :, None] if a.ndim == 2 else a
-
-    pixels = hwc(img)
-    film = scene.sensors()[0].film()
-    names = [field.name for field in film.bitmap().struct_()]
-    if len(names) != pixels.shape[2]:
-        pixels = hwc(film.develop())
-    if len(names) != pixels.shape[2]:  # never pair pixels with the wrong names
-        names = [f"ch{i}" for i in range(pixels.shape[2])]
-    return pixels, names
+def parse_passes(text: str):
+    """``--passes``: a positive integer, or ``auto`` (returned as None)."""
+    if text == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expects a positive integer or 'auto', got {text!r}")
+    return n
 
 
-def render_attributes(scene_file, variant, spp, seed, integrator, defines, seconds) -> dict:
+def render_attributes(scene_file, variant, spp, seed, integrator, defines, seconds,
+                      pass_spp=None) -> dict:
     """The EXR header attributes of a render: how to make it again.
 
     scene (absolute path), variant, spp (samples per pixel used), seed, integrator (its
     ``to_string`` on one line), defines (the -D values, space separated, may be empty),
-    pm_medium_version, mitsuba_version, render_seconds (float32 in the file).
+    pm_medium_version, mitsuba_version, render_seconds (float32 in the file); with ``pass_spp``
+    (each pass's samples per pixel, from ``render_passes``) also passes (their count) and
+    pass_spp (comma separated: ``--passes`` with that count remakes an equal split exactly).
     """
     import mitsuba as mi
 
     import pm_medium
-    return {
+    attrs = {
         "scene": str(Path(scene_file).resolve()),
         "variant": variant,
         "spp": int(spp),
@@ -82,6 +91,10 @@ def render_attributes(scene_file, variant, spp, seed, integrator, defines, secon
         "mitsuba_version": mi.__version__,
         "render_seconds": float(seconds),
     }
+    if pass_spp is not None:
+        attrs["passes"] = len(pass_spp)
+        attrs["pass_spp"] = ",".join(str(int(n)) for n in pass_spp)
+    return attrs
 
 
 def preview(pixels, names):
@@ -102,7 +115,7 @@ def preview(pixels, names):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="pm-render", description=__doc__.split("\n")[1])
+    ap = argparse.ArgumentParser(prog="pm-render", description=__doc__.split("\n")[0].strip('"`'))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
     ap.add_argument("-o", "--output", type=Path, help="output .exr (default: SCENE.exr)")
     ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
@@ -111,6 +124,9 @@ def main(argv=None) -> int:
                     help="scene parameter, as in mitsuba's -D (repeatable)")
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="sampler seed")
+    ap.add_argument("--passes", type=parse_passes, default=None, metavar="N|auto",
+                    help="render the samples in N passes under a progress bar (default auto: "
+                    "one pass for about a second of work, else passes of about 3 s)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
 
@@ -129,8 +145,6 @@ def main(argv=None) -> int:
     except RuntimeError as e:
         print(str(e), file=sys.stderr)
         return 2
-    if not args.quiet:
-        mi.set_log_level(mi.LogLevel.Info)  # Mitsuba's own progress bar
     if not args.scene.is_file():
         print(f"pm-render: scene file not found: {args.scene}", file=sys.stderr)
         return 2
@@ -146,11 +160,13 @@ def main(argv=None) -> int:
         print(f"pm-render: --spp must be >= 1, got {args.spp}", file=sys.stderr)
         return 2
     spp = args.spp or scene.sensors()[0].sampler().sample_count()
-    t0 = time.perf_counter()
-    img = mi.render(scene, spp=args.spp or 0, seed=args.seed)
-    arr = np.asarray(img)  # waits for the render's kernels: t_render includes them
-    t_render = time.perf_counter() - t0
-    pixels, names = film_output(scene, arr)
+    if args.passes is not None and args.passes > spp:
+        print(f"pm-render: --passes {args.passes} is more than the {spp} samples per pixel "
+              "(each pass renders at least one)", file=sys.stderr)
+        return 2
+    r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet,
+                      desc=args.scene.name)
+    pixels, names, t_render = r.pixels, r.channels, r.seconds
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:  # never hand a user NaN pixels silently
         print(f"pm-render: error: {bad} non-finite pixel values in the render", file=sys.stderr)
@@ -158,7 +174,8 @@ def main(argv=None) -> int:
     out = args.output or args.scene.with_suffix(".exr")
     out.parent.mkdir(parents=True, exist_ok=True)
     write_exr(out, pixels, names, render_attributes(args.scene, mi.variant(), spp, args.seed,
-                                                    scene.integrator(), defines, t_render))
+                                                    scene.integrator(), defines, t_render,
+                                                    r.pass_spp))
     png = out.with_suffix(".png")
     bmp = preview(pixels, names)
     if bmp is None:
@@ -168,8 +185,9 @@ def main(argv=None) -> int:
     else:
         bmp.write(str(png))
         wrote = f"{out} and {png}"
-    print(f"pm-render: {args.scene.name}: loaded in {t_load:.2f} s, rendered in {t_render:.2f} s "
-          f"({mi.variant()}); wrote {wrote}")
+    npass = f" in {r.passes} passes" if r.passes > 1 else ""
+    print(f"pm-render: {args.scene.name}: loaded in {t_load:.2f} s, rendered {spp} spp{npass} "
+          f"in {t_render:.2f} s ({mi.variant()}); wrote {wrote}")
     return 0
 
 
