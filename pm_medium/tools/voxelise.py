@@ -520,6 +520,11 @@ def particlemap_media(scene) -> list:
 _particlemap_media = particlemap_media  # the older private name
 
 
+def _class_name(obj) -> str:
+    name = getattr(obj, "class_name", None)
+    return name() if callable(name) else type(obj).__name__
+
+
 def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=None, scene=None,
                    progress=None) -> Voxelization:
     """``write_grid_scene``, returning the whole ``Voxelization`` (times and memory too).
@@ -539,7 +544,7 @@ def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=Non
         scene = mi.load_file(str(scene_xml), **defines)
     media = particlemap_media(scene)
     if not elems and not media:
-        others = sorted({f"{type(m).__name__} '{m.id()}'" for s in scene.shapes()
+        others = sorted({f"{_class_name(m)} '{m.id()}'" for s in scene.shapes()
                          for m in (s.interior_medium(), s.exterior_medium()) if m is not None})
         raise ValueError(f"{scene_xml}: no particlemap medium to voxelise (the scene's media: "
                          f"{', '.join(others) or 'none'})")
