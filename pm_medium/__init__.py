@@ -14,7 +14,8 @@ from .particles import load_particles, validate_positions  # noqa: E402
 
 
 def register() -> None:
-    """Register the ``particlemap`` medium and ``lowalbedo`` integrator for the current variant."""
+    """Register the ``particlemap`` medium and the ``lowalbedo`` and ``pmvolpath`` integrators
+    for the current variant."""
     from .plugins import register as _register
     _register()
 

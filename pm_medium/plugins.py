@@ -9,7 +9,8 @@ _REGISTERED: set[str] = set()
 
 
 def register() -> None:
-    """Register ``particlemap`` (medium) and ``lowalbedo`` (integrator) for the current variant.
+    """Register ``particlemap`` (medium), ``lowalbedo`` and ``pmvolpath`` (integrators) for the
+    current variant.
 
     Call after ``mi.set_variant(...)``; calling it again (also after switching variants) is
     harmless. Raises RuntimeError when no vectorised variant is set.
@@ -21,13 +22,11 @@ def register() -> None:
 
     cls = medium_class()
     mi.register_medium("particlemap", lambda props: cls(props))
-    try:
-        from .integrators.lowalbedo import integrator_class
-    except ImportError:  # integrator not available in this build
-        pass
-    else:
-        icls = integrator_class()
-        mi.register_integrator("lowalbedo", lambda props: icls(props))
+    from .integrators import lowalbedo, pmvolpath
+
+    for name, module in (("lowalbedo", lowalbedo), ("pmvolpath", pmvolpath)):
+        icls = module.integrator_class()
+        mi.register_integrator(name, lambda props, icls=icls: icls(props))
     _REGISTERED.add(variant)
 
 

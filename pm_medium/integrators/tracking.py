@@ -1,0 +1,383 @@
+"""Free-flight sampling and transmittance against local majorants, by a DDA walk over a grid.
+
+Mitsuba 3.9 tracks every medium against one global majorant, so in a clustered gas most tentative
+collisions are null. Here a medium is tracked through a coarse ``MajorantGrid`` (pbrt-v4's
+majorant grid and DDA iterator): each cell holds a bound of sigma_t over it, empty cells are
+crossed in one step, and tentative collisions fall at the cell's rate. A *tracked medium* may
+also give a finer bound at the collision point (the particle map's bound grid, a gather): a
+collision above it is rejected without a lookup. What survives is a Poisson process at the fine
+bound's rate, and only those points look the density up, so:
+
+- delta tracking (free flights) accepts a candidate with probability sigma_t / bound;
+- ratio tracking (transmittance) multiplies by 1 - sigma_t / bound at each candidate.
+
+Both are unbiased for any bound >= sigma_t. The loops are written so that the lookups run
+coherently: an inner loop walks every lane to its next candidate (DDA steps and cheap
+rejections only), and the outer loop then looks the density up for all of those lanes at once.
+"""
+from __future__ import annotations
+
+import re
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+
+RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
+
+
+def _pool_max(values: np.ndarray, factor: int) -> np.ndarray:
+    """Max over ``factor``^3 blocks of a (z, y, x) array (the last block may be partial)."""
+    f = int(factor)
+    rz, ry, rx = values.shape
+    cz, cy, cx = (-(-r // f) for r in (rz, ry, rx))
+    pad = np.zeros((cz * f, cy * f, cx * f), values.dtype)
+    pad[:rz, :ry, :rx] = values
+    return pad.reshape(cz, f, cy, f, cx, f).max(axis=(1, 3, 5))
+
+
+def _dilate_max(values: np.ndarray) -> np.ndarray:
+    """Max over each voxel's 3^3 neighbourhood (clamped at the border), per axis."""
+    out = values
+    for ax in range(3):
+        lo = np.concatenate([np.take(out, [0], ax), np.take(out, np.arange(out.shape[ax] - 1), ax)], ax)
+        hi = np.concatenate([np.take(out, np.arange(1, out.shape[ax]), ax), np.take(out, [-1], ax)], ax)
+        out = np.maximum(out, np.maximum(lo, hi))
+    return out
+
+
+class MajorantGrid:
+    """Majorants over an axis-aligned world-space grid, for DDA tracking.
+
+    Args:
+        lo: (3,) world position of the grid's minimum corner.
+        cell: (3,) cell size, world units.
+        values: (rz, ry, rx) float32 numpy, a bound per cell; times the tracked medium's
+            ``scale`` it bounds sigma_t (inverse world units) everywhere in the cell.
+    """
+
+    def __init__(self, lo, cell, values: np.ndarray):
+        values = np.ascontiguousarray(values, np.float32)
+        self.res = np.array(values.shape[::-1], np.int64)  # x, y, z
+        self.cell_np = np.asarray(cell, np.float64)
+        self.lo = mi.ScalarPoint3f([float(v) for v in lo])
+        self.cell = mi.ScalarVector3f(self.cell_np.tolist())
+        self.inv_cell = mi.ScalarVector3f((1.0 / self.cell_np).tolist())
+        self.res_v = mi.ScalarVector3i([int(v) for v in self.res])
+        self.values_np = values
+        self.values = mi.Float(values.ravel())
+        dr.eval(self.values)
+
+    @property
+    def nbytes(self) -> int:
+        """Device bytes of the grid."""
+        return 4 * self.values_np.size
+
+    @classmethod
+    def from_bound_grid(cls, bound_grid, factor: int):
+        """Max-pool a particle map's ``BoundGrid`` by ``factor`` per axis (rho units)."""
+        rx, ry, rz = (int(v) for v in bound_grid.res)
+        fine = bound_grid.upper_np.reshape(rz, ry, rx)
+        return cls(np.asarray(bound_grid.bbox.min, np.float64), bound_grid.cell * factor,
+                   _pool_max(fine, factor))
+
+    @classmethod
+    def from_voxels(cls, data: np.ndarray, lo, hi, factor: int):
+        """Bounds for a trilinear (or nearest) ``gridvolume`` holding ``data`` ((z, y, x)) over
+        the box [lo, hi]: a point's lookup reads the voxels around it, so each voxel's bound is
+        the max of its 3^3 neighbourhood, then max-pooled by ``factor``."""
+        data = np.asarray(data, np.float32)
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        voxel = (hi - lo) / np.array(data.shape[::-1], np.float64)
+        return cls(lo, voxel * factor, _pool_max(_dilate_max(data), factor))
+
+    def cells_of(self, p):
+        """Clamped integer cell coordinates (``mi.Vector3i``) of world points ``p``."""
+        c = mi.Vector3i(dr.floor((p - self.lo) * self.inv_cell))
+        return dr.clip(c, 0, self.res_v - 1)
+
+    def flat(self, c):
+        """Flat index (x fastest) of cell coordinates ``c``."""
+        return mi.UInt32((c.z * self.res_v.y + c.y) * self.res_v.x + c.x)
+
+
+class TrackedMedium:
+    """What the tracker needs of a medium; subclasses fill in the three lookups.
+
+    Attributes:
+        ptr: the medium's ``mi.MediumPtr`` (which lanes are in it).
+        grid: its ``MajorantGrid``.
+        lo, hi: ``mi.ScalarPoint3f``, the box outside which sigma_t is 0 (world units).
+    """
+
+    has_fine_bound = False
+
+    def __init__(self, medium, grid: MajorantGrid, lo, hi):
+        self.medium = medium
+        self.ptr = mi.MediumPtr(medium)
+        self.grid = grid
+        self.lo, self.hi = mi.ScalarPoint3f(lo), mi.ScalarPoint3f(hi)
+
+    def scale(self):
+        """Factor from grid values to sigma_t (``mi.Float``)."""
+        raise NotImplementedError
+
+    def bound(self, p, active):
+        """(lower, upper) bounds of sigma_t at ``p``, the upper at most the grid's (only if
+        ``has_fine_bound``)."""
+        raise NotImplementedError
+
+    def sigma_t(self, p, active):
+        """sigma_t at world points ``p`` (``mi.Float``), the exact value or an unbiased one."""
+        raise NotImplementedError
+
+    def albedo(self, mei, active):
+        """Single-scattering albedo at the interaction (``mi.Spectrum``)."""
+        raise NotImplementedError
+
+
+class ParticleMapTracked(TrackedMedium):
+    """A ``particlemap`` medium: the coarse grid is its bound grid max-pooled by ``factor``, the
+    fine bounds come from the bound grid's per-cell centre distances at the point itself, and
+    sigma_t is the medium's exact eq. 4 lookup."""
+
+    has_fine_bound = True
+
+    def __init__(self, medium, factor: int):
+        bg = medium.bound_grid
+        super().__init__(medium, MajorantGrid.from_bound_grid(bg, factor), bg.bbox.min, bg.bbox.max)
+
+    def scale(self):
+        return self.medium.scale
+
+    def bound(self, p, active):
+        lo, hi = self.medium.bound_grid.point_bounds(p, active)
+        return self.medium.scale * lo, self.medium.scale * hi
+
+    def sigma_t(self, p, active):
+        return self.medium.sigma_t(p, active)
+
+    def albedo(self, mei, active):
+        return mi.Spectrum(self.medium.albedo)
+
+
+_GRID_RE = re.compile(r"sigma_t = GridVolume\[\s*to_local = Transform\[\s*matrix=\[(?P<m>.*?)\]\],"
+                      r".*?bbox = BoundingBox3f\[\s*min = \[(?P<lo>[^\]]*)\],\s*max = \[(?P<hi>[^\]]*)\]"
+                      r".*?dimensions = \[(?P<dim>[^\]]*)\].*?channels = (?P<ch>\d+)", re.S)
+
+
+class GridVolumeTracked(TrackedMedium):
+    """Mitsuba's ``heterogeneous`` medium over a one-channel ``gridvolume`` placed by an
+    axis-aligned ``to_world``: majorants from the voxel data (through ``mi.traverse``), sigma_t
+    and the albedo from the medium itself."""
+
+    def __init__(self, medium, data, lo, hi, factor: int):
+        super().__init__(medium, MajorantGrid.from_voxels(data, lo, hi, factor), lo, hi)
+        self._scale = mi.Float(float(mi.traverse(medium)["scale"]))
+        dr.make_opaque(self._scale)
+
+    @classmethod
+    def try_make(cls, medium, factor: int):
+        """The tracked form of ``medium``, or None where it is not a heterogeneous medium with a
+        one-channel, axis-aligned grid (those stay with Mitsuba's own tracking)."""
+        if medium.is_homogeneous():  # (has_spectral_extinction() is set for any grid in RGB)
+            return None
+        params = mi.traverse(medium)
+        if "sigma_t.data" not in params or "scale" not in params:
+            return None
+        # The grid's box and resolution are not exposed to Python: read them off to_string()
+        # (printed to 6 digits; the majorant's one-voxel dilation covers that rounding).
+        m = _GRID_RE.search(str(medium))
+        if m is None or int(m["ch"]) != 1:
+            return None
+        rows = [float(v) for v in re.findall(r"[-+0-9.eE]+", m["m"])]
+        mat = np.array(rows[:16]).reshape(4, 4) if len(rows) >= 16 else None
+        if mat is None or np.any(np.abs(mat[:3, :3] - np.diag(np.diag(mat[:3, :3]))) > 1e-6):
+            return None  # rotated or sheared: the world-space grid would not follow the voxels
+        data = np.asarray(params["sigma_t.data"], np.float32)
+        if data.ndim == 4:
+            data = data[..., 0]
+        dim = [int(v) for v in m["dim"].split(",")]
+        if list(data.shape[::-1]) != dim:
+            return None
+        lo = [float(v) for v in m["lo"].split(",")]
+        hi = [float(v) for v in m["hi"].split(",")]
+        return cls(medium, data, lo, hi, factor)
+
+    def scale(self):
+        return self._scale
+
+    def sigma_t(self, p, active):
+        mei = dr.zeros(mi.MediumInteraction3f)
+        mei.p = p
+        _, _, sigma_t = self.medium.get_scattering_coefficients(mei, active)
+        return sigma_t[0]
+
+    def albedo(self, mei, active):
+        sigma_s, _, sigma_t = self.medium.get_scattering_coefficients(mei, active)
+        return dr.select(sigma_t[0] > 0.0, sigma_s / sigma_t[0], 0.0)
+
+
+def _interval(tm: TrackedMedium, ray, t_max, active):
+    """The ray's parameter range [t0, t1] inside the medium's box, clipped to [0, t_max]."""
+    from ..geometry import ray_box
+
+    tn, tf = ray_box(ray.o, ray.d, tm.lo, tm.hi)
+    t0 = dr.maximum(tn, 0.0)
+    t1 = dr.minimum(tf, t_max)
+    return t0, t1, mi.Bool(active) & (t0 < t1)
+
+
+def _start(tm: TrackedMedium, ray, t0, t1, sampler, active):
+    """The DDA's initial state at ``t0`` (Amanatides & Woo): the cell, the ray parameter of its
+    next face per axis, the step per axis, and a first exponential optical depth ``tau``."""
+    g = tm.grid
+    scale = tm.scale()
+    d = ray.d
+    zero = dr.zeros(mi.Float, dr.width(t0))
+    p0 = ray(t0)
+    cell = g.cells_of(p0)
+    pos = d >= 0.0
+    step = dr.select(pos, mi.Vector3i(1), mi.Vector3i(-1))
+    inv = dr.rcp(d)
+    flat_d = d == 0.0
+    t_delta = dr.select(flat_d, dr.inf, dr.abs(mi.Vector3f(g.cell) * inv))
+    boundary = g.lo + (mi.Vector3f(cell) + dr.select(pos, 1.0, 0.0)) * g.cell
+    t_next = dr.select(flat_d, dr.inf, (boundary - ray.o) * inv)
+    tau = -dr.log(1.0 - sampler.next_1d(active))
+    return dict(g=g, scale=scale, t1=t1 + zero, t=t0 + zero, tau=tau, cell=cell, step=step,
+                t_delta=t_delta, t_next=t_next)
+
+
+def _advance(tm, ray, st, sampler, live, accept_below_lower):
+    """Inner loop: walk each live lane to its next candidate, or out of [t0, t1].
+
+    A tentative collision at or above the fine upper bound is null, without a lookup. With
+    ``accept_below_lower`` (free flights) one below the fine lower bound is real, without a
+    lookup: the lane stops with ``hit``. Every other collision is a *candidate*: the lane stops
+    there and the caller looks the density up, so every lane left at the end of this loop needs
+    a lookup at the same step.
+
+    Returns (t, tau, cell, t_next, cand, hit, u_mu, ub, live): ``u_mu`` is the candidate's
+    uniform number times the cell's majorant, ``ub`` the fine upper bound there (sigma_t units).
+    """
+    g, scale, t1 = st["g"], st["scale"], st["t1"]
+    step, t_delta = st["step"], st["t_delta"]
+    fine = tm.has_fine_bound
+
+    def cond(sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live):
+        return live & ~cand
+
+    def body(sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live):
+        run = live & ~cand
+        mu = scale * dr.gather(mi.Float, g.values, g.flat(cell), run)
+        t_cell = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t1)
+        seg = dr.maximum(t_cell - t, 0.0)
+        need = mu * seg
+        coll = run & (mu > 0.0) & (tau < need)
+        t_c = t + tau / mu
+        u_c = sampler.next_1d(coll) * mu
+        if fine:
+            lower, upper = tm.bound(ray(t_c), coll)
+            upper = dr.minimum(upper, mu)  # float rounding at cell faces must not raise the rate
+        else:
+            lower, upper = dr.zeros(mi.Float, dr.width(mu)), mu
+        real = coll & (u_c < lower) if accept_below_lower else dr.zeros(mi.Bool, dr.width(mu))
+        found = coll & ~real & (u_c < upper)
+        hit = hit | real  # not in place: loop state must not alias
+        cand = cand | found
+        live = live & ~real
+        u_mu = dr.select(found, u_c, u_mu)
+        ub = dr.select(found, upper, ub)
+        fresh = -dr.log(1.0 - sampler.next_1d(coll))
+        # Crossing the cell: consume its optical depth, step to the next cell along one axis.
+        cross = run & ~coll
+        tau = dr.select(coll, fresh, dr.select(cross, tau - need, tau))
+        t = dr.select(coll, t_c, dr.select(cross, t_cell, t))
+        ax_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
+        ax_y = ~ax_x & (t_next.y <= t_next.z)
+        ax_z = ~ax_x & ~ax_y
+        for a, m in enumerate((ax_x, ax_y, ax_z)):
+            mv = cross & m
+            cell[a] = dr.select(mv, cell[a] + step[a], cell[a])
+            t_next[a] = dr.select(mv, t_next[a] + t_delta[a], t_next[a])
+        inside = dr.all((cell >= 0) & (cell < g.res_v))
+        live = live & (~cross | (inside & (t_cell < t1)))
+        return sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live
+
+    w = dr.width(st["t"])
+    state = (sampler, st["t"], st["tau"], st["cell"], st["t_next"], dr.zeros(mi.Bool, w), dr.zeros(mi.Bool, w),
+             dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), mi.Bool(live))
+    out = dr.while_loop(state, cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "cand", "hit",
+                                                   "u_mu", "ub", "live"), label="pm_medium.dda")
+    return out[1:]
+
+
+def _count(stats, mask, slot):
+    """Add the lanes of ``mask`` to ``stats[slot]`` (coherence counters; no-op without stats)."""
+    if stats is not None:
+        dr.scatter_add(stats, mi.UInt32(1), mi.UInt32(slot), mask)
+
+
+def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
+    """Delta tracking in ``tm`` along ``ray`` up to ``t_max``.
+
+    Returns ``(t, hit)``: the distance of a real collision where ``hit``, else no collision
+    before ``t_max`` (or the box's exit). ``stats`` (``mi.UInt32`` of 2, optional) accumulates
+    [lanes in the outer loop at each of its steps, lanes looking the density up at that step]:
+    their ratio is the share of active lanes per lookup step.
+    """
+    t0, t1, act = _interval(tm, ray, t_max, active)
+    st = _start(tm, ray, t0, t1, sampler, act)
+    hit = dr.zeros(mi.Bool, dr.width(t0))
+
+    def cond(sampler, t, tau, cell, t_next, hit, live):
+        return live
+
+    def body(sampler, t, tau, cell, t_next, hit, live):
+        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
+        _count(stats, live, 0)
+        t, tau, cell, t_next, cand, found, u_mu, ub, live = _advance(tm, ray, st, sampler, live, True)
+        _count(stats, cand, 1)
+        sigma = tm.sigma_t(ray(t), cand)  # one coherent lookup for every lane at a candidate
+        acc = cand & (u_mu < sigma)
+        hit = hit | found | acc
+        live = cand & ~acc
+        return sampler, t, tau, cell, t_next, hit, live
+
+    out = dr.while_loop((sampler, st["t"], st["tau"], st["cell"], st["t_next"], hit, mi.Bool(act)),
+                        cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "hit", "live"),
+                        label="pm_medium.delta_tracking")
+    return out[1], out[5]
+
+
+def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
+    """Ratio tracking in ``tm`` along ``ray`` over [0, t_max]: an unbiased transmittance
+    estimate in [0, 1] (``mi.Float``; 1 for inactive lanes and outside the box)."""
+    t0, t1, act = _interval(tm, ray, t_max, active)
+    st = _start(tm, ray, t0, t1, sampler, act)
+    T = dr.zeros(mi.Float, dr.width(t0)) + 1.0
+
+    def cond(sampler, t, tau, cell, t_next, T, live):
+        return live
+
+    def body(sampler, t, tau, cell, t_next, T, live):
+        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
+        _count(stats, live, 0)
+        t, tau, cell, t_next, cand, _, u_mu, ub, live = _advance(tm, ray, st, sampler, live, False)
+        _count(stats, cand, 1)
+        sigma = tm.sigma_t(ray(t), cand)
+        T = dr.select(cand, T * dr.clip(1.0 - sigma / ub, 0.0, 1.0), T)
+        # Russian roulette once little light gets through: unbiased, and it spares the lookups
+        # of shadow rays deep in the gas.
+        low = cand & (T < RR_THRESHOLD)
+        keep = sampler.next_1d(low) * RR_THRESHOLD < T
+        T = dr.select(low, dr.select(keep, RR_THRESHOLD, 0.0), T)
+        live = cand & (T > 0.0)
+        return sampler, t, tau, cell, t_next, T, live
+
+    out = dr.while_loop((sampler, st["t"], st["tau"], st["cell"], st["t_next"], T, mi.Bool(act)),
+                        cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "T", "live"),
+                        label="pm_medium.ratio_tracking")
+    return out[5]
