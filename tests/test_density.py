@@ -165,6 +165,30 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
 
 
+@pytest.mark.parametrize("k, k2, w1, lookup", [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"),
+                                               (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")])
+def test_point_bounds_bracket_density(gas, k, k2, w1, lookup):
+    """The bound grid's bounds at a point (the local-majorant tracker's): upper >= eq. 4 from
+    cKDTree and >= the lookup, lower <= the lookup, upper <= the cell's bound; and tighter than the
+    cell's bound on average (what makes them worth their 8 bytes per cell)."""
+    med = medium(gas, neighbors=k, k2=k2, w1=w1, lookup=lookup)
+    rng = np.random.default_rng(12)
+    pts = np.concatenate([box_points(rng, med.density.bbox, 100_000), gas,
+                          gas + rng.normal(0.0, 0.03, gas.shape)]).astype(np.float32)
+    lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
+    pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
+    ref = eq4_reference(gas, pts, k, k2, w1)
+    got = med.density.eval_numpy(pts).astype(np.float64)
+    lower, upper = (np.asarray(v, np.float64) for v in med.bound_grid.point_bounds(P3(pts)))
+    cell = np.asarray(med.density.upper_bound(P3(pts)), np.float64)
+    assert np.all(upper >= ref * (1 - ROUND)) and np.all(upper >= got * (1 - ROUND))
+    assert np.all(lower <= got), (lower - got).max()
+    assert np.all(upper <= cell * (1 + 2e-5))  # point_bounds adds 1e-5 of float32 slack
+    busy = cell > 0.05
+    assert upper[busy].mean() < 0.9 * cell[busy].mean()
+    assert lower[busy].mean() > 0.2 * got[busy].mean()  # a lower bound that is not just 0
+
+
 def test_thinned_lookup_is_unbiased_and_bounded(gas):
     """eval_thinned (what volpath sees) searches in a fraction q = U/max of lookups and returns
     rho/q there: its mean over many random points must equal the exact mean, each value within

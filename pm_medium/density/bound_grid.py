@@ -95,6 +95,10 @@ class BoundGrid:
         live = search > 0
         grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
         start[live] = pmap.start_nodes(centres[live] - grow, centres[live] + grow)
+        # The centre's distances, for bounds at a point rather than over the whole cell (the
+        # local-majorant tracker's fine bounds): 8 more bytes per cell.
+        self._centre_d = mi.Float(np.stack([dn, dk], 1).astype(np.float32).ravel())
+        self._far = float(far)
         self._upper = mi.Float(self.upper_np)
         self._search = mi.Float(self.search_np)
         self._start = mi.UInt32(start)
@@ -112,8 +116,8 @@ class BoundGrid:
 
     @property
     def nbytes(self) -> int:
-        """Device bytes: bound, search radius and start node per cell."""
-        return 12 * self.size
+        """Device bytes: bound, search radius, start node and the centre's two distances per cell."""
+        return 20 * self.size
 
     def centres(self, cells) -> np.ndarray:
         """(M, 3) float32 world centres of cells ``cells`` (flat indices, x fastest)."""
@@ -149,6 +153,28 @@ class BoundGrid:
     def start_node(self, idx, active=True):
         """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
         return dr.gather(mi.UInt32, self._start, idx, active)
+
+    def point_bounds(self, p, active=True):
+        """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
+        the box), from the distances at the centre c of p's cell and r = |p - c|:
+        d(p) >= d(c) - r and d(p) <= d(c) + r for the nearest and the N-th neighbour. Tighter
+        than the cell's bound, which takes the worst r of the cell. The lower bound counts a term
+        only where its distance stays within the search radius (lookups neglect what is beyond).
+        """
+        idx, inside = self.cell_index(p)
+        active = mi.Bool(active) & inside
+        d = dr.gather(mi.Array2f, self._centre_d, idx, active)
+        c = self.cell_centre(p)
+        r = dr.norm(p - c) * (1.0 + 1e-5) + 1e-6 * float(self.cell.min())
+        upper = density(dr.maximum(d[0] - r, 0.0), dr.maximum(d[1] - r, 0.0), self.k2, self.w1)
+        # A lookup finds the neighbours within the cell's search radius; the farthest of them is
+        # within d(c) + r, so each term counts only where that stays inside the radius.
+        radius = self.search_radius(idx, active)
+        near, kth = d[0] + r, d[1] + r
+        lower = density(dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf),
+                        self.k2, self.w1) * (1.0 - 1e-5)
+        lower = dr.select(d[1] < self._far, lower, 0.0)
+        return dr.select(active, lower, 0.0), dr.select(active, upper * (1.0 + 1e-5), 0.0)
 
     def upper_bound(self, p, active=True):
         """Upper bound of eq. 4 over the cell holding each world point ``p`` (0 outside the box)."""
