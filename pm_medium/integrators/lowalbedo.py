@@ -6,6 +6,7 @@ import mitsuba as mi
 
 from .._params import Params
 from ..equations import logistic
+from .tracking import DEFAULT_FACTOR, ParticleMapTracked, transmittance
 
 _DOC = r"""
 .. _integrator-lowalbedo:
@@ -19,8 +20,9 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
    - |string|
    - ``sigmoid``: the paper's attenuation, exp(-tau f(count)), with the particle count of a
      cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by
-     marching the medium's density along eye rays and ratio tracking along shadow rays (a
-     physically consistent single-scattering renderer) (Default: ``sigmoid``).
+     marching the medium's density along eye rays and ratio tracking through the medium's local
+     majorants (``pmvolpath``'s tracker) along shadow rays: a physically consistent
+     single-scattering renderer (Default: ``sigmoid``).
 
  * - k1
    - |float|
@@ -73,8 +75,8 @@ replaces the optical-depth integral: the factor is exp(-tau f(count)). With seve
 ray, each medium's factor multiplies.
 
 The integrator reaches each medium only through its public interface (``sigma_t``,
-``majorant``, ``count_in_cylinder``, ``default_radius``, ``ray_interval``, ``albedo``,
-``phase_function``).
+``count_in_cylinder``, ``default_radius``, ``ray_interval``, ``bound_grid``, ``scale``,
+``albedo``, ``phase_function``).
 
 .. tabs::
 
@@ -153,6 +155,7 @@ def integrator_class():
             self.steps, self.step_size = p["steps"], p["step_size"]
             self.max_segments = p["max_segments"]
             self.hide_emitters = p["hide_emitters"]
+            self._tracked = {}
 
         # -- scene set-up (Python, at trace time) -------------------------------------------
 
@@ -183,28 +186,16 @@ def integrator_class():
             if self.mode == "sigmoid":
                 count = m.count_in_cylinder(ray, t0, t1, self.radius_for(m), active)
                 return dr.select(active, sigmoid_transmittance(count, self.k1, self.tau), 1.0)
-            # beer: ratio tracking against the medium's majorant with its thinned lookups, an
-            # unbiased exp(-integral sigma_t) whose tentative collisions mostly cost a gather.
-            mu = m.majorant
-            t = mi.Float(t0)
-            T = mi.Float(1.0)
-            alive = mi.Bool(active) & (mu > 0.0)
+            # beer: ratio tracking through the medium's local majorants (pmvolpath's tracker),
+            # an unbiased exp(-integral sigma_t) whose lookups run where the gas is.
+            return transmittance(self.tracked(m), ray, t_end, sampler, active)
 
-            def cond(sampler, t, T, alive):
-                return alive
-
-            def body(sampler, t, T, alive):
-                t = t - dr.log(1.0 - sampler.next_1d(alive)) / mu
-                alive &= t < t1
-                sigma_t = m.sigma_t(ray(t), alive, thinned=True, sample=sampler.next_1d(alive))
-                T = dr.select(alive, T * (1.0 - sigma_t / mu), T)
-                return sampler, t, T, alive
-
-            # The sampler is loop state: its counter advances inside the loop.
-            _, t, T, alive = dr.while_loop((sampler, t, T, alive), cond, body,
-                                           labels=("sampler", "t", "T", "alive"),
-                                           label="lowalbedo.ratio_tracking")
-            return dr.select(active, T, 1.0)
+        def tracked(self, m):
+            """The tracker's view of medium ``m`` (cached; rebuilt when its bound grid changes)."""
+            hit = self._tracked.get(id(m))
+            if hit is None or hit[0] is not m.bound_grid:
+                hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, DEFAULT_FACTOR))
+            return hit[1]
 
         @dr.syntax
         def transmit(self, scene, sampler, ray, medium, max_dist, active):

@@ -5,7 +5,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .._params import Params
-from .tracking import GridVolumeTracked, ParticleMapTracked, sample_free_flight, transmittance
+from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, sample_free_flight, transmittance
 
 _DOC = r"""
 .. _integrator-pmvolpath:
@@ -74,7 +74,7 @@ def read_parameters(props) -> dict:
     prm = Params("pmvolpath", props)
     p = {"max_depth": prm.integer("max_depth", -1), "rr_depth": prm.integer("rr_depth", 5),
          "hide_emitters": prm.flag("hide_emitters", False),
-         "majorant_factor": prm.integer("majorant_factor", 8),
+         "majorant_factor": prm.integer("majorant_factor", DEFAULT_FACTOR),
          "track_grids": prm.flag("track_grids", True)}
     if p["max_depth"] < -1 or p["max_depth"] == 0:
         prm.fail("max_depth", p["max_depth"], "must be -1 (infinite) or >= 1")

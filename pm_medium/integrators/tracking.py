@@ -25,6 +25,7 @@ import numpy as np
 
 
 RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
+DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)
 
 
 def _pool_max(values: np.ndarray, factor: int) -> np.ndarray:
