@@ -6,6 +6,7 @@ Writes float32 ``(N, 3)`` ``.npy`` files (scene units, y up, roughly inside [-1,
 * ``spiral.npy``        ~20 000 particles: a spiral of gas, thick in the middle, thin at the ends (Fig. 1)
 * ``smoke_trails.npy``  ~100 000 particles: a few turbulent smoke plumes rising along +y (Fig. 2)
 * ``eg99.npy``          exactly 8 200 particles spelling "EG 99" in the x-y plane (Fig. 3)
+* ``steam.npy``         60 000 particles: steam rising from a cup of tea (``scenes/steam_cup.xml``)
 
 Usage::
 
@@ -128,8 +129,38 @@ def eg99(n: int = 8_200, rng: np.random.Generator | None = None, text: str = "EG
                      0.025 * rng.standard_normal(n)], axis=1).astype(np.float32)
 
 
+def steam(n: int = 60_000, rng: np.random.Generator | None = None, wisps: int = 5) -> np.ndarray:
+    """Steam rising from a cup of tea: the tea's surface is a disk of radius 0.24 at y = 0.4 (the
+    cup of ``scenes/steam_cup.xml``), and the steam climbs about 1.3 units above it.
+
+    Particles leave from points on the disk and, within the first 0.3 units of height, gather
+    into a few wisps whose centre lines sway and curl as they rise and drift with a faint breeze
+    (+x); each wisp widens with height, and more particles stay low, where the steam is dense.
+
+    Returns an ``(n, 3)`` float32 array of positions in scene units (y up).
+    """
+    rng = np.random.default_rng() if rng is None else rng
+    h = 1.3 * rng.random(n) ** 1.6  # height above the tea, denser near it
+    r0 = 0.24 * np.sqrt(rng.random(n))
+    a0 = 2.0 * np.pi * rng.random(n)
+    start = np.stack([r0 * np.cos(a0), np.zeros(n), r0 * np.sin(a0)], axis=1)
+    w = rng.integers(0, wisps, n)
+    phase = rng.uniform(0.0, 2.0 * np.pi, (wisps, 2))[w]
+    freq = rng.uniform(2.5, 4.5, (wisps, 2))[w]
+    base = 0.14 * np.stack([np.cos(phase[:, 0]), np.zeros(n), np.sin(phase[:, 0])], axis=1)
+    sway = np.stack([0.12 * h * np.sin(freq[:, 0] * h + phase[:, 0]) + 0.18 * h * h, h,
+                     0.12 * h * np.cos(freq[:, 1] * h + phase[:, 1])], axis=1)
+    centre = base + sway
+    mix = np.minimum(1.0, h / 0.3)[:, None]  # from the disk into the wisps
+    width = (0.012 + 0.05 * h)[:, None]
+    pts = (1.0 - mix) * (start + np.stack([np.zeros(n), h, np.zeros(n)], axis=1)) + mix * centre
+    pts += width * rng.standard_normal((n, 3))
+    pts[:, 1] += 0.4
+    return pts.astype(np.float32)
+
+
 # name -> (generator, stream index); the index is fixed so each set's output is independent of others.
-SETS = {"spiral": (spiral, 0), "smoke_trails": (smoke_trails, 1), "eg99": (eg99, 2)}
+SETS = {"spiral": (spiral, 0), "smoke_trails": (smoke_trails, 1), "eg99": (eg99, 2), "steam": (steam, 3)}
 
 
 def main(argv: list[str] | None = None) -> None:
