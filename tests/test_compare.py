@@ -2,10 +2,14 @@
 the tool end to end on a tiny scene (files, JSON, chart, resume, regression exit codes)."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
+from pm_medium.tools import compare
 from pm_medium.tools import metrics as M
+from pm_medium.tools.exr import read_exr
 
 # -- synthetic images with known noise and bias -------------------------------------------------
 
@@ -147,3 +151,226 @@ def test_split_rejects_mismatched_images():
     ref, _ = _truth()
     with pytest.raises(ValueError, match="shapes differ"):
         M.squared_split(ref, ref[:-1], ref)
+
+
+# -- pm-compare end to end on a tiny scene --------------------------------------------------------
+
+TINY = """<scene version="3.0.0">
+    <default name="spp" value="8"/>
+    <default name="res" value="16"/>
+    <default name="scale" value="20"/>
+    <integrator type="volpath"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0, 0.3, 2.2" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="box"/></film>
+    </sensor>
+    <medium type="particlemap" id="gas">
+        <string name="filename" value="gas.npy"/>
+        <float name="k2" value="40"/>
+        <float name="scale" value="$scale"/>
+        <rgb name="albedo" value="0.8, 0.8, 0.8"/>
+        <phase type="hg"><float name="g" value="0.3"/></phase>
+    </medium>
+    <shape type="cube">
+        <transform name="to_world"><scale value="0.6"/></transform>
+        <bsdf type="null"/>
+        <ref name="interior" id="gas"/>
+    </shape>
+    <emitter type="directional"><vector name="direction" value="0.3, -1, -0.4"/>
+        <rgb name="irradiance" value="3"/></emitter>
+    <emitter type="constant"><rgb name="radiance" value="0.3"/></emitter>
+</scene>
+"""
+ARGS = ["--resolutions", "8,16", "--spp-list", "2,8", "--reference-spp", "32", "-q"]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, registered):
+    d = tmp_path_factory.mktemp("compare")
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-0.25, 0.25, (4, 3))
+    pts = c[rng.integers(0, 4, 1200)] + rng.normal(0, 0.06, (1200, 3))
+    np.save(d / "gas.npy", np.clip(pts, -0.5, 0.5).astype(np.float32))
+    (d / "tiny.xml").write_text(TINY)
+    return d / "tiny.xml"
+
+
+@pytest.fixture
+def renders(monkeypatch):
+    """Every render pm-compare makes: (spp, seed) of each render_passes call."""
+    calls = []
+    real = compare.render_passes
+
+    def spy(scene, spp, **kw):
+        calls.append((spp, kw["seed"]))
+        return real(scene, spp, **kw)
+
+    monkeypatch.setattr(compare, "render_passes", spy)
+    return calls
+
+
+@pytest.fixture(scope="module")
+def full(tiny, tmp_path_factory):
+    """One full run: particle map and grids at 8 and 16 cells, 2 and 8 spp, a made reference."""
+    out = tmp_path_factory.mktemp("full")
+    assert compare.main([str(tiny), "-o", str(out), *ARGS]) == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_compare_writes_results_images_and_chart(full):
+    out, res = full
+    assert set(res["methods"]) == {"particlemap", "grid8", "grid16"}
+    assert res["spp_list"] == [2, 8] and res["resolutions"] == [8, 16]
+    assert len(res["configurations"]) == 6 and len(set(res["seeds"])) == 2
+    pm = res["methods"]["particlemap"]
+    assert pm["particles"] == 1200 and pm["particle_map_bytes"] == 40 * 1200
+    assert pm["memory_bytes"] == pm["particle_map_bytes"] + pm["density_bytes"]
+    for g in ("grid8", "grid16"):
+        m = res["methods"][g]
+        x, y, z = m["resolution"]
+        assert max(m["resolution"]) == int(g[4:]) and m["memory_bytes"] == 4 * x * y * z
+        assert m["voxelize_seconds"] > 0 and m["load_seconds"] > 0
+    for c in res["configurations"]:
+        for metric in ("rmse", "relmse", "flip"):
+            f = c["metrics"][metric]
+            assert f["value"] > 0 and f["se"] > 0 and f["noise"] > 0 and "bias" in f
+        rel = c["metrics"]["relmse"]
+        assert rel["value"] == pytest.approx(rel["noise"] + rel["bias"] + rel["reference"])
+        assert c["render_seconds"] > 0 and c["total_seconds"] > c["render_seconds"]
+        assert len(c["render_seconds_seeds"]) == 2
+        img, names, header = read_exr(c["diff"])
+        assert names == ["R", "G", "B", "flip"] and img.shape == (16, 16, 4)
+        assert header["method"] == c["method"] and header["spp"] == c["spp"]
+        assert header["relmse"] == pytest.approx(rel["value"], rel=1e-6)
+        assert (out / "images" / f"{c['method']}_spp{c['spp']}.png").stat().st_size > 0
+    # Noise falls with spp (4x the samples: about a quarter of the variance).
+    by = {(c["method"], c["spp"]): c["metrics"]["relmse"]["noise"] for c in res["configurations"]}
+    for m in res["methods"]:
+        assert by[(m, 8)] < 0.5 * by[(m, 2)]
+    assert res["reference"]["source"] == "made" and res["reference"]["spp"] == 32
+    assert "block" in res["notes"]["uncertainty"] and "bias2" in res["notes"]["rmse"]
+    r = res["readings"]
+    assert r["metric"] == "relmse" and len(r["equal_time"]) == 2 and len(r["equal_error"]) == 2
+    assert set(r["coarsest_grid_within_noise"]) == {"2", "8"}
+    assert r["pareto_front"] and all(p["method"] in res["methods"] for p in r["pareto_front"])
+    png = (out / "chart.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    ref, names, _ = read_exr(out / "reference.exr")
+    assert names == ["R", "G", "B"] and ref.shape == (16, 16, 3) and ref.mean() > 0
+
+
+def test_compare_resumes_without_rendering(full, tiny, renders, capsys):
+    out, before = full
+    assert compare.main([str(tiny), "-o", str(out), *ARGS]) == 0
+    assert renders == []  # every run and the reference are on disk
+    after = json.loads((out / "results.json").read_text())
+    assert [c["metrics"] for c in after["configurations"]] == [
+        c["metrics"] for c in before["configurations"]]
+    assert "At equal time" in capsys.readouterr().out
+
+
+def test_compare_resumes_after_an_interrupt(tiny, tmp_path, monkeypatch):
+    real = compare.render_passes
+    calls = []
+
+    def interrupting(scene, spp, **kw):
+        calls.append(spp)
+        if len(calls) == 5:  # the two reference halves and two runs are done
+            raise KeyboardInterrupt
+        return real(scene, spp, **kw)
+
+    monkeypatch.setattr(compare, "render_passes", interrupting)
+    args = [str(tiny), "-o", str(tmp_path), "--resolutions", "8", "--spp-list", "2,4",
+            "--reference-spp", "8", "-q"]
+    assert compare.main(args) == 130
+    assert len(list(tmp_path.glob("runs/*/*.json"))) == 2
+    assert len(list(tmp_path.glob("reference/*.exr"))) == 1
+    calls.clear()
+    monkeypatch.setattr(compare, "render_passes", lambda *a, **k: (calls.append(a[1]), real(*a, **k))[1])
+    assert compare.main(args) == 0
+    assert len(calls) == 2 * 2 * 2 - 2  # the runs not done, nothing else
+    # More spp later: only the new ones render.
+    calls.clear()
+    assert compare.main(args[:-3] + ["--spp-list", "2,4,8", "--reference-spp", "8", "-q"]) == 0
+    assert calls == [8, 8, 8, 8]
+
+
+def test_regression_mode_exit_codes(full, tiny, tmp_path, renders, capsys):
+    """Only the particle map renders (two seeds at the scene's spp); exit 0 under the threshold,
+    1 above it with the metric, its value and the difference image named."""
+    ref = full[0] / "reference.exr"
+    base = [str(tiny), "--reference", str(ref), "-q"]
+    assert compare.main(base + ["-o", str(tmp_path / "a"), "--threshold", "relmse=0.5",
+                                "--threshold", "flip=0.9"]) == 0
+    out = capsys.readouterr().out
+    assert "PASS relmse = " in out and "flip = " in out
+    assert renders == [(8, 0), (8, 1)]  # the scene's 8 spp, two seeds, no grids
+    res = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert set(res["methods"]) == {"particlemap"} and res["passed"] is True
+    assert res["reference"]["source"] == "given"
+    rc = compare.main(base + ["-o", str(tmp_path / "a"), "--threshold", "relmse=1e-9"])
+    out = capsys.readouterr().out
+    assert rc == 1
+    line = next(x for x in out.splitlines() if "FAIL" in x)
+    value = float(line.split("relmse = ")[1].split()[0])
+    diff = line.split("difference image: ")[1].strip()
+    assert value > 1e-9 and (tmp_path / "a" / "diff" / "particlemap_spp8.exr").samefile(diff)
+    assert json.loads((tmp_path / "a" / "results.json").read_text())["passed"] is False
+
+
+def test_regression_mode_catches_a_changed_scene(tiny, tmp_path):
+    """The bias figures tell a changed gas (scale 20 -> 30) from the same one at the same noise.
+    Measured over 10 seeds (16x16, 32 spp, against a 1024-spp particle-map render): the same
+    scene gave relmse_bias <= 1.3e-4 and flip_bias <= 2.6e-3; scale 30 gave relmse_bias >=
+    9.6e-4 and flip_bias >= 1.05e-2 (scale 26: >= 3.1e-4 and >= 6.5e-3). Thresholds 5e-4 and
+    6e-3."""
+    import mitsuba as mi
+
+    from pm_medium.tools.exr import write_exr
+    from pm_medium.tools.render import render_passes
+    r = render_passes(mi.load_file(str(tiny)), 1024, passes=1, seed=999, progress=False)
+    ref = write_exr(tmp_path / "ref.exr", r.pixels, r.channels)
+    base = [str(tiny), "--reference", str(ref), "--spp", "32", "--seed", "40", "-q",
+            "--threshold", "relmse_bias=5e-4", "--threshold", "flip_bias=6e-3"]
+    assert compare.main(base + ["-o", str(tmp_path / "same")]) == 0
+    assert compare.main(base + ["-o", str(tmp_path / "denser"), "-D", "scale=30"]) == 1
+    res = json.loads((tmp_path / "denser" / "results.json").read_text())
+    assert res["passed"] is False and res["spp_list"] == [32]
+
+
+def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
+    nogas = tmp_path / "nogas.xml"
+    nogas.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    small = tmp_path / "small.exr"
+    from pm_medium.tools.exr import write_exr
+    write_exr(small, np.zeros((4, 4, 3), np.float32))
+    s = str(tiny)
+    cases = [
+        ([s, "--spp-list", "0,4"], "--spp-list: 0 is out of range"),
+        ([s, "--spp-list", "4,x"], "'x' is not one"),
+        ([s, "--spp", "4", "--spp-list", "4"], "not both"),
+        ([s, "--resolutions", "5000"], "--resolutions: 5000"),
+        ([s, "--threshold", "speed=1"], "METRIC one of rmse"),
+        ([s, "--threshold", "relmse=-1"], "--threshold relmse: value '-1'"),
+        ([s, "--reference", str(tmp_path / "none.exr")], "reference image not found"),
+        ([s, "--reference", str(small)], "4x4 pixels, but the scene renders 16x16"),
+        ([s, "--reference-spp", "1"], "--reference-spp must be >= 2"),
+        ([s, "--integrator", "lowalbedo"], "lowalbedo integrator renders only particlemap"),
+        ([s, "--integrator", "nosuch"], "--integrator 'nosuch'"),
+        ([s, "--integrator", "volpath:max_depth"], "is not key=value"),
+        ([str(nogas)], "needs exactly one particlemap medium"),
+        ([str(tmp_path / "none.xml")], "scene file not found"),
+    ]
+    for argv, words in cases:
+        assert compare.main(argv + ["-o", str(tmp_path / "o"), "-q"]) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err, (argv, err)
+    # lowalbedo is fine where no grid is rendered (regression mode).
+    assert compare.main([s, "--integrator", "lowalbedo:attenuation=beer", "--reference",
+                         str(full[0] / "reference.exr"), "--threshold", "flip=1", "-o",
+                         str(tmp_path / "la"), "-q"]) == 0
+    res = json.loads((tmp_path / "la" / "results.json").read_text())
+    assert res["integrator"].startswith("LowAlbedoIntegrator[attenuation = beer")

@@ -1,0 +1,847 @@
+"""``pm-compare``: the particle map against Mitsuba's gridvolume, speed against accuracy.
+
+    pm-compare SCENE.xml [-o OUT] [-m VARIANT] [-D key=value ...]
+               [--resolutions 32,64,128] [--spp-list 16,64,256 | --spp N]
+               [--reference REF.exr | --reference-spp N] [--integrator NAME[:key=value,...]]
+               [--threshold METRIC=VALUE ...] [--metric relmse] [--seed S] [--passes N|auto]
+               [--time total|render] [--force] [-q]
+
+Renders SCENE's ``particlemap`` medium and its voxelisations into ``heterogeneous`` +
+``gridvolume`` media (``voxelize_scene``: same density at the cell centres, same scale, albedo,
+phase and box) at each resolution, at each sample count, twice (independent seeds), all with the
+same integrator: the scene's, or ``--integrator`` (``volpath``, ``pmvolpath``,
+``lowalbedo:attenuation=beer``, ...; ``lowalbedo`` sees only particlemap media, so it cannot
+render the grids). Each image is measured against a reference: ``--reference REF.exr``, or a
+particle-map render of ``--reference-spp`` samples (default 4x the largest spp) made in two
+independent halves and cached under OUT/reference/, keyed by the scene file, the particle file,
+the defines, the integrator and the settings, and reused by later runs.
+
+Metrics (``pm_medium.tools.metrics``): RMSE, relMSE and FLIP, each split into noise (two seeds)
+and bias (what is left), with block standard errors. Times are reported apart: voxelisation,
+scene load, render (the faster of the two seeds: the other includes compiling the kernel), and
+memory (grid bytes; particle-map tree, bound grid and tables).
+
+Output, in OUT (default SCENE_compare/):
+    results.json        settings, methods (times, memory), every configuration's metrics,
+                        the readings below, thresholds
+    chart.png           error against time, log-log, one line per method, the Pareto front
+    reference.exr/.png  the reference used
+    images/             each configuration's seed-averaged render (EXR, with its settings in
+                        the header) and PNG preview
+    diff/               the seed-average minus the reference (R, G, B signed, and the FLIP
+                        map), EXR and a PNG of the FLIP map
+    runs/, grids/       every render (EXR + JSON record) and voxelisation, keyed by settings:
+                        a rerun (after an interrupt, or with more spp) does only what is missing
+Readings, printed and in the JSON: at equal time which method is more accurate, at equal error
+which is faster, and the coarsest grid whose bias is below its noise at each spp.
+
+Regression mode (``--threshold relmse=0.01``, repeatable, any of ``metrics.METRICS``): renders
+only the particle map (unless ``--resolutions`` is given) at the scene's spp (or ``--spp``), and
+exits 1 when any named metric of the particle map exceeds its threshold, printing the metric, its
+value and the difference image; 0 when all pass. Bad flags or inputs exit 2, non-finite pixels 3,
+an interrupt 130 (everything finished so far is kept).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import secrets
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics as M
+from .cli import default_variant, parse_defines, parse_passes, preview
+from .exr import read_exr, write_exr
+from .render import render_passes
+
+PROG = "pm-compare"
+#: Seeds of the made reference's two halves: apart from the small seeds of the test renders and
+#: below the range of later passes' seeds (render.pass_seed).
+REFERENCE_SEEDS = (900_001, 900_002)
+PM = "particlemap"
+
+
+class UsageError(Exception):
+    """A bad flag or input: printed as ``pm-compare: ...``, exit status 2."""
+
+
+# -- small parsers --------------------------------------------------------------------------
+
+def _int_list(text: str, flag: str, lo: int = 1, hi: int | None = None) -> list[int]:
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            v = int(part)
+        except ValueError:
+            raise UsageError(f"{flag} expects comma-separated integers, got {text!r} "
+                             f"({part!r} is not one)") from None
+        if v < lo or (hi is not None and v > hi):
+            raise UsageError(f"{flag}: {v} is out of range [{lo}, {hi or 'inf'}] (in {text!r})")
+        out.append(v)
+    if not out:
+        raise UsageError(f"{flag}: no values in {text!r}")
+    return sorted(set(out))
+
+
+def parse_resolutions(text) -> list[int]:
+    if text is None:
+        return []
+    if str(text).strip().lower() in ("", "none", "0"):
+        return []
+    from .voxelise import MAX_AXIS
+    return _int_list(text, "--resolutions", 1, MAX_AXIS)
+
+
+def parse_thresholds(items) -> dict:
+    out = {}
+    for item in items or []:
+        for part in str(item).split(","):
+            name, sep, value = part.strip().partition("=")
+            name = name.strip().lower()
+            if not sep or name not in M.METRICS:
+                raise UsageError(f"--threshold expects METRIC=VALUE with METRIC one of "
+                                 f"{', '.join(M.METRICS)}; got {part.strip()!r}")
+            try:
+                v = float(value)
+            except ValueError:
+                v = math.nan
+            if not (math.isfinite(v) and v >= 0):
+                raise UsageError(f"--threshold {name}: value {value!r} must be a finite number "
+                                 ">= 0")
+            out[name] = v
+    return out
+
+
+def _typed(value: str):
+    low = value.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return value
+
+
+def parse_integrator(spec):
+    """``NAME[:key=value,...]`` -> a Mitsuba integrator dict (values as int, float, bool or
+    str), or None for None."""
+    if spec is None:
+        return None
+    name, _, rest = str(spec).partition(":")
+    name = name.strip()
+    if not name:
+        raise UsageError(f"--integrator expects NAME[:key=value,...], got {spec!r}")
+    d = {"type": name}
+    for part in filter(None, (p.strip() for p in rest.split(","))):
+        k, sep, v = part.partition("=")
+        if not sep or not k.strip():
+            raise UsageError(f"--integrator {spec!r}: {part!r} is not key=value")
+        d[k.strip()] = _typed(v.strip())
+    return d
+
+
+# -- files ----------------------------------------------------------------------------------
+
+def _write_json(path: Path, data) -> None:
+    """Write JSON atomically (temporary file + rename): a record is whole or absent."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1, sort_keys=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _file_id(path) -> dict:
+    """What identifies an input file's content: size, mtime and (small files) its hash."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return {"path": str(p), "missing": True}
+    d = {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    if st.st_size <= 1 << 20:
+        d["sha256"] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return d
+
+
+def _png(path: Path, pixels, names) -> None:
+    bmp = preview(pixels, names)
+    if bmp is not None:
+        bmp.write(str(path))
+
+
+def _flip_png(path: Path, fmap) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    plt.imsave(str(path), np.clip(fmap, 0, 1), cmap="magma", vmin=0.0, vmax=1.0)
+
+
+# -- interpolation and readings --------------------------------------------------------------
+
+def _loglog(xs, ys, x):
+    """y at x on the log-log polyline through (xs, ys) (sorted by xs); None outside it."""
+    pts = sorted((a, b) for a, b in zip(xs, ys) if a > 0 and b is not None and b > 0)
+    if not pts or x <= 0:
+        return None
+    if len(pts) == 1:
+        return pts[0][1] if math.isclose(pts[0][0], x, rel_tol=1e-9) else None
+    for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+        if x0 <= x <= x1:
+            if x1 == x0:
+                return y0
+            t = (math.log(x) - math.log(x0)) / (math.log(x1) - math.log(x0))
+            return math.exp(math.log(y0) + t * (math.log(y1) - math.log(y0)))
+    return None
+
+
+def _time_to_reach(times, errors, target):
+    """The first time on the log-log polyline (in time order) where the error falls to
+    ``target``; None if it never does within the measured points."""
+    pts = sorted((t, e) for t, e in zip(times, errors) if t > 0 and e is not None and e > 0)
+    if not pts or target <= 0:
+        return None
+    if pts[0][1] <= target:
+        return pts[0][0]
+    for (t0, e0), (t1, e1) in zip(pts, pts[1:]):
+        if e1 <= target < e0:
+            s = (math.log(target) - math.log(e0)) / (math.log(e1) - math.log(e0))
+            return math.exp(math.log(t0) + s * (math.log(t1) - math.log(t0)))
+    return None
+
+
+def pareto(points):
+    """Indices of the (time, error) points that no other point beats in both."""
+    out = []
+    for i, (t, e) in enumerate(points):
+        if e is None:
+            continue
+        if not any((t2 <= t and e2 <= e and (t2 < t or e2 < e))
+                   for j, (t2, e2) in enumerate(points) if j != i and e2 is not None):
+            out.append(i)
+    return sorted(out, key=lambda i: points[i][0])
+
+
+def readings(configs, methods, metric: str, time_key: str) -> dict:
+    """The printed answers: equal time, equal error, coarsest grid within noise, Pareto front."""
+    def err(c):
+        v = c["metrics"][M.METRICS[metric][0]][M.METRICS[metric][1]]
+        return None if v is None else max(float(v), 0.0) or None
+
+    by_method = {}
+    for c in configs:
+        by_method.setdefault(c["method"], []).append(c)
+    grids = [m for m in methods if m != PM]
+    out = {"metric": metric, "time": time_key, "equal_time": [], "equal_error": [],
+           "coarsest_grid_within_noise": {}, "pareto_front": []}
+    tk = f"{time_key}_seconds"
+    pts = [(c[tk], err(c)) for c in configs]
+    out["pareto_front"] = [{"method": configs[i]["method"], "spp": configs[i]["spp"],
+                            "seconds": pts[i][0], metric: pts[i][1]} for i in pareto(pts)]
+    for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
+        t, e = c[tk], err(c)
+        row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}}
+        for g in grids:
+            gc = by_method.get(g, [])
+            row["grids"][g] = _loglog([x[tk] for x in gc], [err(x) for x in gc], t)
+            row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
+        cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}}
+        # None when no grid has a run this fast (or slow) to compare with.
+        row["most_accurate"] = (min(cands, key=lambda k: cands[k])
+                                if e is not None and len(cands) > 1 else None)
+        out["equal_time"].append(row)
+        row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}}
+        for g in grids:
+            gc = by_method.get(g, [])
+            row2["grids"][g] = (None if e is None else
+                                _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], e))
+        cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}}
+        row2["fastest"] = min(cands, key=lambda k: cands[k])
+        out["equal_error"].append(row2)
+    group = M.METRICS[metric][0]
+    for spp in sorted({c["spp"] for c in configs}):
+        ok = None
+        for g in sorted(grids, key=lambda g: methods[g]["resolution_arg"]):
+            c = next((x for x in by_method.get(g, []) if x["spp"] == spp), None)
+            if c is not None and M.bias_below_noise(c["metrics"], group):
+                ok = g
+                break
+        if grids:
+            out["coarsest_grid_within_noise"][str(spp)] = ok
+    return out
+
+
+def print_readings(r: dict, methods: dict, out=None) -> None:
+    metric, unit = r["metric"], "s"
+    out = sys.stdout if out is None else out
+
+    def f(v):
+        return "-" if v is None else f"{v:.3g}"
+
+    if not any(m != PM for m in methods):
+        return
+    print(f"\nAt equal time ({r['time']} seconds; {metric} interpolated log-log along each grid's "
+          "line):", file=out)
+    for row in r["equal_time"]:
+        gs = ", ".join(f"{g} {f(v)}" if v is not None else
+                       f"{g} - (its runs take {f(row['grid_seconds'][g][0])}-"
+                       f"{f(row['grid_seconds'][g][1])} s)" if row["grid_seconds"].get(g) else
+                       f"{g} -" for g, v in row["grids"].items())
+        print(f"  {f(row['seconds'])} {unit} (particle map at {row['spp']} spp): particle map "
+              f"{f(row[PM])}; {gs} -> "
+              + (f"most accurate: {row['most_accurate']}" if row["most_accurate"] else
+                 "no grid was measured at this time"), file=out)
+    print(f"At equal error (time for each grid to reach the particle map's {metric}):", file=out)
+    for row in r["equal_error"]:
+        gs = ", ".join(f"{g} {f(v)} s" if v is not None else f"{g} never (within the measured spp)"
+                       for g, v in row["grids"].items())
+        print(f"  {metric} {f(row[metric])} (particle map {row['spp']} spp, {f(row[PM])} s): "
+              f"{gs} -> fastest: {row['fastest']}", file=out)
+    print(f"Coarsest grid whose bias is below its noise ({M.METRICS[metric][0]}):", file=out)
+    for spp, g in r["coarsest_grid_within_noise"].items():
+        print(f"  {spp} spp: {g or 'none of the grids (use the particle map or a finer grid)'}",
+              file=out)
+    front = ", ".join(f"{p['method']}@{p['spp']}" for p in r["pareto_front"])
+    print(f"Pareto front ({r['time']} time vs {metric}): {front}", file=out)
+
+
+def chart(path: Path, configs, methods, time_key: str, title: str) -> None:
+    """Error against time, log-log, one line per method, the Pareto front marked; one panel per
+    metric (RMSE, relMSE, FLIP), each point labelled with its spp."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("rmse", "RMSE"), ("relmse", "relMSE"), ("flip", "FLIP")]
+    panels = [p for p in panels if all(c["metrics"].get(p[0]) for c in configs)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.4), squeeze=False)
+    order = [PM] + sorted((m for m in methods if m != PM), key=lambda m: methods[m]["resolution_arg"])
+    colours = plt.get_cmap("viridis")
+    for ax, (key, label) in zip(axes[0], panels):
+        pts, who = [], []
+        for k, m in enumerate(order):
+            cs = sorted((c for c in configs if c["method"] == m), key=lambda c: c["spp"])
+            if not cs:
+                continue
+            xs = [c[f"{time_key}_seconds"] for c in cs]
+            ys = [max(c["metrics"][key]["value"] or 0, 1e-12) for c in cs]
+            style = ({"color": "C3", "marker": "o", "lw": 2} if m == PM else
+                     {"color": colours(0.15 + 0.7 * (k - 1) / max(1, len(order) - 2)),
+                      "marker": "s", "lw": 1.3})
+            ax.plot(xs, ys, label=m if m == PM else f"grid {methods[m]['resolution_label']}",
+                    **style)
+            for x, y, c in zip(xs, ys, cs):
+                ax.annotate(str(c["spp"]), (x, y), textcoords="offset points", xytext=(4, 3),
+                            fontsize=7, color=style["color"])
+            pts += list(zip(xs, ys))
+            who += cs
+        front = pareto(pts)
+        if front:
+            fx, fy = [pts[i][0] for i in front], [pts[i][1] for i in front]
+            ax.step(fx, fy, where="post", color="k", lw=0.8, ls="--", alpha=0.6)
+            ax.scatter(fx, fy, s=110, facecolors="none", edgecolors="k", lw=1.2,
+                       label="Pareto front", zorder=5)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        _log_ticks(ax.xaxis, [p[0] for p in pts])
+        _log_ticks(ax.yaxis, [p[1] for p in pts])
+        ax.set_xlabel(f"{time_key} time (s)")
+        ax.set_ylabel(f"{label} (one render vs reference)")
+        ax.grid(True, which="both", alpha=0.25)
+        ax.set_title(label)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _log_ticks(axis, values):
+    """Readable log ticks: 1-2-5 labels, and a few plain ones where the data spans less than
+    a decade (matplotlib would otherwise label every minor tick, overlapping)."""
+    from matplotlib import ticker
+    axis.set_minor_formatter(ticker.NullFormatter())
+    vals = [v for v in values if v and v > 0]
+    if vals and max(vals) / min(vals) < 10:
+        axis.set_major_locator(ticker.FixedLocator(np.geomspace(min(vals), max(vals), 4)))
+        axis.set_major_formatter(ticker.FormatStrFormatter("%.3g"))
+    else:
+        axis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        axis.set_major_formatter(ticker.LogFormatterSciNotation(labelOnlyBase=False))
+
+
+def _size(n) -> str:
+    for unit, k in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= k:
+            return f"{n / k:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+# -- the run --------------------------------------------------------------------------------
+
+def _colour(pixels, names):
+    """The colour channels of a render (R, G, B; else Y; else all) and their names."""
+    for want in (["R", "G", "B"], ["Y"]):
+        if all(n in names for n in want):
+            return pixels[:, :, [names.index(n) for n in want]], want
+    return pixels, list(names)
+
+
+def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except UsageError as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
+        return 2
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog=PROG, description="Compare a scene's particle map with "
+                                 "gridvolume voxelisations of it: error (noise and bias) against "
+                                 "time, against a reference.")
+    ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
+    ap.add_argument("-o", "--output", type=Path, default=None,
+                    help="output folder (default: SCENE_compare next to the working directory)")
+    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
+                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
+    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
+                    help="scene parameter, as in mitsuba's -D (repeatable)")
+    ap.add_argument("--resolutions", default=None, metavar="R1,R2,...",
+                    help="grid resolutions (cells along the box's longest axis), or 'none' "
+                    "(default 32,64,128; none in regression mode)")
+    ap.add_argument("--spp-list", default=None, metavar="N1,N2,...",
+                    help="samples per pixel to compare at (default 16,64,256; the scene's in "
+                    "regression mode)")
+    ap.add_argument("--spp", type=int, default=None, help="one sample count (as --spp-list N)")
+    ap.add_argument("--reference", type=Path, default=None, metavar="REF.exr",
+                    help="reference image (default: a particle-map render, cached)")
+    ap.add_argument("--reference-spp", type=int, default=None,
+                    help="samples per pixel of the made reference (default 4x the largest spp)")
+    ap.add_argument("--integrator", default=None, metavar="NAME[:key=value,...]",
+                    help="integrator for every render (default: the scene's), e.g. volpath, "
+                    "pmvolpath:max_depth=16, lowalbedo:attenuation=beer")
+    ap.add_argument("--threshold", action="append", default=None, metavar="METRIC=VALUE",
+                    help="regression mode: exit 1 when the particle map's METRIC exceeds VALUE "
+                    f"(repeatable; METRIC one of {', '.join(M.METRICS)})")
+    ap.add_argument("--metric", default="relmse", choices=["rmse", "relmse", "flip"],
+                    help="the metric of the printed readings (default relmse)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the first of each configuration's two renders (the second: +1)")
+    ap.add_argument("--passes", type=parse_passes, default=None, metavar="N|auto",
+                    help="passes per render (progress; see pm-render --passes)")
+    ap.add_argument("--time", dest="time_key", choices=["total", "render"], default="total",
+                    help="time axis of the chart and readings: total = scene load (+ voxelise + "
+                    "grid load) + render, or render alone (default total)")
+    ap.add_argument("--force", action="store_true", help="render again what is already done")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    return ap
+
+
+def _main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    thresholds = parse_thresholds(args.threshold)
+    regression = bool(thresholds)
+    if args.spp is not None and args.spp_list is not None:
+        raise UsageError("give --spp or --spp-list, not both")
+    if args.spp is not None and args.spp < 1:
+        raise UsageError(f"--spp must be >= 1, got {args.spp}")
+    spp_list = _int_list(args.spp_list, "--spp-list") if args.spp_list else (
+        [args.spp] if args.spp else None)
+    resolutions = parse_resolutions(args.resolutions if args.resolutions is not None else
+                                    (None if regression else "32,64,128"))
+    if args.reference_spp is not None and args.reference_spp < 2:
+        raise UsageError(f"--reference-spp must be >= 2 (two halves), got {args.reference_spp}")
+    if args.reference is not None and not args.reference.is_file():
+        raise UsageError(f"reference image not found: {args.reference}")
+    if not args.scene.is_file():
+        raise UsageError(f"scene file not found: {args.scene}")
+    integ_dict = parse_integrator(args.integrator)
+    defines = parse_defines(args.defines, PROG)
+
+    import mitsuba as mi
+    variant = args.variant or default_variant()
+    try:
+        mi.set_variant(variant)
+    except Exception as e:  # noqa: BLE001
+        raise UsageError(f"cannot use variant {variant!r}: {e}") from None
+    import pm_medium
+    try:
+        pm_medium.register()
+    except RuntimeError as e:
+        raise UsageError(str(e)) from None
+    from .voxelise import particlemap_media, voxelize_scene
+
+    t0 = time.perf_counter()
+    try:
+        scene = mi.load_file(str(args.scene), **defines)
+    except Exception as e:  # noqa: BLE001 -- the parser's or a plugin's message
+        print(f"{PROG}: failed to load {args.scene}:\n{e}", file=sys.stderr)
+        return 2
+    pm_load = time.perf_counter() - t0
+    media = particlemap_media(scene)
+    if len(media) != 1:
+        raise UsageError(f"{args.scene}: needs exactly one particlemap medium to compare, found "
+                         f"{len(media)}")
+    medium = media[0]
+    if integ_dict is not None:
+        try:
+            integrator = mi.load_dict(integ_dict)
+        except Exception as e:  # noqa: BLE001
+            raise UsageError(f"--integrator {args.integrator!r}: {e}") from None
+    else:
+        integrator = scene.integrator()
+    from ..integrators.lowalbedo import integrator_class as lowalbedo_class
+    if resolutions and isinstance(integrator, lowalbedo_class()):
+        raise UsageError("the lowalbedo integrator renders only particlemap media, so the "
+                         "gridvolume scenes would show no gas: give --integrator volpath (or "
+                         "pmvolpath), or --resolutions none")
+    integ_text = " ".join(str(integrator).split())
+    sensor = scene.sensors()[0]
+    width, height = (int(v) for v in sensor.film().crop_size())
+    sensor.film().prepare(integrator.aov_names())  # as a render does: the film's channel names
+    film_names = [f.name for f in sensor.film().bitmap().struct_()]
+    if spp_list is None:
+        spp_list = [int(sensor.sampler().sample_count())] if regression else [16, 64, 256]
+    ref_spp = args.reference_spp or 4 * max(spp_list)
+    out = args.output or Path(f"{args.scene.stem}_compare")
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = (args.seed, args.seed + 1)
+    if set(seeds) & set(REFERENCE_SEEDS):
+        raise UsageError(f"--seed {args.seed} collides with the reference's seeds "
+                         f"{REFERENCE_SEEDS}")
+
+    settings = {"scene": _file_id(args.scene), "particles": _file_id(medium.source)
+                if os.path.exists(str(medium.source)) else str(medium.source),
+                "defines": defines, "variant": mi.variant(), "integrator": integ_text,
+                "mitsuba": mi.__version__, "pm_medium": pm_medium.__version__,
+                "film": [width, height], "passes": args.passes}
+    key = _digest(settings)
+    quiet = args.quiet
+
+    # -- a given reference: checked before anything is rendered ---------------------------------
+    if args.reference is not None:
+        try:
+            img, names, _ = read_exr(args.reference)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        ref, ref_names = _colour(img, names)
+        ref_h = None
+        ref_info = {"source": "given", "path": str(args.reference.resolve()),
+                    "note": "reference noise unknown: counted as 0 (it shows up as bias)"}
+        if ref.shape[:2] != (height, width):
+            raise UsageError(f"{args.reference}: {ref.shape[1]}x{ref.shape[0]} pixels, but the "
+                             f"scene renders {width}x{height}: render the reference with the same "
+                             "film (the same -D values)")
+        want = _colour(np.zeros((1, 1, len(film_names))), film_names)[1]
+        if ref_names != want:
+            raise UsageError(f"{args.reference}: channels {', '.join(ref_names)}, but the scene "
+                             f"renders {', '.join(want)}")
+
+    # -- the methods: the particle map and one voxelised scene per resolution ---------------
+    methods = {PM: {"kind": PM, "scene": str(args.scene.resolve()), "load_seconds": pm_load,
+                    "particles": int(medium.particle_map.n),
+                    "memory_bytes": int(medium.nbytes),
+                    "particle_map_bytes": int(medium.particle_map.nbytes),
+                    "density_bytes": int(medium.density.nbytes),
+                    "setup_seconds": pm_load, "resolution_arg": 0}}
+    grid_dir = out / "grids" / _digest({k: settings[k] for k in ("scene", "particles", "defines",
+                                                                  "variant", "pm_medium")})
+    for res in resolutions:
+        name = f"grid{res}"
+        xml = grid_dir / f"{name}.xml"
+        rec_path = grid_dir / f"{name}.json"
+        rec = None if args.force else _read_json(rec_path)
+        if rec is None or not xml.is_file() or not Path(rec.get("vol", "")).is_file():
+            vox = voxelize_scene(args.scene, xml, res, defines=defines, scene=scene,
+                                 progress=None if not quiet else False)
+            rec = {"xml": str(xml), "vol": str(xml.with_suffix(".vol")),
+                   "resolution": list(vox.resolution), "cells": vox.cells,
+                   "voxelize_seconds": vox.seconds, "memory_bytes": vox.nbytes}
+            _write_json(rec_path, rec)
+        methods[name] = {"kind": "grid", "scene": rec["xml"], "resolution_arg": res,
+                         "resolution": rec["resolution"],
+                         "resolution_label": "x".join(map(str, rec["resolution"])),
+                         "memory_bytes": rec["memory_bytes"],
+                         "voxelize_seconds": rec["voxelize_seconds"],
+                         "load_seconds": rec.get("load_seconds")}
+
+    # -- the plan: the reference halves (if made) and every (method, spp, seed) ---------------
+    run_dir = out / "runs" / key
+    plan = []
+    ref_path = None
+    if args.reference is None:
+        ref_key = _digest({**settings, "reference_spp": ref_spp, "seeds": REFERENCE_SEEDS})
+        ref_path = out / "reference" / f"reference_{ref_key}.exr"
+        if args.force or not ref_path.is_file():
+            plan.append(("reference", ref_spp // 2, REFERENCE_SEEDS[0]))
+            plan.append(("reference", ref_spp - ref_spp // 2, REFERENCE_SEEDS[1]))
+    runs = [(m, spp, s) for m in methods for spp in spp_list for s in seeds]
+
+    def run_path(m, spp, s):
+        return run_dir / f"{m}_spp{spp}_seed{s}"
+
+    todo = [r for r in runs if args.force or _read_json(run_path(*r).with_suffix(".json")) is None]
+    total = len(plan) + len(runs)
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=total, initial=total - len(plan) - len(todo), desc=PROG, unit="render",
+                   position=0, file=sys.stderr, dynamic_ncols=True)
+    loaded = {PM: scene}
+    ref_halves = []
+    try:
+        for kind, n, s in plan:  # the reference halves (not recorded apart: both or neither)
+            if bar is not None:
+                bar.set_postfix_str(f"reference {n} spp seed {s}")
+            r = render_passes(scene, n, passes=_passes(args.passes, n), seed=s,
+                              integrator=integrator, progress=not quiet, leave=False, position=1,
+                              desc="reference")
+            _check_finite(r.pixels, f"the reference render (seed {s})")
+            ref_halves.append(r)
+            if bar is not None:
+                bar.update(1)
+        if ref_halves:
+            (a, names), (b, _) = (_colour(h.pixels, h.channels) for h in ref_halves)
+            mean = (a.astype(np.float64) * ref_halves[0].spp + b.astype(np.float64)
+                    * ref_halves[1].spp) / ref_spp
+            ch = names + [f"a.{c}" for c in names] + [f"b.{c}" for c in names]
+            ref_path.parent.mkdir(parents=True, exist_ok=True)
+            write_exr(ref_path, np.concatenate([mean.astype(np.float32), a, b], axis=2), ch,
+                      {**_attrs(args, settings, ref_spp, REFERENCE_SEEDS[0]),
+                       "reference_seeds": ",".join(map(str, REFERENCE_SEEDS)),
+                       "reference_half_spp": ",".join(str(h.spp) for h in ref_halves),
+                       "render_seconds": float(sum(h.seconds for h in ref_halves))})
+        for m, spp, s in todo:
+            if m not in loaded:
+                t0 = time.perf_counter()
+                loaded[m] = mi.load_file(methods[m]["scene"])
+                methods[m]["load_seconds"] = time.perf_counter() - t0
+                rec_path = grid_dir / f"{m}.json"
+                rec = _read_json(rec_path) or {}
+                rec["load_seconds"] = methods[m]["load_seconds"]
+                _write_json(rec_path, rec)
+            if bar is not None:
+                bar.set_postfix_str(f"{m} {spp} spp seed {s}")
+            r = render_passes(loaded[m], spp, passes=_passes(args.passes, spp), seed=s,
+                              integrator=integrator, progress=not quiet, leave=False, position=1,
+                              desc=f"{m} {spp} spp")
+            _check_finite(r.pixels, f"{m} at {spp} spp (seed {s})")
+            px, names = _colour(r.pixels, r.channels)
+            p = run_path(m, spp, s)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            write_exr(p.with_suffix(".exr"), px, names,
+                      {**_attrs(args, settings, spp, s), "method": m,
+                       "render_seconds": r.seconds, "passes": r.passes,
+                       "pass_spp": ",".join(map(str, r.pass_spp))})
+            _write_json(p.with_suffix(".json"), {
+                "method": m, "spp": spp, "seed": s, "exr": str(p.with_suffix(".exr")),
+                "render_seconds": r.seconds, "pass_spp": r.pass_spp,
+                "pass_seconds": r.pass_seconds, "settings_key": key})
+            if bar is not None:
+                bar.update(1)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print(f"\n{PROG}: interrupted; what finished is kept in {out}: run the same command "
+              "again to resume", file=sys.stderr)
+        return 130
+    except _NonFinite as e:
+        if bar is not None:
+            bar.close()
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 3
+    if bar is not None:
+        bar.close()
+    if ref_halves and not quiet:
+        print(f"{PROG}: reference rendered ({ref_spp} spp in two halves, "
+              f"{sum(h.seconds for h in ref_halves):.1f} s), cached as {ref_path}")
+
+    # -- the reference ------------------------------------------------------------------------
+    if args.reference is None:
+        img, names, header = read_exr(ref_path)
+        k = len(names) // 3
+        ref, ref_names = img[:, :, :k], names[:k]
+        ref_h = (img[:, :, k:2 * k], img[:, :, 2 * k:3 * k])
+        ref_info = {"source": "made", "path": str(ref_path), "spp": ref_spp,
+                    "seeds": list(REFERENCE_SEEDS),
+                    "render_seconds": float(header.get("render_seconds", math.nan))}
+    write_exr(out / "reference.exr", ref, ref_names, {"source": ref_info["path"]})
+    _png(out / "reference.png", ref, ref_names)
+
+    # -- metrics per configuration ----------------------------------------------------------------
+    configs = []
+    flip_params = M.flip_parameters(_rgbish(ref))
+    for m, mt in methods.items():
+        for spp in spp_list:
+            recs = [_read_json(run_path(m, spp, s).with_suffix(".json")) for s in seeds]
+            imgs = []
+            for rec in recs:
+                img, names, _ = read_exr(rec["exr"])
+                if names != ref_names:
+                    raise UsageError(f"{rec['exr']}: channels {names} differ from the reference's "
+                                     f"{ref_names}")
+                imgs.append(img)
+            x1, x2 = imgs
+            met = M.split(x1, x2, ref, ref_h, flip=False)
+            f = M.flip_split(_rgbish(x1), _rgbish(x2), _rgbish(ref), met["block"], flip_params)
+            fmap = f.pop("map")
+            met["flip"] = M._finite_or_none(f)
+            mean = (0.5 * (x1.astype(np.float64) + x2)).astype(np.float32)
+            render_s = min(rec["render_seconds"] for rec in recs)
+            setup = pm_load + (0.0 if m == PM else mt["voxelize_seconds"]
+                               + (mt.get("load_seconds") or 0.0))
+            stem = f"{m}_spp{spp}"
+            attrs = {**_attrs(args, settings, spp, seeds[0]), "method": m,
+                     "seeds": ",".join(map(str, seeds))}
+            (out / "images").mkdir(exist_ok=True)
+            (out / "diff").mkdir(exist_ok=True)
+            write_exr(out / "images" / f"{stem}.exr", mean, ref_names, attrs)
+            _png(out / "images" / f"{stem}.png", mean, ref_names)
+            diff_path = out / "diff" / f"{stem}.exr"
+            write_exr(diff_path, np.concatenate([mean - ref, fmap[:, :, None].astype(np.float32)],
+                                                axis=2), [*ref_names, "flip"],
+                      {**attrs, "what": "seed-averaged render minus reference; flip: its FLIP map",
+                       "relmse": float(met["relmse"]["value"]), "rmse": float(met["rmse"]["value"]),
+                       "flip": float(met["flip"]["value"])})
+            _flip_png(out / "diff" / f"{stem}_flip.png", fmap)
+            configs.append({
+                "method": m, "spp": spp, "seeds": list(seeds),
+                "render_seconds": render_s,
+                "render_seconds_seeds": [rec["render_seconds"] for rec in recs],
+                "setup_seconds": setup, "total_seconds": setup + render_s,
+                "metrics": met,
+                "bias_below_noise": {g: M.bias_below_noise(met, g) for g in ("rmse", "relmse",
+                                                                             "flip")},
+                "image": str(out / "images" / f"{stem}.exr"), "diff": str(diff_path),
+                "runs": [rec["exr"] for rec in recs]})
+
+    read = readings(configs, methods, args.metric, args.time_key)
+    _print_table(configs, methods, pm_load)
+    print_readings(read, methods)
+
+    failed = []
+    for c in configs:
+        if c["method"] != PM:
+            continue
+        for name, limit in thresholds.items():
+            v = M.metric_value(c["metrics"], name)
+            if v is None or not v <= limit:
+                failed.append((name, v, limit, c))
+    results = {
+        "scene": str(args.scene.resolve()), "defines": defines, "variant": mi.variant(),
+        "integrator": integ_text, "film": [width, height], "spp_list": spp_list,
+        "resolutions": resolutions, "seeds": list(seeds), "settings_key": key,
+        "reference": ref_info, "methods": methods, "configurations": configs,
+        "readings": read, "thresholds": thresholds,
+        "passed": (not failed) if thresholds else None,
+        "notes": {
+            "render_seconds": "the faster of the two seeds (the other compiles the kernel)",
+            "setup_seconds": "particle map: scene load (tree, bound grid, tables); grid: that "
+                             "load + voxelisation + the grid scene's load",
+            "metrics": M.__doc__.strip().split("\n\n")[0],
+            "rmse": "value^2 = noise^2 + bias2 + reference^2; bias = sqrt(max(bias2, 0))",
+            "relmse": "value = noise + bias + reference (squared units; bias may be < 0)",
+            "flip": "value: FLIP of one render; noise: FLIP between the two seeds; bias: FLIP "
+                    "of the seed average (still half the noise variance)",
+            "uncertainty": "standard errors from pixel blocks (cluster-robust), delta method "
+                           "for square roots",
+        },
+    }
+    _write_json(out / "results.json", results)
+    if len(configs) > 1 or len(methods) > 1:
+        chart(out / "chart.png", configs, methods, args.time_key,
+              f"{args.scene.name}: {integ_text.split('[')[0]} ({width}x{height}; reference "
+              f"{ref_info['source']})")
+    print(f"\n{PROG}: wrote {out / 'results.json'}"
+          + (f", {out / 'chart.png'}" if (out / "chart.png").exists() else ""))
+    if thresholds:
+        for name, v, limit, c in failed:
+            vs = "not finite" if v is None else f"{v:.6g}"
+            print(f"{PROG}: FAIL {name} = {vs} > {limit:g} ({c['method']}, {c['spp']} spp); "
+                  f"difference image: {c['diff']}")
+        if failed:
+            return 1
+        worst = ", ".join(f"{n} = {M.metric_value(c['metrics'], n):.6g} <= {lim:g}"
+                          for n, lim in thresholds.items() for c in configs if c["method"] == PM)
+        print(f"{PROG}: PASS {worst}")
+    return 0
+
+
+class _NonFinite(Exception):
+    pass
+
+
+def _check_finite(pixels, what):
+    bad = int(np.count_nonzero(~np.isfinite(pixels)))
+    if bad:
+        raise _NonFinite(f"{bad} non-finite pixel values in {what}")
+
+
+def _passes(passes, spp):
+    return None if passes is None else min(passes, spp)
+
+
+def _rgbish(img):
+    img = np.asarray(img)
+    return img if img.shape[2] in (1, 3) else img[:, :, :1]
+
+
+def _attrs(args, settings, spp, seed) -> dict:
+    return {"scene": str(args.scene.resolve()), "variant": settings["variant"], "spp": int(spp),
+            "seed": int(seed), "integrator": settings["integrator"],
+            "defines": " ".join(f"{k}={v}" for k, v in settings["defines"].items()),
+            "pm_medium_version": settings["pm_medium"], "mitsuba_version": settings["mitsuba"]}
+
+
+def _print_table(configs, methods, pm_load) -> None:
+    def f(v, spec=".3g"):
+        return "-" if v is None else format(v, spec)
+
+    print(f"\n{'method':<12} {'spp':>5} {'render s':>9} {'setup s':>8} {'RMSE':>9} "
+          f"{'relMSE':>10} {'(noise':>9} {'bias)':>10} {'FLIP':>7} {'memory':>10}  bias<noise")
+    for c in configs:
+        m = c["metrics"]
+        mem = _size(methods[c["method"]]["memory_bytes"])
+        print(f"{c['method']:<12} {c['spp']:>5} {c['render_seconds']:>9.2f} "
+              f"{c['setup_seconds']:>8.2f} {f(m['rmse']['value']):>9} "
+              f"{f(m['relmse']['value']):>10} {f(m['relmse']['noise']):>9} "
+              f"{f(m['relmse']['bias'], '.2e'):>10} {f(m['flip']['value']):>7} "
+              f"{mem:>10}  {'yes' if c['bias_below_noise']['relmse'] else 'no'}")
+    pm = methods[PM]
+    line = (f"(particle map: {pm['particles']:,} particles, tree {_size(pm['particle_map_bytes'])}"
+            f" + bound grid/tables {_size(pm['density_bytes'])}; scene load {pm_load:.2f} s")
+    grids = [f"{k} {v['voxelize_seconds']:.2f} s" for k, v in methods.items() if k != PM]
+    print(line + (f"; voxelise {', '.join(grids)})" if grids else ")"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
