@@ -152,6 +152,9 @@ def test_bad_arguments_are_named(pts, medium, tmp_path):
         pm_medium.voxelize(pts, 8, neighbors=8, k2=30, w1=2)
     with pytest.raises(ValueError, match="bbox="):
         pm_medium.voxelize(medium, 8, bbox=([0, 0, 0], [1, -1, 1]))
+    fog = mi.load_dict({"type": "homogeneous"})
+    with pytest.raises(TypeError, match="expects a particlemap medium.*HomogeneousMedium"):
+        pm_medium.voxelize(fog, 8)
     np.save(tmp_path / "p.npy", pts)  # a file path works like the array
     v = pm_medium.voxelize(tmp_path / "p.npy", (5, 4, 3), neighbors=K, k2=K2, w1=W1)
     assert v.grid.shape == (3, 4, 5) and v.source.endswith("p.npy")

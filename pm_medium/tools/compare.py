@@ -21,7 +21,7 @@ and bias (what is left), with block standard errors. Times are reported apart: v
 scene load, render (the faster of the two seeds: the other includes compiling the kernel), and
 memory (grid bytes; particle-map tree, bound grid and tables).
 
-Output, in OUT (default SCENE_compare/):
+Output, in OUT (default SCENE_compare/ in the working directory):
     results.json        settings, methods (times, memory), every configuration's metrics,
                         the readings below, thresholds
     chart.png           error against time, log-log, one line per method, the Pareto front
@@ -430,7 +430,7 @@ def _parser():
                                  "time, against a reference.")
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
     ap.add_argument("-o", "--output", type=Path, default=None,
-                    help="output folder (default: SCENE_compare next to the working directory)")
+                    help="output folder (default: SCENE_compare in the working directory)")
     ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
                     "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
     ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",

@@ -261,6 +261,9 @@ def voxelize(source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None,
             albedo = tuple(float(a) for a in np.asarray(source.albedo, np.float64).ravel())
             albedo = albedo * 3 if len(albedo) == 1 else albedo
         name = str(getattr(source, "source", "") or "")
+    elif isinstance(source, mi.Object) or hasattr(source, "eval"):
+        raise TypeError(f"voxelize: expects a particlemap medium, a ParticleDensity or particles, "
+                        f"got {_class_name(source)}")
     else:
         missing = [k for k, v in params.items() if v is None]
         if missing:
