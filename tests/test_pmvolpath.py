@@ -86,11 +86,12 @@ def seeded(n, seed):
     return s
 
 
-# Ratio tracking (with Russian roulette below T = 0.1) is unbiased but skewed for small T, so the
-# check keeps rays with exp(-tau) in [0.05, 0.95] (59 of 120). Measured, 4000 samples per ray,
-# three seeds, majorant factors 1 and 8: max |z| 1.8-4.2, mean z -0.30 to 0.05 (the bound on the
-# mean, 4/sqrt(59) = 0.52, is 4 standard errors). Power: against a 5% larger optical depth the
-# mean z is 2.8-3.1, so the mean test rejects it; the max |z| alone (4.4-6.6) would not always.
+# Ratio tracking (collisions below the lower bound absorb, Russian roulette below T = 0.1) is
+# unbiased but skewed for small T, so the check keeps rays with exp(-tau) in [0.05, 0.95] (59 of
+# 120). Measured, 4000 samples per ray, three seeds, majorant factors 1 and 8: max |z| 2.0-3.1,
+# mean z -0.28 to 0.05 (the bound on the mean, 4/sqrt(59) = 0.52, is 4 standard errors). Power:
+# against a 5% larger optical depth the mean z is 2.2-2.6, so the mean test rejects it; the max
+# |z| alone (4.1-6.0) would not always.
 @pytest.mark.parametrize("factor", [1, 8])
 def test_transmittance_matches_optical_depth(cloud, factor):
     med = medium(cloud, scale=SCALE, neighbors=8, k2=30.0)

@@ -25,6 +25,7 @@ import numpy as np
 
 
 RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
+ABSORB_BELOW_LOWER = True  # ratio tracking: collisions below the lower bound absorb (see transmittance)
 DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)
 
 
@@ -260,17 +261,18 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
     there and the caller looks the density up, so every lane left at the end of this loop needs
     a lookup at the same step.
 
-    Returns (t, tau, cell, t_next, cand, hit, u_mu, ub, live): ``u_mu`` is the candidate's
-    uniform number times the cell's majorant, ``ub`` the fine upper bound there (sigma_t units).
+    Returns (t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live): ``u_mu`` is the candidate's
+    uniform number times the cell's majorant, ``lb`` and ``ub`` the fine lower and upper bounds
+    there (sigma_t units).
     """
     g, scale, t1 = st["g"], st["scale"], st["t1"]
     step, t_delta = st["step"], st["t_delta"]
     fine = tm.has_fine_bound
 
-    def cond(sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live):
+    def cond(sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live):
         return live & ~cand
 
-    def body(sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live):
+    def body(sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live):
         run = live & ~cand
         mu = scale * dr.gather(mi.Float, g.values, g.flat(cell), run)
         t_cell = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t1)
@@ -290,6 +292,7 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
         cand = cand | found
         live = live & ~real
         u_mu = dr.select(found, u_c, u_mu)
+        lb = dr.select(found, lower, lb)
         ub = dr.select(found, upper, ub)
         fresh = -dr.log(1.0 - sampler.next_1d(coll))
         # Crossing the cell: consume its optical depth, step to the next cell along one axis.
@@ -305,13 +308,13 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
             t_next[a] = dr.select(mv, t_next[a] + t_delta[a], t_next[a])
         inside = dr.all((cell >= 0) & (cell < g.res_v))
         live = live & (~cross | (inside & (t_cell < t1)))
-        return sampler, t, tau, cell, t_next, cand, hit, u_mu, ub, live
+        return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
 
     w = dr.width(st["t"])
     state = (sampler, st["t"], st["tau"], st["cell"], st["t_next"], dr.zeros(mi.Bool, w), dr.zeros(mi.Bool, w),
-             dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), mi.Bool(live))
+             dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), mi.Bool(live))
     out = dr.while_loop(state, cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "cand", "hit",
-                                                   "u_mu", "ub", "live"), label="pm_medium.dda")
+                                                   "u_mu", "lb", "ub", "live"), label="pm_medium.dda")
     return out[1:]
 
 
@@ -339,7 +342,7 @@ def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=Non
     def body(sampler, t, tau, cell, t_next, hit, live):
         st.update(t=t, tau=tau, cell=cell, t_next=t_next)
         _count(stats, live, 0)
-        t, tau, cell, t_next, cand, found, u_mu, ub, live = _advance(tm, ray, st, sampler, live, True)
+        t, tau, cell, t_next, cand, found, u_mu, _, _, live = _advance(tm, ray, st, sampler, live, True)
         _count(stats, cand, 1)
         sigma = tm.sigma_t(ray(t), cand)  # one coherent lookup for every lane at a candidate
         acc = cand & (u_mu < sigma)
@@ -366,10 +369,16 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
     def body(sampler, t, tau, cell, t_next, T, live):
         st.update(t=t, tau=tau, cell=cell, t_next=t_next)
         _count(stats, live, 0)
-        t, tau, cell, t_next, cand, _, u_mu, ub, live = _advance(tm, ray, st, sampler, live, False)
+        # Below the lower bound a collision absorbs (T = 0) without a lookup, with probability
+        # lb / mu; above it the factor (ub - sigma) / (ub - lb) makes up the rest: the mean
+        # factor per tentative collision is 1 - sigma / mu, as in plain ratio tracking.
+        t, tau, cell, t_next, cand, absorbed, u_mu, lb, ub, live = _advance(
+            tm, ray, st, sampler, live, ABSORB_BELOW_LOWER)
         _count(stats, cand, 1)
         sigma = tm.sigma_t(ray(t), cand)
-        T = dr.select(cand, T * dr.clip(1.0 - sigma / ub, 0.0, 1.0), T)
+        lb = lb if ABSORB_BELOW_LOWER else 0.0
+        T = dr.select(absorbed, 0.0, T)
+        T = dr.select(cand, T * dr.clip((ub - sigma) / dr.maximum(ub - lb, 1e-30), 0.0, 1.0), T)
         # Russian roulette once little light gets through: unbiased, and it spares the lookups
         # of shadow rays deep in the gas.
         low = cand & (T < RR_THRESHOLD)
