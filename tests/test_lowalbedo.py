@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 import pm_medium
 from pm_medium.integrators.lowalbedo import sigmoid_transmittance
+from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
 from helpers import (T4, blobs, box_bounds, constant_emitter, directional_emitter, eq4, film,
                      independent, look_at, medium, null_cube, orthographic, perspective, rgb)
@@ -155,6 +156,30 @@ def test_beer_matches_volpath_few_steps(beer_renders):
     """
     a, b = combine(beer_renders["volpath"]), combine(beer_renders["beer16"])
     assert agree(a, b), statistics(a, b)
+
+
+def grid_sun_scene(nested, spp, res=24):
+    """``sun_scene`` with the gas voxelised (24^3) into Mitsuba's heterogeneous + gridvolume."""
+    scene = sun_scene(nested, spp)
+    grid, bbox, _ = voxelise(medium(blobs(**BEER_GAS)).density, res)
+    scene["gas"] = {**grid_medium_dict(grid, bbox, BEER_SCALE, BEER_ALBEDO), "id": "gas"}
+    return scene
+
+
+# Beer mode renders grid media too (for comparisons against the paper's texture-based competitor):
+# the same 24^3 grid under volpath (max_depth 2) and lowalbedo beer (128 steps). Measured on this
+# scene, two seeds each, three seed sets: z_mean -1.45 to -0.52, rms z 0.54-0.63, no pixel above
+# z = 4; with the grid's scale doubled under volpath, z_mean -15.1 to -15.5 and 9-10% of pixels
+# above z = 4.
+def test_beer_renders_grid_media_like_volpath():
+    vp = {"type": "volpath", "max_depth": 2}
+    a = combine([moments(pm_medium.load_dict(grid_sun_scene(vp, VP_SPP)), s, VP_SPP) for s in (1, 2)])
+    b = combine([moments(pm_medium.load_dict(grid_sun_scene(beer(128), LA_SPP)), s, LA_SPP) for s in (3, 4)])
+    assert agree(a, b), statistics(a, b)
+    wrong = grid_sun_scene(vp, VP_SPP)
+    wrong["gas"]["scale"] = 2 * BEER_SCALE
+    c = combine([moments(pm_medium.load_dict(wrong), s, VP_SPP) for s in (5, 6)])
+    assert not agree(c, b), statistics(c, b)
 
 
 # -- 2. sigmoid attenuation: exact properties ---------------------------------------------------

@@ -6,7 +6,7 @@ import mitsuba as mi
 
 from .._params import Params
 from ..equations import logistic
-from .tracking import DEFAULT_FACTOR, ParticleMapTracked, transmittance
+from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, scene_media, transmittance
 
 _DOC = r"""
 .. _integrator-lowalbedo:
@@ -64,8 +64,11 @@ emitter sampling, shadowed by surfaces and attenuated the same way along the pat
 light, times the medium's phase function; (c) the density at p from eq. 4 as sigma_s =
 albedo * scale * rho. Their product times the step length is summed along the ray. Opaque
 surfaces are shaded with direct illumination (emitter and BSDF sampling with MIS, like Mitsuba's
-``direct``), attenuated by the gas towards the light and towards the eye. Other media along a ray
-are crossed without attenuation: the paper's renderer knows only particle maps.
+``direct``), attenuated by the gas towards the light and towards the eye. In beer mode
+Mitsuba's ``heterogeneous`` media over a one-channel, axis-aligned ``gridvolume`` are rendered
+the same way (marched, their shadow rays ratio-tracked through their voxels' majorants), so the
+paper's texture-based competitor can be compared under the same integrator; other media along a
+ray are crossed without attenuation.
 
 Reading of eq. 1: the paper says of the attenuation integral "This term is evaluated from the
 particle map by performing a cylindrical range search on it ... This number is transformed into a
@@ -74,9 +77,9 @@ of the integral in the first term of the brightness equation." So the count, thr
 replaces the optical-depth integral: the factor is exp(-tau f(count)). With several media along a
 ray, each medium's factor multiplies.
 
-The integrator reaches each medium only through its public interface (``sigma_t``,
-``count_in_cylinder``, ``default_radius``, ``ray_interval``, ``bound_grid``, ``scale``,
-``albedo``, ``phase_function``).
+The integrator reaches each medium only through the tracker's view of it
+(``tracking.TrackedMedium``: ``ray_interval``, ``sigma_t``, ``albedo``, the majorant grid) and,
+for the sigmoid mode, the particlemap medium's ``count_in_cylinder`` and ``default_radius``.
 
 .. tabs::
 
@@ -160,16 +163,21 @@ def integrator_class():
         # -- scene set-up (Python, at trace time) -------------------------------------------
 
         def media(self, scene):
-            """The scene's particlemap media (shape interiors/exteriors and sensor media)."""
+            """The media this integrator renders, as the tracker sees them (``TrackedMedium``):
+            every particlemap medium of the scene (shape interiors and exteriors, sensor media)
+            and, in beer mode, every heterogeneous medium over a one-channel axis-aligned grid
+            (the paper's texture-based competitor, so that both render the same way)."""
             found = []
-            cands = []
-            for s in scene.shapes():
-                cands += [s.interior_medium(), s.exterior_medium()]
-            for sensor in scene.sensors():
-                cands.append(sensor.get_medium())
-            for m in cands:
-                if isinstance(m, medium_cls) and all(m is not f for f in found):
-                    found.append(m)
+            for m in scene_media(scene):
+                if isinstance(m, medium_cls):
+                    hit = self._tracked.get(id(m))  # cached; rebuilt when its bound grid changes
+                    if hit is None or hit[0] is not m.bound_grid:
+                        hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, DEFAULT_FACTOR))
+                    found.append(hit[1])
+                elif self.mode == "beer":
+                    tm = GridVolumeTracked.try_make(m, DEFAULT_FACTOR)
+                    if tm is not None:
+                        found.append(tm)
             return found
 
         def radius_for(self, m) -> float:
@@ -177,25 +185,19 @@ def integrator_class():
 
         # -- attenuation along a straight segment inside one medium ------------------------
 
-        def segment_transmittance(self, sampler, m, ray, t_end, active):
-            """Attenuation by medium ``m`` along ``ray`` over [0, t_end] (Float, per lane)."""
-            hit, t0, t1 = m.ray_interval(ray)
-            t0 = dr.maximum(t0, 0.0)
-            t1 = dr.minimum(t1, t_end)
-            active = active & hit & (t1 > t0)
+        def segment_transmittance(self, sampler, tm, ray, t_end, active):
+            """Attenuation by medium ``tm`` along ``ray`` over [0, t_end] (Float, per lane)."""
             if self.mode == "sigmoid":
+                hit, t0, t1 = tm.ray_interval(ray)
+                t0 = dr.maximum(t0, 0.0)
+                t1 = dr.minimum(t1, t_end)
+                active = active & hit & (t1 > t0)
+                m = tm.medium
                 count = m.count_in_cylinder(ray, t0, t1, self.radius_for(m), active)
                 return dr.select(active, sigmoid_transmittance(count, self.k1, self.tau), 1.0)
             # beer: ratio tracking through the medium's local majorants (pmvolpath's tracker),
             # an unbiased exp(-integral sigma_t) whose lookups run where the gas is.
-            return transmittance(self.tracked(m), ray, t_end, sampler, active)
-
-        def tracked(self, m):
-            """The tracker's view of medium ``m`` (cached; rebuilt when its bound grid changes)."""
-            hit = self._tracked.get(id(m))
-            if hit is None or hit[0] is not m.bound_grid:
-                hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, DEFAULT_FACTOR))
-            return hit[1]
+            return transmittance(tm, ray, t_end, sampler, active)
 
         @dr.syntax
         def transmit(self, scene, sampler, ray, medium, max_dist, active):
@@ -216,9 +218,9 @@ def integrator_class():
                 ray.maxt = remaining
                 si = scene.ray_intersect(ray, active)
                 t_end = dr.minimum(si.t, remaining)
-                for m in media:  # a Python loop over the scene's few media, unrolled at trace time
-                    in_m = active & (medium == mi.MediumPtr(m))
-                    T[in_m] = T * self.segment_transmittance(sampler, m, ray, t_end, in_m)
+                for tm in media:  # a Python loop over the scene's few media, unrolled at trace time
+                    in_m = active & (medium == tm.ptr)
+                    T[in_m] = T * self.segment_transmittance(sampler, tm, ray, t_end, in_m)
                 bsdf = si.bsdf(ray)
                 null = active & si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
                 blocked |= active & si.is_valid() & ~null
@@ -243,9 +245,10 @@ def integrator_class():
             return dr.select(active & ~blocked, em_w * ph * T, 0.0)
 
         @dr.syntax
-        def march(self, scene, sampler, m, ray, t_end, active):
-            """Paper's step 4 along one medium segment. Returns (L, T_exit)."""
-            hit, t0, t1 = m.ray_interval(ray)
+        def march(self, scene, sampler, tm, ray, t_end, active):
+            """Paper's step 4 along one segment in medium ``tm``. Returns (L, T_exit)."""
+            m = tm.medium
+            hit, t0, t1 = tm.ray_interval(ray)
             t0 = dr.maximum(t0, 0.0)
             t1 = dr.minimum(t1, t_end)
             active = mi.Bool(active) & hit & (t1 > t0)
@@ -256,8 +259,8 @@ def integrator_class():
                 n = mi.UInt32(self.steps)
             dt = length / mi.Float(n)
             xi = sampler.next_1d(active)  # one jitter per segment: stratified march points
-            radius = self.radius_for(m)
-            ptr = mi.MediumPtr(m)
+            radius = self.radius_for(m) if self.mode == "sigmoid" else 0.0
+            ptr = tm.ptr
             phase = m.phase_function()
             L = mi.Spectrum(0.0)
             count = mi.UInt32(0)
@@ -273,7 +276,7 @@ def integrator_class():
             while active & (i < n):
                 t = t0 + (mi.Float(i) + xi) * dt
                 p = ray(t)
-                sigma_t = m.sigma_t(p, active)
+                sigma_t = tm.sigma_t(p, active)
                 # (a) eye attenuation from the entry to p
                 if dr.hint(self.mode == "sigmoid", mode="scalar"):
                     count += m.count_in_cylinder(ray, t_prev, t, radius, active)
@@ -291,7 +294,7 @@ def integrator_class():
                 if lit:
                     Ls = self.light_in_medium(scene, sampler, mei, ptr, phase, lit)
                 # (c) density as sigma_s; the product, summed along the ray
-                sigma_s = m.albedo * sigma_t
+                sigma_s = tm.albedo(mei, lit) * sigma_t
                 L += dr.select(lit, T_eye * sigma_s * Ls * dt, 0.0)
                 i += 1
             if dr.hint(self.mode == "sigmoid", mode="scalar"):
@@ -345,9 +348,9 @@ def integrator_class():
             seg = mi.UInt32(0)
             while active:
                 si = scene.ray_intersect(ray, active)
-                for m in media:  # a Python loop over the scene's few media, unrolled at trace time
-                    in_m = active & (medium == mi.MediumPtr(m))
-                    Lm, Tm = self.march(scene, sampler, m, ray, si.t, in_m)
+                for tm in media:  # a Python loop over the scene's few media, unrolled at trace time
+                    in_m = active & (medium == tm.ptr)
+                    Lm, Tm = self.march(scene, sampler, tm, ray, si.t, in_m)
                     L[in_m] = L + T * Lm
                     T[in_m] = T * Tm
                 bsdf = si.bsdf(ray)

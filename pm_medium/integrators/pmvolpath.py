@@ -5,7 +5,14 @@ import drjit as dr
 import mitsuba as mi
 
 from .._params import Params
-from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, sample_free_flight, transmittance
+from .tracking import (
+    DEFAULT_FACTOR,
+    GridVolumeTracked,
+    ParticleMapTracked,
+    sample_free_flight,
+    scene_media,
+    transmittance,
+)
 
 _DOC = r"""
 .. _integrator-pmvolpath:
@@ -99,19 +106,6 @@ def index_spectrum(spec, idx):
         m[idx == 1] = spec[1]
         m[idx == 2] = spec[2]
     return m
-
-
-def scene_media(scene):
-    """Every medium a path can be in: shape interiors and exteriors, and sensor media."""
-    found = []
-    for s in scene.shapes():
-        found += [s.interior_medium(), s.exterior_medium()]
-    found += [sensor.get_medium() for sensor in scene.sensors()]
-    out = []
-    for m in found:
-        if m is not None and all(m is not o for o in out):
-            out.append(m)
-    return out
 
 
 _CLASSES: dict[str, type] = {}

@@ -138,6 +138,13 @@ class TrackedMedium:
         """Single-scattering albedo at the interaction (``mi.Spectrum``)."""
         raise NotImplementedError
 
+    def ray_interval(self, ray):
+        """(hit, t_near, t_far) of the line of ``ray`` through the box, unclipped."""
+        from ..geometry import ray_box
+
+        tn, tf = ray_box(ray.o, ray.d, self.lo, self.hi)
+        return tn <= tf, tn, tf
+
 
 class ParticleMapTracked(TrackedMedium):
     """A ``particlemap`` medium: the coarse grid is its bound grid max-pooled by ``factor``, the
@@ -219,6 +226,19 @@ class GridVolumeTracked(TrackedMedium):
     def albedo(self, mei, active):
         sigma_s, _, sigma_t = self.medium.get_scattering_coefficients(mei, active)
         return dr.select(sigma_t[0] > 0.0, sigma_s / sigma_t[0], 0.0)
+
+
+def scene_media(scene):
+    """Every medium a path can be in: shape interiors and exteriors, and sensor media."""
+    found = []
+    for s in scene.shapes():
+        found += [s.interior_medium(), s.exterior_medium()]
+    found += [sensor.get_medium() for sensor in scene.sensors()]
+    out = []
+    for m in found:
+        if m is not None and all(m is not o for o in out):
+            out.append(m)
+    return out
 
 
 def _interval(tm: TrackedMedium, ray, t_max, active):
