@@ -1,0 +1,604 @@
+"""Particle dynamics for the paper's time-step loop (its section 2, steps 1-2): emit particles,
+move them, age them, remove them. Plain numpy, vectorised over particles, seeded and
+deterministic; no grid solver and no pressure projection.
+
+The model, per particle (position x, velocity v, age a; world units and seconds)::
+
+    dx/dt = u(x, t) + v                       advection by the flow, plus the particle's own drift
+    dv/dt = b exp(-buoyancy_decay a) - drag v  buoyancy (cooling with age), drag towards the flow
+    u(x, t) = wind + curl psi(x, t)            a divergence-free turbulent flow (curl noise)
+
+``v`` is the particle's velocity relative to the flow: emitters give it (``Emitter.velocity``
+plus ``jitter``), buoyancy accelerates it, drag relaxes it to the terminal drift ``b / drag``.
+The flow ``u`` is a steady wind plus ``CurlNoise``: the curl of a vector potential that is a sum
+of a few seeded sinusoid modes, ``psi = sum_m a_m sin(k_m . x + w_m t + phi_m)``, so ``u = sum_m
+(k_m x a_m) cos(k_m . x + w_m t + phi_m)``, whose divergence ``-sum_m (k_m . (k_m x a_m)) sin(..)``
+is zero exactly: the flow neither bunches nor thins the gas, it only stirs it.
+
+A step of ``dt`` (``Simulation.step``):
+
+1. moves every particle: ``v`` by the exact solution of its linear ODE over the step (buoyancy
+   taken at the mid-step age), ``x`` by the midpoint rule on ``u`` (evaluated at the mid-step
+   point and time) plus the mean of the old and new ``v``; ages grow by ``dt``;
+2. emits, for each emitter, a Poisson(``rate * dt``) number of particles, spread uniformly
+   over its region, each born at a uniform time within the step (its age is the time since,
+   its position moved by its initial velocity for that long), so a stream has no banding;
+3. removes particles whose age reached ``lifetime`` and, with ``bounds``, those outside it.
+
+Order is kept (survivors in order, then the new ones, emitter by emitter), every random number
+comes from one ``numpy.random.Generator`` (PCG64) seeded by ``seed``, and the turbulence modes
+from a second stream of the same seed; sums over modes are written out per mode (no BLAS), so
+the result of a step depends only on the state and the settings, bit for bit, whatever the
+particle count. A state saved to ``.npz`` (``State.save``: positions, velocities, ages, the
+generator's state, time, step count, the settings) and loaded again (``Simulation.resume``)
+continues exactly as the uninterrupted run.
+
+Errors: every bad setting raises ``ValueError`` naming the parameter and the value (negative
+``dt`` or ``rate``, ``lifetime <= 0``, NaN anywhere); a step that would produce a non-finite
+particle raises ``FloatingPointError`` instead of returning it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "STATE_VERSION",
+    "CurlNoise",
+    "Dynamics",
+    "Emitter",
+    "Simulation",
+    "State",
+    "check_dt",
+]
+
+#: Version of the ``.npz`` state layout.
+STATE_VERSION = 1
+EMITTER_SHAPES = ("box", "sphere", "disk", "point")
+
+
+# -- validation ------------------------------------------------------------------------------
+
+def _real(where: str, name: str, value, *, lo=None, lo_open=False, hi=None, inf_ok=False) -> float:
+    """``value`` as a float, or ValueError naming ``where.name`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be a number")  # noqa: TRY004 -- bad settings are ValueErrors
+    v = float(value)
+    if math.isnan(v) or (math.isinf(v) and not inf_ok):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be finite"
+                         + (" (or inf)" if inf_ok else ""))
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be {'>' if lo_open else '>='} {lo:g}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be <= {hi:g}")
+    return v
+
+
+def _vec3(where: str, name: str, value) -> tuple:
+    """A finite 3-vector (a scalar s is refused: give [s, s, s])."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be 3 numbers") from None
+    if a.shape != (3,):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be 3 numbers (x, y, z)")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be finite (no NaN or inf)")
+    return tuple(float(x) for x in a)
+
+
+def _integer(where: str, name: str, value, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be an integer")  # noqa: TRY004
+    if value < lo or (hi is not None and value > hi):
+        rng = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be {rng}")
+    return int(value)
+
+
+def check_dt(dt, name: str = "dt") -> float:
+    """A time step: finite and > 0 (ValueError naming ``name`` and the value otherwise)."""
+    return _real("dynamics", name, dt, lo=0.0, lo_open=True)
+
+
+def _finite_array(where: str, name: str, value, shape_tail: tuple) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: '{name}' cannot be read as an array of numbers") from None
+    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
+        raise ValueError(f"{where}: '{name}' must have shape (N, {', '.join(map(str, shape_tail))})"
+                         .replace(", )", ")") + f", got {a.shape}")
+    bad = ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{where}: '{name}' has {int(bad.sum())} rows with NaN or inf; the first "
+                         f"is row {i}: {a[i].tolist()}")
+    return a
+
+
+def _check_keys(where: str, d: dict, allowed) -> None:
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a table of settings, got {d!r}")  # noqa: TRY004
+    extra = sorted(set(d) - set(allowed))
+    if extra:
+        raise ValueError(f"{where}: unknown parameter{'s' if len(extra) > 1 else ''} "
+                         f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(allowed))})")
+
+
+# -- settings --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Emitter:
+    """A source of particles.
+
+    shape: ``box`` (``size`` = half extents (x, y, z), or one number for a cube), ``sphere``
+        (``size`` = radius), ``disk`` (radius ``size``, perpendicular to ``normal``), ``point``.
+    center: the region's centre (world units).
+    rate: particles per second, >= 0 (each step emits Poisson(rate * dt) of them).
+    velocity: initial velocity (world units per second, relative to the flow).
+    jitter: standard deviation of a Gaussian added to each velocity component, >= 0.
+    normal: the disk's axis (any length but zero).
+    """
+
+    center: tuple = (0.0, 0.0, 0.0)
+    rate: float = 1000.0
+    shape: str = "disk"
+    size: object = 0.1
+    velocity: tuple = (0.0, 0.0, 0.0)
+    jitter: float = 0.0
+    normal: tuple = (0.0, 1.0, 0.0)
+
+    def __post_init__(self):
+        w = "emitter"
+        set_ = object.__setattr__
+        set_(self, "center", _vec3(w, "center", self.center))
+        set_(self, "rate", _real(w, "rate", self.rate, lo=0.0))
+        if self.shape not in EMITTER_SHAPES:
+            raise ValueError(f"{w}: parameter 'shape' = {self.shape!r} is not one of "
+                             f"{', '.join(EMITTER_SHAPES)}")
+        if self.shape == "box" and not np.isscalar(self.size):
+            size = _vec3(w, "size", self.size)
+            if min(size) < 0:
+                raise ValueError(f"{w}: parameter 'size' = {list(self.size)!r} must be >= 0")
+        else:
+            size = _real(w, "size", self.size, lo=0.0)
+            if self.shape == "box":
+                size = (size,) * 3
+        set_(self, "size", size)
+        set_(self, "velocity", _vec3(w, "velocity", self.velocity))
+        set_(self, "jitter", _real(w, "jitter", self.jitter, lo=0.0))
+        n = _vec3(w, "normal", self.normal)
+        if not any(n):
+            raise ValueError(f"{w}: parameter 'normal' = {list(n)!r} must not be zero")
+        set_(self, "normal", n)
+
+    def sample(self, rng: np.random.Generator, n: int):
+        """``n`` positions in the region and their initial velocities, (n, 3) float64 each."""
+        c = np.asarray(self.center)
+        if self.shape == "point" or n == 0:
+            pos = np.repeat(c[None], n, axis=0)
+        elif self.shape == "box":
+            pos = c + np.asarray(self.size) * rng.uniform(-1.0, 1.0, (n, 3))
+        elif self.shape == "sphere":
+            d = rng.standard_normal((n, 3))
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+            pos = c + self.size * np.cbrt(rng.uniform(0.0, 1.0, n))[:, None] * d
+        else:  # disk
+            e1, e2 = _basis(np.asarray(self.normal))
+            r = self.size * np.sqrt(rng.uniform(0.0, 1.0, n))
+            phi = rng.uniform(0.0, 2.0 * math.pi, n)
+            pos = c + (r * np.cos(phi))[:, None] * e1 + (r * np.sin(phi))[:, None] * e2
+        vel = np.repeat(np.asarray(self.velocity)[None], n, axis=0)
+        if self.jitter > 0 and n:
+            vel = vel + self.jitter * rng.standard_normal((n, 3))
+        return pos, vel
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["size"] = list(self.size) if isinstance(self.size, tuple) else self.size
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def _basis(n: np.ndarray):
+    """Two unit vectors orthogonal to ``n`` and to each other."""
+    n = n / np.linalg.norm(n)
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+@dataclass(frozen=True)
+class CurlNoise:
+    """Settings of the divergence-free turbulence: the curl of a sum of ``modes`` sinusoids.
+
+    amplitude: root-mean-square speed of the turbulent flow (world units per second), >= 0
+        (0: none).
+    scale: the largest wavelength (world units), > 0; wavelengths are drawn log-uniformly in
+        [scale / 4, scale].
+    modes: number of sinusoid modes, 1..64.
+    frequency: how fast the pattern changes: each mode's phase moves at an angular rate drawn
+        uniformly in [0.5, 1.5] * 2 pi * frequency (per second), >= 0 (0: a steady flow).
+    """
+
+    amplitude: float = 0.0
+    scale: float = 1.0
+    modes: int = 8
+    frequency: float = 0.2
+
+    def __post_init__(self):
+        w = "turbulence"
+        object.__setattr__(self, "amplitude", _real(w, "amplitude", self.amplitude, lo=0.0))
+        object.__setattr__(self, "scale", _real(w, "scale", self.scale, lo=0.0, lo_open=True))
+        object.__setattr__(self, "modes", _integer(w, "modes", self.modes, 1, 64))
+        object.__setattr__(self, "frequency", _real(w, "frequency", self.frequency, lo=0.0))
+
+
+class CurlField:
+    """The turbulent flow of ``CurlNoise`` settings, its modes drawn from ``rng``.
+
+    ``velocity(x, t)`` is ``curl potential(x, t)``, evaluated analytically; both take (N, 3)
+    points and return (N, 3) float64. The amplitudes are normalised so that the flow's mean
+    square speed over space is ``amplitude ** 2``.
+    """
+
+    def __init__(self, settings: CurlNoise, rng: np.random.Generator):
+        m = settings.modes
+        lam = settings.scale * np.exp(rng.uniform(math.log(0.25), 0.0, m))
+        kdir = rng.standard_normal((m, 3))
+        kdir /= np.linalg.norm(kdir, axis=1, keepdims=True)
+        self.k = kdir * (2.0 * math.pi / lam)[:, None]  # (m, 3) wave vectors
+        a = rng.standard_normal((m, 3))
+        self.phase = rng.uniform(0.0, 2.0 * math.pi, m)
+        self.omega = 2.0 * math.pi * settings.frequency * rng.uniform(0.5, 1.5, m)
+        c = np.cross(self.k, a)  # curl of a sin(k.x + ..) is (k x a) cos(k.x + ..)
+        ms = 0.5 * float(np.sum(c * c))  # mean over space of |u|^2 (modes' cosines uncorrelated)
+        f = settings.amplitude / math.sqrt(ms) if ms > 0 and settings.amplitude > 0 else 0.0
+        self.a = a * f
+        self.c = c * f
+        self.active = f > 0
+
+    def _arg(self, x, t, i):
+        k = self.k[i]
+        return x[:, 0] * k[0] + x[:, 1] * k[1] + x[:, 2] * k[2] + (self.phase[i] + self.omega[i] * t)
+
+    def potential(self, x, t: float) -> np.ndarray:
+        """The vector potential psi at points ``x`` (N, 3) and time ``t``."""
+        x = np.asarray(x, np.float64)
+        out = np.zeros_like(x)
+        for i in range(len(self.k)):
+            out += np.sin(self._arg(x, t, i))[:, None] * self.a[i]
+        return out
+
+    def velocity(self, x, t: float) -> np.ndarray:
+        """The flow ``curl psi`` at points ``x`` (N, 3) and time ``t``."""
+        x = np.asarray(x, np.float64)
+        out = np.zeros_like(x)
+        if not self.active:
+            return out
+        for i in range(len(self.k)):
+            out += np.cos(self._arg(x, t, i))[:, None] * self.c[i]
+        return out
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Settings of a simulation (see the module doc for the model).
+
+    seed: the random streams' seed (emission and the turbulence modes), an integer >= 0.
+    emitters: a tuple of ``Emitter`` (or dicts of their fields).
+    wind: the flow's steady part (world units per second).
+    buoyancy: the buoyant acceleration of a new particle (world units per s^2).
+    buoyancy_decay: rate (1/s) at which buoyancy fades with age (a cooling gas), >= 0.
+    drag: rate (1/s) at which a particle's own velocity relaxes to the flow's, >= 0.
+    lifetime: age (s) at which a particle is removed, > 0 (inf: never).
+    bounds: None, or ((x, y, z), (x, y, z)), the box outside which particles are removed.
+    turbulence: ``CurlNoise`` (or a dict of its fields).
+    """
+
+    seed: int = 0
+    emitters: tuple = ()
+    wind: tuple = (0.0, 0.0, 0.0)
+    buoyancy: tuple = (0.0, 1.0, 0.0)
+    buoyancy_decay: float = 0.0
+    drag: float = 1.0
+    lifetime: float = math.inf
+    bounds: object = None
+    turbulence: CurlNoise = field(default_factory=CurlNoise)
+
+    def __post_init__(self):
+        w = "dynamics"
+        set_ = object.__setattr__
+        set_(self, "seed", _integer(w, "seed", self.seed, 0, 2**63 - 1))
+        ems = self.emitters
+        if isinstance(ems, (Emitter, dict)):
+            ems = (ems,)
+        out = []
+        for i, e in enumerate(ems):
+            if isinstance(e, dict):
+                _check_keys(f"emitters[{i}]", e, Emitter.__dataclass_fields__)
+                try:
+                    e = Emitter(**e)
+                except ValueError as err:
+                    raise ValueError(str(err).replace("emitter:", f"emitters[{i}]:", 1)) from None
+            elif not isinstance(e, Emitter):
+                raise ValueError(f"{w}: emitters[{i}] = {e!r} must be an Emitter or a dict")  # noqa: TRY004
+            out.append(e)
+        set_(self, "emitters", tuple(out))
+        set_(self, "wind", _vec3(w, "wind", self.wind))
+        set_(self, "buoyancy", _vec3(w, "buoyancy", self.buoyancy))
+        set_(self, "buoyancy_decay", _real(w, "buoyancy_decay", self.buoyancy_decay, lo=0.0))
+        set_(self, "drag", _real(w, "drag", self.drag, lo=0.0))
+        set_(self, "lifetime", _real(w, "lifetime", self.lifetime, lo=0.0, lo_open=True, inf_ok=True))
+        if self.bounds is not None:
+            try:
+                lo, hi = self.bounds
+            except (TypeError, ValueError):
+                raise ValueError(f"{w}: parameter 'bounds' = {self.bounds!r} must be "
+                                 "[[x, y, z], [x, y, z]] (lower and upper corner) or null") from None
+            lo, hi = _vec3(w, "bounds", lo), _vec3(w, "bounds", hi)
+            if any(a > b for a, b in zip(lo, hi)):
+                raise ValueError(f"{w}: parameter 'bounds' = {[list(lo), list(hi)]!r}: the lower "
+                                 "corner must not exceed the upper one")
+            set_(self, "bounds", (lo, hi))
+        t = self.turbulence
+        if isinstance(t, dict):
+            _check_keys("turbulence", t, CurlNoise.__dataclass_fields__)
+            t = CurlNoise(**t)
+        elif not isinstance(t, CurlNoise):
+            raise ValueError(f"{w}: parameter 'turbulence' = {t!r} must be a CurlNoise or a dict")  # noqa: TRY004
+        set_(self, "turbulence", t)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Dynamics:
+        """From a plain dict (a JSON or TOML table); unknown keys are errors."""
+        _check_keys("dynamics", d, cls.__dataclass_fields__)
+        d = dict(d)
+        if isinstance(d.get("lifetime"), str) and d["lifetime"].lower() in ("inf", "infinity"):
+            d["lifetime"] = math.inf
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able values (``lifetime`` inf as the string "inf")."""
+        return {"seed": self.seed, "emitters": [e.to_dict() for e in self.emitters],
+                "wind": list(self.wind), "buoyancy": list(self.buoyancy),
+                "buoyancy_decay": self.buoyancy_decay, "drag": self.drag,
+                "lifetime": "inf" if math.isinf(self.lifetime) else self.lifetime,
+                "bounds": None if self.bounds is None else [list(self.bounds[0]), list(self.bounds[1])],
+                "turbulence": asdict(self.turbulence)}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+# -- state -----------------------------------------------------------------------------------
+
+@dataclass
+class State:
+    """Particles at one time: positions and velocities (N, 3) float64, ages (N,) float64 (s),
+    the time (s), the number of steps taken, the generator (its state is part of the state)
+    and the settings it belongs to (``Dynamics.to_json``)."""
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    ages: np.ndarray
+    time: float
+    steps: int
+    rng: np.random.Generator
+    settings: str = ""
+
+    @property
+    def count(self) -> int:
+        return int(self.positions.shape[0])
+
+    def positions_f32(self) -> np.ndarray:
+        """Positions as the (N, 3) float32 array a particlemap medium takes."""
+        return np.ascontiguousarray(self.positions, dtype=np.float32)
+
+    def copy(self) -> State:
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = self.rng.bit_generator.state
+        return State(self.positions.copy(), self.velocities.copy(), self.ages.copy(), self.time,
+                     self.steps, rng, self.settings)
+
+    def save(self, path) -> Path:
+        """Write the state to ``path`` (.npz), atomically (a temporary file, then a rename)."""
+        path = Path(os.fspath(path))
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, version=np.int64(STATE_VERSION), positions=self.positions,
+                         velocities=self.velocities, ages=self.ages,
+                         time=np.float64(self.time), steps=np.int64(self.steps),
+                         rng_state=np.str_(json.dumps(self.rng.bit_generator.state)),
+                         settings=np.str_(self.settings))
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> State:
+        """Read a state written by ``save``; ValueError naming the file when it is not one."""
+        path = Path(os.fspath(path))
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = {"version", "positions", "velocities", "ages", "time", "steps",
+                           "rng_state", "settings"} - set(z.files)
+                if missing:
+                    raise ValueError(f"missing {', '.join(sorted(missing))}")
+                if int(z["version"]) != STATE_VERSION:
+                    raise ValueError(f"state version {int(z['version'])}, expected {STATE_VERSION}")
+                pos, vel, age = z["positions"], z["velocities"], z["ages"]
+                t, steps = float(z["time"]), int(z["steps"])
+                rng_state, settings = json.loads(str(z["rng_state"])), str(z["settings"])
+        except (OSError, ValueError, KeyError) as e:
+            raise ValueError(f"{path}: not a pm_medium simulation state: {e}") from None
+        where = f"{path}"
+        pos = _finite_array(where, "positions", pos, (3,))
+        vel = _finite_array(where, "velocities", vel, (3,))
+        age = _finite_array(where, "ages", age.reshape(-1, 1), (1,)).ravel()
+        if not (len(pos) == len(vel) == len(age)):
+            raise ValueError(f"{path}: positions, velocities and ages differ in length "
+                             f"({len(pos)}, {len(vel)}, {len(age)})")
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = rng_state
+        return cls(pos, vel, age, t, steps, rng, settings)
+
+
+# -- the simulation --------------------------------------------------------------------------
+
+class Simulation:
+    """A particle system under ``Dynamics``: ``step(dt)`` advances ``state``.
+
+    ``initial``: optional (N, 3) starting positions (world units); ``initial_velocities`` (N, 3)
+    (default: each particle's terminal drift ``buoyancy / drag``, zero without drag);
+    ``initial_ages`` (N,) (default 0; ``"uniform"``: uniform in [0, lifetime), so that a gas
+    given at the start renews itself gradually instead of vanishing at once).
+    """
+
+    def __init__(self, dynamics: Dynamics, initial=None, initial_velocities=None, initial_ages=None):
+        if isinstance(dynamics, dict):
+            dynamics = Dynamics.from_dict(dynamics)
+        self.dynamics = d = dynamics
+        ss = np.random.SeedSequence(d.seed)
+        stream, modes = ss.spawn(2)
+        rng = np.random.Generator(np.random.PCG64(stream))
+        self.field = CurlField(d.turbulence, np.random.Generator(np.random.PCG64(modes)))
+        if initial is None:
+            pos = np.zeros((0, 3))
+        else:
+            pos = _finite_array("simulation", "initial positions", initial, (3,))
+        n = len(pos)
+        if initial_velocities is None:
+            vel = np.repeat(self.terminal_drift(np.zeros(1))[0:1], n, axis=0) if n else np.zeros((0, 3))
+        else:
+            vel = _finite_array("simulation", "initial velocities", initial_velocities, (3,))
+            if len(vel) != n:
+                raise ValueError(f"simulation: {len(vel)} initial velocities for {n} positions")
+        if isinstance(initial_ages, str):
+            if initial_ages != "uniform":
+                raise ValueError(f"simulation: initial ages {initial_ages!r} must be an array, "
+                                 "None or 'uniform'")
+            span = d.lifetime if math.isfinite(d.lifetime) else 0.0
+            age = rng.uniform(0.0, span, n) if span > 0 else np.zeros(n)
+        elif initial_ages is None:
+            age = np.zeros(n)
+        else:
+            age = _finite_array("simulation", "initial ages",
+                                np.asarray(initial_ages, np.float64).reshape(-1, 1), (1,)).ravel()
+            if len(age) != n or (age < 0).any():
+                raise ValueError(f"simulation: initial ages must be {n} values >= 0")
+        self.state = State(pos, vel, age, 0.0, 0, rng, d.to_json())
+
+    @classmethod
+    def resume(cls, dynamics: Dynamics, path) -> Simulation:
+        """The simulation continued from a state saved by ``State.save`` with these settings
+        (ValueError naming the settings that differ)."""
+        if isinstance(dynamics, dict):
+            dynamics = Dynamics.from_dict(dynamics)
+        state = State.load(path)
+        if state.settings != dynamics.to_json():
+            try:
+                saved = json.loads(state.settings)
+            except ValueError:
+                saved = {}
+            now = dynamics.to_dict()
+            diff = sorted(k for k in set(saved) | set(now)
+                          if json.dumps(saved.get(k), sort_keys=True) != json.dumps(now.get(k), sort_keys=True))
+            raise ValueError(f"{path}: saved with other dynamics settings (differing: "
+                             f"{', '.join(diff) or 'unreadable settings'}); cannot resume")
+        sim = cls(dynamics)
+        sim.state = state
+        return sim
+
+    def save(self, path) -> Path:
+        return self.state.save(path)
+
+    # -- the model --------------------------------------------------------------------------
+
+    def buoyancy(self, ages) -> np.ndarray:
+        """The buoyant acceleration at ``ages`` (N,) -> (N, 3)."""
+        d = self.dynamics
+        b = np.asarray(d.buoyancy)[None, :]
+        if d.buoyancy_decay > 0:
+            return b * np.exp(-d.buoyancy_decay * np.asarray(ages, np.float64))[:, None]
+        return np.repeat(b, len(ages), axis=0)
+
+    def terminal_drift(self, ages) -> np.ndarray:
+        """``buoyancy(ages) / drag`` (zero without drag): the drift drag relaxes a particle to."""
+        d = self.dynamics
+        if d.drag <= 0:
+            return np.zeros((len(ages), 3))
+        return self.buoyancy(ages) / d.drag
+
+    def flow(self, x, t: float) -> np.ndarray:
+        """The flow u(x, t) = wind + curl noise at points ``x`` (N, 3)."""
+        return self.field.velocity(x, t) + np.asarray(self.dynamics.wind)
+
+    def step(self, dt) -> State:
+        """Advance the state by ``dt`` seconds (> 0); returns the new state (also ``state``)."""
+        dt = check_dt(dt)
+        d, s = self.dynamics, self.state
+        x, v, age, t = s.positions, s.velocities, s.ages, s.time
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite results are caught below
+            # 1. move. v' = b(a) - c v, exactly over the step with b at the mid-step age.
+            b = self.buoyancy(age + 0.5 * dt)
+            if d.drag > 0:
+                e = math.exp(-d.drag * dt)
+                v_new = v * e + b * ((1.0 - e) / d.drag)
+            else:
+                v_new = v + b * dt
+            v_mean = 0.5 * (v + v_new)
+            x_mid = x + (0.5 * dt) * (self.flow(x, t) + v)
+            x_new = x + dt * (self.flow(x_mid, t + 0.5 * dt) + v_mean)
+        age_new = age + dt
+        # 2. emit, each particle born at a uniform time within the step.
+        parts_x, parts_v, parts_a = [x_new], [v_new], [age_new]
+        for em in d.emitters:
+            n = int(s.rng.poisson(em.rate * dt)) if em.rate > 0 else 0
+            if n == 0:
+                continue
+            px, pv = em.sample(s.rng, n)
+            pa = dt * s.rng.uniform(0.0, 1.0, n)
+            parts_x.append(px + pv * pa[:, None])
+            parts_v.append(pv)
+            parts_a.append(pa)
+        x_new, v_new, age_new = (np.concatenate(p) for p in (parts_x, parts_v, parts_a))
+        # 3. remove.
+        keep = age_new < d.lifetime
+        if d.bounds is not None:
+            lo, hi = np.asarray(d.bounds[0]), np.asarray(d.bounds[1])
+            keep &= ((x_new >= lo) & (x_new <= hi)).all(axis=1)
+        if not keep.all():
+            x_new, v_new, age_new = x_new[keep], v_new[keep], age_new[keep]
+        ok = np.isfinite(x_new).all(axis=1) & np.isfinite(v_new).all(axis=1)
+        if not ok.all():
+            i = int(np.argmax(~ok))
+            raise FloatingPointError(
+                f"dynamics: step {s.steps + 1} (t = {t + dt:g} s, dt = {dt:g}) made {int((~ok).sum())} "
+                f"particles non-finite (the first: position {x_new[i].tolist()}, velocity "
+                f"{v_new[i].tolist()}); use a smaller dt or milder settings")
+        s.positions, s.velocities, s.ages = x_new, v_new, age_new
+        s.time = t + dt
+        s.steps += 1
+        return s
+
+    def advance(self, seconds, dt) -> State:
+        """Steps of ``dt`` until ``seconds`` more have passed (the last one shorter if need be)."""
+        seconds = _real("dynamics", "seconds", seconds, lo=0.0)
+        dt = check_dt(dt)
+        n = math.ceil(seconds / dt - 1e-9) if seconds > 0 else 0
+        for i in range(n):
+            self.step(min(dt, seconds - i * dt))
+        return self.state

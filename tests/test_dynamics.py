@@ -1,0 +1,253 @@
+"""pm_medium.dynamics: the particle system of the paper's time-step loop (numpy only, no renders).
+
+What is checked: the same seed gives the same states bit for bit (and another seed others); a
+state saved to .npz and resumed continues exactly as the uninterrupted run; particles are never
+NaN (random settings, hypothesis); lifetime removal at the exact step; the emitter's count after
+T seconds against Poisson(rate T) (bound: 5 standard deviations per seed, 4 for the pooled count
+of ten seeds); emitters' regions; the curl noise divergence-free by central differences, and
+equal to the finite-difference curl of its potential; the drift against the ODE's solution; bad
+input names the parameter and the value.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pm_medium.dynamics import (
+    CurlField,
+    CurlNoise,
+    Dynamics,
+    Emitter,
+    Simulation,
+    State,
+)
+
+DT = 1 / 24
+
+
+def plume(seed=0, **kw):
+    base = {"seed": seed, "emitters": [Emitter(center=(0, 0, 0), rate=3000, size=0.1,
+                                             velocity=(0, 0.4, 0), jitter=0.05)],
+                "buoyancy": (0, 0.8, 0), "drag": 2.0, "lifetime": 2.0,
+                "turbulence": CurlNoise(amplitude=0.2, scale=0.8, modes=8, frequency=0.3)}
+    base.update(kw)
+    return Dynamics(**base)
+
+
+def run(dyn, steps, dt=DT, **init):
+    sim = Simulation(dyn, **init)
+    for _ in range(steps):
+        sim.step(dt)
+    return sim
+
+
+def same_state(a: State, b: State):
+    assert a.count == b.count
+    assert np.array_equal(a.positions, b.positions)
+    assert np.array_equal(a.velocities, b.velocities)
+    assert np.array_equal(a.ages, b.ages)
+    assert a.time == b.time and a.steps == b.steps
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+def test_same_seed_same_states_other_seed_others():
+    a, b = run(plume(7), 30), run(plume(7), 30)
+    same_state(a.state, b.state)
+    assert a.state.count > 1000
+    c = run(plume(8), 30)
+    assert c.state.count != a.state.count or not np.array_equal(c.state.positions, a.state.positions)
+
+
+def test_resume_equals_uninterrupted_bit_for_bit(tmp_path):
+    dyn = plume(3, buoyancy_decay=0.5, wind=(0.1, 0, 0))
+    init = {"initial": np.random.default_rng(0).normal(0, 0.2, (500, 3)), "initial_ages": "uniform"}
+    whole = run(dyn, 40, **init)
+    half = run(dyn, 17, **init)
+    path = half.save(tmp_path / "s.npz")
+    resumed = Simulation.resume(dyn, path)
+    for _ in range(23):
+        resumed.step(DT)
+    same_state(whole.state, resumed.state)
+
+
+def test_state_file_holds_everything(tmp_path):
+    sim = run(plume(1), 10)
+    sim.save(tmp_path / "s.npz")
+    with np.load(tmp_path / "s.npz") as z:
+        assert {"positions", "velocities", "ages", "rng_state", "time", "steps", "settings"} <= set(z.files)
+    back = State.load(tmp_path / "s.npz")
+    same_state(sim.state, back)
+    assert back.settings == plume(1).to_json()
+    assert not list(tmp_path.glob(".*tmp*"))  # written through a temporary name, renamed
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    run(plume(1), 3).save(tmp_path / "s.npz")
+    with pytest.raises(ValueError, match=r"other dynamics settings \(differing: drag\)"):
+        Simulation.resume(plume(1, drag=3.0), tmp_path / "s.npz")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz: not a pm_medium simulation state"):
+        State.load(tmp_path / "bad.npz")
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32), dt=st.floats(1e-3, 0.5), drag=st.floats(0, 50),
+       amp=st.floats(0, 5), scale=st.floats(0.05, 5), decay=st.floats(0, 5),
+       jitter=st.floats(0, 2), lifetime=st.floats(0.05, 5))
+def test_particles_never_nan(seed, dt, drag, amp, scale, decay, jitter, lifetime):
+    dyn = Dynamics(seed=seed, emitters=[Emitter(rate=400, shape="sphere", size=0.2, jitter=jitter)],
+                   drag=drag, buoyancy_decay=decay, lifetime=lifetime,
+                   turbulence=CurlNoise(amplitude=amp, scale=scale, modes=4))
+    sim = Simulation(dyn, initial=np.zeros((50, 3)))
+    for _ in range(12):
+        s = sim.step(dt)
+        assert np.isfinite(s.positions).all() and np.isfinite(s.velocities).all()
+        assert np.isfinite(s.ages).all() and (s.ages < lifetime).all()
+
+
+def test_lifetime_removes_at_the_step_age_reaches_it():
+    # dt = 1/8 is exact in binary: after 7 steps ages are 0.875, after 8 exactly 1.0 = lifetime.
+    dyn = Dynamics(lifetime=1.0, emitters=[Emitter(rate=0)])
+    sim = Simulation(dyn, initial=np.zeros((100, 3)))
+    for _ in range(7):
+        sim.step(0.125)
+    assert sim.state.count == 100
+    sim.step(0.125)
+    assert sim.state.count == 0
+    # With an emitter, no particle is ever as old as its lifetime, and the count settles at
+    # about rate * lifetime.
+    sim = run(plume(2, lifetime=0.5), 60)
+    assert sim.state.ages.max() < 0.5
+    assert abs(sim.state.count - 3000 * 0.5) < 5 * math.sqrt(1500)
+
+
+def test_bounds_remove_particles_that_leave():
+    dyn = Dynamics(wind=(1.0, 0, 0), buoyancy=(0, 0, 0), bounds=[[-1, -1, -1], [1, 1, 1]])
+    sim = Simulation(dyn, initial=[[0.0, 0, 0], [0.95, 0, 0]])
+    sim.step(0.1)
+    assert sim.state.count == 1 and sim.state.positions[0, 0] == pytest.approx(0.1)
+
+
+def test_emitter_rate_is_poisson():
+    # No lifetime: the count after T seconds is Poisson(rate T) = Poisson(2000), sd 44.7.
+    rate, steps, dt = 500.0, 80, 0.05
+    lam = rate * steps * dt
+    counts = [run(Dynamics(seed=s, emitters=[Emitter(rate=rate)]), steps, dt).state.count
+              for s in range(10)]
+    for c in counts:  # each within 5 sd (false alarm ~6e-7 per seed)
+        assert abs(c - lam) < 5 * math.sqrt(lam), (c, lam)
+    # Pooled: Poisson(10 lam), within 4 sd (false alarm ~6e-5)
+    assert abs(sum(counts) - 10 * lam) < 4 * math.sqrt(10 * lam), (sum(counts), 10 * lam)
+    # and not a fixed count: the ten seeds do not all agree
+    assert len(set(counts)) > 1
+
+
+def test_emitter_regions_and_birth_spread():
+    rng = np.random.default_rng(0)
+    p, _ = Emitter(shape="box", center=(1, 2, 3), size=(0.1, 0.2, 0.3)).sample(rng, 5000)
+    assert (np.abs(p - [1, 2, 3]) <= [0.1, 0.2, 0.3]).all()
+    p, _ = Emitter(shape="sphere", center=(0, 1, 0), size=0.5).sample(rng, 5000)
+    r = np.linalg.norm(p - [0, 1, 0], axis=1)
+    assert r.max() <= 0.5 and np.median(r) == pytest.approx(0.5 * 0.5 ** (1 / 3), rel=0.05)
+    p, v = Emitter(shape="disk", center=(0, 0, 0), size=0.3, normal=(0, 0, 2),
+                   velocity=(0, 0, 1), jitter=0.0).sample(rng, 5000)
+    assert np.abs(p[:, 2]).max() < 1e-12 and np.hypot(p[:, 0], p[:, 1]).max() <= 0.3
+    assert np.array_equal(v, np.tile([0.0, 0, 1], (5000, 1)))
+    p, _ = Emitter(shape="point", center=(1, 1, 1)).sample(rng, 3)
+    assert np.array_equal(p, np.ones((3, 3)))
+    # Born at uniform times within the step: ages spread over [0, dt).
+    sim = run(Dynamics(emitters=[Emitter(rate=5000, velocity=(0, 1, 0))], buoyancy=(0, 0, 0),
+                       drag=0.0), 1, 0.1)
+    assert 0 <= sim.state.ages.min() and sim.state.ages.max() < 0.1
+    assert np.allclose(sim.state.positions[:, 1], sim.state.ages)  # moved by v for its age
+
+
+def fd_jacobian(f, x, h):
+    """J[n, i, j] = d f_i / d x_j at points x (N, 3), central differences of step h."""
+    cols = []
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        cols.append((f(x + e) - f(x - e)) / (2 * h))
+    return np.stack(cols, axis=2)
+
+
+def test_curl_noise_is_divergence_free():
+    field = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4),
+                      np.random.default_rng(5))
+    x = np.random.default_rng(1).uniform(-2, 2, (3000, 3))
+    t = 0.37
+
+    def div(h):
+        J = fd_jacobian(lambda p: field.velocity(p, t), x, h)
+        return J, J[:, 0, 0] + J[:, 1, 1] + J[:, 2, 2]
+
+    J, d1 = div(2e-4)
+    _, d2 = div(1e-4)
+    size = np.abs(J).max(axis=(1, 2))  # the derivatives whose sum cancels
+    assert np.median(size) > 1.0
+    # What is left is the differences' own O(h^2) error, (k h)^2 / 6 ~ 1e-5 of the terms at the
+    # largest wavenumber k = 2 pi / (scale / 4), shrinking 4x when h halves.
+    assert np.max(np.abs(d1) / size) < 2e-5
+    assert np.max(np.abs(d2)) < 0.3 * np.max(np.abs(d1))
+    # The same test sees the divergence of a field that has one (the potential, not its curl).
+    Jp = fd_jacobian(lambda p: field.potential(p, t), x, 2e-4)
+    assert np.median(np.abs(Jp[:, 0, 0] + Jp[:, 1, 1] + Jp[:, 2, 2])) > 100 * np.max(np.abs(d1))
+    # The analytic velocity is the curl of the potential.
+    curl = np.stack([Jp[:, 2, 1] - Jp[:, 1, 2], Jp[:, 0, 2] - Jp[:, 2, 0], Jp[:, 1, 0] - Jp[:, 0, 1]], 1)
+    assert np.abs(curl - field.velocity(x, t)).max() < 1e-4 * np.abs(curl).max()
+    # Normalised: the RMS speed over space is the amplitude.
+    far = np.random.default_rng(2).uniform(-50, 50, (200000, 3))
+    assert np.sqrt(np.mean(np.sum(field.velocity(far, t) ** 2, axis=1))) == pytest.approx(0.5, rel=0.05)
+
+
+def test_drift_follows_the_ode():
+    # No flow: v' = b - c v from v(0) = 0, so y(t) = (b/c) t - (b/c^2) (1 - e^{-ct}).
+    b, c = 0.8, 2.0
+    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c), initial=np.zeros((1, 3)),
+                     initial_velocities=np.zeros((1, 3)))
+    for _ in range(48):
+        sim.step(DT)
+    t = sim.state.time
+    assert sim.state.velocities[0, 1] == pytest.approx(b / c * (1 - math.exp(-c * t)), rel=1e-12)
+    assert sim.state.positions[0, 1] == pytest.approx(b / c * t - b / c**2 * (1 - math.exp(-c * t)),
+                                                      rel=1e-3)
+    # Default initial velocity: the terminal drift, so a given gas moves steadily from frame 0.
+    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c, wind=(0.5, 0, 0)), initial=np.zeros((2, 3)))
+    sim.step(0.5)
+    assert np.allclose(sim.state.positions, [[0.25, 0.2, 0]] * 2, rtol=1e-12)
+
+
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda: Simulation(Dynamics()).step(-0.1), r"'dt' = -0.1 must be > 0"),
+    (lambda: Simulation(Dynamics()).step(0), r"'dt' = 0 must be > 0"),
+    (lambda: Simulation(Dynamics()).step(float("nan")), r"'dt' = nan must be finite"),
+    (lambda: Emitter(rate=-5), r"emitter: parameter 'rate' = -5 must be >= 0"),
+    (lambda: Dynamics(lifetime=0), r"'lifetime' = 0 must be > 0"),
+    (lambda: Dynamics(lifetime=-1.0), r"'lifetime' = -1.0 must be > 0"),
+    (lambda: Dynamics(wind=(0, float("nan"), 0)), r"'wind' = .* must be finite"),
+    (lambda: Dynamics(drag=float("nan")), r"'drag' = nan must be finite"),
+    (lambda: Dynamics(emitters=[{"rate": 1, "colour": 2}]), r"emitters\[0\]: unknown parameter 'colour'"),
+    (lambda: Dynamics(emitters=[{"rate": -1}]), r"emitters\[0\]: parameter 'rate' = -1 must be >= 0"),
+    (lambda: Dynamics(emitters=[{"velocity": [0, "x", 0]}]), r"'velocity' = .* must be 3 numbers"),
+    (lambda: Dynamics(turbulence={"amplitude": -1}), r"turbulence: parameter 'amplitude' = -1"),
+    (lambda: Dynamics(turbulence={"modes": 0}), r"turbulence: parameter 'modes' = 0 must be in \[1, 64\]"),
+    (lambda: Dynamics(bounds=[[0, 0, 0], [1, -1, 1]]), r"'bounds' .* lower corner must not exceed"),
+    (lambda: Dynamics.from_dict({"gravity": 1}), r"dynamics: unknown parameter 'gravity'"),
+    (lambda: Simulation(Dynamics(), initial=[[0, 0, 0], [1, float("nan"), 0]]),
+     r"'initial positions' has 1 rows with NaN or inf; the first is row 1"),
+    (lambda: Emitter(shape="cone"), r"'shape' = 'cone' is not one of box, sphere, disk, point"),
+])
+def test_bad_input_names_parameter_and_value(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_runaway_step_raises_instead_of_returning_inf():
+    sim = Simulation(Dynamics(buoyancy=(0, 1e308, 0), drag=0.0), initial=np.zeros((3, 3)))
+    with pytest.raises(FloatingPointError, match="step 1 .* non-finite"):
+        sim.step(10.0)
