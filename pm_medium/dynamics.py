@@ -206,6 +206,15 @@ class Emitter:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+def _relax(c: float, t):
+    """(1 - exp(-c t)) / c, accurate for any c >= 0 (t at c = 0)."""
+    t = np.asarray(t, np.float64)
+    ct = c * t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exact = -np.expm1(-ct) / c if c > 0 else t
+    return np.where(ct < 1e-8, t * (1.0 - 0.5 * ct), exact)
+
+
 def _basis(n: np.ndarray):
     """Two unit vectors orthogonal to ``n`` and to each other."""
     n = n / np.linalg.norm(n)
@@ -461,10 +470,12 @@ class State:
 class Simulation:
     """A particle system under ``Dynamics``: ``step(dt)`` advances ``state``.
 
-    ``initial``: optional (N, 3) starting positions (world units); ``initial_velocities`` (N, 3)
-    (default: each particle's terminal drift ``buoyancy / drag``, zero without drag);
-    ``initial_ages`` (N,) (default 0; ``"uniform"``: uniform in [0, lifetime), so that a gas
-    given at the start renews itself gradually instead of vanishing at once).
+    ``initial``: optional (N, 3) starting positions (world units); ``initial_ages`` (N,) (default
+    0; ``"uniform"``: uniform in [0, lifetime), so that a gas given at the start renews itself
+    gradually instead of vanishing at once); ``initial_velocities`` (N, 3) (default: the drift
+    a particle born at rest has at its age, ``buoyancy (1 - exp(-drag age)) / drag``, so a gas
+    of old particles moves at its terminal drift from the start and one of new ones starts at
+    rest).
     """
 
     def __init__(self, dynamics: Dynamics, initial=None, initial_velocities=None, initial_ages=None):
@@ -480,12 +491,6 @@ class Simulation:
         else:
             pos = _finite_array("simulation", "initial positions", initial, (3,))
         n = len(pos)
-        if initial_velocities is None:
-            vel = np.repeat(self.terminal_drift(np.zeros(1))[0:1], n, axis=0) if n else np.zeros((0, 3))
-        else:
-            vel = _finite_array("simulation", "initial velocities", initial_velocities, (3,))
-            if len(vel) != n:
-                raise ValueError(f"simulation: {len(vel)} initial velocities for {n} positions")
         if isinstance(initial_ages, str):
             if initial_ages != "uniform":
                 raise ValueError(f"simulation: initial ages {initial_ages!r} must be an array, "
@@ -499,6 +504,12 @@ class Simulation:
                                 np.asarray(initial_ages, np.float64).reshape(-1, 1), (1,)).ravel()
             if len(age) != n or (age < 0).any():
                 raise ValueError(f"simulation: initial ages must be {n} values >= 0")
+        if initial_velocities is None:
+            vel = self.drift_at_age(age)
+        else:
+            vel = _finite_array("simulation", "initial velocities", initial_velocities, (3,))
+            if len(vel) != n:
+                raise ValueError(f"simulation: {len(vel)} initial velocities for {n} positions")
         self.state = State(pos, vel, age, 0.0, 0, rng, d.to_json())
 
     @classmethod
@@ -535,12 +546,11 @@ class Simulation:
             return b * np.exp(-d.buoyancy_decay * np.asarray(ages, np.float64))[:, None]
         return np.repeat(b, len(ages), axis=0)
 
-    def terminal_drift(self, ages) -> np.ndarray:
-        """``buoyancy(ages) / drag`` (zero without drag): the drift drag relaxes a particle to."""
-        d = self.dynamics
-        if d.drag <= 0:
-            return np.zeros((len(ages), 3))
-        return self.buoyancy(ages) / d.drag
+    def drift_at_age(self, ages) -> np.ndarray:
+        """The drift of a particle born at rest, at ``ages`` (N,): ``b (1 - exp(-drag a)) / drag``
+        with the buoyancy b at the half age (exact without buoyancy_decay), (N, 3)."""
+        ages = np.asarray(ages, np.float64)
+        return self.buoyancy(0.5 * ages) * _relax(self.dynamics.drag, ages)[:, None]
 
     def flow(self, x, t: float) -> np.ndarray:
         """The flow u(x, t) = wind + curl noise at points ``x`` (N, 3)."""
@@ -552,13 +562,9 @@ class Simulation:
         d, s = self.dynamics, self.state
         x, v, age, t = s.positions, s.velocities, s.ages, s.time
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite results are caught below
-            # 1. move. v' = b(a) - c v, exactly over the step with b at the mid-step age.
+            # 1. move. v' = b(a) - c v, exactly over the step, b at the mid-step age.
             b = self.buoyancy(age + 0.5 * dt)
-            if d.drag > 0:
-                e = math.exp(-d.drag * dt)
-                v_new = v * e + b * ((1.0 - e) / d.drag)
-            else:
-                v_new = v + b * dt
+            v_new = v * math.exp(-d.drag * dt) + b * float(_relax(d.drag, dt))
             v_mean = 0.5 * (v + v_new)
             x_mid = x + (0.5 * dt) * (self.flow(x, t) + v)
             x_new = x + dt * (self.flow(x_mid, t + 0.5 * dt) + v_mean)

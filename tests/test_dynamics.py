@@ -216,10 +216,18 @@ def test_drift_follows_the_ode():
     assert sim.state.velocities[0, 1] == pytest.approx(b / c * (1 - math.exp(-c * t)), rel=1e-12)
     assert sim.state.positions[0, 1] == pytest.approx(b / c * t - b / c**2 * (1 - math.exp(-c * t)),
                                                       rel=1e-3)
-    # Default initial velocity: the terminal drift, so a given gas moves steadily from frame 0.
-    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c, wind=(0.5, 0, 0)), initial=np.zeros((2, 3)))
+    # Default initial velocity: the drift of a particle born at rest at its age (old ones at
+    # their terminal drift, so a given gas moves steadily from frame 0; new ones at rest).
+    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c, wind=(0.5, 0, 0)), initial=np.zeros((2, 3)),
+                     initial_ages=[40.0, 0.0])
+    assert np.allclose(sim.state.velocities, [[0, b / c, 0], [0, 0, 0]], rtol=1e-12, atol=0)
     sim.step(0.5)
-    assert np.allclose(sim.state.positions, [[0.25, 0.2, 0]] * 2, rtol=1e-12)
+    assert np.allclose(sim.state.positions[0], [0.25, 0.2, 0], rtol=1e-12)
+    # A vanishing drag is no drag: no division blows up.
+    sim = Simulation(Dynamics(buoyancy=(0, 1, 0), drag=5e-324), initial=np.zeros((1, 3)),
+                     initial_ages=[1.0])
+    assert sim.state.velocities[0, 1] == 1.0
+    assert sim.step(0.5).velocities[0, 1] == 1.5
 
 
 @pytest.mark.parametrize(("make", "message"), [
