@@ -51,9 +51,11 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
     side = dr.zeros(UInt, n)  # per particle
     placed = dr.zeros(mi.Bool, n)  # per position
 
-    dim = np.zeros(n, np.uint8)
-    lo = np.empty((n, 3), np.float32)
-    hi = np.empty((n, 3), np.float32)
+    # Per-node results stay on the device until the end: reading them back level by level made
+    # the host wait for every level's kernels (half the build time at 1M particles).
+    dim = dr.zeros(UInt, n)
+    lo = [dr.zeros(mi.Float, n) for _ in range(3)]
+    hi = [dr.zeros(mi.Float, n) for _ in range(3)]
     median_pos = np.empty(n, np.int64)
 
     ids = dr.arange(UInt, n)  # input index of each particle label
@@ -69,15 +71,23 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         left = subtree_sizes(2 * nodes + 1, n)
         mid_np = start_np + left
         start, last = UInt(start_np.astype(np.uint32)), UInt((start_np + size - 1).astype(np.uint32))
-        for d in range(3):  # subtree bounds: first and last of each range in the d-order
-            lo[nodes, d] = np.asarray(dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)))
-            hi[nodes, d] = np.asarray(dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)))
-        split_np = np.argmax(hi[nodes] - lo[nodes], axis=1)
-        dim[nodes] = split_np
+        node_ids = UInt(nodes.astype(np.uint32))
+        # Subtree bounds: first and last of each range in the d-order.
+        lo_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)) for d in range(3)]
+        hi_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)) for d in range(3)]
+        ext = [h - l for h, l in zip(hi_l, lo_l)]
+        # The widest axis, the first of equals (as numpy's argmax).
+        split = dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0),
+                          dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+        for d in range(3):
+            dr.scatter(lo[d], lo_l[d], node_ids)
+            dr.scatter(hi[d], hi_l[d], node_ids)
+        dr.scatter(dim, split, node_ids)
+        dr.eval(lo, hi, dim, split)
         median_pos[nodes] = mid_np
         if 2 * base + 1 >= n:
             break
-        mid, split = UInt(mid_np.astype(np.uint32)), UInt(split_np.astype(np.uint32))
+        mid = UInt(mid_np.astype(np.uint32))
         base_o = dr.opaque(UInt, base)
 
         # Side of each active particle, read in the order of its node's split axis.
@@ -123,4 +133,6 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         base = 2 * base + 1
 
     perm = np.asarray(dr.gather(UInt, ids, order[0])).astype(np.int64)[median_pos]
-    return HeapKDTree(points=pts[perm], dim=dim, lo=lo, hi=hi, perm=perm)
+    lo = np.stack([np.asarray(v) for v in lo], 1)
+    hi = np.stack([np.asarray(v) for v in hi], 1)
+    return HeapKDTree(points=pts[perm], dim=np.asarray(dim).astype(np.uint8), lo=lo, hi=hi, perm=perm)
