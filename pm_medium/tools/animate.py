@@ -1,0 +1,832 @@
+"""``pm-animate``: the paper's time-step loop as a command: simulate, update the scene, render.
+
+    pm-animate SCENE.xml --frames N --dt DT -o FRAMES/ [--sim FILE.json|.toml] [--source X,Y,Z]
+               [-m VARIANT] [-D key=value ...] [--spp N] [--seed S] [--medium ID]
+               [--workers N | --local | --scheduler ADDRESS] [--no-preview] [-q]
+
+The scene's ``particlemap`` medium (``--medium ID`` when it has several) is the gas. Its
+particles are the initial state, moved by ``pm_medium.dynamics`` with defaults for steam rising
+from them (``default_settings``); or, with ``--source X,Y,Z``, the gas starts empty and an
+emitter there feeds it (after a pre-roll of one particle lifetime, so frame 0 shows a plume).
+``--sim FILE`` (JSON or TOML) overrides any of the settings: the ``Dynamics`` fields (seed,
+emitters, wind, buoyancy, buoyancy_decay, drag, lifetime, bounds, turbulence) and ``initial``
+("scene" or "none"), ``initial_ages`` ("uniform" or "zero"), ``preroll`` (seconds), ``substeps``
+(simulation steps per frame). Coordinates are those of the medium's particle file (the world's,
+unless the medium has a ``to_world``).
+
+Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--seed + f`` and
+``--spp`` samples in one pass. FRAMES/ gets ``frame_00000.exr`` (linear float32, the render
+settings, the frame, its time, the particle count and the dynamics settings in the header) and
+``frame_00000.png`` per frame, ``states/state_00000.npz`` per frame (``pm_medium.dynamics.State``:
+inspect, re-render or resume from it), ``run.json`` (the settings of the run), ``frames.log``
+(one JSON line per frame written) and, once every frame is there, ``preview.gif``.
+
+Interrupted (Ctrl-C, a kill), the same command resumes: the simulation continues from the last
+saved state (bit for bit the uninterrupted run) and only missing frames are rendered. Every file
+is written to a temporary name and renamed, so a frame's EXR appears only when complete; a frame
+whose EXR exists is never rendered or written again. A run with other settings in the same
+folder is refused (``--frames`` may grow).
+
+Rendering: by default on a Dask ``LocalCluster`` with one single-threaded worker process per
+core (``--workers N`` to choose; each worker loads the scene once and takes the particles of a
+frame per task); ``--scheduler ADDRESS`` uses an existing cluster (its workers must see the
+scene at the same path); ``--workers 0`` or ``--local`` renders in this process. The simulation
+runs here, frame by frame (it is sequential); the workers return images and this process writes
+the files, so a task that Dask retries after a worker died writes nothing twice.
+
+Updating the scene: ``params = mi.traverse(scene); params["<medium id>.positions"] =
+mi.TensorXf(positions); params.update()`` (``update_positions``), when the medium exposes
+``positions``; with a medium that does not, each frame reloads the scene with the particles
+written to a file (``load_scene_with_particles``), with a warning.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import secrets
+import sys
+import tempfile
+import time
+import warnings
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..dynamics import Dynamics, Simulation, State, check_dt
+
+__all__ = ["AnimateError", "FrameRenderer", "RenderSpec", "animate", "default_settings",
+           "find_particlemap", "load_scene_with_particles", "main", "positions_key",
+           "read_sim_file", "resolve_settings", "update_positions"]
+
+PROG = "pm-animate"
+#: Settings of the run besides the ``Dynamics`` fields.
+RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
+#: The define the fallback's scene copy reads the particle file from.
+PARTICLES_DEFINE = "pm_animate_particles"
+
+
+class AnimateError(Exception):
+    """A bad input or state that the command reports in one line (exit status 2)."""
+
+
+# -- the scene's particle map ----------------------------------------------------------------
+
+def find_particlemap(scene, medium_id=None, where="scene"):
+    """The scene's ``particlemap`` medium (the one with id ``medium_id`` when given).
+
+    AnimateError naming the media the scene has when there is none, or several and no id."""
+    from .voxelise import particlemap_media
+
+    media = particlemap_media(scene)
+    if medium_id is not None:
+        for m in media:
+            if m.id() == medium_id:
+                return m
+        raise AnimateError(f"{where}: no particlemap medium with id {medium_id!r} (particlemap "
+                           f"media: {', '.join(repr(m.id()) for m in media) or 'none'})")
+    if not media:
+        others = sorted({f"{type(m).__name__} {m.id()!r}" for s in scene.shapes()
+                         for m in (s.interior_medium(), s.exterior_medium()) if m is not None})
+        raise AnimateError(f"{where}: no particlemap medium to animate (the scene's media: "
+                           f"{', '.join(others) or 'none'})")
+    if len(media) > 1:
+        raise AnimateError(f"{where}: {len(media)} particlemap media "
+                           f"({', '.join(repr(m.id()) for m in media)}): choose one with --medium ID")
+    return media[0]
+
+
+def initial_positions(medium) -> np.ndarray:
+    """The medium's particles as (N, 3) float32, in its particle file's coordinates and order
+    (the tree's positions, world coordinates, for a medium given ``positions``)."""
+    from ..particles import load_particles
+
+    src = getattr(medium, "source", "positions")
+    if src != "positions" and Path(src).is_file():
+        return load_particles(src)
+    pm = medium.particle_map
+    pos = np.empty((pm.n, 3), np.float32)
+    pos[pm.perm] = pm.positions_numpy()
+    return pos
+
+
+def medium_bounds(scene, medium):
+    """The box of the shapes whose interior is ``medium`` (lower, upper corner), or None."""
+    boxes = [s.bbox() for s in scene.shapes()
+             if s.interior_medium() is not None and s.interior_medium().id() == medium.id()]
+    if not boxes:
+        return None
+    lo = np.min([np.array(b.min) for b in boxes], axis=0)
+    hi = np.max([np.array(b.max) for b in boxes], axis=0)
+    return [[float(v) for v in lo], [float(v) for v in hi]]
+
+
+def positions_key(params, medium):
+    """The ``mi.traverse`` key of ``medium``'s ``positions``, or None when it has none."""
+    exact = f"{medium.id()}.positions"
+    if exact in params:
+        return exact
+    for k in params.keys():  # noqa: SIM118 -- iterating SceneParameters gives (key, value) pairs
+        if k.endswith(".positions") or k == "positions":
+            try:
+                node = params.properties[k][2]
+            except (AttributeError, KeyError, IndexError, TypeError):
+                continue
+            if node is medium or getattr(node, "id", lambda: None)() == medium.id():
+                return k
+    return None
+
+
+def update_positions(scene, medium, positions, params=None):
+    """Give ``medium`` (a particlemap of ``scene``) new particles in place: ``mi.traverse``, its
+    ``positions`` key, ``params.update()`` (the medium rebuilds its tree, bound grid and tables).
+
+    positions: (N, 3) float32-convertible; N may differ from the current count. ``params``: a
+    ``mi.traverse(scene)`` to reuse. Returns the params. AnimateError when the medium has no
+    ``positions`` parameter."""
+    import mitsuba as mi
+
+    params = mi.traverse(scene) if params is None else params
+    key = positions_key(params, medium)
+    if key is None:
+        raise AnimateError(f"particlemap medium {medium.id()!r} exposes no 'positions' parameter "
+                           "to mi.traverse (use load_scene_with_particles instead)")
+    params[key] = mi.TensorXf(np.ascontiguousarray(positions, dtype=np.float32))
+    params.update()
+    return params
+
+
+def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
+    """A copy of ``scene_xml`` (for ``load_scene_with_particles``) whose particlemap medium
+    ``medium_id`` reads its particles from the file named by the define ``pm_animate_particles``;
+    relative paths still resolve against the original scene's folder."""
+    scene_xml, out_xml = Path(scene_xml), Path(out_xml)
+    tree = ET.parse(scene_xml)
+    root = tree.getroot()
+    elems = [e for e in root.iter("medium") if e.get("type") == "particlemap"]
+    pick = [e for e in elems if e.get("id") == medium_id] or (elems if len(elems) == 1 else [])
+    if len(pick) != 1:
+        raise AnimateError(f"{scene_xml}: cannot find the particlemap element of medium "
+                           f"{medium_id!r} in the XML (found {len(elems)} particlemap elements)")
+    el = pick[0]
+    for child in list(el):
+        if child.get("name") in ("filename", "positions"):
+            el.remove(child)
+    el.insert(0, ET.Element("string", name="filename", value=f"${PARTICLES_DEFINE}"))
+    root.insert(0, ET.Element("path", value=str(scene_xml.resolve().parent)))
+    out_xml.parent.mkdir(parents=True, exist_ok=True)
+    tree.write(out_xml, encoding="utf-8", xml_declaration=True)
+    return out_xml
+
+
+def load_scene_with_particles(scene_xml, positions, medium_id, workdir, defines=None):
+    """THE RELOAD FALLBACK (and the fresh-load reference of the tests): load ``scene_xml`` anew
+    with ``medium_id``'s particles replaced by ``positions``, written to ``workdir``/particles.npy
+    (the scene copy ``workdir``/scene.xml is written once)."""
+    import mitsuba as mi
+
+    workdir = Path(workdir)
+    xml = workdir / "scene.xml"
+    if not xml.exists():
+        write_reload_scene(scene_xml, medium_id, xml)
+    npy = workdir / "particles.npy"
+    np.save(npy, np.ascontiguousarray(positions, dtype=np.float32))
+    return mi.load_file(str(xml), **{PARTICLES_DEFINE: str(npy)}, **(defines or {}))
+
+
+# -- settings --------------------------------------------------------------------------------
+
+def default_settings(positions, bounds=None, source=None) -> dict:
+    """Settings for steam rising from ``positions`` (or, with ``source``, from that point).
+
+    Sized by the gas's height H (its extent along y, the up axis): it rises at H / 4 per second
+    (drag 2/s, buoyancy twice that), particles live 4 s, turbulence of half the rise speed at
+    wavelengths up to H / 2, the emitter a disk at the gas's base (the middle of its lowest
+    tenth, radius their RMS distance from that middle) rising at the same speed, at the rate
+    N / lifetime that keeps the count steady, seed 0. The initial particles get ages uniform
+    in [0, lifetime), so the gas renews itself gradually. ``bounds``: the null shape's box
+    (particles leaving it are removed). With ``source`` (x, y, z): the same speeds and rate,
+    the emitter disk there (radius H / 20), no initial particles, one lifetime of pre-roll.
+    """
+    p = np.asarray(positions, np.float64)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    height = float(hi[1] - lo[1]) or float(np.max(hi - lo)) or 1.0
+    rise = height / 4.0
+    lifetime = 4.0
+    drag = 2.0
+    base = p[p[:, 1] <= lo[1] + 0.1 * height]
+    centre = base.mean(axis=0)
+    radius = float(np.sqrt(np.mean((base[:, 0] - centre[0]) ** 2 + (base[:, 2] - centre[2]) ** 2)))
+    radius = radius or 0.05 * height
+    centre[1] = lo[1]
+    initial, preroll = "scene", 0.0
+    if source is not None:
+        centre, radius, initial, preroll = np.asarray(source, np.float64), height / 20.0, "none", lifetime
+    emitter = {"shape": "disk", "center": [float(v) for v in centre], "size": radius,
+               "normal": [0.0, 1.0, 0.0], "rate": len(p) / lifetime,
+               "velocity": [0.0, rise, 0.0], "jitter": 0.1 * rise}
+    return {"seed": 0, "emitters": [emitter], "wind": [0.0, 0.0, 0.0],
+            "buoyancy": [0.0, rise * drag, 0.0], "buoyancy_decay": 0.0, "drag": drag,
+            "lifetime": lifetime, "bounds": bounds,
+            "turbulence": {"amplitude": 0.5 * rise, "scale": height / 2.0, "modes": 8,
+                           "frequency": rise / height},
+            "initial": initial, "initial_ages": "uniform", "preroll": preroll, "substeps": 1}
+
+
+def read_sim_file(path) -> dict:
+    """The settings table of a ``--sim`` file: JSON (``.json``) or TOML (``.toml``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateError(f"--sim {path}: no such file")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".toml":
+            try:
+                import tomllib
+            except ImportError:  # Python < 3.11
+                try:
+                    import tomli as tomllib
+                except ImportError:
+                    raise AnimateError(f"--sim {path}: reading TOML needs Python 3.11 or the "
+                                       "tomli package; or give a .json file") from None
+            data = tomllib.loads(text)
+        elif path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            raise AnimateError(f"--sim {path}: expected a .json or .toml file")
+    except (ValueError, TypeError) as e:  # json.JSONDecodeError, tomllib.TOMLDecodeError
+        raise AnimateError(f"--sim {path}: cannot parse: {e}") from None
+    if not isinstance(data, dict):
+        raise AnimateError(f"--sim {path}: expected a table of settings at the top")
+    return data
+
+
+def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
+    """``defaults`` overridden by ``user``: keys replace (``emitters`` as a whole list),
+    ``turbulence`` merges field by field. Validated: ValueError naming the parameter."""
+    out = json.loads(json.dumps(defaults))
+    user = user or {}
+    known = set(Dynamics.__dataclass_fields__) | set(RUN_KEYS)
+    extra = sorted(set(user) - known)
+    if extra:
+        raise AnimateError(f"{where}: unknown setting{'s' if len(extra) > 1 else ''} "
+                           f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(known))})")
+    for k, v in user.items():
+        if k == "turbulence" and isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = {**out[k], **v}
+        else:
+            out[k] = v
+    if out["initial"] not in ("scene", "none"):
+        raise AnimateError(f"{where}: setting 'initial' = {out['initial']!r} must be 'scene' or 'none'")
+    if out["initial_ages"] not in ("uniform", "zero"):
+        raise AnimateError(f"{where}: setting 'initial_ages' = {out['initial_ages']!r} must be "
+                           "'uniform' or 'zero'")
+    pre = out["preroll"]
+    if isinstance(pre, bool) or not isinstance(pre, (int, float)) or not (math.isfinite(pre) and pre >= 0):
+        raise AnimateError(f"{where}: setting 'preroll' = {pre!r} must be a number >= 0 (seconds)")
+    sub = out["substeps"]
+    if isinstance(sub, bool) or not isinstance(sub, int) or sub < 1:
+        raise AnimateError(f"{where}: setting 'substeps' = {sub!r} must be an integer >= 1")
+    try:
+        dyn = dynamics_of(out)
+    except ValueError as e:
+        raise AnimateError(f"{where}: {e}") from None
+    out.update(json.loads(dyn.to_json()))  # normalised (vectors as lists, inf as "inf")
+    return out
+
+
+def dynamics_of(settings: dict) -> Dynamics:
+    return Dynamics.from_dict({k: v for k, v in settings.items() if k not in RUN_KEYS})
+
+
+# -- rendering a frame -----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RenderSpec:
+    """What a renderer (in this process or on a Dask worker) needs to make frames.
+
+    scene: absolute path of the scene file; defines: ((key, value), ...); variant; medium: the
+    particlemap medium's id; spp: samples per pixel (None: the scene's); update: ``auto``
+    (in place when the medium exposes ``positions``, else reload), ``inplace`` or ``reload``;
+    drjit_threads: Dr.Jit's thread count in the renderer's process (None: leave it).
+    """
+
+    scene: str
+    defines: tuple = ()
+    variant: str = "llvm_ad_rgb"
+    medium: str | None = None
+    spp: int | None = None
+    update: str = "auto"
+    drjit_threads: int | None = None
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps([self.scene, list(self.defines), self.variant, self.medium,
+                                          self.spp, self.update]).encode()).hexdigest()[:16]
+
+
+class FrameRenderer:
+    """Loads the scene once; ``render(positions, seed)`` updates its gas and renders a frame."""
+
+    def __init__(self, spec: RenderSpec):
+        import drjit as dr
+        import mitsuba as mi
+
+        import pm_medium
+
+        self.spec = spec
+        mi.set_variant(spec.variant)
+        if spec.drjit_threads:
+            dr.set_thread_count(int(spec.drjit_threads))
+        pm_medium.register()
+        self.defines = dict(spec.defines)
+        t0 = time.perf_counter()
+        try:
+            self.scene = mi.load_file(spec.scene, **self.defines)
+        except Exception as e:  # noqa: BLE001 -- Mitsuba raises RuntimeError with the parser's text
+            raise AnimateError(f"{spec.scene}: failed to load:\n{e}") from None
+        self.load_seconds = time.perf_counter() - t0
+        self.medium = find_particlemap(self.scene, spec.medium, where=spec.scene)
+        self.medium_id = self.medium.id()
+        self.neighbors = int(self.medium.density.neighbors)
+        self.params = mi.traverse(self.scene)
+        has = positions_key(self.params, self.medium) is not None
+        if spec.update == "inplace" and not has:
+            raise AnimateError(f"particlemap medium {self.medium_id!r} exposes no 'positions' "
+                               "parameter: in-place updates need it (use update='reload')")
+        self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
+        self._workdir = None
+        if self.mode == "reload" and spec.update == "auto":
+            warnings.warn(f"particlemap medium {self.medium_id!r} exposes no 'positions' parameter "
+                          "yet: every frame reloads the scene (slower)", RuntimeWarning, stacklevel=2)
+
+    @property
+    def workdir(self) -> Path:
+        if self._workdir is None:
+            self._workdir = Path(tempfile.mkdtemp(prefix="pm-animate-"))
+        return self._workdir
+
+    def set_positions(self, positions) -> float:
+        """Give the gas ``positions``; returns the seconds it took (the map's rebuild)."""
+        import drjit as dr
+
+        t0 = time.perf_counter()
+        if self.mode == "inplace":
+            update_positions(self.scene, self.medium, positions, self.params)
+        else:
+            self.scene = load_scene_with_particles(self.spec.scene, positions, self.medium_id,
+                                                   self.workdir, self.defines)
+            self.medium = find_particlemap(self.scene, self.medium_id)
+            self.params = None
+        dr.sync_thread()
+        return time.perf_counter() - t0
+
+    def render(self, positions, seed: int) -> dict:
+        """A frame: pixels (H, W, C) float32, channels, integrator, update and render seconds."""
+        from .render import render_passes
+
+        n = int(np.asarray(positions).shape[0])
+        if n < self.neighbors:
+            raise AnimateError(f"{n} particles, fewer than the medium's neighbors = {self.neighbors}: "
+                               "nothing to render (raise the emitter rate or the pre-roll)")
+        t_update = self.set_positions(positions)
+        r = render_passes(self.scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        return {"pixels": r.pixels, "channels": r.channels, "spp": r.spp,
+                "integrator": " ".join(str(self.scene.integrator()).split()),
+                "update_seconds": t_update, "render_seconds": r.seconds, "mode": self.mode,
+                "particles": n, "pid": os.getpid()}
+
+
+_RENDERERS: dict = {}
+
+
+def render_task(spec: RenderSpec, frame: int, positions, seed: int) -> dict:
+    """A frame rendered by this process's renderer of ``spec`` (made on first use): the Dask task.
+    Idempotent: the same arguments give the same image, whoever runs it and how often."""
+    r = _RENDERERS.get(spec.key())
+    if r is None:
+        r = _RENDERERS[spec.key()] = FrameRenderer(spec)
+    out = r.render(positions, seed)
+    out["frame"] = int(frame)
+    return out
+
+
+# -- files -----------------------------------------------------------------------------------
+
+def frame_name(f: int) -> str:
+    return f"frame_{f:05d}"
+
+
+def state_path(out: Path, f: int) -> Path:
+    return out / "states" / f"state_{f:05d}.npz"
+
+
+def _tmp(path: Path) -> Path:
+    # The suffix stays last: writers choose the format by it.
+    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+def _atomic(path: Path, write) -> Path:
+    tmp = _tmp(path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_png(path: Path, pixels, names) -> bool:
+    from .cli import preview
+
+    bmp = preview(pixels, names)
+    if bmp is None:
+        return False
+    _atomic(path, lambda p: bmp.write(str(p)))
+    return True
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    _atomic(path, lambda p: p.write_text(json.dumps(obj, indent=2, sort_keys=True)))
+
+
+def write_preview(out: Path, frames: int, dt: float) -> Path | None:
+    """``preview.gif`` of the frames' PNGs (imageio), written atomically; None without PNGs."""
+    import imageio.v3 as iio
+
+    pngs = [out / f"{frame_name(f)}.png" for f in range(frames)]
+    if not all(p.exists() for p in pngs):
+        return None
+    images = np.stack([iio.imread(p)[..., :3] for p in pngs])
+    dest = out / "preview.gif"
+    ms = max(20, round(1000 * dt / 10) * 10)  # GIF delays are in 1/100 s
+    _atomic(dest, lambda p: iio.imwrite(p, images, duration=ms, loop=0))
+    return dest
+
+
+# -- the run ---------------------------------------------------------------------------------
+
+@dataclass
+class AnimationResult:
+    """What ``animate`` did: frames rendered now, frames already there, where, and per frame
+    (rendered now) the seconds of the step, the map's update and the render."""
+
+    out: Path
+    frames: int
+    rendered: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    preview: Path | None = None
+    mode: str = ""
+    settings: dict = field(default_factory=dict)
+
+
+def _identity(run: dict) -> dict:
+    return {k: v for k, v in run.items() if k not in ("frames", "created")}
+
+
+def _check_run(out: Path, run: dict) -> None:
+    path = out / "run.json"
+    if not path.exists():
+        if any(out.glob("frame_*.exr")) or any((out / "states").glob("state_*.npz")):
+            raise AnimateError(f"{out}: holds frames or states but no run.json: not a pm-animate "
+                               "folder of this run; use another -o")
+        return
+    try:
+        old = json.loads(path.read_text())
+    except ValueError as e:
+        raise AnimateError(f"{path}: unreadable ({e}); use another -o") from None
+    a, b = _identity(old), _identity(run)
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise AnimateError(f"{out}: holds a run with other settings (differing: {', '.join(diff)}); "
+                           "use another -o to start a new animation")
+
+
+def remove_stale_temporaries(out: Path) -> list:
+    """Delete the hidden temporary files (``.NAME.PID.RANDOM.tmp...``) a killed run left in
+    ``out`` and ``out/states``: a run owns its folder, so none of them is being written."""
+    gone = []
+    for d in (out, out / "states"):
+        for p in d.glob(".*.tmp*"):
+            if p.is_file() and (p.name.startswith((".frame_", ".state_", ".run.", ".preview."))):
+                p.unlink(missing_ok=True)
+                gone.append(p)
+    return gone
+
+
+def _contiguous_states(out: Path) -> int:
+    """The last f such that states 0..f are all saved; -1 when none is."""
+    f = -1
+    while state_path(out, f + 1).exists():
+        f += 1
+    return f
+
+
+def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, spp=None,
+            seed: int = 0, sim=None, source=None, medium=None, workers=0, scheduler=None,
+            client=None, update="auto", progress=True, preview=True) -> AnimationResult:
+    """Run the loop; see the module doc. ``sim``: a dict of settings (``--sim``'s table) or a
+    path; ``workers``: 0 renders here, N > 0 on a new LocalCluster of N processes; ``scheduler``
+    an address, or ``client`` a ``dask.distributed.Client``, to render on an existing cluster."""
+    import mitsuba as mi
+
+    from .cli import default_variant, render_attributes
+
+    scene = Path(scene)
+    out = Path(out)
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise AnimateError(f"--frames must be an integer >= 1, got {frames!r}")
+    try:
+        dt = check_dt(dt, "--dt")
+    except ValueError as e:
+        raise AnimateError(str(e).replace("dynamics: parameter '--dt'", "--dt")) from None
+    if spp is not None and (isinstance(spp, bool) or not isinstance(spp, int) or spp < 1):
+        raise AnimateError(f"--spp must be an integer >= 1, got {spp!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise AnimateError(f"--workers must be an integer >= 0, got {workers!r}")
+    if not scene.is_file():
+        raise AnimateError(f"scene file not found: {scene}")
+    defines = {k: str(v) for k, v in (defines or {}).items()}
+    variant = variant or default_variant()
+    try:
+        mi.set_variant(variant)
+    except Exception as e:  # noqa: BLE001
+        raise AnimateError(f"cannot use variant {variant!r}: {e}") from None
+    import pm_medium
+    try:
+        pm_medium.register()
+    except RuntimeError as e:
+        raise AnimateError(str(e)) from None
+    user = read_sim_file(sim) if isinstance(sim, (str, os.PathLike)) else sim
+
+    # The scene, here: its gas (the initial state and the defaults), and the local renderer.
+    local = workers == 0 and scheduler is None and client is None
+    spec = RenderSpec(str(scene.resolve()), tuple(sorted(defines.items())), variant, medium, spp, update)
+    if local:
+        renderer = FrameRenderer(spec)
+        gas_scene, gas = renderer.scene, renderer.medium
+    else:
+        renderer = None
+        try:
+            gas_scene = mi.load_file(str(scene), **defines)
+        except Exception as e:  # noqa: BLE001
+            raise AnimateError(f"{scene}: failed to load:\n{e}") from None
+        gas = find_particlemap(gas_scene, medium, where=str(scene))
+    spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update)
+    neighbors = int(gas.density.neighbors)
+    start = initial_positions(gas)
+    settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user)
+    dyn = dynamics_of(settings)
+    scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
+    film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
+    if not local:
+        del gas_scene, gas
+    run = {"scene": spec.scene, "scene_sha256": hashlib.sha256(scene.read_bytes()).hexdigest(),
+           "defines": defines, "variant": variant, "medium": spec.medium,
+           "spp": spp or scene_spp, "seed": int(seed), "dt": dt, "film": film,
+           "source": None if source is None else [float(v) for v in source],
+           "settings": settings, "frames": int(frames)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "states").mkdir(exist_ok=True)
+    _check_run(out, run)
+    remove_stale_temporaries(out)
+    old_frames = 0
+    if (out / "run.json").exists():
+        old_frames = int(json.loads((out / "run.json").read_text()).get("frames", 0))
+    write_json_atomic(out / "run.json", {**run, "frames": max(int(frames), old_frames)})
+
+    done = {f for f in range(frames) if (out / f"{frame_name(f)}.exr").exists()}
+    result = AnimationResult(out, int(frames), skipped=sorted(done), settings=settings)
+    for f in sorted(done):  # an EXR whose PNG a kill left unwritten: the PNG from the EXR
+        png = out / f"{frame_name(f)}.png"
+        if not png.exists():
+            from .exr import read_exr
+            px, names, _ = read_exr(out / f"{frame_name(f)}.exr")
+            write_png(png, px, names)
+    settings_json = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+    substeps = int(settings["substeps"])
+    log = out / "frames.log"
+
+    def write_frame(f, r, st_time, t_step):
+        attrs = render_attributes(scene, variant, r["spp"], seed + f, r["integrator"], defines,
+                                  r["render_seconds"])
+        attrs.update({"frame": int(f), "frames": int(frames), "time": float(st_time),
+                      "dt": float(dt), "particles": int(r["particles"]), "medium": spec.medium,
+                      "dynamics": settings_json, "update": r["mode"],
+                      "update_seconds": float(r["update_seconds"]),
+                      "step_seconds": float(t_step)})
+        from .exr import write_exr
+        exr_path = out / f"{frame_name(f)}.exr"
+        write_exr(exr_path, r["pixels"], r["channels"], attrs)  # the frame exists from here on
+        write_png(out / f"{frame_name(f)}.png", r["pixels"], r["channels"])
+        with open(log, "a") as fh:
+            fh.write(json.dumps({"frame": int(f), "pid": os.getpid(), "worker_pid": r["pid"],
+                                 "time": float(st_time), "particles": int(r["particles"])}) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        result.rendered.append(int(f))
+        result.timings[int(f)] = {"step": t_step, "update": r["update_seconds"],
+                                  "render": r["render_seconds"], "particles": r["particles"]}
+        result.mode = r["mode"]
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=frames, initial=len(done), unit="frame", desc=scene.name, file=sys.stderr,
+                   dynamic_ncols=True)
+
+    own_cluster = None
+    try:
+        if not local and client is None:
+            client, own_cluster = _connect(scheduler, workers)
+            if own_cluster is not None:
+                spec = RenderSpec(spec.scene, spec.defines, variant, spec.medium, spp, update,
+                                  drjit_threads=max(1, (os.cpu_count() or 1) // workers))
+        pending = {}  # future -> (frame, time, step seconds)
+        ac = None
+        if not local:
+            from dask.distributed import as_completed
+            ac = as_completed()
+            max_pending = 2 * max(1, len(client.scheduler_info().get("workers", {})) or workers or 1) + 1
+        run_key = hashlib.sha256(json.dumps(_identity(run), sort_keys=True).encode()).hexdigest()[:12]
+
+        def harvest(block: bool):
+            while pending and (block or len(pending) >= max_pending):
+                fut = next(ac)
+                f, st_time, t_step = pending.pop(fut)
+                try:
+                    r = fut.result()
+                except AnimateError:
+                    raise
+                except Exception as e:
+                    raise AnimateError(f"frame {f}: rendering failed on a worker: "
+                                       f"{type(e).__name__}: {e}") from e
+                write_frame(f, r, st_time, t_step)
+                if bar is not None:
+                    bar.set_postfix_str(f"{r['particles']} particles", refresh=False)
+                    bar.update(1)
+                if not block:
+                    return
+
+        last = _contiguous_states(out)
+        sim = None
+        for f in range(frames):
+            t0 = time.perf_counter()
+            if f <= last:
+                if f in done:
+                    continue
+                st = State.load(state_path(out, f))
+            else:
+                if sim is None and last < 0:
+                    sim = _start(dyn, settings, start, dt / substeps)
+                else:
+                    if sim is None:
+                        sim = Simulation.resume(dyn, state_path(out, last))
+                    for _ in range(substeps):
+                        sim.step(dt / substeps)
+                sim.save(state_path(out, f))
+                st = sim.state
+            t_step = time.perf_counter() - t0
+            if f in done:
+                continue
+            if st.count < neighbors:
+                raise AnimateError(f"frame {f} (t = {st.time:g} s): {st.count} particles, fewer than "
+                                   f"the medium's neighbors = {neighbors}: raise the emitter rate "
+                                   "or the pre-roll")
+            pos = st.positions_f32()
+            if local:
+                r = renderer.render(pos, seed + f)
+                write_frame(f, r, st.time, t_step)
+                if bar is not None:
+                    bar.set_postfix_str(f"{r['particles']} particles", refresh=False)
+                    bar.update(1)
+            else:
+                # The particles travel inside the task (not scattered to one worker, whose death
+                # would lose them): the scheduler can rerun the task on any worker.
+                with warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", message=".*[Ll]arge graph")
+                    fut = client.submit(render_task, spec, f, pos, seed + f, retries=2, pure=False,
+                                        key=f"pm-animate-{run_key}-{frame_name(f)}")
+                pending[fut] = (f, st.time, t_step)
+                ac.add(fut)
+                harvest(block=False)
+        if not local:
+            harvest(block=True)
+    finally:
+        if bar is not None:
+            bar.close()
+        if own_cluster is not None:
+            client.close()
+            own_cluster.close()
+    result.rendered.sort()
+    if preview:
+        result.preview = write_preview(out, frames, dt)
+    return result
+
+
+def _start(dyn: Dynamics, settings: dict, start, dt: float) -> Simulation:
+    """The simulation at frame 0: the initial particles (or none), then the pre-roll."""
+    initial = start if settings["initial"] == "scene" else None
+    ages = "uniform" if settings["initial_ages"] == "uniform" else None
+    sim = Simulation(dyn, initial=initial, initial_ages=ages if initial is not None else None)
+    if settings["preroll"] > 0:
+        sim.advance(settings["preroll"], dt)
+    return sim
+
+
+def _connect(scheduler, workers):
+    """A Dask client: to ``scheduler``, or to a new LocalCluster of ``workers`` processes."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError as e:
+        raise AnimateError(f"rendering on Dask needs dask[distributed] ({e}); or use --local") from None
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError) as e:
+            raise AnimateError(f"--scheduler {scheduler}: cannot connect: {e}") from None
+    import logging
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.WARNING)
+    return Client(cluster), cluster
+
+
+# -- the command line ------------------------------------------------------------------------
+
+def _point(text: str):
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"expects X,Y,Z (three finite numbers), got {text!r}")
+    return v
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].strip('"`'))
+    ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
+    ap.add_argument("-o", "--output", type=Path, required=True, help="folder for the frames")
+    ap.add_argument("--frames", type=int, required=True, help="number of frames (>= 1)")
+    ap.add_argument("--dt", type=float, required=True, help="seconds between frames (> 0)")
+    ap.add_argument("--sim", type=Path, help="dynamics settings (.json or .toml)")
+    ap.add_argument("--source", type=_point, metavar="X,Y,Z",
+                    help="start empty, with an emitter at this point")
+    ap.add_argument("--medium", help="id of the particlemap medium (when the scene has several)")
+    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
+                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
+    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
+                    help="scene parameter, as in mitsuba's -D (repeatable)")
+    ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
+    ap.add_argument("--seed", type=int, default=0, help="frame f renders with seed SEED + f")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None,
+                   help="Dask LocalCluster worker processes (default: the CPU count; 0: render here)")
+    g.add_argument("--local", action="store_true", help="render in this process (--workers 0)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="render on this Dask cluster")
+    ap.add_argument("--update", choices=("auto", "inplace", "reload"), default="auto",
+                    help="how frames give the scene new particles (default: in place if the "
+                    "medium supports it)")
+    ap.add_argument("--no-preview", action="store_true", help="no preview.gif")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .cli import parse_defines
+
+    defines = parse_defines(args.defines, prog=PROG)
+    workers = 0 if args.local else (args.workers if args.workers is not None else (os.cpu_count() or 1))
+    if args.scheduler:
+        workers = 0
+    t0 = time.perf_counter()
+    try:
+        r = animate(args.scene, args.output, args.frames, args.dt, defines=defines,
+                    variant=args.variant, spp=args.spp, seed=args.seed, sim=args.sim,
+                    source=args.source, medium=args.medium, workers=workers,
+                    scheduler=args.scheduler, update=args.update, progress=not args.quiet,
+                    preview=not args.no_preview)
+    except (AnimateError, ValueError) as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    secs = time.perf_counter() - t0
+    where = ("in this process" if workers == 0 and not args.scheduler
+             else f"on {args.scheduler}" if args.scheduler else f"on {workers} Dask workers")
+    msg = (f"{PROG}: {args.scene.name}: {len(r.rendered)} frames rendered {where} in {secs:.1f} s"
+           f"{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
+           f"{f', preview {r.preview}' if r.preview else ''}")
+    print(msg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,310 @@
+"""pm-animate: the time-step loop (simulate, update the scene, render) as files on disk.
+
+What is checked, on a 16x16 scene with 2 spp (a box filter: each pixel sums its own two samples,
+so renders are bit for bit repeatable whatever the thread count):
+- one run's files: an EXR and PNG per frame with frame, time, particles and the dynamics
+  settings in the header, a state per frame, run.json, frames.log, preview.gif;
+- the same settings give the same frames and states bit for bit (a second run);
+- a frame re-rendered from its saved state in a freshly loaded scene equals the frame;
+- the in-place update (``mi.traverse``, ``<id>.positions``, ``params.update()``) equals a fresh
+  load; skipped, saying so, while the particlemap medium has no ``positions`` parameter;
+- a run killed with SIGKILL mid-animation and run again: every frame there once (frames.log),
+  the frames finished before the kill untouched (same inode and mtime), no temporary files
+  left, and the frames equal the uninterrupted run's;
+- a Dask LocalCluster of two worker processes renders the same frames as this process;
+- bad input (zero frames, negative dt, a scene without a particlemap medium, bad settings, a
+  folder of another run) is exit status 2 with a message naming what is wrong.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from pm_medium.dynamics import State
+from pm_medium.tools import animate as anim
+from pm_medium.tools.exr import read_exr
+
+pytestmark = [pytest.mark.usefixtures("registered"),
+              pytest.mark.filterwarnings("ignore:particlemap medium .* exposes no 'positions'")]
+
+FRAMES, DT = 4, 0.1
+
+SCENE = """<scene version="3.0.0">
+    <default name="spp" value="2"/>
+    <default name="res" value="16"/>
+    <integrator type="volpath"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0, 0, 3.2" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="box"/></film>
+    </sensor>
+    {medium}
+    <emitter type="constant"><rgb name="radiance" value="0.4, 0.45, 0.5"/></emitter>
+    <emitter type="directional"><vector name="direction" value="-1, -1, -0.5"/>
+        <rgb name="irradiance" value="3, 3, 3"/></emitter>
+</scene>
+"""
+GAS = """<medium type="particlemap" id="gas">
+        <string name="filename" value="gas.npy"/>
+        <float name="k2" value="30"/>
+        <float name="scale" value="8"/>
+        <rgb name="albedo" value="0.8, 0.8, 0.8"/>
+    </medium>
+    <shape type="cube"><bsdf type="null"/><ref name="interior" id="gas"/></shape>"""
+NO_GAS = """<medium type="homogeneous" id="fog"><float name="scale" value="0.5"/></medium>
+    <shape type="cube"><bsdf type="null"/><ref name="interior" id="fog"/></shape>"""
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("animate_scene")
+    rng = np.random.default_rng(11)
+    np.save(d / "gas.npy", (rng.normal(0, 0.15, (800, 3)) + [0, -0.3, 0]).astype(np.float32))
+    (d / "gas.xml").write_text(SCENE.format(medium=GAS))
+    (d / "nogas.xml").write_text(SCENE.format(medium=NO_GAS))
+    return d
+
+
+def run(scene_dir, out, frames=FRAMES, **kw):
+    kw.setdefault("progress", False)
+    return anim.animate(scene_dir / "gas.xml", out, frames, DT, variant=mi.variant(), **kw)
+
+
+def frames_of(out, frames=FRAMES):
+    return [read_exr(Path(out) / f"frame_{f:05d}.exr")[0] for f in range(frames)]
+
+
+@pytest.fixture(scope="module")
+def reference(scene_dir, tmp_path_factory):
+    """One uninterrupted in-process run, and its frames."""
+    out = tmp_path_factory.mktemp("reference")
+    r = run(scene_dir, out)
+    return out, r, frames_of(out)
+
+
+def test_files_and_headers(reference):
+    out, r, frames = reference
+    assert r.rendered == list(range(FRAMES)) and r.skipped == []
+    for f in range(FRAMES):
+        img, names, hdr = read_exr(out / f"frame_{f:05d}.exr")
+        assert names == ["R", "G", "B"] and img.shape == (16, 16, 3) and np.isfinite(img).all()
+        assert hdr["frame"] == f and hdr["seed"] == f and hdr["spp"] == 2
+        assert hdr["time"] == pytest.approx(f * DT) and hdr["dt"] == pytest.approx(DT)
+        st = State.load(out / "states" / f"state_{f:05d}.npz")
+        assert hdr["particles"] == st.count > 700
+        settings = json.loads(hdr["dynamics"])
+        assert settings["initial"] == "scene" and settings["bounds"] == [[-1, -1, -1], [1, 1, 1]]
+        assert (out / f"frame_{f:05d}.png").stat().st_size > 0
+    assert frames[0].mean() > 0.05 and not np.array_equal(frames[0], frames[-1])  # the gas moved
+    log = [json.loads(line) for line in (out / "frames.log").read_text().splitlines()]
+    assert [e["frame"] for e in log] == list(range(FRAMES))
+    run_json = json.loads((out / "run.json").read_text())
+    assert run_json["frames"] == FRAMES and run_json["medium"] == "gas"
+    import imageio.v3 as iio
+    assert iio.imread(out / "preview.gif").shape[:3] == (FRAMES, 16, 16)
+
+
+def test_same_seed_same_frames(reference, scene_dir, tmp_path):
+    out, _, frames = reference
+    run(scene_dir, tmp_path)
+    for a, b in zip(frames, frames_of(tmp_path)):
+        assert np.array_equal(a, b)
+    for f in range(FRAMES):
+        a = State.load(out / "states" / f"state_{f:05d}.npz")
+        b = State.load(tmp_path / "states" / f"state_{f:05d}.npz")
+        assert np.array_equal(a.positions, b.positions) and a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):
+    out, _, frames = reference
+    st = State.load(out / "states" / "state_00002.npz")
+    scene = anim.load_scene_with_particles(scene_dir / "gas.xml", st.positions_f32(), "gas", tmp_path)
+    img = np.asarray(mi.render(scene, seed=2, spp=2))
+    assert np.array_equal(img, frames[2])
+
+
+def _has_positions(scene_dir) -> bool:
+    scene = mi.load_file(str(scene_dir / "gas.xml"))
+    return anim.positions_key(mi.traverse(scene), anim.find_particlemap(scene)) is not None
+
+
+def test_inplace_update_equals_fresh_load(scene_dir, tmp_path):
+    if not _has_positions(scene_dir):
+        pytest.skip("NOT TESTED: the particlemap medium exposes no 'positions' parameter to "
+                    "mi.traverse yet; pm-animate reloads the scene per frame until it does")
+    import drjit as dr
+    scene = mi.load_file(str(scene_dir / "gas.xml"))
+    medium = anim.find_particlemap(scene)
+    rng = np.random.default_rng(3)
+    params = None
+    for n in (900, 650):  # the count changes between frames
+        pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
+        params = anim.update_positions(scene, medium, pos, params)
+        dr.kernel_history()  # clear
+        img = np.asarray(mi.render(scene, seed=5, spp=2))
+        compiled = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT
+                    and not k.get("cache_hit")]
+        fresh = anim.load_scene_with_particles(scene_dir / "gas.xml", pos, "gas", tmp_path / str(n))
+        assert np.array_equal(img, np.asarray(mi.render(fresh, seed=5, spp=2)))
+        if n == 650:
+            assert not compiled, "the second update recompiled kernels"
+
+
+def _stat(p):
+    s = os.stat(p)
+    return s.st_ino, s.st_mtime_ns
+
+
+def test_resume_after_kill(reference, scene_dir, tmp_path):
+    _, _, frames = reference
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "pm_medium.tools.animate", str(scene_dir / "gas.xml"),
+           "--frames", str(FRAMES), "--dt", str(DT), "-o", str(out), "--local", "-q",
+           "-m", mi.variant()]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    log = out / "frames.log"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, f"pm-animate ended before the kill: {proc.stderr.read().decode()}"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    before = {p.name: _stat(p) for p in out.glob("frame_*.exr")}
+    assert 2 <= len(before) < FRAMES, sorted(before)
+    for p in out.glob("frame_*.exr"):  # what the kill left is whole
+        read_exr(p)
+
+    r = run(scene_dir, out)
+    assert sorted(r.skipped + r.rendered) == list(range(FRAMES))
+    assert set(r.skipped) == {int(n[6:11]) for n in before}
+    written = [json.loads(line)["frame"] for line in log.read_text().splitlines()]
+    assert sorted(written) == list(range(FRAMES)), written  # each frame written once
+    assert {n: _stat(out / n) for n in before} == before  # finished frames untouched
+    assert not [p for d in (out, out / "states") for p in d.glob(".*tmp*")]
+    for a, b in zip(frames, frames_of(out)):
+        assert np.array_equal(a, b)
+
+
+def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path):
+    from dask.distributed import Client, LocalCluster
+
+    _, _, frames = reference
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        r = run(scene_dir, tmp_path, client=client)
+        assert r.rendered == list(range(FRAMES))
+    for a, b in zip(frames, frames_of(tmp_path)):
+        assert np.array_equal(a, b)
+    log = [json.loads(line) for line in (tmp_path / "frames.log").read_text().splitlines()]
+    assert sorted(e["frame"] for e in log) == list(range(FRAMES))
+    assert all(e["worker_pid"] != os.getpid() for e in log)  # rendered on the workers
+
+
+def test_dask_worker_killed_mid_run(reference, scene_dir, tmp_path):
+    """SIGKILL to a worker while frames are in flight: Dask reruns its task elsewhere (its nanny
+    starts a new worker); every frame arrives once and equals the in-process frame."""
+    import threading
+
+    from dask.distributed import Client, LocalCluster
+
+    _, _, frames = reference
+    log = tmp_path / "frames.log"
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        pids = client.run(os.getpid)
+        box = {}
+        t = threading.Thread(target=lambda: box.update(r=run(scene_dir, tmp_path, client=client)))
+        t.start()
+        deadline = time.time() + 120
+        while time.time() < deadline and t.is_alive() and not (log.exists() and log.read_text()):
+            time.sleep(0.01)
+        first = json.loads(log.read_text().splitlines()[0])
+        victim = next(p for p in pids.values() if p != first["worker_pid"])  # likely mid-frame
+        os.kill(victim, signal.SIGKILL)
+        t.join(180)
+        assert not t.is_alive() and box["r"].rendered
+        assert victim not in client.run(os.getpid).values()  # it did die
+    written = [json.loads(line) for line in log.read_text().splitlines()]
+    assert sorted(e["frame"] for e in written) == list(range(FRAMES))
+    for a, b in zip(frames, frames_of(tmp_path)):
+        assert np.array_equal(a, b)
+
+
+def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
+    return anim.main([str(scene_dir / scene), "-o", str(tmp_path / "o"), "--local", "-q",
+                      "-m", mi.variant(), *extra])
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--frames", "0", "--dt", "0.1"], "--frames must be an integer >= 1, got 0"),
+    (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
+    (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
+    (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
+    (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),
+])
+def test_bad_arguments(scene_dir, tmp_path, capsys, args, message):
+    assert cli(scene_dir, tmp_path, *args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", scene="nogas.xml") == 2
+    err = capsys.readouterr().err
+    assert "no particlemap medium to animate (the scene's media:" in err and "'fog'" in err
+
+
+@pytest.mark.parametrize(("sim", "message"), [
+    ({"lifetime": 0}, "parameter 'lifetime' = 0 must be > 0"),
+    ({"emitters": [{"rate": -3}]}, "emitters[0]: parameter 'rate' = -3 must be >= 0"),
+    ({"drag": "fast"}, "parameter 'drag' = 'fast' must be a number"),
+    ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
+    ({"substeps": 0}, "setting 'substeps' = 0 must be an integer >= 1"),
+    ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
+])
+def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
+    f = tmp_path / "sim.json"
+    f.write_text(json.dumps(sim))
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", "--sim", str(f)) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):
+    out, _, _ = reference
+    assert anim.main([str(scene_dir / "gas.xml"), "-o", str(out), "--local", "-q", "-m", mi.variant(),
+                      "--frames", str(FRAMES), "--dt", "0.2"]) == 2
+    assert "holds a run with other settings (differing: dt)" in capsys.readouterr().err
+
+
+def test_settings_files_and_source_defaults(tmp_path):
+    pos = np.random.default_rng(0).normal(0, 0.1, (400, 3))
+    base = anim.default_settings(pos, bounds=[[-1, -1, -1], [1, 1, 1]])
+    assert base["initial"] == "scene" and base["preroll"] == 0
+    em = base["emitters"][0]
+    assert em["rate"] == pytest.approx(400 / base["lifetime"])  # keeps the count steady
+    assert em["center"][1] == pytest.approx(pos[:, 1].min())
+    src = anim.default_settings(pos, source=(0.5, 0.0, 0.0))
+    assert src["initial"] == "none" and src["preroll"] == src["lifetime"]
+    assert src["emitters"][0]["center"] == [0.5, 0.0, 0.0]
+    toml = tmp_path / "sim.toml"
+    toml.write_text('seed = 4\ndrag = 3.0\n[turbulence]\namplitude = 0.0\n'
+                    '[[emitters]]\nshape = "point"\nrate = 50.0\n')
+    s = anim.resolve_settings(base, anim.read_sim_file(toml))
+    assert s["seed"] == 4 and s["drag"] == 3.0 and s["emitters"][0]["shape"] == "point"
+    assert s["turbulence"]["amplitude"] == 0.0 and s["turbulence"]["scale"] == base["turbulence"]["scale"]
+    (tmp_path / "bad.toml").write_text("seed = = 3")
+    with pytest.raises(anim.AnimateError, match="bad.toml: cannot parse"):
+        anim.read_sim_file(tmp_path / "bad.toml")
