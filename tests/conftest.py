@@ -1,5 +1,5 @@
-"""Shared pytest set-up: one vectorised Mitsuba variant for the whole session, the ``slow``
-marker, and the fixtures more than one test file uses. Plain helpers are in ``helpers`` and
+"""Shared pytest set-up: one vectorised Mitsuba variant for the whole session and the fixtures
+more than one test file uses (the ``slow`` marker is declared in pyproject.toml). Plain helpers are in ``helpers`` and
 ``render_stats``.
 """
 from __future__ import annotations
@@ -13,12 +13,6 @@ import pm_medium
 pytest.register_assert_rewrite("helpers", "render_stats")
 
 VARIANT = "llvm_ad_rgb"
-
-
-def pytest_configure(config):
-    config.addinivalue_line(
-        "markers", "slow: one of the slowest tests (renders with many samples, or fixtures shared by "
-                   "such tests); the default run includes them, -m 'not slow' leaves them out")
 
 
 @pytest.fixture(scope="session", autouse=True)
