@@ -130,7 +130,7 @@ def positions_key(params, medium):
     exact = f"{medium.id()}.positions"
     if exact in params:
         return exact
-    for k in params.keys():  # noqa: SIM118 -- iterating SceneParameters gives (key, value) pairs
+    for k in params.keys():
         if k.endswith(".positions") or k == "positions":
             try:
                 node = params.properties[k][2]
@@ -626,7 +626,8 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
         write_png(out / f"{frame_name(f)}.png", r["pixels"], r["channels"])
         with open(log, "a") as fh:
             fh.write(json.dumps({"frame": int(f), "pid": os.getpid(), "worker_pid": r["pid"],
-                                 "time": float(st_time), "particles": int(r["particles"])}) + "\n")
+                                 "time": float(st_time), "particles": int(r["particles"]),
+                                 "written": time.time()}) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
         result.rendered.append(int(f))

@@ -1,0 +1,471 @@
+#!/usr/bin/env python3
+"""Benchmark the paper's time-step loop per frame: particle map rebuilt against gridvolume re-voxelised, and Dask.
+
+A benchmark, not a test (issue 11, "Benchmark"). A rising, drifting plume (``pm_medium.dynamics``:
+an emitter at its base keeping the count steady, buoyancy, drag, wind, curl noise, a 4 s
+lifetime; started from particles spread along the plume as it would be) moves frame by frame,
+and each frame is made two ways, side by side in one run, from the same particles:
+
+1. ``particle map``: the step, the map's rebuild (the medium's update: kd-tree, bound grid and
+   candidate tables; in place through ``mi.traverse(scene)["gas.positions"]`` +
+   ``params.update()`` when the medium exposes ``positions``, else a new medium from the
+   particles through ``mi.load_dict``, the same build, and the scene re-assembled around it,
+   timed apart as ``scene``) and the render;
+2. ``gridvolume R^3`` (``--grid-res``, default 128): the same step and map build (eq. 4 needs
+   the map), then ``pm_medium.tools.voxelise.voxelise(medium.density, R)``, the grid loaded as
+   ``heterogeneous`` + ``gridvolume`` (``grid_medium_dict``) in the same null cube, and the
+   render: what re-voxelising a texture-based gas costs per frame.
+
+Both render the same scene (camera, floor, lights, the gas's null cube fixed to the simulation's
+bounds) with the same integrator (``--integrator``, default ``volpath``, ``--max-depth`` 8), spp
+and seed. Cases: 100k particles at ``--res`` (256) and ``--spp`` (16), 1M at ``--res-1m`` (128)
+and ``--spp-1m`` (4). Timing: frame 0 is a warm-up (kernels compile; reported apart), then
+``--frames`` timed frames, the two competitors' order alternating frame to frame; per-frame
+medians reported, and Dr.Jit's kernel cache misses in timed renders (a rebuild that forced
+recompiles shows there).
+
+3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
+   (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
+   ``--dask-spp``, once in this process and once on a ``LocalCluster`` of 2 single-threaded
+   worker processes (started before the clock; its start-up reported apart); the speed-up is
+   the ratio of the two wall times. One untimed in-process frame first fills Dr.Jit's kernel
+   cache on disk, which both runs then read.
+
+Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
+targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, and the
+rebuild at 1M under 1 s.
+
+Usage::
+
+    python scripts/bench_animate.py [--quick] [--frames 3] [--grid-res 128] [--res 256] [--spp 16]
+                                    [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
+                                    [--dask-frames 8] [--dask-res 128] [--dask-spp 8]
+"""
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import harness
+
+DT = 1 / 24
+LIFETIME = 4.0
+BOUNDS = [[-1.2, 0.0, -1.0], [1.6, 3.0, 1.0]]
+K2, SCALE, ALBEDO = 60.0, 12.0, 0.9
+ENV, SUN_DIR, SUN = [0.1, 0.12, 0.16], [-0.6, -1.0, -0.4], [3.0, 2.9, 2.7]
+TARGET_REBUILD_SHARE = 0.05
+TARGET_REBUILD_1M = 1.0
+
+
+# -- the gas ---------------------------------------------------------------------------------
+
+def plume_settings(n: int, seed: int = 0) -> dict:
+    """The benchmark's dynamics settings (a ``Dynamics.from_dict`` table) for about n particles."""
+    rise = 0.55
+    return {"seed": seed, "lifetime": LIFETIME, "drag": 2.0, "buoyancy": [0.0, 2 * rise, 0.0],
+            "wind": [0.12, 0.0, 0.0], "bounds": BOUNDS,
+            "emitters": [{"shape": "disk", "center": [0.0, 0.05, 0.0], "size": 0.12,
+                          "rate": n / LIFETIME, "velocity": [0.0, rise, 0.0], "jitter": 0.05}],
+            "turbulence": {"amplitude": 0.25, "scale": 1.2, "modes": 8, "frequency": 0.15}}
+
+
+def plume(n: int, seed: int = 0):
+    """A ``Simulation`` of about n particles: spread along the plume as the dynamics would have
+    them after a lifetime (so no pre-roll is needed), with uniform ages."""
+    from pm_medium.dynamics import Simulation
+
+    rng = np.random.default_rng(seed + 1)
+    age = rng.uniform(0.0, LIFETIME, n)
+    r = 0.12 * np.sqrt(rng.uniform(0, 1, n)) + 0.09 * np.sqrt(age)
+    phi = rng.uniform(0, 2 * math.pi, n)
+    pos = np.stack([0.12 * age + r * np.cos(phi), 0.05 + 0.55 * age, r * np.sin(phi)], axis=1)
+    pos += 0.02 * rng.standard_normal((n, 3))
+    lo, hi = np.array(BOUNDS[0]) + 1e-3, np.array(BOUNDS[1]) - 1e-3
+    pos = np.clip(pos, lo, hi)
+    return Simulation(plume_settings(n, seed), initial=pos, initial_ages=age)
+
+
+# -- scenes ----------------------------------------------------------------------------------
+
+def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
+    import mitsuba as mi
+
+    T = mi.ScalarTransform4f
+    lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return {
+        "type": "scene", "integrator": integrator,
+        "sensor": {"type": "perspective", "fov": 42.0,
+                   "to_world": T().look_at(origin=[float(c[0]), 1.7, 5.6], target=[float(c[0]), 1.35, 0.0],
+                                           up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": int(res), "height": int(res),
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": int(spp)}},
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": ENV}},
+        "sun": {"type": "directional", "direction": SUN_DIR, "irradiance": {"type": "rgb", "value": SUN}},
+        "floor": {"type": "rectangle", "to_world": T().translate([0.0, -0.005, 0.0]).rotate([1, 0, 0], -90).scale(6.0),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.45}}},
+        "gas": {"type": "cube", "to_world": T().translate(c.tolist()).scale(h.tolist()),
+                "bsdf": {"type": "null"}, "interior": medium},
+    }
+
+
+def pm_medium_dict(positions) -> dict:
+    import mitsuba as mi
+
+    return {"type": "particlemap", "positions": mi.TensorXf(positions),
+            "k2": K2, "scale": SCALE, "albedo": ALBEDO}
+
+
+SCENE_XML = """<scene version="3.0.0">
+    <default name="spp" value="8"/>
+    <default name="res" value="128"/>
+    <integrator type="{integrator}"><integer name="max_depth" value="{max_depth}"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="42"/>
+        <transform name="to_world"><lookat origin="{cx}, 1.7, 5.6" target="{cx}, 1.35, 0" up="0, 1, 0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="box"/></film>
+    </sensor>
+    <medium type="particlemap" id="gas">
+        <string name="filename" value="gas.npy"/>
+        <float name="k2" value="{k2}"/><float name="scale" value="{scale}"/><float name="albedo" value="{albedo}"/>
+    </medium>
+    <shape type="cube">
+        <transform name="to_world">
+            <scale x="{hx}" y="{hy}" z="{hz}"/><translate x="{cx}" y="{cy}" z="{cz}"/>
+        </transform>
+        <bsdf type="null"/><ref name="interior" id="gas"/>
+    </shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="6"/><rotate x="1" angle="-90"/><translate y="-0.005"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.45"/></bsdf>
+    </shape>
+    <emitter type="constant"><rgb name="radiance" value="{env}"/></emitter>
+    <emitter type="directional">
+        <vector name="direction" value="{sun_dir}"/><rgb name="irradiance" value="{sun}"/>
+    </emitter>
+</scene>
+"""
+
+
+def write_scene_xml(folder: Path, positions, integrator: str, max_depth: int) -> Path:
+    lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    np.save(folder / "gas.npy", np.asarray(positions, np.float32))
+    xml = SCENE_XML.format(integrator=integrator, max_depth=max_depth, k2=K2, scale=SCALE, albedo=ALBEDO,
+                           cx=c[0], cy=c[1], cz=c[2], hx=h[0], hy=h[1], hz=h[2],
+                           env=", ".join(map(str, ENV)), sun_dir=", ".join(map(str, SUN_DIR)),
+                           sun=", ".join(map(str, SUN)))
+    path = folder / "plume.xml"
+    path.write_text(xml)
+    return path
+
+
+# -- per-frame competitors -------------------------------------------------------------------
+
+class ParticleMapFrames:
+    """The particle map's frames: in place when the medium has ``positions``, else rebuilt."""
+
+    def __init__(self, positions, res, spp, integrator):
+        import mitsuba as mi
+
+        from pm_medium.tools import animate
+
+        self.res, self.spp, self.integrator = res, spp, integrator
+        self.medium = mi.load_dict(pm_medium_dict(positions))
+        self.scene = mi.load_dict(scene_dict(self.medium, res, spp, integrator))
+        self.params = mi.traverse(self.scene)
+        self.inplace = animate.positions_key(self.params, self.medium) is not None
+        self.mode = "in place (mi.traverse positions)" if self.inplace else "rebuilt (mi.load_dict medium)"
+
+    def rebuild(self, positions) -> tuple[float, float]:
+        """(map rebuild seconds, scene assembly seconds)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from pm_medium.tools import animate
+
+        t0 = time.perf_counter()
+        if self.inplace:
+            animate.update_positions(self.scene, self.medium, positions, self.params)
+            dr.sync_thread()
+            return time.perf_counter() - t0, 0.0
+        self.medium = None
+        self.medium = mi.load_dict(pm_medium_dict(positions))
+        dr.sync_thread()
+        t1 = time.perf_counter()
+        self.scene = mi.load_dict(scene_dict(self.medium, self.res, self.spp, self.integrator))
+        return t1 - t0, time.perf_counter() - t1
+
+
+def bench_case(name, n, res, spp, args, integrator):
+    import drjit as dr
+    import mitsuba as mi
+
+    from pm_medium.tools.voxelise import grid_medium_dict, voxelise
+
+    print(f"\n[{name}] {n} particles, {res}x{res}, {spp} spp, gridvolume {args.grid_res}^3, "
+          f"{args.frames} timed frames", flush=True)
+    t0 = time.perf_counter()
+    sim = plume(n)
+    t_init = time.perf_counter() - t0
+    pm = ParticleMapFrames(sim.state.positions_f32(), res, spp, integrator)
+    grid_scene = None
+    rows = []
+    for f in range(args.frames + 1):
+        row = {"frame": f, "particles": None}
+        t0 = time.perf_counter()
+        sim.step(DT)
+        row["step"] = time.perf_counter() - t0
+        pos = sim.state.positions_f32()
+        row["particles"] = int(len(pos))
+        row["rebuild"], row["scene"] = pm.rebuild(pos)
+        # The grid: eq. 4 of this frame's map at the cell centres, a new heterogeneous medium.
+        t0 = time.perf_counter()
+        grid, bbox, _ = voxelise(pm.medium.density, args.grid_res)
+        row["voxelise"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        grid_scene = None
+        grid_scene = mi.load_dict(scene_dict(grid_medium_dict(grid, bbox, SCALE, albedo=ALBEDO),
+                                             res, spp, integrator))
+        dr.sync_thread()
+        row["grid_load"] = time.perf_counter() - t0
+        row["voxels"] = int(grid.size)
+        order = ["pm", "grid"] if f % 2 == 0 else ["grid", "pm"]
+        for who in order:
+            secs, img, (comp, kernels, misses, _) = harness.render(pm.scene if who == "pm" else grid_scene,
+                                                                   spp, seed=f)
+            row[f"render_{who}"] = secs
+            row[f"compile_{who}"] = comp
+            row[f"misses_{who}"] = misses
+            row[f"mean_{who}"] = float(img[..., :3].mean())
+        row["pm_total"] = row["step"] + row["rebuild"] + row["scene"] + row["render_pm"]
+        row["grid_total"] = (row["step"] + row["rebuild"] + row["voxelise"] + row["grid_load"]
+                             + row["render_grid"])
+        rows.append(row)
+        tag = "warm-up" if f == 0 else "timed"
+        print(f"  frame {f} ({tag}): {row['particles']} particles; step {row['step']:.3f} s, map "
+              f"rebuild {row['rebuild']:.3f} s, render {row['render_pm']:.2f} s | voxelise "
+              f"{row['voxelise']:.2f} s, grid load {row['grid_load']:.3f} s, render "
+              f"{row['render_grid']:.2f} s; kernel misses (compile s) pm {row['misses_pm']} "
+              f"({row['compile_pm']:.2f}), grid {row['misses_grid']} ({row['compile_grid']:.2f})", flush=True)
+    timed = rows[1:]
+    med = {k: statistics.median(r[k] for r in timed) for k in
+           ("step", "rebuild", "scene", "render_pm", "voxelise", "grid_load", "render_grid",
+            "pm_total", "grid_total")}
+    return {"case": name, "particles": n, "compile_seconds_median": {
+                "pm": statistics.median(r["compile_pm"] for r in timed),
+                "grid": statistics.median(r["compile_grid"] for r in timed)},
+            "res": res, "spp": spp, "grid_res": args.grid_res,
+            "update": pm.mode, "init_seconds": t_init, "frames": rows, "median": med,
+            "rebuild_share": med["rebuild"] / med["pm_total"],
+            "grid_over_pm": med["grid_total"] / med["pm_total"],
+            "timed_kernel_misses": {"pm": sum(r["misses_pm"] for r in timed),
+                                    "grid": sum(r["misses_grid"] for r in timed)}}
+
+
+# -- Dask ------------------------------------------------------------------------------------
+
+def bench_dask(args):
+    import logging
+
+    from dask.distributed import Client, LocalCluster
+
+    from pm_medium.tools import animate
+
+    n, frames = args.dask_particles, args.dask_frames
+    print(f"\n[dask] {n} particles, {frames} frames at {args.dask_res}x{args.dask_res}, "
+          f"{args.dask_spp} spp: one process against a 2-worker LocalCluster", flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_animate_") as tmp:
+        tmp = Path(tmp)
+        sim = plume(n)
+        xml = write_scene_xml(tmp, sim.state.positions_f32(), args.integrator, args.max_depth)
+        sim_file = tmp / "sim.json"
+        sim_file.write_text(json.dumps({**plume_settings(n), "initial_ages": "uniform"}))
+        kw = {"defines": {"res": str(args.dask_res), "spp": str(args.dask_spp)}, "sim": sim_file,
+              "variant": args.variant, "progress": False, "preview": False}
+        animate.animate(xml, tmp / "warmup", 1, DT, workers=0, **kw)  # fills the kernel cache
+        t0 = time.perf_counter()
+        r_local = animate.animate(xml, tmp / "local", frames, DT, workers=0, **kw)
+        t_local = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.WARNING)
+        client = Client(cluster)
+        t_start = time.perf_counter() - t0
+        try:
+            t0 = time.perf_counter()
+            r_dask = animate.animate(xml, tmp / "dask", frames, DT, client=client, **kw)
+            t_dask = time.perf_counter() - t0
+        finally:
+            client.close()
+            cluster.close()
+        same = all(np.array_equal(_exr(tmp / "local", f), _exr(tmp / "dask", f)) for f in range(frames))
+        steady = {"local": _steady(tmp / "local", 1), "dask": _steady(tmp / "dask", 2)}
+    print(f"  one process {t_local:.1f} s ({t_local / frames:.2f} s/frame), 2 workers {t_dask:.1f} s "
+          f"({t_dask / frames:.2f} s/frame; cluster start {t_start:.1f} s apart): speed-up "
+          f"{t_local / t_dask:.2f}x; once warm {steady['local']:.2f} against "
+          f"{steady['dask']:.2f} s/frame: {steady['local'] / steady['dask']:.2f}x; frames identical: "
+          f"{same}", flush=True)
+    return {"particles": n, "frames": frames, "res": args.dask_res, "spp": args.dask_spp,
+            "update": r_local.mode, "local_seconds": t_local, "dask_seconds": t_dask,
+            "cluster_start_seconds": t_start, "speedup": t_local / t_dask, "identical_frames": same,
+            "steady_seconds_per_frame": steady, "steady_speedup": steady["local"] / steady["dask"],
+            "local_frame_timings": r_local.timings, "dask_frame_timings": r_dask.timings}
+
+
+def _steady(folder: Path, workers: int) -> float:
+    """Seconds per frame once each of ``workers`` renderers delivered its first frame (from
+    frames.log's write times): the throughput with the scene loaded and its kernels compiled."""
+    t = sorted(json.loads(line)["written"] for line in (folder / "frames.log").read_text().splitlines())
+    w = min(workers, len(t) - 1)
+    return (t[-1] - t[w - 1]) / max(1, len(t) - w)
+
+
+def _exr(folder: Path, f: int):
+    from pm_medium.tools.exr import read_exr
+    return read_exr(folder / f"frame_{f:05d}.exr")[0]
+
+
+# -- report ----------------------------------------------------------------------------------
+
+def targets(cases):
+    out = []
+    for c in cases:
+        share = c["rebuild_share"]
+        out.append(harness.target("map rebuild under 5% of the frame", share < TARGET_REBUILD_SHARE,
+                                  f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of "
+                                  f"{c['median']['pm_total']:.2f} s)", scene=c["case"], value=share))
+        if c["particles"] >= 1_000_000:
+            r = c["median"]["rebuild"]
+            out.append(harness.target("map rebuild at 1M under 1 s", r < TARGET_REBUILD_1M,
+                                      f"{r:.3f} s", scene=c["case"], value=r))
+    return out
+
+
+def summary(cases, dask):
+    cols = [("case", -6), ("particles", 9), ("update", -10), ("step", 7), ("rebuild", 8),
+            ("render", 7), ("PM frame", 9), ("voxelise", 9), ("grid load", 9), ("render", 7),
+            ("grid frame", 10), ("grid/PM", 8), ("rebuild %", 9)]
+    rows = []
+    for c in cases:
+        m = c["median"]
+        rows.append([c["case"], str(c["particles"]), "in place" if "in place" in c["update"] else "rebuilt",
+                     f"{m['step']:.3f}", f"{m['rebuild'] + m['scene']:.3f}", f"{m['render_pm']:.2f}",
+                     f"{m['pm_total']:.2f}", f"{m['voxelise']:.2f}", f"{m['grid_load']:.3f}",
+                     f"{m['render_grid']:.2f}", f"{m['grid_total']:.2f}", f"{c['grid_over_pm']:.2f}x",
+                     f"{100 * c['rebuild_share']:.1f}"])
+    text = harness.table(cols, rows) + ("\n(seconds, median per timed frame; the grid's frame includes "
+                                        "the step and the map build it voxelises from)")
+    if dask:
+        text += (f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
+                 f"{dask['local_seconds']:.1f} s, 2-worker LocalCluster {dask['dask_seconds']:.1f} s: "
+                 f"{dask['speedup']:.2f}x (cluster start {dask['cluster_start_seconds']:.1f} s apart); once each "
+                 f"renderer is warm {dask['steady_speedup']:.2f}x")
+    return text
+
+
+def plot(cases, dask, info, path: Path):
+    plt = harness.pyplot()
+    panels = len(cases) + (1 if dask else 0)
+    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
+    colours = {"step": "#999999", "rebuild": "#1f77b4", "scene": "#aec7e8", "render": "#2ca02c",
+               "voxelise": "#d62728", "grid load": "#ff9896"}
+    for ax, c in zip(axes[0], cases):
+        m = c["median"]
+        stacks = {"particle map": [("step", m["step"]), ("rebuild", m["rebuild"]), ("scene", m["scene"]),
+                                   ("render", m["render_pm"])],
+                  f"grid {c['grid_res']}^3": [("step", m["step"]), ("rebuild", m["rebuild"]),
+                                              ("voxelise", m["voxelise"]), ("grid load", m["grid_load"]),
+                                              ("render", m["render_grid"])]}
+        seen = set()
+        for x, parts in enumerate(stacks.values()):
+            bottom = 0.0
+            for part, v in parts:
+                ax.bar(x, v, 0.6, bottom=bottom, color=colours[part],
+                       label=None if part in seen else part)
+                seen.add(part)
+                bottom += v
+            ax.text(x, bottom, f"{bottom:.2f} s", ha="center", va="bottom", fontsize=8)
+        ax.set_xticks([0, 1], list(stacks))
+        ax.set_ylabel("seconds per frame (median)")
+        ax.set_title(f"{c['case']}: {c['particles']:,} particles, {c['res']}^2, {c['spp']} spp", fontsize=9)
+        ax.legend(fontsize=7)
+    if dask:
+        ax = axes[0][-1]
+        vals = [dask["local_seconds"] / dask["frames"], dask["dask_seconds"] / dask["frames"]]
+        bars = ax.bar([0, 1], vals, 0.6, color=["#7f7f7f", "#9467bd"])
+        ax.bar_label(bars, labels=[f"{v:.2f} s" for v in vals], fontsize=8)
+        ax.set_xticks([0, 1], ["one process", "2 Dask workers"])
+        ax.set_ylabel("seconds per frame (wall)")
+        ax.set_title(f"pm-animate, {dask['particles']:,} particles: {dask['speedup']:.2f}x", fontsize=9)
+    fig.suptitle("Per frame: particle map rebuilt vs gridvolume re-voxelised; Dask\n"
+                 + harness.describe(info, chart=True), fontsize=9)
+    fig.tight_layout()
+    harness.save_figure(fig, path, dpi=110)
+
+
+def main(argv=None):
+    ap = harness.arg_parser(__doc__)
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run: 20k and 100k particles, 32x32, 2 spp, 32^3 grid, 2 frames")
+    ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 3)")
+    ap.add_argument("--grid-res", type=int, default=None, help="gridvolume resolution (default 128)")
+    ap.add_argument("--res", type=int, default=None, help="100k case: image size (default 256)")
+    ap.add_argument("--spp", type=int, default=None, help="100k case: samples per pixel (default 16)")
+    ap.add_argument("--res-1m", type=int, default=None, help="1M case: image size (default 128)")
+    ap.add_argument("--spp-1m", type=int, default=None, help="1M case: samples per pixel (default 4)")
+    ap.add_argument("--cases", nargs="+", choices=("100k", "1M"), default=["100k", "1M"])
+    ap.add_argument("--integrator", default="volpath", help="volpath or pmvolpath (both media)")
+    ap.add_argument("--max-depth", type=int, default=8)
+    ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
+    ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
+    ap.add_argument("--dask-frames", type=int, default=None, help="default 8 (quick 4)")
+    ap.add_argument("--dask-res", type=int, default=None, help="default 128 (quick 32)")
+    ap.add_argument("--dask-spp", type=int, default=None, help="default 8 (quick 2)")
+    args = ap.parse_args(argv)
+    q = args.quick
+    pick = lambda v, full, quick: v if v is not None else (quick if q else full)  # noqa: E731
+    args.frames = pick(args.frames, 3, 2)
+    args.grid_res = pick(args.grid_res, 128, 32)
+    args.res, args.spp = pick(args.res, 256, 32), pick(args.spp, 16, 2)
+    args.res_1m, args.spp_1m = pick(args.res_1m, 128, 32), pick(args.spp_1m, 4, 2)
+    args.dask_particles = pick(args.dask_particles, 100_000, 20_000)
+    args.dask_frames = pick(args.dask_frames, 8, 4)
+    args.dask_res, args.dask_spp = pick(args.dask_res, 128, 32), pick(args.dask_spp, 8, 2)
+
+    harness.setup(args.variant)
+    info = harness.machine_info(args.variant, packages=("mitsuba", "drjit", "numpy", "dask", "distributed"))
+    print(harness.describe(info), flush=True)
+    integrator = {"type": args.integrator, "max_depth": int(args.max_depth)}
+    t_run = time.perf_counter()
+    sizes = {"100k": (20_000 if q else 100_000, args.res, args.spp),
+             "1M": (100_000 if q else 1_000_000, args.res_1m, args.spp_1m)}
+    label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
+    cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
+    dask = None if args.no_dask else bench_dask(args)
+    tg = targets(cases)
+    print("\n" + summary(cases, dask))
+    harness.print_targets(tg)
+    out_json, out_png = args.out / "bench_animate.json", args.out / "bench_animate.png"
+    harness.write_json(out_json, {"benchmark": "bench_animate", "command": harness.command_line(argv),
+                                  "quick": q, "machine": info, "settings": vars(args) | {"out": str(args.out)},
+                                  "dynamics": plume_settings(0), "cases": cases, "dask": dask,
+                                  "targets": tg})
+    plot(cases, dask, info, out_png)
+    harness.finish(time.perf_counter() - t_run, [out_json, out_png],
+                   [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
