@@ -131,7 +131,11 @@ def integrator_class():
             self.hide_emitters = p["hide_emitters"]
             self.factor = p["majorant_factor"]
             self.track_grids = p["track_grids"]
-            self.stats = None  # set to dr.zeros(mi.UInt32, 2) to count tracking lookups
+            # Coherence counter (for benchmarks): set to dr.zeros(mi.UInt32, 2) before a render to
+            # count, in the shadow rays' ratio tracking, [lanes in the loop at each of its steps,
+            # lanes looking the density up at that step]. (A second counter for free flights made
+            # Dr.Jit 1.5 fail with 'variable remains dirty'; bench_render counts those itself.)
+            self.stats = None
             self._cache = {}
 
         # -- scene set-up (Python, at trace time) -------------------------------------------
@@ -287,7 +291,7 @@ def integrator_class():
             mine = mi.Bool(False)
             for tm in tracked:  # a Python loop over the scene's few media, unrolled at trace time
                 in_m = active & (medium == tm.ptr)
-                t, hit = sample_free_flight(tm, ray, si.t, sampler, in_m, None)
+                t, hit = sample_free_flight(tm, ray, si.t, sampler, in_m)
                 hit &= in_m
                 mei_t = dr.zeros(mi.MediumInteraction3f)
                 mei_t.t = t
@@ -358,7 +362,7 @@ def integrator_class():
                 mine = mi.Bool(False)
                 for tm in tracked:
                     in_m = active_medium & (medium == tm.ptr)
-                    # self.stats, not a local: @dr.syntax would make a local array loop state
+                    # an attribute, not a local: @dr.syntax would make a local array loop state
                     T[in_m] = T * transmittance(tm, ray, seg, sampler, in_m, self.stats)
                     mine |= in_m
                 stay = mi.Bool(False)
