@@ -68,7 +68,7 @@ EMITTER_SHAPES = ("box", "sphere", "disk", "point")
 def _real(where: str, name: str, value, *, lo=None, lo_open=False, hi=None, inf_ok=False) -> float:
     """``value`` as a float, or ValueError naming ``where.name`` and the value."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be a number")  # noqa: TRY004 -- bad settings are ValueErrors
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be a number")
     v = float(value)
     if math.isnan(v) or (math.isinf(v) and not inf_ok):
         raise ValueError(f"{where}: parameter '{name}' = {value!r} must be finite"
@@ -95,7 +95,7 @@ def _vec3(where: str, name: str, value) -> tuple:
 
 def _integer(where: str, name: str, value, lo: int, hi: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be an integer")  # noqa: TRY004
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be an integer")
     if value < lo or (hi is not None and value > hi):
         rng = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
         raise ValueError(f"{where}: parameter '{name}' = {value!r} must be {rng}")
@@ -125,7 +125,7 @@ def _finite_array(where: str, name: str, value, shape_tail: tuple) -> np.ndarray
 
 def _check_keys(where: str, d: dict, allowed) -> None:
     if not isinstance(d, dict):
-        raise ValueError(f"{where}: expected a table of settings, got {d!r}")  # noqa: TRY004
+        raise ValueError(f"{where}: expected a table of settings, got {d!r}")
     extra = sorted(set(d) - set(allowed))
     if extra:
         raise ValueError(f"{where}: unknown parameter{'s' if len(extra) > 1 else ''} "
@@ -338,7 +338,7 @@ class Dynamics:
                 except ValueError as err:
                     raise ValueError(str(err).replace("emitter:", f"emitters[{i}]:", 1)) from None
             elif not isinstance(e, Emitter):
-                raise ValueError(f"{w}: emitters[{i}] = {e!r} must be an Emitter or a dict")  # noqa: TRY004
+                raise ValueError(f"{w}: emitters[{i}] = {e!r} must be an Emitter or a dict")
             out.append(e)
         set_(self, "emitters", tuple(out))
         set_(self, "wind", _vec3(w, "wind", self.wind))
@@ -362,7 +362,7 @@ class Dynamics:
             _check_keys("turbulence", t, CurlNoise.__dataclass_fields__)
             t = CurlNoise(**t)
         elif not isinstance(t, CurlNoise):
-            raise ValueError(f"{w}: parameter 'turbulence' = {t!r} must be a CurlNoise or a dict")  # noqa: TRY004
+            raise ValueError(f"{w}: parameter 'turbulence' = {t!r} must be a CurlNoise or a dict")
         set_(self, "turbulence", t)
 
     @classmethod

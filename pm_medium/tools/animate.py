@@ -42,11 +42,13 @@ written to a file (``load_scene_with_particles``), with a warning.
 from __future__ import annotations
 
 import argparse
+import atexit
 import hashlib
 import json
 import math
 import os
 import secrets
+import shutil
 import sys
 import tempfile
 import time
@@ -165,7 +167,11 @@ def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
     ``medium_id`` reads its particles from the file named by the define ``pm_animate_particles``;
     relative paths still resolve against the original scene's folder."""
     scene_xml, out_xml = Path(scene_xml), Path(out_xml)
-    tree = ET.parse(scene_xml)
+    try:
+        tree = ET.parse(scene_xml)
+    except ET.ParseError as e:  # stricter than Mitsuba's parser: '--' inside a comment, say
+        raise AnimateError(f"{scene_xml}: reloading the scene per frame needs well-formed XML, "
+                           f"which Python's parser does not find here: {e}") from None
     root = tree.getroot()
     elems = [e for e in root.iter("medium") if e.get("type") == "particlemap"]
     pick = [e for e in elems if e.get("id") == medium_id] or (elems if len(elems) == 1 else [])
@@ -365,8 +371,10 @@ class FrameRenderer:
 
     @property
     def workdir(self) -> Path:
+        """The reload fallback's folder (scene copy and particle file), removed at exit."""
         if self._workdir is None:
             self._workdir = Path(tempfile.mkdtemp(prefix="pm-animate-"))
+            atexit.register(shutil.rmtree, self._workdir, True)
         return self._workdir
 
     def set_positions(self, positions) -> float:
