@@ -1,6 +1,8 @@
 """The ``particlemap`` medium plugin: eq. 4 density from a particle map, inside any Mitsuba scene."""
 from __future__ import annotations
 
+import math
+import warnings
 from pathlib import Path
 
 import drjit as dr
@@ -8,7 +10,14 @@ import mitsuba as mi
 import numpy as np
 
 from .._params import Params
-from ..density import EPS, MAX_CANDIDATES, ParticleDensity, default_candidates, default_resolution
+from ..density import (
+    EPS,
+    MAX_CANDIDATES,
+    ParticleDensity,
+    default_candidates,
+    default_resolution,
+)
+from ..equations import negligible_radius
 from ..geometry import ray_box
 from ..kdtree import MAX_K, ParticleMap
 from ..particles import load_particles, validate_positions
@@ -98,6 +107,16 @@ answer from the busy cells' candidate tables when it can be certified, and walk 
 otherwise: inside a renderer's SIMD packets every lane waits for the slowest search, so short,
 uniform searches decide the speed.
 
+Positions are float32, as Mitsuba's rays are, so far from the origin they are coarse: at the
+box's largest coordinate M the spacing of float32 numbers is u, and eq. 4 computed from rounded
+positions can be off by a factor up to exp(delta), delta = sqrt(3) k2 u. Loading fails, naming
+``k2`` and M, when delta > 0.1 (a gas at 1e6 with k2 = 30: u = 1/16, delta = 3.2). Mitsuba also
+moves every ray leaving a surface by about 9e-5 (1 + |p|) world units, so a surface that cuts
+the gas (its null shape included) skips a layer that thick: a ``UserWarning`` says so when that
+offset at M is more than a tenth of the shorter of the falloff length 1/k2 and the mean free
+path at the majorant (a gas far from the origin, or an optically thick one). A null shape that
+encloses the medium's whole box cuts nothing: outside the box eq. 4 is below 1e-4 of its peak.
+
 Integrators reach the medium through its public interface (used by ``lowalbedo``):
 ``sigma_t(p, active, thinned, sample)``, ``majorant``, ``count_in_cylinder(ray, t_min, t_max,
 radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``bbox``,
@@ -184,7 +203,50 @@ def read_parameters(props) -> dict:
         prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
     out["to_world"] = props["to_world"] if "to_world" in prm else None
     out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
+    out["where"] = prm.where
     return out
+
+
+# float32 and eq. 4. Positions (particles, and the points Mitsuba asks about) are float32; at
+# the box's largest coordinate M they lie on a lattice of spacing u = spacing(float32(M)). A
+# distance from a rounded point to a rounded particle is off by at most sqrt(3) u (u/2 per axis
+# for each), and eq. 4's terms exp(-k2 d) then by a factor up to exp(delta), delta = sqrt(3) k2 u.
+# Measured (blobs, k2 = 30): delta 0.05 at 1e4 gave at most 2.4% off, delta 3.2 at 1e6 233%.
+MAX_FLOAT32_DELTA = 0.1
+# Mitsuba offsets rays leaving a surface by RayEpsilon (1 + max |p|) along the normal.
+SURFACE_SKIP_WARN = 0.1
+
+
+def float32_resolution(lo, hi, k2: float):
+    """(M, u, delta) of a world box [lo, hi]: its largest |coordinate| M, the float32 spacing u
+    there and delta = sqrt(3) k2 u, the bound on ln of eq. 4's relative error from rounding."""
+    M = float(max(np.abs(np.asarray(lo, np.float64)).max(), np.abs(np.asarray(hi, np.float64)).max()))
+    u = float(np.spacing(np.float32(M)))
+    return M, u, math.sqrt(3.0) * k2 * u
+
+
+def check_float32(where: str, lo, hi, k2: float) -> None:
+    """ValueError naming ``k2`` and the box's magnitude when float32 positions cannot resolve
+    eq. 4 there (delta > MAX_FLOAT32_DELTA)."""
+    M, u, delta = float32_resolution(lo, hi, k2)
+    if delta > MAX_FLOAT32_DELTA:
+        k2_max = MAX_FLOAT32_DELTA / (math.sqrt(3.0) * u)
+        raise ValueError(
+            f"{where}: the gas's box reaches |coordinate| = {M:.6g} (world units), where float32 "
+            f"positions (Mitsuba's rays and the particles) are {u:.3g} apart; with parameter "
+            f"'k2' = {k2:g} (falloff length 1/k2 = {1.0 / k2:.3g}) eq. 4 can be off by a factor "
+            f"up to exp({delta:.3g}) = {math.exp(delta):.3g} there, so this gas cannot be "
+            f"rendered where it is. Move it (and the scene) towards the origin, for instance "
+            f"with 'to_world', or use 'k2' <= {k2_max:.3g} (delta <= {MAX_FLOAT32_DELTA})")
+
+
+def surface_skip(lo, hi, k2: float, sigma_max: float):
+    """(offset, skip) for a world box [lo, hi]: Mitsuba's offset of rays leaving a surface at
+    the box's largest coordinate, world units, and that offset in units of the shorter of the
+    falloff length 1/k2 and the mean free path 1/sigma_max."""
+    M, _, _ = float32_resolution(lo, hi, k2)
+    offset = float(mi.math.RayEpsilon) * (1.0 + M)
+    return offset, offset * max(k2, sigma_max)
 
 
 def _to_world(points: np.ndarray, transform) -> np.ndarray:
@@ -215,7 +277,12 @@ def medium_class():
             self.m_has_spectral_extinction = False
             self.source = p["source"]
             self.lookup = p["lookup"]
+            self._where = f"{p['where']} ({p['source']})"
             world = _to_world(p["positions"], p["to_world"])
+            # Before any build: the padded box, in float64, and whether float32 resolves it.
+            pad = negligible_radius(p["k2"], EPS)
+            check_float32(self._where, world.min(0).astype(np.float64) - pad,
+                          world.max(0).astype(np.float64) + pad, p["k2"])
             self.particle_map = ParticleMap(world, source=p["source"])
             self.density = ParticleDensity(self.particle_map, neighbors=p["neighbors"], k2=p["k2"],
                                            w1=p["w1"], resolution=p["resolution"], eps=EPS,
@@ -280,6 +347,32 @@ def medium_class():
             self.scale = mi.Float(self.scale)
             self._majorant = self.scale * self.density.max_bound
             dr.make_opaque(self.scale, self._majorant, self.albedo)
+            self._warn_surface_offset()
+
+        def _warn_surface_offset(self):
+            # Mitsuba moves rays leaving a surface by RayEpsilon (1 + |p|): a surface cutting
+            # the gas skips that layer, whose optical depth the shadow rays from below it still
+            # see (measured, tests/test_stability.py: a slab at scale 1e4 cut by its null cube's
+            # face came out at 0.59 of the closed form, Mitsuba's homogeneous medium at 0.43).
+            # Warn when the offset is a tenth of a falloff length or of a mean free path.
+            k2 = self.density.k2
+            sigma_max = float(np.asarray(self._majorant).ravel()[0])
+            lo, hi = self.bbox.min, self.bbox.max
+            offset, skip = surface_skip(lo, hi, k2, sigma_max)
+            if skip > SURFACE_SKIP_WARN:
+                M, _, _ = float32_resolution(lo, hi, k2)
+                box = f"[{', '.join(f'{v:.4g}' for v in lo)}] - [{', '.join(f'{v:.4g}' for v in hi)}]"
+                warnings.warn(
+                    f"{self._where}: Mitsuba moves rays leaving a surface by {offset:.3g} world "
+                    f"units at this gas's |coordinate| up to {M:.6g}: {skip:.3g} times the "
+                    f"shorter of the falloff length 1/k2 (parameter 'k2' = {k2:g}) and the mean "
+                    f"free path at the majorant (parameter 'scale' = "
+                    f"{float(np.asarray(self.scale).ravel()[0]):g}). A surface that cuts the gas, "
+                    f"its null shape included, skips a layer that thick and the image can be "
+                    f"wrong (too dark, for a thick gas). Enclose the medium's whole box {box} in "
+                    f"its null shape (outside it eq. 4 is below 1e-4 of its peak) and keep other "
+                    f"surfaces out of the gas, or move the gas towards the origin (a smaller "
+                    f"|coordinate|), for instance with 'to_world'", UserWarning, stacklevel=2)
 
         def traverse(self, callback):
             callback.put("scale", self.scale, mi.ParamFlags.NonDifferentiable)
