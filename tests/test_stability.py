@@ -28,6 +28,11 @@ import warnings
 import mitsuba as mi
 import numpy as np
 import pytest
+
+import pm_medium
+from pm_medium.media.particlemap import MAX_FLOAT32_DELTA, float32_resolution
+from pm_medium.tools.voxelise import grid_medium_dict, voxelise
+
 from helpers import (
     P3,
     T4,
@@ -45,10 +50,6 @@ from helpers import (
     rgb,
 )
 from render_stats import agree, assert_seed_noise, combine, moments, statistics
-
-import pm_medium
-from pm_medium.media.particlemap import MAX_FLOAT32_DELTA, float32_resolution
-from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
 pytestmark = pytest.mark.usefixtures("registered")
 
@@ -284,7 +285,8 @@ def edge_renders():
         runs["map"], runs["map_s"] = render_runs(lit_scene(pm_dict(pos, **kw), EDGE_SPP), EDGE_SPP)
         for r in (64, 128):
             runs[r], _ = render_runs(lit_scene(grid_dict(pos, r, **kw), EDGE_SPP), EDGE_SPP, seeds=(3, 4))
-        runs["beer"], runs["beer_s"] = render_runs(lit_scene(pm_dict(pos, **kw), BEER_SPP, BEER), BEER_SPP, seeds=(5, 6))
+        beer = lit_scene(pm_dict(pos, **kw), BEER_SPP, BEER)
+        runs["beer"], runs["beer_s"] = render_runs(beer, BEER_SPP, seeds=(5, 6))
         runs["seconds"] = time.perf_counter() - t0
         out[case] = runs
     return out
