@@ -294,6 +294,44 @@ def plain_scene(gas, spp=32):
             "cube": null_cube("gas")}
 
 
+@pytest.mark.parametrize("integrator", ["volpath", "pmvolpath"])
+def test_positions_update_equals_fresh_load(gas, integrator):
+    """New particles through mi.traverse (the time-step loop) give the image of a scene loaded
+    from them, bit for bit at the same seed, also when the count changes; twice in a row."""
+    scene = pm_medium.load_dict(plain_scene(gas))
+    scene_int = mi.load_dict({"type": integrator, "max_depth": 16})
+    params = mi.traverse(scene)
+    assert params["gas.positions"].shape == (len(gas), 3)
+    for i, new in enumerate((gas[::2] + np.float32(0.05), gas[:700] * np.float32(0.9))):
+        params["gas.positions"] = mi.TensorXf(new)
+        params.update()
+        med = scene.shapes()[0].interior_medium()
+        assert med.particle_map.n == len(new)
+        got = render_checked(scene, integrator=scene_int, seed=3)
+        fresh = render_checked(pm_medium.load_dict(plain_scene(new)), integrator=scene_int, seed=3)
+        np.testing.assert_array_equal(got, fresh, err_msg=f"update {i}")
+
+
+def test_bad_positions_update_keeps_the_map(gas):
+    scene = pm_medium.load_dict(plain_scene(gas))
+    med = scene.shapes()[0].interior_medium()
+    before = render_checked(scene, seed=4)
+    params = mi.traverse(scene)
+    bad = gas.copy()
+    bad[7, 1] = np.nan
+    params["gas.positions"] = mi.TensorXf(bad)
+    with pytest.raises(ValueError, match=r"parameter 'positions'.*NaN.*row 7"):
+        params.update()
+    assert med.particle_map.n == len(gas)
+    np.testing.assert_array_equal(np.asarray(med.positions), gas)  # the old particles, restored
+    np.testing.assert_array_equal(render_checked(scene, seed=4), before)
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(gas[:3])  # fewer than neighbors = 8
+    with pytest.raises(ValueError, match=r"'positions' holds 3 particles, fewer than 'neighbors' = 8"):
+        params.update()
+    assert med.particle_map.n == len(gas)
+
+
 def test_traverse_scale_albedo(gas):
     scene = pm_medium.load_dict(plain_scene(gas))
     med = scene.shapes()[0].interior_medium()

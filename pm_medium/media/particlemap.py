@@ -15,7 +15,6 @@ from ..density import (
     MAX_CANDIDATES,
     ParticleDensity,
     default_candidates,
-    default_resolution,
 )
 from ..equations import negligible_radius
 from ..geometry import ray_box
@@ -39,7 +38,10 @@ Particle map medium (:monosp:`particlemap`)
  * - positions
    - |tensor|
    - (N, 3) particle positions from Python (``mi.TensorXf``; ``pm_medium.load_dict`` also takes
-     a numpy array).
+     a numpy array). Exposed also for a scene loaded from a file: set new positions through
+     ``mi.traverse`` and ``params.update()`` and the tree, bound grid and tables are rebuilt (the
+     particle count may change; bad positions raise and keep the old ones).
+   - |exposed|
 
  * - to_world
    - |transform|
@@ -195,8 +197,9 @@ def read_parameters(props) -> dict:
     if len(alb) != 3 or not all(0.0 <= a <= 1.0 for a in alb):
         prm.fail("albedo", alb, "must lie in [0, 1]")
     out["albedo"] = alb
-    out["resolution"] = res = prm.integer("majorant_resolution", default_resolution(n))
-    if res < 1 or res > 512:
+    # None: follow the particle count (default_resolution), also when 'positions' changes
+    out["resolution"] = res = prm.integer("majorant_resolution", None)
+    if res is not None and (res < 1 or res > 512):
         prm.fail("majorant_resolution", res, "must be in [1, 512]")
     out["candidates"] = cand = prm.integer("candidates", default_candidates(nb))
     if not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
@@ -278,22 +281,40 @@ def medium_class():
             self.source = p["source"]
             self.lookup = p["lookup"]
             self._where = f"{p['where']} ({p['source']})"
-            world = _to_world(p["positions"], p["to_world"])
-            # Before any build: the padded box, in float64, and whether float32 resolves it.
-            pad = negligible_radius(p["k2"], EPS)
-            check_float32(self._where, world.min(0).astype(np.float64) - pad,
-                          world.max(0).astype(np.float64) + pad, p["k2"])
-            self.particle_map = ParticleMap(world, source=p["source"])
-            self.density = ParticleDensity(self.particle_map, neighbors=p["neighbors"], k2=p["k2"],
-                                           w1=p["w1"], resolution=p["resolution"], eps=EPS,
-                                           search=_SEARCH[self.lookup], candidates=p["candidates"])
-            self.bbox = self.density.bbox
-            self.default_radius = self.particle_map.spacing()
-            self._lo = mi.ScalarPoint3f(self.bbox.min)
-            self._hi = mi.ScalarPoint3f(self.bbox.max)
+            self._settings = {k: p[k] for k in ("neighbors", "k2", "w1", "resolution", "candidates")}
+            self._to_world = p["to_world"]
+            self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
             self.parameters_changed()
+
+        def _build(self, positions, source):
+            """The particle map, bound grid and tables of ``positions`` ((N, 3) float32, the
+            particles' own coordinates), replacing the current ones only once all are built."""
+            st = self._settings
+            world = _to_world(positions, self._to_world)
+            # Before any build: the padded box, in float64, and whether float32 resolves it.
+            pad = negligible_radius(st["k2"], EPS)
+            check_float32(self._where, world.min(0).astype(np.float64) - pad,
+                          world.max(0).astype(np.float64) + pad, st["k2"])
+            n = len(world)
+            if st["neighbors"] > n:
+                raise ValueError(f"{self._where}: parameter 'positions' holds {n} particles, fewer than "
+                                 f"'neighbors' = {st['neighbors']}")
+            pmap = ParticleMap(world, source=source)
+            density = ParticleDensity(pmap, neighbors=st["neighbors"], k2=st["k2"], w1=st["w1"],
+                                      resolution=st["resolution"], eps=EPS, search=_SEARCH[self.lookup],
+                                      candidates=st["candidates"])
+            self.particle_map, self.density = pmap, density
+            self._built = mi.TensorXf(np.ascontiguousarray(positions, np.float32))  # a copy
+            if not hasattr(self, "positions"):
+                # The traversed tensor: mi.traverse's params write into this object in place,
+                # so it is created once and never replaced.
+                self.positions = mi.TensorXf(self._built)
+            self.bbox = density.bbox
+            self.default_radius = pmap.spacing()
+            self._lo = mi.ScalarPoint3f(self.bbox.min)
+            self._hi = mi.ScalarPoint3f(self.bbox.max)
 
         # -- the interface for integrators ---------------------------------------------------
 
@@ -344,6 +365,14 @@ def medium_class():
         # Majorant: the grid's largest upper bound of eq. 4, times scale. Opaque, so changing
         # scale through mi.traverse does not recompile kernels.
         def parameters_changed(self, keys=None):
+            if keys and "positions" in keys:  # new particles (the paper's time-step loop)
+                try:
+                    pos = validate_positions(np.asarray(self.positions),
+                                             source=f"{self._where}: parameter 'positions'")
+                    self._build(pos, "positions")
+                except ValueError:
+                    mi.set_property(self.positions, self._built)  # bad particles lose nothing
+                    raise
             self.scale = mi.Float(self.scale)
             self._majorant = self.scale * self.density.max_bound
             dr.make_opaque(self.scale, self._majorant, self.albedo)
@@ -377,6 +406,8 @@ def medium_class():
         def traverse(self, callback):
             callback.put("scale", self.scale, mi.ParamFlags.NonDifferentiable)
             callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
+            # (N, 3) in the particles' own coordinates (to_world applies); N may change.
+            callback.put("positions", self.positions, mi.ParamFlags.NonDifferentiable)
 
         def get_majorant(self, mei, active=True):
             return mi.UnpolarizedSpectrum(self._majorant)
