@@ -9,8 +9,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from ._env import check_llvm, require_variant  # noqa: E402
-from .particles import load_particles, validate_positions  # noqa: E402
+from ._env import check_llvm, require_variant
+from .particles import load_particles, validate_positions
 
 
 def register() -> None:

@@ -12,8 +12,8 @@ def check_llvm(variant: str | None = None) -> None:
     With LLVM 14/15 (Debian 12's default) Dr.Jit aborts the process at the first kernel
     ("LLVM ERROR: Cannot select ... fminimum"); failing here with the fix is kinder.
     """
-    import mitsuba as mi
     import drjit as dr
+    import mitsuba as mi
 
     variant = variant or mi.variant()
     if not variant or not variant.startswith("llvm_"):

@@ -38,8 +38,9 @@ from __future__ import annotations
 import math
 import time
 
-import harness
 import numpy as np
+
+import harness
 from harness import render, rmse
 
 SCENES = {"spiral": ("spiral.xml", {"scale": "8"}),

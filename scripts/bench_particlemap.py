@@ -28,9 +28,10 @@ import json
 import math
 import time
 
+import numpy as np
+
 import harness
 import make_particles
-import numpy as np
 from harness import best_of
 
 SEED = 2024

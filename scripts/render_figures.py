@@ -18,8 +18,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import harness
 import numpy as np
+
+import harness
 from harness import ROOT, SCENES
 
 

@@ -122,16 +122,16 @@ def knn_call(pm, q, k, r, mode):
 
 def cyl_call(pm, o, d, tmin, tmax, radius, mode):
     m = len(o)
-    O, D, T0, T1 = P3(o), V3(d), mi.Float(tmin.astype(np.float32)), mi.Float(tmax.astype(np.float32))
+    Oq, Dq, T0, T1 = P3(o), V3(d), mi.Float(tmin.astype(np.float32)), mi.Float(tmax.astype(np.float32))
     if mode == "direct":
-        out = pm.count_in_cylinder(O, D, T0, T1, radius)
+        out = pm.count_in_cylinder(Oq, Dq, T0, T1, radius)
     elif mode == "switch":
         out = dr.switch(dr.zeros(mi.UInt32, m),
                         [lambda o_, d_, a_, b_: pm.count_in_cylinder(o_, d_, a_, b_, radius)],
-                        O, D, T0, T1)
+                        Oq, Dq, T0, T1)
     elif mode == "loop":
         def body(i, c):
-            return i + 1, pm.count_in_cylinder(O, D, T0, T1, radius)
+            return i + 1, pm.count_in_cylinder(Oq, Dq, T0, T1, radius)
         _, out = dr.while_loop((dr.zeros(mi.UInt32, m), dr.zeros(mi.UInt32, m)), lambda i, c: i < 1, body)
     else:
         raise AssertionError(mode)
@@ -194,13 +194,13 @@ def ref_cylinder(pts, o, d, tmin, tmax, radius):
     """(lower, upper) brute-force counts in float64; they differ only where a particle lies within
     float32 rounding of the cylinder's surface or of its end caps."""
     P = pts.astype(np.float64)[None, :, :]
-    O = o.astype(np.float32).astype(np.float64)[:, None, :]
-    D = d.astype(np.float32).astype(np.float64)[:, None, :]
+    Ob = o.astype(np.float32).astype(np.float64)[:, None, :]
+    Db = d.astype(np.float32).astype(np.float64)[:, None, :]
     t0 = tmin.astype(np.float32).astype(np.float64)[:, None]
     t1 = tmax.astype(np.float32).astype(np.float64)[:, None]
-    v = P - O
-    t = np.sum(v * D, axis=2)
-    perp = v - t[..., None] * D
+    v = P - Ob
+    t = np.sum(v * Db, axis=2)
+    perp = v - t[..., None] * Db
     dist2 = np.sum(perp * perp, axis=2)
     r2 = radius * radius
     inside = (t >= t0) & (t <= t1) & (dist2 < r2)

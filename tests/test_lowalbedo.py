@@ -28,8 +28,22 @@ import pm_medium
 from pm_medium.integrators.lowalbedo import sigmoid_transmittance
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
-from helpers import (T4, blobs, box_bounds, constant_emitter, directional_emitter, eq4, film,
-                     independent, look_at, medium, null_cube, orthographic, perspective, rgb)
+from helpers import (
+    T4,
+    blobs,
+    box_bounds,
+    constant_emitter,
+    directional_emitter,
+    eq4,
+    film,
+    independent,
+    look_at,
+    medium,
+    null_cube,
+    orthographic,
+    perspective,
+    rgb,
+)
 from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
 pytestmark = pytest.mark.usefixtures("registered")

@@ -21,6 +21,17 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
+
+import pm_medium
+from pm_medium.integrators.tracking import (
+    GridVolumeTracked,
+    MajorantGrid,
+    ParticleMapTracked,
+    sample_free_flight,
+    transmittance,
+)
+from pm_medium.tools.voxelise import grid_medium_dict, voxelise
+
 from helpers import (
     P3,
     V3,
@@ -35,16 +46,6 @@ from helpers import (
     rgb,
 )
 from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, statistics
-
-import pm_medium
-from pm_medium.integrators.tracking import (
-    GridVolumeTracked,
-    MajorantGrid,
-    ParticleMapTracked,
-    sample_free_flight,
-    transmittance,
-)
-from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
 pytestmark = pytest.mark.usefixtures("registered")
 

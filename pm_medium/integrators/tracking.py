@@ -23,7 +23,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-
 RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
 ABSORB_BELOW_LOWER = True  # ratio tracking: collisions below the lower bound absorb (see transmittance)
 DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)

@@ -75,7 +75,7 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         # Subtree bounds: first and last of each range in the d-order.
         lo_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)) for d in range(3)]
         hi_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)) for d in range(3)]
-        ext = [h - l for h, l in zip(hi_l, lo_l)]
+        ext = [b - a for a, b in zip(lo_l, hi_l)]
         # The widest axis, the first of equals (as numpy's argmax).
         split = dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0),
                           dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))

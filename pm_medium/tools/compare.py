@@ -619,7 +619,7 @@ def _main(argv=None) -> int:
     loaded = {PM: scene}
     ref_halves = []
     try:
-        for kind, n, s in plan:  # the reference halves (not recorded apart: both or neither)
+        for _kind, n, s in plan:  # the reference halves (not recorded apart: both or neither)
             if bar is not None:
                 bar.set_postfix_str(f"reference {n} spp seed {s}")
             r = render_passes(scene, n, passes=_passes(args.passes, n), seed=s,

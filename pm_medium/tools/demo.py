@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the demo render")
     ap.add_argument("-o", "--output", type=Path, default=Path("out/spiral.exr"))
     args = ap.parse_args(argv)
-    from .cli import default_variant, main as render_main
+    from .cli import default_variant
+    from .cli import main as render_main
     args.variant = args.variant or default_variant()
     import mitsuba as mi
 
