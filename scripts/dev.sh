@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One entry point for a fresh machine: sets up what is missing, then runs a job.
 #   scripts/dev.sh demo   [args]   the main job (see README)
-#   scripts/dev.sh test   [pytest args]
+#   scripts/dev.sh test   [pytest args]   ruff check, then the test suite
 #   scripts/dev.sh bench  SCRIPT [args]   a benchmark from scripts/
 #   scripts/dev.sh python [args]   the project's Python, set up
 # Creates or reuses .venv beside this repo, installs the package and its extras there, and
@@ -57,7 +57,10 @@ ensure_venv() {
 
 case "$job" in
     demo)   ensure_llvm; ensure_venv test; exec "$VENV/bin/python" -m pm_medium.tools.demo "$@" ;;
-    test)   ensure_llvm; ensure_venv test; exec "$VENV/bin/python" -m pytest "$@" ;;
+    test)   ensure_llvm; ensure_venv test
+            # Lint first (ruff, configured in pyproject.toml): fast, and it fails the run.
+            "$VENV/bin/ruff" check --quiet "$here" || die "ruff check failed (see above); fix, or run ruff check --fix"
+            exec "$VENV/bin/python" -m pytest "$@" ;;
     bench)  ensure_llvm; ensure_venv test,bench; s="${1:?scripts/dev.sh bench SCRIPT}"; shift
             exec "$VENV/bin/python" "scripts/${s%.py}.py" "$@" ;;
     render) ensure_llvm; ensure_venv test; exec "$VENV/bin/pm-render" "$@" ;;
