@@ -42,11 +42,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ._io import atomic_open
 
 __all__ = [
     "STATE_VERSION",
@@ -420,20 +421,12 @@ class State:
     def save(self, path) -> Path:
         """Write the state to ``path`` (.npz), atomically (a temporary file, then a rename)."""
         path = Path(os.fspath(path))
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, version=np.int64(STATE_VERSION), positions=self.positions,
-                         velocities=self.velocities, ages=self.ages,
-                         time=np.float64(self.time), steps=np.int64(self.steps),
-                         rng_state=np.str_(json.dumps(self.rng.bit_generator.state)),
-                         settings=np.str_(self.settings))
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        with atomic_open(path, "wb") as fh:
+            np.savez(fh, version=np.int64(STATE_VERSION), positions=self.positions,
+                     velocities=self.velocities, ages=self.ages,
+                     time=np.float64(self.time), steps=np.int64(self.steps),
+                     rng_state=np.str_(json.dumps(self.rng.bit_generator.state)),
+                     settings=np.str_(self.settings))
         return path
 
     @classmethod

@@ -47,7 +47,6 @@ import hashlib
 import json
 import math
 import os
-import secrets
 import shutil
 import sys
 import tempfile
@@ -59,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 
 __all__ = ["AnimateError", "FrameRenderer", "RenderSpec", "animate", "default_settings",
@@ -432,19 +432,9 @@ def state_path(out: Path, f: int) -> Path:
     return out / "states" / f"state_{f:05d}.npz"
 
 
-def _tmp(path: Path) -> Path:
-    # The suffix stays last: writers choose the format by it.
-    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
-
-
 def _atomic(path: Path, write) -> Path:
-    tmp = _tmp(path)
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -48,13 +48,13 @@ import hashlib
 import json
 import math
 import os
-import secrets
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_open, atomic_path
 from . import metrics as M
 from .cli import default_variant, parse_defines, parse_passes, preview
 from .exr import read_exr, write_exr
@@ -154,16 +154,8 @@ def parse_integrator(spec):
 def _write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file + rename): a record is whole or absent."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=False)
 
 
 def _read_json(path: Path):
@@ -379,10 +371,9 @@ def chart(path: Path, configs, methods, time_key: str, title: str) -> None:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _log_ticks(axis, values):

@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
+
+from .._io import atomic_path
 
 #: The header attribute that keeps a channel order other than the canonical one.
 ORDER_ATTRIBUTE = "pm_medium.channel_order"
@@ -96,21 +97,14 @@ def write_exr(path, image, channels=None, attributes=None) -> Path:
     # OpenEXR.File replaces the values of the dict it is given with Channel objects: a fresh one.
     planes = {n: np.ascontiguousarray(pixels[:, :, i]) for i, n in enumerate(names)}
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    # O_EXCL: never reuse someone else's file; mode 0o666 lets the umask decide, as open() does.
-    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-    try:
+    with atomic_path(path) as tmp:
+        # O_EXCL: never reuse someone else's file; mode 0o666 lets the umask decide, as open() does.
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
         try:
             with OpenEXR.File(header, planes) as f:
                 f.write(str(tmp))
         except (RuntimeError, ValueError, TypeError) as e:  # OpenEXR's errors carry no path
             raise OSError(f"{path}: writing the OpenEXR file failed: {e}") from e
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

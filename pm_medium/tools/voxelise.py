@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import secrets
 import sys
 import time
 import xml.etree.ElementTree as ET
@@ -35,6 +34,7 @@ from pathlib import Path
 import mitsuba as mi
 import numpy as np
 
+from .._io import atomic_open, atomic_path
 from ..density import ParticleDensity
 
 #: eq. 4's parameters of the ``particlemap`` plugin, and its defaults (for messages).
@@ -377,17 +377,9 @@ def write_vol(path, grid: np.ndarray, bbox) -> Path:
     rz, ry, rx, ch = a.shape
     header = (_VOL_MAGIC + np.array([1, rx, ry, rz, ch], "<i4").tobytes()
               + np.array(list(b.min) + list(b.max), "<f4").tobytes())
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(header)
-            f.write(a.tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        f.write(header)
+        f.write(a.tobytes())
     return path
 
 
@@ -501,13 +493,8 @@ def write_medium_xml(path, vol_path, vox: Voxelization, *, scale=None, albedo=No
 
 
 def _write_xml_atomic(tree: ET.ElementTree, path: Path):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         tree.write(tmp, encoding="utf-8", xml_declaration=True)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def particlemap_media(scene) -> list:
