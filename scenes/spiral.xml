@@ -4,6 +4,9 @@
 <scene version="3.0.0">
     <default name="spp" value="16"/>
     <default name="res" value="256"/>
+    <default name="fov" value="38"/>
+    <default name="target" value="0, -0.1, 0"/>
+    <!-- the camera: -D fov=9 -D target=x,y,z frames a close-up (scripts/bench_compare.py) -->
     <default name="k2" value="30"/>
     <default name="scale" value="20"/>
     <default name="integrator" value="volpath"/>
@@ -12,9 +15,9 @@
     <integrator type="$integrator"/>
 
     <sensor type="perspective">
-        <float name="fov" value="38"/>
+        <float name="fov" value="$fov"/>
         <transform name="to_world">
-            <lookat origin="0, 1.2, 5.2" target="0, -0.1, 0" up="0, 1, 0"/>
+            <lookat origin="0, 1.2, 5.2" target="$target" up="0, 1, 0"/>
         </transform>
         <sampler type="independent">
             <integer name="sample_count" value="$spp"/>

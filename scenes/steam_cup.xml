@@ -6,6 +6,9 @@
 <scene version="3.0.0">
     <default name="spp" value="16"/>
     <default name="res" value="256"/>
+    <default name="fov" value="36"/>
+    <default name="target" value="0.15, 0.75, 0"/>
+    <!-- the camera: -D fov=9 -D target=x,y,z frames a close-up (scripts/bench_compare.py) -->
     <default name="k2" value="80"/>
     <default name="scale" value="12"/>
     <default name="integrator" value="pmvolpath"/>
@@ -16,9 +19,9 @@
     </integrator>
 
     <sensor type="perspective">
-        <float name="fov" value="36"/>
+        <float name="fov" value="$fov"/>
         <transform name="to_world">
-            <lookat origin="0.4, 1.45, 3.4" target="0.15, 0.75, 0" up="0, 1, 0"/>
+            <lookat origin="0.4, 1.45, 3.4" target="$target" up="0, 1, 0"/>
         </transform>
         <sampler type="independent">
             <integer name="sample_count" value="$spp"/>
