@@ -358,7 +358,7 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         ([s, "--reference", str(tmp_path / "none.exr")], "reference image not found"),
         ([s, "--reference", str(small)], "4x4 pixels, but the scene renders 16x16"),
         ([s, "--reference-spp", "1"], "--reference-spp must be >= 2"),
-        ([s, "--integrator", "lowalbedo"], "lowalbedo integrator renders only particlemap"),
+        ([s, "--integrator", "lowalbedo"], "lowalbedo's sigmoid mode renders only particlemap"),
         ([s, "--integrator", "nosuch"], "--integrator 'nosuch'"),
         ([s, "--integrator", "volpath:max_depth"], "is not key=value"),
         ([str(nogas)], "needs exactly one particlemap medium"),
@@ -374,3 +374,13 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
                          str(tmp_path / "la"), "-q"]) == 0
     res = json.loads((tmp_path / "la" / "results.json").read_text())
     assert res["integrator"].startswith("LowAlbedoIntegrator[attenuation = beer")
+    # Its beer mode renders grids too, so it compares them.
+    assert compare.main([s, "--integrator", "lowalbedo:attenuation=beer,steps=16", "--resolutions", "8",
+                         "--spp-list", "2", "--reference-spp", "4", "-o", str(tmp_path / "lag"), "-q"]) == 0
+    res = json.loads((tmp_path / "lag" / "results.json").read_text())
+    grid = [c for c in res["configurations"] if c["method"] == "grid8"]
+    assert len(grid) == 1 and np.isfinite(grid[0]["metrics"]["rmse"]["value"])
+    # The grid's gas is rendered: its error is the particle map's order (measured 0.017 against
+    # 0.020, both noise at 2 spp), where a grid scene without its gas would be off by the gas.
+    pm = [c for c in res["configurations"] if c["method"] == "particlemap"][0]
+    assert grid[0]["metrics"]["rmse"]["value"] < 2.0 * pm["metrics"]["rmse"]["value"]

@@ -60,6 +60,7 @@ import numpy as np
 
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
+from .cli import add_variant_defines
 
 __all__ = ["AnimateError", "FrameRenderer", "RenderSpec", "animate", "default_settings",
            "find_particlemap", "load_scene_with_particles", "main", "positions_key",
@@ -533,7 +534,7 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
     an address, or ``client`` a ``dask.distributed.Client``, to render on an existing cluster."""
     import mitsuba as mi
 
-    from .cli import default_variant, render_attributes
+    from .cli import render_attributes, use_variant
 
     scene = Path(scene)
     out = Path(out)
@@ -550,16 +551,7 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
     if not scene.is_file():
         raise AnimateError(f"scene file not found: {scene}")
     defines = {k: str(v) for k, v in (defines or {}).items()}
-    variant = variant or default_variant()
-    try:
-        mi.set_variant(variant)
-    except Exception as e:  # noqa: BLE001
-        raise AnimateError(f"cannot use variant {variant!r}: {e}") from None
-    import pm_medium
-    try:
-        pm_medium.register()
-    except RuntimeError as e:
-        raise AnimateError(str(e)) from None
+    variant = use_variant(variant, AnimateError)
     user = read_sim_file(sim) if isinstance(sim, (str, os.PathLike)) else sim
 
     # The scene, here: its gas (the initial state and the defaults), and the local renderer.
@@ -777,10 +769,7 @@ def _parser():
     ap.add_argument("--source", type=_point, metavar="X,Y,Z",
                     help="start empty, with an emitter at this point")
     ap.add_argument("--medium", help="id of the particlemap medium (when the scene has several)")
-    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
-                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
-    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
-                    help="scene parameter, as in mitsuba's -D (repeatable)")
+    add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="frame f renders with seed SEED + f")
     g = ap.add_mutually_exclusive_group()

@@ -114,14 +114,40 @@ def preview(pixels, names):
     return None
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="pm-render", description=__doc__.split("\n")[0].strip('"`'))
-    ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
-    ap.add_argument("-o", "--output", type=Path, help="output .exr (default: SCENE.exr)")
+def add_variant_defines(ap):
+    """The flags every pm-* command shares with Mitsuba's own ``mitsuba``: ``-m`` and ``-D``."""
     ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
                     "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
     ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
                     help="scene parameter, as in mitsuba's -D (repeatable)")
+
+
+def use_variant(variant, error=RuntimeError) -> str:
+    """Select ``variant`` (None: ``default_variant()``) and register the plugins for it.
+
+    Returns the variant; a variant Mitsuba does not have, or an environment the plugins cannot
+    run in (no vectorised variant, an old libLLVM), raises ``error`` with the reason."""
+    import mitsuba as mi
+
+    variant = variant or default_variant()
+    try:
+        mi.set_variant(variant)
+    except Exception as e:  # noqa: BLE001 -- Mitsuba raises several types for unknown variants
+        raise error(f"cannot use variant {variant!r}: {e}") from None
+    import pm_medium
+
+    try:
+        pm_medium.register()
+    except RuntimeError as e:
+        raise error(str(e)) from None
+    return variant
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pm-render", description=__doc__.split("\n")[0].strip('"`'))
+    ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
+    ap.add_argument("-o", "--output", type=Path, help="output .exr (default: SCENE.exr)")
+    add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="sampler seed")
     ap.add_argument("--passes", type=parse_passes, default=None, metavar="N|auto",
@@ -131,20 +157,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import mitsuba as mi
-    variant = args.variant or default_variant()
     try:
-        mi.set_variant(variant)
-    except Exception as e:  # noqa: BLE001
-        print(f"pm-render: cannot use variant {variant!r}: {e}", file=sys.stderr)
+        use_variant(args.variant)
+    except RuntimeError as e:
+        print(f"pm-render: {e}", file=sys.stderr)
         return 2
     import numpy as np
 
-    import pm_medium
-    try:
-        pm_medium.register()
-    except RuntimeError as e:
-        print(str(e), file=sys.stderr)
-        return 2
     if not args.scene.is_file():
         print(f"pm-render: scene file not found: {args.scene}", file=sys.stderr)
         return 2

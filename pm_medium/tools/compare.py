@@ -10,11 +10,12 @@ Renders SCENE's ``particlemap`` medium and its voxelisations into ``heterogeneou
 ``gridvolume`` media (``voxelize_scene``: same density at the cell centres, same scale, albedo,
 phase and box) at each resolution, at each sample count, twice (independent seeds), all with the
 same integrator: the scene's, or ``--integrator`` (``volpath``, ``pmvolpath``,
-``lowalbedo:attenuation=beer``, ...; ``lowalbedo`` sees only particlemap media, so it cannot
-render the grids). Each image is measured against a reference: ``--reference REF.exr``, or a
-particle-map render of ``--reference-spp`` samples (default 4x the largest spp) made in two
-independent halves and cached under OUT/reference/, keyed by the scene file, the particle file,
-the defines, the integrator and the settings, and reused by later runs.
+``lowalbedo:attenuation=beer``, ...; ``lowalbedo``'s sigmoid mode sees only particlemap media,
+so it cannot render the grids, while its beer mode renders both). Each image is measured
+against a reference: ``--reference REF.exr``, or a particle-map render of ``--reference-spp``
+samples (default 4x the largest spp) made in two independent halves and cached under
+OUT/reference/, keyed by the scene file, the particle file, the defines, the integrator and the
+settings, and reused by later runs.
 
 Metrics (``pm_medium.tools.metrics``): RMSE, relMSE and FLIP, each split into noise (two seeds)
 and bias (what is left), with block standard errors. Times are reported apart: voxelisation,
@@ -56,7 +57,7 @@ import numpy as np
 
 from .._io import atomic_open, atomic_path
 from . import metrics as M
-from .cli import default_variant, parse_defines, parse_passes, preview
+from .cli import add_variant_defines, parse_defines, parse_passes, preview, use_variant
 from .exr import read_exr, write_exr
 from .render import render_passes
 
@@ -422,10 +423,7 @@ def _parser():
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
     ap.add_argument("-o", "--output", type=Path, default=None,
                     help="output folder (default: SCENE_compare in the working directory)")
-    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
-                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
-    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
-                    help="scene parameter, as in mitsuba's -D (repeatable)")
+    add_variant_defines(ap)
     ap.add_argument("--resolutions", default=None, metavar="R1,R2,...",
                     help="grid resolutions (cells along the box's longest axis), or 'none' "
                     "(default 32,64,128; none in regression mode)")
@@ -479,16 +477,9 @@ def _main(argv=None) -> int:
     defines = parse_defines(args.defines, PROG)
 
     import mitsuba as mi
-    variant = args.variant or default_variant()
-    try:
-        mi.set_variant(variant)
-    except Exception as e:  # noqa: BLE001
-        raise UsageError(f"cannot use variant {variant!r}: {e}") from None
+    use_variant(args.variant, UsageError)
     import pm_medium
-    try:
-        pm_medium.register()
-    except RuntimeError as e:
-        raise UsageError(str(e)) from None
+
     from .voxelise import particlemap_media, voxelize_scene
 
     t0 = time.perf_counter()
@@ -511,10 +502,11 @@ def _main(argv=None) -> int:
     else:
         integrator = scene.integrator()
     from ..integrators.lowalbedo import integrator_class as lowalbedo_class
-    if resolutions and isinstance(integrator, lowalbedo_class()):
-        raise UsageError("the lowalbedo integrator renders only particlemap media, so the "
-                         "gridvolume scenes would show no gas: give --integrator volpath (or "
-                         "pmvolpath), or --resolutions none")
+    if resolutions and isinstance(integrator, lowalbedo_class()) and integrator.mode != "beer":
+        raise UsageError("lowalbedo's sigmoid mode renders only particlemap media, so the "
+                         "gridvolume scenes would show no gas: use attenuation=beer "
+                         "(--integrator lowalbedo:attenuation=beer), --integrator volpath or "
+                         "pmvolpath, or --resolutions none")
     integ_text = " ".join(str(integrator).split())
     sensor = scene.sensors()[0]
     width, height = (int(v) for v in sensor.film().crop_size())

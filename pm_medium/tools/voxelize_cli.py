@@ -27,7 +27,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import default_variant, parse_defines
+from .cli import parse_defines, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -145,16 +145,7 @@ def _main(argv=None) -> int:
         raise _Fail(f"--xml {xml} would overwrite the input: choose another -o or --xml")
 
     import mitsuba as mi
-    variant = args.variant or default_variant()
-    try:
-        mi.set_variant(variant)
-    except Exception as e:  # noqa: BLE001
-        raise _Fail(f"cannot use variant {variant!r}: {e}") from None
-    import pm_medium
-    try:
-        pm_medium.register()
-    except RuntimeError as e:
-        raise _Fail(str(e)) from None
+    use_variant(args.variant, _Fail)
     from .voxelise import voxelize, voxelize_scene, write_medium_xml
 
     progress = False if args.quiet else None
