@@ -5,6 +5,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .._params import Params
+from .._variant import per_variant
 from ..equations import logistic
 from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, scene_media, transmittance
 
@@ -135,14 +136,9 @@ def sigmoid_transmittance(count, k1, tau):
     return dr.exp(-tau * logistic(mi.Float(count), k1))
 
 
-_CLASSES: dict[str, type] = {}
-
-
+@per_variant
 def integrator_class():
     """The ``lowalbedo`` SamplingIntegrator class for the current variant (made once per variant)."""
-    variant = mi.variant()
-    if variant in _CLASSES:
-        return _CLASSES[variant]
     from ..media.particlemap import medium_class
 
     medium_cls = medium_class()
@@ -375,5 +371,4 @@ def integrator_class():
             return (f"LowAlbedoIntegrator[attenuation = {self.mode}, k1 = {self.k1}, "
                     f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}]")
 
-    _CLASSES[variant] = LowAlbedoIntegrator
     return LowAlbedoIntegrator

@@ -5,6 +5,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .._params import Params
+from .._variant import per_variant
 from .tracking import (
     DEFAULT_FACTOR,
     GridVolumeTracked,
@@ -108,14 +109,9 @@ def index_spectrum(spec, idx):
     return m
 
 
-_CLASSES: dict[str, type] = {}
-
-
+@per_variant
 def integrator_class():
     """The ``pmvolpath`` SamplingIntegrator class for the current variant (made once per variant)."""
-    variant = mi.variant()
-    if variant in _CLASSES:
-        return _CLASSES[variant]
     from ..media.particlemap import medium_class
 
     medium_cls = medium_class()
@@ -399,5 +395,4 @@ def integrator_class():
             return (f"PMVolpathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
                     f"majorant_factor = {self.factor}]")
 
-    _CLASSES[variant] = PMVolpathIntegrator
     return PMVolpathIntegrator

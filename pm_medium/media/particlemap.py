@@ -10,6 +10,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._params import Params
+from .._variant import per_variant
 from ..density import (
     EPS,
     MAX_CANDIDATES,
@@ -261,15 +262,9 @@ def _to_world(points: np.ndarray, transform) -> np.ndarray:
     return p.astype(np.float32)
 
 
-_CLASSES: dict[str, type] = {}
-
-
+@per_variant
 def medium_class():
     """The ``particlemap`` Medium class for the current variant (made once per variant)."""
-    variant = mi.variant()
-    if variant in _CLASSES:
-        return _CLASSES[variant]
-
     class ParticleMapMedium(mi.Medium):
         __doc__ = _DOC
 
@@ -431,7 +426,6 @@ def medium_class():
                     f"  lookup = {self.lookup}, bbox = {self.bbox},\n"
                     f"  grid = {tuple(int(v) for v in d.res)}\n]")
 
-    _CLASSES[variant] = ParticleMapMedium
     return ParticleMapMedium
 
 
