@@ -12,6 +12,15 @@ SORT_BITS = 6  # 32^3 cells for the coherent query order
 SORT_MIN_WIDTH = 1 << 14  # direct calls at least this wide are reordered (see reorder_queries)
 
 
+def opaque3(cls, values):
+    """A width-1 ``cls`` (``mi.Point3f``, ``mi.Vector3f``, ``mi.Vector3i``) whose components are
+    opaque: kernel parameters, not literals, so that kernels tracing it are reused when the
+    values change (a new particle map per frame compiles nothing new)."""
+    scalar = dr.value_t(cls)
+    cast = int if dr.is_integral_v(scalar) else float
+    return cls(*(dr.opaque(scalar, cast(v)) for v in values))
+
+
 def as_point3f(x):
     """``mi.Point3f`` from a Dr.Jit 3-vector or an (M, 3) / (3,) numpy array."""
     if isinstance(x, np.ndarray):
@@ -53,8 +62,8 @@ def ray_box(o, d, lo, hi):
 def morton_cell(q, bbox: mi.ScalarBoundingBox3f, bits: int = SORT_BITS):
     """Morton index (UInt32, ``3*bits`` bits) of the grid cell of ``q`` over ``bbox``, clamped."""
     res = 1 << bits
-    extent = dr.maximum(mi.ScalarVector3f(bbox.extents()), 1e-30)
-    rel = (q - mi.ScalarPoint3f(bbox.min)) / extent
+    extent = opaque3(mi.Vector3f, np.maximum(np.asarray(bbox.extents(), np.float64), 1e-30))
+    rel = (q - opaque3(mi.Point3f, bbox.min)) / extent
     code = dr.zeros(mi.UInt32, dr.width(q))
     for a in range(3):
         c = mi.UInt32(dr.clip(mi.Int32(dr.floor(rel[a] * res)), 0, res - 1))

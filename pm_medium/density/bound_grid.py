@@ -20,6 +20,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..equations import density, negligible_radius
+from ..geometry import opaque3
 from ..kdtree import ParticleMap
 
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
@@ -66,14 +67,15 @@ class BoundGrid:
         longest = int(resolution or default_resolution(pmap.n))
         self.res = np.maximum(1, np.ceil(longest * ext / ext.max()).astype(int))
         self.cell = ext / self.res
-        self._lo = mi.ScalarPoint3f(self.bbox.min)
-        self._inv_cell = mi.ScalarVector3f((1.0 / self.cell).tolist())
-        self._cell = mi.ScalarVector3f(self.cell.tolist())
-        self._res = mi.ScalarVector3i([int(v) for v in self.res])
+        # Opaque (kernel parameters, not literals): a rebuilt grid reuses compiled kernels.
+        self._lo = opaque3(mi.Point3f, self.bbox.min)
+        self._inv_cell = opaque3(mi.Vector3f, 1.0 / self.cell)
+        self._cell = opaque3(mi.Vector3f, self.cell)
+        self._res = opaque3(mi.Vector3i, self.res)
 
         centres = self.centres(np.arange(self.size))
         h = self.half_diagonal * RADIUS_MARGIN
-        dn, dk = pmap.knn(centres, neighbors, max_radius=self.radius + h)
+        dn, dk = pmap.knn(centres, neighbors, max_radius=dr.opaque(mi.Float, self.radius + h))
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
         far = self.radius + h
@@ -98,7 +100,8 @@ class BoundGrid:
         # The centre's distances, for bounds at a point rather than over the whole cell (the
         # local-majorant tracker's fine bounds): 8 more bytes per cell.
         self._centre_d = mi.Float(np.stack([dn, dk], 1).astype(np.float32).ravel())
-        self._far = float(far)
+        self._far = dr.opaque(mi.Float, far)
+        self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
         self._upper = mi.Float(self.upper_np)
         self._search = mi.Float(self.search_np)
         self._start = mi.UInt32(start)
@@ -165,7 +168,7 @@ class BoundGrid:
         active = mi.Bool(active) & inside
         d = dr.gather(mi.Array2f, self._centre_d, idx, active)
         c = self.cell_centre(p)
-        r = dr.norm(p - c) * (1.0 + 1e-5) + 1e-6 * float(self.cell.min())
+        r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
         upper = density(dr.maximum(d[0] - r, 0.0), dr.maximum(d[1] - r, 0.0), self.k2, self.w1)
         # A lookup finds the neighbours within the cell's search radius; the farthest of them is
         # within d(c) + r, so each term counts only where that stays inside the radius.

@@ -72,7 +72,7 @@ class CandidateTable:
         self._slot = mi.UInt32(self.slot_np)
         self._pos4 = mi.Float(pos.ravel())
         dr.eval(self._table, self._cert, self._slot, self._pos4)
-        self._abs_slack = 1e-5 * float(grid.cell.min())
+        self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
         self._steps = table.shape[1] // STEP
         self.nbytes = table.nbytes + cert.nbytes + self.slot_np.nbytes + pos.nbytes
 

@@ -75,6 +75,7 @@ class ParticleDensity:
         self.grid = BoundGrid(pmap, self.neighbors, self.k2, self.w1, resolution, self.eps)
         self.table = (CandidateTable.build(pmap, self.grid, self.neighbors, candidates)
                       if search == "grid" and candidates else None)
+        self._inv_max = dr.opaque(mi.Float, 1.0 / self.grid.max_bound if self.grid.max_bound > 0 else 0.0)
 
     # -- what the grid and the tables say ------------------------------------------------------
 
@@ -161,7 +162,7 @@ class ParticleDensity:
         idx, inside = self.grid.cell_index(p)
         active &= inside
         upper = self.grid.bound(idx, active)
-        q = dr.minimum(upper * (1.0 / self.max_bound), 1.0)
+        q = dr.minimum(upper * self._inv_max, 1.0)
         u = hash01(p) if sample is None else sample
         keep = active & (u < q)
         rho = self._eval_in_cell(p, idx, keep)

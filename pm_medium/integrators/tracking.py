@@ -23,6 +23,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..geometry import opaque3
+
 RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
 ABSORB_BELOW_LOWER = True  # ratio tracking: collisions below the lower bound absorb (see transmittance)
 DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)
@@ -62,10 +64,11 @@ class MajorantGrid:
         values = np.ascontiguousarray(values, np.float32)
         self.res = np.array(values.shape[::-1], np.int64)  # x, y, z
         self.cell_np = np.asarray(cell, np.float64)
-        self.lo = mi.ScalarPoint3f([float(v) for v in lo])
-        self.cell = mi.ScalarVector3f(self.cell_np.tolist())
-        self.inv_cell = mi.ScalarVector3f((1.0 / self.cell_np).tolist())
-        self.res_v = mi.ScalarVector3i([int(v) for v in self.res])
+        # Opaque (kernel parameters): a new grid per frame reuses the compiled kernels.
+        self.lo = opaque3(mi.Point3f, lo)
+        self.cell = opaque3(mi.Vector3f, self.cell_np)
+        self.inv_cell = opaque3(mi.Vector3f, 1.0 / self.cell_np)
+        self.res_v = opaque3(mi.Vector3i, self.res)
         self.values_np = values
         self.values = mi.Float(values.ravel())
         dr.eval(self.values)
@@ -118,7 +121,7 @@ class TrackedMedium:
         self.medium = medium
         self.ptr = mi.MediumPtr(medium)
         self.grid = grid
-        self.lo, self.hi = mi.ScalarPoint3f(lo), mi.ScalarPoint3f(hi)
+        self.lo, self.hi = opaque3(mi.Point3f, lo), opaque3(mi.Point3f, hi)
 
     def scale(self):
         """Factor from grid values to sigma_t (``mi.Float``)."""

@@ -70,6 +70,7 @@ class ParticleMap:
         rec[:, LO:LO + 3] = tree.lo
         rec[:, HI:HI + 3] = tree.hi
         self._nodes = mi.Float(rec.ravel())
+        self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
         dr.eval(self._nodes)
         self.build_seconds = time.perf_counter() - t0
         lo, hi = tree.lo[0], tree.hi[0]
@@ -238,12 +239,12 @@ class ParticleMap:
 
         def close_right(curr, p):
             # The close child is on the query's side of the split plane.
-            axis = dr.gather(mi.Float, nodes, curr * STRIDE + AXIS, curr < self.n)
+            axis = dr.gather(mi.Float, nodes, curr * STRIDE + AXIS, curr < self._n)
             diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
             return mi.UInt32(dr.select(diff >= 0.0, 1, 0))
 
         labels = tuple(f"best{j}" for j in range(k)) + tuple(f"id{j}" for j in range(len(ids)))
-        state = walk(nodes, self.n, best + ids, visit, cull, close_right, start,
+        state = walk(nodes, self._n, best + ids, visit, cull, close_right, start,
                      mi.Bool(active) & (zero_u == 0), labels=labels, label="pm_medium.knn")
         return (state[:k], r2max), (state[k:] if with_index else None)
 
@@ -273,7 +274,7 @@ class ParticleMap:
         t_min = mi.Float(t_min) + dr.zeros(mi.Float, w)
         t_max = mi.Float(t_max) + dr.zeros(mi.Float, w)
         r2 = radius * radius
-        n = self.n
+        n = self._n
         active = mi.Bool(active) & (zero_u == 0) & (t_min <= t_max)
 
         def visit(curr, p, arrived, count):

@@ -18,7 +18,7 @@ from ..density import (
     default_candidates,
 )
 from ..equations import negligible_radius
-from ..geometry import ray_box
+from ..geometry import opaque3, ray_box
 from ..kdtree import MAX_K, ParticleMap
 from ..particles import load_particles, validate_positions
 
@@ -308,8 +308,8 @@ def medium_class():
                 self.positions = mi.TensorXf(self._built)
             self.bbox = density.bbox
             self.default_radius = pmap.spacing()
-            self._lo = mi.ScalarPoint3f(self.bbox.min)
-            self._hi = mi.ScalarPoint3f(self.bbox.max)
+            self._lo = opaque3(mi.Point3f, self.bbox.min)  # opaque: see geometry.opaque3
+            self._hi = opaque3(mi.Point3f, self.bbox.max)
 
         # -- the interface for integrators ---------------------------------------------------
 
