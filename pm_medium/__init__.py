@@ -5,6 +5,7 @@ Layers, left to right: particles (I/O, validation) -> kdtree (the particle map: 
 traversal, queries) -> density (bound grid, candidate tables, eq. 4) -> media / integrators
 (Mitsuba plugins) -> tools (voxelise, command line). Imports point left only.
 """
+
 from __future__ import annotations
 
 __version__ = "0.1.0"
@@ -17,12 +18,14 @@ def register() -> None:
     """Register the ``particlemap`` medium and the ``lowalbedo`` and ``pmvolpath`` integrators
     for the current variant."""
     from .plugins import register as _register
+
     _register()
 
 
 def load_dict(scene: dict, **kwargs):
     """``mi.load_dict`` with the plugins registered; numpy ``positions`` are accepted."""
     from .plugins import load_dict as _load_dict
+
     return _load_dict(scene, **kwargs)
 
 
@@ -30,15 +33,28 @@ def __getattr__(name):
     # ParticleMap needs mitsuba/drjit; import lazily so loading particles stays cheap.
     if name == "ParticleMap":
         from .kdtree import ParticleMap
+
         return ParticleMap
     if name == "ParticleDensity":
         from .density import ParticleDensity
+
         return ParticleDensity
     if name in ("voxelize", "Voxelization"):
         from .tools import voxelise
+
         return getattr(voxelise, name)
     raise AttributeError(f"module 'pm_medium' has no attribute {name!r}")
 
 
-__all__ = ["load_particles", "validate_positions", "ParticleMap", "ParticleDensity", "register",
-           "load_dict", "check_llvm", "require_variant", "voxelize", "Voxelization"]
+__all__ = [
+    "load_particles",
+    "validate_positions",
+    "ParticleMap",
+    "ParticleDensity",
+    "register",
+    "load_dict",
+    "check_llvm",
+    "require_variant",
+    "voxelize",
+    "Voxelization",
+]

@@ -1,9 +1,12 @@
 """Environment checks: a usable libLLVM for the llvm_* variants, and a selected Mitsuba variant."""
+
 from __future__ import annotations
 
 MIN_LLVM = 16
-LLVM_FIX = ("install LLVM 16 or newer (Debian/Ubuntu: `sudo apt-get install -y libllvm19`, or run "
-            "scripts/dev.sh, which does it), or point DRJIT_LIBLLVM_PATH at such a libLLVM.so")
+LLVM_FIX = (
+    "install LLVM 16 or newer (Debian/Ubuntu: `sudo apt-get install -y libllvm19`, or run "
+    "scripts/dev.sh, which does it), or point DRJIT_LIBLLVM_PATH at such a libLLVM.so"
+)
 
 
 def check_llvm(variant: str | None = None) -> None:
@@ -23,11 +26,14 @@ def check_llvm(variant: str | None = None) -> None:
     except Exception:  # noqa: BLE001 -- no LLVM loaded at all
         version = ()
     if not version or version[0] == 0:
-        raise RuntimeError(f"pm_medium: variant {variant!r} needs libLLVM >= {MIN_LLVM}, but Dr.Jit "
-                           f"found none; {LLVM_FIX}.")
+        raise RuntimeError(
+            f"pm_medium: variant {variant!r} needs libLLVM >= {MIN_LLVM}, but Dr.Jit found none; {LLVM_FIX}."
+        )
     if version[0] < MIN_LLVM:
-        raise RuntimeError(f"pm_medium: variant {variant!r} would use libLLVM "
-                           f"{'.'.join(map(str, version))}, which makes Dr.Jit abort; {LLVM_FIX}.")
+        raise RuntimeError(
+            f"pm_medium: variant {variant!r} would use libLLVM "
+            f"{'.'.join(map(str, version))}, which makes Dr.Jit abort; {LLVM_FIX}."
+        )
 
 
 def require_variant() -> str:
@@ -36,10 +42,12 @@ def require_variant() -> str:
 
     variant = mi.variant()
     if not variant:
-        raise RuntimeError("pm_medium: no Mitsuba variant is set; call mi.set_variant('llvm_ad_rgb') "
-                           "(or a cuda_* variant) first.")
+        raise RuntimeError(
+            "pm_medium: no Mitsuba variant is set; call mi.set_variant('llvm_ad_rgb') (or a cuda_* variant) first."
+        )
     if variant.startswith("scalar_"):
-        raise RuntimeError(f"pm_medium: variant {variant!r} is scalar; pm_medium needs a vectorised "
-                           "variant (llvm_* or cuda_*).")
+        raise RuntimeError(
+            f"pm_medium: variant {variant!r} is scalar; pm_medium needs a vectorised variant (llvm_* or cuda_*)."
+        )
     check_llvm(variant)
     return variant

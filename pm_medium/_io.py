@@ -4,6 +4,7 @@ Every file the package writes (EXR frames and references, .vol grids, scene XML,
 simulation states, charts) goes through here, so a killed process leaves either the old file
 or the new one, never half of one, and at most a hidden temporary file beside it.
 """
+
 from __future__ import annotations
 
 import os

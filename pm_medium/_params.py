@@ -1,5 +1,6 @@
 """Typed reads of a plugin's ``mi.Properties``, with errors that name the plugin, the parameter
 and the value (shared by the medium and the integrator)."""
+
 from __future__ import annotations
 
 import math

@@ -1,5 +1,6 @@
 """Plugin classes are made per Mitsuba variant, since their base classes (``mi.Medium``,
 ``mi.SamplingIntegrator``) differ between variants; each is made once."""
+
 from __future__ import annotations
 
 import functools

@@ -37,6 +37,7 @@ Errors: every bad setting raises ``ValueError`` naming the parameter and the val
 ``dt`` or ``rate``, ``lifetime <= 0``, NaN anywhere); a step that would produce a non-finite
 particle raises ``FloatingPointError`` instead of returning it.
 """
+
 from __future__ import annotations
 
 import json
@@ -66,14 +67,14 @@ EMITTER_SHAPES = ("box", "sphere", "disk", "point")
 
 # -- validation ------------------------------------------------------------------------------
 
+
 def _real(where: str, name: str, value, *, lo=None, lo_open=False, hi=None, inf_ok=False) -> float:
     """``value`` as a float, or ValueError naming ``where.name`` and the value."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{where}: parameter '{name}' = {value!r} must be a number")
     v = float(value)
     if math.isnan(v) or (math.isinf(v) and not inf_ok):
-        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be finite"
-                         + (" (or inf)" if inf_ok else ""))
+        raise ValueError(f"{where}: parameter '{name}' = {value!r} must be finite" + (" (or inf)" if inf_ok else ""))
     if lo is not None and (v <= lo if lo_open else v < lo):
         raise ValueError(f"{where}: parameter '{name}' = {value!r} must be {'>' if lo_open else '>='} {lo:g}")
     if hi is not None and v > hi:
@@ -114,13 +115,16 @@ def _finite_array(where: str, name: str, value, shape_tail: tuple) -> np.ndarray
     except (TypeError, ValueError):
         raise ValueError(f"{where}: '{name}' cannot be read as an array of numbers") from None
     if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
-        raise ValueError(f"{where}: '{name}' must have shape (N, {', '.join(map(str, shape_tail))})"
-                         .replace(", )", ")") + f", got {a.shape}")
+        raise ValueError(
+            f"{where}: '{name}' must have shape (N, {', '.join(map(str, shape_tail))})".replace(", )", ")")
+            + f", got {a.shape}"
+        )
     bad = ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"{where}: '{name}' has {int(bad.sum())} rows with NaN or inf; the first "
-                         f"is row {i}: {a[i].tolist()}")
+        raise ValueError(
+            f"{where}: '{name}' has {int(bad.sum())} rows with NaN or inf; the first is row {i}: {a[i].tolist()}"
+        )
     return a
 
 
@@ -129,11 +133,14 @@ def _check_keys(where: str, d: dict, allowed) -> None:
         raise ValueError(f"{where}: expected a table of settings, got {d!r}")
     extra = sorted(set(d) - set(allowed))
     if extra:
-        raise ValueError(f"{where}: unknown parameter{'s' if len(extra) > 1 else ''} "
-                         f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(allowed))})")
+        raise ValueError(
+            f"{where}: unknown parameter{'s' if len(extra) > 1 else ''} "
+            f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(allowed))})"
+        )
 
 
 # -- settings --------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Emitter:
@@ -162,8 +169,7 @@ class Emitter:
         set_(self, "center", _vec3(w, "center", self.center))
         set_(self, "rate", _real(w, "rate", self.rate, lo=0.0))
         if self.shape not in EMITTER_SHAPES:
-            raise ValueError(f"{w}: parameter 'shape' = {self.shape!r} is not one of "
-                             f"{', '.join(EMITTER_SHAPES)}")
+            raise ValueError(f"{w}: parameter 'shape' = {self.shape!r} is not one of {', '.join(EMITTER_SHAPES)}")
         if self.shape == "box" and not np.isscalar(self.size):
             size = _vec3(w, "size", self.size)
             if min(size) < 0:
@@ -351,12 +357,16 @@ class Dynamics:
             try:
                 lo, hi = self.bounds
             except (TypeError, ValueError):
-                raise ValueError(f"{w}: parameter 'bounds' = {self.bounds!r} must be "
-                                 "[[x, y, z], [x, y, z]] (lower and upper corner) or null") from None
+                raise ValueError(
+                    f"{w}: parameter 'bounds' = {self.bounds!r} must be "
+                    "[[x, y, z], [x, y, z]] (lower and upper corner) or null"
+                ) from None
             lo, hi = _vec3(w, "bounds", lo), _vec3(w, "bounds", hi)
             if any(a > b for a, b in zip(lo, hi)):
-                raise ValueError(f"{w}: parameter 'bounds' = {[list(lo), list(hi)]!r}: the lower "
-                                 "corner must not exceed the upper one")
+                raise ValueError(
+                    f"{w}: parameter 'bounds' = {[list(lo), list(hi)]!r}: the lower "
+                    "corner must not exceed the upper one"
+                )
             set_(self, "bounds", (lo, hi))
         t = self.turbulence
         if isinstance(t, dict):
@@ -377,18 +387,24 @@ class Dynamics:
 
     def to_dict(self) -> dict:
         """Plain JSON-able values (``lifetime`` inf as the string "inf")."""
-        return {"seed": self.seed, "emitters": [e.to_dict() for e in self.emitters],
-                "wind": list(self.wind), "buoyancy": list(self.buoyancy),
-                "buoyancy_decay": self.buoyancy_decay, "drag": self.drag,
-                "lifetime": "inf" if math.isinf(self.lifetime) else self.lifetime,
-                "bounds": None if self.bounds is None else [list(self.bounds[0]), list(self.bounds[1])],
-                "turbulence": asdict(self.turbulence)}
+        return {
+            "seed": self.seed,
+            "emitters": [e.to_dict() for e in self.emitters],
+            "wind": list(self.wind),
+            "buoyancy": list(self.buoyancy),
+            "buoyancy_decay": self.buoyancy_decay,
+            "drag": self.drag,
+            "lifetime": "inf" if math.isinf(self.lifetime) else self.lifetime,
+            "bounds": None if self.bounds is None else [list(self.bounds[0]), list(self.bounds[1])],
+            "turbulence": asdict(self.turbulence),
+        }
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
 
 # -- state -----------------------------------------------------------------------------------
+
 
 @dataclass
 class State:
@@ -415,18 +431,25 @@ class State:
     def copy(self) -> State:
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = self.rng.bit_generator.state
-        return State(self.positions.copy(), self.velocities.copy(), self.ages.copy(), self.time,
-                     self.steps, rng, self.settings)
+        return State(
+            self.positions.copy(), self.velocities.copy(), self.ages.copy(), self.time, self.steps, rng, self.settings
+        )
 
     def save(self, path) -> Path:
         """Write the state to ``path`` (.npz), atomically (a temporary file, then a rename)."""
         path = Path(os.fspath(path))
         with atomic_open(path, "wb") as fh:
-            np.savez(fh, version=np.int64(STATE_VERSION), positions=self.positions,
-                     velocities=self.velocities, ages=self.ages,
-                     time=np.float64(self.time), steps=np.int64(self.steps),
-                     rng_state=np.str_(json.dumps(self.rng.bit_generator.state)),
-                     settings=np.str_(self.settings))
+            np.savez(
+                fh,
+                version=np.int64(STATE_VERSION),
+                positions=self.positions,
+                velocities=self.velocities,
+                ages=self.ages,
+                time=np.float64(self.time),
+                steps=np.int64(self.steps),
+                rng_state=np.str_(json.dumps(self.rng.bit_generator.state)),
+                settings=np.str_(self.settings),
+            )
         return path
 
     @classmethod
@@ -435,8 +458,16 @@ class State:
         path = Path(os.fspath(path))
         try:
             with np.load(path, allow_pickle=False) as z:
-                missing = {"version", "positions", "velocities", "ages", "time", "steps",
-                           "rng_state", "settings"} - set(z.files)
+                missing = {
+                    "version",
+                    "positions",
+                    "velocities",
+                    "ages",
+                    "time",
+                    "steps",
+                    "rng_state",
+                    "settings",
+                } - set(z.files)
                 if missing:
                     raise ValueError(f"missing {', '.join(sorted(missing))}")
                 if int(z["version"]) != STATE_VERSION:
@@ -451,14 +482,16 @@ class State:
         vel = _finite_array(where, "velocities", vel, (3,))
         age = _finite_array(where, "ages", age.reshape(-1, 1), (1,)).ravel()
         if not (len(pos) == len(vel) == len(age)):
-            raise ValueError(f"{path}: positions, velocities and ages differ in length "
-                             f"({len(pos)}, {len(vel)}, {len(age)})")
+            raise ValueError(
+                f"{path}: positions, velocities and ages differ in length ({len(pos)}, {len(vel)}, {len(age)})"
+            )
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = rng_state
         return cls(pos, vel, age, t, steps, rng, settings)
 
 
 # -- the simulation --------------------------------------------------------------------------
+
 
 class Simulation:
     """A particle system under ``Dynamics``: ``step(dt)`` advances ``state``.
@@ -486,15 +519,15 @@ class Simulation:
         n = len(pos)
         if isinstance(initial_ages, str):
             if initial_ages != "uniform":
-                raise ValueError(f"simulation: initial ages {initial_ages!r} must be an array, "
-                                 "None or 'uniform'")
+                raise ValueError(f"simulation: initial ages {initial_ages!r} must be an array, None or 'uniform'")
             span = d.lifetime if math.isfinite(d.lifetime) else 0.0
             age = rng.uniform(0.0, span, n) if span > 0 else np.zeros(n)
         elif initial_ages is None:
             age = np.zeros(n)
         else:
-            age = _finite_array("simulation", "initial ages",
-                                np.asarray(initial_ages, np.float64).reshape(-1, 1), (1,)).ravel()
+            age = _finite_array(
+                "simulation", "initial ages", np.asarray(initial_ages, np.float64).reshape(-1, 1), (1,)
+            ).ravel()
             if len(age) != n or (age < 0).any():
                 raise ValueError(f"simulation: initial ages must be {n} values >= 0")
         if initial_velocities is None:
@@ -518,10 +551,15 @@ class Simulation:
             except ValueError:
                 saved = {}
             now = dynamics.to_dict()
-            diff = sorted(k for k in set(saved) | set(now)
-                          if json.dumps(saved.get(k), sort_keys=True) != json.dumps(now.get(k), sort_keys=True))
-            raise ValueError(f"{path}: saved with other dynamics settings (differing: "
-                             f"{', '.join(diff) or 'unreadable settings'}); cannot resume")
+            diff = sorted(
+                k
+                for k in set(saved) | set(now)
+                if json.dumps(saved.get(k), sort_keys=True) != json.dumps(now.get(k), sort_keys=True)
+            )
+            raise ValueError(
+                f"{path}: saved with other dynamics settings (differing: "
+                f"{', '.join(diff) or 'unreadable settings'}); cannot resume"
+            )
         sim = cls(dynamics)
         sim.state = state
         return sim
@@ -587,7 +625,8 @@ class Simulation:
             raise FloatingPointError(
                 f"dynamics: step {s.steps + 1} (t = {t + dt:g} s, dt = {dt:g}) made {int((~ok).sum())} "
                 f"particles non-finite (the first: position {x_new[i].tolist()}, velocity "
-                f"{v_new[i].tolist()}); use a smaller dt or milder settings")
+                f"{v_new[i].tolist()}); use a smaller dt or milder settings"
+            )
         s.positions, s.velocities, s.ages = x_new, v_new, age_new
         s.time = t + dt
         s.steps += 1

@@ -3,6 +3,7 @@
 Each works on Python floats, numpy arrays and Dr.Jit arrays alike, so tests can evaluate them by
 hand and kernels can inline them.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,8 +13,11 @@ import numpy as np
 
 
 def _exp(x):
-    return np.exp(x) if isinstance(x, (np.ndarray, np.generic)) else (
-        math.exp(x) if isinstance(x, (int, float)) else dr.exp(x))
+    return (
+        np.exp(x)
+        if isinstance(x, (np.ndarray, np.generic))
+        else (math.exp(x) if isinstance(x, (int, float)) else dr.exp(x))
+    )
 
 
 def logistic(x, k1):

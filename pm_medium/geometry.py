@@ -2,6 +2,7 @@
 
 Nothing here knows about particles: points, boxes, rays and the Morton order of grid cells.
 """
+
 from __future__ import annotations
 
 import drjit as dr

@@ -15,6 +15,7 @@ repaired: no row is dropped and no value is clamped. Every problem raises ``Valu
 ``FileNotFoundError`` for a missing file) with a message that names the source and says exactly
 what is wrong, because a silently damaged particle map only shows up later as a wrong image.
 """
+
 from __future__ import annotations
 
 import errno
@@ -64,8 +65,9 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     except ValueError as exc:  # e.g. a ragged nested list
         raise ValueError(f"{source}: cannot be read as an (N, 3) array: {exc}") from None
     if arr.dtype.kind not in "fiu":
-        raise ValueError(f"{source}: positions must be real numbers, found dtype {arr.dtype}; "
-                         "expected an (N, 3) array of floats")
+        raise ValueError(
+            f"{source}: positions must be real numbers, found dtype {arr.dtype}; expected an (N, 3) array of floats"
+        )
     if arr.ndim != 2 or arr.shape[1] != 3:
         hint = " (transposed? rows must be particles)" if arr.ndim == 2 and arr.shape[0] == 3 else ""
         raise ValueError(f"{source}: expected an array of shape (N, 3), found shape {arr.shape}{hint}")
@@ -76,8 +78,10 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         first = int(np.argmax(bad))
-        raise ValueError(f"{source}: {int(bad.sum())} of {n} rows contain NaN or Inf; the first is "
-                         f"row {first}: {_fmt_row(arr[first])}")
+        raise ValueError(
+            f"{source}: {int(bad.sum())} of {n} rows contain NaN or Inf; the first is "
+            f"row {first}: {_fmt_row(arr[first])}"
+        )
 
     with np.errstate(over="ignore"):  # overflow is detected below, with a better message
         out = np.array(arr, dtype=np.float32, order="C", copy=True)
@@ -85,9 +89,11 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     over = np.isinf(out).any(axis=1)
     if over.any():
         first = int(np.argmax(over))
-        raise ValueError(f"{source}: {int(over.sum())} of {n} rows hold values too large for float32 "
-                         f"(|v| > {np.finfo(np.float32).max}; they would become inf); the first is "
-                         f"row {first}: {_fmt_row(arr[first])}")
+        raise ValueError(
+            f"{source}: {int(over.sum())} of {n} rows hold values too large for float32 "
+            f"(|v| > {np.finfo(np.float32).max}; they would become inf); the first is "
+            f"row {first}: {_fmt_row(arr[first])}"
+        )
     return out
 
 
@@ -164,18 +170,23 @@ def _read_ply(p: Path, name: str) -> np.ndarray:
         raise ValueError(f"{name}: cannot parse PLY: {exc}") from None
     elements = [e.name for e in ply.elements]
     if "vertex" not in elements:
-        raise ValueError(f"{name}: PLY has no 'vertex' element; elements found: "
-                         f"{', '.join(map(repr, elements)) or 'none'}")
+        raise ValueError(
+            f"{name}: PLY has no 'vertex' element; elements found: {', '.join(map(repr, elements)) or 'none'}"
+        )
     vertex = ply["vertex"]
     props = {prop.name: prop for prop in vertex.properties}
     missing = [c for c in "xyz" if c not in props]
     if missing:
-        raise ValueError(f"{name}: PLY 'vertex' element lacks propert{'y' if len(missing) == 1 else 'ies'} "
-                         f"{', '.join(missing)}; properties found: {', '.join(props) or 'none'}")
+        raise ValueError(
+            f"{name}: PLY 'vertex' element lacks propert{'y' if len(missing) == 1 else 'ies'} "
+            f"{', '.join(missing)}; properties found: {', '.join(props) or 'none'}"
+        )
     lists = [c for c in "xyz" if isinstance(props[c], PlyListProperty)]
     if lists:
-        raise ValueError(f"{name}: PLY vertex propert{'y' if len(lists) == 1 else 'ies'} "
-                         f"{', '.join(lists)} must be scalar, not list properties")
+        raise ValueError(
+            f"{name}: PLY vertex propert{'y' if len(lists) == 1 else 'ies'} "
+            f"{', '.join(lists)} must be scalar, not list properties"
+        )
     data = vertex.data
     # Stack as float64 so mixed property types (e.g. double x, float y) are all kept exactly.
     return np.stack([np.asarray(data[c], dtype=np.float64) for c in "xyz"], axis=1)

@@ -1,4 +1,5 @@
 """Registration of pm_medium's Mitsuba plugins, in one place."""
+
 from __future__ import annotations
 
 import mitsuba as mi
@@ -36,9 +37,14 @@ def load_dict(scene: dict, **kwargs):
 
     def convert(node):
         if isinstance(node, dict):
-            return {k: (mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
-                        if k == "positions" and isinstance(v, np.ndarray) else convert(v))
-                    for k, v in node.items()}
+            return {
+                k: (
+                    mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
+                    if k == "positions" and isinstance(v, np.ndarray)
+                    else convert(v)
+                )
+                for k, v in node.items()
+            }
         return node
 
     register()

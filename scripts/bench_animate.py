@@ -41,6 +41,7 @@ Usage::
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
                                     [--dask-frames 8] [--dask-res 128] [--dask-spp 8]
 """
+
 from __future__ import annotations
 
 import json
@@ -66,14 +67,29 @@ TARGET_REBUILD_1M = 1.0
 
 # -- the gas ---------------------------------------------------------------------------------
 
+
 def plume_settings(n: int, seed: int = 0) -> dict:
     """The benchmark's dynamics settings (a ``Dynamics.from_dict`` table) for about n particles."""
     rise = 0.55
-    return {"seed": seed, "lifetime": LIFETIME, "drag": 2.0, "buoyancy": [0.0, 2 * rise, 0.0],
-            "wind": [0.12, 0.0, 0.0], "bounds": BOUNDS,
-            "emitters": [{"shape": "disk", "center": [0.0, 0.05, 0.0], "size": 0.12,
-                          "rate": n / LIFETIME, "velocity": [0.0, rise, 0.0], "jitter": 0.05}],
-            "turbulence": {"amplitude": 0.25, "scale": 1.2, "modes": 8, "frequency": 0.15}}
+    return {
+        "seed": seed,
+        "lifetime": LIFETIME,
+        "drag": 2.0,
+        "buoyancy": [0.0, 2 * rise, 0.0],
+        "wind": [0.12, 0.0, 0.0],
+        "bounds": BOUNDS,
+        "emitters": [
+            {
+                "shape": "disk",
+                "center": [0.0, 0.05, 0.0],
+                "size": 0.12,
+                "rate": n / LIFETIME,
+                "velocity": [0.0, rise, 0.0],
+                "jitter": 0.05,
+            }
+        ],
+        "turbulence": {"amplitude": 0.25, "scale": 1.2, "modes": 8, "frequency": 0.15},
+    }
 
 
 def plume(n: int, seed: int = 0):
@@ -94,6 +110,7 @@ def plume(n: int, seed: int = 0):
 
 # -- scenes ----------------------------------------------------------------------------------
 
+
 def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
     import mitsuba as mi
 
@@ -101,27 +118,35 @@ def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
     lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
     return {
-        "type": "scene", "integrator": integrator,
-        "sensor": {"type": "perspective", "fov": 42.0,
-                   "to_world": T().look_at(origin=[float(c[0]), 1.7, 5.6], target=[float(c[0]), 1.35, 0.0],
-                                           up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": int(res), "height": int(res),
-                            "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent", "sample_count": int(spp)}},
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": {
+            "type": "perspective",
+            "fov": 42.0,
+            "to_world": T().look_at(origin=[float(c[0]), 1.7, 5.6], target=[float(c[0]), 1.35, 0.0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": int(res), "height": int(res), "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": int(spp)},
+        },
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": ENV}},
         "sun": {"type": "directional", "direction": SUN_DIR, "irradiance": {"type": "rgb", "value": SUN}},
-        "floor": {"type": "rectangle", "to_world": T().translate([0.0, -0.005, 0.0]).rotate([1, 0, 0], -90).scale(6.0),
-                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.45}}},
-        "gas": {"type": "cube", "to_world": T().translate(c.tolist()).scale(h.tolist()),
-                "bsdf": {"type": "null"}, "interior": medium},
+        "floor": {
+            "type": "rectangle",
+            "to_world": T().translate([0.0, -0.005, 0.0]).rotate([1, 0, 0], -90).scale(6.0),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.45}},
+        },
+        "gas": {
+            "type": "cube",
+            "to_world": T().translate(c.tolist()).scale(h.tolist()),
+            "bsdf": {"type": "null"},
+            "interior": medium,
+        },
     }
 
 
 def pm_medium_dict(positions) -> dict:
     import mitsuba as mi
 
-    return {"type": "particlemap", "positions": mi.TensorXf(positions),
-            "k2": K2, "scale": SCALE, "albedo": ALBEDO}
+    return {"type": "particlemap", "positions": mi.TensorXf(positions), "k2": K2, "scale": SCALE, "albedo": ALBEDO}
 
 
 SCENE_XML = """<scene version="3.0.0">
@@ -161,16 +186,29 @@ def write_scene_xml(folder: Path, positions, integrator: str, max_depth: int) ->
     lo, hi = np.array(BOUNDS[0]), np.array(BOUNDS[1])
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
     np.save(folder / "gas.npy", np.asarray(positions, np.float32))
-    xml = SCENE_XML.format(integrator=integrator, max_depth=max_depth, k2=K2, scale=SCALE, albedo=ALBEDO,
-                           cx=c[0], cy=c[1], cz=c[2], hx=h[0], hy=h[1], hz=h[2],
-                           env=", ".join(map(str, ENV)), sun_dir=", ".join(map(str, SUN_DIR)),
-                           sun=", ".join(map(str, SUN)))
+    xml = SCENE_XML.format(
+        integrator=integrator,
+        max_depth=max_depth,
+        k2=K2,
+        scale=SCALE,
+        albedo=ALBEDO,
+        cx=c[0],
+        cy=c[1],
+        cz=c[2],
+        hx=h[0],
+        hy=h[1],
+        hz=h[2],
+        env=", ".join(map(str, ENV)),
+        sun_dir=", ".join(map(str, SUN_DIR)),
+        sun=", ".join(map(str, SUN)),
+    )
     path = folder / "plume.xml"
     path.write_text(xml)
     return path
 
 
 # -- per-frame competitors -------------------------------------------------------------------
+
 
 class ParticleMapFrames:
     """The particle map's frames: in place when the medium has ``positions``, else rebuilt."""
@@ -213,8 +251,10 @@ def bench_case(name, n, res, spp, args, integrator):
 
     from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
-    print(f"\n[{name}] {n} particles, {res}x{res}, {spp} spp, gridvolume {args.grid_res}^3, "
-          f"{args.frames} timed frames", flush=True)
+    print(
+        f"\n[{name}] {n} particles, {res}x{res}, {spp} spp, gridvolume {args.grid_res}^3, {args.frames} timed frames",
+        flush=True,
+    )
     t0 = time.perf_counter()
     sim = plume(n)
     t_init = time.perf_counter() - t0
@@ -235,45 +275,66 @@ def bench_case(name, n, res, spp, args, integrator):
         row["voxelise"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         grid_scene = None
-        grid_scene = mi.load_dict(scene_dict(grid_medium_dict(grid, bbox, SCALE, albedo=ALBEDO),
-                                             res, spp, integrator))
+        grid_scene = mi.load_dict(scene_dict(grid_medium_dict(grid, bbox, SCALE, albedo=ALBEDO), res, spp, integrator))
         dr.sync_thread()
         row["grid_load"] = time.perf_counter() - t0
         row["voxels"] = int(grid.size)
         order = ["pm", "grid"] if f % 2 == 0 else ["grid", "pm"]
         for who in order:
-            secs, img, (comp, kernels, misses, _) = harness.render(pm.scene if who == "pm" else grid_scene,
-                                                                   spp, seed=f)
+            secs, img, (comp, kernels, misses, _) = harness.render(pm.scene if who == "pm" else grid_scene, spp, seed=f)
             row[f"render_{who}"] = secs
             row[f"compile_{who}"] = comp
             row[f"misses_{who}"] = misses
             row[f"mean_{who}"] = float(img[..., :3].mean())
         row["pm_total"] = row["step"] + row["rebuild"] + row["scene"] + row["render_pm"]
-        row["grid_total"] = (row["step"] + row["rebuild"] + row["voxelise"] + row["grid_load"]
-                             + row["render_grid"])
+        row["grid_total"] = row["step"] + row["rebuild"] + row["voxelise"] + row["grid_load"] + row["render_grid"]
         rows.append(row)
         tag = "warm-up" if f == 0 else "timed"
-        print(f"  frame {f} ({tag}): {row['particles']} particles; step {row['step']:.3f} s, map "
-              f"rebuild {row['rebuild']:.3f} s, render {row['render_pm']:.2f} s | voxelise "
-              f"{row['voxelise']:.2f} s, grid load {row['grid_load']:.3f} s, render "
-              f"{row['render_grid']:.2f} s; kernel misses (compile s) pm {row['misses_pm']} "
-              f"({row['compile_pm']:.2f}), grid {row['misses_grid']} ({row['compile_grid']:.2f})", flush=True)
+        print(
+            f"  frame {f} ({tag}): {row['particles']} particles; step {row['step']:.3f} s, map "
+            f"rebuild {row['rebuild']:.3f} s, render {row['render_pm']:.2f} s | voxelise "
+            f"{row['voxelise']:.2f} s, grid load {row['grid_load']:.3f} s, render "
+            f"{row['render_grid']:.2f} s; kernel misses (compile s) pm {row['misses_pm']} "
+            f"({row['compile_pm']:.2f}), grid {row['misses_grid']} ({row['compile_grid']:.2f})",
+            flush=True,
+        )
     timed = rows[1:]
-    med = {k: statistics.median(r[k] for r in timed) for k in
-           ("step", "rebuild", "scene", "render_pm", "voxelise", "grid_load", "render_grid",
-            "pm_total", "grid_total")}
-    return {"case": name, "particles": n, "compile_seconds_median": {
-                "pm": statistics.median(r["compile_pm"] for r in timed),
-                "grid": statistics.median(r["compile_grid"] for r in timed)},
-            "res": res, "spp": spp, "grid_res": args.grid_res,
-            "update": pm.mode, "init_seconds": t_init, "frames": rows, "median": med,
-            "rebuild_share": med["rebuild"] / med["pm_total"],
-            "grid_over_pm": med["grid_total"] / med["pm_total"],
-            "timed_kernel_misses": {"pm": sum(r["misses_pm"] for r in timed),
-                                    "grid": sum(r["misses_grid"] for r in timed)}}
+    med = {
+        k: statistics.median(r[k] for r in timed)
+        for k in (
+            "step",
+            "rebuild",
+            "scene",
+            "render_pm",
+            "voxelise",
+            "grid_load",
+            "render_grid",
+            "pm_total",
+            "grid_total",
+        )
+    }
+    return {
+        "case": name,
+        "particles": n,
+        "compile_seconds_median": {
+            "pm": statistics.median(r["compile_pm"] for r in timed),
+            "grid": statistics.median(r["compile_grid"] for r in timed),
+        },
+        "res": res,
+        "spp": spp,
+        "grid_res": args.grid_res,
+        "update": pm.mode,
+        "init_seconds": t_init,
+        "frames": rows,
+        "median": med,
+        "rebuild_share": med["rebuild"] / med["pm_total"],
+        "grid_over_pm": med["grid_total"] / med["pm_total"],
+        "timed_kernel_misses": {"pm": sum(r["misses_pm"] for r in timed), "grid": sum(r["misses_grid"] for r in timed)},
+    }
 
 
 # -- Dask ------------------------------------------------------------------------------------
+
 
 def bench_dask(args):
     import logging
@@ -283,23 +344,32 @@ def bench_dask(args):
     from pm_medium.tools import animate
 
     n, frames = args.dask_particles, args.dask_frames
-    print(f"\n[dask] {n} particles, {frames} frames at {args.dask_res}x{args.dask_res}, "
-          f"{args.dask_spp} spp: one process against a 2-worker LocalCluster", flush=True)
+    print(
+        f"\n[dask] {n} particles, {frames} frames at {args.dask_res}x{args.dask_res}, "
+        f"{args.dask_spp} spp: one process against a 2-worker LocalCluster",
+        flush=True,
+    )
     with tempfile.TemporaryDirectory(prefix="bench_animate_") as tmp:
         tmp = Path(tmp)
         sim = plume(n)
         xml = write_scene_xml(tmp, sim.state.positions_f32(), args.integrator, args.max_depth)
         sim_file = tmp / "sim.json"
         sim_file.write_text(json.dumps({**plume_settings(n), "initial_ages": "uniform"}))
-        kw = {"defines": {"res": str(args.dask_res), "spp": str(args.dask_spp)}, "sim": sim_file,
-              "variant": args.variant, "progress": False, "preview": False}
+        kw = {
+            "defines": {"res": str(args.dask_res), "spp": str(args.dask_spp)},
+            "sim": sim_file,
+            "variant": args.variant,
+            "progress": False,
+            "preview": False,
+        }
         animate.animate(xml, tmp / "warmup", 1, DT, workers=0, **kw)  # fills the kernel cache
         t0 = time.perf_counter()
         r_local = animate.animate(xml, tmp / "local", frames, DT, workers=0, **kw)
         t_local = time.perf_counter() - t0
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.WARNING)
+        cluster = LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.WARNING
+        )
         client = Client(cluster)
         t_start = time.perf_counter() - t0
         try:
@@ -311,16 +381,30 @@ def bench_dask(args):
             cluster.close()
         same = all(np.array_equal(_exr(tmp / "local", f), _exr(tmp / "dask", f)) for f in range(frames))
         steady = {"local": _steady(tmp / "local", 1), "dask": _steady(tmp / "dask", 2)}
-    print(f"  one process {t_local:.1f} s ({t_local / frames:.2f} s/frame), 2 workers {t_dask:.1f} s "
-          f"({t_dask / frames:.2f} s/frame; cluster start {t_start:.1f} s apart): speed-up "
-          f"{t_local / t_dask:.2f}x; once warm {steady['local']:.2f} against "
-          f"{steady['dask']:.2f} s/frame: {steady['local'] / steady['dask']:.2f}x; frames identical: "
-          f"{same}", flush=True)
-    return {"particles": n, "frames": frames, "res": args.dask_res, "spp": args.dask_spp,
-            "update": r_local.mode, "local_seconds": t_local, "dask_seconds": t_dask,
-            "cluster_start_seconds": t_start, "speedup": t_local / t_dask, "identical_frames": same,
-            "steady_seconds_per_frame": steady, "steady_speedup": steady["local"] / steady["dask"],
-            "local_frame_timings": r_local.timings, "dask_frame_timings": r_dask.timings}
+    print(
+        f"  one process {t_local:.1f} s ({t_local / frames:.2f} s/frame), 2 workers {t_dask:.1f} s "
+        f"({t_dask / frames:.2f} s/frame; cluster start {t_start:.1f} s apart): speed-up "
+        f"{t_local / t_dask:.2f}x; once warm {steady['local']:.2f} against "
+        f"{steady['dask']:.2f} s/frame: {steady['local'] / steady['dask']:.2f}x; frames identical: "
+        f"{same}",
+        flush=True,
+    )
+    return {
+        "particles": n,
+        "frames": frames,
+        "res": args.dask_res,
+        "spp": args.dask_spp,
+        "update": r_local.mode,
+        "local_seconds": t_local,
+        "dask_seconds": t_dask,
+        "cluster_start_seconds": t_start,
+        "speedup": t_local / t_dask,
+        "identical_frames": same,
+        "steady_seconds_per_frame": steady,
+        "steady_speedup": steady["local"] / steady["dask"],
+        "local_frame_timings": r_local.timings,
+        "dask_frame_timings": r_dask.timings,
+    }
 
 
 def _steady(folder: Path, workers: int) -> float:
@@ -333,44 +417,82 @@ def _steady(folder: Path, workers: int) -> float:
 
 def _exr(folder: Path, f: int):
     from pm_medium.tools.exr import read_exr
+
     return read_exr(folder / f"frame_{f:05d}.exr")[0]
 
 
 # -- report ----------------------------------------------------------------------------------
 
+
 def targets(cases):
     out = []
     for c in cases:
         share = c["rebuild_share"]
-        out.append(harness.target("map rebuild under 5% of the frame", share < TARGET_REBUILD_SHARE,
-                                  f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of "
-                                  f"{c['median']['pm_total']:.2f} s)", scene=c["case"], value=share))
+        out.append(
+            harness.target(
+                "map rebuild under 5% of the frame",
+                share < TARGET_REBUILD_SHARE,
+                f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of {c['median']['pm_total']:.2f} s)",
+                scene=c["case"],
+                value=share,
+            )
+        )
         if c["particles"] >= 1_000_000:
             r = c["median"]["rebuild"]
-            out.append(harness.target("map rebuild at 1M under 1 s", r < TARGET_REBUILD_1M,
-                                      f"{r:.3f} s", scene=c["case"], value=r))
+            out.append(
+                harness.target(
+                    "map rebuild at 1M under 1 s", r < TARGET_REBUILD_1M, f"{r:.3f} s", scene=c["case"], value=r
+                )
+            )
     return out
 
 
 def summary(cases, dask):
-    cols = [("case", -6), ("particles", 9), ("update", -10), ("step", 7), ("rebuild", 8),
-            ("render", 7), ("PM frame", 9), ("voxelise", 9), ("grid load", 9), ("render", 7),
-            ("grid frame", 10), ("grid/PM", 8), ("rebuild %", 9)]
+    cols = [
+        ("case", -6),
+        ("particles", 9),
+        ("update", -10),
+        ("step", 7),
+        ("rebuild", 8),
+        ("render", 7),
+        ("PM frame", 9),
+        ("voxelise", 9),
+        ("grid load", 9),
+        ("render", 7),
+        ("grid frame", 10),
+        ("grid/PM", 8),
+        ("rebuild %", 9),
+    ]
     rows = []
     for c in cases:
         m = c["median"]
-        rows.append([c["case"], str(c["particles"]), "in place" if "in place" in c["update"] else "rebuilt",
-                     f"{m['step']:.3f}", f"{m['rebuild'] + m['scene']:.3f}", f"{m['render_pm']:.2f}",
-                     f"{m['pm_total']:.2f}", f"{m['voxelise']:.2f}", f"{m['grid_load']:.3f}",
-                     f"{m['render_grid']:.2f}", f"{m['grid_total']:.2f}", f"{c['grid_over_pm']:.2f}x",
-                     f"{100 * c['rebuild_share']:.1f}"])
-    text = harness.table(cols, rows) + ("\n(seconds, median per timed frame; the grid's frame includes "
-                                        "the step and the map build it voxelises from)")
+        rows.append(
+            [
+                c["case"],
+                str(c["particles"]),
+                "in place" if "in place" in c["update"] else "rebuilt",
+                f"{m['step']:.3f}",
+                f"{m['rebuild'] + m['scene']:.3f}",
+                f"{m['render_pm']:.2f}",
+                f"{m['pm_total']:.2f}",
+                f"{m['voxelise']:.2f}",
+                f"{m['grid_load']:.3f}",
+                f"{m['render_grid']:.2f}",
+                f"{m['grid_total']:.2f}",
+                f"{c['grid_over_pm']:.2f}x",
+                f"{100 * c['rebuild_share']:.1f}",
+            ]
+        )
+    text = harness.table(cols, rows) + (
+        "\n(seconds, median per timed frame; the grid's frame includes the step and the map build it voxelises from)"
+    )
     if dask:
-        text += (f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
-                 f"{dask['local_seconds']:.1f} s, 2-worker LocalCluster {dask['dask_seconds']:.1f} s: "
-                 f"{dask['speedup']:.2f}x (cluster start {dask['cluster_start_seconds']:.1f} s apart); once each "
-                 f"renderer is warm {dask['steady_speedup']:.2f}x")
+        text += (
+            f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
+            f"{dask['local_seconds']:.1f} s, 2-worker LocalCluster {dask['dask_seconds']:.1f} s: "
+            f"{dask['speedup']:.2f}x (cluster start {dask['cluster_start_seconds']:.1f} s apart); once each "
+            f"renderer is warm {dask['steady_speedup']:.2f}x"
+        )
     return text
 
 
@@ -378,21 +500,36 @@ def plot(cases, dask, info, path: Path):
     plt = harness.pyplot()
     panels = len(cases) + (1 if dask else 0)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
-    colours = {"step": "#999999", "rebuild": "#1f77b4", "scene": "#aec7e8", "render": "#2ca02c",
-               "voxelise": "#d62728", "grid load": "#ff9896"}
+    colours = {
+        "step": "#999999",
+        "rebuild": "#1f77b4",
+        "scene": "#aec7e8",
+        "render": "#2ca02c",
+        "voxelise": "#d62728",
+        "grid load": "#ff9896",
+    }
     for ax, c in zip(axes[0], cases):
         m = c["median"]
-        stacks = {"particle map": [("step", m["step"]), ("rebuild", m["rebuild"]), ("scene", m["scene"]),
-                                   ("render", m["render_pm"])],
-                  f"grid {c['grid_res']}^3": [("step", m["step"]), ("rebuild", m["rebuild"]),
-                                              ("voxelise", m["voxelise"]), ("grid load", m["grid_load"]),
-                                              ("render", m["render_grid"])]}
+        stacks = {
+            "particle map": [
+                ("step", m["step"]),
+                ("rebuild", m["rebuild"]),
+                ("scene", m["scene"]),
+                ("render", m["render_pm"]),
+            ],
+            f"grid {c['grid_res']}^3": [
+                ("step", m["step"]),
+                ("rebuild", m["rebuild"]),
+                ("voxelise", m["voxelise"]),
+                ("grid load", m["grid_load"]),
+                ("render", m["render_grid"]),
+            ],
+        }
         seen = set()
         for x, parts in enumerate(stacks.values()):
             bottom = 0.0
             for part, v in parts:
-                ax.bar(x, v, 0.6, bottom=bottom, color=colours[part],
-                       label=None if part in seen else part)
+                ax.bar(x, v, 0.6, bottom=bottom, color=colours[part], label=None if part in seen else part)
                 seen.add(part)
                 bottom += v
             ax.text(x, bottom, f"{bottom:.2f} s", ha="center", va="bottom", fontsize=8)
@@ -408,16 +545,19 @@ def plot(cases, dask, info, path: Path):
         ax.set_xticks([0, 1], ["one process", "2 Dask workers"])
         ax.set_ylabel("seconds per frame (wall)")
         ax.set_title(f"pm-animate, {dask['particles']:,} particles: {dask['speedup']:.2f}x", fontsize=9)
-    fig.suptitle("Per frame: particle map rebuilt vs gridvolume re-voxelised; Dask\n"
-                 + harness.describe(info, chart=True), fontsize=9)
+    fig.suptitle(
+        "Per frame: particle map rebuilt vs gridvolume re-voxelised; Dask\n" + harness.describe(info, chart=True),
+        fontsize=9,
+    )
     fig.tight_layout()
     harness.save_figure(fig, path, dpi=110)
 
 
 def main(argv=None):
     ap = harness.arg_parser(__doc__)
-    ap.add_argument("--quick", action="store_true",
-                    help="a smoke run: 20k and 100k particles, 32x32, 2 spp, 32^3 grid, 2 frames")
+    ap.add_argument(
+        "--quick", action="store_true", help="a smoke run: 20k and 100k particles, 32x32, 2 spp, 32^3 grid, 2 frames"
+    )
     ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 3)")
     ap.add_argument("--grid-res", type=int, default=None, help="gridvolume resolution (default 128)")
     ap.add_argument("--res", type=int, default=None, help="100k case: image size (default 256)")
@@ -448,8 +588,10 @@ def main(argv=None):
     print(harness.describe(info), flush=True)
     integrator = {"type": args.integrator, "max_depth": int(args.max_depth)}
     t_run = time.perf_counter()
-    sizes = {"100k": (20_000 if q else 100_000, args.res, args.spp),
-             "1M": (100_000 if q else 1_000_000, args.res_1m, args.spp_1m)}
+    sizes = {
+        "100k": (20_000 if q else 100_000, args.res, args.spp),
+        "1M": (100_000 if q else 1_000_000, args.res_1m, args.spp_1m),
+    }
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
     dask = None if args.no_dask else bench_dask(args)
@@ -457,13 +599,24 @@ def main(argv=None):
     print("\n" + summary(cases, dask))
     harness.print_targets(tg)
     out_json, out_png = args.out / "bench_animate.json", args.out / "bench_animate.png"
-    harness.write_json(out_json, {"benchmark": "bench_animate", "command": harness.command_line(argv),
-                                  "quick": q, "machine": info, "settings": vars(args) | {"out": str(args.out)},
-                                  "dynamics": plume_settings(0), "cases": cases, "dask": dask,
-                                  "targets": tg})
+    harness.write_json(
+        out_json,
+        {
+            "benchmark": "bench_animate",
+            "command": harness.command_line(argv),
+            "quick": q,
+            "machine": info,
+            "settings": vars(args) | {"out": str(args.out)},
+            "dynamics": plume_settings(0),
+            "cases": cases,
+            "dask": dask,
+            "targets": tg,
+        },
+    )
     plot(cases, dask, info, out_png)
-    harness.finish(time.perf_counter() - t_run, [out_json, out_png],
-                   [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]])
+    harness.finish(
+        time.perf_counter() - t_run, [out_json, out_png], [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]]
+    )
     return 0
 
 

@@ -77,6 +77,7 @@ Usage::
 64; output under CACHE/quick/ (its docs in CACHE/quick/docs unless --out is given). An
 interrupted run (Ctrl-C) writes no docs: rerun the same command to resume.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -101,9 +102,9 @@ CLOSEUP_FOV = 9.0
 
 @dataclass
 class Case:
-    scene: str                      # file under scenes/
+    scene: str  # file under scenes/
     defines: dict = field(default_factory=dict)
-    target: str = ""                # the close-up's look-at target (world units)
+    target: str = ""  # the close-up's look-at target (world units)
     what: str = ""
 
 
@@ -112,13 +113,15 @@ class Case:
 #: smoke trail where it breaks up, the right '9' of EG 99, the steam plume's middle).
 CASES = {
     "spiral": Case("spiral.xml", {}, "-0.405,0.221,-0.426", "20k particles, k2 = 30"),
-    "smoke_k100": Case("smoke_trails.xml", {"k2": "100"}, "-0.021,0.618,0.305",
-                       "100k particles, k2 = 100"),
-    "smoke_k30": Case("smoke_trails.xml", {"k2": "30"}, "-0.021,0.618,0.305",
-                      "100k particles, k2 = 30"),
+    "smoke_k100": Case("smoke_trails.xml", {"k2": "100"}, "-0.021,0.618,0.305", "100k particles, k2 = 100"),
+    "smoke_k30": Case("smoke_trails.xml", {"k2": "30"}, "-0.021,0.618,0.305", "100k particles, k2 = 30"),
     "eg99": Case("eg99.xml", {}, "0.696,-0.022,0.004", "8200 particles, k2 = 30"),
-    "steam_cup": Case("steam_cup.xml", {}, "-0.085,0.98,0.024",
-                      "60k particles, k2 = 80; cup, table, glass marble (homogeneous medium)"),
+    "steam_cup": Case(
+        "steam_cup.xml",
+        {},
+        "-0.085,0.98,0.024",
+        "60k particles, k2 = 80; cup, table, glass marble (homogeneous medium)",
+    ),
 }
 FRAMINGS = ("usual", "closeup")
 INTEGRATORS = {
@@ -126,15 +129,24 @@ INTEGRATORS = {
     "lowalbedo_beer": "lowalbedo:attenuation=beer",
     "pmvolpath": "pmvolpath:max_depth=16",
 }
-INTEGRATOR_LABEL = {"volpath": "volpath (multiple scattering)",
-                    "lowalbedo_beer": "lowalbedo beer (single scattering)",
-                    "pmvolpath": "pmvolpath (multiple scattering)"}
+INTEGRATOR_LABEL = {
+    "volpath": "volpath (multiple scattering)",
+    "lowalbedo_beer": "lowalbedo beer (single scattering)",
+    "pmvolpath": "pmvolpath (multiple scattering)",
+}
 #: What pm-compare writes per call into its output folder (the rest, grids/ runs/ reference/,
 #: is keyed by settings and shared).
 REPORT_FILES = ("results.json", "chart.png", "reference.exr", "reference.png", "images", "diff")
 FULL = {"res": 64, "spp_list": "4,16,64", "reference_spp": 256, "resolutions": "32,64,128"}
-QUICK = {"res": 32, "spp_list": "2,8", "reference_spp": 32, "resolutions": "32,64",
-         "cases": ["spiral"], "framings": ["closeup"], "integrators": ["pmvolpath"]}
+QUICK = {
+    "res": 32,
+    "spp_list": "2,8",
+    "reference_spp": 32,
+    "resolutions": "32,64",
+    "cases": ["spiral"],
+    "framings": ["closeup"],
+    "integrators": ["pmvolpath"],
+}
 
 
 def short(method: str) -> str:
@@ -142,6 +154,7 @@ def short(method: str) -> str:
 
 
 # -- running pm-compare ------------------------------------------------------------------------
+
 
 @contextlib.contextmanager
 def _lowalbedo_grids_allowed(spec: str):
@@ -153,6 +166,7 @@ def _lowalbedo_grids_allowed(spec: str):
     integrator is an instance of. Not applied for the sigmoid mode, which sees no grid."""
     from pm_medium.integrators import lowalbedo
     from pm_medium.tools import compare
+
     refuses = "renders only particlemap media" in inspect.getsource(compare._main)
     if not (refuses and spec.startswith("lowalbedo") and "attenuation=beer" in spec):
         yield False
@@ -186,27 +200,47 @@ class _Tee(io.TextIOBase):
 def run_cell(cfg, case_name, framing, integ, verbose) -> dict:
     """One pm-compare run (resuming what is cached); returns its results.json with our extras."""
     from pm_medium.tools import compare
+
     case = CASES[case_name]
     defines = {**case.defines, "res": str(cfg["res"])}
     if framing == "closeup":
         defines.update(fov=f"{CLOSEUP_FOV:g}", target=case.target)
     shared = cfg["cache"] / case_name / framing
     report = shared / integ
-    argv = [str(harness.SCENES / case.scene), "-o", str(shared), "-m", cfg["variant"], "-q",
-            "--integrator", INTEGRATORS[integ], "--resolutions", cfg["resolutions"],
-            "--spp-list", cfg["spp_list"], "--reference-spp", str(cfg["reference_spp"]),
-            "--metric", "relmse"]
+    argv = [
+        str(harness.SCENES / case.scene),
+        "-o",
+        str(shared),
+        "-m",
+        cfg["variant"],
+        "-q",
+        "--integrator",
+        INTEGRATORS[integ],
+        "--resolutions",
+        cfg["resolutions"],
+        "--spp-list",
+        cfg["spp_list"],
+        "--reference-spp",
+        str(cfg["reference_spp"]),
+        "--metric",
+        "relmse",
+    ]
     for k, v in defines.items():
         argv += ["-D", f"{k}={v}"]
     shared.mkdir(parents=True, exist_ok=True)
     for name in REPORT_FILES:  # never read another integrator's report
         p = shared / name
         shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
-    cell = {"case": case_name, "framing": framing, "integrator": integ,
-            "integrator_spec": INTEGRATORS[integ], "scene": f"scenes/{case.scene}",
-            "defines": defines, "output": _rel(report),
-            "pm_compare": "pm-compare " + " ".join(_rel(a) if a.startswith("/") else a
-                                                   for a in argv)}
+    cell = {
+        "case": case_name,
+        "framing": framing,
+        "integrator": integ,
+        "integrator_spec": INTEGRATORS[integ],
+        "scene": f"scenes/{case.scene}",
+        "defines": defines,
+        "output": _rel(report),
+        "pm_compare": "pm-compare " + " ".join(_rel(a) if a.startswith("/") else a for a in argv),
+    }
     log = io.StringIO()
     t0 = time.perf_counter()
     with _lowalbedo_grids_allowed(INTEGRATORS[integ]) as patched:
@@ -247,6 +281,7 @@ def run_cell(cfg, case_name, framing, integ, verbose) -> dict:
 
 # -- what we keep from a results.json ------------------------------------------------------------
 
+
 def _rel(p) -> str:
     p = Path(p)
     try:
@@ -280,6 +315,7 @@ def _camera_origin(scene_file: Path) -> np.ndarray:
 
 def digest(cell: dict, res: dict) -> dict:
     from pm_medium.tools import compare
+
     methods = res["methods"]
     configs = res["configurations"]
     kept = []
@@ -288,12 +324,19 @@ def digest(cell: dict, res: dict) -> dict:
         met["flip"] = {k: v for k, v in (met.get("flip") or {}).items() if k != "parameters"}
         rel = met["relmse"]
         z = (rel["bias"] / rel["bias_se"]) if rel.get("bias_se") else None
-        kept.append({"method": c["method"], "spp": c["spp"],
-                     "render_seconds": c["render_seconds"],
-                     "render_seconds_seeds": c["render_seconds_seeds"],
-                     "setup_seconds": c["setup_seconds"], "total_seconds": c["total_seconds"],
-                     "metrics": met, "bias_below_noise": c["bias_below_noise"],
-                     "relmse_bias_z": z})
+        kept.append(
+            {
+                "method": c["method"],
+                "spp": c["spp"],
+                "render_seconds": c["render_seconds"],
+                "render_seconds_seeds": c["render_seconds_seeds"],
+                "setup_seconds": c["setup_seconds"],
+                "total_seconds": c["total_seconds"],
+                "metrics": met,
+                "bias_below_noise": c["bias_below_noise"],
+                "relmse_bias_z": z,
+            }
+        )
     # Voxels against the pixel footprint at the close-up target (or the scene's look-at point).
     scene_file = harness.ROOT / cell["scene"]
     origin = _camera_origin(scene_file)
@@ -302,8 +345,10 @@ def digest(cell: dict, res: dict) -> dict:
         m = re.search(r'<default\s+name="target"\s+value="([^"]+)"', scene_file.read_text())
         tgt = m.group(1)
     target = np.array([float(v) for v in re.split(r"[,\s]+", tgt.strip())])
-    fov = float(cell["defines"].get("fov") or re.search(
-        r'<default\s+name="fov"\s+value="([^"]+)"', scene_file.read_text()).group(1))
+    fov = float(
+        cell["defines"].get("fov")
+        or re.search(r'<default\s+name="fov"\s+value="([^"]+)"', scene_file.read_text()).group(1)
+    )
     dist = float(np.linalg.norm(target - origin))
     footprint = 2 * dist * math.tan(math.radians(fov) / 2) / float(cell["defines"]["res"])
     voxel = {}
@@ -314,23 +359,29 @@ def digest(cell: dict, res: dict) -> dict:
             if box:
                 ext = np.subtract(box[1], box[0])
                 voxel[name] = float(np.max(ext / np.asarray(m["resolution"], float)))
-    cell.update({
-        "film": res["film"], "spp_list": res["spp_list"], "resolutions": res["resolutions"],
-        "seeds": res["seeds"], "reference": res["reference"],
-        "camera": {"origin": origin.tolist(), "target": target.tolist(), "fov_degrees": fov,
-                   "distance": dist},
-        "pixel_footprint": footprint,
-        "voxel_size": voxel, "voxel_over_pixel": {k: v / footprint for k, v in voxel.items()},
-        "methods": {k: {kk: (_rel(vv) if kk == "scene" else vv) for kk, vv in m.items()}
-                    for k, m in methods.items()},
-        "configurations": kept,
-        "readings": {"render": compare.readings(configs, methods, "relmse", "render"),
-                     "total": res["readings"]},
-    })
+    cell.update(
+        {
+            "film": res["film"],
+            "spp_list": res["spp_list"],
+            "resolutions": res["resolutions"],
+            "seeds": res["seeds"],
+            "reference": res["reference"],
+            "camera": {"origin": origin.tolist(), "target": target.tolist(), "fov_degrees": fov, "distance": dist},
+            "pixel_footprint": footprint,
+            "voxel_size": voxel,
+            "voxel_over_pixel": {k: v / footprint for k, v in voxel.items()},
+            "methods": {
+                k: {kk: (_rel(vv) if kk == "scene" else vv) for kk, vv in m.items()} for k, m in methods.items()
+            },
+            "configurations": kept,
+            "readings": {"render": compare.readings(configs, methods, "relmse", "render"), "total": res["readings"]},
+        }
+    )
     cell["summary"] = summarise(cell)
     # pm-compare's equal-time / equal-error rows are in the summary (with the model's figures)
-    cell["readings"] = {tk: {k: v for k, v in r.items() if k not in ("equal_time", "equal_error")}
-                        for tk, r in cell["readings"].items()}
+    cell["readings"] = {
+        tk: {k: v for k, v in r.items() if k not in ("equal_time", "equal_error")} for tk, r in cell["readings"].items()
+    }
     return cell
 
 
@@ -387,41 +438,50 @@ def summarise(cell: dict) -> dict:
     for tk, r in cell["readings"].items():
         rows = []
         for row in r["equal_time"]:
-            model = {g: _model_error(by[g], row["seconds"], tk)
-                     for g, v in row["grids"].items() if v is None}
-            cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items()
-                     if v is not None}
-            rows.append({"spp": row["spp"], "seconds": row["seconds"], "map_relmse": row[PM],
-                         "grids_relmse": row["grids"], "grids_relmse_model": model,
-                         "most_accurate": row["most_accurate"],
-                         "most_accurate_model": min(cands, key=cands.get) if cands else None,
-                         "model_used": bool(model)})
+            model = {g: _model_error(by[g], row["seconds"], tk) for g, v in row["grids"].items() if v is None}
+            cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
+            rows.append(
+                {
+                    "spp": row["spp"],
+                    "seconds": row["seconds"],
+                    "map_relmse": row[PM],
+                    "grids_relmse": row["grids"],
+                    "grids_relmse_model": model,
+                    "most_accurate": row["most_accurate"],
+                    "most_accurate_model": min(cands, key=cands.get) if cands else None,
+                    "model_used": bool(model),
+                }
+            )
         out[f"equal_time_{tk}"] = rows
         rows = []
         for row in r["equal_error"]:
-            model = {g: _model_time(by[g], row["relmse"], tk)
-                     for g, v in row["grids"].items() if v is None}
-            cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items()
-                     if v is not None}
-            rows.append({"spp": row["spp"], "map_relmse": row["relmse"], "map_seconds": row[PM],
-                         "grids_seconds": row["grids"], "grids_seconds_model": model,
-                         "fastest": row["fastest"],
-                         "fastest_model": min(cands, key=cands.get) if cands else None,
-                         "model_used": bool(model)})
+            model = {g: _model_time(by[g], row["relmse"], tk) for g, v in row["grids"].items() if v is None}
+            cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
+            rows.append(
+                {
+                    "spp": row["spp"],
+                    "map_relmse": row["relmse"],
+                    "map_seconds": row[PM],
+                    "grids_seconds": row["grids"],
+                    "grids_seconds_model": model,
+                    "fastest": row["fastest"],
+                    "fastest_model": min(cands, key=cands.get) if cands else None,
+                    "model_used": bool(model),
+                }
+            )
         out[f"equal_error_{tk}"] = rows
-        out[f"pareto_front_{tk}"] = [f"{short(p['method'])}@{p['spp']}"
-                                     for p in r["pareto_front"]]
+        out[f"pareto_front_{tk}"] = [f"{short(p['method'])}@{p['spp']}" for p in r["pareto_front"]]
     within = cell["readings"]["render"]["coarsest_grid_within_noise"]
     out["coarsest_grid_within_noise"] = within
     top = str(max(int(s) for s in within)) if within else None
     out["grid_needed"] = within.get(top) if top else None
     out["grid_needed_at_spp"] = int(top) if top else None
-    grids = sorted((m for m in cell["methods"] if m != PM),
-                   key=lambda m: cell["methods"][m]["resolution_arg"])
+    grids = sorted((m for m in cell["methods"] if m != PM), key=lambda m: cell["methods"][m]["resolution_arg"])
     # relMSE bias z-scores at the highest spp: a grid's (significant above 2), the map's (a
     # check of the reference: about 0).
-    out["relmse_bias_z_at_top_spp"] = {c["method"]: c["relmse_bias_z"]
-                                       for c in cell["configurations"] if str(c["spp"]) == top}
+    out["relmse_bias_z_at_top_spp"] = {
+        c["method"]: c["relmse_bias_z"] for c in cell["configurations"] if str(c["spp"]) == top
+    }
     z = out["relmse_bias_z_at_top_spp"]
     out["grid_unbiased"] = next((g for g in grids if z.get(g) is not None and z[g] < 2), None)
     out["memory_bytes"] = {m: cell["methods"][m]["memory_bytes"] for m in [PM, *grids]}
@@ -430,9 +490,9 @@ def summarise(cell: dict) -> dict:
 
 # -- report ----------------------------------------------------------------------------------------
 
+
 def _winners(rows, key) -> str:
-    return ",".join((short(r[key]) if r[key] else "-") + ("*" if r["model_used"] else "")
-                    for r in rows)
+    return ",".join((short(r[key]) if r[key] else "-") + ("*" if r["model_used"] else "") for r in rows)
 
 
 def summary_rows(cells) -> tuple[list, list]:
@@ -445,20 +505,30 @@ def summary_rows(cells) -> tuple[list, list]:
         spps = ",".join(str(r["spp"]) for r in s["equal_time_render"])
         order = sorted(c["voxel_over_pixel"], key=lambda m: c["methods"][m]["resolution_arg"])
         vpp = "/".join(f"{c['voxel_over_pixel'][m]:.1f}" for m in order)
-        within = ",".join(short(g) if g else "none"
-                          for g in s["coarsest_grid_within_noise"].values())
+        within = ",".join(short(g) if g else "none" for g in s["coarsest_grid_within_noise"].values())
         need = s["grid_needed"]
         mem = s["memory_bytes"]
         need_txt = short(need) if need else (f">{short(order[-1])}" if order else "-")
         mem_txt = f"{_size(mem[PM])} vs {_size(mem[need]) if need else '-'}"
         unb = s["grid_unbiased"]
         unb_txt = short(unb) if unb else (f">{short(order[-1])}" if order else "-")
-        rows.append([c["case"], c["framing"], c["integrator"], spps, vpp,
-                     _winners(s["equal_time_render"], "most_accurate_model"),
-                     _winners(s["equal_error_render"], "fastest_model"),
-                     _winners(s["equal_time_total"], "most_accurate_model"),
-                     _winners(s["equal_error_total"], "fastest_model"), within, need_txt,
-                     unb_txt, mem_txt])
+        rows.append(
+            [
+                c["case"],
+                c["framing"],
+                c["integrator"],
+                spps,
+                vpp,
+                _winners(s["equal_time_render"], "most_accurate_model"),
+                _winners(s["equal_error_render"], "fastest_model"),
+                _winners(s["equal_time_total"], "most_accurate_model"),
+                _winners(s["equal_error_total"], "fastest_model"),
+                within,
+                need_txt,
+                unb_txt,
+                mem_txt,
+            ]
+        )
         where = f"{c['case']} {c['framing']} {c['integrator']}"
         for tk in ("render", "total"):
             line = grid_wins(s, tk)
@@ -478,9 +548,11 @@ def grid_wins(s: dict, tk: str) -> str:
         v = r["grids_relmse"].get(g)
         star = "" if v is not None else "*"
         v = v if v is not None else r["grids_relmse_model"][g]
-        parts.append(f"at equal time a grid is more accurate at {','.join(str(x['spp']) for x in et)}"
-                     f" spp of the map (at {r['spp']}: {short(g)}{star} relMSE {v:.3g} vs the "
-                     f"map's {r['map_relmse']:.3g}, {r['map_relmse'] / v:.2f}x lower)")
+        parts.append(
+            f"at equal time a grid is more accurate at {','.join(str(x['spp']) for x in et)}"
+            f" spp of the map (at {r['spp']}: {short(g)}{star} relMSE {v:.3g} vs the "
+            f"map's {r['map_relmse']:.3g}, {r['map_relmse'] / v:.2f}x lower)"
+        )
     ee = [r for r in s[f"equal_error_{tk}"] if r["fastest_model"] not in (PM, None)]
     if ee:
         r = ee[-1]
@@ -489,10 +561,11 @@ def grid_wins(s: dict, tk: str) -> str:
         star = "" if v is not None else "*"
         v = v if v is not None else r["grids_seconds_model"][g]
         ratio = r["map_seconds"] / v
-        parts.append(f"at equal error a grid is faster at {','.join(str(x['spp']) for x in ee)}"
-                     f" spp of the map (at {r['spp']}: {short(g)}{star} {v:.3g} s vs the map's "
-                     f"{r['map_seconds']:.3g} s, {ratio:.2f}x"
-                     + (", within 10%: a tie" if ratio < 1.1 else "") + ")")
+        parts.append(
+            f"at equal error a grid is faster at {','.join(str(x['spp']) for x in ee)}"
+            f" spp of the map (at {r['spp']}: {short(g)}{star} {v:.3g} s vs the map's "
+            f"{r['map_seconds']:.3g} s, {ratio:.2f}x" + (", within 10%: a tie" if ratio < 1.1 else "") + ")"
+        )
     return "; ".join(parts)
 
 
@@ -510,10 +583,21 @@ def _size(n) -> str:
     return f"{int(n)} B"
 
 
-SUMMARY_COLUMNS = [("case", -10), ("framing", -7), ("integrator", -14), ("map spp", -8),
-                   ("vox/px", -13), ("eqT rend", -12), ("eqE rend", -12), ("eqT total", -12),
-                   ("eqE total", -12), ("within noise", -15), ("needs", -6), ("z<2", -6),
-                   ("memory map vs grid", -20)]
+SUMMARY_COLUMNS = [
+    ("case", -10),
+    ("framing", -7),
+    ("integrator", -14),
+    ("map spp", -8),
+    ("vox/px", -13),
+    ("eqT rend", -12),
+    ("eqE rend", -12),
+    ("eqT total", -12),
+    ("eqE total", -12),
+    ("within noise", -15),
+    ("needs", -6),
+    ("z<2", -6),
+    ("memory map vs grid", -20),
+]
 SUMMARY_LEGEND = (
     "map spp: the particle map's spp of each reading; vox/px: grid voxel size over the pixel "
     "footprint at the gas, per resolution; eqT: the most accurate method at the time of the map "
@@ -524,15 +608,18 @@ SUMMARY_LEGEND = (
     "grid whose relMSE bias is below its noise, per spp; needs: that at the highest spp; z<2: the "
     "coarsest grid whose relMSE bias is not significant at the highest spp (bias / its standard "
     "error below 2); memory: "
-    "the map (tree + bound grid + tables) against that grid.")
+    "the map (tree + bound grid + tables) against that grid."
+)
 
 
 # -- charts ----------------------------------------------------------------------------------------
+
 
 def _log_axis(axis, values) -> None:
     """Log ticks that do not overlap: 1-2-5 labels, plain numbers where the data span less than
     a decade."""
     from matplotlib import ticker
+
     vals = [v for v in values if v and v > 0]
     axis.set_minor_formatter(ticker.NullFormatter())
     if vals and max(vals) / min(vals) < 10:
@@ -545,59 +632,68 @@ def _log_axis(axis, values) -> None:
 
 def chart_case(path: Path, case_name: str, cells, info, settings) -> None:
     from pm_medium.tools.compare import pareto
+
     plt = harness.pyplot()
     framings = [f for f in FRAMINGS if any(c["framing"] == f for c in cells)]
     integs = [i for i in INTEGRATORS if any(c["integrator"] == i for c in cells)]
-    fig, axes = plt.subplots(len(framings), len(integs), squeeze=False,
-                             figsize=(max(6.0, 3.4 * len(integs) + 0.4),
-                                      2.9 * len(framings) + 1.3))
+    fig, axes = plt.subplots(
+        len(framings),
+        len(integs),
+        squeeze=False,
+        figsize=(max(6.0, 3.4 * len(integs) + 0.4), 2.9 * len(framings) + 1.3),
+    )
     cmap = plt.get_cmap("viridis")
     handles = {}
     for i, fr in enumerate(framings):
         for j, integ in enumerate(integs):
             ax = axes[i][j]
-            cell = next((c for c in cells if c["framing"] == fr and c["integrator"] == integ),
-                        None)
+            cell = next((c for c in cells if c["framing"] == fr and c["integrator"] == integ), None)
             title = f"{fr}, {INTEGRATOR_LABEL[integ]}"
             if cell is None or cell.get("status") != "ok":
                 ax.set_title(title, fontsize=7.5)
-                ax.text(0.5, 0.5, "not run" if cell is None else "failed", ha="center",
-                        transform=ax.transAxes)
+                ax.text(0.5, 0.5, "not run" if cell is None else "failed", ha="center", transform=ax.transAxes)
                 continue
             methods = cell["methods"]
-            grids = sorted((m for m in methods if m != PM),
-                           key=lambda m: methods[m]["resolution_arg"])
-            vpp = "/".join(f"{cell['voxel_over_pixel'][g]:.1f}" for g in grids
-                           if g in cell["voxel_over_pixel"])
+            grids = sorted((m for m in methods if m != PM), key=lambda m: methods[m]["resolution_arg"])
+            vpp = "/".join(f"{cell['voxel_over_pixel'][g]:.1f}" for g in grids if g in cell["voxel_over_pixel"])
             ax.set_title(f"{title}\nvoxel / pixel footprint {vpp}", fontsize=7.5)
             pts, floors = [], []
             for k, m in enumerate([PM, *grids]):
-                cs = sorted((c for c in cell["configurations"] if c["method"] == m),
-                            key=lambda c: c["spp"])
+                cs = sorted((c for c in cell["configurations"] if c["method"] == m), key=lambda c: c["spp"])
                 xs = [c["render_seconds"] for c in cs]
                 ys = [max(c["metrics"]["relmse"]["value"] or 0, 1e-12) for c in cs]
                 col = "C3" if m == PM else cmap(0.1 + 0.75 * (k - 1) / max(1, len(grids) - 1))
-                lab = ("particle map" if m == PM else
-                       f"grid {methods[m]['resolution_arg']} "
-                       f"({methods[m]['resolution_label']})")
-                (h,) = ax.plot(xs, ys, marker="o" if m == PM else "s", ms=3.5,
-                               lw=1.6 if m == PM else 1.1, color=col, label=lab)
+                lab = (
+                    "particle map"
+                    if m == PM
+                    else f"grid {methods[m]['resolution_arg']} ({methods[m]['resolution_label']})"
+                )
+                (h,) = ax.plot(
+                    xs, ys, marker="o" if m == PM else "s", ms=3.5, lw=1.6 if m == PM else 1.1, color=col, label=lab
+                )
                 handles.setdefault(lab, h)
                 if m == PM:
                     for x, y, c in zip(xs, ys, cs):
-                        ax.annotate(str(c["spp"]), (x, y), textcoords="offset points",
-                                    xytext=(3, 2), fontsize=6, color=col)
+                        ax.annotate(
+                            str(c["spp"]), (x, y), textcoords="offset points", xytext=(3, 2), fontsize=6, color=col
+                        )
                 top = cs[-1] if cs else None  # a grid's significant bias: its error floor
-                if m != PM and top and (top["relmse_bias_z"] or 0) > 2 and \
-                        top["metrics"]["relmse"]["bias"] > 0:
+                if m != PM and top and (top["relmse_bias_z"] or 0) > 2 and top["metrics"]["relmse"]["bias"] > 0:
                     h = ax.axhline(top["metrics"]["relmse"]["bias"], color=col, ls=":", lw=1)
                     handles.setdefault("a grid's significant relMSE bias (its floor)", h)
                     floors.append(top["metrics"]["relmse"]["bias"])
                 pts += list(zip(xs, ys))
             front = pareto(pts)
             if front:
-                h = ax.scatter([pts[q][0] for q in front], [pts[q][1] for q in front], s=55,
-                               facecolors="none", edgecolors="k", lw=0.9, zorder=5)
+                h = ax.scatter(
+                    [pts[q][0] for q in front],
+                    [pts[q][1] for q in front],
+                    s=55,
+                    facecolors="none",
+                    edgecolors="k",
+                    lw=0.9,
+                    zorder=5,
+                )
                 handles.setdefault("Pareto front (render time)", h)
             ax.set_xscale("log")
             ax.set_yscale("log")
@@ -610,12 +706,20 @@ def chart_case(path: Path, case_name: str, cells, info, settings) -> None:
             if j == 0:
                 ax.set_ylabel("relMSE of one render", fontsize=7)
     res = settings["res"]
-    fig.suptitle(f"{case_name} ({CASES[case_name].what}): particle map against gridvolume; "
-                 f"{res}x{res}, spp {settings['spp_list']}, reference: particle map at "
-                 f"{settings['reference_spp']} spp\n{harness.describe(info, chart=True)}",
-                 fontsize=7.5)
-    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center",
-               ncol=min(4, len(handles)), fontsize=6.5, frameon=False)
+    fig.suptitle(
+        f"{case_name} ({CASES[case_name].what}): particle map against gridvolume; "
+        f"{res}x{res}, spp {settings['spp_list']}, reference: particle map at "
+        f"{settings['reference_spp']} spp\n{harness.describe(info, chart=True)}",
+        fontsize=7.5,
+    )
+    fig.legend(
+        list(handles.values()),
+        list(handles.keys()),
+        loc="lower center",
+        ncol=min(4, len(handles)),
+        fontsize=6.5,
+        frameon=False,
+    )
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     harness.save_figure(fig, path, dpi=80)
 
@@ -626,52 +730,73 @@ def memory_table(cells) -> list:
         if c.get("status") != "ok" or c["case"] in out:
             continue
         pm = c["methods"][PM]
-        grids = {m: {"resolution": v["resolution"], "resolution_arg": v["resolution_arg"],
-                     "bytes": v["memory_bytes"], "cube_bytes": 4 * v["resolution_arg"] ** 3,
-                     "voxelize_seconds": v["voxelize_seconds"], "load_seconds": v["load_seconds"]}
-                 for m, v in c["methods"].items() if m != PM}
-        out[c["case"]] = {"case": c["case"], "particles": pm["particles"],
-                          "map_bytes": pm["memory_bytes"], "tree_bytes": pm["particle_map_bytes"],
-                          "bound_grid_and_tables_bytes": pm["density_bytes"],
-                          "map_load_seconds": pm["load_seconds"],
-                          "break_even_resolution": (pm["memory_bytes"] / 4) ** (1 / 3),
-                          "grids": grids}
+        grids = {
+            m: {
+                "resolution": v["resolution"],
+                "resolution_arg": v["resolution_arg"],
+                "bytes": v["memory_bytes"],
+                "cube_bytes": 4 * v["resolution_arg"] ** 3,
+                "voxelize_seconds": v["voxelize_seconds"],
+                "load_seconds": v["load_seconds"],
+            }
+            for m, v in c["methods"].items()
+            if m != PM
+        }
+        out[c["case"]] = {
+            "case": c["case"],
+            "particles": pm["particles"],
+            "map_bytes": pm["memory_bytes"],
+            "tree_bytes": pm["particle_map_bytes"],
+            "bound_grid_and_tables_bytes": pm["density_bytes"],
+            "map_load_seconds": pm["load_seconds"],
+            "break_even_resolution": (pm["memory_bytes"] / 4) ** (1 / 3),
+            "grids": grids,
+        }
     return list(out.values())
 
 
 def chart_memory(path: Path, mem, info) -> None:
     from matplotlib import ticker
+
     plt = harness.pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.9), gridspec_kw={"width_ratios": [3, 2]})
     r = np.geomspace(16, 512, 60)
-    a.plot(r, 4 * r ** 3, "k-", lw=1.2, label="grid: resolution$^3$ x 4 bytes")
+    a.plot(r, 4 * r**3, "k-", lw=1.2, label="grid: resolution$^3$ x 4 bytes")
     for k, m in enumerate(mem):
         col = f"C{k}"
-        a.axhline(m["map_bytes"], color=col, ls="--", lw=1,
-                  label=f"{m['case']} map, {m['particles']:,} particles: "
-                        f"{_size(m['map_bytes'])} = a {m['break_even_resolution']:.0f}$^3$ grid")
+        a.axhline(
+            m["map_bytes"],
+            color=col,
+            ls="--",
+            lw=1,
+            label=f"{m['case']} map, {m['particles']:,} particles: "
+            f"{_size(m['map_bytes'])} = a {m['break_even_resolution']:.0f}$^3$ grid",
+        )
         gs = sorted(m["grids"].values(), key=lambda g: g["resolution_arg"])
         a.plot([g["resolution_arg"] for g in gs], [g["bytes"] for g in gs], "s", color=col, ms=4)
     a.set_xscale("log", base=2)
     a.set_yscale("log")
     a.xaxis.set_major_formatter(ticker.ScalarFormatter())
-    a.yaxis.set_major_locator(ticker.FixedLocator([16.0 ** k for k in range(2, 9)]))
+    a.yaxis.set_major_locator(ticker.FixedLocator([16.0**k for k in range(2, 9)]))
     a.yaxis.set_minor_locator(ticker.NullLocator())
     a.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: _size(v)))
     a.set_xlabel("grid resolution (cells along the longest axis)", fontsize=8)
     a.set_ylabel("memory", fontsize=8)
-    a.set_title("memory against resolution (squares: the voxelised grids, box aspect "
-                "included)", fontsize=8)
+    a.set_title("memory against resolution (squares: the voxelised grids, box aspect included)", fontsize=8)
     a.grid(True, which="both", alpha=0.2)
     a.tick_params(labelsize=7)
     a.legend(fontsize=6, loc="lower right")
-    mib = 2.0 ** 20
+    mib = 2.0**20
     for k, m in enumerate(mem):
         b.bar(k, m["tree_bytes"] / mib, color=f"C{k}", alpha=0.5)
-        b.bar(k, m["bound_grid_and_tables_bytes"] / mib, bottom=m["tree_bytes"] / mib,
-              color=f"C{k}")
-        b.annotate(f"{m['map_bytes'] / m['particles']:.0f} B/particle",
-                   (k, m["map_bytes"] / mib), ha="center", va="bottom", fontsize=6)
+        b.bar(k, m["bound_grid_and_tables_bytes"] / mib, bottom=m["tree_bytes"] / mib, color=f"C{k}")
+        b.annotate(
+            f"{m['map_bytes'] / m['particles']:.0f} B/particle",
+            (k, m["map_bytes"] / mib),
+            ha="center",
+            va="bottom",
+            fontsize=6,
+        )
     b.set_xticks(range(len(mem)))
     b.set_xticklabels([f"{m['case']}\n{m['particles']:,}" for m in mem], fontsize=6.5)
     b.set_ylabel("MiB", fontsize=8)
@@ -695,10 +820,13 @@ def _rounded(x, digits: int = 4):
 
 def _dumps(x, indent: int = 0) -> str:
     """JSON with a container of scalars on one line, others one item per line."""
+
     def flat(v):
         return not isinstance(v, (dict, list)) or (
-            all(not isinstance(w, (dict, list)) for w in (v.values() if isinstance(v, dict)
-                                                           else v)) and len(json.dumps(v)) < 160)
+            all(not isinstance(w, (dict, list)) for w in (v.values() if isinstance(v, dict) else v))
+            and len(json.dumps(v)) < 160
+        )
+
     if flat(x):
         return json.dumps(x)
     pad, inner = " " * indent, " " * (indent + 1)
@@ -716,11 +844,15 @@ def write_json(path: Path, obj) -> None:
 
 # -- main ------------------------------------------------------------------------------------------
 
+
 def main(argv=None) -> int:
     ap = harness.arg_parser(__doc__)
     ap.set_defaults(out=None)
-    ap.add_argument("--quick", action="store_true", help="one scene, framing and integrator, "
-                    "32x32, spp 2,8 (a smoke run; its docs go under CACHE/quick/docs)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="one scene, framing and integrator, 32x32, spp 2,8 (a smoke run; its docs go under CACHE/quick/docs)",
+    )
     ap.add_argument("--res", type=int, default=None, help="image width = height (default 64)")
     ap.add_argument("--spp-list", default=None, help="default 4,16,64")
     ap.add_argument("--reference-spp", type=int, default=None, help="default 256")
@@ -733,10 +865,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FULL
     cache = args.cache / "quick" if args.quick else args.cache
-    cfg = {"res": args.res or base["res"], "spp_list": args.spp_list or base["spp_list"],
-           "reference_spp": args.reference_spp or base["reference_spp"],
-           "resolutions": args.resolutions or base["resolutions"],
-           "variant": args.variant, "cache": cache}
+    cfg = {
+        "res": args.res or base["res"],
+        "spp_list": args.spp_list or base["spp_list"],
+        "reference_spp": args.reference_spp or base["reference_spp"],
+        "resolutions": args.resolutions or base["resolutions"],
+        "variant": args.variant,
+        "cache": cache,
+    }
     cases = args.cases or base.get("cases") or list(CASES)
     framings = args.framings or base.get("framings") or list(FRAMINGS)
     integs = args.integrators or base.get("integrators") or list(INTEGRATORS)
@@ -744,14 +880,16 @@ def main(argv=None) -> int:
 
     harness.setup(args.variant)
     import drjit as dr
+
     dr.set_flag(dr.JitFlag.KernelHistory, False)  # harness turns it on; nothing here reads it
-    info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "matplotlib",
-                                               "flip-evaluator"))
+    info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "matplotlib", "flip-evaluator"))
     plan = [(c, f, i) for c in cases for f in framings for i in integs]
-    print(f"bench_compare: {len(plan)} pm-compare runs ({len(cases)} cases x {len(framings)} "
-          f"framings x {len(integs)} integrators), {cfg['res']}x{cfg['res']}, spp "
-          f"{cfg['spp_list']}, grids {cfg['resolutions']}, reference {cfg['reference_spp']} spp; "
-          f"cache {_rel(cache)}")
+    print(
+        f"bench_compare: {len(plan)} pm-compare runs ({len(cases)} cases x {len(framings)} "
+        f"framings x {len(integs)} integrators), {cfg['res']}x{cfg['res']}, spp "
+        f"{cfg['spp_list']}, grids {cfg['resolutions']}, reference {cfg['reference_spp']} spp; "
+        f"cache {_rel(cache)}"
+    )
     t_start = time.perf_counter()
     cells = []
     interrupted = False
@@ -765,9 +903,12 @@ def main(argv=None) -> int:
         cells.append(cell)
         done = time.perf_counter() - t_start
         eta = done / (n + 1) * (len(plan) - n - 1)
-        print(f"[{n + 1}/{len(plan)}] {c} {f} {i}: {cell['status'][:70]} "
-              f"({cell['wall_seconds']:.0f} s; elapsed {done / 60:.1f} min, "
-              f"about {eta / 60:.1f} min left)", flush=True)
+        print(
+            f"[{n + 1}/{len(plan)}] {c} {f} {i}: {cell['status'][:70]} "
+            f"({cell['wall_seconds']:.0f} s; elapsed {done / 60:.1f} min, "
+            f"about {eta / 60:.1f} min left)",
+            flush=True,
+        )
     runtime = time.perf_counter() - t_start
     if interrupted:  # keep the docs of the last whole run
         return 130
@@ -776,45 +917,72 @@ def main(argv=None) -> int:
     mem = memory_table(cells)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.items()}
     settings["cache"] = _rel(cache)
-    settings.update(quick=args.quick, cases={k: CASES[k].__dict__ for k in cases},
-                    framings={"usual": "the scene's camera",
-                              "closeup": f"the scene's camera origin, fov {CLOSEUP_FOV:g} "
-                                         "degrees, aimed at the case's target"},
-                    integrators={k: INTEGRATORS[k] for k in integs}, metric="relmse",
-                    time_axes={"render": "render seconds, the faster of the two seeds",
-                               "total": "pm-compare's total: map load (+ voxelise + grid scene "
-                                        "load) + render"})
+    settings.update(
+        quick=args.quick,
+        cases={k: CASES[k].__dict__ for k in cases},
+        framings={
+            "usual": "the scene's camera",
+            "closeup": f"the scene's camera origin, fov {CLOSEUP_FOV:g} degrees, aimed at the case's target",
+        },
+        integrators={k: INTEGRATORS[k] for k in integs},
+        metric="relmse",
+        time_axes={
+            "render": "render seconds, the faster of the two seeds",
+            "total": "pm-compare's total: map load (+ voxelise + grid scene load) + render",
+        },
+    )
     print()
     print(harness.table(SUMMARY_COLUMNS, rows))
     print(SUMMARY_LEGEND)
     print("\nMemory (particle map: tree + bound grid + tables; grid: cells x 4 bytes):")
     for m in mem:
-        gs = ", ".join(f"{g} {_size(v['bytes'])}" for g, v in sorted(
-            m["grids"].items(), key=lambda kv: kv[1]["resolution_arg"]))
-        print(f"  {m['case']:<10} {m['particles']:>7,} particles: map {_size(m['map_bytes'])} "
-              f"(tree {_size(m['tree_bytes'])}), equal to a {m['break_even_resolution']:.0f}^3 "
-              f"grid; {gs}")
-    checks = [f"{c['case']} {c['framing']} {c['integrator']}: the map's own relMSE bias "
-              f"z = {z:.1f} at the top spp (expected ~0: check the reference)"
-              for c in cells if c.get("status") == "ok"
-              for m, z in c["summary"]["relmse_bias_z_at_top_spp"].items()
-              if m == PM and z is not None and z > 3]
+        gs = ", ".join(
+            f"{g} {_size(v['bytes'])}" for g, v in sorted(m["grids"].items(), key=lambda kv: kv[1]["resolution_arg"])
+        )
+        print(
+            f"  {m['case']:<10} {m['particles']:>7,} particles: map {_size(m['map_bytes'])} "
+            f"(tree {_size(m['tree_bytes'])}), equal to a {m['break_even_resolution']:.0f}^3 "
+            f"grid; {gs}"
+        )
+    checks = [
+        f"{c['case']} {c['framing']} {c['integrator']}: the map's own relMSE bias "
+        f"z = {z:.1f} at the top spp (expected ~0: check the reference)"
+        for c in cells
+        if c.get("status") == "ok"
+        for m, z in c["summary"]["relmse_bias_z_at_top_spp"].items()
+        if m == PM and z is not None and z > 3
+    ]
     for line in checks:
         print("warning: " + line)
     if wins:
-        print(f"\nGRID WINS ({len(wins)} of {2 * len(cells)} cell x time-axis readings; '*': "
-              "from the noise/bias model):")
+        print(
+            f"\nGRID WINS ({len(wins)} of {2 * len(cells)} cell x time-axis readings; '*': from the noise/bias model):"
+        )
         for w in wins:
             print("  " + w)
     else:
-        print("\nThe grid wins nowhere: at every measured point the particle map is the more "
-              "accurate at equal time and the faster at equal error.")
+        print(
+            "\nThe grid wins nowhere: at every measured point the particle map is the more "
+            "accurate at equal time and the faster at equal error."
+        )
 
-    result = {"benchmark": "bench_compare", "command": harness.command_line(argv),
-              "machine": info, "settings": settings, "runtime_seconds": runtime,
-              "interrupted": interrupted, "cells": cells, "memory": mem,
-              "summary": {"columns": [t for t, _ in SUMMARY_COLUMNS], "rows": rows,
-                          "legend": SUMMARY_LEGEND, "grid_wins": wins, "warnings": checks}}
+    result = {
+        "benchmark": "bench_compare",
+        "command": harness.command_line(argv),
+        "machine": info,
+        "settings": settings,
+        "runtime_seconds": runtime,
+        "interrupted": interrupted,
+        "cells": cells,
+        "memory": mem,
+        "summary": {
+            "columns": [t for t, _ in SUMMARY_COLUMNS],
+            "rows": rows,
+            "legend": SUMMARY_LEGEND,
+            "grid_wins": wins,
+            "warnings": checks,
+        },
+    }
     paths = [out_dir / "bench_compare.json"]
     write_json(paths[0], result)
     for case_name in cases:

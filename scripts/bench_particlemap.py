@@ -21,6 +21,7 @@ Usage::
 
     python scripts/bench_particlemap.py [--variant llvm_ad_rgb] [--repeats 3] [--quick]
 """
+
 from __future__ import annotations
 
 import itertools
@@ -52,6 +53,7 @@ def speedups(seconds: dict) -> dict:
 
 # -- data ------------------------------------------------------------------------------------
 
+
 def uniform(n, rng):
     return rng.random((n, 3), dtype=np.float32)
 
@@ -66,6 +68,7 @@ def padded_box_queries(points, m, rng, pad=0.1):
 def to_point3f(a):
     import drjit as dr
     import mitsuba as mi
+
     p = mi.Point3f(*(np.ascontiguousarray(a[:, d], dtype=np.float32) for d in range(3)))
     dr.eval(p)
     return p
@@ -84,6 +87,7 @@ def agree_kth(ours, ref):
 
 # -- cases -----------------------------------------------------------------------------------
 
+
 def case_build(n, rng, repeats):
     import drjit as dr
     from pykdtree.kdtree import KDTree
@@ -101,19 +105,26 @@ def case_build(n, rng, repeats):
         internal.append(pm.build_seconds)
         return pm
 
-    secs, res = best_of({OURS: ours, CK: lambda: cKDTree(p64),
-                                  PK: lambda: KDTree(p, leafsize=16)}, repeats)
+    secs, res = best_of({OURS: ours, CK: lambda: cKDTree(p64), PK: lambda: KDTree(p, leafsize=16)}, repeats)
     pm = res[OURS]
-    return {"case": f"build N={n:,}", "kind": "build", "n": n, "seconds": secs,
-            "throughput": {k: n / v for k, v in secs.items()}, "throughput_unit": "points/s",
-            "speedup": speedups(secs), "ours_build_seconds_internal_min": min(internal),
-            "ours_bytes_per_particle": pm.nbytes / n, "agree": True}
+    return {
+        "case": f"build N={n:,}",
+        "kind": "build",
+        "n": n,
+        "seconds": secs,
+        "throughput": {k: n / v for k, v in secs.items()},
+        "throughput_unit": "points/s",
+        "speedup": speedups(secs),
+        "ours_build_seconds_internal_min": min(internal),
+        "ours_bytes_per_particle": pm.nbytes / n,
+        "agree": True,
+    }
 
 
 def knn_cases(name, points, queries, ks, bounded_too, repeats):
     """kNN cases for one particle set; yields a closure per (k, bound) so tqdm can show them."""
     for k in ks:
-        for bound in ([math.inf, MAX_RADIUS] if bounded_too else [math.inf]):
+        for bound in [math.inf, MAX_RADIUS] if bounded_too else [math.inf]:
             yield (lambda k=k, bound=bound: case_knn(name, points, queries, k, bound, repeats))
 
 
@@ -138,13 +149,15 @@ def case_knn(name, points, queries, k, bound, repeats):
         dr.sync_thread()
         return dn, dk
 
-    secs, res = best_of({
-        OURS: ours,
-        CK: lambda: ck.query(q64, k, workers=-1, distance_upper_bound=ub)[0],
-        # squared distances skip pykdtree's sqrt pass (its fastest setting); rooted below, untimed
-        PK: lambda: pk.query(q32, k, distance_upper_bound=None if math.isinf(bound) else bound,
-                             sqr_dists=True)[0],
-    }, repeats)
+    secs, res = best_of(
+        {
+            OURS: ours,
+            CK: lambda: ck.query(q64, k, workers=-1, distance_upper_bound=ub)[0],
+            # squared distances skip pykdtree's sqrt pass (its fastest setting); rooted below, untimed
+            PK: lambda: pk.query(q32, k, distance_upper_bound=None if math.isinf(bound) else bound, sqr_dists=True)[0],
+        },
+        repeats,
+    )
     dn, dk = res[OURS]
     ref = res[CK]
     ok, nbad = agree_kth(np.asarray(dk), ref[:, -1])
@@ -153,12 +166,24 @@ def case_knn(name, points, queries, k, bound, repeats):
     ok_pk, _ = agree_kth(pk_kth, ref[:, -1])
     m = len(q32)
     label = f"kNN k={k} {name}" + ("" if math.isinf(bound) else f" r<{bound:.3f}")
-    return {"case": label, "kind": "knn", "set": name, "n": len(points), "queries": m, "k": k,
-            "max_radius": None if math.isinf(bound) else bound, "seconds": secs,
-            "throughput": {n_: m / v for n_, v in secs.items()}, "throughput_unit": "queries/s",
-            "speedup": speedups(secs), "agree": ok, "mismatches": nbad,
-            "agree_nearest": ok_near, "agree_pykdtree_vs_cKDTree": ok_pk,
-            "frac_kth_inf": float(np.mean(np.isinf(ref[:, -1])))}
+    return {
+        "case": label,
+        "kind": "knn",
+        "set": name,
+        "n": len(points),
+        "queries": m,
+        "k": k,
+        "max_radius": None if math.isinf(bound) else bound,
+        "seconds": secs,
+        "throughput": {n_: m / v for n_, v in secs.items()},
+        "throughput_unit": "queries/s",
+        "speedup": speedups(secs),
+        "agree": ok,
+        "mismatches": nbad,
+        "agree_nearest": ok_near,
+        "agree_pykdtree_vs_cKDTree": ok_pk,
+        "frac_kth_inf": float(np.mean(np.isinf(ref[:, -1]))),
+    }
 
 
 def make_rays(points, m, rng):
@@ -202,7 +227,7 @@ def scipy_cylinder_counts(ck, points64, o, d, t_max, radius, chunk=250, check_ra
     out = np.zeros((len(radii), len(o)), np.int64)
     o64, d64 = o.astype(np.float64), d.astype(np.float64)
     for s in range(0, len(o), chunk):
-        oo, dd = o64[s:s + chunk], d64[s:s + chunk]
+        oo, dd = o64[s : s + chunk], d64[s : s + chunk]
         samples = (oo[:, None, :] + ts[None, :, None] * dd[:, None, :]).reshape(-1, 3)
         hits = ck.query_ball_point(samples, rb, workers=-1, return_sorted=False)
         lens = np.fromiter(map(len, hits), np.int64, len(hits))
@@ -215,7 +240,7 @@ def scipy_cylinder_counts(ck, points64, o, d, t_max, radius, chunk=250, check_ra
         perp2 = np.einsum("ij,ij->i", v, v) - t * t
         in_t = (t >= 0.0) & (t <= t_max)
         for j, r in enumerate(radii):
-            out[j, s:s + chunk] = np.bincount(ray[in_t & (perp2 < r * r)], minlength=len(oo))
+            out[j, s : s + chunk] = np.bincount(ray[in_t & (perp2 < r * r)], minlength=len(oo))
     return out[0] if check_radii is None else out
 
 
@@ -239,9 +264,7 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
         dr.sync_thread()
         return c
 
-    secs, res = best_of({
-        OURS: ours,
-        CK: lambda: scipy_cylinder_counts(ck, p64, ob, db, t_max, CYL_RADIUS)}, repeats)
+    secs, res = best_of({OURS: ours, CK: lambda: scipy_cylinder_counts(ck, p64, ob, db, t_max, CYL_RADIUS)}, repeats)
     counts = np.asarray(res[OURS]).astype(np.int64)
     # Ours works in float32, the references in float64: a particle within float32 rounding of
     # the cylinder's surface may flip. So ours must lie between the exact counts for radii
@@ -256,18 +279,30 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
     ok_timed_base = bool(np.array_equal(res[CK], base3[1]))
     t_ck_scaled = secs[CK] / m_base * m  # per-ray time of the subset, scaled to all rays
     seconds = {OURS: secs[OURS], CK: t_ck_scaled, PK: None}
-    return {"case": f"cylinder {name}", "kind": "cylinder", "set": name, "n": len(points),
-            "rays": m, "baseline_rays": m_base, "brute_rays": m_brute, "radius": CYL_RADIUS,
-            "t_max": t_max, "seconds": seconds, "cKDTree_subset_seconds": secs[CK],
-            "throughput": {OURS: m / secs[OURS], CK: m_base / secs[CK], PK: None},
-            "throughput_unit": "rays/s", "speedup": {"vs_cKDTree": t_ck_scaled / secs[OURS]},
-            "agree": ok_brute and ok_base and ok_base_exact_vs_brute and ok_timed_base,
-            "agree_brute_force": ok_brute, "agree_scipy_baseline": ok_base,
-            "agree_baseline_vs_brute_exact": ok_base_exact_vs_brute and ok_timed_base,
-            "agree_tolerance_rel_radius": CYL_EPS,
-            "rays_not_exactly_equal_brute": int(np.count_nonzero(cb != brute[1])),
-            "rays_not_exactly_equal_baseline": int(np.count_nonzero(cs != base3[1])),
-            "mean_count": float(counts.mean())}
+    return {
+        "case": f"cylinder {name}",
+        "kind": "cylinder",
+        "set": name,
+        "n": len(points),
+        "rays": m,
+        "baseline_rays": m_base,
+        "brute_rays": m_brute,
+        "radius": CYL_RADIUS,
+        "t_max": t_max,
+        "seconds": seconds,
+        "cKDTree_subset_seconds": secs[CK],
+        "throughput": {OURS: m / secs[OURS], CK: m_base / secs[CK], PK: None},
+        "throughput_unit": "rays/s",
+        "speedup": {"vs_cKDTree": t_ck_scaled / secs[OURS]},
+        "agree": ok_brute and ok_base and ok_base_exact_vs_brute and ok_timed_base,
+        "agree_brute_force": ok_brute,
+        "agree_scipy_baseline": ok_base,
+        "agree_baseline_vs_brute_exact": ok_base_exact_vs_brute and ok_timed_base,
+        "agree_tolerance_rel_radius": CYL_EPS,
+        "rays_not_exactly_equal_brute": int(np.count_nonzero(cb != brute[1])),
+        "rays_not_exactly_equal_baseline": int(np.count_nonzero(cs != base3[1])),
+        "mean_count": float(counts.mean()),
+    }
 
 
 # -- report ----------------------------------------------------------------------------------
@@ -284,12 +319,30 @@ def fmt_x(v):
 
 
 def summary_table(cases):
-    cols = [("case", -30), ("ours s", 9), ("cKDTree s", 10), ("pykdtree s", 10),
-            ("vs cKDTree", 11), ("vs pykdtree", 12), (" agree", 0)]
-    return harness.table(cols, [
-        [c["case"], fmt_s(c["seconds"][OURS]), fmt_s(c["seconds"][CK]), fmt_s(c["seconds"].get(PK)),
-         fmt_x(c["speedup"].get("vs_cKDTree")), fmt_x(c["speedup"].get("vs_pykdtree")),
-         " yes" if c["agree"] else " NO"] for c in cases])
+    cols = [
+        ("case", -30),
+        ("ours s", 9),
+        ("cKDTree s", 10),
+        ("pykdtree s", 10),
+        ("vs cKDTree", 11),
+        ("vs pykdtree", 12),
+        (" agree", 0),
+    ]
+    return harness.table(
+        cols,
+        [
+            [
+                c["case"],
+                fmt_s(c["seconds"][OURS]),
+                fmt_s(c["seconds"][CK]),
+                fmt_s(c["seconds"].get(PK)),
+                fmt_x(c["speedup"].get("vs_cKDTree")),
+                fmt_x(c["speedup"].get("vs_pykdtree")),
+                " yes" if c["agree"] else " NO",
+            ]
+            for c in cases
+        ],
+    )
 
 
 def targets(cases, n_big):
@@ -307,17 +360,26 @@ def targets(cases, n_big):
         out.append(harness.target("kNN k=8 uniform >= 3x cKDTree", x >= 3.0, f"{x:.2f}x"))
     if clu:
         xs = {c["case"]: c["speedup"]["vs_cKDTree"] for c in clu}
-        out.append(harness.target("kNN k=8 clustered >= 5x cKDTree (every clustered k=8 case)",
-                                  min(xs.values()) >= 5.0, each(xs)))
+        out.append(
+            harness.target(
+                "kNN k=8 clustered >= 5x cKDTree (every clustered k=8 case)", min(xs.values()) >= 5.0, each(xs)
+            )
+        )
     if uni + clu:
         xs = {c["case"]: c["speedup"]["vs_pykdtree"] for c in uni + clu}
-        out.append(harness.target("kNN k=8 ahead of pykdtree (uniform and clustered)",
-                                  min(xs.values()) > 1.0, each(xs)))
+        out.append(
+            harness.target("kNN k=8 ahead of pykdtree (uniform and clustered)", min(xs.values()) > 1.0, each(xs))
+        )
     if build:
         s = build[0]["seconds"]
         ratio = s[OURS] / s[CK]
-        out.append(harness.target(f"build N={n_big:,} within 1.5x of cKDTree build", ratio <= 1.5,
-                                  f"ours {s[OURS]:.3f} s / cKDTree {s[CK]:.3f} s = {ratio:.2f}x the time"))
+        out.append(
+            harness.target(
+                f"build N={n_big:,} within 1.5x of cKDTree build",
+                ratio <= 1.5,
+                f"ours {s[OURS]:.3f} s / cKDTree {s[CK]:.3f} s = {ratio:.2f}x the time",
+            )
+        )
     return out
 
 
@@ -332,22 +394,41 @@ def plot(cases, info, path, quick):
         return c["seconds"][CK] / c["seconds"][PK] if c["seconds"].get(PK) else None
 
     ax = fig.add_subplot(gs[0, :])
-    xs = harness.grouped_bars(ax, [("ours (ParticleMap)", [c["speedup"]["vs_cKDTree"] for c in q], "tab:blue"),
-                                   ("pykdtree", [pk_x(c) for c in q], "tab:orange")], 0.38, "{:.1f}")
+    xs = harness.grouped_bars(
+        ax,
+        [
+            ("ours (ParticleMap)", [c["speedup"]["vs_cKDTree"] for c in q], "tab:blue"),
+            ("pykdtree", [pk_x(c) for c in q], "tab:orange"),
+        ],
+        0.38,
+        "{:.1f}",
+    )
     ax.axhline(1.0, color="k", lw=1, ls="--", label="cKDTree (1x)")
     ax.set_yscale("log")
-    ax.set_xticks(xs, [c["case"].replace(" r<", "\nr<") + ("" if c["agree"] else "\n(DISAGREE)")
-                       for c in q], rotation=30, ha="right", fontsize=9)
+    ax.set_xticks(
+        xs,
+        [c["case"].replace(" r<", "\nr<") + ("" if c["agree"] else "\n(DISAGREE)") for c in q],
+        rotation=30,
+        ha="right",
+        fontsize=9,
+    )
     ax.set_ylabel("speed-up over cKDTree  (t_cKDTree / t)")
-    ax.set_title("Queries: speed-up over scipy cKDTree (cylinder: vs. ball-query baseline; "
-                 "no pykdtree equivalent)", fontsize=11)
+    ax.set_title(
+        "Queries: speed-up over scipy cKDTree (cylinder: vs. ball-query baseline; no pykdtree equivalent)", fontsize=11
+    )
     ax.legend(loc="upper left", fontsize=9)
     ax.grid(axis="y", which="both", alpha=0.3)
 
     ax2 = fig.add_subplot(gs[1, 0])
-    xb = harness.grouped_bars(ax2, [(n, [c["seconds"][n] for c in b], col) for n, col in
-                                    ((OURS, "tab:blue"), (CK, "tab:green"), (PK, "tab:orange"))],
-                              0.27, "{:.3g}")
+    xb = harness.grouped_bars(
+        ax2,
+        [
+            (n, [c["seconds"][n] for c in b], col)
+            for n, col in ((OURS, "tab:blue"), (CK, "tab:green"), (PK, "tab:orange"))
+        ],
+        0.27,
+        "{:.3g}",
+    )
     ax2.set_yscale("log")
     ax2.set_xticks(xb, [f"N={c['n']:,}" for c in b])
     ax2.set_ylabel("build time (s, best of repeats)")
@@ -365,17 +446,22 @@ def plot(cases, info, path, quick):
         ax3.set_ylim(0.5 * min(bx + px + [1 / 1.5]), 12 * max(bx + px + [1.0]))  # room for legend
     ax3.set_xticks(xb, [f"N={c['n']:,}" for c in b])
     ax3.set_ylabel("build speed-up over cKDTree")
-    ax3.set_title(f"Build speed-up; ours uses {b[0]['ours_bytes_per_particle']:.0f} B/particle"
-                  if b else "Build", fontsize=11)
+    ax3.set_title(
+        f"Build speed-up; ours uses {b[0]['ours_bytes_per_particle']:.0f} B/particle" if b else "Build", fontsize=11
+    )
     ax3.legend(fontsize=9, ncol=2, loc="upper left")
     ax3.grid(axis="y", which="both", alpha=0.3)
 
-    fig.suptitle(f"pm_medium ParticleMap vs cKDTree vs pykdtree{'  [QUICK, sizes /10]' if quick else ''}\n"
-                 f"{harness.describe(info, PACKAGES, chart=True)}; best of {info['repeats']}", fontsize=11)
+    fig.suptitle(
+        f"pm_medium ParticleMap vs cKDTree vs pykdtree{'  [QUICK, sizes /10]' if quick else ''}\n"
+        f"{harness.describe(info, PACKAGES, chart=True)}; best of {info['repeats']}",
+        fontsize=11,
+    )
     harness.save_figure(fig, path, dpi=110)
 
 
 # -- main ------------------------------------------------------------------------------------
+
 
 def main(argv=None):
     ap = harness.arg_parser(__doc__)
@@ -390,8 +476,10 @@ def main(argv=None):
     builds = [10_000 // s, 100_000 // s, 1_000_000 // s]
     m_q = 1_000_000 // s
     rng = np.random.default_rng(SEED)
-    sets = {"spiral": make_particles.spiral(20_000 // s, np.random.default_rng([1999, 0])),
-            "plume": make_particles.smoke_trails(100_000 // s, np.random.default_rng([1999, 1]))}
+    sets = {
+        "spiral": make_particles.spiral(20_000 // s, np.random.default_rng([1999, 0])),
+        "plume": make_particles.smoke_trails(100_000 // s, np.random.default_rng([1999, 1])),
+    }
     uni_p, uni_q = uniform(1_000_000 // s, rng), uniform(m_q, rng)
 
     jobs = [lambda n=n: case_build(n, rng, args.repeats) for n in builds]
@@ -400,35 +488,55 @@ def main(argv=None):
         qs = padded_box_queries(pts, m_q, rng)
         jobs += list(knn_cases(name, pts, qs, (8, 32), True, args.repeats))
     for name, pts in sets.items():
-        jobs.append(lambda name=name, pts=pts: case_cylinder(
-            name, pts, 100_000 // s, 2_000 // s, 200 // s, rng, args.repeats))
+        jobs.append(
+            lambda name=name, pts=pts: case_cylinder(name, pts, 100_000 // s, 2_000 // s, 200 // s, rng, args.repeats)
+        )
 
     cases = []
     for job in tqdm(jobs, desc="cases", unit="case"):
         c = job()
         cases.append(c)
         if not c["agree"]:
-            tqdm.write("!" * 78 + f"\n!!! DISAGREEMENT in {c['case']}: "
-                       + json.dumps({k: v for k, v in c.items() if k.startswith(("agree", "mism", "rays_not"))})
-                       + "\n" + "!" * 78)
+            tqdm.write(
+                "!" * 78
+                + f"\n!!! DISAGREEMENT in {c['case']}: "
+                + json.dumps({k: v for k, v in c.items() if k.startswith(("agree", "mism", "rays_not"))})
+                + "\n"
+                + "!" * 78
+            )
 
     info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "scipy", "pykdtree"))
     info["repeats"] = args.repeats
     tg = targets(cases, builds[-1])
     runtime = time.perf_counter() - t_start
     paths = args.out / "bench_particlemap.json", args.out / "bench_particlemap.png"
-    harness.write_json(paths[0], {
-        "machine": info, "quick": args.quick, "max_radius": MAX_RADIUS, "k2": K2,
-        "cylinder_radius": CYL_RADIUS, "rtol": RTOL, "runtime_seconds": runtime,
-        "notes": ["speed-up = t_competitor / t_ours (>1: ours faster)",
-                  ("ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
-                  "dr.sync_thread; returns only d_nearest, d_kth (no indices)"),
-                  ("cKDTree: float64 data/queries (converted outside timing), workers=-1; "
-                  "returns k distances and indices"),
-                  "pykdtree: float32 data/queries, leafsize=16, sqr_dists=True; OpenMP",
-                  ("cylinder cKDTree: query_ball_point baseline on a ray subset, seconds "
-                  "scaled to all rays")],
-        "cases": cases, "targets": tg})
+    harness.write_json(
+        paths[0],
+        {
+            "machine": info,
+            "quick": args.quick,
+            "max_radius": MAX_RADIUS,
+            "k2": K2,
+            "cylinder_radius": CYL_RADIUS,
+            "rtol": RTOL,
+            "runtime_seconds": runtime,
+            "notes": [
+                "speed-up = t_competitor / t_ours (>1: ours faster)",
+                (
+                    "ours: queries pre-uploaded as mi.Point3f; timed region includes dr.eval and "
+                    "dr.sync_thread; returns only d_nearest, d_kth (no indices)"
+                ),
+                (
+                    "cKDTree: float64 data/queries (converted outside timing), workers=-1; "
+                    "returns k distances and indices"
+                ),
+                "pykdtree: float32 data/queries, leafsize=16, sqr_dists=True; OpenMP",
+                ("cylinder cKDTree: query_ball_point baseline on a ray subset, seconds scaled to all rays"),
+            ],
+            "cases": cases,
+            "targets": tg,
+        },
+    )
     plot(cases, info, paths[1], args.quick)
 
     print(f"\n{harness.describe(info, PACKAGES)}{'  [QUICK]' if args.quick else ''}")

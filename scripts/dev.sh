@@ -58,8 +58,9 @@ ensure_venv() {
 case "$job" in
     demo)   ensure_llvm; ensure_venv test; exec "$VENV/bin/python" -m pm_medium.tools.demo "$@" ;;
     test)   ensure_llvm; ensure_venv test
-            # Lint first (ruff, configured in pyproject.toml): fast, and it fails the run.
+            # Lint and format check first (ruff, configured in pyproject.toml): fast, and they fail the run.
             "$VENV/bin/ruff" check --quiet "$here" || die "ruff check failed (see above); fix, or run ruff check --fix"
+            "$VENV/bin/ruff" format --check --quiet "$here" || die "ruff format --check failed: run ruff format"
             exec "$VENV/bin/python" -m pytest "$@" ;;
     bench)  ensure_llvm; ensure_venv test,bench; s="${1:?scripts/dev.sh bench SCRIPT}"; shift
             exec "$VENV/bin/python" "scripts/${s%.py}.py" "$@" ;;

@@ -9,6 +9,7 @@ Timing rules, the same in every benchmark: one untimed warm-up per competitor fi
 compiles its kernels then), then the best of ``repeats`` runs, the competitors rotated within each
 repeat (``rotation``) so that noise from other work on the machine hits all of them alike.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,6 +32,7 @@ SCENES = ROOT / "scenes"
 
 # -- set-up ----------------------------------------------------------------------------------
 
+
 def arg_parser(doc: str) -> argparse.ArgumentParser:
     """A parser described by the first paragraph of ``doc``, with ``--variant`` and ``--out``."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
@@ -50,6 +52,7 @@ def setup(variant: str, renderer: bool = True) -> None:
         mi.set_log_level(mi.LogLevel.Warn)
         dr.set_flag(dr.JitFlag.KernelHistory, True)
         import pm_medium
+
         pm_medium.register()
 
 
@@ -60,10 +63,11 @@ def command_line(argv=None) -> str:
 
 # -- timing ----------------------------------------------------------------------------------
 
+
 def rotation(names, repeats: int) -> list:
     """``(repeat, name)`` in run order: every name once per repeat, who goes first rotated."""
     names = list(names)
-    return [(r, n) for r in range(repeats) for n in names[r % len(names):] + names[:r % len(names)]]
+    return [(r, n) for r in range(repeats) for n in names[r % len(names) :] + names[: r % len(names)]]
 
 
 def best_of(fns: dict, repeats: int) -> tuple[dict, dict]:
@@ -120,6 +124,7 @@ def rmse(img, ref) -> float:
 
 # -- machine ---------------------------------------------------------------------------------
 
+
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -133,8 +138,16 @@ def cpu_model() -> str:
 
 def git_describe():
     try:
-        return subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                              capture_output=True, text=True, timeout=10, check=False).stdout.strip() or None
+        return (
+            subprocess.run(
+                ["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=False,
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         return None
 
@@ -153,32 +166,41 @@ def machine_info(variant: str, packages=("mitsuba", "drjit", "numpy")) -> dict:
         load = list(os.getloadavg())
     except OSError:
         load = None
-    return {"git": git_describe(), "cpu_count": os.cpu_count(),
-            "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "cpu_model": cpu_model(), "platform": platform.platform(),
-            "python": platform.python_version(), "variant": variant,
-            "drjit_threads": dr.thread_count(), "loadavg": load,
-            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-            "llvm": ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else None,
-            "versions": {p: ver(p) for p in ("pm-medium",) + tuple(packages)}}
+    return {
+        "git": git_describe(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "cpu_model": cpu_model(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "variant": variant,
+        "drjit_threads": dr.thread_count(),
+        "loadavg": load,
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "llvm": ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else None,
+        "versions": {p: ver(p) for p in ("pm-medium",) + tuple(packages)},
+    }
 
 
 def describe(info: dict, packages=("mitsuba", "drjit"), chart: bool = False) -> str:
     """One line on the machine and versions: for the printed summary, or (``chart``) a title."""
     v = info["versions"]
     sep = ", variant " if chart else "; "
-    return (f"{info['cpu_model']}, {info['cpu_count']} CPUs{sep}{info['variant']}; "
-            + ", ".join(f"{p} {v[p]}" for p in packages))
+    return f"{info['cpu_model']}, {info['cpu_count']} CPUs{sep}{info['variant']}; " + ", ".join(
+        f"{p} {v[p]}" for p in packages
+    )
 
 
 # -- report ----------------------------------------------------------------------------------
 
+
 def table(columns, rows) -> str:
     """A text table: ``columns`` is ``[(title, width)]`` (negative width: left-aligned); each row
     a list of cells (strings; cells beyond the columns are appended as they are) or a string."""
+
     def line(cells):
         fixed = [f"{c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w) in zip(cells, columns)]
-        return " ".join(fixed) + "".join(cells[len(columns):])
+        return " ".join(fixed) + "".join(cells[len(columns) :])
 
     head = line([t for t, _ in columns])
     return "\n".join([head, "-" * len(head)] + [r if isinstance(r, str) else line(r) for r in rows])
@@ -186,8 +208,7 @@ def table(columns, rows) -> str:
 
 def target(name: str, ok: bool, detail: str, scene=None, **extra) -> dict:
     """A PASS/FAIL target as the JSON records it: ``{scene?, target, pass, **extra, detail}``."""
-    return {**({} if scene is None else {"scene": scene}), "target": name, "pass": bool(ok),
-            **extra, "detail": detail}
+    return {**({} if scene is None else {"scene": scene}), "target": name, "pass": bool(ok), **extra, "detail": detail}
 
 
 def print_targets(targets) -> None:
@@ -204,13 +225,16 @@ def write_json(path: Path, obj) -> None:
 def pyplot():
     """matplotlib.pyplot on the Agg backend (no display)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
 def save_figure(fig, path: Path, dpi: int) -> None:
     import matplotlib.pyplot as plt
+
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
@@ -224,8 +248,9 @@ def grouped_bars(ax, series, width: float, fmt=None, fontsize=8):
         vals = np.array([np.nan if v is None else v for v in values], np.float64)
         bars = ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, label=label, color=color)
         if fmt:
-            ax.bar_label(bars, labels=["" if np.isnan(v) else fmt.format(v) for v in vals],
-                         fontsize=fontsize, padding=1)
+            ax.bar_label(
+                bars, labels=["" if np.isnan(v) else fmt.format(v) for v in vals], fontsize=fontsize, padding=1
+            )
     return x
 
 

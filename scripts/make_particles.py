@@ -16,6 +16,7 @@ Output is deterministic for a given seed; each set draws from its own stream, so
 the same file as a full run. ``eg99`` rasterises text with Pillow, so it needs ``pillow`` installed
 and may differ slightly between Pillow versions (the built-in font can change).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,16 +60,17 @@ def smoke_trails(n: int = 100_000, rng: np.random.Generator | None = None, trail
     """
     rng = np.random.default_rng() if rng is None else rng
     steps = 256
-    h = np.linspace(0.0, 1.0, steps)                            # normalised height along each trail
-    sources = np.stack([np.linspace(-0.45, 0.45, trails) + rng.uniform(-0.05, 0.05, trails),
-                        rng.uniform(-0.15, 0.15, trails)], axis=1)               # (trails, 2): x, z
+    h = np.linspace(0.0, 1.0, steps)  # normalised height along each trail
+    sources = np.stack(
+        [np.linspace(-0.45, 0.45, trails) + rng.uniform(-0.05, 0.05, trails), rng.uniform(-0.15, 0.15, trails)], axis=1
+    )  # (trails, 2): x, z
     walk = np.cumsum(rng.standard_normal((trails, steps, 2)) * (0.006 + 0.02 * h)[None, :, None], axis=1)
     phase = rng.uniform(0.0, 2.0 * np.pi, (trails, 1))
     turns = rng.uniform(1.5, 2.5, (trails, 1))
-    swirl = 2 * np.pi * turns * h + phase                         # (trails, steps)
+    swirl = 2 * np.pi * turns * h + phase  # (trails, steps)
     curl = (0.1 * h)[None, :, None] * np.stack([np.sin(swirl), np.cos(swirl)], axis=-1)
-    drift = np.array([0.12, 0.04]) * (h ** 2)[:, None]          # shared breeze, stronger higher up
-    lateral = sources[:, None, :] + walk + curl + drift[None]   # (trails, steps, 2)
+    drift = np.array([0.12, 0.04]) * (h**2)[:, None]  # shared breeze, stronger higher up
+    lateral = sources[:, None, :] + walk + curl + drift[None]  # (trails, steps, 2)
 
     # Per particle: which trail and how high; slightly more particles low down, where smoke is dense.
     k = rng.integers(0, trails, n)
@@ -86,13 +88,12 @@ def smoke_trails(n: int = 100_000, rng: np.random.Generator | None = None, trail
     kvec = rng.standard_normal((modes, 3)) * 6.0
     direction = rng.standard_normal((modes, 3))
     phi = rng.uniform(0.0, 2.0 * np.pi, modes)
-    wave = np.sin(p @ kvec.T + phi)                             # (n, modes)
+    wave = np.sin(p @ kvec.T + phi)  # (n, modes)
     p += (0.01 + 0.04 * hp)[:, None] * (wave @ direction) / np.sqrt(modes)
     return p.astype(np.float32)
 
 
-def eg99(n: int = 8_200, rng: np.random.Generator | None = None, text: str = "EG 99",
-         width: float = 2.0) -> np.ndarray:
+def eg99(n: int = 8_200, rng: np.random.Generator | None = None, text: str = "EG 99", width: float = 2.0) -> np.ndarray:
     """Particles sampled from the inked pixels of ``text`` rendered with Pillow's default font.
 
     The text lies in the x-y plane (y up), centred at the origin and ``width`` units wide, with a
@@ -104,12 +105,12 @@ def eg99(n: int = 8_200, rng: np.random.Generator | None = None, text: str = "EG
     from PIL import Image, ImageDraw, ImageFont  # only this set needs Pillow
 
     rng = np.random.default_rng() if rng is None else rng
-    font = ImageFont.load_default(size=160)      # TrueType (Aileron) when Pillow has FreeType
+    font = ImageFont.load_default(size=160)  # TrueType (Aileron) when Pillow has FreeType
     left, top, right, bottom = ImageDraw.Draw(Image.new("L", (1, 1))).textbbox((0, 0), text, font=font)
     pad = 8
     image = Image.new("L", (right - left + 2 * pad, bottom - top + 2 * pad), 0)
     ImageDraw.Draw(image).text((pad - left, pad - top), text, fill=255, font=font)
-    if image.height < 64:                         # a bitmap fallback font is tiny; upsample it
+    if image.height < 64:  # a bitmap fallback font is tiny; upsample it
         image = image.resize((image.width * 8, image.height * 8), Image.LANCZOS)
     ink = np.asarray(image, dtype=np.float64) / 255.0
 
@@ -121,12 +122,17 @@ def eg99(n: int = 8_200, rng: np.random.Generator | None = None, text: str = "EG
     # Uniform within the chosen pixel, plus a little Gaussian jitter (in pixels).
     x = cols[pick] + rng.random(n) + 0.35 * rng.standard_normal(n)
     y = rows[pick] + rng.random(n) + 0.35 * rng.standard_normal(n)
-    scale = width / (cols.max() + 1 - cols.min())   # inked width -> `width` units
+    scale = width / (cols.max() + 1 - cols.min())  # inked width -> `width` units
     cx = 0.5 * (cols.min() + cols.max() + 1)
     cy = 0.5 * (rows.min() + rows.max() + 1)
-    return np.stack([(x - cx) * scale,
-                     (cy - y) * scale,            # image rows go down; y goes up
-                     0.025 * rng.standard_normal(n)], axis=1).astype(np.float32)
+    return np.stack(
+        [
+            (x - cx) * scale,
+            (cy - y) * scale,  # image rows go down; y goes up
+            0.025 * rng.standard_normal(n),
+        ],
+        axis=1,
+    ).astype(np.float32)
 
 
 def steam(n: int = 60_000, rng: np.random.Generator | None = None, wisps: int = 5) -> np.ndarray:
@@ -148,8 +154,14 @@ def steam(n: int = 60_000, rng: np.random.Generator | None = None, wisps: int = 
     phase = rng.uniform(0.0, 2.0 * np.pi, (wisps, 2))[w]
     freq = rng.uniform(2.5, 4.5, (wisps, 2))[w]
     base = 0.14 * np.stack([np.cos(phase[:, 0]), np.zeros(n), np.sin(phase[:, 0])], axis=1)
-    sway = np.stack([0.12 * h * np.sin(freq[:, 0] * h + phase[:, 0]) + 0.18 * h * h, h,
-                     0.12 * h * np.cos(freq[:, 1] * h + phase[:, 1])], axis=1)
+    sway = np.stack(
+        [
+            0.12 * h * np.sin(freq[:, 0] * h + phase[:, 0]) + 0.18 * h * h,
+            h,
+            0.12 * h * np.cos(freq[:, 1] * h + phase[:, 1]),
+        ],
+        axis=1,
+    )
     centre = base + sway
     mix = np.minimum(1.0, h / 0.3)[:, None]  # from the disk into the wisps
     width = (0.012 + 0.05 * h)[:, None]

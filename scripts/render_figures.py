@@ -13,6 +13,7 @@ Every panel is a scene file from scenes/ (the one source of truth for cameras, l
 - Figure 3 ("EG 99", 8200 particles): ``scenes/eg99.xml``, lowalbedo.
 Each panel is written as EXR to --exr-dir (not committed) and the figures as PNG strips to --out.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -80,8 +81,7 @@ def main(argv=None):
     base = {"res": args.res}
     spiral = SCENES / "spiral.xml"
     jobs = {
-        "spiral_grid32": lambda: render_grid(spiral, 32, args.exr_dir / "spiral_grid32.xml", base,
-                                             args.spp, single),
+        "spiral_grid32": lambda: render_grid(spiral, 32, args.exr_dir / "spiral_grid32.xml", base, args.spp, single),
         "spiral_volpath": lambda: render(spiral, base, args.spp, single),
         "spiral_lowalbedo": lambda: render(spiral, {**base, "integrator": "lowalbedo", "scale": 8}, args.spp),
         "smoke_k2_100": lambda: render(SCENES / "smoke_trails.xml", {**base, "k2": 100}, args.spp),
@@ -92,14 +92,23 @@ def main(argv=None):
     for name, job in tqdm(jobs.items(), desc="figures"):
         images[name], seconds[name] = job()
         mi.Bitmap(images[name]).write(str(args.exr_dir / f"{name}.exr"))
-    strip([images["spiral_grid32"], images["spiral_volpath"], images["spiral_lowalbedo"]],
-          ["gridvolume 32^3 (texture based), volpath 1-scatter", "particlemap, volpath 1-scatter",
-           "particlemap, lowalbedo (the paper)"], args.out / "fig1_spiral.png",
-          "Figure 1: spiral-shaped gas, voxelised grid vs particle map (k2 = 30)")
-    strip([images["smoke_k2_100"], images["smoke_k2_30"]], ["k2 = 100", "k2 = 30"],
-          args.out / "fig2_smoke_trails.png", "Figure 2: trails of smoke, lowalbedo (100k particles)")
-    strip([images["eg99"]], ['"EG 99", 8200 particles'], args.out / "fig3_eg99.png",
-          "Figure 3: lowalbedo")
+    strip(
+        [images["spiral_grid32"], images["spiral_volpath"], images["spiral_lowalbedo"]],
+        [
+            "gridvolume 32^3 (texture based), volpath 1-scatter",
+            "particlemap, volpath 1-scatter",
+            "particlemap, lowalbedo (the paper)",
+        ],
+        args.out / "fig1_spiral.png",
+        "Figure 1: spiral-shaped gas, voxelised grid vs particle map (k2 = 30)",
+    )
+    strip(
+        [images["smoke_k2_100"], images["smoke_k2_30"]],
+        ["k2 = 100", "k2 = 30"],
+        args.out / "fig2_smoke_trails.png",
+        "Figure 2: trails of smoke, lowalbedo (100k particles)",
+    )
+    strip([images["eg99"]], ['"EG 99", 8200 particles'], args.out / "fig3_eg99.png", "Figure 3: lowalbedo")
     for name, s in seconds.items():
         print(f"{name:18s} {s:7.2f} s  ({args.res}x{args.res}, {args.spp} spp)")
 

@@ -2,6 +2,7 @@
 more than one test file uses (the ``slow`` marker is declared in pyproject.toml). Plain helpers are in ``helpers`` and
 ``render_stats``.
 """
+
 from __future__ import annotations
 
 import mitsuba as mi

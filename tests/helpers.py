@@ -5,6 +5,7 @@ Nothing here is a test. Every function is deterministic given its arguments (see
 are passed in), so a test that calls it computes the same thing on every run. The render-noise
 statistics are in ``render_stats``.
 """
+
 from __future__ import annotations
 
 import mitsuba as mi
@@ -34,6 +35,7 @@ def blobs(seed, n, k=4, sigma=0.05, spread=0.3, clip=None):
 
 # -- Dr.Jit glue -----------------------------------------------------------------------------------
 
+
 def P3(a):
     """(M, 3) array -> ``mi.Point3f`` (float32, one contiguous array per coordinate)."""
     a = np.asarray(a, np.float32)
@@ -47,6 +49,7 @@ def V3(a):
 
 
 # -- eq. 4 from cKDTree ----------------------------------------------------------------------------
+
 
 def eq4(tree, points, k, k2, w1):
     """Eq. 4 in float64 at (M, 3) ``points`` from a ``cKDTree``'s nearest and k-th distances."""
@@ -63,6 +66,7 @@ def eq4_reference(particles, points, k, k2, w1):
 
 # -- boxes -----------------------------------------------------------------------------------------
 
+
 def box_bounds(bbox, pad=0.0):
     """(lo, hi) of a Mitsuba bounding box as float64 arrays, grown by ``pad`` on every side."""
     return np.asarray(bbox.min, np.float64) - pad, np.asarray(bbox.max, np.float64) + pad
@@ -76,12 +80,14 @@ def box_points(rng, bbox, m):
 
 # -- the plugins -----------------------------------------------------------------------------------
 
+
 def medium(positions, **kw):
     """A ``particlemap`` medium over ``positions`` (numpy), other parameters from ``kw``."""
     return pm_medium.load_dict({"type": "particlemap", "positions": positions, **kw})
 
 
 # -- scene dicts -----------------------------------------------------------------------------------
+
 
 def T4():
     return mi.ScalarTransform4f()
@@ -111,28 +117,39 @@ def independent(spp):
 
 def film(w, h=None, pixel_format="rgb"):
     """An ``hdrfilm`` of w x h (h = w by default) with a box filter: one pixel, one footprint."""
-    return {"type": "hdrfilm", "width": w, "height": h or w, "pixel_format": pixel_format,
-            "rfilter": {"type": "box"}}
+    return {"type": "hdrfilm", "width": w, "height": h or w, "pixel_format": pixel_format, "rfilter": {"type": "box"}}
 
 
 def perspective(origin, target, res, spp, fov=30.0, h=None, **extra):
     """A perspective camera at ``origin`` looking at ``target`` (up +y), res x (h or res) pixels."""
-    return {"type": "perspective", "fov": fov, "film": film(res, h),
-            "to_world": look_at(origin, target), "sampler": independent(spp), **extra}
+    return {
+        "type": "perspective",
+        "fov": fov,
+        "film": film(res, h),
+        "to_world": look_at(origin, target),
+        "sampler": independent(spp),
+        **extra,
+    }
 
 
 def orthographic(origin, target, half, res, spp):
     """Parallel rays along target - origin; the film covers [-half, half]^2 around the axis."""
-    return {"type": "orthographic", "film": film(res),
-            "to_world": look_at(origin, target) @ T4().scale([half, half, 1]),
-            "sampler": independent(spp)}
+    return {
+        "type": "orthographic",
+        "film": film(res),
+        "to_world": look_at(origin, target) @ T4().scale([half, half, 1]),
+        "sampler": independent(spp),
+    }
 
 
 def null_cube(interior="gas", to_world=None):
     """The unit cube [-1, 1]^3 with a null BSDF around a medium: the id of one in the scene (a
     string), or a medium dict nested in it."""
-    d = {"type": "cube", "bsdf": {"type": "null"},
-         "interior": {"type": "ref", "id": interior} if isinstance(interior, str) else interior}
+    d = {
+        "type": "cube",
+        "bsdf": {"type": "null"},
+        "interior": {"type": "ref", "id": interior} if isinstance(interior, str) else interior,
+    }
     if to_world is not None:
         d["to_world"] = to_world
     return d

@@ -4,6 +4,7 @@ integrator, and the z-tests that compare two renders within their measured noise
 Each test file documents the noise it measured on its own scenes; the thresholds here are the
 ones those measurements justify for both.
 """
+
 from __future__ import annotations
 
 import math

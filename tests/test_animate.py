@@ -15,6 +15,7 @@ so renders are bit for bit repeatable whatever the thread count):
 - bad input (zero frames, negative dt, a scene without a particlemap medium, bad settings, a
   folder of another run) is exit status 2 with a message naming what is wrong.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,10 @@ from pm_medium.dynamics import State
 from pm_medium.tools import animate as anim
 from pm_medium.tools.exr import read_exr
 
-pytestmark = [pytest.mark.usefixtures("registered"),
-              pytest.mark.filterwarnings("ignore:particlemap medium .* exposes no 'positions'")]
+pytestmark = [
+    pytest.mark.usefixtures("registered"),
+    pytest.mark.filterwarnings("ignore:particlemap medium .* exposes no 'positions'"),
+]
 
 FRAMES, DT = 4, 0.1
 
@@ -112,6 +115,7 @@ def test_files_and_headers(reference):
     run_json = json.loads((out / "run.json").read_text())
     assert run_json["frames"] == FRAMES and run_json["medium"] == "gas"
     import imageio.v3 as iio
+
     assert iio.imread(out / "preview.gif").shape[:3] == (FRAMES, 16, 16)
 
 
@@ -141,9 +145,12 @@ def _has_positions(scene_dir) -> bool:
 
 def test_inplace_update_equals_fresh_load(scene_dir, tmp_path):
     if not _has_positions(scene_dir):
-        pytest.skip("NOT TESTED: the particlemap medium exposes no 'positions' parameter to "
-                    "mi.traverse yet; pm-animate reloads the scene per frame until it does")
+        pytest.skip(
+            "NOT TESTED: the particlemap medium exposes no 'positions' parameter to "
+            "mi.traverse yet; pm-animate reloads the scene per frame until it does"
+        )
     import drjit as dr
+
     scene = mi.load_file(str(scene_dir / "gas.xml"))
     medium = anim.find_particlemap(scene)
     rng = np.random.default_rng(3)
@@ -153,8 +160,7 @@ def test_inplace_update_equals_fresh_load(scene_dir, tmp_path):
         params = anim.update_positions(scene, medium, pos, params)
         dr.kernel_history()  # clear
         img = np.asarray(mi.render(scene, seed=5, spp=2))
-        compiled = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT
-                    and not k.get("cache_hit")]
+        compiled = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
         fresh = anim.load_scene_with_particles(scene_dir / "gas.xml", pos, "gas", tmp_path / str(n))
         assert np.array_equal(img, np.asarray(mi.render(fresh, seed=5, spp=2)))
         if n == 650:
@@ -169,9 +175,22 @@ def _stat(p):
 def test_resume_after_kill(reference, scene_dir, tmp_path):
     _, _, frames = reference
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pm_medium.tools.animate", str(scene_dir / "gas.xml"),
-           "--frames", str(FRAMES), "--dt", str(DT), "-o", str(out), "--local", "-q",
-           "-m", mi.variant()]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pm_medium.tools.animate",
+        str(scene_dir / "gas.xml"),
+        "--frames",
+        str(FRAMES),
+        "--dt",
+        str(DT),
+        "-o",
+        str(out),
+        "--local",
+        "-q",
+        "-m",
+        mi.variant(),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     log = out / "frames.log"
     deadline = time.time() + 120
@@ -203,8 +222,10 @@ def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path)
     from dask.distributed import Client, LocalCluster
 
     _, _, frames = reference
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         r = run(scene_dir, tmp_path, client=client)
         assert r.rendered == list(range(FRAMES))
     for a, b in zip(frames, frames_of(tmp_path)):
@@ -223,8 +244,10 @@ def test_dask_worker_killed_mid_run(reference, scene_dir, tmp_path):
 
     _, _, frames = reference
     log = tmp_path / "frames.log"
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         pids = client.run(os.getpid)
         box = {}
         t = threading.Thread(target=lambda: box.update(r=run(scene_dir, tmp_path, client=client)))
@@ -245,17 +268,19 @@ def test_dask_worker_killed_mid_run(reference, scene_dir, tmp_path):
 
 
 def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
-    return anim.main([str(scene_dir / scene), "-o", str(tmp_path / "o"), "--local", "-q",
-                      "-m", mi.variant(), *extra])
+    return anim.main([str(scene_dir / scene), "-o", str(tmp_path / "o"), "--local", "-q", "-m", mi.variant(), *extra])
 
 
-@pytest.mark.parametrize(("args", "message"), [
-    (["--frames", "0", "--dt", "0.1"], "--frames must be an integer >= 1, got 0"),
-    (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
-    (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
-    (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
-    (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),
-])
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--frames", "0", "--dt", "0.1"], "--frames must be an integer >= 1, got 0"),
+        (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
+        (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
+        (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
+        (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),
+    ],
+)
 def test_bad_arguments(scene_dir, tmp_path, capsys, args, message):
     assert cli(scene_dir, tmp_path, *args) == 2
     assert message in capsys.readouterr().err
@@ -267,14 +292,17 @@ def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
     assert "no particlemap medium to animate (the scene's media:" in err and "'fog'" in err
 
 
-@pytest.mark.parametrize(("sim", "message"), [
-    ({"lifetime": 0}, "parameter 'lifetime' = 0 must be > 0"),
-    ({"emitters": [{"rate": -3}]}, "emitters[0]: parameter 'rate' = -3 must be >= 0"),
-    ({"drag": "fast"}, "parameter 'drag' = 'fast' must be a number"),
-    ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
-    ({"substeps": 0}, "setting 'substeps' = 0 must be an integer >= 1"),
-    ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
-])
+@pytest.mark.parametrize(
+    ("sim", "message"),
+    [
+        ({"lifetime": 0}, "parameter 'lifetime' = 0 must be > 0"),
+        ({"emitters": [{"rate": -3}]}, "emitters[0]: parameter 'rate' = -3 must be >= 0"),
+        ({"drag": "fast"}, "parameter 'drag' = 'fast' must be a number"),
+        ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
+        ({"substeps": 0}, "setting 'substeps' = 0 must be an integer >= 1"),
+        ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
+    ],
+)
 def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
     f = tmp_path / "sim.json"
     f.write_text(json.dumps(sim))
@@ -284,8 +312,24 @@ def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
 
 def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):
     out, _, _ = reference
-    assert anim.main([str(scene_dir / "gas.xml"), "-o", str(out), "--local", "-q", "-m", mi.variant(),
-                      "--frames", str(FRAMES), "--dt", "0.2"]) == 2
+    assert (
+        anim.main(
+            [
+                str(scene_dir / "gas.xml"),
+                "-o",
+                str(out),
+                "--local",
+                "-q",
+                "-m",
+                mi.variant(),
+                "--frames",
+                str(FRAMES),
+                "--dt",
+                "0.2",
+            ]
+        )
+        == 2
+    )
     assert "holds a run with other settings (differing: dt)" in capsys.readouterr().err
 
 
@@ -300,8 +344,7 @@ def test_settings_files_and_source_defaults(tmp_path):
     assert src["initial"] == "none" and src["preroll"] == src["lifetime"]
     assert src["emitters"][0]["center"] == [0.5, 0.0, 0.0]
     toml = tmp_path / "sim.toml"
-    toml.write_text('seed = 4\ndrag = 3.0\n[turbulence]\namplitude = 0.0\n'
-                    '[[emitters]]\nshape = "point"\nrate = 50.0\n')
+    toml.write_text('seed = 4\ndrag = 3.0\n[turbulence]\namplitude = 0.0\n[[emitters]]\nshape = "point"\nrate = 50.0\n')
     s = anim.resolve_settings(base, anim.read_sim_file(toml))
     assert s["seed"] == 4 and s["drag"] == 3.0 and s["emitters"][0]["shape"] == "point"
     assert s["turbulence"]["amplitude"] == 0.0 and s["turbulence"]["scale"] == base["turbulence"]["scale"]

@@ -1,4 +1,5 @@
 """pm-render and the demo: the command lines a user runs."""
+
 from __future__ import annotations
 
 import shutil
@@ -58,8 +59,22 @@ TINY = """<scene version="3.0.0">
 
 def test_render_writes_exr_and_png(scene_dir, mitsuba_variant):
     out = scene_dir / "out" / "eg.exr"
-    rc = cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                   "-D", "res=12", "-D", "k2=60", "--spp", "2", "-q"])
+    rc = cli.main(
+        [
+            str(scene_dir / "eg99.xml"),
+            "-o",
+            str(out),
+            "-m",
+            mitsuba_variant,
+            "-D",
+            "res=12",
+            "-D",
+            "k2=60",
+            "--spp",
+            "2",
+            "-q",
+        ]
+    )
     assert rc == 0
     img = read_exr(out)
     assert img.shape[:2] == (12, 12) and np.isfinite(img).all() and img.mean() > 0
@@ -70,8 +85,27 @@ def test_exr_is_the_render_with_its_settings(scene_dir, mitsuba_variant, renders
     """The EXR holds the render bit for bit, under the film's channel names, and its header
     says how it was made (read back through read_exr)."""
     out = scene_dir / "eg.exr"
-    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                     "-D", "res=12", "-D", "k2=60", "--spp", "2", "--seed", "5", "-q"]) == 0
+    assert (
+        cli.main(
+            [
+                str(scene_dir / "eg99.xml"),
+                "-o",
+                str(out),
+                "-m",
+                mitsuba_variant,
+                "-D",
+                "res=12",
+                "-D",
+                "k2=60",
+                "--spp",
+                "2",
+                "--seed",
+                "5",
+                "-q",
+            ]
+        )
+        == 0
+    )
     img, names, header = exr.read_exr(out)
     assert names == ["R", "G", "B"]
     assert len(renders) == 1 and img.shape == renders[0].shape == (12, 12, 3)
@@ -85,28 +119,36 @@ def test_exr_is_the_render_with_its_settings(scene_dir, mitsuba_variant, renders
     assert header["mitsuba_version"] == mi.__version__
     assert isinstance(header["render_seconds"], float) and header["render_seconds"] > 0
     # The scene's own sample count when --spp is not given.
-    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                     "-D", "res=8", "-D", "spp=3", "-q"]) == 0
+    assert (
+        cli.main(
+            [str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant, "-D", "res=8", "-D", "spp=3", "-q"]
+        )
+        == 0
+    )
     img, _, header = exr.read_exr(out)
     assert header["spp"] == 3 and (header["seed"], header["defines"]) == (0, "res=8 spp=3")
     assert np.array_equal(img.view(np.uint32), renders[1].view(np.uint32))
 
 
-@pytest.mark.parametrize("pf, names", [
-    ("rgb", ["R", "G", "B", "nested.X", "nested.Y", "nested.Z",
-             "m2_nested.X", "m2_nested.Y", "m2_nested.Z"]),
-    ("luminance_alpha", ["Y", "A", "nested.X", "nested.Y", "nested.Z",
-                         "m2_nested.X", "m2_nested.Y", "m2_nested.Z"]),
-])
+@pytest.mark.parametrize(
+    "pf, names",
+    [
+        ("rgb", ["R", "G", "B", "nested.X", "nested.Y", "nested.Z", "m2_nested.X", "m2_nested.Y", "m2_nested.Z"]),
+        (
+            "luminance_alpha",
+            ["Y", "A", "nested.X", "nested.Y", "nested.Z", "m2_nested.X", "m2_nested.Y", "m2_nested.Z"],
+        ),
+    ],
+)
 def test_moment_film_channels_keep_their_names(tmp_path, mitsuba_variant, renders, pf, names):
     """A film with more channels than colour (the moment integrator) is written whole, under the
     names Mitsuba gives them, with a PNG of its colour channels."""
     scene = tmp_path / "moment.xml"
-    scene.write_text(TINY.format(integrator='<integrator type="moment">'
-                                            '<integrator type="path" name="nested"/></integrator>'))
+    scene.write_text(
+        TINY.format(integrator='<integrator type="moment"><integrator type="path" name="nested"/></integrator>')
+    )
     out = tmp_path / "m.exr"
-    assert cli.main([str(scene), "-o", str(out), "-m", mitsuba_variant, "-D", f"pf={pf}",
-                     "-q"]) == 0
+    assert cli.main([str(scene), "-o", str(out), "-m", mitsuba_variant, "-D", f"pf={pf}", "-q"]) == 0
     img, got, header = exr.read_exr(out)
     assert got == names
     assert np.array_equal(img.view(np.uint32), renders[0].view(np.uint32))
@@ -121,9 +163,13 @@ def test_aov_film_is_written_whole(tmp_path, mitsuba_variant, renders):
     film's channels, as Mitsuba's Film.write saves them: the render's AOVs bit for bit, its
     colour to float rounding (the film's develop() divides by the weights in its own order)."""
     scene = tmp_path / "aov.xml"
-    scene.write_text(TINY.format(integrator='<integrator type="aov">'
-                                            '<string name="aovs" value="dd.y:depth,nn:sh_normal"/>'
-                                            '<integrator type="path" name="i"/></integrator>'))
+    scene.write_text(
+        TINY.format(
+            integrator='<integrator type="aov">'
+            '<string name="aovs" value="dd.y:depth,nn:sh_normal"/>'
+            '<integrator type="path" name="i"/></integrator>'
+        )
+    )
     out = tmp_path / "a.exr"
     assert cli.main([str(scene), "-o", str(out), "-m", mitsuba_variant, "-q"]) == 0
     img, names, _ = exr.read_exr(out)
@@ -141,8 +187,25 @@ def test_defines_change_the_image(scene_dir, mitsuba_variant):
     imgs = []
     for scale in ("2", "40"):
         out = scene_dir / f"s{scale}.exr"
-        assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                         "-D", "res=12", "-D", f"scale={scale}", "--spp", "4", "-q"]) == 0
+        assert (
+            cli.main(
+                [
+                    str(scene_dir / "eg99.xml"),
+                    "-o",
+                    str(out),
+                    "-m",
+                    mitsuba_variant,
+                    "-D",
+                    "res=12",
+                    "-D",
+                    f"scale={scale}",
+                    "--spp",
+                    "4",
+                    "-q",
+                ]
+            )
+            == 0
+        )
         imgs.append(read_exr(out))
     assert abs(imgs[0].mean() - imgs[1].mean()) > 0.01
 
@@ -151,8 +214,10 @@ def test_missing_scene_and_bad_scene(tmp_path, capsys, mitsuba_variant):
     assert cli.main([str(tmp_path / "none.xml"), "-m", mitsuba_variant, "-q"]) == 2
     assert "not found" in capsys.readouterr().err
     bad = tmp_path / "bad.xml"
-    bad.write_text('<scene version="3.0.0"><medium type="particlemap" id="g">'
-                   '<string name="filename" value="nope.npy"/></medium></scene>')
+    bad.write_text(
+        '<scene version="3.0.0"><medium type="particlemap" id="g">'
+        '<string name="filename" value="nope.npy"/></medium></scene>'
+    )
     assert cli.main([str(bad), "-m", mitsuba_variant, "-q"]) == 1
     err = capsys.readouterr().err
     assert "failed to load" in err and "nope.npy" in err
@@ -171,6 +236,7 @@ def test_demo_describes_particle_maps(capsys, mitsuba_variant):
 
 
 # -- pm-render --passes: progress by passes, the same estimate -------------------------------------
+
 
 @pytest.fixture
 def render_calls(monkeypatch):
@@ -191,26 +257,59 @@ def test_passes_average_independent_renders(scene_dir, mitsuba_variant, render_c
     """--passes 4: four renders of 4 spp with four different seeds, the EXR their mean, the
     split in the header, and a progress bar over the samples on stderr."""
     out = scene_dir / "p4.exr"
-    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                     "-D", "res=12", "--spp", "16", "--passes", "4", "--seed", "3"]) == 0
+    assert (
+        cli.main(
+            [
+                str(scene_dir / "eg99.xml"),
+                "-o",
+                str(out),
+                "-m",
+                mitsuba_variant,
+                "-D",
+                "res=12",
+                "--spp",
+                "16",
+                "--passes",
+                "4",
+                "--seed",
+                "3",
+            ]
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "16/16" in err and "spp" in err and "pass 4/4" in err  # the bar reached the end
     assert [kw["spp"] for _, kw in render_calls] == [4, 4, 4, 4]
     seeds = [kw["seed"] for _, kw in render_calls]
     assert seeds[0] == 3 and len(set(seeds)) == 4
     img, _, header = exr.read_exr(out)
-    np.testing.assert_allclose(img, np.mean([r for r, _ in render_calls], axis=0), rtol=1e-6,
-                               atol=1e-7)
+    np.testing.assert_allclose(img, np.mean([r for r, _ in render_calls], axis=0), rtol=1e-6, atol=1e-7)
     assert (header["spp"], header["passes"], header["pass_spp"]) == (16, 4, "4,4,4,4")
     # Uneven splits: sizes differ by one at most and add up.
     render_calls.clear()
-    assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                     "-D", "res=12", "--spp", "10", "--passes", "4", "-q"]) == 0
+    assert (
+        cli.main(
+            [
+                str(scene_dir / "eg99.xml"),
+                "-o",
+                str(out),
+                "-m",
+                mitsuba_variant,
+                "-D",
+                "res=12",
+                "--spp",
+                "10",
+                "--passes",
+                "4",
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert [kw["spp"] for _, kw in render_calls] == [3, 3, 2, 2]
     img, _, header = exr.read_exr(out)
     w = np.array([3, 3, 2, 2]) / 10
-    np.testing.assert_allclose(img, np.tensordot(w, [r for r, _ in render_calls], 1), rtol=1e-6,
-                               atol=1e-7)
+    np.testing.assert_allclose(img, np.tensordot(w, [r for r, _ in render_calls], 1), rtol=1e-6, atol=1e-7)
     assert capsys.readouterr().err == ""  # -q: no bar
 
 
@@ -224,9 +323,29 @@ def test_passes_render_the_same_image_within_noise(scene_dir, mitsuba_variant):
 
     def render(passes, seed):
         out = scene_dir / f"r{passes}_{seed}.exr"
-        assert cli.main([str(scene_dir / "eg99.xml"), "-o", str(out), "-m", mitsuba_variant,
-                         "-D", "res=24", "-D", "k2=60", "--spp", "16", "--passes", str(passes),
-                         "--seed", str(seed), "-q"]) == 0
+        assert (
+            cli.main(
+                [
+                    str(scene_dir / "eg99.xml"),
+                    "-o",
+                    str(out),
+                    "-m",
+                    mitsuba_variant,
+                    "-D",
+                    "res=24",
+                    "-D",
+                    "k2=60",
+                    "--spp",
+                    "16",
+                    "--passes",
+                    str(passes),
+                    "--seed",
+                    str(seed),
+                    "-q",
+                ]
+            )
+            == 0
+        )
         return exr.read_exr(out)[0].astype(np.float64)
 
     one, four, other = render(1, 11), render(4, 11), render(1, 111)
@@ -241,6 +360,7 @@ def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
     """Auto mode: a first (probe) pass, then equal passes sized by its time; at most three pass
     sizes (each size is a kernel compile); small renders stay one pass."""
     from pm_medium.tools import render as R
+
     pm_medium.register()
     scene = mi.load_file(str(scene_dir / "eg99.xml"), res="8")
     assert R.render_passes(scene, 12, progress=False).pass_spp == [12]  # 768 samples: one pass
@@ -256,6 +376,7 @@ def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
 
 def test_pass_seeds_never_collide():
     from pm_medium.tools.render import pass_seed, split_samples
+
     seeds = {pass_seed(s, i) for s in range(50) for i in range(1, 200)}
     assert len(seeds) == 50 * 199 and min(seeds) >= 2**20 and max(seeds) < 2**31
     assert pass_seed(7, 0) == 7
@@ -269,6 +390,10 @@ def test_bad_passes(scene_dir, mitsuba_variant, capsys):
         with pytest.raises(SystemExit):
             cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "--passes", bad, "-q"])
         assert "--passes" in capsys.readouterr().err
-    assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-D", "res=8",
-                     "--spp", "4", "--passes", "5", "-q"]) == 2
+    assert (
+        cli.main(
+            [str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-D", "res=8", "--spp", "4", "--passes", "5", "-q"]
+        )
+        == 2
+    )
     assert "--passes 5 is more than the 4 samples" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """pm-compare: the noise/bias split of its metrics on synthetic images (numpy, known truth), and
 the tool end to end on a tiny scene (files, JSON, chart, resume, regression exit codes)."""
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ def _blur(a):
     """3x3 box sum / 3 (wrapping): noise correlated over 3 pixels, the same variance."""
     h, w = a.shape[:2]
     p = np.pad(a, ((1, 1), (1, 1), (0, 0)), mode="wrap")
-    return sum(p[i:i + h, j:j + w] for i in range(3) for j in range(3)) / 3.0
+    return sum(p[i : i + h, j : j + w] for i in range(3) for j in range(3)) / 3.0
 
 
 def test_split_recovers_known_noise_and_bias():
@@ -35,8 +36,7 @@ def test_split_recovers_known_noise_and_bias():
     rng = np.random.default_rng(1)
     ref, b = _truth()
     s = 0.1
-    truth = {"noise": s * s, "bias2": float(np.mean(b * b)), "mse": s * s + float(np.mean(b * b)),
-             "reference": 0.0}
+    truth = {"noise": s * s, "bias2": float(np.mean(b * b)), "mse": s * s + float(np.mean(b * b)), "reference": 0.0}
     est = {k: [] for k in truth}
     z = {k: [] for k in ("noise", "bias2", "mse")}
     for _ in range(300):
@@ -75,9 +75,9 @@ def test_reference_halves_take_the_reference_noise_off():
         v.append(out["reference"])
         b2_single.append(M.squared_split(x1, x2, r)["bias2"])
     true_b2 = float(np.mean(b * b))
-    assert np.mean(v) == pytest.approx(0.06 ** 2 / 2, rel=0.05)
+    assert np.mean(v) == pytest.approx(0.06**2 / 2, rel=0.05)
     assert abs(np.mean(b2) - true_b2) < 4 * np.std(b2) / np.sqrt(len(b2))
-    assert np.mean(b2_single) - true_b2 == pytest.approx(0.06 ** 2 / 2, rel=0.1)
+    assert np.mean(b2_single) - true_b2 == pytest.approx(0.06**2 / 2, rel=0.1)
 
 
 def test_relmse_weights_by_the_reference():
@@ -86,13 +86,12 @@ def test_relmse_weights_by_the_reference():
     x1 = ref + b + rng.normal(0, 0.1, ref.shape)
     x2 = ref + b + rng.normal(0, 0.1, ref.shape)
     out = M.split(x1, x2, ref, flip=False)
-    w = 1.0 / (ref ** 2 + M.REL_EPS)
+    w = 1.0 / (ref**2 + M.REL_EPS)
     d1, d2 = x1 - ref, x2 - ref
-    assert out["relmse"]["value"] == pytest.approx(np.mean(w * 0.5 * (d1 ** 2 + d2 ** 2)))
+    assert out["relmse"]["value"] == pytest.approx(np.mean(w * 0.5 * (d1**2 + d2**2)))
     assert out["relmse"]["noise"] == pytest.approx(np.mean(w * 0.5 * (x1 - x2) ** 2))
     assert out["relmse"]["bias"] == pytest.approx(np.mean(w * d1 * d2))
-    assert out["rmse"]["value"] ** 2 == pytest.approx(out["rmse"]["noise"] ** 2
-                                                      + out["rmse"]["bias2"])
+    assert out["rmse"]["value"] ** 2 == pytest.approx(out["rmse"]["noise"] ** 2 + out["rmse"]["bias2"])
     assert out["rmse"]["bias"] == pytest.approx(np.sqrt(out["rmse"]["bias2"]))
     assert M.bias_below_noise(out, "relmse") == (out["relmse"]["bias"] < out["relmse"]["noise"])
 
@@ -267,8 +266,7 @@ def test_compare_resumes_without_rendering(full, tiny, renders, capsys):
     assert compare.main([str(tiny), "-o", str(out), *ARGS]) == 0
     assert renders == []  # every run and the reference are on disk
     after = json.loads((out / "results.json").read_text())
-    assert [c["metrics"] for c in after["configurations"]] == [
-        c["metrics"] for c in before["configurations"]]
+    assert [c["metrics"] for c in after["configurations"]] == [c["metrics"] for c in before["configurations"]]
     assert "At equal time" in capsys.readouterr().out
 
 
@@ -283,8 +281,7 @@ def test_compare_resumes_after_an_interrupt(tiny, tmp_path, monkeypatch):
         return real(scene, spp, **kw)
 
     monkeypatch.setattr(compare, "render_passes", interrupting)
-    args = [str(tiny), "-o", str(tmp_path), "--resolutions", "8", "--spp-list", "2,4",
-            "--reference-spp", "8", "-q"]
+    args = [str(tiny), "-o", str(tmp_path), "--resolutions", "8", "--spp-list", "2,4", "--reference-spp", "8", "-q"]
     assert compare.main(args) == 130
     assert len(list(tmp_path.glob("runs/*/*.json"))) == 2
     assert len(list(tmp_path.glob("reference/*.exr"))) == 1
@@ -303,8 +300,7 @@ def test_regression_mode_exit_codes(full, tiny, tmp_path, renders, capsys):
     1 above it with the metric, its value and the difference image named."""
     ref = full[0] / "reference.exr"
     base = [str(tiny), "--reference", str(ref), "-q"]
-    assert compare.main(base + ["-o", str(tmp_path / "a"), "--threshold", "relmse=0.5",
-                                "--threshold", "flip=0.9"]) == 0
+    assert compare.main(base + ["-o", str(tmp_path / "a"), "--threshold", "relmse=0.5", "--threshold", "flip=0.9"]) == 0
     out = capsys.readouterr().out
     assert "PASS relmse = " in out and "flip = " in out
     assert renders == [(8, 0), (8, 1)]  # the scene's 8 spp, two seeds, no grids
@@ -331,10 +327,23 @@ def test_regression_mode_catches_a_changed_scene(tiny, tmp_path):
 
     from pm_medium.tools.exr import write_exr
     from pm_medium.tools.render import render_passes
+
     r = render_passes(mi.load_file(str(tiny)), 1024, passes=1, seed=999, progress=False)
     ref = write_exr(tmp_path / "ref.exr", r.pixels, r.channels)
-    base = [str(tiny), "--reference", str(ref), "--spp", "32", "--seed", "40", "-q",
-            "--threshold", "relmse_bias=5e-4", "--threshold", "flip_bias=6e-3"]
+    base = [
+        str(tiny),
+        "--reference",
+        str(ref),
+        "--spp",
+        "32",
+        "--seed",
+        "40",
+        "-q",
+        "--threshold",
+        "relmse_bias=5e-4",
+        "--threshold",
+        "flip_bias=6e-3",
+    ]
     assert compare.main(base + ["-o", str(tmp_path / "same")]) == 0
     assert compare.main(base + ["-o", str(tmp_path / "denser"), "-D", "scale=30"]) == 1
     res = json.loads((tmp_path / "denser" / "results.json").read_text())
@@ -346,6 +355,7 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
     nogas.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
     small = tmp_path / "small.exr"
     from pm_medium.tools.exr import write_exr
+
     write_exr(small, np.zeros((4, 4, 3), np.float32))
     s = str(tiny)
     cases = [
@@ -369,14 +379,45 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err, (argv, err)
     # lowalbedo is fine where no grid is rendered (regression mode).
-    assert compare.main([s, "--integrator", "lowalbedo:attenuation=beer", "--reference",
-                         str(full[0] / "reference.exr"), "--threshold", "flip=1", "-o",
-                         str(tmp_path / "la"), "-q"]) == 0
+    assert (
+        compare.main(
+            [
+                s,
+                "--integrator",
+                "lowalbedo:attenuation=beer",
+                "--reference",
+                str(full[0] / "reference.exr"),
+                "--threshold",
+                "flip=1",
+                "-o",
+                str(tmp_path / "la"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     res = json.loads((tmp_path / "la" / "results.json").read_text())
     assert res["integrator"].startswith("LowAlbedoIntegrator[attenuation = beer")
     # Its beer mode renders grids too, so it compares them.
-    assert compare.main([s, "--integrator", "lowalbedo:attenuation=beer,steps=16", "--resolutions", "8",
-                         "--spp-list", "2", "--reference-spp", "4", "-o", str(tmp_path / "lag"), "-q"]) == 0
+    assert (
+        compare.main(
+            [
+                s,
+                "--integrator",
+                "lowalbedo:attenuation=beer,steps=16",
+                "--resolutions",
+                "8",
+                "--spp-list",
+                "2",
+                "--reference-spp",
+                "4",
+                "-o",
+                str(tmp_path / "lag"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     res = json.loads((tmp_path / "lag" / "results.json").read_text())
     grid = [c for c in res["configurations"] if c["method"] == "grid8"]
     assert len(grid) == 1 and np.isfinite(grid[0]["metrics"]["rmse"]["value"])

@@ -11,6 +11,7 @@ write.
 * Thinned lookups: the exact lookups' mean over many points (unbiased), within [0, max_bound],
   deciding by the caller's random numbers when given them.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -58,12 +59,16 @@ def test_density_matches_eq4(gas, k, k2, w1, transformed):
         kw["to_world"] = t
         m4 = to_world_matrix(t)
         world = (gas.astype(np.float64) @ m4[:3, :3].T + m4[:3, 3]).astype(np.float32)
-    meds = {"grid": medium(gas, **kw), "nogrid": medium(gas, lookup="nogrid", **kw),
-            "naive": medium(gas, lookup="naive", **kw)}
+    meds = {
+        "grid": medium(gas, **kw),
+        "nogrid": medium(gas, lookup="nogrid", **kw),
+        "naive": medium(gas, lookup="naive", **kw),
+    }
     bbox = meds["grid"].density.bbox
     # Uniform over the box, all particles (where rho peaks), and points close to particles.
-    pts = np.concatenate([box_points(rng, bbox, 20000), world,
-                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
+    pts = np.concatenate([box_points(rng, bbox, 20000), world, world + rng.normal(0.0, 0.02, world.shape)]).astype(
+        np.float32
+    )
     pts = inside(pts, bbox)
     ref = eq4_reference(world, pts, k, k2, w1)
     for name, med in meds.items():
@@ -94,6 +99,7 @@ def test_density_outside_box_negligible(gas):
 
 # -- 2. candidate tables (the lookups traced into renders) -----------------------------------------
 
+
 def traced_eval(density, pts):
     """Eq. 4 at ``pts`` traced into a symbolic call, as inside a renderer's kernel: the path
     that uses the candidate tables (wide direct calls walk the tree in Morton order instead)."""
@@ -108,13 +114,15 @@ def table_points(rng, density, world, m=6000):
     cells = cells[rng.integers(0, len(cells), min(m, len(cells)))]
     centres = density.grid.centres(cells).astype(np.float64)
     corners = centres + 0.5 * density.grid.cell * rng.choice([-0.999, 0.999], (len(cells), 3))
-    pts = np.concatenate([box_points(rng, density.bbox, 3 * m), world, centres, corners,
-                          world + rng.normal(0.0, 0.02, world.shape)]).astype(np.float32)
+    pts = np.concatenate(
+        [box_points(rng, density.bbox, 3 * m), world, centres, corners, world + rng.normal(0.0, 0.02, world.shape)]
+    ).astype(np.float32)
     return inside(pts, density.bbox)
 
 
-@pytest.mark.parametrize("k, cand, n", [(8, 8, 1500), (8, 48, 1500), (8, 63, 1500), (1, 12, 1500),
-                                        (20, 20, 1500), (8, 48, 20)])
+@pytest.mark.parametrize(
+    "k, cand, n", [(8, 8, 1500), (8, 48, 1500), (8, 63, 1500), (1, 12, 1500), (20, 20, 1500), (8, 48, 20)]
+)
 def test_table_lookups_equal_tree_walks(k, cand, n):
     """With tables the lookup must give the tree walk's float32 answer exactly, and eq. 4 (from
     cKDTree) within EPS; both the certified and the fall-back path must have run."""
@@ -149,6 +157,7 @@ def test_candidates_default_and_memory(gas):
 
 # -- 3. majorant and thinning ----------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("k, k2, w1", [(8, 30.0, 0.5), (3, 60.0, 0.2), (1, 30.0, 0.5)])
 def test_majorant_bounds_density(gas, k, k2, w1):
     scale = 17.0
@@ -165,16 +174,19 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
 
 
-@pytest.mark.parametrize("k, k2, w1, lookup", [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"),
-                                               (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")])
+@pytest.mark.parametrize(
+    "k, k2, w1, lookup",
+    [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"), (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")],
+)
 def test_point_bounds_bracket_density(gas, k, k2, w1, lookup):
     """The bound grid's bounds at a point (the local-majorant tracker's): upper >= eq. 4 from
     cKDTree and >= the lookup, lower <= the lookup, upper <= the cell's bound; and tighter than the
     cell's bound on average (what makes them worth their 8 bytes per cell)."""
     med = medium(gas, neighbors=k, k2=k2, w1=w1, lookup=lookup)
     rng = np.random.default_rng(12)
-    pts = np.concatenate([box_points(rng, med.density.bbox, 100_000), gas,
-                          gas + rng.normal(0.0, 0.03, gas.shape)]).astype(np.float32)
+    pts = np.concatenate(
+        [box_points(rng, med.density.bbox, 100_000), gas, gas + rng.normal(0.0, 0.03, gas.shape)]
+    ).astype(np.float32)
     lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
     pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
     ref = eq4_reference(gas, pts, k, k2, w1)
@@ -231,5 +243,4 @@ def test_thinned_lookup_takes_the_callers_random_numbers(gas):
     assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(len(diff)), diff.mean()
     # The reference lookups never thin: sigma_t(thinned=True) is then the exact value.
     ref = medium(gas, scale=3.0, lookup="exact")
-    np.testing.assert_array_equal(np.asarray(ref.sigma_t(p, thinned=True, sample=ones)),
-                                  np.asarray(ref.sigma_t(p)))
+    np.testing.assert_array_equal(np.asarray(ref.sigma_t(p, thinned=True, sample=ones)), np.asarray(ref.sigma_t(p)))

@@ -8,6 +8,7 @@ of ten seeds); emitters' regions; the curl noise divergence-free by central diff
 equal to the finite-difference curl of its potential; the drift against the ODE's solution; bad
 input names the parameter and the value.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,10 +31,14 @@ DT = 1 / 24
 
 
 def plume(seed=0, **kw):
-    base = {"seed": seed, "emitters": [Emitter(center=(0, 0, 0), rate=3000, size=0.1,
-                                             velocity=(0, 0.4, 0), jitter=0.05)],
-                "buoyancy": (0, 0.8, 0), "drag": 2.0, "lifetime": 2.0,
-                "turbulence": CurlNoise(amplitude=0.2, scale=0.8, modes=8, frequency=0.3)}
+    base = {
+        "seed": seed,
+        "emitters": [Emitter(center=(0, 0, 0), rate=3000, size=0.1, velocity=(0, 0.4, 0), jitter=0.05)],
+        "buoyancy": (0, 0.8, 0),
+        "drag": 2.0,
+        "lifetime": 2.0,
+        "turbulence": CurlNoise(amplitude=0.2, scale=0.8, modes=8, frequency=0.3),
+    }
     base.update(kw)
     return Dynamics(**base)
 
@@ -95,13 +100,25 @@ def test_resume_with_other_settings_is_refused(tmp_path):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32), dt=st.floats(1e-3, 0.5), drag=st.floats(0, 50),
-       amp=st.floats(0, 5), scale=st.floats(0.05, 5), decay=st.floats(0, 5),
-       jitter=st.floats(0, 2), lifetime=st.floats(0.05, 5))
+@given(
+    seed=st.integers(0, 2**32),
+    dt=st.floats(1e-3, 0.5),
+    drag=st.floats(0, 50),
+    amp=st.floats(0, 5),
+    scale=st.floats(0.05, 5),
+    decay=st.floats(0, 5),
+    jitter=st.floats(0, 2),
+    lifetime=st.floats(0.05, 5),
+)
 def test_particles_never_nan(seed, dt, drag, amp, scale, decay, jitter, lifetime):
-    dyn = Dynamics(seed=seed, emitters=[Emitter(rate=400, shape="sphere", size=0.2, jitter=jitter)],
-                   drag=drag, buoyancy_decay=decay, lifetime=lifetime,
-                   turbulence=CurlNoise(amplitude=amp, scale=scale, modes=4))
+    dyn = Dynamics(
+        seed=seed,
+        emitters=[Emitter(rate=400, shape="sphere", size=0.2, jitter=jitter)],
+        drag=drag,
+        buoyancy_decay=decay,
+        lifetime=lifetime,
+        turbulence=CurlNoise(amplitude=amp, scale=scale, modes=4),
+    )
     sim = Simulation(dyn, initial=np.zeros((50, 3)))
     for _ in range(12):
         s = sim.step(dt)
@@ -136,8 +153,7 @@ def test_emitter_rate_is_poisson():
     # No lifetime: the count after T seconds is Poisson(rate T) = Poisson(2000), sd 44.7.
     rate, steps, dt = 500.0, 80, 0.05
     lam = rate * steps * dt
-    counts = [run(Dynamics(seed=s, emitters=[Emitter(rate=rate)]), steps, dt).state.count
-              for s in range(10)]
+    counts = [run(Dynamics(seed=s, emitters=[Emitter(rate=rate)]), steps, dt).state.count for s in range(10)]
     for c in counts:  # each within 5 sd (false alarm ~6e-7 per seed)
         assert abs(c - lam) < 5 * math.sqrt(lam), (c, lam)
     # Pooled: Poisson(10 lam), within 4 sd (false alarm ~6e-5)
@@ -153,15 +169,15 @@ def test_emitter_regions_and_birth_spread():
     p, _ = Emitter(shape="sphere", center=(0, 1, 0), size=0.5).sample(rng, 5000)
     r = np.linalg.norm(p - [0, 1, 0], axis=1)
     assert r.max() <= 0.5 and np.median(r) == pytest.approx(0.5 * 0.5 ** (1 / 3), rel=0.05)
-    p, v = Emitter(shape="disk", center=(0, 0, 0), size=0.3, normal=(0, 0, 2),
-                   velocity=(0, 0, 1), jitter=0.0).sample(rng, 5000)
+    p, v = Emitter(shape="disk", center=(0, 0, 0), size=0.3, normal=(0, 0, 2), velocity=(0, 0, 1), jitter=0.0).sample(
+        rng, 5000
+    )
     assert np.abs(p[:, 2]).max() < 1e-12 and np.hypot(p[:, 0], p[:, 1]).max() <= 0.3
     assert np.array_equal(v, np.tile([0.0, 0, 1], (5000, 1)))
     p, _ = Emitter(shape="point", center=(1, 1, 1)).sample(rng, 3)
     assert np.array_equal(p, np.ones((3, 3)))
     # Born at uniform times within the step: ages spread over [0, dt).
-    sim = run(Dynamics(emitters=[Emitter(rate=5000, velocity=(0, 1, 0))], buoyancy=(0, 0, 0),
-                       drag=0.0), 1, 0.1)
+    sim = run(Dynamics(emitters=[Emitter(rate=5000, velocity=(0, 1, 0))], buoyancy=(0, 0, 0), drag=0.0), 1, 0.1)
     assert 0 <= sim.state.ages.min() and sim.state.ages.max() < 0.1
     assert np.allclose(sim.state.positions[:, 1], sim.state.ages)  # moved by v for its age
 
@@ -177,8 +193,7 @@ def fd_jacobian(f, x, h):
 
 
 def test_curl_noise_is_divergence_free():
-    field = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4),
-                      np.random.default_rng(5))
+    field = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4), np.random.default_rng(5))
     x = np.random.default_rng(1).uniform(-2, 2, (3000, 3))
     t = 0.37
 
@@ -208,48 +223,53 @@ def test_curl_noise_is_divergence_free():
 def test_drift_follows_the_ode():
     # No flow: v' = b - c v from v(0) = 0, so y(t) = (b/c) t - (b/c^2) (1 - e^{-ct}).
     b, c = 0.8, 2.0
-    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c), initial=np.zeros((1, 3)),
-                     initial_velocities=np.zeros((1, 3)))
+    sim = Simulation(
+        Dynamics(buoyancy=(0, b, 0), drag=c), initial=np.zeros((1, 3)), initial_velocities=np.zeros((1, 3))
+    )
     for _ in range(48):
         sim.step(DT)
     t = sim.state.time
     assert sim.state.velocities[0, 1] == pytest.approx(b / c * (1 - math.exp(-c * t)), rel=1e-12)
-    assert sim.state.positions[0, 1] == pytest.approx(b / c * t - b / c**2 * (1 - math.exp(-c * t)),
-                                                      rel=1e-3)
+    assert sim.state.positions[0, 1] == pytest.approx(b / c * t - b / c**2 * (1 - math.exp(-c * t)), rel=1e-3)
     # Default initial velocity: the drift of a particle born at rest at its age (old ones at
     # their terminal drift, so a given gas moves steadily from frame 0; new ones at rest).
-    sim = Simulation(Dynamics(buoyancy=(0, b, 0), drag=c, wind=(0.5, 0, 0)), initial=np.zeros((2, 3)),
-                     initial_ages=[40.0, 0.0])
+    sim = Simulation(
+        Dynamics(buoyancy=(0, b, 0), drag=c, wind=(0.5, 0, 0)), initial=np.zeros((2, 3)), initial_ages=[40.0, 0.0]
+    )
     assert np.allclose(sim.state.velocities, [[0, b / c, 0], [0, 0, 0]], rtol=1e-12, atol=0)
     sim.step(0.5)
     assert np.allclose(sim.state.positions[0], [0.25, 0.2, 0], rtol=1e-12)
     # A vanishing drag is no drag: no division blows up.
-    sim = Simulation(Dynamics(buoyancy=(0, 1, 0), drag=5e-324), initial=np.zeros((1, 3)),
-                     initial_ages=[1.0])
+    sim = Simulation(Dynamics(buoyancy=(0, 1, 0), drag=5e-324), initial=np.zeros((1, 3)), initial_ages=[1.0])
     assert sim.state.velocities[0, 1] == 1.0
     assert sim.step(0.5).velocities[0, 1] == 1.5
 
 
-@pytest.mark.parametrize(("make", "message"), [
-    (lambda: Simulation(Dynamics()).step(-0.1), r"'dt' = -0.1 must be > 0"),
-    (lambda: Simulation(Dynamics()).step(0), r"'dt' = 0 must be > 0"),
-    (lambda: Simulation(Dynamics()).step(float("nan")), r"'dt' = nan must be finite"),
-    (lambda: Emitter(rate=-5), r"emitter: parameter 'rate' = -5 must be >= 0"),
-    (lambda: Dynamics(lifetime=0), r"'lifetime' = 0 must be > 0"),
-    (lambda: Dynamics(lifetime=-1.0), r"'lifetime' = -1.0 must be > 0"),
-    (lambda: Dynamics(wind=(0, float("nan"), 0)), r"'wind' = .* must be finite"),
-    (lambda: Dynamics(drag=float("nan")), r"'drag' = nan must be finite"),
-    (lambda: Dynamics(emitters=[{"rate": 1, "colour": 2}]), r"emitters\[0\]: unknown parameter 'colour'"),
-    (lambda: Dynamics(emitters=[{"rate": -1}]), r"emitters\[0\]: parameter 'rate' = -1 must be >= 0"),
-    (lambda: Dynamics(emitters=[{"velocity": [0, "x", 0]}]), r"'velocity' = .* must be 3 numbers"),
-    (lambda: Dynamics(turbulence={"amplitude": -1}), r"turbulence: parameter 'amplitude' = -1"),
-    (lambda: Dynamics(turbulence={"modes": 0}), r"turbulence: parameter 'modes' = 0 must be in \[1, 64\]"),
-    (lambda: Dynamics(bounds=[[0, 0, 0], [1, -1, 1]]), r"'bounds' .* lower corner must not exceed"),
-    (lambda: Dynamics.from_dict({"gravity": 1}), r"dynamics: unknown parameter 'gravity'"),
-    (lambda: Simulation(Dynamics(), initial=[[0, 0, 0], [1, float("nan"), 0]]),
-     r"'initial positions' has 1 rows with NaN or inf; the first is row 1"),
-    (lambda: Emitter(shape="cone"), r"'shape' = 'cone' is not one of box, sphere, disk, point"),
-])
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: Simulation(Dynamics()).step(-0.1), r"'dt' = -0.1 must be > 0"),
+        (lambda: Simulation(Dynamics()).step(0), r"'dt' = 0 must be > 0"),
+        (lambda: Simulation(Dynamics()).step(float("nan")), r"'dt' = nan must be finite"),
+        (lambda: Emitter(rate=-5), r"emitter: parameter 'rate' = -5 must be >= 0"),
+        (lambda: Dynamics(lifetime=0), r"'lifetime' = 0 must be > 0"),
+        (lambda: Dynamics(lifetime=-1.0), r"'lifetime' = -1.0 must be > 0"),
+        (lambda: Dynamics(wind=(0, float("nan"), 0)), r"'wind' = .* must be finite"),
+        (lambda: Dynamics(drag=float("nan")), r"'drag' = nan must be finite"),
+        (lambda: Dynamics(emitters=[{"rate": 1, "colour": 2}]), r"emitters\[0\]: unknown parameter 'colour'"),
+        (lambda: Dynamics(emitters=[{"rate": -1}]), r"emitters\[0\]: parameter 'rate' = -1 must be >= 0"),
+        (lambda: Dynamics(emitters=[{"velocity": [0, "x", 0]}]), r"'velocity' = .* must be 3 numbers"),
+        (lambda: Dynamics(turbulence={"amplitude": -1}), r"turbulence: parameter 'amplitude' = -1"),
+        (lambda: Dynamics(turbulence={"modes": 0}), r"turbulence: parameter 'modes' = 0 must be in \[1, 64\]"),
+        (lambda: Dynamics(bounds=[[0, 0, 0], [1, -1, 1]]), r"'bounds' .* lower corner must not exceed"),
+        (lambda: Dynamics.from_dict({"gravity": 1}), r"dynamics: unknown parameter 'gravity'"),
+        (
+            lambda: Simulation(Dynamics(), initial=[[0, 0, 0], [1, float("nan"), 0]]),
+            r"'initial positions' has 1 rows with NaN or inf; the first is row 1",
+        ),
+        (lambda: Emitter(shape="cone"), r"'shape' = 'cone' is not one of box, sphere, disk, point"),
+    ],
+)
 def test_bad_input_names_parameter_and_value(make, message):
     with pytest.raises(ValueError, match=message):
         make()

@@ -1,4 +1,5 @@
 """pm_medium.tools.exr: EXR files through the OpenEXR package, exact, and readable by Mitsuba."""
+
 from __future__ import annotations
 
 import os
@@ -23,7 +24,7 @@ def pixels(h, w, c, seed=0):
     -0, a huge and a tiny number."""
     a = np.random.default_rng(seed).normal(size=(h, w, c)).astype(np.float32)
     special = np.array([np.nan, np.inf, -np.inf, 1e-42, -0.0, 3e38, 1e-30], np.float32)
-    a.reshape(-1)[:special.size] = special
+    a.reshape(-1)[: special.size] = special
     return a
 
 
@@ -42,8 +43,15 @@ def mitsuba_read(path):
 def test_round_trip_is_exact(tmp_path, names):
     c = 3 if names is None else len(names)
     img = pixels(5, 7, c)
-    attrs = {"scene": "scenes/eg99.xml", "note": "", "spp": 64, "seed": -3, "big": 2**31 - 1,
-             "render_seconds": 1.25, "k2": 0.1}
+    attrs = {
+        "scene": "scenes/eg99.xml",
+        "note": "",
+        "spp": 64,
+        "seed": -3,
+        "big": 2**31 - 1,
+        "render_seconds": 1.25,
+        "k2": 0.1,
+    }
     path = tmp_path / "img.exr"
     assert write_exr(path, img, names, attrs) == path
     back, got, header = read_exr(path)
@@ -106,8 +114,24 @@ def test_we_read_what_mitsuba_writes(tmp_path, names, half):
 def test_canonical_order_is_mitsubas(tmp_path):
     """A file from elsewhere (channels only sorted by name) comes back in the order mi.Bitmap
     gives."""
-    names = ["zz", "nn.Z", "nn.X", "nn.Y", "A", "B", "G", "R", "albedo.b", "albedo.r", "albedo.g",
-             "Q.A", "Q.R", "m", "x.depth", "Y.T"]
+    names = [
+        "zz",
+        "nn.Z",
+        "nn.X",
+        "nn.Y",
+        "A",
+        "B",
+        "G",
+        "R",
+        "albedo.b",
+        "albedo.r",
+        "albedo.g",
+        "Q.A",
+        "Q.R",
+        "m",
+        "x.depth",
+        "Y.T",
+    ]
     rng = np.random.default_rng(4)
     planes = {n: rng.random((2, 3), dtype=np.float32) for n in names}
     with OpenEXR.File({}, dict(planes)) as f:
@@ -153,21 +177,24 @@ def test_unexpected_content_is_refused(tmp_path):
 V, T = ValueError, TypeError
 
 
-@pytest.mark.parametrize("image, names, attrs, error, match", [
-    (np.zeros((2, 2, 5)), None, None, V, "no default channel names for 5"),
-    (np.zeros((2, 2, 3)), ["R", "G"], None, V, "2 channel names"),
-    (np.zeros((2, 2, 2)), ["R", "R"], None, V, "duplicate channel names"),
-    (np.zeros((2, 2, 1)), [""], None, V, "non-empty strings"),
-    (np.zeros((2, 2, 3)), "RGB", None, T, "list of names"),
-    (np.zeros((0, 2, 3)), None, None, V, "H, W, C >= 1"),
-    (np.zeros((2, 2, 3, 1)), None, None, V, "shape"),
-    (np.zeros((2, 2, 3), bool), None, None, V, "real numbers"),
-    (np.zeros((2, 2, 3)), None, {"spp": 2**31}, V, "32-bit int"),
-    (np.zeros((2, 2, 3)), None, {"ok": True}, T, "bool"),
-    (np.zeros((2, 2, 3)), None, {"m": [1, 2]}, T, "str, int or float"),
-    (np.zeros((2, 2, 3)), None, {"compression": "none"}, V, "set by write_exr"),
-    (np.zeros((2, 2, 3)), None, {exr.ORDER_ATTRIBUTE: "[]"}, V, "set by write_exr"),
-])
+@pytest.mark.parametrize(
+    "image, names, attrs, error, match",
+    [
+        (np.zeros((2, 2, 5)), None, None, V, "no default channel names for 5"),
+        (np.zeros((2, 2, 3)), ["R", "G"], None, V, "2 channel names"),
+        (np.zeros((2, 2, 2)), ["R", "R"], None, V, "duplicate channel names"),
+        (np.zeros((2, 2, 1)), [""], None, V, "non-empty strings"),
+        (np.zeros((2, 2, 3)), "RGB", None, T, "list of names"),
+        (np.zeros((0, 2, 3)), None, None, V, "H, W, C >= 1"),
+        (np.zeros((2, 2, 3, 1)), None, None, V, "shape"),
+        (np.zeros((2, 2, 3), bool), None, None, V, "real numbers"),
+        (np.zeros((2, 2, 3)), None, {"spp": 2**31}, V, "32-bit int"),
+        (np.zeros((2, 2, 3)), None, {"ok": True}, T, "bool"),
+        (np.zeros((2, 2, 3)), None, {"m": [1, 2]}, T, "str, int or float"),
+        (np.zeros((2, 2, 3)), None, {"compression": "none"}, V, "set by write_exr"),
+        (np.zeros((2, 2, 3)), None, {exr.ORDER_ATTRIBUTE: "[]"}, V, "set by write_exr"),
+    ],
+)
 def test_bad_arguments_write_nothing(tmp_path, image, names, attrs, error, match):
     with pytest.raises(error, match=match):
         write_exr(tmp_path / "x.exr", image, names, attrs)
@@ -192,8 +219,9 @@ class _FailingFile:
         raise self.error
 
 
-@pytest.mark.parametrize("error, raised", [(RuntimeError("disk full"), OSError),
-                                           (KeyboardInterrupt(), KeyboardInterrupt)])
+@pytest.mark.parametrize(
+    "error, raised", [(RuntimeError("disk full"), OSError), (KeyboardInterrupt(), KeyboardInterrupt)]
+)
 def test_write_is_atomic(tmp_path, monkeypatch, error, raised):
     """A write that fails (or is interrupted) part way leaves the old file whole and no
     temporary file behind; a write that succeeds replaces the old file."""

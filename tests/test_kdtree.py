@@ -15,6 +15,7 @@ outcome is legitimately ambiguous; such lanes / particles are identified from th
 reference with an explicit error bound and only those are allowed either way. Everywhere else the
 comparison is exact (counts) or to ``RTOL`` (distances).
 """
+
 from __future__ import annotations
 
 import math
@@ -84,8 +85,7 @@ def duplicates(rng, n=N_MAIN):
     return repeated(rng, n // 20)[1]
 
 
-DATASETS = {f.__name__: f for f in (uniform, clustered, filament, plane, line_axis, line_diag,
-                                    duplicates)}
+DATASETS = {f.__name__: f for f in (uniform, clustered, filament, plane, line_axis, line_diag, duplicates)}
 
 
 def make_queries(rng, pts, m_box=300, m_near=100, m_exact=100, m_far=100):
@@ -102,6 +102,7 @@ def make_queries(rng, pts, m_box=300, m_near=100, m_exact=100, m_far=100):
 
 # -- Dr.Jit glue -----------------------------------------------------------------------------------
 
+
 def knn_call(pm, q, k, r, mode):
     m = len(q)
     Q = P3(q)
@@ -110,11 +111,14 @@ def knn_call(pm, q, k, r, mode):
     elif mode == "switch":
         out = dr.switch(dr.zeros(mi.UInt32, m), [lambda q_: pm.knn(q_, k, r)], Q)
     elif mode == "loop":
+
         def body(i, a, b):
             a, b = pm.knn(Q, k, r)
             return i + 1, a, b
-        _, *out = dr.while_loop((dr.zeros(mi.UInt32, m), dr.zeros(mi.Float, m), dr.zeros(mi.Float, m)),
-                                lambda i, a, b: i < 1, body)
+
+        _, *out = dr.while_loop(
+            (dr.zeros(mi.UInt32, m), dr.zeros(mi.Float, m), dr.zeros(mi.Float, m)), lambda i, a, b: i < 1, body
+        )
     else:
         raise AssertionError(mode)
     return tuple(np.asarray(x).astype(np.float64) for x in out)
@@ -126,12 +130,19 @@ def cyl_call(pm, o, d, tmin, tmax, radius, mode):
     if mode == "direct":
         out = pm.count_in_cylinder(Oq, Dq, T0, T1, radius)
     elif mode == "switch":
-        out = dr.switch(dr.zeros(mi.UInt32, m),
-                        [lambda o_, d_, a_, b_: pm.count_in_cylinder(o_, d_, a_, b_, radius)],
-                        Oq, Dq, T0, T1)
+        out = dr.switch(
+            dr.zeros(mi.UInt32, m),
+            [lambda o_, d_, a_, b_: pm.count_in_cylinder(o_, d_, a_, b_, radius)],
+            Oq,
+            Dq,
+            T0,
+            T1,
+        )
     elif mode == "loop":
+
         def body(i, c):
             return i + 1, pm.count_in_cylinder(Oq, Dq, T0, T1, radius)
+
         _, out = dr.while_loop((dr.zeros(mi.UInt32, m), dr.zeros(mi.UInt32, m)), lambda i, c: i < 1, body)
     else:
         raise AssertionError(mode)
@@ -164,8 +175,9 @@ def assert_dist(got, exp, amb, what):
     g, e = got[keep], exp[keep]
     fin = np.isfinite(e)
     bad = np.flatnonzero(np.isfinite(g) != fin)
-    assert bad.size == 0, (f"{what}: finite/inf mismatch at {bad.size} lanes, e.g. got {g[bad[:5]]} "
-                           f"expected {e[bad[:5]]}")
+    assert bad.size == 0, (
+        f"{what}: finite/inf mismatch at {bad.size} lanes, e.g. got {g[bad[:5]]} expected {e[bad[:5]]}"
+    )
     np.testing.assert_allclose(g[fin], e[fin], rtol=RTOL, atol=ATOL, err_msg=what)
     # an ambiguous lane may go either way, but if finite it must still be the right distance
     ga, ea = got[amb], exp[amb]
@@ -207,11 +219,11 @@ def ref_cylinder(pts, o, d, tmin, tmax, radius):
     # Error bound of the float32 evaluation (u = 2^-24; v = p - o is one correctly rounded op):
     # |dt| <= ~5u|v|, |d perp_i| <= ~8u|v|, |d dist2| <= ~2|perp| * 8u|v| * sqrt(3) + 3u r^2 with
     # |perp| ~ r, plus the rounding of r^2 to float32. Twice that is "within rounding".
-    u = 2.0 ** -24
+    u = 2.0**-24
     vn = np.linalg.norm(v, axis=2)
     eps_t = 2 * 5 * u * vn
     eps_r2 = 2 * (28 * u * radius * vn + 4 * u * r2)
-    amb = ((np.abs(t - t0) <= eps_t) | (np.abs(t - t1) <= eps_t) | (np.abs(dist2 - r2) <= eps_r2))
+    amb = (np.abs(t - t0) <= eps_t) | (np.abs(t - t1) <= eps_t) | (np.abs(dist2 - r2) <= eps_r2)
     amb &= (t >= t0 - eps_t) & (t <= t1 + eps_t) & (dist2 < r2 + eps_r2)
     lower = np.sum(inside & ~amb, axis=1)
     upper = np.sum(inside | amb, axis=1)
@@ -267,7 +279,7 @@ def make_rays(rng, pts, m=400):
     tmax = tmin + rng.uniform(0.0, 2.0, m) * ext
     # some lanes: infinite range; some: t_min > t_max (empty); some: range beyond the particles
     idx = rng.permutation(n_hit)
-    inf_l, empty_l, beyond_l = idx[:n_hit // 10], idx[n_hit // 10:n_hit // 5], idx[n_hit // 5:n_hit // 4]
+    inf_l, empty_l, beyond_l = idx[: n_hit // 10], idx[n_hit // 10 : n_hit // 5], idx[n_hit // 5 : n_hit // 4]
     tmin[inf_l], tmax[inf_l] = -np.inf, np.inf
     tmin[empty_l], tmax[empty_l] = tmax[empty_l] + 1e-3, tmin[empty_l]
     tmin[beyond_l], tmax[beyond_l] = 50 * ext, 60 * ext
@@ -287,9 +299,11 @@ def check_cylinder(pm, pts, o, d, tmin, tmax, radius, zero=None, modes=MODES):
         got = cyl_call(pm, o, d, tmin, tmax, radius, mode)
         assert got.shape == (len(o),)
         bad = np.flatnonzero((got < lower) | (got > upper))
-        assert bad.size == 0, (f"radius={radius} mode={mode}: {bad.size} lanes wrong, e.g. lane {bad[0]}"
-                               f" o={o[bad[0]].tolist()} d={d[bad[0]].tolist()} t=[{tmin[bad[0]]}, "
-                               f"{tmax[bad[0]]}] got {got[bad[0]]} expected {lower[bad[0]]}..{upper[bad[0]]}")
+        assert bad.size == 0, (
+            f"radius={radius} mode={mode}: {bad.size} lanes wrong, e.g. lane {bad[0]}"
+            f" o={o[bad[0]].tolist()} d={d[bad[0]].tolist()} t=[{tmin[bad[0]]}, "
+            f"{tmax[bad[0]]}] got {got[bad[0]]} expected {lower[bad[0]]}..{upper[bad[0]]}"
+        )
         if zero is not None:
             assert np.all(got[zero] == 0), mode
         outs.append(got)
@@ -299,6 +313,7 @@ def check_cylinder(pm, pts, o, d, tmin, tmax, radius, zero=None, modes=MODES):
 
 
 # -- tree structure -------------------------------------------------------------------------------
+
 
 def subtree(i, n):
     out, first, width = [], i, 1
@@ -330,8 +345,9 @@ def check_tree(points):
     return t
 
 
-SIZES = sorted({1, 2, 3, 4, 5, 6, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 127, 128, 129,
-                255, 256, 257, 300, 11, 42, 100, 200})
+SIZES = sorted(
+    {1, 2, 3, 4, 5, 6, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 127, 128, 129, 255, 256, 257, 300, 11, 42, 100, 200}
+)
 
 
 @pytest.mark.parametrize("n", SIZES)
@@ -363,9 +379,15 @@ def test_tree_degenerate(kind, n):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.integers(1, 80).flatmap(lambda n: st.lists(
-    st.tuples(*[st.sampled_from([0.0, 1.0, -1.0, 0.5]) | st.floats(-1e3, 1e3, width=32)] * 3),
-    min_size=n, max_size=n)))
+@given(
+    st.integers(1, 80).flatmap(
+        lambda n: st.lists(
+            st.tuples(*[st.sampled_from([0.0, 1.0, -1.0, 0.5]) | st.floats(-1e3, 1e3, width=32)] * 3),
+            min_size=n,
+            max_size=n,
+        )
+    )
+)
 def test_tree_property(rows):
     check_tree(np.asarray(rows, np.float32))
 
@@ -382,6 +404,7 @@ def test_particlemap_layout():
 
 
 # -- kNN -------------------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def maps():
@@ -480,7 +503,7 @@ def test_knn_large_width_reordered(name):
     k = 8
     check_knn(pm, p, q, k, math.inf, modes=("direct", "switch"))
     check_knn(pm, p, q, k, 0.05, modes=("direct", "switch"))
-    chunk = np.concatenate([np.asarray(pm.knn(P3(q[i:i + 5000]), k)[1]) for i in range(0, len(q), 5000)])
+    chunk = np.concatenate([np.asarray(pm.knn(P3(q[i : i + 5000]), k)[1]) for i in range(0, len(q), 5000)])
     np.testing.assert_array_equal(chunk, np.asarray(pm.knn(P3(q), k)[1]))
 
 
@@ -489,12 +512,12 @@ def test_knn_large_width_reordered(name):
 def test_knn_property(data):
     n = data.draw(st.integers(1, 40), label="n")
     coord = st.sampled_from([0.0, 0.5, -0.5, 1.0]) | st.floats(-1, 1, width=32)
-    pts = np.asarray(data.draw(st.lists(st.tuples(coord, coord, coord), min_size=n, max_size=n),
-                               label="points"), np.float32)
+    pts = np.asarray(
+        data.draw(st.lists(st.tuples(coord, coord, coord), min_size=n, max_size=n), label="points"), np.float32
+    )
     m = data.draw(st.integers(1, 12), label="m")
     qc = st.floats(-2, 2, width=32)
-    q = np.asarray(data.draw(st.lists(st.tuples(qc, qc, qc), min_size=m, max_size=m), label="q"),
-                   np.float32)
+    q = np.asarray(data.draw(st.lists(st.tuples(qc, qc, qc), min_size=m, max_size=m), label="q"), np.float32)
     if data.draw(st.booleans(), label="query at particles"):
         q = np.concatenate([q, pts[:3]])
     k = data.draw(st.sampled_from([k for k in (1, 2, 3, 5, 8) if k <= n]), label="k")
@@ -518,8 +541,10 @@ def test_knn_per_lane_max_radius():
         amb = np.abs(du - rf) <= BAND * rf
         R = mi.Float(r.astype(np.float32))
         direct = [np.asarray(x).astype(np.float64) for x in pm.knn(P3(q), 5, R)]
-        sw = [np.asarray(x).astype(np.float64) for x in
-              dr.switch(dr.zeros(mi.UInt32, len(q)), [lambda q_, r_: pm.knn(q_, 5, r_)], P3(q), R)]
+        sw = [
+            np.asarray(x).astype(np.float64)
+            for x in dr.switch(dr.zeros(mi.UInt32, len(q)), [lambda q_, r_: pm.knn(q_, 5, r_)], P3(q), R)
+        ]
         for got in (direct, sw):
             assert_dist(got[0], exp[:, 0], amb[:, 0], f"per-lane d_nearest m={m}")
             assert_dist(got[1], exp[:, 1], amb[:, 1], f"per-lane d_kth m={m}")
@@ -540,6 +565,7 @@ def test_knn_exact_ties_strict_radius():
 
 
 # Edge cases of the search radius and of float32 range:
+
 
 def test_knn_nonpositive_per_lane_max_radius():
     """A lane whose per-lane max_radius is <= 0 finds nothing (a squared -0.6 must not act
@@ -665,6 +691,7 @@ def test_cylinder_exact_ties():
 
 # -- errors ----------------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def small_map():
     rng = np.random.default_rng(12)
@@ -672,16 +699,19 @@ def small_map():
     return ParticleMap(p)
 
 
-@pytest.mark.parametrize("k, msg", [
-    (0, r"knn: k=0 is outside \[1, 64\]"),
-    (-3, r"knn: k=-3 is outside \[1, 64\]"),
-    (11, r"knn: k=11 is larger than the particle count N=10"),
-    (MAX_K + 1, r"knn: k=65 is outside \[1, 64\]"),
-    (2.0, r"knn: k must be an integer, got 2\.0"),
-    (2.5, r"knn: k must be an integer"),
-    (True, r"knn: k must be an integer, got True"),
-    ("3", r"knn: k must be an integer, got '3'"),
-])
+@pytest.mark.parametrize(
+    "k, msg",
+    [
+        (0, r"knn: k=0 is outside \[1, 64\]"),
+        (-3, r"knn: k=-3 is outside \[1, 64\]"),
+        (11, r"knn: k=11 is larger than the particle count N=10"),
+        (MAX_K + 1, r"knn: k=65 is outside \[1, 64\]"),
+        (2.0, r"knn: k must be an integer, got 2\.0"),
+        (2.5, r"knn: k must be an integer"),
+        (True, r"knn: k must be an integer, got True"),
+        ("3", r"knn: k must be an integer, got '3'"),
+    ],
+)
 def test_knn_bad_k(small_map, k, msg):
     with pytest.raises(ValueError, match=msg):
         small_map.knn(P3(np.zeros((4, 3))), k)
@@ -718,19 +748,26 @@ def test_bad_query_shape(small_map, shape):
         small_map.count_in_cylinder(np.zeros((5, 3), np.float32), bad, 0.0, 1.0, 0.1)
 
 
-@pytest.mark.parametrize("positions, msg", [
-    (np.zeros((0, 3), np.float32), r"positions: contains zero particles"),
-    (np.array([[0, 0, 0], [1, np.nan, 0]], np.float32), r"positions: 1 of 2 rows contain NaN or Inf; "
-                                                        r"the first is row 1"),
-    (np.array([[np.inf, 0, 0]]), r"1 of 1 rows contain NaN or Inf"),
-    (np.zeros((4, 2)), r"expected an array of shape \(N, 3\)"),
-])
+@pytest.mark.parametrize(
+    "positions, msg",
+    [
+        (np.zeros((0, 3), np.float32), r"positions: contains zero particles"),
+        (
+            np.array([[0, 0, 0], [1, np.nan, 0]], np.float32),
+            r"positions: 1 of 2 rows contain NaN or Inf; "
+            r"the first is row 1",
+        ),
+        (np.array([[np.inf, 0, 0]]), r"1 of 1 rows contain NaN or Inf"),
+        (np.zeros((4, 2)), r"expected an array of shape \(N, 3\)"),
+    ],
+)
 def test_particlemap_bad_positions(positions, msg):
     with pytest.raises(ValueError, match=msg):
         ParticleMap(positions)
 
 
 # -- a second variant ------------------------------------------------------------------------------
+
 
 def test_llvm_ad_mono_variant():
     prev = mi.variant()
@@ -751,13 +788,13 @@ def test_llvm_ad_mono_variant():
 
 # -- the Dr.Jit build is the numpy build, fused ---------------------------------------------------
 
+
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
 def test_jit_build_equals_numpy_build(n):
     """ParticleMap builds with build_jit; the numpy build is the readable reference. Same input,
     same argsort: the trees must be identical, node for node (ties included: rounded points)."""
     rng = np.random.default_rng(n)
-    for p in (rng.random((n, 3)).astype(np.float32),
-              np.round(rng.random((n, 3)) * 3).astype(np.float32)):
+    for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.random((n, 3)) * 3).astype(np.float32)):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
         for field in ("points", "dim", "lo", "hi", "perm"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)

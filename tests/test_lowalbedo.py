@@ -15,6 +15,7 @@ did not write.
 The particle sets are ``helpers.blobs(..., clip=0.5)``: inside the medium's unit cube. Every
 render in this file is checked to be finite.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,6 +52,7 @@ pytestmark = pytest.mark.usefixtures("registered")
 
 # -- ray geometry ----------------------------------------------------------------------------------
 
+
 def slab(o, d, lo, hi):
     """Ray/box slab test on (M, 3) rays: (t_near, t_far); hit where t_near <= t_far."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -82,27 +84,38 @@ BEER_SCALE, BEER_ALBEDO = 15.0, 0.8
 
 def sun_scene(nested, spp, scale=BEER_SCALE, gas=None, res=BEER_RES):
     """Camera outside; constant environment (seen through the gas) and a directional light."""
-    return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
-            "sensor": perspective([0, 0, 3], [0, 0, 0], res, spp, fov=28),
-            "env": constant_emitter(0.2),
-            "sun": directional_emitter([0.5, -1, -0.5], 4.0),
-            "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS) if gas is None else gas,
-                    "scale": scale, "albedo": BEER_ALBEDO},
-            "cube": null_cube()}
+    return {
+        "type": "scene",
+        "integrator": {"type": "moment", "nested": nested},
+        "sensor": perspective([0, 0, 3], [0, 0, 0], res, spp, fov=28),
+        "env": constant_emitter(0.2),
+        "sun": directional_emitter([0.5, -1, -0.5], 4.0),
+        "gas": {
+            "type": "particlemap",
+            "positions": blobs(**BEER_GAS) if gas is None else gas,
+            "scale": scale,
+            "albedo": BEER_ALBEDO,
+        },
+        "cube": null_cube(),
+    }
 
 
 def floor_scene(nested, spp, scale=BEER_SCALE):
     """A point light and a diffuse floor under the gas (shadowed by it), seen from above."""
-    return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
-            "sensor": perspective([0, 1.2, 3], [0, -0.3, 0], BEER_RES, spp, fov=40),
-            "env": constant_emitter(0.1),
-            "light": {"type": "point", "position": [0.6, 1.8, 0.4], "intensity": rgb(8.0)},
-            "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": scale,
-                    "albedo": BEER_ALBEDO},
-            "cube": null_cube(),
-            "floor": {"type": "rectangle",
-                      "to_world": T4().translate([0, -1.05, 0]).rotate([1, 0, 0], -90).scale(2.5),
-                      "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)}}}
+    return {
+        "type": "scene",
+        "integrator": {"type": "moment", "nested": nested},
+        "sensor": perspective([0, 1.2, 3], [0, -0.3, 0], BEER_RES, spp, fov=40),
+        "env": constant_emitter(0.1),
+        "light": {"type": "point", "position": [0.6, 1.8, 0.4], "intensity": rgb(8.0)},
+        "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": scale, "albedo": BEER_ALBEDO},
+        "cube": null_cube(),
+        "floor": {
+            "type": "rectangle",
+            "to_world": T4().translate([0, -1.05, 0]).rotate([1, 0, 0], -90).scale(2.5),
+            "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)},
+        },
+    }
 
 
 def beer(steps):
@@ -124,12 +137,14 @@ def beer(steps):
 @pytest.fixture(scope="module")
 def beer_renders():
     vp = {"type": "volpath", "max_depth": 2}
-    configs = {"volpath": (sun_scene, vp, VP_SPP, BEER_SCALE),
-               "volpath_2x": (sun_scene, vp, VP_SPP, 2 * BEER_SCALE),
-               "beer256": (sun_scene, beer(256), LA_SPP, BEER_SCALE),
-               "beer16": (sun_scene, beer(16), LA_SPP, BEER_SCALE),
-               "floor_volpath": (floor_scene, vp, VP_SPP, BEER_SCALE),
-               "floor_beer256": (floor_scene, beer(256), 4 * LA_SPP, BEER_SCALE)}
+    configs = {
+        "volpath": (sun_scene, vp, VP_SPP, BEER_SCALE),
+        "volpath_2x": (sun_scene, vp, VP_SPP, 2 * BEER_SCALE),
+        "beer256": (sun_scene, beer(256), LA_SPP, BEER_SCALE),
+        "beer16": (sun_scene, beer(16), LA_SPP, BEER_SCALE),
+        "floor_volpath": (floor_scene, vp, VP_SPP, BEER_SCALE),
+        "floor_beer256": (floor_scene, beer(256), 4 * LA_SPP, BEER_SCALE),
+    }
     out = {}
     seed = 0
     for name, (make, nested, spp, scale) in configs.items():
@@ -198,6 +213,7 @@ def test_beer_renders_grid_media_like_volpath():
 
 # -- 2. sigmoid attenuation: exact properties ---------------------------------------------------
 
+
 @pytest.mark.parametrize("tau", [0.0, 0.5, 1.0, 3.0])
 @pytest.mark.parametrize("k1", [1e-3, 0.1, 1.0, 50.0])
 def test_sigmoid_transmittance_bounds(k1, tau):
@@ -223,14 +239,21 @@ BG = 0.5
 def zero_scene(spp, integrator=None, gas=True, albedo=0.0, half=0.9, res=24, **gas_kw):
     """Orthographic view down -z onto a constant environment through the gas (a point light
     besides, for in-scattering)."""
-    scene = {"type": "scene",
-             "integrator": integrator or {"type": "lowalbedo"},
-             "sensor": orthographic([0, 0, 3], [0, 0, 0], half, res, spp),
-             "env": constant_emitter(BG),
-             "light": {"type": "point", "position": [1.5, 1.5, 1.5], "intensity": rgb(5.0)}}
+    scene = {
+        "type": "scene",
+        "integrator": integrator or {"type": "lowalbedo"},
+        "sensor": orthographic([0, 0, 3], [0, 0, 0], half, res, spp),
+        "env": constant_emitter(BG),
+        "light": {"type": "point", "position": [1.5, 1.5, 1.5], "intensity": rgb(5.0)},
+    }
     if gas:
-        scene["gas"] = {"type": "particlemap", "positions": blobs(**ZERO_GAS), "albedo": albedo,
-                        "scale": 20.0, **gas_kw}
+        scene["gas"] = {
+            "type": "particlemap",
+            "positions": blobs(**ZERO_GAS),
+            "albedo": albedo,
+            "scale": 20.0,
+            **gas_kw,
+        }
         scene["cube"] = null_cube()
     return scene
 
@@ -242,7 +265,7 @@ def footprint_distance(sensor, res, particles):
     lo, hi = o[..., :2].min(2), o[..., :2].max(2)  # (res, res, 2)
     p = particles[:, :2].astype(np.float64)
     gap = np.maximum(np.maximum(lo[:, :, None, :] - p, p - hi[:, :, None, :]), 0.0)
-    return np.sqrt((gap ** 2).sum(-1)).min(-1)
+    return np.sqrt((gap**2).sum(-1)).min(-1)
 
 
 def test_no_particles_no_attenuation():
@@ -309,13 +332,22 @@ RAY_SPP = 16384
 def ray_scene(integrator, spp=RAY_SPP, res=1, moment=True):
     """Orthographic film with a 1e-5 footprint: every sample of every pixel is (to 1e-5) the
     same ray."""
-    return {"type": "scene",
-            "integrator": {"type": "moment", "nested": integrator} if moment else integrator,
-            "sensor": orthographic(RAY_ORIGIN.tolist(), RAY_TARGET.tolist(), 1e-5, res, spp),
-            "light": {"type": "point", "position": LIGHT_POS.tolist(), "intensity": rgb(LIGHT_I)},
-            "gas": {"type": "particlemap", "positions": ray_gas(), "scale": RAY_SCALE,
-                    "albedo": RAY_ALBEDO, "k2": RAY_K2, "w1": RAY_W1, "neighbors": RAY_NB},
-            "cube": null_cube()}
+    return {
+        "type": "scene",
+        "integrator": {"type": "moment", "nested": integrator} if moment else integrator,
+        "sensor": orthographic(RAY_ORIGIN.tolist(), RAY_TARGET.tolist(), 1e-5, res, spp),
+        "light": {"type": "point", "position": LIGHT_POS.tolist(), "intensity": rgb(LIGHT_I)},
+        "gas": {
+            "type": "particlemap",
+            "positions": ray_gas(),
+            "scale": RAY_SCALE,
+            "albedo": RAY_ALBEDO,
+            "k2": RAY_K2,
+            "w1": RAY_W1,
+            "neighbors": RAY_NB,
+        },
+        "cube": null_cube(),
+    }
 
 
 def ray_gas():
@@ -347,10 +379,10 @@ class RayReference:
         """Particles within ``radius`` of the ray p + t w, t >= 0 (the light is outside the box)."""
         out = np.zeros(len(p))
         for a in range(0, len(p), 256):
-            v = self.P[None, :, :] - p[a:a + 256, None, :]
-            t = np.einsum("mnk,mk->mn", v, w[a:a + 256])
+            v = self.P[None, :, :] - p[a : a + 256, None, :]
+            t = np.einsum("mnk,mk->mn", v, w[a : a + 256])
             perp2 = np.einsum("mnk,mnk->mn", v, v) - t * t
-            out[a:a + 256] = ((t >= 0) & (perp2 < radius * radius)).sum(1)
+            out[a : a + 256] = ((t >= 0) & (perp2 < radius * radius)).sum(1)
         return out
 
     def sigmoid(self, steps, k1, tau, radius, m=2048):
@@ -361,7 +393,7 @@ class RayReference:
         dt = (self.s1 - self.s0) / steps
         v = self.P - self.o
         t_axis = v @ self.d
-        near = np.sort(t_axis[(v * v).sum(1) - t_axis ** 2 < radius * radius])
+        near = np.sort(t_axis[(v * v).sum(1) - t_axis**2 < radius * radius])
         n_total = np.searchsorted(near, self.s1, "right") - np.searchsorted(near, self.s0, "left")
         g = {k: np.zeros(m) for k in ("paper", "no_eye", "no_light", "eye_whole_ray", "no_phase")}
         for i in range(steps):
@@ -372,7 +404,7 @@ class RayReference:
             c_light = self.counts_to_light(p, w, radius)
             t_eye, t_light = np.exp(-tau * f(c_eye)), np.exp(-tau * f(c_light))
             sigma_s = RAY_ALBEDO * RAY_SCALE * self.rho(p)
-            base = LIGHT_I / dist ** 2 * sigma_s * dt
+            base = LIGHT_I / dist**2 * sigma_s * dt
             g["paper"] += t_eye * base * t_light / (4 * np.pi)
             g["no_eye"] += base * t_light / (4 * np.pi)
             g["no_light"] += t_eye * base / (4 * np.pi)
@@ -399,7 +431,7 @@ class RayReference:
             q = p[:, None, :] + tt[..., None] * w[:, None, :]
             sig = RAY_SCALE * self.rho(q.reshape(-1, 3)).reshape(tt.shape)
             t_light = np.exp(-sig.sum(1) * dts)
-            ls = LIGHT_I / dist ** 2 * t_light / (4 * np.pi) * RAY_ALBEDO * sigma_t * dt
+            ls = LIGHT_I / dist**2 * t_light / (4 * np.pi) * RAY_ALBEDO * sigma_t * dt
             g["stratum"] += np.exp(-(depth + sigma_t * xi * dt)) * ls
             # The wrong depth a march once used, sigma_t * (t - t_prev) = sigma_t dt for i >= 1
             # (one whole step beyond the point): test_single_ray_beer's message shows this sum.
@@ -414,8 +446,7 @@ def ray_ref():
     med = scene.shapes()[0].interior_medium()
     ref = RayReference(box_bounds(med.bbox))
     # The film's rays are the one ray of the reference (to the 1e-5 footprint).
-    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.5, mi.Point2f([0.0, 0.5, 1.0], [0.0, 0.5, 1.0]),
-                                           mi.Point2f(0.5, 0.5))
+    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.5, mi.Point2f([0.0, 0.5, 1.0], [0.0, 0.5, 1.0]), mi.Point2f(0.5, 0.5))
     d = np.asarray(ray.d, np.float64).T
     o = np.asarray(ray.o, np.float64).T
     assert np.abs(d - ref.d).max() < 1e-6
@@ -471,11 +502,11 @@ def test_single_ray_beer(ray_ref, steps):
     got, se = pixel_moments(pm_medium.load_dict(ray_scene(beer(steps))), seed=10 + steps)
     ref, beyond = g["stratum"].mean(), g["step_beyond"].mean()
     z = (got - ref) / se
-    assert abs(z) < 4.0, (f"got {got:.6g}, reference {ref:.6g} (z = {z:.1f}); "
-                          f"one-step-beyond sum {beyond:.6g}")
+    assert abs(z) < 4.0, f"got {got:.6g}, reference {ref:.6g} (z = {z:.1f}); one-step-beyond sum {beyond:.6g}"
 
 
 # -- 4. degenerate inputs: never NaN/Inf ------------------------------------------------------------
+
 
 def degenerate_cases():
     rng = np.random.default_rng(3)
@@ -494,15 +525,20 @@ def degenerate_cases():
 
 
 def degenerate_scene(positions, mode, sensor, **gas_kw):
-    return {"type": "scene",
-            "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
-            "sensor": sensor,
-            "gas": {"type": "particlemap", "positions": positions, "scale": 20.0, **gas_kw},
-            "cube": null_cube(),
-            "env": constant_emitter(0.2),
-            "sun": directional_emitter([0.2, -1, -0.4], 3.0),
-            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
-                      "to_world": T4().translate([0, -1.5, 0]).rotate([1, 0, 0], -90).scale(4)}}
+    return {
+        "type": "scene",
+        "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
+        "sensor": sensor,
+        "gas": {"type": "particlemap", "positions": positions, "scale": 20.0, **gas_kw},
+        "cube": null_cube(),
+        "env": constant_emitter(0.2),
+        "sun": directional_emitter([0.2, -1, -0.4], 3.0),
+        "floor": {
+            "type": "rectangle",
+            "bsdf": {"type": "diffuse"},
+            "to_world": T4().translate([0, -1.5, 0]).rotate([1, 0, 0], -90).scale(4),
+        },
+    }
 
 
 @pytest.mark.parametrize("mode", ["sigmoid", "beer"])
@@ -512,8 +548,7 @@ def test_degenerate_finite(case, mode):
     if case == "grazing":  # rays close to the cube's top face y = 1 (exact: test_grazing_rays_finite)
         sensor = perspective([0, 1, 3], [0, 1, 0], 8, 4, fov=40)
     elif case == "camera_inside":
-        sensor = perspective([0, 0, 0.2], [0, 0, -1], 8, 4, fov=60,
-                             medium={"type": "ref", "id": "gas"})
+        sensor = perspective([0, 0, 0.2], [0, 0, -1], 8, 4, fov=60, medium={"type": "ref", "id": "gas"})
     else:
         sensor = perspective([0, 0, 3], [0, 0, 0], 8, 4, fov=30)
     scene = pm_medium.load_dict(degenerate_scene(positions, mode, sensor, **gas_kw))
@@ -536,15 +571,18 @@ def test_camera_inside_matches_volpath():
     pixel above z = 4 (with the march's old one-step-beyond depth, see test_single_ray_beer, four
     sets of seeds gave z_mean 0.9 to 1.8).
     """
+
     def scene(nested, spp):
-        return {"type": "scene", "integrator": {"type": "moment", "nested": nested},
-                "sensor": perspective([0.05, 0.0, 0.25], [0, 0, -1], 8, spp, fov=60,
-                                      medium={"type": "ref", "id": "gas"}),
-                "env": constant_emitter(0.2),
-                "sun": directional_emitter([0.5, -1, -0.5], 4.0),
-                "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": 6.0,
-                        "albedo": BEER_ALBEDO},
-                "cube": null_cube()}
+        return {
+            "type": "scene",
+            "integrator": {"type": "moment", "nested": nested},
+            "sensor": perspective([0.05, 0.0, 0.25], [0, 0, -1], 8, spp, fov=60, medium={"type": "ref", "id": "gas"}),
+            "env": constant_emitter(0.2),
+            "sun": directional_emitter([0.5, -1, -0.5], 4.0),
+            "gas": {"type": "particlemap", "positions": blobs(**BEER_GAS), "scale": 6.0, "albedo": BEER_ALBEDO},
+            "cube": null_cube(),
+        }
+
     vp = pm_medium.load_dict(scene({"type": "volpath", "max_depth": 2}, 256))
     la = pm_medium.load_dict(scene(beer(256), 64))
     a = combine([moments(vp, s, 256) for s in (1, 2)])
@@ -560,13 +598,23 @@ def test_grazing_rays_finite(mode):
     gas = blobs(7, 500, k=3, sigma=0.08, spread=0.2, clip=0.5)
     med = medium(gas)
     lo, hi = box_bounds(med.bbox)
-    rays = [([-3.0, 1.0, 0.0], [1, 0, 0]), ([-3.0, 1.0, 1.0], [1, 0, 0]),
-            ([-3.0, float(hi[1]), 0.0], [1, 0, 0]), ([-3.0, float(hi[1]), float(hi[2])], [1, 0, 0]),
-            ([0.0, float(lo[1]), 3.0], [0, 0, -1]), ([*gas[0, :2].tolist(), 3.0], [0, 0, -1])]
+    rays = [
+        ([-3.0, 1.0, 0.0], [1, 0, 0]),
+        ([-3.0, 1.0, 1.0], [1, 0, 0]),
+        ([-3.0, float(hi[1]), 0.0], [1, 0, 0]),
+        ([-3.0, float(hi[1]), float(hi[2])], [1, 0, 0]),
+        ([0.0, float(lo[1]), 3.0], [0, 0, -1]),
+        ([*gas[0, :2].tolist(), 3.0], [0, 0, -1]),
+    ]
     scene = degenerate_scene(gas, mode, perspective([0, 1, 3], [0, 1, 0], 8, 4, fov=40))
     for i, (o, d) in enumerate(rays):
-        scene[f"meter{i}"] = {"type": "radiancemeter", "origin": o, "direction": d,
-                              "film": film(1), "sampler": independent(64)}
+        scene[f"meter{i}"] = {
+            "type": "radiancemeter",
+            "origin": o,
+            "direction": d,
+            "film": film(1),
+            "sampler": independent(64),
+        }
     scene = pm_medium.load_dict(scene)
     for i in range(len(scene.sensors())):
         img = render_checked(scene, sensor=i, seed=i)
@@ -649,19 +697,28 @@ def surf_gas():
 
 
 def surf_scene(nested, spp, gas=True):
-    scene = {"type": "scene", "integrator": {"type": "moment", "nested": nested},
-             "sensor": perspective([0, 0.6, 3.4], [0, -0.45, 0], SURF_RES, spp, fov=50),
-             "env": constant_emitter(0.05),
-             "top": {"type": "rectangle",
-                     "to_world": T4().translate(TOP["centre"].tolist()).rotate([1, 0, 0], 90).scale(TOP["half"]),
-                     "emitter": {"type": "area", "radiance": rgb(32.0)}},
-             "back": {"type": "rectangle",
-                      "to_world": T4().translate(BACK["centre"].tolist()).scale([*BACK["half"], 1]),
-                      "bsdf": {"type": "diffuse", "reflectance": rgb(0.0)},
-                      "emitter": {"type": "area", "radiance": rgb(BACK_L)}},
-             "floor": {"type": "rectangle",
-                       "to_world": T4().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(3),
-                       "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)}}}
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "moment", "nested": nested},
+        "sensor": perspective([0, 0.6, 3.4], [0, -0.45, 0], SURF_RES, spp, fov=50),
+        "env": constant_emitter(0.05),
+        "top": {
+            "type": "rectangle",
+            "to_world": T4().translate(TOP["centre"].tolist()).rotate([1, 0, 0], 90).scale(TOP["half"]),
+            "emitter": {"type": "area", "radiance": rgb(32.0)},
+        },
+        "back": {
+            "type": "rectangle",
+            "to_world": T4().translate(BACK["centre"].tolist()).scale([*BACK["half"], 1]),
+            "bsdf": {"type": "diffuse", "reflectance": rgb(0.0)},
+            "emitter": {"type": "area", "radiance": rgb(BACK_L)},
+        },
+        "floor": {
+            "type": "rectangle",
+            "to_world": T4().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(3),
+            "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)},
+        },
+    }
     if gas:
         scene["gas"] = {"type": "particlemap", "positions": surf_gas(), "scale": 20.0, "albedo": 0.3}
         scene["cube"] = null_cube(to_world=T4().scale(0.75))
@@ -695,8 +752,9 @@ def rect_lit_past_particles(p, centre, half, normal_axis, particles, radius):
     x = p[:, None] + s[..., None] * u
     # The cylinder's cross-section seen from p, on the (oblique) plane: r s / cos, 1.5x of it.
     grow = 1.5 * radius * s / np.where(between, cos, 1.0) + 0.01
-    near = ((np.abs(x[..., axes[0]] - centre[axes[0]]) < hx + grow)
-            & (np.abs(x[..., axes[1]] - centre[axes[1]]) < hy + grow))
+    near = (np.abs(x[..., axes[0]] - centre[axes[0]]) < hx + grow) & (
+        np.abs(x[..., axes[1]] - centre[axes[1]]) < hy + grow
+    )
     return ~np.any(between & near, axis=1)
 
 
@@ -714,8 +772,11 @@ def surf_masks(sensor, box):
     on_floor = np.isfinite(t_floor) & (np.abs(p_floor[..., 0]) < 3) & (np.abs(p_floor[..., 2]) < 3)
     t_back = (BACK["centre"][2] - o[..., 2]) / d[..., 2]
     p_back = o + t_back[..., None] * d
-    on_back = ((t_back > 0) & (np.abs(p_back[..., 0] - BACK["centre"][0]) < BACK["half"][0])
-               & (np.abs(p_back[..., 1] - BACK["centre"][1]) < BACK["half"][1]))
+    on_back = (
+        (t_back > 0)
+        & (np.abs(p_back[..., 0] - BACK["centre"][0]) < BACK["half"][0])
+        & (np.abs(p_back[..., 1] - BACK["centre"][1]) < BACK["half"][1])
+    )
     floor_first = on_floor & ~(on_back & (t_back < t_floor))
     back_first = on_back & ~(on_floor & (t_floor < t_back))
     particles = surf_gas()
@@ -749,8 +810,7 @@ def surf_renders():
     di = pm_medium.load_dict(surf_scene({"type": "direct"}, 128, gas=False))
     med = next(s.interior_medium() for s in la.shapes() if s.interior_medium() is not None)
     masks = surf_masks(la.sensors()[0], box_bounds(med.bbox))
-    return (combine([moments(la, s, 32) for s in (1, 2)]),
-            combine([moments(di, s, 128) for s in (3, 4)]), masks)
+    return (combine([moments(la, s, 32) for s in (1, 2)]), combine([moments(di, s, 128) for s in (3, 4)]), masks)
 
 
 def test_floor_matches_direct_away_from_gas(surf_renders):
@@ -764,7 +824,9 @@ def test_gas_casts_shadow(surf_renders):
     la, di, (floor_clear, floor_shadow, _, _) = surf_renders
     assert floor_shadow.sum() >= 4, floor_shadow.sum()
     assert la[0][floor_shadow].mean() < 0.8 * di[0][floor_shadow].mean(), (
-        la[0][floor_shadow].mean(), di[0][floor_shadow].mean())
+        la[0][floor_shadow].mean(),
+        di[0][floor_shadow].mean(),
+    )
 
 
 def test_emitter_seen_through_gas(surf_renders):
@@ -780,17 +842,26 @@ def test_emitter_seen_through_gas(surf_renders):
 
 # -- 7. two particlemap media --------------------------------------------------------------------------
 
+
 def two_media_scene(which, mode, spp):
-    scene = {"type": "scene", "integrator": {"type": "moment", "nested": {
-                 "type": "lowalbedo", "attenuation": mode, "steps": 32, "k1": 0.1, "tau": 1.5}},
-             "sensor": perspective([0, 0, 4], [0, 0, 0], 32, spp, fov=45, h=16),
-             "env": constant_emitter(0.1),
-             "sun": directional_emitter([0.5, -1, -0.5], 4.0)}
+    scene = {
+        "type": "scene",
+        "integrator": {
+            "type": "moment",
+            "nested": {"type": "lowalbedo", "attenuation": mode, "steps": 32, "k1": 0.1, "tau": 1.5},
+        },
+        "sensor": perspective([0, 0, 4], [0, 0, 0], 32, spp, fov=45, h=16),
+        "env": constant_emitter(0.1),
+        "sun": directional_emitter([0.5, -1, -0.5], 4.0),
+    }
     for name, x, seed in (("left", -0.8, 31), ("right", 0.8, 32)):
         if name in which:
-            scene[name] = {"type": "particlemap", "scale": 20.0, "albedo": 0.8,
-                           "positions": blobs(seed, 600, k=2, sigma=0.05, spread=0.15, clip=0.5) * 1.2
-                           + np.float32([x, 0, 0])}
+            scene[name] = {
+                "type": "particlemap",
+                "scale": 20.0,
+                "albedo": 0.8,
+                "positions": blobs(seed, 600, k=2, sigma=0.05, spread=0.15, clip=0.5) * 1.2 + np.float32([x, 0, 0]),
+            }
             scene[name + "_cube"] = null_cube(name, T4().translate([x, 0, 0]).scale(0.6))
     return pm_medium.load_dict(scene)
 
@@ -840,13 +911,24 @@ def test_bad_parameters(extra, msg):
         mi.load_dict({"type": "lowalbedo", **extra})
 
 
-@pytest.mark.parametrize("extra", [{}, {"attenuation": "beer"}, {"tau": 0.0}, {"k1": 5.0, "radius": 0.01},
-                                   {"steps": 1}, {"step_size": 0.01}, {"hide_emitters": True}])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"attenuation": "beer"},
+        {"tau": 0.0},
+        {"k1": 5.0, "radius": 0.01},
+        {"steps": 1},
+        {"step_size": 0.01},
+        {"hide_emitters": True},
+    ],
+)
 def test_good_parameters(extra):
     assert "LowAlbedoIntegrator" in str(mi.load_dict({"type": "lowalbedo", **extra}))
 
 
 # -- 9. another variant ----------------------------------------------------------------------------------
+
 
 def variant_renders():
     """Both attenuation modes on the 8x8 sun scene (64 spp, 32 steps, seed 1) in the current
@@ -877,8 +959,7 @@ def check_mono_against_rgb(mono, rgb_imgs):
         assert np.all(np.isfinite(m)), mode
         assert m.shape == rgb_imgs[mode].shape == (8, 8)
         # Grey scene, same seed: measured identical to float rounding (rel. 1e-7).
-        assert np.abs(m - rgb_imgs[mode]).max() <= 1e-4 * rgb_imgs[mode].max(), (
-            mode, np.abs(m - rgb_imgs[mode]).max())
+        assert np.abs(m - rgb_imgs[mode]).max() <= 1e-4 * rgb_imgs[mode].max(), (mode, np.abs(m - rgb_imgs[mode]).max())
 
 
 def test_mono_variant_fresh_process():
@@ -889,8 +970,9 @@ def test_mono_variant_fresh_process():
     from pathlib import Path
 
     here = Path(__file__).resolve().parent
-    r = subprocess.run([sys.executable, "-c", MONO_SCRIPT, str(here)], capture_output=True,
-                       text=True, timeout=300, cwd=here.parent)
+    r = subprocess.run(
+        [sys.executable, "-c", MONO_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     mono = json.loads(r.stdout.rsplit("RESULT ", 1)[1])  # after any coloured log lines
     check_mono_against_rgb(mono, variant_renders())
@@ -954,14 +1036,20 @@ def test_every_emitter_lights_the_gas(name, mode):
     gas = blobs(21, 1500, k=3, sigma=0.08, spread=0.2, clip=0.5)
     imgs = []
     for albedo in (0.0, 0.9):
-        scene = pm_medium.load_dict({
-            "type": "scene",
-            "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
-            "sensor": perspective([0, 0, 3], [0, 0, 0], 12, 64, fov=35),
-            "light": emitter_dict(name),
-            "box": {"type": "cube", "to_world": T4().scale(0.9), "bsdf": {"type": "null"},
-                    "interior": {"type": "particlemap", "positions": gas, "scale": 10.0,
-                                 "albedo": albedo}}})
+        scene = pm_medium.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "lowalbedo", "attenuation": mode, "steps": 16},
+                "sensor": perspective([0, 0, 3], [0, 0, 0], 12, 64, fov=35),
+                "light": emitter_dict(name),
+                "box": {
+                    "type": "cube",
+                    "to_world": T4().scale(0.9),
+                    "bsdf": {"type": "null"},
+                    "interior": {"type": "particlemap", "positions": gas, "scale": 10.0, "albedo": albedo},
+                },
+            }
+        )
         imgs.append(render_checked(scene, seed=3))
     centre = (slice(4, 8), slice(4, 8))
     dark, lit = imgs[0][centre].mean(), imgs[1][centre].mean()

@@ -9,6 +9,7 @@ we did not write. Its density is tested in test_density.py.
 
 Every render in this file is checked to be finite.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -39,12 +40,14 @@ SCALE, ALBEDO = 15.0, 0.75
 def moment_scene(interior):
     """volpath in the moment integrator; the gas (a medium dict) in a null cube, lit by a dim
     environment and the sun."""
-    return {"type": "scene",
-            "integrator": {"type": "moment", "nested": {"type": "volpath", "max_depth": 16}},
-            "sensor": perspective([0, 0, 2.6], [0, 0, 0], RES, SPP),
-            "env": constant_emitter(0.05),
-            "sun": directional_emitter([0.3, -1, -1], 4.0),
-            "cube": null_cube(interior)}
+    return {
+        "type": "scene",
+        "integrator": {"type": "moment", "nested": {"type": "volpath", "max_depth": 16}},
+        "sensor": perspective([0, 0, 2.6], [0, 0, 0], RES, SPP),
+        "env": constant_emitter(0.05),
+        "sun": directional_emitter([0.3, -1, -1], 4.0),
+        "cube": null_cube(interior),
+    }
 
 
 # Noise measured on this scene (24x24, 64 spp, 1500 particles, scale 15, luminance Y, llvm_ad_rgb):
@@ -63,8 +66,13 @@ def moment_scene(interior):
 @pytest.fixture(scope="module")
 def renders(gas):
     base = {"type": "particlemap", "positions": gas, "scale": SCALE, "albedo": ALBEDO}
-    configs = {"default": base, "exact": {**base, "lookup": "exact"}, "nogrid": {**base, "lookup": "nogrid"},
-               "naive": {**base, "lookup": "naive"}, "double": {**base, "scale": 2 * SCALE}}
+    configs = {
+        "default": base,
+        "exact": {**base, "lookup": "exact"},
+        "nogrid": {**base, "lookup": "nogrid"},
+        "naive": {**base, "lookup": "naive"},
+        "double": {**base, "scale": 2 * SCALE},
+    }
     out = {}
     seed = 0
     for name, med in configs.items():
@@ -101,18 +109,42 @@ def test_render_detects_wrong_scale(renders):
 
 # -- 2. XML scenes -----------------------------------------------------------------------------------
 
-BOX_OBJ = "\n".join(["v -1 -1 -1", "v 1 -1 -1", "v 1 1 -1", "v -1 1 -1",
-                     "v -1 -1 1", "v 1 -1 1", "v 1 1 1", "v -1 1 1",
-                     "f 1 3 2", "f 1 4 3", "f 5 6 7", "f 5 7 8", "f 1 2 6", "f 1 6 5",
-                     "f 4 8 7", "f 4 7 3", "f 1 5 8", "f 1 8 4", "f 2 3 7", "f 2 7 6"]) + "\n"
+BOX_OBJ = (
+    "\n".join(
+        [
+            "v -1 -1 -1",
+            "v 1 -1 -1",
+            "v 1 1 -1",
+            "v -1 1 -1",
+            "v -1 -1 1",
+            "v 1 -1 1",
+            "v 1 1 1",
+            "v -1 1 1",
+            "f 1 3 2",
+            "f 1 4 3",
+            "f 5 6 7",
+            "f 5 7 8",
+            "f 1 2 6",
+            "f 1 6 5",
+            "f 4 8 7",
+            "f 4 7 3",
+            "f 1 5 8",
+            "f 1 8 4",
+            "f 2 3 7",
+            "f 2 7 6",
+        ]
+    )
+    + "\n"
+)
 
 SHAPES = {
     "cube": '<shape type="cube"><bsdf type="null"/><ref name="interior" id="gas"/></shape>',
     "sphere": '<shape type="sphere"><float name="radius" value="1"/><bsdf type="null"/>'
-              '<ref name="interior" id="gas"/></shape>',
+    '<ref name="interior" id="gas"/></shape>',
     "obj": '<shape type="obj"><string name="filename" value="box.obj"/><bsdf type="null"/>'
-           '<ref name="interior" id="gas"/></shape>',
+    '<ref name="interior" id="gas"/></shape>',
 }
+
 
 def xml_sensor(fov, origin, width, height, sensor_medium=""):
     """A perspective sensor looking at the origin, 16 spp, an RGB film with a box filter."""
@@ -151,9 +183,11 @@ def xml_dir(tmp_path):
 
 
 def load_xml(directory, shape="cube", origin="0,0,3", sensor_medium="", phase=""):
-    (directory / "scene.xml").write_text(XML.format(
-        phase=phase, sensor=xml_sensor(40, origin, 16, 16, sensor_medium), lights=XML_LIGHTS,
-        shape=SHAPES[shape]))
+    (directory / "scene.xml").write_text(
+        XML.format(
+            phase=phase, sensor=xml_sensor(40, origin, 16, 16, sensor_medium), lights=XML_LIGHTS, shape=SHAPES[shape]
+        )
+    )
     return mi.load_file(str(directory / "scene.xml"))
 
 
@@ -180,8 +214,9 @@ def test_xml_camera_inside_medium(xml_dir, ref):
     assert img.mean() > empty.mean() + 0.02, (img.mean(), empty.mean())
 
 
-@pytest.mark.parametrize("phase", ['<phase type="hg"><float name="g" value="0.6"/></phase>',
-                                   '<phase type="rayleigh"/>'])
+@pytest.mark.parametrize(
+    "phase", ['<phase type="hg"><float name="g" value="0.6"/></phase>', '<phase type="rayleigh"/>']
+)
 def test_xml_phase_functions(xml_dir, phase):
     scene = load_xml(xml_dir, "cube", phase=phase)
     name = scene.shapes()[0].interior_medium().phase_function().class_name()
@@ -226,11 +261,14 @@ def test_xml_two_media(tmp_path):
 def test_load_string(gas, tmp_path):
     """mi.load_string, the medium nested in its shape, the particle file given by absolute path."""
     np.save(tmp_path / "g.npy", gas)
-    scene = mi.load_string("""<scene version="3.0.0">
+    scene = mi.load_string(
+        """<scene version="3.0.0">
       <shape type="cube"><bsdf type="null"/>
         <medium type="particlemap" name="interior">
           <string name="filename" value="%s"/><float name="scale" value="5"/>
-        </medium></shape></scene>""" % (tmp_path / "g.npy"))
+        </medium></shape></scene>"""
+        % (tmp_path / "g.npy")
+    )
     assert scene.shapes()[0].interior_medium().particle_map.n == len(gas)
 
 
@@ -285,13 +323,17 @@ def test_good_rgb_albedo_accepted():
 
 # -- 4. scene parameters ----------------------------------------------------------------------------
 
+
 def plain_scene(gas, spp=32):
-    return {"type": "scene", "integrator": {"type": "volpath", "max_depth": 16},
-            "gas": {"type": "particlemap", "positions": gas, "scale": SCALE},
-            "sensor": perspective([0, 0, 2.6], [0, 0, 0], 16, spp),
-            "env": constant_emitter(0.5),
-            "sun": directional_emitter([0.3, -1, -1], 1.0),
-            "cube": null_cube("gas")}
+    return {
+        "type": "scene",
+        "integrator": {"type": "volpath", "max_depth": 16},
+        "gas": {"type": "particlemap", "positions": gas, "scale": SCALE},
+        "sensor": perspective([0, 0, 2.6], [0, 0, 0], 16, spp),
+        "env": constant_emitter(0.5),
+        "sun": directional_emitter([0.3, -1, -1], 1.0),
+        "cube": null_cube("gas"),
+    }
 
 
 @pytest.mark.parametrize("integrator", ["volpath", "pmvolpath"])
@@ -356,6 +398,7 @@ def test_traverse_scale_albedo(gas):
 
 # -- 5. registration -------------------------------------------------------------------------------
 
+
 def test_register_twice_harmless(gas):
     pm_medium.register()
     pm_medium.register()
@@ -363,14 +406,19 @@ def test_register_twice_harmless(gas):
 
 
 def test_register_without_variant_fails():
-    r = subprocess.run([sys.executable, "-c", "import pm_medium; pm_medium.register()"],
-                       capture_output=True, text=True, timeout=120,
-                       cwd=Path(__file__).resolve().parents[1])
+    r = subprocess.run(
+        [sys.executable, "-c", "import pm_medium; pm_medium.register()"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert r.returncode != 0
     assert "set_variant" in r.stderr, r.stderr
 
 
 # -- 6. Mitsuba's other volumetric integrators ------------------------------------------------------
+
 
 def test_volpathmis_and_prbvolpath_render_the_medium():
     """volpathmis and prbvolpath (forward) render the particlemap medium like volpath: finite,

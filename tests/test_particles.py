@@ -4,6 +4,7 @@
   ``plyfile`` in binary and ASCII) must load back bit for bit as (N, 3) float32.
 * Errors: each message names the file (or the in-memory source) and what is wrong with it.
 """
+
 from __future__ import annotations
 
 import re
@@ -18,13 +19,13 @@ from plyfile import PlyData, PlyElement
 from pm_medium.particles import SUPPORTED_EXTENSIONS, load_particles, validate_positions
 
 # A small set with awkward values: negatives, -0, tiny, large, and ones not exact in binary.
-POINTS = np.array([[0.0, 1.0, -2.5],
-                   [0.1, -0.0, 3.0e-7],
-                   [-123.456, 7.0e5, 1.0 / 3.0],
-                   [1.0e30, -1.0e-30, 2.0]], dtype=np.float32)
+POINTS = np.array(
+    [[0.0, 1.0, -2.5], [0.1, -0.0, 3.0e-7], [-123.456, 7.0e5, 1.0 / 3.0], [1.0e30, -1.0e-30, 2.0]], dtype=np.float32
+)
 
 
 # -- writers: each puts an (N, 3) array into a file the way a user's tool would -----------------------
+
 
 def write_npy(path, a):
     np.save(path, a)
@@ -85,6 +86,7 @@ def text_file_error(tmp_path, name, text):
 
 # -- round trips ---------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("fmt", sorted(WRITERS))
 def test_round_trip(tmp_path, fmt):
     ext, write = WRITERS[fmt]
@@ -93,8 +95,13 @@ def test_round_trip(tmp_path, fmt):
     assert_bits_equal(load_particles(path), POINTS)
 
 
-@given(a=arrays(np.float32, st.tuples(st.integers(1, 40), st.just(3)),
-                elements=st.floats(width=32, allow_nan=False, allow_infinity=False)))
+@given(
+    a=arrays(
+        np.float32,
+        st.tuples(st.integers(1, 40), st.just(3)),
+        elements=st.floats(width=32, allow_nan=False, allow_infinity=False),
+    )
+)
 @settings(max_examples=60, deadline=None)
 def test_round_trip_property(tmp_path_factory, a):
     d = tmp_path_factory.mktemp("prop")
@@ -146,6 +153,7 @@ def test_csv_blank_lines_and_spaces(tmp_path):
 
 
 # -- errors --------------------------------------------------------------------------------------------
+
 
 def test_missing_file(tmp_path):
     path = tmp_path / "nowhere.npy"
@@ -308,11 +316,14 @@ def test_npz_named_npy(tmp_path):
     assert str(path) in message(e)
 
 
-@pytest.mark.parametrize("bad,problem", [
-    (np.array([[True, False, True]]), "dtype bool"),
-    (np.array([[1 + 2j, 0, 0]]), "dtype complex128"),
-    (np.array([["1", "2", "3"]]), "dtype <U1"),
-])
+@pytest.mark.parametrize(
+    "bad,problem",
+    [
+        (np.array([[True, False, True]]), "dtype bool"),
+        (np.array([[1 + 2j, 0, 0]]), "dtype complex128"),
+        (np.array([["1", "2", "3"]]), "dtype <U1"),
+    ],
+)
 def test_non_numeric_dtype(bad, problem):
     with pytest.raises(ValueError) as e:
         validate_positions(bad, source="arr")

@@ -11,6 +11,7 @@ did not write:
 
 Every render is checked to be finite.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -58,6 +59,7 @@ def cloud():
 
 
 # -- 1. tracking against exp(-integral of eq. 4) ---------------------------------------------------
+
 
 def rays_through(rng, m, spread=0.15):
     """``m`` rays from a sphere of radius 1.5 towards points near the origin: (o, d, length)."""
@@ -129,8 +131,10 @@ def test_free_flights_match_optical_depth(cloud):
     t, hit = sample_free_flight(tm, ray, tmax, seeded(len(o) * r, 2), mi.Bool(True))
     t, hit = np.asarray(t).reshape(len(o), r), np.asarray(hit).reshape(len(o), r)
     assert np.all(t[hit] >= 0.0) and np.all(t[hit] <= np.repeat(t_max, r).reshape(len(o), r)[hit] * (1 + 1e-6))
-    for p_ref, got in ((np.exp(-tau), 1.0 - hit.mean(1)),
-                       (1.0 - np.exp(-tau_half), (hit & (t < (t_max / 2)[:, None])).mean(1))):
+    for p_ref, got in (
+        (np.exp(-tau), 1.0 - hit.mean(1)),
+        (1.0 - np.exp(-tau_half), (hit & (t < (t_max / 2)[:, None])).mean(1)),
+    ):
         se = np.sqrt(np.maximum(p_ref * (1 - p_ref), 1e-4) / r)
         z = (got - p_ref) / se
         assert np.abs(z).max() < 4.5, z
@@ -144,8 +148,13 @@ def test_majorant_grid_bounds_gridvolume():
     data = (np.exp(-6 * (x * x + y * y + z * z)) * rng.uniform(0.5, 1.0, x.shape)).astype(np.float32)
     lo, hi = np.array([-0.4, 0.1, 0.3]), np.array([0.9, 1.2, 1.0])
     g = MajorantGrid.from_voxels(data, lo, hi, 3)
-    vol = mi.load_dict({"type": "gridvolume", "grid": mi.VolumeGrid(data[..., None]),
-                        "to_world": mi.ScalarTransform4f().translate(lo.tolist()).scale((hi - lo).tolist())})
+    vol = mi.load_dict(
+        {
+            "type": "gridvolume",
+            "grid": mi.VolumeGrid(data[..., None]),
+            "to_world": mi.ScalarTransform4f().translate(lo.tolist()).scale((hi - lo).tolist()),
+        }
+    )
     p = rng.uniform(lo, hi, (200_000, 3)).astype(np.float32)
     it = dr.zeros(mi.Interaction3f, len(p))
     it.p = P3(p)
@@ -197,34 +206,62 @@ RES, SPP = 20, 128
 
 
 def gas_medium(cloud, scale=SCALE):
-    return {"type": "particlemap", "id": "gas", "positions": cloud, "scale": scale, "albedo": ALBEDO,
-            "phase": {"type": "hg", "g": 0.4}}
+    return {
+        "type": "particlemap",
+        "id": "gas",
+        "positions": cloud,
+        "scale": scale,
+        "albedo": ALBEDO,
+        "phase": {"type": "hg", "g": 0.4},
+    }
 
 
 def scene_surfaces(cloud, integrator):
     """Gas over a diffuse floor beside a rough plastic sphere; sun, sky and an area light."""
-    return {"type": "scene", "integrator": integrator,
-            "sensor": perspective([0.3, 0.5, 2.8], [0, -0.1, 0], RES, SPP, fov=45),
-            "sky": constant_emitter(0.15), "sun": directional_emitter([0.4, -1, -0.5], 2.0),
-            "lamp": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([-0.8, 1.2, 0.4])
-                     .rotate([1, 0, 0], 90).scale(0.3),
-                     "emitter": {"type": "area", "radiance": rgb(6.0)}},
-            "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, -0.7, 0])
-                      .rotate([1, 0, 0], -90).scale(3), "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)}},
-            "ball": {"type": "sphere", "center": [0.75, -0.45, 0.3], "radius": 0.25,
-                     "bsdf": {"type": "roughplastic", "alpha": 0.2}},
-            "gas": gas_medium(cloud), "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65))}
+    return {
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": perspective([0.3, 0.5, 2.8], [0, -0.1, 0], RES, SPP, fov=45),
+        "sky": constant_emitter(0.15),
+        "sun": directional_emitter([0.4, -1, -0.5], 2.0),
+        "lamp": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate([-0.8, 1.2, 0.4]).rotate([1, 0, 0], 90).scale(0.3),
+            "emitter": {"type": "area", "radiance": rgb(6.0)},
+        },
+        "floor": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate([0, -0.7, 0]).rotate([1, 0, 0], -90).scale(3),
+            "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)},
+        },
+        "ball": {
+            "type": "sphere",
+            "center": [0.75, -0.45, 0.3],
+            "radius": 0.25,
+            "bsdf": {"type": "roughplastic", "alpha": 0.2},
+        },
+        "gas": gas_medium(cloud),
+        "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65)),
+    }
 
 
 def scene_emitters(cloud, integrator):
     """Point, spot and constant lights around the gas, nothing else."""
-    return {"type": "scene", "integrator": integrator,
-            "sensor": perspective([0, 0.2, 2.6], [0, 0, 0], RES, SPP),
-            "sky": constant_emitter(0.05),
-            "point": {"type": "point", "position": [0.9, 0.9, 0.6], "intensity": rgb(3.0)},
-            "spot": {"type": "spot", "to_world": look_at([-1.2, 0.4, 0.8], [0, 0, 0]),
-                     "cutoff_angle": 25.0, "intensity": rgb(8.0)},
-            "gas": gas_medium(cloud), "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65))}
+    return {
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": perspective([0, 0.2, 2.6], [0, 0, 0], RES, SPP),
+        "sky": constant_emitter(0.05),
+        "point": {"type": "point", "position": [0.9, 0.9, 0.6], "intensity": rgb(3.0)},
+        "spot": {
+            "type": "spot",
+            "to_world": look_at([-1.2, 0.4, 0.8], [0, 0, 0]),
+            "cutoff_angle": 25.0,
+            "intensity": rgb(8.0),
+        },
+        "gas": gas_medium(cloud),
+        "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65)),
+    }
 
 
 def scene_two_media(cloud, integrator):
@@ -234,16 +271,30 @@ def scene_two_media(cloud, integrator):
     shift = mi.ScalarTransform4f().translate([0.9, 0, 0])
     gdict = grid_medium_dict(grid, bbox, SCALE, ALBEDO)
     gdict["sigma_t"]["to_world"] = shift @ gdict["sigma_t"]["to_world"]
-    return {"type": "scene", "integrator": integrator,
-            "sensor": perspective([0.3, 0.3, 3.2], [0.3, 0, 0], RES, SPP, fov=50),
-            "sky": constant_emitter(0.2), "sun": directional_emitter([0.3, -1, -0.6], 2.0),
-            "gas": gas_medium(cloud), "box": null_cube("gas", mi.ScalarTransform4f().translate([-0.5, 0, 0])
-                                                          .scale(0.65)),
-            "grid": {**gdict, "id": "grid"},
-            "gbox": null_cube("grid", shift @ mi.ScalarTransform4f().translate(
-                np.asarray(bbox.center()).tolist()).scale((0.5 * np.asarray(bbox.extents())).tolist())),
-            "fog": {"type": "sphere", "center": [0.2, -0.8, -0.4], "radius": 0.3, "bsdf": {"type": "null"},
-                    "interior": {"type": "homogeneous", "sigma_t": 3.0, "albedo": 0.7}}}
+    return {
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": perspective([0.3, 0.3, 3.2], [0.3, 0, 0], RES, SPP, fov=50),
+        "sky": constant_emitter(0.2),
+        "sun": directional_emitter([0.3, -1, -0.6], 2.0),
+        "gas": gas_medium(cloud),
+        "box": null_cube("gas", mi.ScalarTransform4f().translate([-0.5, 0, 0]).scale(0.65)),
+        "grid": {**gdict, "id": "grid"},
+        "gbox": null_cube(
+            "grid",
+            shift
+            @ mi.ScalarTransform4f()
+            .translate(np.asarray(bbox.center()).tolist())
+            .scale((0.5 * np.asarray(bbox.extents())).tolist()),
+        ),
+        "fog": {
+            "type": "sphere",
+            "center": [0.2, -0.8, -0.4],
+            "radius": 0.3,
+            "bsdf": {"type": "null"},
+            "interior": {"type": "homogeneous", "sigma_t": 3.0, "albedo": 0.7},
+        },
+    }
 
 
 def scene_nested(cloud, integrator):
@@ -251,25 +302,39 @@ def scene_nested(cloud, integrator):
     fog = {"type": "homogeneous", "id": "fog", "sigma_t": 0.4, "albedo": 0.9}
     box = null_cube("gas", mi.ScalarTransform4f().scale(0.6))
     box["exterior"] = {"type": "ref", "id": "fog"}
-    return {"type": "scene", "integrator": integrator,
-            "sensor": perspective([0, 0.2, 2.8], [0, 0, 0], RES, SPP),
-            "sky": constant_emitter(0.3), "sun": directional_emitter([0.2, -1, -0.3], 1.5),
-            "gas": gas_medium(cloud), "fog": fog, "box": box,
-            "shell": {"type": "sphere", "radius": 1.4, "bsdf": {"type": "null"},
-                      "interior": {"type": "ref", "id": "fog"}}}
+    return {
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": perspective([0, 0.2, 2.8], [0, 0, 0], RES, SPP),
+        "sky": constant_emitter(0.3),
+        "sun": directional_emitter([0.2, -1, -0.3], 1.5),
+        "gas": gas_medium(cloud),
+        "fog": fog,
+        "box": box,
+        "shell": {"type": "sphere", "radius": 1.4, "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+    }
 
 
 def scene_inside(cloud, integrator):
     """The camera inside the gas (the sensor's medium), looking across it."""
-    return {"type": "scene", "integrator": integrator,
-            "sensor": perspective([0.05, 0.02, 0.25], [0, 0, -1], RES, SPP, fov=60,
-                                  medium={"type": "ref", "id": "gas"}),
-            "sky": constant_emitter(0.4), "sun": directional_emitter([0.3, -1, -0.4], 2.0),
-            "gas": gas_medium(cloud, scale=10.0), "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65))}
+    return {
+        "type": "scene",
+        "integrator": integrator,
+        "sensor": perspective([0.05, 0.02, 0.25], [0, 0, -1], RES, SPP, fov=60, medium={"type": "ref", "id": "gas"}),
+        "sky": constant_emitter(0.4),
+        "sun": directional_emitter([0.3, -1, -0.4], 2.0),
+        "gas": gas_medium(cloud, scale=10.0),
+        "box": null_cube("gas", mi.ScalarTransform4f().scale(0.65)),
+    }
 
 
-SCENES = {"surfaces": scene_surfaces, "emitters": scene_emitters, "two_media": scene_two_media,
-          "nested": scene_nested, "inside": scene_inside}
+SCENES = {
+    "surfaces": scene_surfaces,
+    "emitters": scene_emitters,
+    "two_media": scene_two_media,
+    "nested": scene_nested,
+    "inside": scene_inside,
+}
 
 
 def moment_renders(scene, seeds):
@@ -278,8 +343,10 @@ def moment_renders(scene, seeds):
 
 
 def integrators(max_depth=8, **kw):
-    return ({"type": "moment", "nested": {"type": "volpath", "max_depth": max_depth, **kw}},
-            {"type": "moment", "nested": {"type": "pmvolpath", "max_depth": max_depth, **kw}})
+    return (
+        {"type": "moment", "nested": {"type": "volpath", "max_depth": max_depth, **kw}},
+        {"type": "moment", "nested": {"type": "pmvolpath", "max_depth": max_depth, **kw}},
+    )
 
 
 # Noise (20x20, 128 spp, luminance, llvm_ad_rgb), measured per scene with two seed pairs of each
@@ -326,9 +393,13 @@ def test_thick_gas_is_finite_and_dark(cloud):
     assert np.all(np.isfinite(img)) and img.min() >= 0.0
 
 
-BAD = [({"max_depth": 0}, r"'max_depth' = 0"), ({"max_depth": -2}, r"'max_depth' = -2"),
-       ({"rr_depth": 0}, r"'rr_depth' = 0"), ({"majorant_factor": 0}, r"'majorant_factor' = 0"),
-       ({"majorant_factor": 2.5}, r"'majorant_factor' = 2\.5 must be an integer")]
+BAD = [
+    ({"max_depth": 0}, r"'max_depth' = 0"),
+    ({"max_depth": -2}, r"'max_depth' = -2"),
+    ({"rr_depth": 0}, r"'rr_depth' = 0"),
+    ({"majorant_factor": 0}, r"'majorant_factor' = 0"),
+    ({"majorant_factor": 2.5}, r"'majorant_factor' = 2\.5 must be an integer"),
+]
 
 
 @pytest.mark.parametrize("kw, msg", BAD)
@@ -363,6 +434,5 @@ assert abs(a.mean() - b.mean()) < 5 * se, (a.mean(), b.mean(), se)
 assert abs(0.8 * b.mean() - a.mean()) > 5 * se  # the check has power
 """
     here = Path(__file__).resolve().parent
-    r = subprocess.run([sys.executable, "-c", code, str(here)], capture_output=True, text=True, timeout=300,
-                       cwd=here)
+    r = subprocess.run([sys.executable, "-c", code, str(here)], capture_output=True, text=True, timeout=300, cwd=here)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -19,6 +19,7 @@ whole file took about 60 s there.
 Noise statistics (``render_stats``): per-pixel z above 4 in at most 1% of pixels, image means
 within 4 standard errors (``agree``); the noise figures measured for each scene are beside it.
 """
+
 from __future__ import annotations
 
 import math
@@ -60,6 +61,7 @@ SIGMOID = {"type": "lowalbedo"}
 
 # -- helpers (local to this file) -----------------------------------------------------------------
 
+
 def pm_dict(positions, **kw):
     """A ``particlemap`` medium dict over numpy ``positions``."""
     return {"type": "particlemap", "positions": positions, **kw}
@@ -85,14 +87,20 @@ def moment_of(nested):
     return {"type": "moment", "nested": nested}
 
 
-def lit_scene(interior, spp, nested=VOLPATH2, res=16, origin=(0, 0, 2.6), fov=35.0, cube=None,
-              env=0.05, sun=12.0, **extra):
+def lit_scene(
+    interior, spp, nested=VOLPATH2, res=16, origin=(0, 0, 2.6), fov=35.0, cube=None, env=0.05, sun=12.0, **extra
+):
     """The gas as the interior of a null cube, seen by a perspective camera, under a dim
     environment and the sun; ``extra`` entries are added to the scene."""
-    return {"type": "scene", "integrator": moment_of(nested),
-            "sensor": perspective(list(origin), [0, 0, 0], res, spp, fov=fov),
-            "env": constant_emitter(env), "sun": directional_emitter([0.3, -1, -1], sun),
-            "cube": cube or null_cube(interior), **extra}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested),
+        "sensor": perspective(list(origin), [0, 0, 0], res, spp, fov=fov),
+        "env": constant_emitter(env),
+        "sun": directional_emitter([0.3, -1, -1], sun),
+        "cube": cube or null_cube(interior),
+        **extra,
+    }
 
 
 def blocks(m, b=4):
@@ -137,9 +145,13 @@ def filament():
 
 
 def filament_scene(interior, spp):
-    return {"type": "scene", "integrator": VOLPATH2,
-            "sensor": orthographic([0, 0, 2], [0, 0, 0], FIL_HALF, FIL_RES, spp),
-            "sun": directional_emitter([0, 0, -1], FIL_E), "cube": null_cube(interior)}
+    return {
+        "type": "scene",
+        "integrator": VOLPATH2,
+        "sensor": orthographic([0, 0, 2], [0, 0, 0], FIL_HALF, FIL_RES, spp),
+        "sun": directional_emitter([0, 0, -1], FIL_E),
+        "cube": null_cube(interior),
+    }
 
 
 def filament_reference(particles, bbox, sub=4, nz=64):
@@ -318,6 +330,7 @@ def test_edge_case_detects_wrong_density(edge_renders):
 
 # -- 4. far from the origin: float32 ---------------------------------------------------------------
 
+
 def shifted(offset):
     """GAS moved by ``offset`` along x: (float64 exact positions, float32 as the medium gets them)."""
     exact = GAS.astype(np.float64) + np.array([offset, 0.0, 0.0])
@@ -333,8 +346,11 @@ def test_far_from_origin_is_an_error(via):
         kw = {"positions": shifted(1e6)[1]}
     else:
         kw = {"positions": GAS, "to_world": T4().translate([1e6, 0, 0])}
-    with pytest.raises(Exception, match=r"reaches \|coordinate\| = 1e\+06 .* 0\.0625 apart; with "
-                                        r"parameter 'k2' = 30 .*cannot be rendered"):
+    with pytest.raises(
+        Exception,
+        match=r"reaches \|coordinate\| = 1e\+06 .* 0\.0625 apart; with "
+        r"parameter 'k2' = 30 .*cannot be rendered",
+    ):
         pm_medium.load_dict({"type": "particlemap", **kw})
 
 
@@ -372,10 +388,14 @@ def test_float32_rule_bounds_the_density_error():
 # -1.6 without a warning, 300 -4.1 (warned), 1e3 -15.5.
 def far_scene(offset, spp):
     o = [offset, 0.0, 0.0]
-    return {"type": "scene", "integrator": moment_of(VOLPATH2),
-            "sensor": perspective([offset, 0, 2.5], o, 16, spp, fov=35),
-            "env": constant_emitter(0.1), "sun": directional_emitter([0.3, -1, -1], 3.0),
-            "cube": null_cube(pm_dict(shifted(offset)[1], scale=10.0), to_world=T4().translate(o))}
+    return {
+        "type": "scene",
+        "integrator": moment_of(VOLPATH2),
+        "sensor": perspective([offset, 0, 2.5], o, 16, spp, fov=35),
+        "env": constant_emitter(0.1),
+        "sun": directional_emitter([0.3, -1, -1], 3.0),
+        "cube": null_cube(pm_dict(shifted(offset)[1], scale=10.0), to_world=T4().translate(o)),
+    }
 
 
 def test_far_from_origin_warns_where_the_image_goes_wrong():
@@ -423,10 +443,13 @@ THICK_L = THICK_ALBEDO * THICK_E / (4 * np.pi) * _MU0 / (_MU0 + 1.0)
 
 
 def thick_scene(interior, spp, nested=VOLPATH2, res=8, cube=None):
-    return {"type": "scene", "integrator": moment_of(nested),
-            "sensor": orthographic([0, 0, 3], [0, 0, 0], 0.15, res, spp),
-            "sun": directional_emitter(THICK_SUN.tolist(), THICK_E),
-            "cube": null_cube(interior, to_world=cube)}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested),
+        "sensor": orthographic([0, 0, 3], [0, 0, 0], 0.15, res, spp),
+        "sun": directional_emitter(THICK_SUN.tolist(), THICK_E),
+        "cube": null_cube(interior, to_world=cube),
+    }
 
 
 def thick_pm(scale=THICK_SCALE):
@@ -499,6 +522,7 @@ def test_thick_gas_beer_matches_plane_parallel_limit():
 
 # -- 6. a tiny cluster in a huge box -----------------------------------------------------------------
 
+
 # CLUSTER (300 particles within about 0.3) plus four particles 8-14 away: the medium's box is
 # 16.6 wide, its bound grid's cells (32 along each axis) 0.52, as large as the cluster. The camera
 # at z = 30 frames the cluster (fov 1.5 degrees), the null cube encloses the whole box, so every
@@ -507,10 +531,14 @@ def test_thick_gas_beer_matches_plane_parallel_limit():
 # Measured (16x16, 64 spp): map vs grid image-mean z -1.3, rms z 0.9 (grid 64^3 and 192^3 the
 # same within 0.3); the map took 5-9 s at 24x24 with the box at +-20, about 2 s here.
 def huge_scene(interior, spp, nested=VOLPATH2, cube=9.0):
-    return {"type": "scene", "integrator": moment_of(nested),
-            "sensor": perspective([0, 0, 30], [0, 0, 0], 16, spp, fov=1.5),
-            "env": constant_emitter(0.05), "sun": directional_emitter([0.3, -1, -1], 4.0),
-            "cube": null_cube(interior, to_world=T4().scale(cube))}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested),
+        "sensor": perspective([0, 0, 30], [0, 0, 0], 16, spp, fov=1.5),
+        "env": constant_emitter(0.05),
+        "sun": directional_emitter([0.3, -1, -1], 4.0),
+        "cube": null_cube(interior, to_world=T4().scale(cube)),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -550,11 +578,14 @@ def test_cluster_in_huge_box_lowalbedo_beer_fitted_cube(huge_map):
     assert_agree(beer, huge_map[0], "lowalbedo beer, fitted cube, vs volpath", block=4)
 
 
-@pytest.mark.xfail(strict=True, reason="lowalbedo beer marches a fixed number of steps (64) over "
-                   "each medium segment: across the huge box a step is 0.26, eight falloff "
-                   "lengths, and the march's optical depth (a Riemann sum, exponentiated) is "
-                   "biased: the cluster comes out 5% too dark (4x4-block image-mean z -5.1 "
-                   "against the 64-spp volpath here; -10 against 256 spp; 512 steps: 0.8)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="lowalbedo beer marches a fixed number of steps (64) over "
+    "each medium segment: across the huge box a step is 0.26, eight falloff "
+    "lengths, and the march's optical depth (a Riemann sum, exponentiated) is "
+    "biased: the cluster comes out 5% too dark (4x4-block image-mean z -5.1 "
+    "against the 64-spp volpath here; -10 against 256 spp; 512 steps: 0.8)",
+)
 def test_cluster_in_huge_box_lowalbedo_beer_default_steps(huge_map):
     kw = {"scale": EDGE_SCALE, "albedo": EDGE_ALBEDO}
     beer, _ = render_runs(huge_scene(pm_dict(HUGE_BOX, **kw), 64, BEER), 64, seeds=(5, 6))
@@ -574,9 +605,15 @@ INSIDE_KW = {"scale": 12.0, "albedo": 0.8}
 def inside_scene(interior, spp, nested=VOLPATH2):
     sensor = perspective([0.05, 0.02, 0.1], [0, 0, -1], 16, spp, fov=70)
     sensor["medium"] = {"type": "ref", "id": "gas"}
-    return {"type": "scene", "integrator": moment_of(nested), "gas": interior, "sensor": sensor,
-            "env": constant_emitter(0.05), "sun": directional_emitter([0.3, -1, -1], 4.0),
-            "cube": null_cube("gas")}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested),
+        "gas": interior,
+        "sensor": sensor,
+        "env": constant_emitter(0.05),
+        "sun": directional_emitter([0.3, -1, -1], 4.0),
+        "cube": null_cube("gas"),
+    }
 
 
 def test_camera_inside_matches_grid():
@@ -592,6 +629,7 @@ def test_camera_inside_matches_grid():
 
 
 # -- 8. rays grazing the box and a null cube's face ----------------------------------------------
+
 
 def test_ray_interval_on_faces_edges_corners_matches_mitsuba():
     """Rays lying in the box's faces, along its edges, through its corners, starting on a face,
@@ -615,11 +653,24 @@ def test_ray_interval_on_faces_edges_corners_matches_mitsuba():
                     v[other] = sign
                     o.append(p.copy())
                     d.append(v)
-    o += [lo - [1, 0, 0], hi + [0, 1, 0], lo - 0.1, np.array([lo[0] - 0.5, hi[1] + 0.5, 0.0]),
-          np.array([lo[0], 0.0, 0.0]), np.array([lo[0], 0.0, 0.0]), hi.copy()]
-    d += [np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), np.ones(3) / math.sqrt(3),
-          np.array([1.0, -1.0, 0]) / math.sqrt(2), np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]),
-          np.array([-0.0, -0.0, -1.0])]
+    o += [
+        lo - [1, 0, 0],
+        hi + [0, 1, 0],
+        lo - 0.1,
+        np.array([lo[0] - 0.5, hi[1] + 0.5, 0.0]),
+        np.array([lo[0], 0.0, 0.0]),
+        np.array([lo[0], 0.0, 0.0]),
+        hi.copy(),
+    ]
+    d += [
+        np.array([1.0, 0, 0]),
+        np.array([0, -1.0, 0]),
+        np.ones(3) / math.sqrt(3),
+        np.array([1.0, -1.0, 0]) / math.sqrt(2),
+        np.array([1.0, 0, 0]),
+        np.array([-1.0, 0, 0]),
+        np.array([-0.0, -0.0, -1.0]),
+    ]
     ray = mi.Ray3f(P3(np.array(o)), V3(np.array(d)))
     hit, tn, tf = med.ray_interval(ray)
     box = mi.BoundingBox3f(mi.Point3f(*map(float, lo)), mi.Point3f(*map(float, hi)))
@@ -634,10 +685,15 @@ def test_ray_interval_on_faces_edges_corners_matches_mitsuba():
 def graze_scene(interior, spp, y, cube_scale, nested=VOLPATH2):
     """An orthographic film 2e-6 high around the plane y: every ray runs along -z within a few
     float32 steps of that plane (many exactly in it)."""
-    return {"type": "scene", "integrator": moment_of(nested), "gas": interior,
-            "sensor": orthographic([0.0, y, 3.0], [0.0, y, 0.0], 1e-6, 16, spp),
-            "env": constant_emitter(0.1), "sun": directional_emitter([0.3, -1, -1], 4.0),
-            "cube": null_cube("gas", to_world=T4().scale(cube_scale))}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested),
+        "gas": interior,
+        "sensor": orthographic([0.0, y, 3.0], [0.0, y, 0.0], 1e-6, 16, spp),
+        "env": constant_emitter(0.1),
+        "sun": directional_emitter([0.3, -1, -1], 4.0),
+        "cube": null_cube("gas", to_world=T4().scale(cube_scale)),
+    }
 
 
 def test_rays_grazing_the_box_face_see_the_background():
@@ -668,6 +724,7 @@ def test_rays_grazing_a_null_face_in_the_gas_match_grid():
 
 # -- 9. the gas intersecting a surface: a floor through it -------------------------------------------
 
+
 # A diffuse floor at y = -0.05 through the gas, the gas on both of its sides (its interior and
 # exterior medium), the floor inside the null cube (scale 0.999: a floor that reaches outside the
 # cube would claim gas where there is none, and Mitsuba's grid and the map then differ: measured
@@ -676,15 +733,22 @@ def test_rays_grazing_a_null_face_in_the_gas_match_grid():
 # 0.8; lowalbedo beer (32 spp, 4x4 blocks) vs volpath max_depth 2 (both single scattering)
 # -0.2, 0.9.
 def floor_scene(interior, spp, nested=None):
-    return {"type": "scene", "integrator": moment_of(nested or {"type": "volpath", "max_depth": 3}),
-            "gas": interior,
-            "sensor": perspective([0, 0.9, 2.4], [0, -0.1, 0], 16, spp, fov=40),
-            "env": constant_emitter(0.1), "sun": directional_emitter([0.3, -1, -1], 3.0),
-            "cube": null_cube("gas"),
-            "floor": {"type": "rectangle",
-                      "to_world": T4().translate([0, -0.05, 0]).rotate([1, 0, 0], -90).scale(0.999),
-                      "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)},
-                      "interior": {"type": "ref", "id": "gas"}, "exterior": {"type": "ref", "id": "gas"}}}
+    return {
+        "type": "scene",
+        "integrator": moment_of(nested or {"type": "volpath", "max_depth": 3}),
+        "gas": interior,
+        "sensor": perspective([0, 0.9, 2.4], [0, -0.1, 0], 16, spp, fov=40),
+        "env": constant_emitter(0.1),
+        "sun": directional_emitter([0.3, -1, -1], 3.0),
+        "cube": null_cube("gas"),
+        "floor": {
+            "type": "rectangle",
+            "to_world": T4().translate([0, -0.05, 0]).rotate([1, 0, 0], -90).scale(0.999),
+            "bsdf": {"type": "diffuse", "reflectance": rgb(0.5)},
+            "interior": {"type": "ref", "id": "gas"},
+            "exterior": {"type": "ref", "id": "gas"},
+        },
+    }
 
 
 def test_floor_through_gas_matches_grid():

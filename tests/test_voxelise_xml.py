@@ -4,6 +4,7 @@ The rewritten XML must render what the dict-built ``grid_medium_dict`` scene ren
 placement, scale, albedo and phase), and its .vol file must load back into ``mi.VolumeGrid`` as
 exactly the grid that was voxelised.
 """
+
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
@@ -49,16 +50,16 @@ def _xml(npy: str) -> str:
         <string name="filename" value="{npy}"/>
         <float name="k2" value="40"/>
         <float name="scale" value="$scale"/>
-        <rgb name="albedo" value="{s(f'{a},' for a in ALBEDO)[:-1]}"/>
+        <rgb name="albedo" value="{s(f"{a}," for a in ALBEDO)[:-1]}"/>
         <phase type="hg"><float name="g" value="{G}"/></phase>
     </medium>
     <shape type="cube">
-        <transform name="to_world"><scale value="{s(f'{h * 1.1},' for h in HALF)[:-1]}"/>
-            <translate value="{s(f'{c},' for c in CENTRE)[:-1]}"/></transform>
+        <transform name="to_world"><scale value="{s(f"{h * 1.1}," for h in HALF)[:-1]}"/>
+            <translate value="{s(f"{c}," for c in CENTRE)[:-1]}"/></transform>
         <bsdf type="null"/>
         <ref name="interior" id="gas"/>
     </shape>
-    <emitter type="directional"><vector name="direction" value="{s(f'{d},' for d in SUN)[:-1]}"/>
+    <emitter type="directional"><vector name="direction" value="{s(f"{d}," for d in SUN)[:-1]}"/>
         <rgb name="irradiance" value="3"/></emitter>
     <emitter type="constant"><rgb name="radiance" value="0.3"/></emitter>
 </scene>
@@ -71,12 +72,19 @@ def _dict_scene(medium: dict) -> dict:
     return {
         "type": "scene",
         "integrator": {"type": "volpath", "max_depth": 4},
-        "sensor": {"type": "perspective", "fov": 40.0,
-                   "to_world": T().look_at(origin=[0.6, 0.9, 2.6], target=[0.2, -0.1, 0.1], up=[0, 1, 0]),
-                   "sampler": {"type": "independent", "sample_count": SPP},
-                   "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}}},
-        "cube": {"type": "cube", "to_world": T().translate(CENTRE.tolist()).scale((HALF * 1.1).tolist()),
-                 "bsdf": {"type": "null"}, "interior": medium},
+        "sensor": {
+            "type": "perspective",
+            "fov": 40.0,
+            "to_world": T().look_at(origin=[0.6, 0.9, 2.6], target=[0.2, -0.1, 0.1], up=[0, 1, 0]),
+            "sampler": {"type": "independent", "sample_count": SPP},
+            "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
+        },
+        "cube": {
+            "type": "cube",
+            "to_world": T().translate(CENTRE.tolist()).scale((HALF * 1.1).tolist()),
+            "bsdf": {"type": "null"},
+            "interior": medium,
+        },
         "sun": {"type": "directional", "direction": SUN, "irradiance": {"type": "rgb", "value": 3.0}},
         "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 0.3}},
     }
@@ -153,9 +161,14 @@ def test_needs_exactly_one_particlemap(tmp_path):
     pm_medium.register()
     np.save(tmp_path / "gas.npy", _particles())
     text = _xml("gas.npy")
-    (tmp_path / "two.xml").write_text(text.replace(
-        '<shape type="cube">', '<medium type="particlemap" id="gas2"><string name="filename" value="gas.npy"/>'
-        '</medium><shape type="cube"><ref name="exterior" id="gas2"/>', 1))
+    (tmp_path / "two.xml").write_text(
+        text.replace(
+            '<shape type="cube">',
+            '<medium type="particlemap" id="gas2"><string name="filename" value="gas.npy"/>'
+            '</medium><shape type="cube"><ref name="exterior" id="gas2"/>',
+            1,
+        )
+    )
     with pytest.raises(ValueError, match="exactly one particlemap"):
         write_grid_scene(tmp_path / "two.xml", tmp_path / "o.xml", 8)
 
@@ -206,8 +219,12 @@ def test_pm_voxelize_particles_writes_an_includable_medium(tmp_path, capsys):
     pm_medium.register()
     pts = _particles()
     np.save(tmp_path / "gas.npy", pts)
-    assert voxelize_cli.main([str(tmp_path / "gas.npy"), "--resolution", str(VRES), "-o",
-                              str(tmp_path / "gas.vol"), *_FLAGS]) == 0
+    assert (
+        voxelize_cli.main(
+            [str(tmp_path / "gas.npy"), "--resolution", str(VRES), "-o", str(tmp_path / "gas.vol"), *_FLAGS]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "gas.vol" in out and "gas.xml" in out and "MiB" in out and "particles" in out
     v = pm_medium.voxelize(pts, VRES, neighbors=8, k2=40, w1=0.5)
@@ -224,8 +241,7 @@ def test_pm_voxelize_particles_writes_an_includable_medium(tmp_path, capsys):
     (cube,) = root.iter("shape")
     assert cube.find("ref").get("id") == "gas" and cube.find("bsdf").get("type") == "null"
 
-    (tmp_path / "grid.xml").write_text(_BODY.format(spp=VSPP, res=RES,
-                                                    gas='<include filename="gas.xml"/>'))
+    (tmp_path / "grid.xml").write_text(_BODY.format(spp=VSPP, res=RES, gas='<include filename="gas.xml"/>'))
     (tmp_path / "pm.xml").write_text(_BODY.format(spp=VSPP, res=RES, gas=_PM.format(scale=SCALE, g=G)))
     grid_scene, pm_scene = mi.load_file(str(tmp_path / "grid.xml")), mi.load_file(str(tmp_path / "pm.xml"))
     g0 = _render(grid_scene, 0)
@@ -233,10 +249,12 @@ def test_pm_voxelize_particles_writes_an_includable_medium(tmp_path, capsys):
     # The same medium as Mitsuba builds it from a dict (same grid, box, scale, albedo, phase and
     # cube): at the same seed the same samples, so only float rounding is left (as above).
     bb = v.bbox
-    cube_dict = {"type": "cube", "bsdf": {"type": "null"},
-                 "to_world": mi.ScalarTransform4f().translate(bb.center()).scale(
-                     mi.ScalarVector3f(np.array(bb.extents()) / 2)),
-                 "interior": v.medium_dict(SCALE, ALBEDO, phase={"type": "hg", "g": G})}
+    cube_dict = {
+        "type": "cube",
+        "bsdf": {"type": "null"},
+        "to_world": mi.ScalarTransform4f().translate(bb.center()).scale(mi.ScalarVector3f(np.array(bb.extents()) / 2)),
+        "interior": v.medium_dict(SCALE, ALBEDO, phase={"type": "hg", "g": G}),
+    }
     d = _dict_scene(cube_dict["interior"])
     d["cube"] = cube_dict
     d["sensor"]["sampler"]["sample_count"] = VSPP
@@ -250,13 +268,18 @@ def test_pm_voxelize_particles_writes_an_includable_medium(tmp_path, capsys):
 def test_pm_voxelize_scene_replaces_the_particlemap(tmp_path, capsys):
     pm_medium.register()
     np.save(tmp_path / "gas.npy", _particles())
-    (tmp_path / "s.xml").write_text(_BODY.format(spp=VSPP, res=RES,
-                                                 gas=_PM.format(scale="$scale", g=G))
-                                    .replace("<integrator", '<default name="scale" value="1"/>'
-                                             '\n    <integrator', 1))
+    (tmp_path / "s.xml").write_text(
+        _BODY.format(spp=VSPP, res=RES, gas=_PM.format(scale="$scale", g=G)).replace(
+            "<integrator", '<default name="scale" value="1"/>\n    <integrator', 1
+        )
+    )
     vol = tmp_path / "out" / "s_grid.vol"
-    assert voxelize_cli.main([str(tmp_path / "s.xml"), "--resolution", "32,20,26", "-o", str(vol),
-                              "-D", f"scale={SCALE}", "-q"]) == 0
+    assert (
+        voxelize_cli.main(
+            [str(tmp_path / "s.xml"), "--resolution", "32,20,26", "-o", str(vol), "-D", f"scale={SCALE}", "-q"]
+        )
+        == 0
+    )
     xml = vol.with_suffix(".xml")
     assert "scene with the particlemap medium replaced" in capsys.readouterr().out
     root = ET.parse(xml).getroot()
@@ -284,8 +307,7 @@ def test_pm_voxelize_errors_name_file_parameter_and_value(tmp_path, capsys):
         ([gas, "-D", "fog=1"], 2, ["'fog' is not a parameter", "k2"]),
         ([gas, "-D", "oops"], None, ["key=value"]),
         ([str(tmp_path / "none.npy")], 2, ["file not found", "none.npy"]),
-        ([str(tmp_path / "nogas.xml")], 2, ["nogas.xml", "no particlemap medium",
-                                             "HomogeneousMedium 'fog'"]),
+        ([str(tmp_path / "nogas.xml")], 2, ["nogas.xml", "no particlemap medium", "HomogeneousMedium 'fog'"]),
         ([gas, "--resolution", "5000"], 2, ["resolution=5000", "4096"]),
         ([gas, "-o", str(tmp_path / "o.raw")], 2, ["o.raw", "must end in .vol"]),
         ([gas, "--xml", gas], 2, ["would overwrite the input"]),

@@ -5,6 +5,7 @@ did not write) at cell centres computed here from Mitsuba's gridvolume conventio
 against Mitsuba's own reader (``mi.VolumeGrid(path)``) and its ``gridvolume`` plugin loaded from
 a scene file.
 """
+
 from __future__ import annotations
 
 import math
@@ -53,9 +54,17 @@ def pts():
 
 @pytest.fixture(scope="module")
 def medium(pts, registered):
-    return pm_medium.load_dict({"type": "particlemap", "positions": pts, "neighbors": K,
-                                "k2": K2, "w1": W1, "scale": 12.5,
-                                "albedo": {"type": "rgb", "value": [0.9, 0.7, 0.5]}})
+    return pm_medium.load_dict(
+        {
+            "type": "particlemap",
+            "positions": pts,
+            "neighbors": K,
+            "k2": K2,
+            "w1": W1,
+            "scale": 12.5,
+            "albedo": {"type": "rgb", "value": [0.9, 0.7, 0.5]},
+        }
+    )
 
 
 def test_matches_ckdtree_eq4_at_cell_centres_non_cubic(pts):
@@ -161,6 +170,7 @@ def test_bad_arguments_are_named(pts, medium, tmp_path):
 
 
 # -- .vol files --------------------------------------------------------------------------------
+
 
 def _grid(seed=0, shape=(5, 7, 11)):
     rng = np.random.default_rng(seed)

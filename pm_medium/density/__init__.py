@@ -6,11 +6,22 @@
   kernels.
 - ``particle_density``: ``ParticleDensity``, eq. 4 from the two, with exact and thinned lookups.
 """
+
 from __future__ import annotations
 
 from .bound_grid import EPS, BoundGrid, default_resolution
 from .candidates import CANDIDATES, MAX_CANDIDATES, CandidateTable, default_candidates
 from .particle_density import SEARCH_MODES, ParticleDensity, hash01
 
-__all__ = ["EPS", "BoundGrid", "default_resolution", "CANDIDATES", "MAX_CANDIDATES", "CandidateTable",
-           "default_candidates", "SEARCH_MODES", "ParticleDensity", "hash01"]
+__all__ = [
+    "EPS",
+    "BoundGrid",
+    "default_resolution",
+    "CANDIDATES",
+    "MAX_CANDIDATES",
+    "CandidateTable",
+    "default_candidates",
+    "SEARCH_MODES",
+    "ParticleDensity",
+    "hash01",
+]

@@ -13,6 +13,7 @@ Searches never go beyond R = ln(1/eps)/k2, where both terms of eq. 4 are below e
 neglected anywhere is below ``eps`` of eq. 4's peak of 1. This is pbrt-v4's majorant grid with
 the bounds of a particle set instead of a voxel grid's maxima.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -57,8 +58,9 @@ class BoundGrid:
         max_bound: the largest U: a conservative maximum of eq. 4 over the box.
     """
 
-    def __init__(self, pmap: ParticleMap, neighbors: int, k2: float, w1: float,
-                 resolution: int | None = None, eps: float = EPS):
+    def __init__(
+        self, pmap: ParticleMap, neighbors: int, k2: float, w1: float, resolution: int | None = None, eps: float = EPS
+    ):
         self.k2, self.w1, self.eps = float(k2), float(w1), float(eps)
         self.radius = negligible_radius(self.k2, self.eps)
         pad = mi.ScalarVector3f(self.radius)
@@ -174,8 +176,9 @@ class BoundGrid:
         # within d(c) + r, so each term counts only where that stays inside the radius.
         radius = self.search_radius(idx, active)
         near, kth = d[0] + r, d[1] + r
-        lower = density(dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf),
-                        self.k2, self.w1) * (1.0 - 1e-5)
+        lower = density(
+            dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf), self.k2, self.w1
+        ) * (1.0 - 1e-5)
         lower = dr.select(d[1] < self._far, lower, 0.0)
         return dr.select(active, lower, 0.0), dr.select(active, upper * (1.0 + 1e-5), 0.0)
 

@@ -9,6 +9,7 @@ when the k-th nearest table particle is closer than D - r, the table's k nearest
 with an early exit. Points the table cannot certify search the tree, within the ball the table
 already found.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -130,9 +131,13 @@ class CandidateTable:
             return (dr.select(done, steps, j + 1), *new)
 
         best = tuple(r2max + dr.zeros(mi.Float, dr.width(slot)) for _ in range(k))
-        state = dr.while_loop(state=(zero_u,) + best, cond=cond, body=body,
-                              labels=("j",) + tuple(f"best{m}" for m in range(k)),
-                              label="pm_medium.table_knn")
+        state = dr.while_loop(
+            state=(zero_u,) + best,
+            cond=cond,
+            body=body,
+            labels=("j",) + tuple(f"best{m}" for m in range(k)),
+            label="pm_medium.table_knn",
+        )
         best = state[1:]
         margin = (dr.gather(mi.Float, self._cert, slot, has) - rx) * _CERT_SLACK
         ok = has & (margin > 0.0) & (best[k - 1] < dr.square(margin))

@@ -5,6 +5,7 @@ ball no larger than the cell allows elsewhere, and inside kernels takes the answ
 candidate table whenever its certificate holds. The answer is the same as an unbounded kNN's to
 within ``eps`` of eq. 4's peak, everywhere, and never above it.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -57,9 +58,17 @@ class ParticleDensity:
         candidates: K in use (0 without tables).
     """
 
-    def __init__(self, pmap: ParticleMap, neighbors: int = 8, k2: float = 30.0, w1: float = 0.5,
-                 resolution: int | None = None, eps: float = EPS, search: str = "grid",
-                 candidates: int | None = None):
+    def __init__(
+        self,
+        pmap: ParticleMap,
+        neighbors: int = 8,
+        k2: float = 30.0,
+        w1: float = 0.5,
+        resolution: int | None = None,
+        eps: float = EPS,
+        search: str = "grid",
+        candidates: int | None = None,
+    ):
         if search not in SEARCH_MODES:
             raise ValueError(f"search={search!r} is not one of {', '.join(SEARCH_MODES)}")
         self.pmap = pmap
@@ -68,13 +77,21 @@ class ParticleDensity:
         self.search = search
         if candidates is None:
             candidates = default_candidates(self.neighbors)
-        if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or not (
-                candidates == 0 or self.neighbors <= candidates <= MAX_CANDIDATES):
-            raise ValueError(f"candidates={candidates!r} must be 0 (no tables) or an integer in "
-                             f"[neighbors={self.neighbors}, {MAX_CANDIDATES}]")
+        if (
+            isinstance(candidates, bool)
+            or not isinstance(candidates, (int, np.integer))
+            or not (candidates == 0 or self.neighbors <= candidates <= MAX_CANDIDATES)
+        ):
+            raise ValueError(
+                f"candidates={candidates!r} must be 0 (no tables) or an integer in "
+                f"[neighbors={self.neighbors}, {MAX_CANDIDATES}]"
+            )
         self.grid = BoundGrid(pmap, self.neighbors, self.k2, self.w1, resolution, self.eps)
-        self.table = (CandidateTable.build(pmap, self.grid, self.neighbors, candidates)
-                      if search == "grid" and candidates else None)
+        self.table = (
+            CandidateTable.build(pmap, self.grid, self.neighbors, candidates)
+            if search == "grid" and candidates
+            else None
+        )
         self._inv_max = dr.opaque(mi.Float, 1.0 / self.grid.max_bound if self.grid.max_bound > 0 else 0.0)
 
     # -- what the grid and the tables say ------------------------------------------------------
@@ -83,12 +100,13 @@ class ParticleDensity:
     radius = property(lambda self: self.grid.radius, doc="R = ln(1/eps) / k2, world units.")
     res = property(lambda self: self.grid.res, doc="Bound-grid resolution (x, y, z).")
     max_bound = property(lambda self: self.grid.max_bound, doc="Largest cell bound of eq. 4.")
-    candidates = property(lambda self: self.table.candidates if self.table else 0,
-                          doc="Particles per candidate table (0: none).")
-    table_cells = property(lambda self: self.table.cells if self.table else 0,
-                           doc="Cells with a candidate table.")
-    table_bytes = property(lambda self: self.table.nbytes if self.table else 0,
-                           doc="Device bytes of the candidate tables.")
+    candidates = property(
+        lambda self: self.table.candidates if self.table else 0, doc="Particles per candidate table (0: none)."
+    )
+    table_cells = property(lambda self: self.table.cells if self.table else 0, doc="Cells with a candidate table.")
+    table_bytes = property(
+        lambda self: self.table.nbytes if self.table else 0, doc="Device bytes of the candidate tables."
+    )
 
     @property
     def nbytes(self) -> int:
@@ -174,6 +192,8 @@ class ParticleDensity:
         return np.asarray(self.eval(mi.Point3f(*(p[:, a] for a in range(3)))))
 
     def __repr__(self):
-        return (f"ParticleDensity(n={self.pmap.n}, neighbors={self.neighbors}, k2={self.k2}, "
-                f"w1={self.w1}, grid={tuple(int(v) for v in self.res)}, radius={self.radius:.4g}, "
-                f"search={self.search!r})")
+        return (
+            f"ParticleDensity(n={self.pmap.n}, neighbors={self.neighbors}, k2={self.k2}, "
+            f"w1={self.w1}, grid={tuple(int(v) for v in self.res)}, radius={self.radius:.4g}, "
+            f"search={self.search!r})"
+        )

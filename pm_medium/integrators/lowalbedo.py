@@ -1,4 +1,5 @@
 """The ``lowalbedo`` integrator: the paper's low-albedo brightness integral (eq. 1-4) in Mitsuba."""
+
 from __future__ import annotations
 
 import drjit as dr
@@ -368,7 +369,9 @@ def integrator_class():
             return L, mi.Bool(True), []
 
         def to_string(self):
-            return (f"LowAlbedoIntegrator[attenuation = {self.mode}, k1 = {self.k1}, "
-                    f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}]")
+            return (
+                f"LowAlbedoIntegrator[attenuation = {self.mode}, k1 = {self.k1}, "
+                f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}]"
+            )
 
     return LowAlbedoIntegrator

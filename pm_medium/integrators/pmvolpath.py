@@ -1,4 +1,5 @@
 """The ``pmvolpath`` integrator: Mitsuba's volumetric path tracer with local-majorant tracking."""
+
 from __future__ import annotations
 
 import drjit as dr
@@ -80,10 +81,13 @@ tracked as ``volpath`` tracks them.
 def read_parameters(props) -> dict:
     """Validate a ``pmvolpath`` Properties object; every bad value names itself."""
     prm = Params("pmvolpath", props)
-    p = {"max_depth": prm.integer("max_depth", -1), "rr_depth": prm.integer("rr_depth", 5),
-         "hide_emitters": prm.flag("hide_emitters", False),
-         "majorant_factor": prm.integer("majorant_factor", DEFAULT_FACTOR),
-         "track_grids": prm.flag("track_grids", True)}
+    p = {
+        "max_depth": prm.integer("max_depth", -1),
+        "rr_depth": prm.integer("rr_depth", 5),
+        "hide_emitters": prm.flag("hide_emitters", False),
+        "majorant_factor": prm.integer("majorant_factor", DEFAULT_FACTOR),
+        "track_grids": prm.flag("track_grids", True),
+    }
     if p["max_depth"] < -1 or p["max_depth"] == 0:
         prm.fail("max_depth", p["max_depth"], "must be -1 (infinite) or >= 1")
     if p["rr_depth"] < 1:
@@ -195,7 +199,8 @@ def integrator_class():
 
                 # -- the medium event: a real collision, a null one, or the medium's exit ------
                 mei, weight, scatter, stay, escaped = self.medium_event(
-                    scene, sampler, ray, si, medium, channel, tracked, other, active_medium)
+                    scene, sampler, ray, si, medium, channel, tracked, other, active_medium
+                )
                 throughput[active_medium] = throughput * weight
                 depth[scatter] += 1
                 last_scatter_event[scatter] = mei
@@ -217,8 +222,11 @@ def integrator_class():
                 ds = mi.DirectionSample3f(scene, si, last_scatter_event)
                 emitter_pdf = scene.pdf_emitter_direction(last_scatter_event, ds, active_e)
                 emitted = emitter.eval(si, active_e)
-                contrib = dr.select(count_direct, throughput * emitted,
-                                    throughput * mis_weight(last_scatter_direction_pdf, emitter_pdf) * emitted)
+                contrib = dr.select(
+                    count_direct,
+                    throughput * emitted,
+                    throughput * mis_weight(last_scatter_direction_pdf, emitter_pdf) * emitted,
+                )
                 L[active_e] = L + contrib
 
                 active_surface &= si.is_valid()
@@ -226,15 +234,27 @@ def integrator_class():
                 bsdf = si.bsdf(ray)
 
                 # -- emitter sampling at the medium or surface vertex ---------------------------
-                active_e_surface = (active_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                                    & (depth + 1 < self.max_depth))
+                active_e_surface = (
+                    active_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & (depth + 1 < self.max_depth)
+                )
                 sample_emitters = mei.medium.use_emitter_sampling()
                 specular_chain &= ~scatter
                 specular_chain |= scatter & ~sample_emitters
                 active_e_medium = scatter & sample_emitters
                 active_e = active_e_surface | active_e_medium
-                emitted, ds = self.sample_emitter(mei, si, active_e_medium, active_e_surface, scene,
-                                                  sampler, medium, channel, tracked, other, active_e)
+                emitted, ds = self.sample_emitter(
+                    mei,
+                    si,
+                    active_e_medium,
+                    active_e_surface,
+                    scene,
+                    sampler,
+                    medium,
+                    channel,
+                    tracked,
+                    other,
+                    active_e,
+                )
                 bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), active_e_surface)
                 phase_val, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d, active_e_medium)
                 nee_weight = dr.select(active_e_surface, bsdf_val, phase_val)
@@ -243,8 +263,9 @@ def integrator_class():
 
                 # -- phase sampling -------------------------------------------------------------
                 valid_ray |= scatter
-                wo, phase_weight, phase_pdf = phase.sample(phase_ctx, mei, sampler.next_1d(scatter),
-                                                           sampler.next_2d(scatter), scatter)
+                wo, phase_weight, phase_pdf = phase.sample(
+                    phase_ctx, mei, sampler.next_1d(scatter), sampler.next_2d(scatter), scatter
+                )
                 scatter &= phase_pdf > 0.0
                 throughput[scatter] = throughput * phase_weight
                 ray[scatter] = mei.spawn_ray(wo)
@@ -252,8 +273,9 @@ def integrator_class():
                 last_scatter_direction_pdf[scatter] = phase_pdf
 
                 # -- BSDF sampling --------------------------------------------------------------
-                bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active_surface),
-                                              sampler.next_2d(active_surface), active_surface)
+                bs, bsdf_weight = bsdf.sample(
+                    ctx, si, sampler.next_1d(active_surface), sampler.next_2d(active_surface), active_surface
+                )
                 active_surface &= bs.pdf > 0.0
                 throughput[active_surface] = throughput * bsdf_weight
                 eta[active_surface] = eta * bs.eta
@@ -326,8 +348,9 @@ def integrator_class():
             return mei, weight, scatter, stay, escaped
 
         @dr.syntax
-        def sample_emitter(self, mei, si, active_medium, active_surface, scene, sampler, medium,
-                           channel, tracked, other, active):
+        def sample_emitter(
+            self, mei, si, active_medium, active_surface, scene, sampler, medium, channel, tracked, other, active
+        ):
             """Emitter sampling from a medium or surface vertex: (emitted * transmittance, ds)."""
             active = mi.Bool(active)
             ref = dr.zeros(mi.Interaction3f)
@@ -392,7 +415,9 @@ def integrator_class():
             return emitter_val * T, ds
 
         def to_string(self):
-            return (f"PMVolpathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
-                    f"majorant_factor = {self.factor}]")
+            return (
+                f"PMVolpathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
+                f"majorant_factor = {self.factor}]"
+            )
 
     return PMVolpathIntegrator

@@ -15,6 +15,7 @@ Both are unbiased for any bound >= sigma_t. The loops are written so that the lo
 coherently: an inner loop walks every lane to its next candidate (DDA steps and cheap
 rejections only), and the outer loop then looks the density up for all of those lanes at once.
 """
+
 from __future__ import annotations
 
 import re
@@ -83,8 +84,7 @@ class MajorantGrid:
         """Max-pool a particle map's ``BoundGrid`` by ``factor`` per axis (rho units)."""
         rx, ry, rz = (int(v) for v in bound_grid.res)
         fine = bound_grid.upper_np.reshape(rz, ry, rx)
-        return cls(np.asarray(bound_grid.bbox.min, np.float64), bound_grid.cell * factor,
-                   _pool_max(fine, factor))
+        return cls(np.asarray(bound_grid.bbox.min, np.float64), bound_grid.cell * factor, _pool_max(fine, factor))
 
     @classmethod
     def from_voxels(cls, data: np.ndarray, lo, hi, factor: int):
@@ -173,9 +173,12 @@ class ParticleMapTracked(TrackedMedium):
         return mi.Spectrum(self.medium.albedo)
 
 
-_GRID_RE = re.compile(r"sigma_t = GridVolume\[\s*to_local = Transform\[\s*matrix=\[(?P<m>.*?)\]\],"
-                      r".*?bbox = BoundingBox3f\[\s*min = \[(?P<lo>[^\]]*)\],\s*max = \[(?P<hi>[^\]]*)\]"
-                      r".*?dimensions = \[(?P<dim>[^\]]*)\].*?channels = (?P<ch>\d+)", re.S)
+_GRID_RE = re.compile(
+    r"sigma_t = GridVolume\[\s*to_local = Transform\[\s*matrix=\[(?P<m>.*?)\]\],"
+    r".*?bbox = BoundingBox3f\[\s*min = \[(?P<lo>[^\]]*)\],\s*max = \[(?P<hi>[^\]]*)\]"
+    r".*?dimensions = \[(?P<dim>[^\]]*)\].*?channels = (?P<ch>\d+)",
+    re.S,
+)
 
 
 class GridVolumeTracked(TrackedMedium):
@@ -270,8 +273,9 @@ def _start(tm: TrackedMedium, ray, t0, t1, sampler, active):
     boundary = g.lo + (mi.Vector3f(cell) + dr.select(pos, 1.0, 0.0)) * g.cell
     t_next = dr.select(flat_d, dr.inf, (boundary - ray.o) * inv)
     tau = -dr.log(1.0 - sampler.next_1d(active))
-    return dict(g=g, scale=scale, t1=t1 + zero, t=t0 + zero, tau=tau, cell=cell, step=step,
-                t_delta=t_delta, t_next=t_next)
+    return dict(
+        g=g, scale=scale, t1=t1 + zero, t=t0 + zero, tau=tau, cell=cell, step=step, t_delta=t_delta, t_next=t_next
+    )
 
 
 def _advance(tm, ray, st, sampler, live, accept_below_lower):
@@ -333,10 +337,26 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
         return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
 
     w = dr.width(st["t"])
-    state = (sampler, st["t"], st["tau"], st["cell"], st["t_next"], dr.zeros(mi.Bool, w), dr.zeros(mi.Bool, w),
-             dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), dr.zeros(mi.Float, w), mi.Bool(live))
-    out = dr.while_loop(state, cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "cand", "hit",
-                                                   "u_mu", "lb", "ub", "live"), label="pm_medium.dda")
+    state = (
+        sampler,
+        st["t"],
+        st["tau"],
+        st["cell"],
+        st["t_next"],
+        dr.zeros(mi.Bool, w),
+        dr.zeros(mi.Bool, w),
+        dr.zeros(mi.Float, w),
+        dr.zeros(mi.Float, w),
+        dr.zeros(mi.Float, w),
+        mi.Bool(live),
+    )
+    out = dr.while_loop(
+        state,
+        cond,
+        body,
+        labels=("sampler", "t", "tau", "cell", "t_next", "cand", "hit", "u_mu", "lb", "ub", "live"),
+        label="pm_medium.dda",
+    )
     return out[1:]
 
 
@@ -372,9 +392,13 @@ def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=Non
         live = cand & ~acc
         return sampler, t, tau, cell, t_next, hit, live
 
-    out = dr.while_loop((sampler, st["t"], st["tau"], st["cell"], st["t_next"], hit, mi.Bool(act)),
-                        cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "hit", "live"),
-                        label="pm_medium.delta_tracking")
+    out = dr.while_loop(
+        (sampler, st["t"], st["tau"], st["cell"], st["t_next"], hit, mi.Bool(act)),
+        cond,
+        body,
+        labels=("sampler", "t", "tau", "cell", "t_next", "hit", "live"),
+        label="pm_medium.delta_tracking",
+    )
     return out[1], out[5]
 
 
@@ -395,7 +419,8 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
         # lb / mu; above it the factor (ub - sigma) / (ub - lb) makes up the rest: the mean
         # factor per tentative collision is 1 - sigma / mu, as in plain ratio tracking.
         t, tau, cell, t_next, cand, absorbed, u_mu, lb, ub, live = _advance(
-            tm, ray, st, sampler, live, ABSORB_BELOW_LOWER)
+            tm, ray, st, sampler, live, ABSORB_BELOW_LOWER
+        )
         _count(stats, cand, 1)
         sigma = tm.sigma_t(ray(t), cand)
         lb = lb if ABSORB_BELOW_LOWER else 0.0
@@ -409,7 +434,11 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
         live = cand & (T > 0.0)
         return sampler, t, tau, cell, t_next, T, live
 
-    out = dr.while_loop((sampler, st["t"], st["tau"], st["cell"], st["t_next"], T, mi.Bool(act)),
-                        cond, body, labels=("sampler", "t", "tau", "cell", "t_next", "T", "live"),
-                        label="pm_medium.ratio_tracking")
+    out = dr.while_loop(
+        (sampler, st["t"], st["tau"], st["cell"], st["t_next"], T, mi.Bool(act)),
+        cond,
+        body,
+        labels=("sampler", "t", "tau", "cell", "t_next", "T", "live"),
+        label="pm_medium.ratio_tracking",
+    )
     return out[5]

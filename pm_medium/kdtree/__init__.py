@@ -5,6 +5,7 @@
 - ``traversal``: the stack-free walk every query shares, and the sorted k-best insertion.
 - ``queries``: ``ParticleMap``, the public face: the tree on the device, kNN and cylinder counts.
 """
+
 from __future__ import annotations
 
 from .build import HeapKDTree, build_heap_kdtree, subtree_sizes
@@ -12,5 +13,16 @@ from .build_jit import build_heap_kdtree_jit
 from .queries import MAX_K, NONE, TINY, ParticleMap, check_k
 from .traversal import insert_sorted, walk
 
-__all__ = ["HeapKDTree", "build_heap_kdtree", "build_heap_kdtree_jit", "subtree_sizes", "ParticleMap",
-           "MAX_K", "NONE", "TINY", "check_k", "insert_sorted", "walk"]
+__all__ = [
+    "HeapKDTree",
+    "build_heap_kdtree",
+    "build_heap_kdtree_jit",
+    "subtree_sizes",
+    "ParticleMap",
+    "MAX_K",
+    "NONE",
+    "TINY",
+    "check_k",
+    "insert_sorted",
+    "walk",
+]

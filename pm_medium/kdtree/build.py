@@ -12,6 +12,7 @@ read off the first and last entries of the three orders, its median along the sp
 known position, and moving to the next level is a stable partition of each order around that median:
 prefix sums, no sorting after the three initial argsorts, and no Python loop over nodes.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -103,8 +104,11 @@ def build_heap_kdtree(points: np.ndarray) -> HeapKDTree:
             c = np.cumsum((s == -1).view(np.uint8).astype(np.int64) + ((s == 1).astype(np.int64) << 32))
             c0 = np.where(has_before, c[before], 0)[ln]
             rel_c = c - c0
-            new = np.where(s == -1, start_p + (rel_c & 0xFFFFFFFF).astype(idx_t) - 1,
-                           np.where(s == 1, mid_p + (rel_c >> 32).astype(idx_t), mid_p))
+            new = np.where(
+                s == -1,
+                start_p + (rel_c & 0xFFFFFFFF).astype(idx_t) - 1,
+                np.where(s == 1, mid_p + (rel_c >> 32).astype(idx_t), mid_p),
+            )
             new[placed] = pos[placed]
             reordered = np.empty_like(order[d])
             reordered[new] = order[d]

@@ -6,6 +6,7 @@ what makes 1M particles a fraction of a second. Per-level scalars are opaque, so
 compiled once and reused by every level and every later build. The numpy version stays as the
 readable reference; tests check that both build the same tree.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -77,8 +78,9 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         hi_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)) for d in range(3)]
         ext = [b - a for a, b in zip(lo_l, hi_l)]
         # The widest axis, the first of equals (as numpy's argmax).
-        split = dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0),
-                          dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+        split = dr.select(
+            (ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2))
+        )
         for d in range(3):
             dr.scatter(lo[d], lo_l[d], node_ids)
             dr.scatter(hi[d], hi_l[d], node_ids)
@@ -95,8 +97,11 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         ln = dr.select(act, node_of_pos - base_o, 0)
         m_p = dr.gather(UInt, mid, ln)
         ax = dr.gather(UInt, split, ln)
-        part = dr.select(ax == 0, dr.gather(UInt, order[0], pos),
-                         dr.select(ax == 1, dr.gather(UInt, order[1], pos), dr.gather(UInt, order[2], pos)))
+        part = dr.select(
+            ax == 0,
+            dr.gather(UInt, order[0], pos),
+            dr.select(ax == 1, dr.gather(UInt, order[1], pos), dr.gather(UInt, order[2], pos)),
+        )
         rel = dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R))
         dr.scatter(side, UInt(rel), part, act)
         dr.eval(side)
@@ -121,8 +126,7 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
 
         # Next level: left of a median -> child 2i+1, right -> 2i+2; the median is placed.
         node = node_of_pos
-        node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1,
-                                dr.select(act & (pos > m_p), 2 * node + 2, node))
+        node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
         now = act & (pos == m_p)
         placed = placed | now
         dr.scatter(side, _PLACED, dr.gather(UInt, order[0], pos), now)

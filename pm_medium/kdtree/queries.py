@@ -6,6 +6,7 @@ current k-th distance, the cylinder count those whose box (grown by the radius) 
 misses. Culling by subtree boxes rather than split planes alone is what keeps queries far from a
 clustered gas cheap: a split plane says little about where a subtree's particles are.
 """
+
 from __future__ import annotations
 
 import math
@@ -65,10 +66,10 @@ class ParticleMap:
         # One 40-byte record per node, (x, y, z, axis, lo xyz, hi xyz): a visit touches one cache
         # line instead of ten arrays, which decides speed once the tree outgrows the caches.
         rec = np.empty((self.n, STRIDE), np.float32)
-        rec[:, POINT:POINT + 3] = tree.points
+        rec[:, POINT : POINT + 3] = tree.points
         rec[:, AXIS] = tree.dim
-        rec[:, LO:LO + 3] = tree.lo
-        rec[:, HI:HI + 3] = tree.hi
+        rec[:, LO : LO + 3] = tree.lo
+        rec[:, HI : HI + 3] = tree.hi
         self._nodes = mi.Float(rec.ravel())
         self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
         dr.eval(self._nodes)
@@ -86,7 +87,7 @@ class ParticleMap:
 
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
-        return np.asarray(self._nodes).reshape(self.n, STRIDE)[:, POINT:POINT + 3].copy()
+        return np.asarray(self._nodes).reshape(self.n, STRIDE)[:, POINT : POINT + 3].copy()
 
     def spacing(self) -> float:
         """Mean particle spacing: the median distance from a particle to its nearest other one
@@ -101,8 +102,7 @@ class ParticleMap:
 
     def __repr__(self):
         b = self.bbox
-        return (f"ParticleMap(n={self.n}, bbox=[{list(b.min)}, {list(b.max)}], "
-                f"memory={self.nbytes / 2**20:.1f} MiB)")
+        return f"ParticleMap(n={self.n}, bbox=[{list(b.min)}, {list(b.max)}], memory={self.nbytes / 2**20:.1f} MiB)"
 
     # -- queries -----------------------------------------------------------------------------
 
@@ -198,14 +198,14 @@ class ParticleMap:
         idx = np.empty((len(pts), k), np.uint32)
         dist = np.empty((len(pts), k), np.float32)
         for a in range(0, len(pts), chunk):  # bounded memory: 2k state variables per lane
-            q = as_point3f(pts[a:a + chunk])
+            q = as_point3f(pts[a : a + chunk])
             (best, r2max), ids = self._walk(q, k, float(max_radius), True, None, with_index=True)
             found = [b < r2max for b in best]
             d = [dr.select(f, dr.sqrt(b), dr.inf) for f, b in zip(found, best)]
             i = [dr.select(f, j, NONE) for f, j in zip(found, ids)]
             dr.eval(d, i)
-            dist[a:a + chunk] = np.stack([np.asarray(x) for x in d], 1)
-            idx[a:a + chunk] = np.stack([np.asarray(x) for x in i], 1)
+            dist[a : a + chunk] = np.stack([np.asarray(x) for x in d], 1)
+            idx[a : a + chunk] = np.stack([np.asarray(x) for x in i], 1)
         return idx, dist
 
     def _walk(self, q, k, max_radius, active, start, with_index):
@@ -244,8 +244,18 @@ class ParticleMap:
             return mi.UInt32(dr.select(diff >= 0.0, 1, 0))
 
         labels = tuple(f"best{j}" for j in range(k)) + tuple(f"id{j}" for j in range(len(ids)))
-        state = walk(nodes, self._n, best + ids, visit, cull, close_right, start,
-                     mi.Bool(active) & (zero_u == 0), labels=labels, label="pm_medium.knn")
+        state = walk(
+            nodes,
+            self._n,
+            best + ids,
+            visit,
+            cull,
+            close_right,
+            start,
+            mi.Bool(active) & (zero_u == 0),
+            labels=labels,
+            label="pm_medium.knn",
+        )
         return (state[:k], r2max), (state[k:] if with_index else None)
 
     def count_in_cylinder(self, origin, direction, t_min, t_max, radius: float, active=True):
@@ -290,6 +300,7 @@ class ParticleMap:
             tn, tf = ray_box(o, d, lo - radius, hi + radius)
             return dr.maximum(tn, t_min) <= dr.minimum(tf, t_max)
 
-        (count,) = walk(self._nodes, n, (zero_u,), visit, cull, active=active, labels=("count",),
-                        label="pm_medium.cylinder")
+        (count,) = walk(
+            self._nodes, n, (zero_u,), visit, cull, active=active, labels=("count",), label="pm_medium.cylinder"
+        )
         return count

@@ -12,6 +12,7 @@ medium's methods (symbolic virtual calls) as well as at top level.
 Device layout of a node (``STRIDE`` float32 values, one record per node so a visit touches one
 cache line): particle x y z, split axis, subtree box lo xyz, hi xyz.
 """
+
 from __future__ import annotations
 
 import drjit as dr
@@ -58,8 +59,18 @@ def insert_sorted(best, d2, mask, ids=None, new_id=None):
     return new, nid
 
 
-def walk(nodes, n: int, state: tuple, visit, cull, close_right=None, start=None, active=True,
-         labels=(), label="pm_medium.kdtree.walk"):
+def walk(
+    nodes,
+    n: int,
+    state: tuple,
+    visit,
+    cull,
+    close_right=None,
+    start=None,
+    active=True,
+    labels=(),
+    label="pm_medium.kdtree.walk",
+):
     """Walk the tree ``nodes`` (``n`` node records, see the module docstring) for every lane.
 
     Args:
@@ -115,6 +126,5 @@ def walk(nodes, n: int, state: tuple, visit, cull, close_right=None, start=None,
         return (nxt, prv, *st)
 
     labels = ("curr", "prev") + tuple(labels or (f"s{j}" for j in range(k)))
-    out = dr.while_loop(state=(curr, stop) + tuple(state), cond=cond, body=body, labels=labels,
-                        label=label)
+    out = dr.while_loop(state=(curr, stop) + tuple(state), cond=cond, body=body, labels=labels, label=label)
     return out[2:]

@@ -1,4 +1,5 @@
 """The ``particlemap`` medium plugin: eq. 4 density from a particle map, inside any Mitsuba scene."""
+
 from __future__ import annotations
 
 import math
@@ -167,8 +168,9 @@ def read_parameters(props) -> dict:
     prm = Params("particlemap", props)
     has_file, has_pos = "filename" in prm, "positions" in prm
     if has_file == has_pos:
-        raise ValueError(f"{prm.where}: give exactly one of 'filename' and 'positions' "
-                         f"(got {'both' if has_file else 'neither'})")
+        raise ValueError(
+            f"{prm.where}: give exactly one of 'filename' and 'positions' (got {'both' if has_file else 'neither'})"
+        )
     out = {}
     if has_file:
         fname = str(props["filename"])
@@ -241,7 +243,8 @@ def check_float32(where: str, lo, hi, k2: float) -> None:
             f"'k2' = {k2:g} (falloff length 1/k2 = {1.0 / k2:.3g}) eq. 4 can be off by a factor "
             f"up to exp({delta:.3g}) = {math.exp(delta):.3g} there, so this gas cannot be "
             f"rendered where it is. Move it (and the scene) towards the origin, for instance "
-            f"with 'to_world', or use 'k2' <= {k2_max:.3g} (delta <= {MAX_FLOAT32_DELTA})")
+            f"with 'to_world', or use 'k2' <= {k2_max:.3g} (delta <= {MAX_FLOAT32_DELTA})"
+        )
 
 
 def surface_skip(lo, hi, k2: float, sigma_max: float):
@@ -265,6 +268,7 @@ def _to_world(points: np.ndarray, transform) -> np.ndarray:
 @per_variant
 def medium_class():
     """The ``particlemap`` Medium class for the current variant (made once per variant)."""
+
     class ParticleMapMedium(mi.Medium):
         __doc__ = _DOC
 
@@ -290,16 +294,26 @@ def medium_class():
             world = _to_world(positions, self._to_world)
             # Before any build: the padded box, in float64, and whether float32 resolves it.
             pad = negligible_radius(st["k2"], EPS)
-            check_float32(self._where, world.min(0).astype(np.float64) - pad,
-                          world.max(0).astype(np.float64) + pad, st["k2"])
+            check_float32(
+                self._where, world.min(0).astype(np.float64) - pad, world.max(0).astype(np.float64) + pad, st["k2"]
+            )
             n = len(world)
             if st["neighbors"] > n:
-                raise ValueError(f"{self._where}: parameter 'positions' holds {n} particles, fewer than "
-                                 f"'neighbors' = {st['neighbors']}")
+                raise ValueError(
+                    f"{self._where}: parameter 'positions' holds {n} particles, fewer than "
+                    f"'neighbors' = {st['neighbors']}"
+                )
             pmap = ParticleMap(world, source=source)
-            density = ParticleDensity(pmap, neighbors=st["neighbors"], k2=st["k2"], w1=st["w1"],
-                                      resolution=st["resolution"], eps=EPS, search=_SEARCH[self.lookup],
-                                      candidates=st["candidates"])
+            density = ParticleDensity(
+                pmap,
+                neighbors=st["neighbors"],
+                k2=st["k2"],
+                w1=st["w1"],
+                resolution=st["resolution"],
+                eps=EPS,
+                search=_SEARCH[self.lookup],
+                candidates=st["candidates"],
+            )
             self.particle_map, self.density = pmap, density
             self._built = mi.TensorXf(np.ascontiguousarray(positions, np.float32))  # a copy
             if not hasattr(self, "positions"):
@@ -362,8 +376,7 @@ def medium_class():
         def parameters_changed(self, keys=None):
             if keys and "positions" in keys:  # new particles (the paper's time-step loop)
                 try:
-                    pos = validate_positions(np.asarray(self.positions),
-                                             source=f"{self._where}: parameter 'positions'")
+                    pos = validate_positions(np.asarray(self.positions), source=f"{self._where}: parameter 'positions'")
                     self._build(pos, "positions")
                 except ValueError:
                     mi.set_property(self.positions, self._built)  # bad particles lose nothing
@@ -396,7 +409,10 @@ def medium_class():
                     f"wrong (too dark, for a thick gas). Enclose the medium's whole box {box} in "
                     f"its null shape (outside it eq. 4 is below 1e-4 of its peak) and keep other "
                     f"surfaces out of the gas, or move the gas towards the origin (a smaller "
-                    f"|coordinate|), for instance with 'to_world'", UserWarning, stacklevel=2)
+                    f"|coordinate|), for instance with 'to_world'",
+                    UserWarning,
+                    stacklevel=2,
+                )
 
         def traverse(self, callback):
             callback.put("scale", self.scale, mi.ParamFlags.NonDifferentiable)
@@ -420,11 +436,13 @@ def medium_class():
 
         def to_string(self):
             d = self.density
-            return (f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.particle_map.n},\n"
-                    f"  neighbors = {d.neighbors}, k2 = {d.k2}, w1 = {d.w1},\n"
-                    f"  scale = {self.scale[0]}, majorant = {self._majorant[0]},\n"
-                    f"  lookup = {self.lookup}, bbox = {self.bbox},\n"
-                    f"  grid = {tuple(int(v) for v in d.res)}\n]")
+            return (
+                f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.particle_map.n},\n"
+                f"  neighbors = {d.neighbors}, k2 = {d.k2}, w1 = {d.w1},\n"
+                f"  scale = {self.scale[0]}, majorant = {self._majorant[0]},\n"
+                f"  lookup = {self.lookup}, bbox = {self.bbox},\n"
+                f"  grid = {tuple(int(v) for v in d.res)}\n]"
+            )
 
     return ParticleMapMedium
 

@@ -39,6 +39,7 @@ mi.TensorXf(positions); params.update()`` (``update_positions``), when the mediu
 ``positions``; with a medium that does not, each frame reloads the scene with the particles
 written to a file (``load_scene_with_particles``), with a warning.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,9 +63,20 @@ from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from .cli import add_variant_defines
 
-__all__ = ["AnimateError", "FrameRenderer", "RenderSpec", "animate", "default_settings",
-           "find_particlemap", "load_scene_with_particles", "main", "positions_key",
-           "read_sim_file", "resolve_settings", "update_positions"]
+__all__ = [
+    "AnimateError",
+    "FrameRenderer",
+    "RenderSpec",
+    "animate",
+    "default_settings",
+    "find_particlemap",
+    "load_scene_with_particles",
+    "main",
+    "positions_key",
+    "read_sim_file",
+    "resolve_settings",
+    "update_positions",
+]
 
 PROG = "pm-animate"
 #: Settings of the run besides the ``Dynamics`` fields.
@@ -79,6 +91,7 @@ class AnimateError(Exception):
 
 # -- the scene's particle map ----------------------------------------------------------------
 
+
 def find_particlemap(scene, medium_id=None, where="scene"):
     """The scene's ``particlemap`` medium (the one with id ``medium_id`` when given).
 
@@ -90,16 +103,27 @@ def find_particlemap(scene, medium_id=None, where="scene"):
         for m in media:
             if m.id() == medium_id:
                 return m
-        raise AnimateError(f"{where}: no particlemap medium with id {medium_id!r} (particlemap "
-                           f"media: {', '.join(repr(m.id()) for m in media) or 'none'})")
+        raise AnimateError(
+            f"{where}: no particlemap medium with id {medium_id!r} (particlemap "
+            f"media: {', '.join(repr(m.id()) for m in media) or 'none'})"
+        )
     if not media:
-        others = sorted({f"{type(m).__name__} {m.id()!r}" for s in scene.shapes()
-                         for m in (s.interior_medium(), s.exterior_medium()) if m is not None})
-        raise AnimateError(f"{where}: no particlemap medium to animate (the scene's media: "
-                           f"{', '.join(others) or 'none'})")
+        others = sorted(
+            {
+                f"{type(m).__name__} {m.id()!r}"
+                for s in scene.shapes()
+                for m in (s.interior_medium(), s.exterior_medium())
+                if m is not None
+            }
+        )
+        raise AnimateError(
+            f"{where}: no particlemap medium to animate (the scene's media: {', '.join(others) or 'none'})"
+        )
     if len(media) > 1:
-        raise AnimateError(f"{where}: {len(media)} particlemap media "
-                           f"({', '.join(repr(m.id()) for m in media)}): choose one with --medium ID")
+        raise AnimateError(
+            f"{where}: {len(media)} particlemap media "
+            f"({', '.join(repr(m.id()) for m in media)}): choose one with --medium ID"
+        )
     return media[0]
 
 
@@ -119,8 +143,9 @@ def initial_positions(medium) -> np.ndarray:
 
 def medium_bounds(scene, medium):
     """The box of the shapes whose interior is ``medium`` (lower, upper corner), or None."""
-    boxes = [s.bbox() for s in scene.shapes()
-             if s.interior_medium() is not None and s.interior_medium().id() == medium.id()]
+    boxes = [
+        s.bbox() for s in scene.shapes() if s.interior_medium() is not None and s.interior_medium().id() == medium.id()
+    ]
     if not boxes:
         return None
     lo = np.min([np.array(b.min) for b in boxes], axis=0)
@@ -156,8 +181,10 @@ def update_positions(scene, medium, positions, params=None):
     params = mi.traverse(scene) if params is None else params
     key = positions_key(params, medium)
     if key is None:
-        raise AnimateError(f"particlemap medium {medium.id()!r} exposes no 'positions' parameter "
-                           "to mi.traverse (use load_scene_with_particles instead)")
+        raise AnimateError(
+            f"particlemap medium {medium.id()!r} exposes no 'positions' parameter "
+            "to mi.traverse (use load_scene_with_particles instead)"
+        )
     params[key] = mi.TensorXf(np.ascontiguousarray(positions, dtype=np.float32))
     params.update()
     return params
@@ -171,14 +198,18 @@ def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
     try:
         tree = ET.parse(scene_xml)
     except ET.ParseError as e:  # stricter than Mitsuba's parser: '--' inside a comment, say
-        raise AnimateError(f"{scene_xml}: reloading the scene per frame needs well-formed XML, "
-                           f"which Python's parser does not find here: {e}") from None
+        raise AnimateError(
+            f"{scene_xml}: reloading the scene per frame needs well-formed XML, "
+            f"which Python's parser does not find here: {e}"
+        ) from None
     root = tree.getroot()
     elems = [e for e in root.iter("medium") if e.get("type") == "particlemap"]
     pick = [e for e in elems if e.get("id") == medium_id] or (elems if len(elems) == 1 else [])
     if len(pick) != 1:
-        raise AnimateError(f"{scene_xml}: cannot find the particlemap element of medium "
-                           f"{medium_id!r} in the XML (found {len(elems)} particlemap elements)")
+        raise AnimateError(
+            f"{scene_xml}: cannot find the particlemap element of medium "
+            f"{medium_id!r} in the XML (found {len(elems)} particlemap elements)"
+        )
     el = pick[0]
     for child in list(el):
         if child.get("name") in ("filename", "positions"):
@@ -207,6 +238,7 @@ def load_scene_with_particles(scene_xml, positions, medium_id, workdir, defines=
 
 # -- settings --------------------------------------------------------------------------------
 
+
 def default_settings(positions, bounds=None, source=None) -> dict:
     """Settings for steam rising from ``positions`` (or, with ``source``, from that point).
 
@@ -233,15 +265,30 @@ def default_settings(positions, bounds=None, source=None) -> dict:
     initial, preroll = "scene", 0.0
     if source is not None:
         centre, radius, initial, preroll = np.asarray(source, np.float64), height / 20.0, "none", lifetime
-    emitter = {"shape": "disk", "center": [float(v) for v in centre], "size": radius,
-               "normal": [0.0, 1.0, 0.0], "rate": len(p) / lifetime,
-               "velocity": [0.0, rise, 0.0], "jitter": 0.1 * rise}
-    return {"seed": 0, "emitters": [emitter], "wind": [0.0, 0.0, 0.0],
-            "buoyancy": [0.0, rise * drag, 0.0], "buoyancy_decay": 0.0, "drag": drag,
-            "lifetime": lifetime, "bounds": bounds,
-            "turbulence": {"amplitude": 0.5 * rise, "scale": height / 2.0, "modes": 8,
-                           "frequency": rise / height},
-            "initial": initial, "initial_ages": "uniform", "preroll": preroll, "substeps": 1}
+    emitter = {
+        "shape": "disk",
+        "center": [float(v) for v in centre],
+        "size": radius,
+        "normal": [0.0, 1.0, 0.0],
+        "rate": len(p) / lifetime,
+        "velocity": [0.0, rise, 0.0],
+        "jitter": 0.1 * rise,
+    }
+    return {
+        "seed": 0,
+        "emitters": [emitter],
+        "wind": [0.0, 0.0, 0.0],
+        "buoyancy": [0.0, rise * drag, 0.0],
+        "buoyancy_decay": 0.0,
+        "drag": drag,
+        "lifetime": lifetime,
+        "bounds": bounds,
+        "turbulence": {"amplitude": 0.5 * rise, "scale": height / 2.0, "modes": 8, "frequency": rise / height},
+        "initial": initial,
+        "initial_ages": "uniform",
+        "preroll": preroll,
+        "substeps": 1,
+    }
 
 
 def read_sim_file(path) -> dict:
@@ -258,8 +305,9 @@ def read_sim_file(path) -> dict:
                 try:
                     import tomli as tomllib
                 except ImportError:
-                    raise AnimateError(f"--sim {path}: reading TOML needs Python 3.11 or the "
-                                       "tomli package; or give a .json file") from None
+                    raise AnimateError(
+                        f"--sim {path}: reading TOML needs Python 3.11 or the tomli package; or give a .json file"
+                    ) from None
             data = tomllib.loads(text)
         elif path.suffix.lower() == ".json":
             data = json.loads(text)
@@ -280,8 +328,10 @@ def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
     known = set(Dynamics.__dataclass_fields__) | set(RUN_KEYS)
     extra = sorted(set(user) - known)
     if extra:
-        raise AnimateError(f"{where}: unknown setting{'s' if len(extra) > 1 else ''} "
-                           f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(known))})")
+        raise AnimateError(
+            f"{where}: unknown setting{'s' if len(extra) > 1 else ''} "
+            f"{', '.join(repr(k) for k in extra)} (known: {', '.join(sorted(known))})"
+        )
     for k, v in user.items():
         if k == "turbulence" and isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = {**out[k], **v}
@@ -290,8 +340,7 @@ def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
     if out["initial"] not in ("scene", "none"):
         raise AnimateError(f"{where}: setting 'initial' = {out['initial']!r} must be 'scene' or 'none'")
     if out["initial_ages"] not in ("uniform", "zero"):
-        raise AnimateError(f"{where}: setting 'initial_ages' = {out['initial_ages']!r} must be "
-                           "'uniform' or 'zero'")
+        raise AnimateError(f"{where}: setting 'initial_ages' = {out['initial_ages']!r} must be 'uniform' or 'zero'")
     pre = out["preroll"]
     if isinstance(pre, bool) or not isinstance(pre, (int, float)) or not (math.isfinite(pre) and pre >= 0):
         raise AnimateError(f"{where}: setting 'preroll' = {pre!r} must be a number >= 0 (seconds)")
@@ -312,6 +361,7 @@ def dynamics_of(settings: dict) -> Dynamics:
 
 # -- rendering a frame -----------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class RenderSpec:
     """What a renderer (in this process or on a Dask worker) needs to make frames.
@@ -331,8 +381,9 @@ class RenderSpec:
     drjit_threads: int | None = None
 
     def key(self) -> str:
-        return hashlib.sha256(json.dumps([self.scene, list(self.defines), self.variant, self.medium,
-                                          self.spp, self.update]).encode()).hexdigest()[:16]
+        return hashlib.sha256(
+            json.dumps([self.scene, list(self.defines), self.variant, self.medium, self.spp, self.update]).encode()
+        ).hexdigest()[:16]
 
 
 class FrameRenderer:
@@ -362,13 +413,19 @@ class FrameRenderer:
         self.params = mi.traverse(self.scene)
         has = positions_key(self.params, self.medium) is not None
         if spec.update == "inplace" and not has:
-            raise AnimateError(f"particlemap medium {self.medium_id!r} exposes no 'positions' "
-                               "parameter: in-place updates need it (use update='reload')")
+            raise AnimateError(
+                f"particlemap medium {self.medium_id!r} exposes no 'positions' "
+                "parameter: in-place updates need it (use update='reload')"
+            )
         self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
         self._workdir = None
         if self.mode == "reload" and spec.update == "auto":
-            warnings.warn(f"particlemap medium {self.medium_id!r} exposes no 'positions' parameter "
-                          "yet: every frame reloads the scene (slower)", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"particlemap medium {self.medium_id!r} exposes no 'positions' parameter "
+                "yet: every frame reloads the scene (slower)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     @property
     def workdir(self) -> Path:
@@ -386,8 +443,9 @@ class FrameRenderer:
         if self.mode == "inplace":
             update_positions(self.scene, self.medium, positions, self.params)
         else:
-            self.scene = load_scene_with_particles(self.spec.scene, positions, self.medium_id,
-                                                   self.workdir, self.defines)
+            self.scene = load_scene_with_particles(
+                self.spec.scene, positions, self.medium_id, self.workdir, self.defines
+            )
             self.medium = find_particlemap(self.scene, self.medium_id)
             self.params = None
         dr.sync_thread()
@@ -399,14 +457,23 @@ class FrameRenderer:
 
         n = int(np.asarray(positions).shape[0])
         if n < self.neighbors:
-            raise AnimateError(f"{n} particles, fewer than the medium's neighbors = {self.neighbors}: "
-                               "nothing to render (raise the emitter rate or the pre-roll)")
+            raise AnimateError(
+                f"{n} particles, fewer than the medium's neighbors = {self.neighbors}: "
+                "nothing to render (raise the emitter rate or the pre-roll)"
+            )
         t_update = self.set_positions(positions)
         r = render_passes(self.scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
-        return {"pixels": r.pixels, "channels": r.channels, "spp": r.spp,
-                "integrator": " ".join(str(self.scene.integrator()).split()),
-                "update_seconds": t_update, "render_seconds": r.seconds, "mode": self.mode,
-                "particles": n, "pid": os.getpid()}
+        return {
+            "pixels": r.pixels,
+            "channels": r.channels,
+            "spp": r.spp,
+            "integrator": " ".join(str(self.scene.integrator()).split()),
+            "update_seconds": t_update,
+            "render_seconds": r.seconds,
+            "mode": self.mode,
+            "particles": n,
+            "pid": os.getpid(),
+        }
 
 
 _RENDERERS: dict = {}
@@ -424,6 +491,7 @@ def render_task(spec: RenderSpec, frame: int, positions, seed: int) -> dict:
 
 
 # -- files -----------------------------------------------------------------------------------
+
 
 def frame_name(f: int) -> str:
     return f"frame_{f:05d}"
@@ -469,6 +537,7 @@ def write_preview(out: Path, frames: int, dt: float) -> Path | None:
 
 # -- the run ---------------------------------------------------------------------------------
 
+
 @dataclass
 class AnimationResult:
     """What ``animate`` did: frames rendered now, frames already there, where, and per frame
@@ -492,8 +561,9 @@ def _check_run(out: Path, run: dict) -> None:
     path = out / "run.json"
     if not path.exists():
         if any(out.glob("frame_*.exr")) or any((out / "states").glob("state_*.npz")):
-            raise AnimateError(f"{out}: holds frames or states but no run.json: not a pm-animate "
-                               "folder of this run; use another -o")
+            raise AnimateError(
+                f"{out}: holds frames or states but no run.json: not a pm-animate folder of this run; use another -o"
+            )
         return
     try:
         old = json.loads(path.read_text())
@@ -502,8 +572,10 @@ def _check_run(out: Path, run: dict) -> None:
     a, b = _identity(old), _identity(run)
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-        raise AnimateError(f"{out}: holds a run with other settings (differing: {', '.join(diff)}); "
-                           "use another -o to start a new animation")
+        raise AnimateError(
+            f"{out}: holds a run with other settings (differing: {', '.join(diff)}); "
+            "use another -o to start a new animation"
+        )
 
 
 def remove_stale_temporaries(out: Path) -> list:
@@ -526,9 +598,26 @@ def _contiguous_states(out: Path) -> int:
     return f
 
 
-def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, spp=None,
-            seed: int = 0, sim=None, source=None, medium=None, workers=0, scheduler=None,
-            client=None, update="auto", progress=True, preview=True) -> AnimationResult:
+def animate(
+    scene,
+    out,
+    frames: int,
+    dt: float,
+    *,
+    defines=None,
+    variant=None,
+    spp=None,
+    seed: int = 0,
+    sim=None,
+    source=None,
+    medium=None,
+    workers=0,
+    scheduler=None,
+    client=None,
+    update="auto",
+    progress=True,
+    preview=True,
+) -> AnimationResult:
     """Run the loop; see the module doc. ``sim``: a dict of settings (``--sim``'s table) or a
     path; ``workers``: 0 renders here, N > 0 on a new LocalCluster of N processes; ``scheduler``
     an address, or ``client`` a ``dask.distributed.Client``, to render on an existing cluster."""
@@ -576,11 +665,20 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
     if not local:
         del gas_scene, gas
-    run = {"scene": spec.scene, "scene_sha256": hashlib.sha256(scene.read_bytes()).hexdigest(),
-           "defines": defines, "variant": variant, "medium": spec.medium,
-           "spp": spp or scene_spp, "seed": int(seed), "dt": dt, "film": film,
-           "source": None if source is None else [float(v) for v in source],
-           "settings": settings, "frames": int(frames)}
+    run = {
+        "scene": spec.scene,
+        "scene_sha256": hashlib.sha256(scene.read_bytes()).hexdigest(),
+        "defines": defines,
+        "variant": variant,
+        "medium": spec.medium,
+        "spp": spp or scene_spp,
+        "seed": int(seed),
+        "dt": dt,
+        "film": film,
+        "source": None if source is None else [float(v) for v in source],
+        "settings": settings,
+        "frames": int(frames),
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "states").mkdir(exist_ok=True)
     _check_run(out, run)
@@ -596,6 +694,7 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
         png = out / f"{frame_name(f)}.png"
         if not png.exists():
             from .exr import read_exr
+
             px, names, _ = read_exr(out / f"{frame_name(f)}.exr")
             write_png(png, px, names)
     settings_json = json.dumps(settings, sort_keys=True, separators=(",", ":"))
@@ -603,45 +702,76 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
     log = out / "frames.log"
 
     def write_frame(f, r, st_time, t_step):
-        attrs = render_attributes(scene, variant, r["spp"], seed + f, r["integrator"], defines,
-                                  r["render_seconds"])
-        attrs.update({"frame": int(f), "frames": int(frames), "time": float(st_time),
-                      "dt": float(dt), "particles": int(r["particles"]), "medium": spec.medium,
-                      "dynamics": settings_json, "update": r["mode"],
-                      "update_seconds": float(r["update_seconds"]),
-                      "step_seconds": float(t_step)})
+        attrs = render_attributes(scene, variant, r["spp"], seed + f, r["integrator"], defines, r["render_seconds"])
+        attrs.update(
+            {
+                "frame": int(f),
+                "frames": int(frames),
+                "time": float(st_time),
+                "dt": float(dt),
+                "particles": int(r["particles"]),
+                "medium": spec.medium,
+                "dynamics": settings_json,
+                "update": r["mode"],
+                "update_seconds": float(r["update_seconds"]),
+                "step_seconds": float(t_step),
+            }
+        )
         from .exr import write_exr
+
         exr_path = out / f"{frame_name(f)}.exr"
         write_exr(exr_path, r["pixels"], r["channels"], attrs)  # the frame exists from here on
         write_png(out / f"{frame_name(f)}.png", r["pixels"], r["channels"])
         with open(log, "a") as fh:
-            fh.write(json.dumps({"frame": int(f), "pid": os.getpid(), "worker_pid": r["pid"],
-                                 "time": float(st_time), "particles": int(r["particles"]),
-                                 "written": time.time()}) + "\n")
+            fh.write(
+                json.dumps(
+                    {
+                        "frame": int(f),
+                        "pid": os.getpid(),
+                        "worker_pid": r["pid"],
+                        "time": float(st_time),
+                        "particles": int(r["particles"]),
+                        "written": time.time(),
+                    }
+                )
+                + "\n"
+            )
             fh.flush()
             os.fsync(fh.fileno())
         result.rendered.append(int(f))
-        result.timings[int(f)] = {"step": t_step, "update": r["update_seconds"],
-                                  "render": r["render_seconds"], "particles": r["particles"]}
+        result.timings[int(f)] = {
+            "step": t_step,
+            "update": r["update_seconds"],
+            "render": r["render_seconds"],
+            "particles": r["particles"],
+        }
         result.mode = r["mode"]
 
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=frames, initial=len(done), unit="frame", desc=scene.name, file=sys.stderr,
-                   dynamic_ncols=True)
+
+        bar = tqdm(total=frames, initial=len(done), unit="frame", desc=scene.name, file=sys.stderr, dynamic_ncols=True)
 
     own_cluster = None
     try:
         if not local and client is None:
             client, own_cluster = _connect(scheduler, workers)
             if own_cluster is not None:
-                spec = RenderSpec(spec.scene, spec.defines, variant, spec.medium, spp, update,
-                                  drjit_threads=max(1, (os.cpu_count() or 1) // workers))
+                spec = RenderSpec(
+                    spec.scene,
+                    spec.defines,
+                    variant,
+                    spec.medium,
+                    spp,
+                    update,
+                    drjit_threads=max(1, (os.cpu_count() or 1) // workers),
+                )
         pending = {}  # future -> (frame, time, step seconds)
         ac = None
         if not local:
             from dask.distributed import as_completed
+
             ac = as_completed()
             max_pending = 2 * max(1, len(client.scheduler_info().get("workers", {})) or workers or 1) + 1
         run_key = hashlib.sha256(json.dumps(_identity(run), sort_keys=True).encode()).hexdigest()[:12]
@@ -655,8 +785,7 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
                 except AnimateError:
                     raise
                 except Exception as e:
-                    raise AnimateError(f"frame {f}: rendering failed on a worker: "
-                                       f"{type(e).__name__}: {e}") from e
+                    raise AnimateError(f"frame {f}: rendering failed on a worker: {type(e).__name__}: {e}") from e
                 write_frame(f, r, st_time, t_step)
                 if bar is not None:
                     bar.set_postfix_str(f"{r['particles']} particles", refresh=False)
@@ -686,9 +815,11 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
             if f in done:
                 continue
             if st.count < neighbors:
-                raise AnimateError(f"frame {f} (t = {st.time:g} s): {st.count} particles, fewer than "
-                                   f"the medium's neighbors = {neighbors}: raise the emitter rate "
-                                   "or the pre-roll")
+                raise AnimateError(
+                    f"frame {f} (t = {st.time:g} s): {st.count} particles, fewer than "
+                    f"the medium's neighbors = {neighbors}: raise the emitter rate "
+                    "or the pre-roll"
+                )
             pos = st.positions_f32()
             if local:
                 r = renderer.render(pos, seed + f)
@@ -701,8 +832,16 @@ def animate(scene, out, frames: int, dt: float, *, defines=None, variant=None, s
                 # would lose them): the scheduler can rerun the task on any worker.
                 with warnings.catch_warnings():
                     warnings.filterwarnings("ignore", message=".*[Ll]arge graph")
-                    fut = client.submit(render_task, spec, f, pos, seed + f, retries=2, pure=False,
-                                        key=f"pm-animate-{run_key}-{frame_name(f)}")
+                    fut = client.submit(
+                        render_task,
+                        spec,
+                        f,
+                        pos,
+                        seed + f,
+                        retries=2,
+                        pure=False,
+                        key=f"pm-animate-{run_key}-{frame_name(f)}",
+                    )
                 pending[fut] = (f, st.time, t_step)
                 ac.add(fut)
                 harvest(block=False)
@@ -742,12 +881,15 @@ def _connect(scheduler, workers):
         except (OSError, TimeoutError) as e:
             raise AnimateError(f"--scheduler {scheduler}: cannot connect: {e}") from None
     import logging
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.WARNING)
+
+    cluster = LocalCluster(
+        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.WARNING
+    )
     return Client(cluster), cluster
 
 
 # -- the command line ------------------------------------------------------------------------
+
 
 def _point(text: str):
     try:
@@ -766,20 +908,26 @@ def _parser():
     ap.add_argument("--frames", type=int, required=True, help="number of frames (>= 1)")
     ap.add_argument("--dt", type=float, required=True, help="seconds between frames (> 0)")
     ap.add_argument("--sim", type=Path, help="dynamics settings (.json or .toml)")
-    ap.add_argument("--source", type=_point, metavar="X,Y,Z",
-                    help="start empty, with an emitter at this point")
+    ap.add_argument("--source", type=_point, metavar="X,Y,Z", help="start empty, with an emitter at this point")
     ap.add_argument("--medium", help="id of the particlemap medium (when the scene has several)")
     add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="frame f renders with seed SEED + f")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, default=None,
-                   help="Dask LocalCluster worker processes (default: the CPU count; 0: render here)")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="Dask LocalCluster worker processes (default: the CPU count; 0: render here)",
+    )
     g.add_argument("--local", action="store_true", help="render in this process (--workers 0)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="render on this Dask cluster")
-    ap.add_argument("--update", choices=("auto", "inplace", "reload"), default="auto",
-                    help="how frames give the scene new particles (default: in place if the "
-                    "medium supports it)")
+    ap.add_argument(
+        "--update",
+        choices=("auto", "inplace", "reload"),
+        default="auto",
+        help="how frames give the scene new particles (default: in place if the medium supports it)",
+    )
     ap.add_argument("--no-preview", action="store_true", help="no preview.gif")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return ap
@@ -795,11 +943,24 @@ def main(argv=None) -> int:
         workers = 0
     t0 = time.perf_counter()
     try:
-        r = animate(args.scene, args.output, args.frames, args.dt, defines=defines,
-                    variant=args.variant, spp=args.spp, seed=args.seed, sim=args.sim,
-                    source=args.source, medium=args.medium, workers=workers,
-                    scheduler=args.scheduler, update=args.update, progress=not args.quiet,
-                    preview=not args.no_preview)
+        r = animate(
+            args.scene,
+            args.output,
+            args.frames,
+            args.dt,
+            defines=defines,
+            variant=args.variant,
+            spp=args.spp,
+            seed=args.seed,
+            sim=args.sim,
+            source=args.source,
+            medium=args.medium,
+            workers=workers,
+            scheduler=args.scheduler,
+            update=args.update,
+            progress=not args.quiet,
+            preview=not args.no_preview,
+        )
     except (AnimateError, ValueError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
@@ -807,11 +968,18 @@ def main(argv=None) -> int:
         print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
     secs = time.perf_counter() - t0
-    where = ("in this process" if workers == 0 and not args.scheduler
-             else f"on {args.scheduler}" if args.scheduler else f"on {workers} Dask workers")
-    msg = (f"{PROG}: {args.scene.name}: {len(r.rendered)} frames rendered {where} in {secs:.1f} s"
-           f"{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
-           f"{f', preview {r.preview}' if r.preview else ''}")
+    where = (
+        "in this process"
+        if workers == 0 and not args.scheduler
+        else f"on {args.scheduler}"
+        if args.scheduler
+        else f"on {workers} Dask workers"
+    )
+    msg = (
+        f"{PROG}: {args.scene.name}: {len(r.rendered)} frames rendered {where} in {secs:.1f} s"
+        f"{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
+        f"{f', preview {r.preview}' if r.preview else ''}"
+    )
     print(msg)
     return 0
 

@@ -13,6 +13,7 @@ one estimate, the same in expectation as one render) under a tqdm bar with an ET
 passes of about 3 s (timed on a small first pass); ``--passes N`` gives exactly N passes and the
 same image on every run (``--passes 1`` is one ``mi.render``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,6 +39,7 @@ def default_variant() -> str:
     """cuda_ad_rgb where a CUDA device is usable, else llvm_ad_rgb."""
     try:
         import drjit as dr
+
         cuda = dr.has_backend(dr.JitBackend.CUDA)
     except Exception:  # noqa: BLE001 -- no CUDA driver at all
         cuda = False
@@ -67,8 +69,7 @@ def parse_passes(text: str):
     return n
 
 
-def render_attributes(scene_file, variant, spp, seed, integrator, defines, seconds,
-                      pass_spp=None) -> dict:
+def render_attributes(scene_file, variant, spp, seed, integrator, defines, seconds, pass_spp=None) -> dict:
     """The EXR header attributes of a render: how to make it again.
 
     scene (absolute path), variant, spp (samples per pixel used), seed, integrator (its
@@ -80,6 +81,7 @@ def render_attributes(scene_file, variant, spp, seed, integrator, defines, secon
     import mitsuba as mi
 
     import pm_medium
+
     attrs = {
         "scene": str(Path(scene_file).resolve()),
         "variant": variant,
@@ -109,17 +111,22 @@ def preview(pixels, names):
     for fmt, want in ((pf.RGB, ["R", "G", "B"]), (pf.XYZ, ["X", "Y", "Z"]), (pf.Y, ["Y"])):
         if all(n in names for n in want):
             sel = np.ascontiguousarray(pixels[:, :, [names.index(n) for n in want]])
-            return mi.Bitmap(sel, pixel_format=fmt).convert(pf.RGB, mi.Struct.Type.UInt8,
-                                                            srgb_gamma=True)
+            return mi.Bitmap(sel, pixel_format=fmt).convert(pf.RGB, mi.Struct.Type.UInt8, srgb_gamma=True)
     return None
 
 
 def add_variant_defines(ap):
     """The flags every pm-* command shares with Mitsuba's own ``mitsuba``: ``-m`` and ``-D``."""
-    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
-                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
-    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
-                    help="scene parameter, as in mitsuba's -D (repeatable)")
+    ap.add_argument(
+        "-m", "--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)"
+    )
+    ap.add_argument(
+        "-D",
+        dest="defines",
+        action="append",
+        metavar="KEY=VALUE",
+        help="scene parameter, as in mitsuba's -D (repeatable)",
+    )
 
 
 def use_variant(variant, error=RuntimeError) -> str:
@@ -150,13 +157,19 @@ def main(argv=None) -> int:
     add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="sampler seed")
-    ap.add_argument("--passes", type=parse_passes, default=None, metavar="N|auto",
-                    help="render the samples in N passes under a progress bar (default auto: "
-                    "one pass for about a second of work, else passes of about 3 s)")
+    ap.add_argument(
+        "--passes",
+        type=parse_passes,
+        default=None,
+        metavar="N|auto",
+        help="render the samples in N passes under a progress bar (default auto: "
+        "one pass for about a second of work, else passes of about 3 s)",
+    )
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
 
     import mitsuba as mi
+
     try:
         use_variant(args.variant)
     except RuntimeError as e:
@@ -180,11 +193,13 @@ def main(argv=None) -> int:
         return 2
     spp = args.spp or scene.sensors()[0].sampler().sample_count()
     if args.passes is not None and args.passes > spp:
-        print(f"pm-render: --passes {args.passes} is more than the {spp} samples per pixel "
-              "(each pass renders at least one)", file=sys.stderr)
+        print(
+            f"pm-render: --passes {args.passes} is more than the {spp} samples per pixel "
+            "(each pass renders at least one)",
+            file=sys.stderr,
+        )
         return 2
-    r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet,
-                      desc=args.scene.name)
+    r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet, desc=args.scene.name)
     pixels, names, t_render = r.pixels, r.channels, r.seconds
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:  # never hand a user NaN pixels silently
@@ -192,21 +207,25 @@ def main(argv=None) -> int:
         return 3
     out = args.output or args.scene.with_suffix(".exr")
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_exr(out, pixels, names, render_attributes(args.scene, mi.variant(), spp, args.seed,
-                                                    scene.integrator(), defines, t_render,
-                                                    r.pass_spp))
+    write_exr(
+        out,
+        pixels,
+        names,
+        render_attributes(args.scene, mi.variant(), spp, args.seed, scene.integrator(), defines, t_render, r.pass_spp),
+    )
     png = out.with_suffix(".png")
     bmp = preview(pixels, names)
     if bmp is None:
-        print(f"pm-render: no PNG preview: the film has no colour channels ({', '.join(names)})",
-              file=sys.stderr)
+        print(f"pm-render: no PNG preview: the film has no colour channels ({', '.join(names)})", file=sys.stderr)
         wrote = f"{out}"
     else:
         bmp.write(str(png))
         wrote = f"{out} and {png}"
     npass = f" in {r.passes} passes" if r.passes > 1 else ""
-    print(f"pm-render: {args.scene.name}: loaded in {t_load:.2f} s, rendered {spp} spp{npass} "
-          f"in {t_render:.2f} s ({mi.variant()}); wrote {wrote}")
+    print(
+        f"pm-render: {args.scene.name}: loaded in {t_load:.2f} s, rendered {spp} spp{npass} "
+        f"in {t_render:.2f} s ({mi.variant()}); wrote {wrote}"
+    )
     return 0
 
 

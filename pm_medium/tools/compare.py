@@ -42,6 +42,7 @@ exits 1 when any named metric of the particle map exceeds its threshold, printin
 value and the difference image; 0 when all pass. Bad flags or inputs exit 2, non-finite pixels 3,
 an interrupt 130 (everything finished so far is kept).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,6 +75,7 @@ class UsageError(Exception):
 
 # -- small parsers --------------------------------------------------------------------------
 
+
 def _int_list(text: str, flag: str, lo: int = 1, hi: int | None = None) -> list[int]:
     out = []
     for part in str(text).split(","):
@@ -81,8 +83,7 @@ def _int_list(text: str, flag: str, lo: int = 1, hi: int | None = None) -> list[
         try:
             v = int(part)
         except ValueError:
-            raise UsageError(f"{flag} expects comma-separated integers, got {text!r} "
-                             f"({part!r} is not one)") from None
+            raise UsageError(f"{flag} expects comma-separated integers, got {text!r} ({part!r} is not one)") from None
         if v < lo or (hi is not None and v > hi):
             raise UsageError(f"{flag}: {v} is out of range [{lo}, {hi or 'inf'}] (in {text!r})")
         out.append(v)
@@ -97,6 +98,7 @@ def parse_resolutions(text) -> list[int]:
     if str(text).strip().lower() in ("", "none", "0"):
         return []
     from .voxelise import MAX_AXIS
+
     return _int_list(text, "--resolutions", 1, MAX_AXIS)
 
 
@@ -107,15 +109,15 @@ def parse_thresholds(items) -> dict:
             name, sep, value = part.strip().partition("=")
             name = name.strip().lower()
             if not sep or name not in M.METRICS:
-                raise UsageError(f"--threshold expects METRIC=VALUE with METRIC one of "
-                                 f"{', '.join(M.METRICS)}; got {part.strip()!r}")
+                raise UsageError(
+                    f"--threshold expects METRIC=VALUE with METRIC one of {', '.join(M.METRICS)}; got {part.strip()!r}"
+                )
             try:
                 v = float(value)
             except ValueError:
                 v = math.nan
             if not (math.isfinite(v) and v >= 0):
-                raise UsageError(f"--threshold {name}: value {value!r} must be a finite number "
-                                 ">= 0")
+                raise UsageError(f"--threshold {name}: value {value!r} must be a finite number >= 0")
             out[name] = v
     return out
 
@@ -151,6 +153,7 @@ def parse_integrator(spec):
 
 
 # -- files ----------------------------------------------------------------------------------
+
 
 def _write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file + rename): a record is whole or absent."""
@@ -191,12 +194,15 @@ def _png(path: Path, pixels, names) -> None:
 
 def _flip_png(path: Path, fmap) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     plt.imsave(str(path), np.clip(fmap, 0, 1), cmap="magma", vmin=0.0, vmax=1.0)
 
 
 # -- interpolation and readings --------------------------------------------------------------
+
 
 def _loglog(xs, ys, x):
     """y at x on the log-log polyline through (xs, ys) (sorted by xs); None outside it."""
@@ -235,14 +241,18 @@ def pareto(points):
     for i, (t, e) in enumerate(points):
         if e is None:
             continue
-        if not any((t2 <= t and e2 <= e and (t2 < t or e2 < e))
-                   for j, (t2, e2) in enumerate(points) if j != i and e2 is not None):
+        if not any(
+            (t2 <= t and e2 <= e and (t2 < t or e2 < e))
+            for j, (t2, e2) in enumerate(points)
+            if j != i and e2 is not None
+        ):
             out.append(i)
     return sorted(out, key=lambda i: points[i][0])
 
 
 def readings(configs, methods, metric: str, time_key: str) -> dict:
     """The printed answers: equal time, equal error, coarsest grid within noise, Pareto front."""
+
     def err(c):
         v = c["metrics"][M.METRICS[metric][0]][M.METRICS[metric][1]]
         return None if v is None else max(float(v), 0.0) or None
@@ -251,12 +261,20 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     for c in configs:
         by_method.setdefault(c["method"], []).append(c)
     grids = [m for m in methods if m != PM]
-    out = {"metric": metric, "time": time_key, "equal_time": [], "equal_error": [],
-           "coarsest_grid_within_noise": {}, "pareto_front": []}
+    out = {
+        "metric": metric,
+        "time": time_key,
+        "equal_time": [],
+        "equal_error": [],
+        "coarsest_grid_within_noise": {},
+        "pareto_front": [],
+    }
     tk = f"{time_key}_seconds"
     pts = [(c[tk], err(c)) for c in configs]
-    out["pareto_front"] = [{"method": configs[i]["method"], "spp": configs[i]["spp"],
-                            "seconds": pts[i][0], metric: pts[i][1]} for i in pareto(pts)]
+    out["pareto_front"] = [
+        {"method": configs[i]["method"], "spp": configs[i]["spp"], "seconds": pts[i][0], metric: pts[i][1]}
+        for i in pareto(pts)
+    ]
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = c[tk], err(c)
         row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}}
@@ -266,14 +284,12 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
         cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}}
         # None when no grid has a run this fast (or slow) to compare with.
-        row["most_accurate"] = (min(cands, key=lambda k: cands[k])
-                                if e is not None and len(cands) > 1 else None)
+        row["most_accurate"] = min(cands, key=lambda k: cands[k]) if e is not None and len(cands) > 1 else None
         out["equal_time"].append(row)
         row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}}
         for g in grids:
             gc = by_method.get(g, [])
-            row2["grids"][g] = (None if e is None else
-                                _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], e))
+            row2["grids"][g] = None if e is None else _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], e)
         cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}}
         row2["fastest"] = min(cands, key=lambda k: cands[k])
         out["equal_error"].append(row2)
@@ -299,27 +315,40 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
 
     if not any(m != PM for m in methods):
         return
-    print(f"\nAt equal time ({r['time']} seconds; {metric} interpolated log-log along each grid's "
-          "line):", file=out)
+    print(f"\nAt equal time ({r['time']} seconds; {metric} interpolated log-log along each grid's line):", file=out)
     for row in r["equal_time"]:
-        gs = ", ".join(f"{g} {f(v)}" if v is not None else
-                       f"{g} - (its runs take {f(row['grid_seconds'][g][0])}-"
-                       f"{f(row['grid_seconds'][g][1])} s)" if row["grid_seconds"].get(g) else
-                       f"{g} -" for g, v in row["grids"].items())
-        print(f"  {f(row['seconds'])} {unit} (particle map at {row['spp']} spp): particle map "
-              f"{f(row[PM])}; {gs} -> "
-              + (f"most accurate: {row['most_accurate']}" if row["most_accurate"] else
-                 "no grid was measured at this time"), file=out)
+        gs = ", ".join(
+            f"{g} {f(v)}"
+            if v is not None
+            else f"{g} - (its runs take {f(row['grid_seconds'][g][0])}-{f(row['grid_seconds'][g][1])} s)"
+            if row["grid_seconds"].get(g)
+            else f"{g} -"
+            for g, v in row["grids"].items()
+        )
+        print(
+            f"  {f(row['seconds'])} {unit} (particle map at {row['spp']} spp): particle map "
+            f"{f(row[PM])}; {gs} -> "
+            + (
+                f"most accurate: {row['most_accurate']}"
+                if row["most_accurate"]
+                else "no grid was measured at this time"
+            ),
+            file=out,
+        )
     print(f"At equal error (time for each grid to reach the particle map's {metric}):", file=out)
     for row in r["equal_error"]:
-        gs = ", ".join(f"{g} {f(v)} s" if v is not None else f"{g} never (within the measured spp)"
-                       for g, v in row["grids"].items())
-        print(f"  {metric} {f(row[metric])} (particle map {row['spp']} spp, {f(row[PM])} s): "
-              f"{gs} -> fastest: {row['fastest']}", file=out)
+        gs = ", ".join(
+            f"{g} {f(v)} s" if v is not None else f"{g} never (within the measured spp)"
+            for g, v in row["grids"].items()
+        )
+        print(
+            f"  {metric} {f(row[metric])} (particle map {row['spp']} spp, {f(row[PM])} s): "
+            f"{gs} -> fastest: {row['fastest']}",
+            file=out,
+        )
     print(f"Coarsest grid whose bias is below its noise ({M.METRICS[metric][0]}):", file=out)
     for spp, g in r["coarsest_grid_within_noise"].items():
-        print(f"  {spp} spp: {g or 'none of the grids (use the particle map or a finer grid)'}",
-              file=out)
+        print(f"  {spp} spp: {g or 'none of the grids (use the particle map or a finer grid)'}", file=out)
     front = ", ".join(f"{p['method']}@{p['spp']}" for p in r["pareto_front"])
     print(f"Pareto front ({r['time']} time vs {metric}): {front}", file=out)
 
@@ -328,6 +357,7 @@ def chart(path: Path, configs, methods, time_key: str, title: str) -> None:
     """Error against time, log-log, one line per method, the Pareto front marked; one panel per
     metric (RMSE, relMSE, FLIP), each point labelled with its spp."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -344,22 +374,23 @@ def chart(path: Path, configs, methods, time_key: str, title: str) -> None:
                 continue
             xs = [c[f"{time_key}_seconds"] for c in cs]
             ys = [max(c["metrics"][key]["value"] or 0, 1e-12) for c in cs]
-            style = ({"color": "C3", "marker": "o", "lw": 2} if m == PM else
-                     {"color": colours(0.15 + 0.7 * (k - 1) / max(1, len(order) - 2)),
-                      "marker": "s", "lw": 1.3})
-            ax.plot(xs, ys, label=m if m == PM else f"grid {methods[m]['resolution_label']}",
-                    **style)
+            style = (
+                {"color": "C3", "marker": "o", "lw": 2}
+                if m == PM
+                else {"color": colours(0.15 + 0.7 * (k - 1) / max(1, len(order) - 2)), "marker": "s", "lw": 1.3}
+            )
+            ax.plot(xs, ys, label=m if m == PM else f"grid {methods[m]['resolution_label']}", **style)
             for x, y, c in zip(xs, ys, cs):
-                ax.annotate(str(c["spp"]), (x, y), textcoords="offset points", xytext=(4, 3),
-                            fontsize=7, color=style["color"])
+                ax.annotate(
+                    str(c["spp"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=style["color"]
+                )
             pts += list(zip(xs, ys))
             who += cs
         front = pareto(pts)
         if front:
             fx, fy = [pts[i][0] for i in front], [pts[i][1] for i in front]
             ax.step(fx, fy, where="post", color="k", lw=0.8, ls="--", alpha=0.6)
-            ax.scatter(fx, fy, s=110, facecolors="none", edgecolors="k", lw=1.2,
-                       label="Pareto front", zorder=5)
+            ax.scatter(fx, fy, s=110, facecolors="none", edgecolors="k", lw=1.2, label="Pareto front", zorder=5)
         ax.set_xscale("log")
         ax.set_yscale("log")
         _log_ticks(ax.xaxis, [p[0] for p in pts])
@@ -381,6 +412,7 @@ def _log_ticks(axis, values):
     """Readable log ticks: 1-2-5 labels, and a few plain ones where the data spans less than
     a decade (matplotlib would otherwise label every minor tick, overlapping)."""
     from matplotlib import ticker
+
     axis.set_minor_formatter(ticker.NullFormatter())
     vals = [v for v in values if v and v > 0]
     if vals and max(vals) / min(vals) < 10:
@@ -400,6 +432,7 @@ def _size(n) -> str:
 
 # -- the run --------------------------------------------------------------------------------
 
+
 def _colour(pixels, names):
     """The colour channels of a render (R, G, B; else Y; else all) and their names."""
     for want in (["R", "G", "B"], ["Y"]):
@@ -417,39 +450,87 @@ def main(argv=None) -> int:
 
 
 def _parser():
-    ap = argparse.ArgumentParser(prog=PROG, description="Compare a scene's particle map with "
-                                 "gridvolume voxelisations of it: error (noise and bias) against "
-                                 "time, against a reference.")
+    ap = argparse.ArgumentParser(
+        prog=PROG,
+        description="Compare a scene's particle map with "
+        "gridvolume voxelisations of it: error (noise and bias) against "
+        "time, against a reference.",
+    )
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
-    ap.add_argument("-o", "--output", type=Path, default=None,
-                    help="output folder (default: SCENE_compare in the working directory)")
+    ap.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=None,
+        help="output folder (default: SCENE_compare in the working directory)",
+    )
     add_variant_defines(ap)
-    ap.add_argument("--resolutions", default=None, metavar="R1,R2,...",
-                    help="grid resolutions (cells along the box's longest axis), or 'none' "
-                    "(default 32,64,128; none in regression mode)")
-    ap.add_argument("--spp-list", default=None, metavar="N1,N2,...",
-                    help="samples per pixel to compare at (default 16,64,256; the scene's in "
-                    "regression mode)")
+    ap.add_argument(
+        "--resolutions",
+        default=None,
+        metavar="R1,R2,...",
+        help="grid resolutions (cells along the box's longest axis), or 'none' "
+        "(default 32,64,128; none in regression mode)",
+    )
+    ap.add_argument(
+        "--spp-list",
+        default=None,
+        metavar="N1,N2,...",
+        help="samples per pixel to compare at (default 16,64,256; the scene's in regression mode)",
+    )
     ap.add_argument("--spp", type=int, default=None, help="one sample count (as --spp-list N)")
-    ap.add_argument("--reference", type=Path, default=None, metavar="REF.exr",
-                    help="reference image (default: a particle-map render, cached)")
-    ap.add_argument("--reference-spp", type=int, default=None,
-                    help="samples per pixel of the made reference (default 4x the largest spp)")
-    ap.add_argument("--integrator", default=None, metavar="NAME[:key=value,...]",
-                    help="integrator for every render (default: the scene's), e.g. volpath, "
-                    "pmvolpath:max_depth=16, lowalbedo:attenuation=beer")
-    ap.add_argument("--threshold", action="append", default=None, metavar="METRIC=VALUE",
-                    help="regression mode: exit 1 when the particle map's METRIC exceeds VALUE "
-                    f"(repeatable; METRIC one of {', '.join(M.METRICS)})")
-    ap.add_argument("--metric", default="relmse", choices=["rmse", "relmse", "flip"],
-                    help="the metric of the printed readings (default relmse)")
-    ap.add_argument("--seed", type=int, default=0,
-                    help="seed of the first of each configuration's two renders (the second: +1)")
-    ap.add_argument("--passes", type=parse_passes, default=None, metavar="N|auto",
-                    help="passes per render (progress; see pm-render --passes)")
-    ap.add_argument("--time", dest="time_key", choices=["total", "render"], default="total",
-                    help="time axis of the chart and readings: total = scene load (+ voxelise + "
-                    "grid load) + render, or render alone (default total)")
+    ap.add_argument(
+        "--reference",
+        type=Path,
+        default=None,
+        metavar="REF.exr",
+        help="reference image (default: a particle-map render, cached)",
+    )
+    ap.add_argument(
+        "--reference-spp",
+        type=int,
+        default=None,
+        help="samples per pixel of the made reference (default 4x the largest spp)",
+    )
+    ap.add_argument(
+        "--integrator",
+        default=None,
+        metavar="NAME[:key=value,...]",
+        help="integrator for every render (default: the scene's), e.g. volpath, "
+        "pmvolpath:max_depth=16, lowalbedo:attenuation=beer",
+    )
+    ap.add_argument(
+        "--threshold",
+        action="append",
+        default=None,
+        metavar="METRIC=VALUE",
+        help="regression mode: exit 1 when the particle map's METRIC exceeds VALUE "
+        f"(repeatable; METRIC one of {', '.join(M.METRICS)})",
+    )
+    ap.add_argument(
+        "--metric",
+        default="relmse",
+        choices=["rmse", "relmse", "flip"],
+        help="the metric of the printed readings (default relmse)",
+    )
+    ap.add_argument(
+        "--seed", type=int, default=0, help="seed of the first of each configuration's two renders (the second: +1)"
+    )
+    ap.add_argument(
+        "--passes",
+        type=parse_passes,
+        default=None,
+        metavar="N|auto",
+        help="passes per render (progress; see pm-render --passes)",
+    )
+    ap.add_argument(
+        "--time",
+        dest="time_key",
+        choices=["total", "render"],
+        default="total",
+        help="time axis of the chart and readings: total = scene load (+ voxelise + "
+        "grid load) + render, or render alone (default total)",
+    )
     ap.add_argument("--force", action="store_true", help="render again what is already done")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     return ap
@@ -463,10 +544,10 @@ def _main(argv=None) -> int:
         raise UsageError("give --spp or --spp-list, not both")
     if args.spp is not None and args.spp < 1:
         raise UsageError(f"--spp must be >= 1, got {args.spp}")
-    spp_list = _int_list(args.spp_list, "--spp-list") if args.spp_list else (
-        [args.spp] if args.spp else None)
-    resolutions = parse_resolutions(args.resolutions if args.resolutions is not None else
-                                    (None if regression else "32,64,128"))
+    spp_list = _int_list(args.spp_list, "--spp-list") if args.spp_list else ([args.spp] if args.spp else None)
+    resolutions = parse_resolutions(
+        args.resolutions if args.resolutions is not None else (None if regression else "32,64,128")
+    )
     if args.reference_spp is not None and args.reference_spp < 2:
         raise UsageError(f"--reference-spp must be >= 2 (two halves), got {args.reference_spp}")
     if args.reference is not None and not args.reference.is_file():
@@ -477,6 +558,7 @@ def _main(argv=None) -> int:
     defines = parse_defines(args.defines, PROG)
 
     import mitsuba as mi
+
     use_variant(args.variant, UsageError)
     import pm_medium
 
@@ -491,8 +573,7 @@ def _main(argv=None) -> int:
     pm_load = time.perf_counter() - t0
     media = particlemap_media(scene)
     if len(media) != 1:
-        raise UsageError(f"{args.scene}: needs exactly one particlemap medium to compare, found "
-                         f"{len(media)}")
+        raise UsageError(f"{args.scene}: needs exactly one particlemap medium to compare, found {len(media)}")
     medium = media[0]
     if integ_dict is not None:
         try:
@@ -502,11 +583,14 @@ def _main(argv=None) -> int:
     else:
         integrator = scene.integrator()
     from ..integrators.lowalbedo import integrator_class as lowalbedo_class
+
     if resolutions and isinstance(integrator, lowalbedo_class()) and integrator.mode != "beer":
-        raise UsageError("lowalbedo's sigmoid mode renders only particlemap media, so the "
-                         "gridvolume scenes would show no gas: use attenuation=beer "
-                         "(--integrator lowalbedo:attenuation=beer), --integrator volpath or "
-                         "pmvolpath, or --resolutions none")
+        raise UsageError(
+            "lowalbedo's sigmoid mode renders only particlemap media, so the "
+            "gridvolume scenes would show no gas: use attenuation=beer "
+            "(--integrator lowalbedo:attenuation=beer), --integrator volpath or "
+            "pmvolpath, or --resolutions none"
+        )
     integ_text = " ".join(str(integrator).split())
     sensor = scene.sensors()[0]
     width, height = (int(v) for v in sensor.film().crop_size())
@@ -519,14 +603,19 @@ def _main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     seeds = (args.seed, args.seed + 1)
     if set(seeds) & set(REFERENCE_SEEDS):
-        raise UsageError(f"--seed {args.seed} collides with the reference's seeds "
-                         f"{REFERENCE_SEEDS}")
+        raise UsageError(f"--seed {args.seed} collides with the reference's seeds {REFERENCE_SEEDS}")
 
-    settings = {"scene": _file_id(args.scene), "particles": _file_id(medium.source)
-                if os.path.exists(str(medium.source)) else str(medium.source),
-                "defines": defines, "variant": mi.variant(), "integrator": integ_text,
-                "mitsuba": mi.__version__, "pm_medium": pm_medium.__version__,
-                "film": [width, height], "passes": args.passes}
+    settings = {
+        "scene": _file_id(args.scene),
+        "particles": _file_id(medium.source) if os.path.exists(str(medium.source)) else str(medium.source),
+        "defines": defines,
+        "variant": mi.variant(),
+        "integrator": integ_text,
+        "mitsuba": mi.__version__,
+        "pm_medium": pm_medium.__version__,
+        "film": [width, height],
+        "passes": args.passes,
+    }
     key = _digest(settings)
     quiet = args.quiet
 
@@ -538,44 +627,68 @@ def _main(argv=None) -> int:
             raise UsageError(str(e)) from None
         ref, ref_names = _colour(img, names)
         ref_h = None
-        ref_info = {"source": "given", "path": str(args.reference.resolve()),
-                    "note": "reference noise unknown: counted as 0 (it shows up as bias)"}
+        ref_info = {
+            "source": "given",
+            "path": str(args.reference.resolve()),
+            "note": "reference noise unknown: counted as 0 (it shows up as bias)",
+        }
         if ref.shape[:2] != (height, width):
-            raise UsageError(f"{args.reference}: {ref.shape[1]}x{ref.shape[0]} pixels, but the "
-                             f"scene renders {width}x{height}: render the reference with the same "
-                             "film (the same -D values)")
+            raise UsageError(
+                f"{args.reference}: {ref.shape[1]}x{ref.shape[0]} pixels, but the "
+                f"scene renders {width}x{height}: render the reference with the same "
+                "film (the same -D values)"
+            )
         want = _colour(np.zeros((1, 1, len(film_names))), film_names)[1]
         if ref_names != want:
-            raise UsageError(f"{args.reference}: channels {', '.join(ref_names)}, but the scene "
-                             f"renders {', '.join(want)}")
+            raise UsageError(
+                f"{args.reference}: channels {', '.join(ref_names)}, but the scene renders {', '.join(want)}"
+            )
 
     # -- the methods: the particle map and one voxelised scene per resolution ---------------
-    methods = {PM: {"kind": PM, "scene": str(args.scene.resolve()), "load_seconds": pm_load,
-                    "particles": int(medium.particle_map.n),
-                    "memory_bytes": int(medium.nbytes),
-                    "particle_map_bytes": int(medium.particle_map.nbytes),
-                    "density_bytes": int(medium.density.nbytes),
-                    "setup_seconds": pm_load, "resolution_arg": 0}}
-    grid_dir = out / "grids" / _digest({k: settings[k] for k in ("scene", "particles", "defines",
-                                                                  "variant", "pm_medium")})
+    methods = {
+        PM: {
+            "kind": PM,
+            "scene": str(args.scene.resolve()),
+            "load_seconds": pm_load,
+            "particles": int(medium.particle_map.n),
+            "memory_bytes": int(medium.nbytes),
+            "particle_map_bytes": int(medium.particle_map.nbytes),
+            "density_bytes": int(medium.density.nbytes),
+            "setup_seconds": pm_load,
+            "resolution_arg": 0,
+        }
+    }
+    grid_dir = (
+        out / "grids" / _digest({k: settings[k] for k in ("scene", "particles", "defines", "variant", "pm_medium")})
+    )
     for res in resolutions:
         name = f"grid{res}"
         xml = grid_dir / f"{name}.xml"
         rec_path = grid_dir / f"{name}.json"
         rec = None if args.force else _read_json(rec_path)
         if rec is None or not xml.is_file() or not Path(rec.get("vol", "")).is_file():
-            vox = voxelize_scene(args.scene, xml, res, defines=defines, scene=scene,
-                                 progress=None if not quiet else False)
-            rec = {"xml": str(xml), "vol": str(xml.with_suffix(".vol")),
-                   "resolution": list(vox.resolution), "cells": vox.cells,
-                   "voxelize_seconds": vox.seconds, "memory_bytes": vox.nbytes}
+            vox = voxelize_scene(
+                args.scene, xml, res, defines=defines, scene=scene, progress=None if not quiet else False
+            )
+            rec = {
+                "xml": str(xml),
+                "vol": str(xml.with_suffix(".vol")),
+                "resolution": list(vox.resolution),
+                "cells": vox.cells,
+                "voxelize_seconds": vox.seconds,
+                "memory_bytes": vox.nbytes,
+            }
             _write_json(rec_path, rec)
-        methods[name] = {"kind": "grid", "scene": rec["xml"], "resolution_arg": res,
-                         "resolution": rec["resolution"],
-                         "resolution_label": "x".join(map(str, rec["resolution"])),
-                         "memory_bytes": rec["memory_bytes"],
-                         "voxelize_seconds": rec["voxelize_seconds"],
-                         "load_seconds": rec.get("load_seconds")}
+        methods[name] = {
+            "kind": "grid",
+            "scene": rec["xml"],
+            "resolution_arg": res,
+            "resolution": rec["resolution"],
+            "resolution_label": "x".join(map(str, rec["resolution"])),
+            "memory_bytes": rec["memory_bytes"],
+            "voxelize_seconds": rec["voxelize_seconds"],
+            "load_seconds": rec.get("load_seconds"),
+        }
 
     # -- the plan: the reference halves (if made) and every (method, spp, seed) ---------------
     run_dir = out / "runs" / key
@@ -597,32 +710,53 @@ def _main(argv=None) -> int:
     bar = None
     if not quiet:
         from tqdm import tqdm
-        bar = tqdm(total=total, initial=total - len(plan) - len(todo), desc=PROG, unit="render",
-                   position=0, file=sys.stderr, dynamic_ncols=True)
+
+        bar = tqdm(
+            total=total,
+            initial=total - len(plan) - len(todo),
+            desc=PROG,
+            unit="render",
+            position=0,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
     loaded = {PM: scene}
     ref_halves = []
     try:
         for _kind, n, s in plan:  # the reference halves (not recorded apart: both or neither)
             if bar is not None:
                 bar.set_postfix_str(f"reference {n} spp seed {s}")
-            r = render_passes(scene, n, passes=_passes(args.passes, n), seed=s,
-                              integrator=integrator, progress=not quiet, leave=False, position=1,
-                              desc="reference")
+            r = render_passes(
+                scene,
+                n,
+                passes=_passes(args.passes, n),
+                seed=s,
+                integrator=integrator,
+                progress=not quiet,
+                leave=False,
+                position=1,
+                desc="reference",
+            )
             _check_finite(r.pixels, f"the reference render (seed {s})")
             ref_halves.append(r)
             if bar is not None:
                 bar.update(1)
         if ref_halves:
             (a, names), (b, _) = (_colour(h.pixels, h.channels) for h in ref_halves)
-            mean = (a.astype(np.float64) * ref_halves[0].spp + b.astype(np.float64)
-                    * ref_halves[1].spp) / ref_spp
+            mean = (a.astype(np.float64) * ref_halves[0].spp + b.astype(np.float64) * ref_halves[1].spp) / ref_spp
             ch = names + [f"a.{c}" for c in names] + [f"b.{c}" for c in names]
             ref_path.parent.mkdir(parents=True, exist_ok=True)
-            write_exr(ref_path, np.concatenate([mean.astype(np.float32), a, b], axis=2), ch,
-                      {**_attrs(args, settings, ref_spp, REFERENCE_SEEDS[0]),
-                       "reference_seeds": ",".join(map(str, REFERENCE_SEEDS)),
-                       "reference_half_spp": ",".join(str(h.spp) for h in ref_halves),
-                       "render_seconds": float(sum(h.seconds for h in ref_halves))})
+            write_exr(
+                ref_path,
+                np.concatenate([mean.astype(np.float32), a, b], axis=2),
+                ch,
+                {
+                    **_attrs(args, settings, ref_spp, REFERENCE_SEEDS[0]),
+                    "reference_seeds": ",".join(map(str, REFERENCE_SEEDS)),
+                    "reference_half_spp": ",".join(str(h.spp) for h in ref_halves),
+                    "render_seconds": float(sum(h.seconds for h in ref_halves)),
+                },
+            )
         for m, spp, s in todo:
             if m not in loaded:
                 t0 = time.perf_counter()
@@ -634,28 +768,55 @@ def _main(argv=None) -> int:
                 _write_json(rec_path, rec)
             if bar is not None:
                 bar.set_postfix_str(f"{m} {spp} spp seed {s}")
-            r = render_passes(loaded[m], spp, passes=_passes(args.passes, spp), seed=s,
-                              integrator=integrator, progress=not quiet, leave=False, position=1,
-                              desc=f"{m} {spp} spp")
+            r = render_passes(
+                loaded[m],
+                spp,
+                passes=_passes(args.passes, spp),
+                seed=s,
+                integrator=integrator,
+                progress=not quiet,
+                leave=False,
+                position=1,
+                desc=f"{m} {spp} spp",
+            )
             _check_finite(r.pixels, f"{m} at {spp} spp (seed {s})")
             px, names = _colour(r.pixels, r.channels)
             p = run_path(m, spp, s)
             p.parent.mkdir(parents=True, exist_ok=True)
-            write_exr(p.with_suffix(".exr"), px, names,
-                      {**_attrs(args, settings, spp, s), "method": m,
-                       "render_seconds": r.seconds, "passes": r.passes,
-                       "pass_spp": ",".join(map(str, r.pass_spp))})
-            _write_json(p.with_suffix(".json"), {
-                "method": m, "spp": spp, "seed": s, "exr": str(p.with_suffix(".exr")),
-                "render_seconds": r.seconds, "pass_spp": r.pass_spp,
-                "pass_seconds": r.pass_seconds, "settings_key": key})
+            write_exr(
+                p.with_suffix(".exr"),
+                px,
+                names,
+                {
+                    **_attrs(args, settings, spp, s),
+                    "method": m,
+                    "render_seconds": r.seconds,
+                    "passes": r.passes,
+                    "pass_spp": ",".join(map(str, r.pass_spp)),
+                },
+            )
+            _write_json(
+                p.with_suffix(".json"),
+                {
+                    "method": m,
+                    "spp": spp,
+                    "seed": s,
+                    "exr": str(p.with_suffix(".exr")),
+                    "render_seconds": r.seconds,
+                    "pass_spp": r.pass_spp,
+                    "pass_seconds": r.pass_seconds,
+                    "settings_key": key,
+                },
+            )
             if bar is not None:
                 bar.update(1)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
-        print(f"\n{PROG}: interrupted; what finished is kept in {out}: run the same command "
-              "again to resume", file=sys.stderr)
+        print(
+            f"\n{PROG}: interrupted; what finished is kept in {out}: run the same command again to resume",
+            file=sys.stderr,
+        )
         return 130
     except _NonFinite as e:
         if bar is not None:
@@ -665,18 +826,24 @@ def _main(argv=None) -> int:
     if bar is not None:
         bar.close()
     if ref_halves and not quiet:
-        print(f"{PROG}: reference rendered ({ref_spp} spp in two halves, "
-              f"{sum(h.seconds for h in ref_halves):.1f} s), cached as {ref_path}")
+        print(
+            f"{PROG}: reference rendered ({ref_spp} spp in two halves, "
+            f"{sum(h.seconds for h in ref_halves):.1f} s), cached as {ref_path}"
+        )
 
     # -- the reference ------------------------------------------------------------------------
     if args.reference is None:
         img, names, header = read_exr(ref_path)
         k = len(names) // 3
         ref, ref_names = img[:, :, :k], names[:k]
-        ref_h = (img[:, :, k:2 * k], img[:, :, 2 * k:3 * k])
-        ref_info = {"source": "made", "path": str(ref_path), "spp": ref_spp,
-                    "seeds": list(REFERENCE_SEEDS),
-                    "render_seconds": float(header.get("render_seconds", math.nan))}
+        ref_h = (img[:, :, k : 2 * k], img[:, :, 2 * k : 3 * k])
+        ref_info = {
+            "source": "made",
+            "path": str(ref_path),
+            "spp": ref_spp,
+            "seeds": list(REFERENCE_SEEDS),
+            "render_seconds": float(header.get("render_seconds", math.nan)),
+        }
     write_exr(out / "reference.exr", ref, ref_names, {"source": ref_info["path"]})
     _png(out / "reference.png", ref, ref_names)
 
@@ -690,8 +857,7 @@ def _main(argv=None) -> int:
             for rec in recs:
                 img, names, _ = read_exr(rec["exr"])
                 if names != ref_names:
-                    raise UsageError(f"{rec['exr']}: channels {names} differ from the reference's "
-                                     f"{ref_names}")
+                    raise UsageError(f"{rec['exr']}: channels {names} differ from the reference's {ref_names}")
                 imgs.append(img)
             x1, x2 = imgs
             met = M.split(x1, x2, ref, ref_h, flip=False)
@@ -700,32 +866,43 @@ def _main(argv=None) -> int:
             met["flip"] = M._finite_or_none(f)
             mean = (0.5 * (x1.astype(np.float64) + x2)).astype(np.float32)
             render_s = min(rec["render_seconds"] for rec in recs)
-            setup = pm_load + (0.0 if m == PM else mt["voxelize_seconds"]
-                               + (mt.get("load_seconds") or 0.0))
+            setup = pm_load + (0.0 if m == PM else mt["voxelize_seconds"] + (mt.get("load_seconds") or 0.0))
             stem = f"{m}_spp{spp}"
-            attrs = {**_attrs(args, settings, spp, seeds[0]), "method": m,
-                     "seeds": ",".join(map(str, seeds))}
+            attrs = {**_attrs(args, settings, spp, seeds[0]), "method": m, "seeds": ",".join(map(str, seeds))}
             (out / "images").mkdir(exist_ok=True)
             (out / "diff").mkdir(exist_ok=True)
             write_exr(out / "images" / f"{stem}.exr", mean, ref_names, attrs)
             _png(out / "images" / f"{stem}.png", mean, ref_names)
             diff_path = out / "diff" / f"{stem}.exr"
-            write_exr(diff_path, np.concatenate([mean - ref, fmap[:, :, None].astype(np.float32)],
-                                                axis=2), [*ref_names, "flip"],
-                      {**attrs, "what": "seed-averaged render minus reference; flip: its FLIP map",
-                       "relmse": float(met["relmse"]["value"]), "rmse": float(met["rmse"]["value"]),
-                       "flip": float(met["flip"]["value"])})
+            write_exr(
+                diff_path,
+                np.concatenate([mean - ref, fmap[:, :, None].astype(np.float32)], axis=2),
+                [*ref_names, "flip"],
+                {
+                    **attrs,
+                    "what": "seed-averaged render minus reference; flip: its FLIP map",
+                    "relmse": float(met["relmse"]["value"]),
+                    "rmse": float(met["rmse"]["value"]),
+                    "flip": float(met["flip"]["value"]),
+                },
+            )
             _flip_png(out / "diff" / f"{stem}_flip.png", fmap)
-            configs.append({
-                "method": m, "spp": spp, "seeds": list(seeds),
-                "render_seconds": render_s,
-                "render_seconds_seeds": [rec["render_seconds"] for rec in recs],
-                "setup_seconds": setup, "total_seconds": setup + render_s,
-                "metrics": met,
-                "bias_below_noise": {g: M.bias_below_noise(met, g) for g in ("rmse", "relmse",
-                                                                             "flip")},
-                "image": str(out / "images" / f"{stem}.exr"), "diff": str(diff_path),
-                "runs": [rec["exr"] for rec in recs]})
+            configs.append(
+                {
+                    "method": m,
+                    "spp": spp,
+                    "seeds": list(seeds),
+                    "render_seconds": render_s,
+                    "render_seconds_seeds": [rec["render_seconds"] for rec in recs],
+                    "setup_seconds": setup,
+                    "total_seconds": setup + render_s,
+                    "metrics": met,
+                    "bias_below_noise": {g: M.bias_below_noise(met, g) for g in ("rmse", "relmse", "flip")},
+                    "image": str(out / "images" / f"{stem}.exr"),
+                    "diff": str(diff_path),
+                    "runs": [rec["exr"] for rec in recs],
+                }
+            )
 
     read = readings(configs, methods, args.metric, args.time_key)
     _print_table(configs, methods, pm_load)
@@ -740,41 +917,59 @@ def _main(argv=None) -> int:
             if v is None or not v <= limit:
                 failed.append((name, v, limit, c))
     results = {
-        "scene": str(args.scene.resolve()), "defines": defines, "variant": mi.variant(),
-        "integrator": integ_text, "film": [width, height], "spp_list": spp_list,
-        "resolutions": resolutions, "seeds": list(seeds), "settings_key": key,
-        "reference": ref_info, "methods": methods, "configurations": configs,
-        "readings": read, "thresholds": thresholds,
+        "scene": str(args.scene.resolve()),
+        "defines": defines,
+        "variant": mi.variant(),
+        "integrator": integ_text,
+        "film": [width, height],
+        "spp_list": spp_list,
+        "resolutions": resolutions,
+        "seeds": list(seeds),
+        "settings_key": key,
+        "reference": ref_info,
+        "methods": methods,
+        "configurations": configs,
+        "readings": read,
+        "thresholds": thresholds,
         "passed": (not failed) if thresholds else None,
         "notes": {
             "render_seconds": "the faster of the two seeds (the other compiles the kernel)",
             "setup_seconds": "particle map: scene load (tree, bound grid, tables); grid: that "
-                             "load + voxelisation + the grid scene's load",
+            "load + voxelisation + the grid scene's load",
             "metrics": M.__doc__.strip().split("\n\n")[0],
             "rmse": "value^2 = noise^2 + bias2 + reference^2; bias = sqrt(max(bias2, 0))",
             "relmse": "value = noise + bias + reference (squared units; bias may be < 0)",
             "flip": "value: FLIP of one render; noise: FLIP between the two seeds; bias: FLIP "
-                    "of the seed average (still half the noise variance)",
-            "uncertainty": "standard errors from pixel blocks (cluster-robust), delta method "
-                           "for square roots",
+            "of the seed average (still half the noise variance)",
+            "uncertainty": "standard errors from pixel blocks (cluster-robust), delta method for square roots",
         },
     }
     _write_json(out / "results.json", results)
     if len(configs) > 1 or len(methods) > 1:
-        chart(out / "chart.png", configs, methods, args.time_key,
-              f"{args.scene.name}: {integ_text.split('[')[0]} ({width}x{height}; reference "
-              f"{ref_info['source']})")
-    print(f"\n{PROG}: wrote {out / 'results.json'}"
-          + (f", {out / 'chart.png'}" if (out / "chart.png").exists() else ""))
+        chart(
+            out / "chart.png",
+            configs,
+            methods,
+            args.time_key,
+            f"{args.scene.name}: {integ_text.split('[')[0]} ({width}x{height}; reference {ref_info['source']})",
+        )
+    print(
+        f"\n{PROG}: wrote {out / 'results.json'}" + (f", {out / 'chart.png'}" if (out / "chart.png").exists() else "")
+    )
     if thresholds:
         for name, v, limit, c in failed:
             vs = "not finite" if v is None else f"{v:.6g}"
-            print(f"{PROG}: FAIL {name} = {vs} > {limit:g} ({c['method']}, {c['spp']} spp); "
-                  f"difference image: {c['diff']}")
+            print(
+                f"{PROG}: FAIL {name} = {vs} > {limit:g} ({c['method']}, {c['spp']} spp); difference image: {c['diff']}"
+            )
         if failed:
             return 1
-        worst = ", ".join(f"{n} = {M.metric_value(c['metrics'], n):.6g} <= {lim:g}"
-                          for n, lim in thresholds.items() for c in configs if c["method"] == PM)
+        worst = ", ".join(
+            f"{n} = {M.metric_value(c['metrics'], n):.6g} <= {lim:g}"
+            for n, lim in thresholds.items()
+            for c in configs
+            if c["method"] == PM
+        )
         print(f"{PROG}: PASS {worst}")
     return 0
 
@@ -799,29 +994,41 @@ def _rgbish(img):
 
 
 def _attrs(args, settings, spp, seed) -> dict:
-    return {"scene": str(args.scene.resolve()), "variant": settings["variant"], "spp": int(spp),
-            "seed": int(seed), "integrator": settings["integrator"],
-            "defines": " ".join(f"{k}={v}" for k, v in settings["defines"].items()),
-            "pm_medium_version": settings["pm_medium"], "mitsuba_version": settings["mitsuba"]}
+    return {
+        "scene": str(args.scene.resolve()),
+        "variant": settings["variant"],
+        "spp": int(spp),
+        "seed": int(seed),
+        "integrator": settings["integrator"],
+        "defines": " ".join(f"{k}={v}" for k, v in settings["defines"].items()),
+        "pm_medium_version": settings["pm_medium"],
+        "mitsuba_version": settings["mitsuba"],
+    }
 
 
 def _print_table(configs, methods, pm_load) -> None:
     def f(v, spec=".3g"):
         return "-" if v is None else format(v, spec)
 
-    print(f"\n{'method':<12} {'spp':>5} {'render s':>9} {'setup s':>8} {'RMSE':>9} "
-          f"{'relMSE':>10} {'(noise':>9} {'bias)':>10} {'FLIP':>7} {'memory':>10}  bias<noise")
+    print(
+        f"\n{'method':<12} {'spp':>5} {'render s':>9} {'setup s':>8} {'RMSE':>9} "
+        f"{'relMSE':>10} {'(noise':>9} {'bias)':>10} {'FLIP':>7} {'memory':>10}  bias<noise"
+    )
     for c in configs:
         m = c["metrics"]
         mem = _size(methods[c["method"]]["memory_bytes"])
-        print(f"{c['method']:<12} {c['spp']:>5} {c['render_seconds']:>9.2f} "
-              f"{c['setup_seconds']:>8.2f} {f(m['rmse']['value']):>9} "
-              f"{f(m['relmse']['value']):>10} {f(m['relmse']['noise']):>9} "
-              f"{f(m['relmse']['bias'], '.2e'):>10} {f(m['flip']['value']):>7} "
-              f"{mem:>10}  {'yes' if c['bias_below_noise']['relmse'] else 'no'}")
+        print(
+            f"{c['method']:<12} {c['spp']:>5} {c['render_seconds']:>9.2f} "
+            f"{c['setup_seconds']:>8.2f} {f(m['rmse']['value']):>9} "
+            f"{f(m['relmse']['value']):>10} {f(m['relmse']['noise']):>9} "
+            f"{f(m['relmse']['bias'], '.2e'):>10} {f(m['flip']['value']):>7} "
+            f"{mem:>10}  {'yes' if c['bias_below_noise']['relmse'] else 'no'}"
+        )
     pm = methods[PM]
-    line = (f"(particle map: {pm['particles']:,} particles, tree {_size(pm['particle_map_bytes'])}"
-            f" + bound grid/tables {_size(pm['density_bytes'])}; scene load {pm_load:.2f} s")
+    line = (
+        f"(particle map: {pm['particles']:,} particles, tree {_size(pm['particle_map_bytes'])}"
+        f" + bound grid/tables {_size(pm['density_bytes'])}; scene load {pm_load:.2f} s"
+    )
     grids = [f"{k} {v['voxelize_seconds']:.2f} s" for k, v in methods.items() if k != PM]
     print(line + (f"; voxelise {', '.join(grids)})" if grids else ")"))
 

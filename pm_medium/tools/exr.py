@@ -17,6 +17,7 @@ sort by name (R, G, B, A, albedo.R, albedo.G, albedo.B, nn.X, ...). A file writt
 ``write_exr`` in any other order carries that order in its ``pm_medium.channel_order`` attribute
 (a JSON list), and ``read_exr`` returns it.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,14 +33,30 @@ from .._io import atomic_path
 ORDER_ATTRIBUTE = "pm_medium.channel_order"
 
 #: Header attributes that describe the image itself; ``attributes`` must not set them.
-RESERVED = frozenset({
-    "channels", "compression", "dataWindow", "displayWindow", "lineOrder", "pixelAspectRatio",
-    "screenWindowCenter", "screenWindowWidth", "tiles", "type", "name", "version", "chunkCount",
-    "view", "multiView", "preview", ORDER_ATTRIBUTE,
-})
+RESERVED = frozenset(
+    {
+        "channels",
+        "compression",
+        "dataWindow",
+        "displayWindow",
+        "lineOrder",
+        "pixelAspectRatio",
+        "screenWindowCenter",
+        "screenWindowWidth",
+        "tiles",
+        "type",
+        "name",
+        "version",
+        "chunkCount",
+        "view",
+        "multiView",
+        "preview",
+        ORDER_ATTRIBUTE,
+    }
+)
 
 _MAGIC = b"\x76\x2f\x31\x01"  # the first four bytes of every OpenEXR file
-_INT32 = (-2**31, 2**31 - 1)
+_INT32 = (-(2**31), 2**31 - 1)
 # Mitsuba's colour classes of a channel name's last component (bitmap.cpp, read_exr).
 _CLASS = {"r": 1, "g": 2, "b": 3, "x": 4, "y": 5, "z": 6, "a": 7, "ry": 8, "by": 9}
 
@@ -58,12 +75,14 @@ def default_channels(count: int) -> list[str]:
 
 def canonical_order(names) -> list[str]:
     """``names`` in the order Mitsuba's ``Bitmap`` reads an EXR's channels (see module doc)."""
+
     def key(name: str) -> str:
         layer, dot, last = name.rpartition(".")
         cls = _CLASS.get(last.lower())
         if cls is None:
             return name
         return f"{layer}.{cls}" if dot else str(cls)
+
     return sorted(sorted(names), key=key)
 
 
@@ -153,14 +172,18 @@ def read_exr(path):
     for name in names:
         ch = planes[name]
         if ch.xSampling != 1 or ch.ySampling != 1:
-            raise ValueError(f"{path}: channel {name!r} is sub-sampled "
-                             f"({ch.xSampling}x{ch.ySampling}); only full-resolution channels are read")
+            raise ValueError(
+                f"{path}: channel {name!r} is sub-sampled "
+                f"({ch.xSampling}x{ch.ySampling}); only full-resolution channels are read"
+            )
         px = np.asarray(ch.pixels)
         if px.dtype == np.float16:
             px = px.astype(np.float32)
         elif px.dtype != np.float32:
-            raise ValueError(f"{path}: channel {name!r} holds {px.dtype} values; only float32 "
-                             "and half channels are read (uint32 would not fit float32 exactly)")
+            raise ValueError(
+                f"{path}: channel {name!r} holds {px.dtype} values; only float32 "
+                "and half channels are read (uint32 would not fit float32 exactly)"
+            )
         layers.append(px)
     shapes = {px.shape for px in layers}
     if len(shapes) != 1 or len(next(iter(shapes))) != 2:
@@ -173,10 +196,8 @@ def _as_pixels(image) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3 or min(arr.shape) < 1:
-        raise ValueError(f"image must be (H, W, C) or (H, W) with H, W, C >= 1, got shape "
-                         f"{arr.shape}")
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating)
-                                     or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"image must be (H, W, C) or (H, W) with H, W, C >= 1, got shape {arr.shape}")
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise ValueError(f"image must hold real numbers, got dtype {arr.dtype}")
     return arr.astype(np.float32, copy=False)
 
@@ -206,18 +227,17 @@ def _header_attributes(attributes) -> dict:
         if key in RESERVED:
             raise ValueError(f"header attribute {key!r} is set by write_exr itself")
         if isinstance(value, (bool, np.bool_)):
-            raise TypeError(f"header attribute {key!r}: bool is not an EXR type; "
-                            "pass an int or a str")
+            raise TypeError(f"header attribute {key!r}: bool is not an EXR type; pass an int or a str")
         if isinstance(value, (int, np.integer)):
             value = int(value)
             if not _INT32[0] <= value <= _INT32[1]:
-                raise ValueError(f"header attribute {key!r} = {value} does not fit the 32-bit "
-                                 "int of EXR headers; pass it as a str")
+                raise ValueError(
+                    f"header attribute {key!r} = {value} does not fit the 32-bit int of EXR headers; pass it as a str"
+                )
         elif isinstance(value, (float, np.floating)):
             value = float(value)
         elif not isinstance(value, str):
-            raise TypeError(f"header attribute {key!r} must be a str, int or float, got "
-                            f"{type(value).__name__}")
+            raise TypeError(f"header attribute {key!r} must be a str, int or float, got {type(value).__name__}")
         out[key] = value
     return out
 
@@ -230,7 +250,11 @@ def _stored_order(value, planes) -> list[str] | None:
         names = json.loads(value)
     except ValueError:
         return None
-    if (isinstance(names, list) and all(isinstance(n, str) for n in names)
-            and len(names) == len(planes) and set(names) == set(planes)):
+    if (
+        isinstance(names, list)
+        and all(isinstance(n, str) for n in names)
+        and len(names) == len(planes)
+        and set(names) == set(planes)
+    ):
         return names
     return None

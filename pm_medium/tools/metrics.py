@@ -45,6 +45,7 @@ and does not add up, so its split is a reading, not an identity:
 
 Each FLIP figure is a mean of a per-pixel error map, with a block standard error as above.
 """
+
 from __future__ import annotations
 
 import math
@@ -59,10 +60,15 @@ MIN_BLOCKS = 16
 
 #: Metric names the thresholds and readings accept, and where they are in ``split``'s result.
 METRICS = {
-    "rmse": ("rmse", "value"), "rmse_noise": ("rmse", "noise"), "rmse_bias": ("rmse", "bias"),
-    "relmse": ("relmse", "value"), "relmse_noise": ("relmse", "noise"),
+    "rmse": ("rmse", "value"),
+    "rmse_noise": ("rmse", "noise"),
+    "rmse_bias": ("rmse", "bias"),
+    "relmse": ("relmse", "value"),
+    "relmse_noise": ("relmse", "noise"),
     "relmse_bias": ("relmse", "bias"),
-    "flip": ("flip", "value"), "flip_noise": ("flip", "noise"), "flip_bias": ("flip", "bias"),
+    "flip": ("flip", "value"),
+    "flip_noise": ("flip", "noise"),
+    "flip_bias": ("flip", "bias"),
 }
 
 
@@ -164,6 +170,7 @@ def flip_parameters(ref) -> dict:
     """HDR-FLIP's parameters (exposure range, tone mapper, 67 pixels per degree) as it picks
     them for ``ref``: used for every comparison against it, so the figures are comparable."""
     import flip_evaluator as flip
+
     r = _rgb(ref)
     _, _, params = flip.evaluate(r, r, "HDR", applyMagma=False, computeMeanError=False)
     return dict(params)
@@ -172,8 +179,10 @@ def flip_parameters(ref) -> dict:
 def flip_map(ref, test, params=None) -> np.ndarray:
     """HDR-FLIP's (H, W) error map of ``test`` against ``ref`` (linear RGB)."""
     import flip_evaluator as flip
-    m, _, _ = flip.evaluate(_rgb(ref), _rgb(test), "HDR", applyMagma=False,
-                            computeMeanError=False, parameters=dict(params or {}))
+
+    m, _, _ = flip.evaluate(
+        _rgb(ref), _rgb(test), "HDR", applyMagma=False, computeMeanError=False, parameters=dict(params or {})
+    )
     return np.asarray(m, np.float64).reshape(m.shape[0], m.shape[1])
 
 
@@ -189,10 +198,16 @@ def flip_split(x1, x2, ref, block=None, params=None) -> dict:
     value, value_se = block_mean_se(0.5 * (m1 + m2), block)
     noise, noise_se = block_mean_se(flip_map(x1, x2, params), block)
     bias, bias_se = block_mean_se(mb, block)
-    return {"value": value, "se": value_se, "noise": noise, "noise_se": noise_se,
-            "bias": bias, "bias_se": bias_se, "map": mb,
-            "parameters": {k: (float(v) if isinstance(v, (int, float, np.number)) else v)
-                           for k, v in params.items()}}
+    return {
+        "value": value,
+        "se": value_se,
+        "noise": noise,
+        "noise_se": noise_se,
+        "bias": bias,
+        "bias_se": bias_se,
+        "map": mb,
+        "parameters": {k: (float(v) if isinstance(v, (int, float, np.number)) else v) for k, v in params.items()},
+    }
 
 
 def split(x1, x2, ref, ref_halves=None, flip: bool = True, block=None) -> dict:
@@ -218,12 +233,29 @@ def split(x1, x2, ref, ref_halves=None, flip: bool = True, block=None) -> dict:
     r, _ = _sqrt_se(sq["reference"], sq["reference_se"])
     h, w = np.shape(ref)[:2]
     out = {
-        "rmse": {"value": v, "se": v_se, "noise": n, "noise_se": n_se, "bias": b, "bias_se": b_se,
-                 "bias2": sq["bias2"], "bias2_se": sq["bias2_se"], "reference": r},
-        "relmse": {"value": rel["mse"], "se": rel["mse_se"], "noise": rel["noise"],
-                   "noise_se": rel["noise_se"], "bias": rel["bias2"], "bias_se": rel["bias2_se"],
-                   "reference": rel["reference"], "reference_se": rel["reference_se"]},
-        "block": sq["block"], "pixels": int(h * w),
+        "rmse": {
+            "value": v,
+            "se": v_se,
+            "noise": n,
+            "noise_se": n_se,
+            "bias": b,
+            "bias_se": b_se,
+            "bias2": sq["bias2"],
+            "bias2_se": sq["bias2_se"],
+            "reference": r,
+        },
+        "relmse": {
+            "value": rel["mse"],
+            "se": rel["mse_se"],
+            "noise": rel["noise"],
+            "noise_se": rel["noise_se"],
+            "bias": rel["bias2"],
+            "bias_se": rel["bias2_se"],
+            "reference": rel["reference"],
+            "reference_se": rel["reference_se"],
+        },
+        "block": sq["block"],
+        "pixels": int(h * w),
     }
     if flip:
         f = flip_split(x1, x2, ref, sq["block"])

@@ -26,6 +26,7 @@ Pass seeds: pass 0 uses ``seed``; pass i > 0 uses ``pass_seed(seed, i)``, a hash
 [2**20, 2**31) that no small seed a user or ``pm-compare`` picks can equal, so the passes of
 renders with different seeds never share samples.
 """
+
 from __future__ import annotations
 
 import sys
@@ -55,8 +56,7 @@ def pass_seed(seed: int, i: int) -> int:
 def split_samples(spp: int, passes: int) -> list[int]:
     """``spp`` samples in ``passes`` passes as equal as can be (sizes q + 1 first, then q)."""
     if passes < 1 or spp < passes:
-        raise ValueError(f"cannot split {spp} samples per pixel into {passes} passes "
-                         "(need 1 <= passes <= spp)")
+        raise ValueError(f"cannot split {spp} samples per pixel into {passes} passes (need 1 <= passes <= spp)")
     q, r = divmod(spp, passes)
     return [q + 1] * r + [q] * (passes - r)
 
@@ -71,6 +71,7 @@ def film_output(scene, img, sensor=0):
     pixels are the film's ``develop()``, all its channels, the ones Mitsuba's ``Film.write``
     saves.
     """
+
     def hwc(a):
         a = np.asarray(a, dtype=np.float32)
         return a[:, :, None] if a.ndim == 2 else a
@@ -117,9 +118,20 @@ def scene_spp(scene, sensor=0) -> int:
     return int(scene.sensors()[sensor].sampler().sample_count())
 
 
-def render_passes(scene, spp=None, *, passes=None, seed: int = 0, integrator=None, sensor=0,
-                  progress=True, desc: str = "render", target_seconds: float = TARGET_SECONDS,
-                  leave: bool = True, position=None) -> PassRender:
+def render_passes(
+    scene,
+    spp=None,
+    *,
+    passes=None,
+    seed: int = 0,
+    integrator=None,
+    sensor=0,
+    progress=True,
+    desc: str = "render",
+    target_seconds: float = TARGET_SECONDS,
+    leave: bool = True,
+    position=None,
+) -> PassRender:
     """Render ``scene`` in passes with a tqdm bar over the samples; see the module doc.
 
     Args:
@@ -141,8 +153,7 @@ def render_passes(scene, spp=None, *, passes=None, seed: int = 0, integrator=Non
         raise ValueError(f"spp={spp!r} must be an integer >= 1")
     spp = int(spp)
     if passes is not None:
-        if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not (
-                1 <= passes <= spp):
+        if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not (1 <= passes <= spp):
             raise ValueError(f"passes={passes!r} must be an integer in [1, spp={spp}]")
         plan = split_samples(spp, int(passes))
     else:
@@ -153,8 +164,10 @@ def render_passes(scene, spp=None, *, passes=None, seed: int = 0, integrator=Non
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=spp, desc=desc, unit="spp", leave=leave, position=position,
-                   file=sys.stderr, dynamic_ncols=True)
+
+        bar = tqdm(
+            total=spp, desc=desc, unit="spp", leave=leave, position=position, file=sys.stderr, dynamic_ncols=True
+        )
     out = PassRender(pixels=None, channels=None, spp=spp, seed=int(seed))
     acc = None
     try:
@@ -180,8 +193,7 @@ def render_passes(scene, spp=None, *, passes=None, seed: int = 0, integrator=Non
             else:
                 acc += pixels.astype(np.float64) * (n / spp)
             if bar is not None:
-                bar.set_postfix_str(f"pass {i + 1}" + (f"/{len(plan)}" if plan else ""),
-                                    refresh=False)
+                bar.set_postfix_str(f"pass {i + 1}" + (f"/{len(plan)}" if plan else ""), refresh=False)
                 bar.update(n)
             if plan is None:  # the probe is done: plan the rest from its time per sample
                 rest = spp - n

@@ -21,6 +21,7 @@ sits at the cell centre ((i + 0.5) / rx, (j + 0.5) / ry, (k + 0.5) / rz), where 
 lookup returns it exactly. The numpy array is indexed [k, j, i] ((z, y, x)), the layout
 ``mi.VolumeGrid`` takes.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,6 +47,7 @@ _VOL_HEADER = 48  # 'VOL' + version byte + 5 int32 + 6 float32
 
 
 # -- the voxeliser ---------------------------------------------------------------------------
+
 
 @dataclass
 class Voxelization:
@@ -113,17 +115,24 @@ class Voxelization:
         and ``albedo`` default to the voxelised medium's (1 and 0.75 without one)."""
         scale = self.scale if scale is None else scale
         albedo = self.albedo if albedo is None else albedo
-        return grid_medium_dict(self.grid, self.bbox, 1.0 if scale is None else scale,
-                                0.75 if albedo is None else albedo, phase=phase,
-                                filter_type=filter_type)
+        return grid_medium_dict(
+            self.grid,
+            self.bbox,
+            1.0 if scale is None else scale,
+            0.75 if albedo is None else albedo,
+            phase=phase,
+            filter_type=filter_type,
+        )
 
     def summary(self) -> str:
         """One line: resolution, time and the memory of both representations."""
         rx, ry, rz = self.resolution
-        return (f"{rx}x{ry}x{rz} cells ({self.cells:,}) in {self.seconds:.2f} s; grid "
-                f"{_mib(self.nbytes)}, particle map {_mib(self.particle_map_nbytes)} (tree, "
-                f"{self.particles:,} particles) + {_mib(self.density_nbytes)} (bound grid and "
-                f"tables)")
+        return (
+            f"{rx}x{ry}x{rz} cells ({self.cells:,}) in {self.seconds:.2f} s; grid "
+            f"{_mib(self.nbytes)}, particle map {_mib(self.particle_map_nbytes)} (tree, "
+            f"{self.particles:,} particles) + {_mib(self.density_nbytes)} (bound grid and "
+            f"tables)"
+        )
 
 
 def _mib(n: int) -> str:
@@ -137,6 +146,7 @@ def grid_resolution(resolution, bbox) -> tuple[int, int, int]:
     up, at least 1), so cells are close to cubes; an (x, y, z) triple is taken as it is. Each
     count must be an integer in [1, MAX_AXIS]; anything else raises ValueError naming the value.
     """
+
     def ok(v):
         return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 1 <= v <= MAX_AXIS
 
@@ -151,11 +161,11 @@ def grid_resolution(resolution, bbox) -> tuple[int, int, int]:
     try:
         res = tuple(resolution)
     except TypeError:
-        raise ValueError(f"resolution={resolution!r} must be an int or an (x, y, z) triple of "
-                         "ints") from None
+        raise ValueError(f"resolution={resolution!r} must be an int or an (x, y, z) triple of ints") from None
     if len(res) != 3 or not all(ok(v) for v in res):
-        raise ValueError(f"resolution={resolution!r} must be an int or an (x, y, z) triple of "
-                         f"integers in [1, {MAX_AXIS}]")
+        raise ValueError(
+            f"resolution={resolution!r} must be an int or an (x, y, z) triple of integers in [1, {MAX_AXIS}]"
+        )
     return tuple(int(v) for v in res)
 
 
@@ -177,11 +187,9 @@ def _as_bbox(bbox):
     try:
         lo, hi = (np.asarray(v, np.float64).reshape(3) for v in bbox)
     except (TypeError, ValueError):
-        raise ValueError(f"bbox={bbox!r} must be an mi.ScalarBoundingBox3f or a (min, max) pair "
-                         "of 3-vectors") from None
+        raise ValueError(f"bbox={bbox!r} must be an mi.ScalarBoundingBox3f or a (min, max) pair of 3-vectors") from None
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
-        raise ValueError(f"bbox=({lo.tolist()}, {hi.tolist()}) must be finite with max > min "
-                         "on every axis")
+        raise ValueError(f"bbox=({lo.tolist()}, {hi.tolist()}) must be finite with max > min on every axis")
     return mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
 
 
@@ -198,14 +206,13 @@ def _sample(density, bbox, res, chunk: int, progress, desc: str) -> np.ndarray:
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n, desc=desc, unit="cell", unit_scale=True, leave=False,
-                   file=sys.stderr)
+
+        bar = tqdm(total=n, desc=desc, unit="cell", unit_scale=True, leave=False, file=sys.stderr)
     try:
         for s in starts:
             e = min(n, s + chunk)
             p = cell_centres(bbox, res, s, e)
-            out[s:e] = np.asarray(density.eval(mi.Point3f(*(np.ascontiguousarray(p[:, a])
-                                                            for a in range(3)))))
+            out[s:e] = np.asarray(density.eval(mi.Point3f(*(np.ascontiguousarray(p[:, a]) for a in range(3)))))
             if bar is not None:
                 bar.update(e - s)
         if bar is not None:
@@ -216,8 +223,9 @@ def _sample(density, bbox, res, chunk: int, progress, desc: str) -> np.ndarray:
     return out.reshape(rz, ry, rx)
 
 
-def voxelize(source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None,
-             progress=None, chunk: int = 1 << 20) -> Voxelization:
+def voxelize(
+    source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None, progress=None, chunk: int = 1 << 20
+) -> Voxelization:
     """Sample eq. 4's density at the cell centres of a grid over the medium's box.
 
     Args:
@@ -252,8 +260,10 @@ def voxelize(source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None,
     density = getattr(source, "density", None)
     if isinstance(source, ParticleDensity) or isinstance(density, ParticleDensity):
         if given:
-            raise ValueError(f"voxelize: {', '.join(given)} given, but the medium brings its own "
-                             "eq. 4 parameters; pass particles to use others")
+            raise ValueError(
+                f"voxelize: {', '.join(given)} given, but the medium brings its own "
+                "eq. 4 parameters; pass particles to use others"
+            )
         if density is None:
             density = source
         else:
@@ -262,16 +272,20 @@ def voxelize(source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None,
             albedo = albedo * 3 if len(albedo) == 1 else albedo
         name = str(getattr(source, "source", "") or "")
     elif isinstance(source, mi.Object) or hasattr(source, "eval"):
-        raise TypeError(f"voxelize: expects a particlemap medium, a ParticleDensity or particles, "
-                        f"got {_class_name(source)}")
+        raise TypeError(
+            f"voxelize: expects a particlemap medium, a ParticleDensity or particles, got {_class_name(source)}"
+        )
     else:
         missing = [k for k, v in params.items() if v is None]
         if missing:
-            raise ValueError("voxelize: particles need eq. 4's parameters as keyword arguments: "
-                             f"missing {', '.join(missing)} (the particlemap plugin's defaults "
-                             f"are {', '.join(f'{k}={v}' for k, v in MEDIUM_DEFAULTS.items())})")
+            raise ValueError(
+                "voxelize: particles need eq. 4's parameters as keyword arguments: "
+                f"missing {', '.join(missing)} (the particlemap plugin's defaults "
+                f"are {', '.join(f'{k}={v}' for k, v in MEDIUM_DEFAULTS.items())})"
+            )
         from ..kdtree import ParticleMap
         from ..particles import load_particles, validate_positions
+
         if isinstance(source, (str, os.PathLike)):
             name, pts = str(source), load_particles(source)
         else:
@@ -280,30 +294,44 @@ def voxelize(source, resolution, *, bbox=None, neighbors=None, k2=None, w1=None,
         pmap = ParticleMap(pts, source=name)
         _check_params(pmap.n, neighbors, k2, w1)
         # Wide direct lookups walk the tree (Morton order): candidate tables would not be used.
-        density = ParticleDensity(pmap, neighbors=int(neighbors), k2=float(k2), w1=float(w1),
-                                  candidates=0)
+        density = ParticleDensity(pmap, neighbors=int(neighbors), k2=float(k2), w1=float(w1), candidates=0)
         build_seconds = time.perf_counter() - t0
     bbox = density.bbox if bbox is None else _as_bbox(bbox)
     res = grid_resolution(resolution, bbox)
     t0 = time.perf_counter()
     grid = _sample(density, bbox, res, chunk, progress, desc="voxelize")
     seconds = time.perf_counter() - t0
-    return Voxelization(grid=grid, bbox=bbox, seconds=seconds, particles=int(density.pmap.n),
-                        particle_map_nbytes=int(density.pmap.nbytes),
-                        density_nbytes=int(density.nbytes), neighbors=int(density.neighbors),
-                        k2=float(density.k2), w1=float(density.w1), build_seconds=build_seconds,
-                        scale=scale, albedo=albedo, source=name)
+    return Voxelization(
+        grid=grid,
+        bbox=bbox,
+        seconds=seconds,
+        particles=int(density.pmap.n),
+        particle_map_nbytes=int(density.pmap.nbytes),
+        density_nbytes=int(density.nbytes),
+        neighbors=int(density.neighbors),
+        k2=float(density.k2),
+        w1=float(density.w1),
+        build_seconds=build_seconds,
+        scale=scale,
+        albedo=albedo,
+        source=name,
+    )
 
 
 def _check_params(n, neighbors, k2, w1):
     """The plugin's checks of eq. 4's parameters, with the same wording."""
     from ..kdtree import MAX_K
-    if (isinstance(neighbors, bool) or not isinstance(neighbors, (int, np.integer))
-            or not 1 <= neighbors <= min(MAX_K, n)):
-        raise ValueError(f"voxelize: parameter 'neighbors' = {neighbors!r} must be an integer in "
-                         f"[1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})")
-    if isinstance(k2, bool) or not isinstance(k2, (int, float, np.number)) or not (
-            math.isfinite(k2) and k2 > 0):
+
+    if (
+        isinstance(neighbors, bool)
+        or not isinstance(neighbors, (int, np.integer))
+        or not 1 <= neighbors <= min(MAX_K, n)
+    ):
+        raise ValueError(
+            f"voxelize: parameter 'neighbors' = {neighbors!r} must be an integer in "
+            f"[1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})"
+        )
+    if isinstance(k2, bool) or not isinstance(k2, (int, float, np.number)) or not (math.isfinite(k2) and k2 > 0):
         raise ValueError(f"voxelize: parameter 'k2' = {k2!r} must be finite and > 0")
     if isinstance(w1, bool) or not isinstance(w1, (int, float, np.number)) or not 0 <= w1 <= 1:
         raise ValueError(f"voxelize: parameter 'w1' = {w1!r} must lie in [0, 1]")
@@ -329,21 +357,30 @@ def voxelise(density: ParticleDensity, resolution, bbox=None, chunk: int = 1 << 
     return v.grid, v.bbox, v.seconds
 
 
-def grid_medium_dict(grid: np.ndarray, bbox, scale: float, albedo=0.75, phase=None,
-                     filter_type: str = "trilinear") -> dict:
+def grid_medium_dict(
+    grid: np.ndarray, bbox, scale: float, albedo=0.75, phase=None, filter_type: str = "trilinear"
+) -> dict:
     """A ``heterogeneous`` medium dict whose ``gridvolume`` holds ``grid`` over ``bbox``."""
     lo = mi.ScalarPoint3f(bbox.min)
     to_world = mi.ScalarTransform4f().translate(lo).scale(mi.ScalarVector3f(bbox.extents()))
-    d = {"type": "heterogeneous", "scale": float(scale),
-         "albedo": albedo if isinstance(albedo, (int, float)) else {"type": "rgb", "value": list(albedo)},
-         "sigma_t": {"type": "gridvolume", "grid": mi.VolumeGrid(np.ascontiguousarray(grid)[..., None]),
-                     "to_world": to_world, "filter_type": filter_type}}
+    d = {
+        "type": "heterogeneous",
+        "scale": float(scale),
+        "albedo": albedo if isinstance(albedo, (int, float)) else {"type": "rgb", "value": list(albedo)},
+        "sigma_t": {
+            "type": "gridvolume",
+            "grid": mi.VolumeGrid(np.ascontiguousarray(grid)[..., None]),
+            "to_world": to_world,
+            "filter_type": filter_type,
+        },
+    }
     if phase is not None:
         d["phase"] = phase
     return d
 
 
 # -- the .vol format -------------------------------------------------------------------------
+
 
 def write_vol(path, grid: np.ndarray, bbox) -> Path:
     """Write ``grid`` as a Mitsuba .vol file (version 3, float32); return the path.
@@ -365,18 +402,24 @@ def write_vol(path, grid: np.ndarray, bbox) -> Path:
     if a.ndim == 3:
         a = a[..., None]
     if a.ndim != 4 or min(a.shape) < 1:
-        raise ValueError(f"{path}: grid of shape {np.shape(grid)} must be (z, y, x) or "
-                         "(z, y, x, channels), every size >= 1")
+        raise ValueError(
+            f"{path}: grid of shape {np.shape(grid)} must be (z, y, x) or (z, y, x, channels), every size >= 1"
+        )
     if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
         raise ValueError(f"{path}: grid of dtype {a.dtype} must hold real numbers")
     a = np.ascontiguousarray(a, "<f4")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{path}: grid holds {int(np.count_nonzero(~np.isfinite(a)))} non-finite "
-                         "values (NaN or inf after conversion to float32)")
+        raise ValueError(
+            f"{path}: grid holds {int(np.count_nonzero(~np.isfinite(a)))} non-finite "
+            "values (NaN or inf after conversion to float32)"
+        )
     b = _as_bbox(bbox)
     rz, ry, rx, ch = a.shape
-    header = (_VOL_MAGIC + np.array([1, rx, ry, rz, ch], "<i4").tobytes()
-              + np.array(list(b.min) + list(b.max), "<f4").tobytes())
+    header = (
+        _VOL_MAGIC
+        + np.array([1, rx, ry, rz, ch], "<i4").tobytes()
+        + np.array(list(b.min) + list(b.max), "<f4").tobytes()
+    )
     with atomic_open(path, "wb") as f:
         f.write(header)
         f.write(a.tobytes())
@@ -400,8 +443,10 @@ def read_vol(path):
         raise ValueError(f"{path}: .vol encoding {enc}; only 1 (float32) is read")
     n = rx * ry * rz * ch
     if min(rx, ry, rz, ch) < 1 or len(data) != _VOL_HEADER + 4 * n:
-        raise ValueError(f"{path}: header says {rx}x{ry}x{rz}x{ch} float32 values, the file "
-                         f"holds {len(data) - _VOL_HEADER} bytes of data")
+        raise ValueError(
+            f"{path}: header says {rx}x{ry}x{rz}x{ch} float32 values, the file "
+            f"holds {len(data) - _VOL_HEADER} bytes of data"
+        )
     box = np.frombuffer(data[24:48], "<f4")
     grid = np.frombuffer(data, "<f4", n, _VOL_HEADER).astype(np.float32).reshape(rz, ry, rx, ch)
     return (grid[..., 0] if ch == 1 else grid), (box[:3].copy(), box[3:].copy())
@@ -409,13 +454,13 @@ def read_vol(path):
 
 # -- XML: a medium to include, or a whole scene -----------------------------------------------
 
+
 def _num(v) -> str:
     """A float32 value as the shortest text that reads back as the same float32."""
     return str(np.float32(v))
 
 
-def _heterogeneous_element(vol_rel: str, bbox, scale: float, albedo, extra=(),
-                           attrs=None) -> ET.Element:
+def _heterogeneous_element(vol_rel: str, bbox, scale: float, albedo, extra=(), attrs=None) -> ET.Element:
     """``<medium type="heterogeneous">`` over ``vol_rel`` (a file name as the scene resolves it),
     placed on ``bbox`` by the gridvolume's ``to_world``; ``extra``: elements to append (phase)."""
     new = ET.Element("medium", {"type": "heterogeneous", **(attrs or {})})
@@ -449,8 +494,17 @@ def _relative(path: Path, start: Path) -> str:
     return Path(os.path.relpath(path.resolve(), start.resolve())).as_posix()
 
 
-def write_medium_xml(path, vol_path, vox: Voxelization, *, scale=None, albedo=None, phase=None,
-                     medium_id: str = "gas", shape: bool = True) -> Path:
+def write_medium_xml(
+    path,
+    vol_path,
+    vox: Voxelization,
+    *,
+    scale=None,
+    albedo=None,
+    phase=None,
+    medium_id: str = "gas",
+    shape: bool = True,
+) -> Path:
     """Write an XML file holding a ``heterogeneous`` medium over ``vol_path``; return its path.
 
     The file is a ``<scene>`` with the medium (id ``medium_id``) and, with ``shape``, a null
@@ -471,17 +525,28 @@ def write_medium_xml(path, vol_path, vox: Voxelization, *, scale=None, albedo=No
     albedo = vox.albedo if albedo is None else albedo
     root = ET.Element("scene", version="3.0.0")
     rx, ry, rz = vox.resolution
-    root.append(ET.Comment(f" written by pm-voxelize (pm_medium.tools.voxelise): {vox.source or 'particles'} "
-                           f"voxelised at {rx}x{ry}x{rz} cells in {vol_path.name}; eq. 4 with "
-                           f"neighbors={vox.neighbors}, k2={vox.k2!r}, w1={vox.w1!r} "))
-    med = _heterogeneous_element(_relative(vol_path, path.parent), vox.bbox,
-                                 1.0 if scale is None else scale,
-                                 0.75 if albedo is None else albedo,
-                                 [phase] if phase is not None else (), {"id": medium_id})
+    root.append(
+        ET.Comment(
+            f" written by pm-voxelize (pm_medium.tools.voxelise): {vox.source or 'particles'} "
+            f"voxelised at {rx}x{ry}x{rz} cells in {vol_path.name}; eq. 4 with "
+            f"neighbors={vox.neighbors}, k2={vox.k2!r}, w1={vox.w1!r} "
+        )
+    )
+    med = _heterogeneous_element(
+        _relative(vol_path, path.parent),
+        vox.bbox,
+        1.0 if scale is None else scale,
+        0.75 if albedo is None else albedo,
+        [phase] if phase is not None else (),
+        {"id": medium_id},
+    )
     root.append(med)
     if shape:
-        root.append(ET.Comment(" the box the gas fills (an invisible null cube): "
-                               "delete it to put the medium in your own shape "))
+        root.append(
+            ET.Comment(
+                " the box the gas fills (an invisible null cube): delete it to put the medium in your own shape "
+            )
+        )
         cube = ET.SubElement(root, "shape", type="cube", id=f"{medium_id}_box")
         _box_transform(cube, vox.bbox, half=True)
         ET.SubElement(cube, "bsdf", type="null")
@@ -500,8 +565,11 @@ def _write_xml_atomic(tree: ET.ElementTree, path: Path):
 def particlemap_media(scene) -> list:
     """The distinct particlemap media of a loaded scene (shape interiors/exteriors, sensors)."""
     found = {}
-    for m in ([s.interior_medium() for s in scene.shapes()] + [s.exterior_medium() for s in scene.shapes()]
-              + [s.get_medium() for s in scene.sensors()]):
+    for m in (
+        [s.interior_medium() for s in scene.shapes()]
+        + [s.exterior_medium() for s in scene.shapes()]
+        + [s.get_medium() for s in scene.sensors()]
+    ):
         if m is not None and isinstance(getattr(m, "density", None), ParticleDensity):
             found.setdefault(m.id(), m)
     return list(found.values())
@@ -515,8 +583,9 @@ def _class_name(obj) -> str:
     return name() if callable(name) else type(obj).__name__
 
 
-def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=None, scene=None,
-                   progress=None) -> Voxelization:
+def voxelize_scene(
+    scene_xml, out_xml, resolution, *, vol_path=None, defines=None, scene=None, progress=None
+) -> Voxelization:
     """``write_grid_scene``, returning the whole ``Voxelization`` (times and memory too).
 
     ``scene``: the scene already loaded from ``scene_xml`` with ``defines`` (saves loading it
@@ -534,13 +603,22 @@ def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=Non
         scene = mi.load_file(str(scene_xml), **defines)
     media = particlemap_media(scene)
     if not elems and not media:
-        others = sorted({f"{_class_name(m)} '{m.id()}'" for s in scene.shapes()
-                         for m in (s.interior_medium(), s.exterior_medium()) if m is not None})
-        raise ValueError(f"{scene_xml}: no particlemap medium to voxelise (the scene's media: "
-                         f"{', '.join(others) or 'none'})")
+        others = sorted(
+            {
+                f"{_class_name(m)} '{m.id()}'"
+                for s in scene.shapes()
+                for m in (s.interior_medium(), s.exterior_medium())
+                if m is not None
+            }
+        )
+        raise ValueError(
+            f"{scene_xml}: no particlemap medium to voxelise (the scene's media: {', '.join(others) or 'none'})"
+        )
     if len(elems) != 1 or len(media) != 1:
-        raise ValueError(f"{scene_xml}: voxelising a scene needs exactly one particlemap medium "
-                         f"(found {len(elems)} in the XML, {len(media)} loaded)")
+        raise ValueError(
+            f"{scene_xml}: voxelising a scene needs exactly one particlemap medium "
+            f"(found {len(elems)} in the XML, {len(media)} loaded)"
+        )
     old, medium = elems[0], media[0]
 
     vox = voxelize(medium, resolution, progress=progress)
@@ -549,9 +627,14 @@ def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=Non
     vox.write(vol_path)
 
     extra = [c for c in old if c.tag == "phase" or c.get("name") in ("phase", "sample_emitters")]
-    new = _heterogeneous_element(_relative(vol_path, out_xml.parent), vox.bbox, vox.scale,
-                                 vox.albedo, extra,
-                                 {k: old.get(k) for k in ("id", "name") if old.get(k) is not None})
+    new = _heterogeneous_element(
+        _relative(vol_path, out_xml.parent),
+        vox.bbox,
+        vox.scale,
+        vox.albedo,
+        extra,
+        {k: old.get(k) for k in ("id", "name") if old.get(k) is not None},
+    )
     up = parent[old]
     i = list(up).index(old)
     up.remove(old)
@@ -566,8 +649,13 @@ def voxelize_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=Non
     if out_xml.resolve().parent != scene_xml.resolve().parent:
         root.insert(0, ET.Element("path", value=str(scene_xml.resolve().parent)))
     rx, ry, rz = vox.resolution
-    root.insert(0, ET.Comment(f" {scene_xml.name} with its particlemap medium voxelised by "
-                              f"pm_medium.tools.voxelise: {rx}x{ry}x{rz} cells in {vol_path.name} "))
+    root.insert(
+        0,
+        ET.Comment(
+            f" {scene_xml.name} with its particlemap medium voxelised by "
+            f"pm_medium.tools.voxelise: {rx}x{ry}x{rz} cells in {vol_path.name} "
+        ),
+    )
     ET.indent(root, space="    ")
     out_xml.parent.mkdir(parents=True, exist_ok=True)
     _write_xml_atomic(tree, out_xml)
@@ -626,6 +714,5 @@ def write_grid_scene(scene_xml, out_xml, resolution, *, vol_path=None, defines=N
         ``vol_path``; bbox is the ``mi.ScalarBoundingBox3f`` (world units) the grid spans.
         ``voxelize_scene`` returns the whole ``Voxelization`` instead.
     """
-    vox = voxelize_scene(scene_xml, out_xml, resolution, vol_path=vol_path, defines=defines,
-                         progress=False)
+    vox = voxelize_scene(scene_xml, out_xml, resolution, vol_path=vol_path, defines=defines, progress=False)
     return vox.grid, vox.bbox

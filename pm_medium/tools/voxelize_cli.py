@@ -19,6 +19,7 @@ including scene's folder: keep them side by side).
 Default OUT: the input's name with ``_grid<resolution>`` in the input's folder. Prints the grid's
 size, the time taken and the memory of both representations.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,17 @@ from .cli import parse_defines, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
-_PARTICLE_PARAMS = {"neighbors": int, "k2": float, "w1": float, "scale": float, "albedo": "albedo",
-                    "g": float, "majorant_resolution": int, "candidates": int, "lookup": str}
+_PARTICLE_PARAMS = {
+    "neighbors": int,
+    "k2": float,
+    "w1": float,
+    "scale": float,
+    "albedo": "albedo",
+    "g": float,
+    "majorant_resolution": int,
+    "candidates": int,
+    "lookup": str,
+}
 
 
 class _Fail(Exception):
@@ -56,13 +66,15 @@ def parse_resolution(text: str):
 def _particle_medium(path: Path, defines: dict):
     """The particlemap medium of ``path`` with -D parameters; (medium, phase element or None)."""
     import pm_medium
+
     d = {"type": "particlemap", "filename": str(path.resolve())}
     phase = None
     for k, v in defines.items():
         kind = _PARTICLE_PARAMS.get(k)
         if kind is None:
-            raise _Fail(f"-D {k}={v}: {k!r} is not a parameter for a particle file (accepted: "
-                        f"{', '.join(_PARTICLE_PARAMS)})")
+            raise _Fail(
+                f"-D {k}={v}: {k!r} is not a parameter for a particle file (accepted: {', '.join(_PARTICLE_PARAMS)})"
+            )
         try:
             if kind == "albedo":
                 vals = [float(x) for x in v.split(",")]
@@ -109,24 +121,41 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog=PROG, description="Voxelise a particle map into Mitsuba's "
-                                 "gridvolume (.vol) with the XML of a heterogeneous medium.")
+    ap = argparse.ArgumentParser(
+        prog=PROG,
+        description="Voxelise a particle map into Mitsuba's gridvolume (.vol) with the XML of a heterogeneous medium.",
+    )
     ap.add_argument("input", type=Path, help="particle file (.npy .npz .ply .csv) or scene (.xml)")
-    ap.add_argument("--resolution", type=parse_resolution, default=128, metavar="N|X,Y,Z",
-                    help="cells along the box's longest axis (others in proportion), or X,Y,Z "
-                    "(default 128)")
-    ap.add_argument("-o", "--output", type=Path, default=None, metavar="OUT.vol",
-                    help="grid file (default: INPUT_grid<res>.vol beside the input)")
-    ap.add_argument("--xml", type=Path, default=None,
-                    help="XML file (default: the grid file's name with .xml)")
-    ap.add_argument("-m", "--variant", default=None, help="Mitsuba variant (default: "
-                    "cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
-    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
-                    help="scene parameter (a scene) or particlemap parameter (a particle file); "
-                    "repeatable")
+    ap.add_argument(
+        "--resolution",
+        type=parse_resolution,
+        default=128,
+        metavar="N|X,Y,Z",
+        help="cells along the box's longest axis (others in proportion), or X,Y,Z (default 128)",
+    )
+    ap.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=None,
+        metavar="OUT.vol",
+        help="grid file (default: INPUT_grid<res>.vol beside the input)",
+    )
+    ap.add_argument("--xml", type=Path, default=None, help="XML file (default: the grid file's name with .xml)")
+    ap.add_argument(
+        "-m", "--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)"
+    )
+    ap.add_argument(
+        "-D",
+        dest="defines",
+        action="append",
+        metavar="KEY=VALUE",
+        help="scene parameter (a scene) or particlemap parameter (a particle file); repeatable",
+    )
     ap.add_argument("--id", default="gas", help="medium id in the XML of a particle file")
-    ap.add_argument("--no-shape", action="store_true",
-                    help="particle file: write the medium alone, without the null cube")
+    ap.add_argument(
+        "--no-shape", action="store_true", help="particle file: write the medium alone, without the null cube"
+    )
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     defines = parse_defines(args.defines, PROG)
@@ -145,6 +174,7 @@ def _main(argv=None) -> int:
         raise _Fail(f"--xml {xml} would overwrite the input: choose another -o or --xml")
 
     import mitsuba as mi
+
     use_variant(args.variant, _Fail)
     from .voxelise import voxelize, voxelize_scene, write_medium_xml
 
@@ -157,8 +187,7 @@ def _main(argv=None) -> int:
             raise _Fail(f"failed to load {src}:\n{e}", code=1) from None
         t_load = time.perf_counter() - t0
         try:
-            vox = voxelize_scene(src, xml, res, vol_path=vol, defines=defines, scene=scene,
-                                 progress=progress)
+            vox = voxelize_scene(src, xml, res, vol_path=vol, defines=defines, scene=scene, progress=progress)
         except ValueError as e:
             raise _Fail(str(e)) from None
         what = "scene with the particlemap medium replaced"
@@ -173,8 +202,10 @@ def _main(argv=None) -> int:
         vox.write(vol)
         write_medium_xml(xml, vol, vox, phase=phase, medium_id=args.id, shape=not args.no_shape)
         what = "heterogeneous medium" + ("" if args.no_shape else " in a null cube")
-    print(f"{PROG}: {src.name}: loaded in {t_load:.2f} s (particle map built); voxelised "
-          f"{vox.summary()}; wrote {vol} and {xml} ({what})")
+    print(
+        f"{PROG}: {src.name}: loaded in {t_load:.2f} s (particle map built); voxelised "
+        f"{vox.summary()}; wrote {vol} and {xml} ({what})"
+    )
     return 0
 
 
