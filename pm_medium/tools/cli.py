@@ -115,18 +115,12 @@ def preview(pixels, names):
     return None
 
 
-def add_variant_defines(ap):
+def add_variant_defines(ap, defines_help="scene parameter, as in mitsuba's -D (repeatable)"):
     """The flags every pm-* command shares with Mitsuba's own ``mitsuba``: ``-m`` and ``-D``."""
     ap.add_argument(
         "-m", "--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)"
     )
-    ap.add_argument(
-        "-D",
-        dest="defines",
-        action="append",
-        metavar="KEY=VALUE",
-        help="scene parameter, as in mitsuba's -D (repeatable)",
-    )
+    ap.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE", help=defines_help)
 
 
 def use_variant(variant, error=RuntimeError) -> str:

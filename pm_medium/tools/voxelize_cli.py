@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import parse_defines, use_variant
+from .cli import add_variant_defines, parse_defines, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -142,16 +142,7 @@ def _main(argv=None) -> int:
         help="grid file (default: INPUT_grid<res>.vol beside the input)",
     )
     ap.add_argument("--xml", type=Path, default=None, help="XML file (default: the grid file's name with .xml)")
-    ap.add_argument(
-        "-m", "--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)"
-    )
-    ap.add_argument(
-        "-D",
-        dest="defines",
-        action="append",
-        metavar="KEY=VALUE",
-        help="scene parameter (a scene) or particlemap parameter (a particle file); repeatable",
-    )
+    add_variant_defines(ap, "scene parameter (a scene) or particlemap parameter (a particle file); repeatable")
     ap.add_argument("--id", default="gas", help="medium id in the XML of a particle file")
     ap.add_argument(
         "--no-shape", action="store_true", help="particle file: write the medium alone, without the null cube"
