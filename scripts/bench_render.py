@@ -178,7 +178,7 @@ def scene_dict(medium, bbox, res, spp, max_depth):
 
 def gas_medium(scene):
     """The scene's (one) particlemap medium, else the first shape interior (the swapped gas)."""
-    from pm_medium.tools.voxelise import particlemap_media
+    from pm_medium.media import particlemap_media
 
     pms = particlemap_media(scene)
     if pms:

@@ -8,7 +8,8 @@ import mitsuba as mi
 from .._params import Params
 from .._variant import per_variant
 from ..equations import logistic
-from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, scene_media, transmittance
+from ..media import scene_media
+from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, transmittance
 
 _DOC = r"""
 .. _integrator-lowalbedo:

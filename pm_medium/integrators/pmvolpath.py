@@ -7,12 +7,12 @@ import mitsuba as mi
 
 from .._params import Params
 from .._variant import per_variant
+from ..media import scene_media
 from .tracking import (
     DEFAULT_FACTOR,
     GridVolumeTracked,
     ParticleMapTracked,
     sample_free_flight,
-    scene_media,
     transmittance,
 )
 

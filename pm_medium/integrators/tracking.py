@@ -233,19 +233,6 @@ class GridVolumeTracked(TrackedMedium):
         return dr.select(sigma_t[0] > 0.0, sigma_s / sigma_t[0], 0.0)
 
 
-def scene_media(scene):
-    """Every medium a path can be in: shape interiors and exteriors, and sensor media."""
-    found = []
-    for s in scene.shapes():
-        found += [s.interior_medium(), s.exterior_medium()]
-    found += [sensor.get_medium() for sensor in scene.sensors()]
-    out = []
-    for m in found:
-        if m is not None and all(m is not o for o in out):
-            out.append(m)
-    return out
-
-
 def _interval(tm: TrackedMedium, ray, t_max, active):
     """The ray's parameter range [t0, t1] inside the medium's box, clipped to [0, t_max]."""
     from ..geometry import ray_box

@@ -61,6 +61,7 @@ import numpy as np
 
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
+from ..media import describe_media, particlemap_media
 from .cli import add_variant_defines
 
 __all__ = [
@@ -96,8 +97,6 @@ def find_particlemap(scene, medium_id=None, where="scene"):
     """The scene's ``particlemap`` medium (the one with id ``medium_id`` when given).
 
     AnimateError naming the media the scene has when there is none, or several and no id."""
-    from .voxelise import particlemap_media
-
     media = particlemap_media(scene)
     if medium_id is not None:
         for m in media:
@@ -108,17 +107,7 @@ def find_particlemap(scene, medium_id=None, where="scene"):
             f"media: {', '.join(repr(m.id()) for m in media) or 'none'})"
         )
     if not media:
-        others = sorted(
-            {
-                f"{type(m).__name__} {m.id()!r}"
-                for s in scene.shapes()
-                for m in (s.interior_medium(), s.exterior_medium())
-                if m is not None
-            }
-        )
-        raise AnimateError(
-            f"{where}: no particlemap medium to animate (the scene's media: {', '.join(others) or 'none'})"
-        )
+        raise AnimateError(f"{where}: no particlemap medium to animate (the scene's media: {describe_media(scene)})")
     if len(media) > 1:
         raise AnimateError(
             f"{where}: {len(media)} particlemap media "

@@ -562,7 +562,8 @@ def _main(argv=None) -> int:
     use_variant(args.variant, UsageError)
     import pm_medium
 
-    from .voxelise import particlemap_media, voxelize_scene
+    from ..media import particlemap_media
+    from .voxelise import voxelize_scene
 
     t0 = time.perf_counter()
     try:

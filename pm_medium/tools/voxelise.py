@@ -37,6 +37,7 @@ import numpy as np
 
 from .._io import atomic_open, atomic_path
 from ..density import ParticleDensity
+from ..media import class_name, describe_media, particlemap_media
 
 #: eq. 4's parameters of the ``particlemap`` plugin, and its defaults (for messages).
 MEDIUM_DEFAULTS = {"neighbors": 8, "k2": 30.0, "w1": 0.5}
@@ -273,7 +274,7 @@ def voxelize(
         name = str(getattr(source, "source", "") or "")
     elif isinstance(source, mi.Object) or hasattr(source, "eval"):
         raise TypeError(
-            f"voxelize: expects a particlemap medium, a ParticleDensity or particles, got {_class_name(source)}"
+            f"voxelize: expects a particlemap medium, a ParticleDensity or particles, got {class_name(source)}"
         )
     else:
         missing = [k for k, v in params.items() if v is None]
@@ -562,27 +563,6 @@ def _write_xml_atomic(tree: ET.ElementTree, path: Path):
         tree.write(tmp, encoding="utf-8", xml_declaration=True)
 
 
-def particlemap_media(scene) -> list:
-    """The distinct particlemap media of a loaded scene (shape interiors/exteriors, sensors)."""
-    found = {}
-    for m in (
-        [s.interior_medium() for s in scene.shapes()]
-        + [s.exterior_medium() for s in scene.shapes()]
-        + [s.get_medium() for s in scene.sensors()]
-    ):
-        if m is not None and isinstance(getattr(m, "density", None), ParticleDensity):
-            found.setdefault(m.id(), m)
-    return list(found.values())
-
-
-_particlemap_media = particlemap_media  # the older private name
-
-
-def _class_name(obj) -> str:
-    name = getattr(obj, "class_name", None)
-    return name() if callable(name) else type(obj).__name__
-
-
 def voxelize_scene(
     scene_xml, out_xml, resolution, *, vol_path=None, defines=None, scene=None, progress=None
 ) -> Voxelization:
@@ -603,17 +583,7 @@ def voxelize_scene(
         scene = mi.load_file(str(scene_xml), **defines)
     media = particlemap_media(scene)
     if not elems and not media:
-        others = sorted(
-            {
-                f"{_class_name(m)} '{m.id()}'"
-                for s in scene.shapes()
-                for m in (s.interior_medium(), s.exterior_medium())
-                if m is not None
-            }
-        )
-        raise ValueError(
-            f"{scene_xml}: no particlemap medium to voxelise (the scene's media: {', '.join(others) or 'none'})"
-        )
+        raise ValueError(f"{scene_xml}: no particlemap medium to voxelise (the scene's media: {describe_media(scene)})")
     if len(elems) != 1 or len(media) != 1:
         raise ValueError(
             f"{scene_xml}: voxelising a scene needs exactly one particlemap medium "
