@@ -11,10 +11,12 @@ A benchmark, not a test. One run, two parts, side by side:
    every scene at 512x512 in 30 s or less (PASS/FAIL per scene).
 2. Equal error, ``attenuation=beer`` (physically consistent single scattering, where ``lowalbedo``
    and Mitsuba's ``volpath`` with ``max_depth=2`` converge to the same image), on the spiral
-   scene at a smaller resolution (``--eq-res``, default 128): a converged reference by volpath
+   scene at a smaller resolution (``--eq-res``, default 128), thin and thick (``--eq-scale``,
+   default 8 and 60): a converged reference by volpath
    max_depth=2 at ``--ref-spp`` (rendered in passes with seeds of their own, apart from the
    measured renders' seeds; its two halves give an estimate of its own noise), then RMSE vs that
-   reference and time of lowalbedo beer (steps 64; shadow rays by ratio tracking) at 1..16 spp and of volpath
+   reference and time of lowalbedo beer (its defaults: at most 64 points placed by the majorant,
+   one shadow ray per segment, by ratio tracking) at 1..16 spp and of volpath
    at 1..256 spp. For each lowalbedo point: the time volpath needs for the same RMSE,
    interpolated log-log between the measured volpath points. lowalbedo beer has a small
    quadrature bias (finite steps), so its error plateaus: measured from an untimed lowalbedo
@@ -184,12 +186,12 @@ def render_halves(scene, integ, spp, seed0, tqdm, desc):
     return 0.5 * (a + b), 0.5 * rmse(a, b), secs, n_pass, pass_spp
 
 
-def bench_equal_error(args, tqdm):
+def bench_equal_error(args, tqdm, scale):
     import drjit as dr
     import mitsuba as mi
 
     fname, _extra = SCENES["spiral"]
-    defines = {"res": str(args.eq_res), "spp": "1", "integrator": "volpath", "scale": str(args.eq_scale)}
+    defines = {"res": str(args.eq_res), "spp": "1", "integrator": "volpath", "scale": str(scale)}
     scene = mi.load_file(str(harness.SCENES / fname), **defines)
     dr.sync_thread()
     lo = mi.load_dict({"type": "lowalbedo", "attenuation": "beer", "steps": STEPS})
@@ -253,7 +255,7 @@ def bench_equal_error(args, tqdm):
         "file": f"scenes/{fname}",
         "defines": defines,
         "res": args.eq_res,
-        "scale": args.eq_scale,
+        "scale": scale,
         "integrators": {
             LO: {"attenuation": "beer", "steps": STEPS, "string": str(lo)},
             VP: {"max_depth": 2, "string": str(vp)},
@@ -347,6 +349,23 @@ def frame_targets(frames):
     return out
 
 
+def eq_targets(eqs):
+    """Beer mode at volpath (max_depth 2) speed at equal RMSE, at every timed spp, per scale."""
+    out = []
+    for eq in eqs:
+        sp = [p["speedup_vs_volpath"] for p in eq["lowalbedo"]]
+        out.append(
+            harness.target(
+                "lowalbedo beer at least volpath max_depth=2's speed at equal RMSE",
+                min(sp) >= 1.0,
+                f"{min(sp):.2f}x-{max(sp):.2f}x over {len(sp)} spp counts",
+                scene=f"spiral scale {eq['scale']:g}",
+                speedups=sp,
+            )
+        )
+    return out
+
+
 def eq_table(eq):
     cols = [
         ("integrator", -20),
@@ -389,10 +408,14 @@ def eq_table(eq):
     return harness.table(cols, rows)
 
 
-def plot(frames, eq, info, args, path):
+def plot(frames, eqs, info, args, path):
     plt = harness.pyplot()
-    fig, (ax, bx) = plt.subplots(
-        1, 2, figsize=(15, 6.4), constrained_layout=True, gridspec_kw={"width_ratios": [1, 1.35]}
+    fig, (ax, *bxs) = plt.subplots(
+        1,
+        1 + max(len(eqs), 1),
+        figsize=(8 + 7 * max(len(eqs), 1), 6.4),
+        constrained_layout=True,
+        gridspec_kw={"width_ratios": [1] + [1.35] * max(len(eqs), 1)},
     )
     # (1) frame times
     if frames:
@@ -439,8 +462,8 @@ def plot(frames, eq, info, args, path):
         ax.legend(fontsize=8, loc="upper left")
     ax.set_title(f"lowalbedo (sigmoid, {STEPS} steps), {args.frame_res}x{args.frame_res}, 1 spp", fontsize=11)
 
-    # (2) error vs time
-    if eq:
+    # (2) error vs time, one panel per scale
+    for eq, bx in zip(eqs, bxs):
         lo, vp = eq["lowalbedo"], eq["volpath"]
         for pts, col, lab, mk in ((vp, "tab:blue", VP, "s"), (lo, "tab:orange", LO, "o")):
             t = [p["seconds"] for p in pts]
@@ -480,7 +503,7 @@ def plot(frames, eq, info, args, path):
         bx.grid(which="both", alpha=0.3)
         bx.legend(fontsize=8, loc="lower left")
         bx.set_title(
-            f"Equal error, beer mode: spiral (scale {args.eq_scale:g}) at {args.eq_res}x{args.eq_res} "
+            f"Equal error, beer mode: spiral (scale {eq['scale']:g}) at {args.eq_res}x{args.eq_res} "
             f"(not 512); dotted: volpath time at the same RMSE",
             fontsize=10,
         )
@@ -510,7 +533,13 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="best of this many timed renders (default 2; quick 1)")
     ap.add_argument("--frame-res", type=int, default=None, help=f"part 1 frame size (default {TARGET_RES}; quick 128)")
     ap.add_argument("--eq-res", type=int, default=None, help="part 2 image size (default 128; quick 32)")
-    ap.add_argument("--eq-scale", type=float, default=8.0, help="spiral's scale in part 2 (as in part 1)")
+    ap.add_argument(
+        "--eq-scale",
+        type=float,
+        nargs="+",
+        default=[8.0, 60.0],
+        help="spiral's scales in part 2 (8 as in part 1: thin; 60: thick; default both)",
+    )
     ap.add_argument("--ref-spp", type=int, default=None, help="reference spp (default 1024; quick 64)")
     ap.add_argument(
         "--plateau-spp",
@@ -540,12 +569,12 @@ def main(argv=None):
 
     t_start = time.perf_counter()
     frames = [] if args.skip_frames else bench_frames(args, tqdm)
-    eq = None if args.skip_equal_error else bench_equal_error(args, tqdm)
+    eqs = [] if args.skip_equal_error else [bench_equal_error(args, tqdm, sc) for sc in args.eq_scale]
     runtime = time.perf_counter() - t_start
 
     info = harness.machine_info(args.variant, ("mitsuba", "drjit", "numpy", "matplotlib"))
     info["repeats"] = args.repeats
-    eq_clean = None if eq is None else {k: v for k, v in eq.items() if not k.startswith("_")}
+    eq_clean = [{k: v for k, v in eq.items() if not k.startswith("_")} for eq in eqs]
     out = {
         "machine": info,
         "quick": q,
@@ -604,11 +633,12 @@ def main(argv=None):
             ),
         ],
         "frames": frames,
-        "equal_error": eq_clean,
+        "equal_error": eq_clean,  # one per scale
+        "targets": frame_targets(frames) + eq_targets(eq_clean),
     }
     paths = args.out / "bench_lowalbedo.json", args.out / "bench_lowalbedo.png"
     harness.write_json(paths[0], out)
-    plot(frames, eq, info, args, paths[1])
+    plot(frames, eqs, info, args, paths[1])
 
     print(f"\n{harness.describe(info)}; best of {args.repeats}{'  [QUICK]' if q else ''}")
     if frames:
@@ -617,18 +647,18 @@ def main(argv=None):
             f"target {TARGET_SECONDS:g} s per {TARGET_RES}x{TARGET_RES} frame"
         )
         print(frames_table(frames))
-    if eq:
+    for eq in eqs:
         print(
-            f"\n(2) equal error, beer mode, spiral scale {args.eq_scale:g} at {args.eq_res}x{args.eq_res} "
+            f"\n(2) equal error, beer mode, spiral scale {eq['scale']:g} at {args.eq_res}x{args.eq_res} "
             f"(smaller than the {TARGET_RES}x{TARGET_RES} frames)"
         )
         print(eq_table(eq))
     print()
-    harness.print_targets(frame_targets(frames))
+    harness.print_targets(frame_targets(frames) + eq_targets(eq_clean))
     miss = [f["scene"] for f in frames if f["timed_render_cache_misses"]]
-    if eq:
+    for eq in eqs:
         miss += [
-            f"{n} {p['spp']} spp"
+            f"{n} {p['spp']} spp (scale {eq['scale']:g})"
             for n, pts in ((LO, eq["lowalbedo"]), (VP, eq["volpath"]))
             for p in pts
             if p["cache_misses"]

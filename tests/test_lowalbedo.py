@@ -126,11 +126,10 @@ def beer(steps):
 # ~0.205 on a 0.2 background, gas pixels 0.155-0.28; floor scene: mean 0.13.
 #   * volpath, 256 spp: standard error of the image mean 3.0e-4 per seed; seed vs seed image-mean
 #     z -0.4 to -2.3, rms z 0.65-0.70, no pixel above z = 4.
-#   * lowalbedo beer, 256 steps, 16 spp: its sample variance is tiny (one jitter per segment;
-#     emitter selection and ratio tracking add little), so the variance floor (1e-4 per sample)
-#     sets its per-pixel standard error, 2.5e-3; seed vs seed z_mean -0.9 to 0.2, rms z 0.46-0.63.
-#   * volpath vs lowalbedo beer 256 steps, this fixture's seeds: z_mean -0.45 (sun), -0.75 (floor,
-#     lowalbedo 64 spp); no pixel above z = 4.
+#   * lowalbedo beer, 256 steps at most, 16 spp (one shadow ray per segment from a reservoir):
+#     seed vs seed z_mean -1.3 to 0.9, rms z 0.53-0.60; floor scene (64 spp) rms z 0.84-0.93.
+#   * volpath vs lowalbedo beer 256 steps, two sets of seeds: z_mean -1.3 / -1.1 (sun), 0.16 / 0.84
+#     (floor); 16 steps -0.89 / -0.94; rms z 0.65-0.85.
 #   * Power: volpath with the scale doubled against lowalbedo: image-mean z -13.6 to -15.3, 6-8% of
 #     pixels above z = 4 (asserted below as a disagreement).
 # Cost: 12 renders, 5-6 s on 2 cores; every test that uses them is marked slow.
@@ -178,10 +177,10 @@ def test_beer_detects_wrong_scale(beer_renders):
 def test_beer_matches_volpath_few_steps(beer_renders):
     """A stratified march is consistent: at 16 steps its bias is still below this noise.
 
-    Measured: z_mean -1.2 (lowalbedo's image mean 0.2051 against volpath's 0.2046). This is the
-    render-level check of the eye attenuation that test_single_ray_beer checks on one ray: with
-    each march point's optical depth taken one whole step too far (as the march once did), z_mean
-    was +9.6, the in-scattered light 1.4% of the image too dark.
+    Measured: z_mean -0.89 / -0.94 over two sets of seeds. This is the render-level check of the
+    eye attenuation that test_single_ray_beer checks on one ray: with each march point's optical
+    depth taken one whole step too far (as an earlier, evenly spaced march once did), z_mean was
+    +9.6, the in-scattered light 1.4% of the image too dark.
     """
     a, b = combine(beer_renders["volpath"]), combine(beer_renders["beer16"])
     assert agree(a, b), statistics(a, b)
@@ -412,32 +411,27 @@ class RayReference:
             g["no_phase"] += t_eye * base * t_light
         return g
 
-    def beer(self, steps, m=256, shadow_points=128):
-        """Beer mode's discrete sum ("stratum"): eye depth up to each march point from the points
-        before it plus sigma_t at the point times its distance from its stratum's start; light
-        attenuated by exp(-optical depth to the box's exit), by a midpoint rule (ratio tracking,
-        which the integrator uses, is unbiased for it)."""
-        xi = (np.arange(m) + 0.5) / m
-        dt = (self.s1 - self.s0) / steps
-        depth = np.zeros(m)
-        g = {"stratum": np.zeros(m), "step_beyond": np.zeros(m)}
-        for i in range(steps):
-            t = self.s0 + (i + xi) * dt
-            p = self.o + t[:, None] * self.d
-            sigma_t = RAY_SCALE * self.rho(p)
-            w, dist = self.light(p)
-            dts = slab(p, w, self.lo, self.hi)[1] / shadow_points
-            tt = (np.arange(shadow_points)[None, :] + 0.5) * dts[:, None]
-            q = p[:, None, :] + tt[..., None] * w[:, None, :]
-            sig = RAY_SCALE * self.rho(q.reshape(-1, 3)).reshape(tt.shape)
-            t_light = np.exp(-sig.sum(1) * dts)
-            ls = LIGHT_I / dist**2 * t_light / (4 * np.pi) * RAY_ALBEDO * sigma_t * dt
-            g["stratum"] += np.exp(-(depth + sigma_t * xi * dt)) * ls
-            # The wrong depth a march once used, sigma_t * (t - t_prev) = sigma_t dt for i >= 1
-            # (one whole step beyond the point): test_single_ray_beer's message shows this sum.
-            g["step_beyond"] += np.exp(-(depth + sigma_t * (xi if i == 0 else 1.0) * dt)) * ls
-            depth += sigma_t * dt
-        return g
+    def beer_integral(self, m=4096, shadow_points=256):
+        """The single-scattering integral along the ray, in float64 by the midpoint rule:
+        int T(s0, t) sigma_s(t) I / dist^2 / (4 pi) T_light(t) dt, T = exp(-optical depth); also
+        with the eye or the light attenuation left out ("no_eye", "no_light")."""
+        dt = (self.s1 - self.s0) / m
+        t = self.s0 + (np.arange(m) + 0.5) * dt
+        p = self.o + t[:, None] * self.d
+        sigma_t = RAY_SCALE * self.rho(p)
+        depth = np.cumsum(sigma_t) * dt - 0.5 * sigma_t * dt  # to each midpoint
+        w, dist = self.light(p)
+        dts = slab(p, w, self.lo, self.hi)[1] / shadow_points
+        tt = (np.arange(shadow_points)[None, :] + 0.5) * dts[:, None]
+        q = p[:, None, :] + tt[..., None] * w[:, None, :]
+        sig = RAY_SCALE * self.rho(q.reshape(-1, 3)).reshape(tt.shape)
+        t_light = np.exp(-sig.sum(1) * dts)
+        base = LIGHT_I / dist**2 / (4 * np.pi) * RAY_ALBEDO * sigma_t * dt
+        return {
+            "exact": float(np.sum(np.exp(-depth) * base * t_light)),
+            "no_eye": float(np.sum(base * t_light)),
+            "no_light": float(np.sum(np.exp(-depth) * base)),
+        }
 
 
 @pytest.fixture(scope="module")
@@ -487,22 +481,53 @@ def test_single_ray_sigmoid(ray_ref, steps, k1):
         assert abs(got - alt) > 8 * se_ref, (name, got, alt)
 
 
-@pytest.mark.parametrize("steps", [1, 2, 4])
-def test_single_ray_beer(ray_ref, steps):
-    """Beer mode: the eye attenuation at march point t_i = t0 + (i + xi) dt must be
-    exp(-(sum_{j<i} sigma_j dt + sigma_i xi dt)), the depth up to t_i.
-
-    Measured: z = 1.5, -0.87, -0.61 for steps 1, 2, 4. A march that takes sigma_t * (t - t_prev)
-    instead, the depth one whole step beyond t_i for every point after the first (as the beer
-    branch once did), gives the "step_beyond" sum: equal to the reference at steps=1, half of it
-    at 2 and 4, where the pixel is 52 and 80 standard errors from it. The failure message shows
-    that sum, so a return of that error is recognisable.
-    """
-    g = ray_ref.beer(steps)
-    got, se = pixel_moments(pm_medium.load_dict(ray_scene(beer(steps))), seed=10 + steps)
-    ref, beyond = g["stratum"].mean(), g["step_beyond"].mean()
+def test_single_ray_sigmoid_reservoir(ray_ref):
+    """The paper's march with its shadow rays at two points per segment drawn from a reservoir
+    (weights T_eye sigma_s dt): the same sum in expectation as a shadow ray at every point, with
+    more noise (the pixel's own standard error, 0.33% relative at 16384 spp). Measured: z = 1.69,
+    -2.04, 0.63 for seeds 21-23."""
+    steps, k1, tau, radius = 8, 0.1, 1.5, 0.03
+    ref = ray_ref.sigmoid(steps, k1, tau, radius)["paper"].mean()
+    integ = {"type": "lowalbedo", "steps": steps, "k1": k1, "tau": tau, "radius": radius, "shadow_rays": 2}
+    got, se = pixel_moments(pm_medium.load_dict(ray_scene(integ)), seed=21)
     z = (got - ref) / se
-    assert abs(z) < 4.0, f"got {got:.6g}, reference {ref:.6g} (z = {z:.1f}); one-step-beyond sum {beyond:.6g}"
+    assert abs(z) < 4.0, (got, ref, z)
+
+
+@pytest.fixture(scope="module")
+def beer_integral(ray_ref):
+    return ray_ref.beer_integral()
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {"steps": 256, "step_depth": 0.02},  # a shadow ray per segment, from a reservoir
+        {"steps": 256, "step_depth": 0.02, "shadow_rays": -1},  # one at every point
+        {"steps": 256, "step_depth": 0.02, "shadow_rays": 3},
+        {},  # the defaults (64 points at most, one per 0.25 of the majorant's optical depth)
+    ],
+)
+def test_single_ray_beer(ray_ref, beer_integral, extra):
+    """Beer mode converges to the single-scattering integral along the ray, evaluated by hand
+    (the midpoint rule in float64 over cKDTree's eq. 4), whichever points carry shadow rays.
+
+    The march's points are stratified in the majorant's optical depth and its eye attenuation
+    is exp(-sum of sigma_t dt over the points before, and xi of the point's own), a quadrature
+    whose bias falls with the points' spacing. Measured (seeds 11 and 12): z = 0.10 / -0.70 (one
+    shadow ray per segment, relative standard error 0.8%), 1.10 / -0.81 (a shadow ray at every
+    point, 0.06%: the quadrature's bias at step_depth 0.02 is below 0.1%), 0.37 / -0.25 (three),
+    -0.25 / 1.59 (defaults). Coarser marches show their bias: 4 points z = -5.9 / -5.5, one point
+    per unit of majorant depth -3.8 / -2.1. The reference's own error (4096 against 8192
+    midpoints) is 8e-6 relative. Power: leaving out the eye or the light attenuation moves the
+    reference by many standard errors (asserted).
+    """
+    g = beer_integral
+    got, se = pixel_moments(pm_medium.load_dict(ray_scene({**beer(64), **extra})), seed=11)
+    z = (got - g["exact"]) / se
+    assert abs(z) < 4.0, f"got {got:.6g}, reference {g['exact']:.6g} (z = {z:.1f})"
+    for name in ("no_eye", "no_light"):
+        assert abs(got - g[name]) > 8 * se, (name, got, g[name])
 
 
 # -- 4. degenerate inputs: never NaN/Inf ------------------------------------------------------------
@@ -665,22 +690,27 @@ def test_converges_with_spp_sigmoid(ray_converged):
     assert errs[0] > 1.5 * errs[1] and errs[1] > 1.5 * errs[2], errs
 
 
-def conv_render_beer(steps, spp, seed):
+def conv_render_beer(steps, spp, seed, step_depth=0.0):
     scene = sun_scene(None, spp)
-    scene["integrator"] = {"type": "lowalbedo", "attenuation": "beer", "steps": steps}
+    # A shadow ray at every point (the reservoir's noise would hide the quadrature's bias).
+    scene["integrator"] = {**beer(steps), "step_depth": step_depth, "shadow_rays": -1}
     return render_checked(pm_medium.load_dict(scene), seed=seed)[..., :3]
 
 
-# Beer mode (16x16 sun scene): the step count's bias (exp of a marched optical depth) must show
-# above the noise, so every render takes 256 spp. Reference 256 steps, 256 spp; two such
-# references differ by RMSE 7.2e-4. Measured RMSE for 2, 8, 32 steps, three seeds: 0.0094-0.0114,
-# 0.0022, 0.0010-0.0012 (ratios 4.3-5.2 and 1.9-2.3; the last near the noise floor of ~7e-4).
-# At 16 spp the noise (~4e-3) hid the 8 -> 32 step gain and the ratio depended on the seed.
+# Beer mode (16x16 sun scene, a shadow ray at every march point): the quadrature's bias (exp of a
+# marched optical depth) must show above the noise, so every render takes 256 spp. Reference 256
+# steps, 256 spp; two such references differ by RMSE 6.6e-4-6.9e-4. Measured, two seeds: 2, 8, 32
+# points per segment: RMSE 0.0054-0.0069, 0.0017-0.0019, 7.4e-4-9.7e-4 (ratios 3.2-3.7 and
+# 1.9-2.3, the last near the noise floor); at most 256 points, one per 2, 0.5 and 0.125 of the
+# majorant's optical depth: 0.0025-0.0026, 0.0012-0.0014, 7.7e-4-7.8e-4 (ratios 1.8-2.0 and
+# 1.6-1.8).
 @pytest.mark.slow
 def test_converges_with_steps_beer():
     ref = conv_render_beer(256, 256, seed=100)
     errs = [rmse(conv_render_beer(s, 256, seed=s), ref) for s in (2, 8, 32)]
     assert errs[0] > 1.5 * errs[1] and errs[1] > 1.5 * errs[2], errs
+    errs = [rmse(conv_render_beer(256, 256, seed=s, step_depth=sd), ref) for s, sd in ((1, 2.0), (2, 0.5), (3, 0.125))]
+    assert errs[0] > 1.4 * errs[1] and errs[1] > 1.4 * errs[2], errs
 
 
 # -- 6. surfaces: floor and area lights --------------------------------------------------------------
@@ -902,6 +932,9 @@ BAD = [
     ({"tau": float("inf")}, r"'tau' = inf"),
     ({"step_size": -0.5}, r"'step_size' = -0\.5"),
     ({"max_segments": 0}, r"'max_segments' = 0"),
+    ({"shadow_rays": 0}, r"'shadow_rays' = 0 must be -1 \(every march point\) or >= 1"),
+    ({"shadow_rays": -2}, r"'shadow_rays' = -2"),
+    ({"step_depth": -0.1}, r"'step_depth' = -0\.1 must be finite and >= 0"),
 ]
 
 
@@ -921,6 +954,8 @@ def test_bad_parameters(extra, msg):
         {"steps": 1},
         {"step_size": 0.01},
         {"hide_emitters": True},
+        {"attenuation": "beer", "shadow_rays": -1, "step_depth": 0.0},
+        {"shadow_rays": 4},
     ],
 )
 def test_good_parameters(extra):

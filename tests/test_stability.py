@@ -578,17 +578,15 @@ def test_cluster_in_huge_box_lowalbedo_beer_fitted_cube(huge_map):
     assert_agree(beer, huge_map[0], "lowalbedo beer, fitted cube, vs volpath", block=4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="lowalbedo beer marches a fixed number of steps (64) over "
-    "each medium segment: across the huge box a step is 0.26, eight falloff "
-    "lengths, and the march's optical depth (a Riemann sum, exponentiated) is "
-    "biased: the cluster comes out 5% too dark (4x4-block image-mean z -5.1 "
-    "against the 64-spp volpath here; -10 against 256 spp; 512 steps: 0.8)",
-)
-def test_cluster_in_huge_box_lowalbedo_beer_default_steps(huge_map):
+def test_cluster_in_huge_box_lowalbedo_beer_default_steps(huge_map, beer_seeds=(5, 6)):
+    """lowalbedo beer across the whole huge box, default settings: its march places its points
+    by the majorant's optical depth, so they fall in the cluster, not across the empty box.
+    Measured (4x4-block image-mean z, rms z): seeds 5, 6: 1.06, 1.30; seeds 7, 8: 1.25, 1.34.
+    An evenly spaced march of 64 steps (as beer mode once did) put a step of 0.26, eight falloff
+    lengths, across the box, and its cluster came out 5% too dark (z -5.1 here, -10 against
+    volpath at 256 spp)."""
     kw = {"scale": EDGE_SCALE, "albedo": EDGE_ALBEDO}
-    beer, _ = render_runs(huge_scene(pm_dict(HUGE_BOX, **kw), 64, BEER), 64, seeds=(5, 6))
+    beer, _ = render_runs(huge_scene(pm_dict(HUGE_BOX, **kw), 64, BEER), 64, seeds=beer_seeds)
     assert_agree(beer, huge_map[0], "lowalbedo beer, huge cube, vs volpath", block=4)
 
 

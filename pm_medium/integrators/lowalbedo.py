@@ -9,7 +9,7 @@ from .._params import Params
 from .._variant import per_variant
 from ..equations import logistic
 from ..media import scene_media
-from .tracking import DEFAULT_FACTOR, GridVolumeTracked, ParticleMapTracked, transmittance
+from .tracking import GridVolumeTracked, ParticleMapTracked, majorant_depth, march_majorant, transmittance
 
 _DOC = r"""
 .. _integrator-lowalbedo:
@@ -23,9 +23,9 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
    - |string|
    - ``sigmoid``: the paper's attenuation, exp(-tau f(count)), with the particle count of a
      cylindrical range search mapped through eq. 3. ``beer``: exp(-integral of sigma_t), by
-     marching the medium's density along eye rays and ratio tracking through the medium's local
-     majorants (``pmvolpath``'s tracker) along shadow rays: a physically consistent
-     single-scattering renderer (Default: ``sigmoid``).
+     marching the medium's density along eye rays at points placed by the medium's local
+     majorants and ratio tracking through them (``pmvolpath``'s tracker) along shadow rays: a
+     physically consistent single-scattering renderer (Default: ``sigmoid``).
 
  * - k1
    - |float|
@@ -44,12 +44,27 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
 
  * - steps
    - |int|
-   - March points per ray segment inside a medium, >= 1, jittered per sample (Default: 64).
+   - March points per ray segment inside a medium, >= 1, jittered per sample; in beer mode the
+     most there are (Default: 64).
 
  * - step_size
    - |float|
    - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing
      (Default: 0).
+
+ * - step_depth
+   - |float|
+   - Beer mode: one march point per this much of the majorant's optical depth along the
+     segment, at most ``steps`` (at least one); 0: always ``steps`` points. Thin parts of the
+     gas then take few points, thick ones up to ``steps`` (Default: 0.25).
+
+ * - shadow_rays
+   - |int|
+   - Shadow rays per ray segment inside a medium. -1: one at every march point, as the paper's
+     step 4b does. n >= 1: n march points chosen per segment by weighted reservoir sampling, with
+     probability proportional to their weight T_eye sigma_s dt, each carrying the whole segment's
+     weight: the same sum in expectation, at n shadow rays instead of ``steps`` (Default: -1 in
+     sigmoid mode, 1 in beer mode).
 
  * - max_segments
    - |int|
@@ -60,12 +75,18 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
    - Hide directly visible emitters (Default: false).
 
 Each eye ray is followed through the scene across null-BSDF surfaces (medium boundaries). Inside a
-``particlemap`` medium it is marched: at each point p, as in the paper's step 4, (a) the eye
+``particlemap`` medium it is marched: in sigmoid mode at evenly spaced points, in beer mode at
+points stratified in the optical depth of the medium's majorant grid (none in empty cells, more
+where the bound of sigma_t is high; each point's step is its stratum's depth over the majorant
+there, so the sum of sigma_t times the steps is unbiased for the optical depth). At each point
+p, as in the paper's step 4, (a) the eye
 attenuation from the particles in a cylinder around the ray between the medium's entry and p,
-kept as a running sum over each step's slab; (b) the light from an emitter sampled by Mitsuba's
+kept as a running sum over each step's slab (beer: exp of the marched optical depth); (b) the
+light from an emitter sampled by Mitsuba's
 emitter sampling, shadowed by surfaces and attenuated the same way along the path from p to the
 light, times the medium's phase function; (c) the density at p from eq. 4 as sigma_s =
-albedo * scale * rho. Their product times the step length is summed along the ray. Opaque
+albedo * scale * rho. Their product times the step length is summed along the ray (with
+``shadow_rays`` n >= 1, (b) is evaluated at n points drawn from the others' products). Opaque
 surfaces are shaded with direct illumination (emitter and BSDF sampling with MIS, like Mitsuba's
 ``direct``), attenuated by the gas towards the light and towards the eye. In beer mode
 Mitsuba's ``heterogeneous`` media over a one-channel, axis-aligned ``gridvolume`` are rendered
@@ -106,6 +127,10 @@ for the sigmoid mode, the particlemap medium's ``count_in_cylinder`` and ``defau
 """
 
 ATTENUATION_MODES = ("sigmoid", "beer")
+# Bound-grid cells per majorant cell, per axis: the beer march places its points by these
+# majorants, and finer ones than pmvolpath's 8 put fewer points where there is no gas (measured on
+# the spiral at scale 8 and 60, 64x64: factor 4 took 0.57x and 0.60x the time of factor 8).
+MAJORANT_FACTOR = 4
 
 
 def read_parameters(props) -> dict:
@@ -120,6 +145,10 @@ def read_parameters(props) -> dict:
     if steps < 1:
         prm.fail("steps", steps, "must be >= 1")
     p["step_size"] = prm.positive("step_size", 0.0, zero_ok=True, hint=" (0: use steps)")
+    p["step_depth"] = prm.positive("step_depth", 0.25, zero_ok=True, hint=" (0: always steps)")
+    p["shadow_rays"] = sr = prm.integer("shadow_rays", -1 if p["attenuation"] == "sigmoid" else 1)
+    if sr == 0 or sr < -1:
+        prm.fail("shadow_rays", sr, "must be -1 (every march point) or >= 1")
     p["max_segments"] = ms = prm.integer("max_segments", 8)
     if ms < 1:
         prm.fail("max_segments", ms, "must be >= 1")
@@ -155,6 +184,8 @@ def integrator_class():
             self.k1, self.tau, self.radius = p["k1"], p["tau"], p["radius"]
             self.steps, self.step_size = p["steps"], p["step_size"]
             self.max_segments = p["max_segments"]
+            self.shadow_rays = p["shadow_rays"]
+            self.step_depth = p["step_depth"]
             self.hide_emitters = p["hide_emitters"]
             self._tracked = {}
 
@@ -170,10 +201,10 @@ def integrator_class():
                 if isinstance(m, medium_cls):
                     hit = self._tracked.get(id(m))  # cached; rebuilt when its bound grid changes
                     if hit is None or hit[0] is not m.bound_grid:
-                        hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, DEFAULT_FACTOR))
+                        hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, MAJORANT_FACTOR))
                     found.append(hit[1])
                 elif self.mode == "beer":
-                    tm = GridVolumeTracked.try_make(m, DEFAULT_FACTOR)
+                    tm = GridVolumeTracked.try_make(m, MAJORANT_FACTOR)
                     if tm is not None:
                         found.append(tm)
             return found
@@ -242,65 +273,127 @@ def integrator_class():
             ph, _ = phase.eval_pdf(ctx, mei, ds.d, active)
             return dr.select(active & ~blocked, em_w * ph * T, 0.0)
 
-        @dr.syntax
         def march(self, scene, sampler, tm, ray, t_end, active):
             """Paper's step 4 along one segment in medium ``tm``. Returns (L, T_exit)."""
-            m = tm.medium
             hit, t0, t1 = tm.ray_interval(ray)
             t0 = dr.maximum(t0, 0.0)
             t1 = dr.minimum(t1, t_end)
             active = mi.Bool(active) & hit & (t1 > t0)
             length = dr.select(active, t1 - t0, 0.0)
-            if dr.hint(self.step_size > 0, mode="scalar"):
+            if self.step_size > 0:
                 n = mi.UInt32(dr.maximum(dr.ceil(length / self.step_size), 1.0))
             else:
-                n = mi.UInt32(self.steps)
-            dt = length / mi.Float(n)
+                n = dr.full(mi.UInt32, self.steps, dr.width(length))
             xi = sampler.next_1d(active)  # one jitter per segment: stratified march points
-            radius = self.radius_for(m) if self.mode == "sigmoid" else 0.0
-            ptr = tm.ptr
-            phase = m.phase_function()
-            L = mi.Spectrum(0.0)
-            count = mi.UInt32(0)
-            depth = mi.Float(0.0)
-            t_prev = mi.Float(t0)
-            i = mi.UInt32(0)
+            # Reservoirs (shadow_rays >= 1): one seed per segment, a hashed uniform per point.
+            seed = mi.UInt32(dr.minimum(sampler.next_1d(active) * 4294967296.0, 4294967295.0))
+            if self.mode == "sigmoid":
+                L, T_exit, W, res = self.march_sigmoid(scene, sampler, tm, ray, t0, t1, n, xi, seed, active)
+            else:
+                # As many points as the majorant's optical depth D asks for, at most n.
+                D = majorant_depth(tm, ray, t0, t1, active)
+                if self.step_depth > 0:
+                    n = dr.minimum(n, mi.UInt32(dr.maximum(dr.ceil(D / self.step_depth), 1.0)))
+                L, T_exit, W, res = self.march_beer(scene, sampler, tm, ray, t0, t1, n, xi, seed, active, D)
+            if self.shadow_rays > 0:
+                L += self.reservoir_light(scene, sampler, tm, ray, W, res, active)
+            return L, dr.select(active, T_exit, 1.0)
+
+        # The light of the march points: at every point (shadow_rays = -1) or, with n >= 1
+        # reservoirs, at n points each picked with probability w_k / W among the segment's points
+        # (w_k = mean of f_k = T_eye sigma_s dt): f_j Ls_j W / w_j is unbiased for sum_k f_k Ls_k.
+
+        def interaction(self, tm, ray, t):
+            """The medium interaction at ray parameter ``t`` (looking back along ``ray``)."""
             mei = dr.zeros(mi.MediumInteraction3f)
             mei.wi = -ray.d
             mei.sh_frame = mi.Frame3f(mei.wi)
             mei.time = ray.time
             mei.wavelengths = ray.wavelengths
-            mei.medium = ptr
+            mei.medium = tm.ptr
+            mei.p = ray(t)
+            mei.t = t
+            return mei
+
+        def empty_reservoirs(self, width):
+            """(W, reservoirs): the weights' sum and per reservoir (t, f, w), none for -1."""
+            S = max(self.shadow_rays, 0)
+            return dr.zeros(mi.Float, width), tuple((mi.Float(0.0), mi.Spectrum(0.0), mi.Float(1.0)) for _ in range(S))
+
+        def light_at(self, scene, sampler, tm, ray, seed, k, t, f, W, res, lit):
+            """Point k at ``t`` with factor ``f``: (its light now, or 0 and the reservoirs updated)."""
+            if self.shadow_rays < 0:
+                mei = self.interaction(tm, ray, t)
+                Ls = self.light_in_medium(scene, sampler, mei, tm.ptr, tm.medium.phase_function(), lit)
+                return dr.select(lit, f * Ls, 0.0), W, res
+            S = len(res)
+            w = dr.select(lit, dr.mean(f), 0.0)
+            W = W + w
+            out = []
+            for r, (t_r, f_r, w_r) in enumerate(res):  # unrolled at trace time
+                take = lit & (w > 0.0) & (mi.sample_tea_float32(seed, k * S + r) * W < w)
+                out.append((dr.select(take, t, t_r), dr.select(take, f, f_r), dr.select(take, w, w_r)))
+            return mi.Spectrum(0.0), W, tuple(out)
+
+        def reservoir_light(self, scene, sampler, tm, ray, W, res, active):
+            L = mi.Spectrum(0.0)
+            lit = mi.Bool(active) & (W > 0.0)
+            for t_r, f_r, w_r in res:
+                mei = self.interaction(tm, ray, t_r)
+                Ls = self.light_in_medium(scene, sampler, mei, tm.ptr, tm.medium.phase_function(), lit)
+                L += dr.select(lit, f_r * Ls * (W / (w_r * len(res))), 0.0)
+            return L
+
+        @dr.syntax
+        def march_sigmoid(self, scene, sampler, tm, ray, t0, t1, n, xi, seed, active):
+            """The paper's march: n points evenly spaced over [t0, t1], jittered by ``xi``; the eye
+            attenuation from cylinder counts. Returns (L, T_exit, W, reservoirs)."""
+            m = tm.medium
+            dt = (t1 - t0) / mi.Float(n)
+            radius = self.radius_for(m)
+            W, res = self.empty_reservoirs(dr.width(dt))
+            L = mi.Spectrum(0.0)
+            count = mi.UInt32(0)
+            t_prev = mi.Float(t0)
+            i = mi.UInt32(0)
             while active & (i < n):
                 t = t0 + (mi.Float(i) + xi) * dt
-                p = ray(t)
-                sigma_t = tm.sigma_t(p, active)
+                sigma_t = tm.sigma_t(ray(t), active)
                 # (a) eye attenuation from the entry to p
-                if dr.hint(self.mode == "sigmoid", mode="scalar"):
-                    count += m.count_in_cylinder(ray, t_prev, t, radius, active)
-                    T_eye = sigmoid_transmittance(count, self.k1, self.tau)
-                else:
-                    # Optical depth to p: full steps before it, then xi of its own step.
-                    T_eye = dr.exp(-(depth + sigma_t * xi * dt))
-                    depth += sigma_t * dt
+                count += m.count_in_cylinder(ray, t_prev, t, radius, active)
+                T_eye = sigmoid_transmittance(count, self.k1, self.tau)
                 t_prev = t
-                # (b) light at p times the phase function, only where there is gas
+                # (c) density as sigma_s; (b) the light at p times the phase function
                 lit = active & (sigma_t > 0.0)
-                mei.p = p
-                mei.t = t
-                Ls = mi.Spectrum(0.0)
-                if lit:
-                    Ls = self.light_in_medium(scene, sampler, mei, ptr, phase, lit)
-                # (c) density as sigma_s; the product, summed along the ray
-                sigma_s = tm.albedo(mei, lit) * sigma_t
-                L += dr.select(lit, T_eye * sigma_s * Ls * dt, 0.0)
+                f = dr.select(lit, T_eye * tm.albedo(self.interaction(tm, ray, t), lit) * sigma_t * dt, 0.0)
+                Lk, W, res = self.light_at(scene, sampler, tm, ray, seed, i, t, f, W, res, lit)
+                L += Lk
                 i += 1
-            if dr.hint(self.mode == "sigmoid", mode="scalar"):
-                count += m.count_in_cylinder(ray, t_prev, t1, radius, active)
-                T_exit = sigmoid_transmittance(count, self.k1, self.tau)
-            else:
-                T_exit = dr.exp(-depth)
-            return L, dr.select(active, T_exit, 1.0)
+            count += m.count_in_cylinder(ray, t_prev, t1, radius, active)
+            return L, sigmoid_transmittance(count, self.k1, self.tau), W, res
+
+        def march_beer(self, scene, sampler, tm, ray, t0, t1, n, xi, seed, active, D):
+            """Beer's march: n points stratified in the majorant's optical depth over [t0, t1]
+            (``tracking.march_majorant``: none in empty cells, more where the bound is high); the
+            eye attenuation exp(-optical depth) from the points before. Returns (L, T_exit, W,
+            reservoirs)."""
+            W, res = self.empty_reservoirs(dr.width(t0))
+
+            def visit(sampler, k, t, dt, carry, mask):
+                L, depth, W, res = carry
+                sigma_t = tm.sigma_t(ray(t), mask)
+                # (a) optical depth to the point: its strata before, then xi of its own
+                T_eye = dr.exp(-(depth + sigma_t * xi * dt))
+                depth = dr.select(mask, depth + sigma_t * dt, depth)
+                lit = mask & (sigma_t > 0.0)
+                f = dr.select(lit, T_eye * tm.albedo(self.interaction(tm, ray, t), lit) * sigma_t * dt, 0.0)
+                Lk, W, res = self.light_at(scene, sampler, tm, ray, seed, k, t, f, W, res, lit)
+                return L + Lk, depth, W, res
+
+            zero = dr.zeros(mi.Float, dr.width(t0))
+            carry = (mi.Spectrum(zero), zero, W, res)
+            (L, depth, W, res), _ = march_majorant(tm, ray, t0, t1, n, xi, sampler, active, visit, carry, D)
+            return L, dr.exp(-depth), W, res
 
         # -- surfaces ------------------------------------------------------------------------
 
@@ -372,7 +465,8 @@ def integrator_class():
         def to_string(self):
             return (
                 f"LowAlbedoIntegrator[attenuation = {self.mode}, k1 = {self.k1}, "
-                f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}]"
+                f"tau = {self.tau}, radius = {self.radius or 'auto'}, steps = {self.steps}, "
+                f"step_depth = {self.step_depth}, shadow_rays = {self.shadow_rays}]"
             )
 
     return LowAlbedoIntegrator

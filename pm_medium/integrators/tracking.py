@@ -243,9 +243,9 @@ def _interval(tm: TrackedMedium, ray, t_max, active):
     return t0, t1, mi.Bool(active) & (t0 < t1)
 
 
-def _start(tm: TrackedMedium, ray, t0, t1, sampler, active):
+def _start(tm: TrackedMedium, ray, t0, t1, tau):
     """The DDA's initial state at ``t0`` (Amanatides & Woo): the cell, the ray parameter of its
-    next face per axis, the step per axis, and a first exponential optical depth ``tau``."""
+    next face per axis, the step per axis, and ``tau``, the optical depth to the first point."""
     g = tm.grid
     scale = tm.scale()
     d = ray.d
@@ -259,13 +259,28 @@ def _start(tm: TrackedMedium, ray, t0, t1, sampler, active):
     t_delta = dr.select(flat_d, dr.inf, dr.abs(mi.Vector3f(g.cell) * inv))
     boundary = g.lo + (mi.Vector3f(cell) + dr.select(pos, 1.0, 0.0)) * g.cell
     t_next = dr.select(flat_d, dr.inf, (boundary - ray.o) * inv)
-    tau = -dr.log(1.0 - sampler.next_1d(active))
     return dict(
         g=g, scale=scale, t1=t1 + zero, t=t0 + zero, tau=tau, cell=cell, step=step, t_delta=t_delta, t_next=t_next
     )
 
 
-def _advance(tm, ray, st, sampler, live, accept_below_lower):
+def _exponential(sampler, active):
+    """An exponential optical depth (``mi.Float``): the distance to a Poisson process's next point."""
+    return -dr.log(1.0 - sampler.next_1d(active))
+
+
+def _cross(cell, t_next, step, t_delta, cross):
+    """Step the lanes of ``cross`` to the next cell along the axis of the nearest face (in place)."""
+    ax_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
+    ax_y = ~ax_x & (t_next.y <= t_next.z)
+    ax_z = ~ax_x & ~ax_y
+    for a, m in enumerate((ax_x, ax_y, ax_z)):
+        mv = cross & m
+        cell[a] = dr.select(mv, cell[a] + step[a], cell[a])
+        t_next[a] = dr.select(mv, t_next[a] + t_delta[a], t_next[a])
+
+
+def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
     """Inner loop: walk each live lane to its next candidate, or out of [t0, t1].
 
     A tentative collision at or above the fine upper bound is null, without a lookup. With
@@ -277,10 +292,14 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
     Returns (t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live): ``u_mu`` is the candidate's
     uniform number times the cell's majorant, ``lb`` and ``ub`` the fine lower and upper bounds
     there (sigma_t units).
+
+    With ``stride`` (``mi.Float`` optical depth per lane) the points are not random: each lane
+    stops every ``stride`` of majorant optical depth, every point a candidate, and ``ub`` is the
+    cell's majorant there (``march_majorant``).
     """
     g, scale, t1 = st["g"], st["scale"], st["t1"]
     step, t_delta = st["step"], st["t_delta"]
-    fine = tm.has_fine_bound
+    fine = tm.has_fine_bound and stride is None
 
     def cond(sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live):
         return live & ~cand
@@ -293,6 +312,16 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
         need = mu * seg
         coll = run & (mu > 0.0) & (tau < need)
         t_c = t + tau / mu
+        if stride is not None:  # deterministic points: every one a candidate
+            cand = cand | coll
+            ub = dr.select(coll, mu, ub)
+            cross = run & ~coll
+            tau = dr.select(coll, stride, dr.select(cross, tau - need, tau))
+            t = dr.select(coll, t_c, dr.select(cross, t_cell, t))
+            _cross(cell, t_next, step, t_delta, cross)
+            inside = dr.all((cell >= 0) & (cell < g.res_v))
+            live = live & (~cross | (inside & (t_cell < t1)))
+            return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
         u_c = sampler.next_1d(coll) * mu
         if fine:
             lower, upper = tm.bound(ray(t_c), coll)
@@ -307,18 +336,12 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower):
         u_mu = dr.select(found, u_c, u_mu)
         lb = dr.select(found, lower, lb)
         ub = dr.select(found, upper, ub)
-        fresh = -dr.log(1.0 - sampler.next_1d(coll))
+        fresh = _exponential(sampler, coll)
         # Crossing the cell: consume its optical depth, step to the next cell along one axis.
         cross = run & ~coll
         tau = dr.select(coll, fresh, dr.select(cross, tau - need, tau))
         t = dr.select(coll, t_c, dr.select(cross, t_cell, t))
-        ax_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
-        ax_y = ~ax_x & (t_next.y <= t_next.z)
-        ax_z = ~ax_x & ~ax_y
-        for a, m in enumerate((ax_x, ax_y, ax_z)):
-            mv = cross & m
-            cell[a] = dr.select(mv, cell[a] + step[a], cell[a])
-            t_next[a] = dr.select(mv, t_next[a] + t_delta[a], t_next[a])
+        _cross(cell, t_next, step, t_delta, cross)
         inside = dr.all((cell >= 0) & (cell < g.res_v))
         live = live & (~cross | (inside & (t_cell < t1)))
         return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
@@ -362,7 +385,7 @@ def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=Non
     their ratio is the share of active lanes per lookup step.
     """
     t0, t1, act = _interval(tm, ray, t_max, active)
-    st = _start(tm, ray, t0, t1, sampler, act)
+    st = _start(tm, ray, t0, t1, _exponential(sampler, act))
     hit = dr.zeros(mi.Bool, dr.width(t0))
 
     def cond(sampler, t, tau, cell, t_next, hit, live):
@@ -393,7 +416,7 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
     """Ratio tracking in ``tm`` along ``ray`` over [0, t_max]: an unbiased transmittance
     estimate in [0, 1] (``mi.Float``; 1 for inactive lanes and outside the box)."""
     t0, t1, act = _interval(tm, ray, t_max, active)
-    st = _start(tm, ray, t0, t1, sampler, act)
+    st = _start(tm, ray, t0, t1, _exponential(sampler, act))
     T = dr.zeros(mi.Float, dr.width(t0)) + 1.0
 
     def cond(sampler, t, tau, cell, t_next, T, live):
@@ -429,3 +452,77 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
         label="pm_medium.ratio_tracking",
     )
     return out[5]
+
+
+def majorant_depth(tm: TrackedMedium, ray, t0, t1, active):
+    """The majorant grid's optical depth along ``ray`` over [t0, t1] (``mi.Float``, one DDA walk
+    without lookups): an upper bound of the optical depth of sigma_t there."""
+    st = _start(tm, ray, t0, t1, dr.zeros(mi.Float, dr.width(t0)))
+    g, scale, t1 = st["g"], st["scale"], st["t1"]
+    step, t_delta = st["step"], st["t_delta"]
+
+    def cond(t, cell, t_next, depth, live):
+        return live
+
+    def body(t, cell, t_next, depth, live):
+        mu = scale * dr.gather(mi.Float, g.values, g.flat(cell), live)
+        t_cell = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t1)
+        depth = dr.select(live, depth + mu * dr.maximum(t_cell - t, 0.0), depth)
+        t = dr.select(live, t_cell, t)
+        _cross(cell, t_next, step, t_delta, live)
+        live = live & dr.all((cell >= 0) & (cell < g.res_v)) & (t_cell < t1)
+        return t, cell, t_next, depth, live
+
+    out = dr.while_loop(
+        (st["t"], st["cell"], st["t_next"], dr.zeros(mi.Float, dr.width(t0)), mi.Bool(active) & (t0 < t1)),
+        cond,
+        body,
+        labels=("t", "cell", "t_next", "depth", "live"),
+        label="pm_medium.majorant_depth",
+    )
+    return out[3]
+
+
+def march_majorant(tm: TrackedMedium, ray, t0, t1, n, xi, sampler, active, visit, carry, total=None):
+    """A march whose points are stratified in the majorant's optical depth along ``ray``.
+
+    Over [t0, t1] the majorant's optical depth D is cut into ``n`` equal strata (per lane,
+    ``mi.UInt32``) and one point placed in each at fraction ``xi`` (``mi.Float``, one jitter per
+    lane): points fall where the bound of sigma_t is high and none in empty cells. Each point's
+    step, in ray units, is dt = (D / n) / mu, mu the majorant at the point, so that
+    sum sigma_t(t_k) dt_k estimates the integral of sigma_t without bias (stratified sampling
+    with density mu / D).
+
+    ``visit(sampler, k, t, dt, carry, mask)`` (k: the point's index) is called for every lane at
+    its next point at the same loop step (one coherent lookup) and returns the new ``carry`` (a
+    tuple of Dr.Jit arrays).
+    ``total``: D if the caller has it (``majorant_depth``). Returns ``(carry, D)``.
+    """
+    if total is None:
+        total = majorant_depth(tm, ray, t0, t1, active)
+    n = mi.UInt32(n)
+    stride = total / mi.Float(n)
+    act = mi.Bool(active) & (total > 0.0)
+    st = _start(tm, ray, t0, t1, xi * stride)
+    carry = tuple(carry)
+
+    def cond(sampler, k, t, tau, cell, t_next, live, *carry):
+        return live
+
+    def body(sampler, k, t, tau, cell, t_next, live, *carry):
+        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
+        t, tau, cell, t_next, cand, _, _, _, mu, live = _advance(tm, ray, st, sampler, live, False, stride)
+        carry = visit(sampler, k, t, stride / dr.maximum(mu, 1e-30), carry, cand)
+        k = dr.select(cand, k + 1, k)
+        live = cand & (k < n)
+        return (sampler, k, t, tau, cell, t_next, live, *carry)
+
+    w = dr.width(t0)
+    out = dr.while_loop(
+        (sampler, dr.zeros(mi.UInt32, w), st["t"], st["tau"], st["cell"], st["t_next"], act, *carry),
+        cond,
+        body,
+        labels=("sampler", "k", "t", "tau", "cell", "t_next", "live") + tuple(f"carry{i}" for i in range(len(carry))),
+        label="pm_medium.march_majorant",
+    )
+    return tuple(out[7:]), total
