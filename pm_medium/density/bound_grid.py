@@ -12,6 +12,12 @@ dense cells search a small ball from the start, beginning at the deepest subtree
 Searches never go beyond R = ln(1/eps)/k2, where both terms of eq. 4 are below eps, so the density
 neglected anywhere is below ``eps`` of eq. 4's peak of 1. This is pbrt-v4's majorant grid with
 the bounds of a particle set instead of a voxel grid's maxima.
+
+A cell stores only what the bounds derive from, in 8 bytes: d_nearest(c) and d_k(c) as 16-bit
+codes of [0, R + h] (each bound takes the conservative end of its code's interval; the quantum
+is 1/65535 of R + h) and the start node. U and the search radius are recomputed at each lookup
+(two exponentials) instead of read: 8 bytes per cell instead of 20, as many cells as a grid
+volume of the same resolution holds voxels at 4 bytes.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ from ..kdtree import ParticleMap
 
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
 RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
+QMAX = 65535  # the centre's distances are stored as 16-bit codes of [0, far]
+UP = 1.0 + 1e-5  # float32 slack on upper bounds (device and host must never fall below the truth)
 
 
 def default_resolution(n_particles: int) -> int:
@@ -77,37 +85,55 @@ class BoundGrid:
 
         centres = self.centres(np.arange(self.size))
         h = self.half_diagonal * RADIUS_MARGIN
+        self._h = h
         dn, dk = pmap.knn(centres, neighbors, max_radius=dr.opaque(mi.Float, self.radius + h))
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
         far = self.radius + h
         dn = np.where(np.isfinite(dn := np.asarray(dn, np.float64)), dn, far)
         dk = np.where(np.isfinite(dk := np.asarray(dk, np.float64)), dk, far)
-        upper = density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1)
-        search = np.minimum(self.radius, (dk + h) * RADIUS_MARGIN)
-        # Cells where even the bound is negligible get radius 0: no search at all.
-        search = np.where(upper <= self.eps * (1.0 + 1e-6), 0.0, search)
-        self.upper_np = upper.astype(np.float32)
-        self.search_np = search.astype(np.float32)
-        # The true maximum sits at a particle in the densest spot: rho = w1 + w2 exp(-k2 d_N) there,
-        # so this bound (within exp(k2 h) on the second term) is tight; refining it with
-        # subcells was tried and gained little on the scenes here.
-        self.max_bound = float(upper.max()) if upper.size else 0.0
+        # The centre's two distances, 16 bits each in [0, far]: the code Q says d is in
+        # [Q q, (Q + 1) q), and every bound below takes the end that keeps it conservative.
+        self._q = far / QMAX
+        qn, qk = (np.clip(np.floor(d / self._q), 0, QMAX).astype(np.uint32) for d in (dn, dk))
+        self._codes_np = qn | (qk << 16)
+        self.max_bound = float(self.upper_np.max()) if self.size else 0.0
+        search = self.search_np
         # Start node per cell: the deepest subtree holding every particle within the search
         # radius of any point of the cell, so searches skip the tree's top levels.
         start = np.zeros(self.size, np.uint32)
         live = search > 0
         grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
         start[live] = pmap.start_nodes(centres[live] - grow, centres[live] + grow)
-        # The centre's distances, for bounds at a point rather than over the whole cell (the
-        # local-majorant tracker's fine bounds): 8 more bytes per cell.
-        self._centre_d = mi.Float(np.stack([dn, dk], 1).astype(np.float32).ravel())
+        # One 8-byte record per cell, (codes, start node): a lookup reads one.
+        self._cells = mi.UInt32(np.stack([self._codes_np, start], 1).ravel())
         self._far = dr.opaque(mi.Float, far)
+        self._qd = dr.opaque(mi.Float, self._q)
+        self._hd = dr.opaque(mi.Float, h)
         self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
-        self._upper = mi.Float(self.upper_np)
-        self._search = mi.Float(self.search_np)
-        self._start = mi.UInt32(start)
-        dr.eval(self._upper, self._search, self._start)
+        dr.eval(self._cells)
+
+    # -- the cells' bounds, on the host (build time) -----------------------------------------
+
+    def _distances_np(self):
+        """(dn_lo, dk_lo, dk_hi) float64 numpy: the ends of each cell's quantised distances."""
+        qn, qk = self._codes_np & 0xFFFF, self._codes_np >> 16
+        return qn * self._q, qk * self._q, np.minimum(qk + 1.0, QMAX) * self._q
+
+    @property
+    def upper_np(self) -> np.ndarray:
+        """(cells,) float32 numpy: the bound U of eq. 4 over each cell (flat index, x fastest)."""
+        dn, dk, _ = self._distances_np()
+        h = self._h
+        return (density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1) * UP).astype(np.float32)
+
+    @property
+    def search_np(self) -> np.ndarray:
+        """(cells,) float32 numpy: the search radius of lookups in each cell (0: no search)."""
+        _, _, dk_hi = self._distances_np()
+        search = np.minimum(self.radius, (dk_hi + self._h) * RADIUS_MARGIN)
+        # Cells where even the bound is negligible get radius 0: no search at all.
+        return np.where(self.upper_np <= self.eps * (1.0 + 1e-6), 0.0, search).astype(np.float32)
 
     @property
     def size(self) -> int:
@@ -121,8 +147,8 @@ class BoundGrid:
 
     @property
     def nbytes(self) -> int:
-        """Device bytes: bound, search radius, start node and the centre's two distances per cell."""
-        return 20 * self.size
+        """Device bytes: per cell the centre's two distances (16 bits each) and a start node."""
+        return 8 * self.size
 
     def centres(self, cells) -> np.ndarray:
         """(M, 3) float32 world centres of cells ``cells`` (flat indices, x fastest)."""
@@ -147,17 +173,32 @@ class BoundGrid:
         idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
         return idx, inside
 
+    def _record(self, idx, active):
+        """(dn_lo, dk_lo, dk_hi, start node) of cells ``idx``: one 8-byte gather."""
+        rec = dr.gather(mi.Array2u, self._cells, idx, active)
+        qn, qk = mi.Float(rec[0] & 0xFFFF), mi.Float(rec[0] >> 16)
+        return qn * self._qd, qk * self._qd, dr.minimum(qk + 1.0, QMAX) * self._qd, rec[1]
+
+    def _cell_bound(self, dn_lo, dk_lo):
+        return density(dr.maximum(dn_lo - self._hd, 0.0), dr.maximum(dk_lo - self._hd, 0.0), self.k2, self.w1) * UP
+
+    def _cell_search(self, bound, dk_hi):
+        search = dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN)
+        return dr.select(bound <= self.eps * (1.0 + 1e-6), 0.0, search)
+
     def bound(self, idx, active=True):
         """The bound U of cells ``idx`` (``mi.Float``)."""
-        return dr.gather(mi.Float, self._upper, idx, active)
+        dn, dk, _, _ = self._record(idx, active)
+        return self._cell_bound(dn, dk)
 
     def search_radius(self, idx, active=True):
         """The search radius of lookups in cells ``idx`` (``mi.Float``, world units; 0: none)."""
-        return dr.gather(mi.Float, self._search, idx, active)
+        dn, dk, dk_hi, _ = self._record(idx, active)
+        return self._cell_search(self._cell_bound(dn, dk), dk_hi)
 
     def start_node(self, idx, active=True):
         """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
-        return dr.gather(mi.UInt32, self._start, idx, active)
+        return self._record(idx, active)[3]
 
     def point_bounds(self, p, active=True):
         """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
@@ -168,19 +209,20 @@ class BoundGrid:
         """
         idx, inside = self.cell_index(p)
         active = mi.Bool(active) & inside
-        d = dr.gather(mi.Array2f, self._centre_d, idx, active)
+        dn_lo, dk_lo, dk_hi, _ = self._record(idx, active)
+        dn_hi = dn_lo + self._qd
         c = self.cell_centre(p)
         r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
-        upper = density(dr.maximum(d[0] - r, 0.0), dr.maximum(d[1] - r, 0.0), self.k2, self.w1)
+        upper = density(dr.maximum(dn_lo - r, 0.0), dr.maximum(dk_lo - r, 0.0), self.k2, self.w1)
         # A lookup finds the neighbours within the cell's search radius; the farthest of them is
         # within d(c) + r, so each term counts only where that stays inside the radius.
-        radius = self.search_radius(idx, active)
-        near, kth = d[0] + r, d[1] + r
+        radius = self._cell_search(self._cell_bound(dn_lo, dk_lo), dk_hi)
+        near, kth = dn_hi + r, dk_hi + r
         lower = density(
             dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf), self.k2, self.w1
         ) * (1.0 - 1e-5)
-        lower = dr.select(d[1] < self._far, lower, 0.0)
-        return dr.select(active, lower, 0.0), dr.select(active, upper * (1.0 + 1e-5), 0.0)
+        lower = dr.select(dk_lo < self._far, lower, 0.0)
+        return dr.select(active, lower, 0.0), dr.select(active, upper * UP, 0.0)
 
     def upper_bound(self, p, active=True):
         """Upper bound of eq. 4 over the cell holding each world point ``p`` (0 outside the box)."""
