@@ -150,7 +150,8 @@ def test_table_lookups_equal_tree_walks(k, cand, n):
 
 def test_candidates_default_and_memory(gas):
     d = medium(gas).density
-    assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 4
+    # 16-bit offsets per candidate; this gas's cells all fit (none left without a table).
+    assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 2 and d.table.dropped == 0
     assert medium(gas, neighbors=50).density.candidates == 50  # at least neighbors
     assert medium(gas, neighbors=64).density.candidates == 0  # tables hold at most 63
 

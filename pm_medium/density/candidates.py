@@ -16,6 +16,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..geometry import morton_cell
 from ..kdtree import NONE, TINY, ParticleMap, insert_sorted
 from .bound_grid import BoundGrid
 
@@ -24,6 +25,7 @@ MAX_CANDIDATES = 63  # the build asks the tree for K + 1 <= 64 neighbours
 TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
 STEP = 4  # candidates tested per loop step (their indices read as one packet)
 _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
+SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
 
 
 def default_candidates(neighbors: int) -> int:
@@ -46,6 +48,7 @@ class CandidateTable:
     Attributes:
         candidates: K, particles per table.
         cells: number of cells with a table.
+        dropped: busy cells left without one (their candidates spanned more than 16 bits).
         slot_np: (grid cells,) uint32 numpy, each cell's table row (0xFFFFFFFF: none).
         nbytes: device bytes (tables, certificates, slots and the particles' positions).
     """
@@ -58,24 +61,44 @@ class CandidateTable:
         # D: every particle outside the table is at least this far from the centre.
         cert = dist[:, K] if K < pmap.n else np.full(len(cells), np.inf, np.float32)
         cert = np.where(np.isfinite(cert), cert, reach).astype(np.float32)
-        table = ids[:, :K].copy()
+        ids = ids[:, :K]
+        # Candidates are stored as 16-bit offsets from a per-cell base into a copy of the
+        # positions in Morton order, where a cell's nearest particles lie close together: half
+        # the bytes of 32-bit indices. A cell whose candidates span more than 16 bits keeps no
+        # table (its lookups walk the tree).
+        pos = pmap.positions_numpy()
+        code = np.asarray(morton_cell(mi.Point3f(*(pos[:, a] for a in range(3))), pmap.bbox, 10))
+        order = np.argsort(code, kind="stable")
+        rank = np.empty(pmap.n + 1, np.int64)
+        rank[order] = np.arange(pmap.n)
+        valid = ids != NONE
+        r = rank[np.where(valid, ids, pmap.n)]
+        base = np.where(valid, r, np.iinfo(np.int64).max).min(1)
+        span = np.where(valid, r - base[:, None], 0).max(1)
+        fits = span < SENTINEL
+        cells, ids, cert, valid, r, base = cells[fits], ids[fits], cert[fits], valid[fits], r[fits], base[fits]
+        self.cells = len(cells)
+        self.dropped = int((~fits).sum())
+        off = np.where(valid, r - base[:, None], SENTINEL).astype(np.uint16)
         if K % STEP:  # lookups read candidates STEP at a time
-            pad = np.full((len(cells), STEP - K % STEP), NONE, np.uint32)
-            table = np.concatenate([table, pad], 1)
-        table[table == NONE] = pmap.n  # a far sentinel particle: never inserted
+            pad = np.full((len(cells), STEP - K % STEP), SENTINEL, np.uint16)
+            off = np.concatenate([off, pad], 1)
         self.slot_np = np.full(grid.size, NONE, np.uint32)
         self.slot_np[cells] = np.arange(len(cells), dtype=np.uint32)
-        pos = np.zeros((pmap.n + 1, 4), np.float32)
-        pos[:-1, :3] = pmap.positions_numpy()
-        pos[-1, :3] = 1e18
-        self._table = mi.UInt32(table.ravel())
+        pos4 = np.zeros((pmap.n + 1, 4), np.float32)
+        pos4[:-1, :3] = pos[order]
+        pos4[-1, :3] = 1e18  # the sentinel offset's particle: far, never inserted
+        words = np.ascontiguousarray(off).view(np.uint32)  # two offsets per word, low first
+        self._table = mi.UInt32(words.ravel())
         self._cert = mi.Float(cert)
+        self._base = mi.UInt32(base.astype(np.uint32))
         self._slot = mi.UInt32(self.slot_np)
-        self._pos4 = mi.Float(pos.ravel())
-        dr.eval(self._table, self._cert, self._slot, self._pos4)
+        self._pos4 = mi.Float(pos4.ravel())
+        self._far_id = dr.opaque(mi.UInt32, pmap.n)
+        dr.eval(self._table, self._cert, self._base, self._slot, self._pos4)
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
-        self._steps = table.shape[1] // STEP
-        self.nbytes = table.nbytes + cert.nbytes + self.slot_np.nbytes + pos.nbytes
+        self._steps = off.shape[1] // STEP
+        self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + self.slot_np.nbytes + pos4.nbytes
 
     @classmethod
     def build(cls, pmap: ParticleMap, grid: BoundGrid, neighbors: int, candidates: int):
@@ -102,13 +125,13 @@ class CandidateTable:
         k = self.neighbors
         slot = dr.gather(mi.UInt32, self._slot, idx, active)
         has = active & (slot != NONE)
+        base = dr.gather(mi.UInt32, self._base, slot, has)
         c = self.grid.cell_centre(p)
         # r, rounded up: float32 centres and norms may differ from the build's by an ulp or so.
         rx = dr.norm(p - c) * (1.0 + 1e-5) + self._abs_slack
         r2max = dr.maximum(dr.square(radius), TINY)
         zero_u = dr.zeros(mi.UInt32, dr.width(slot))
         steps = self._steps
-        ids_t = {2: mi.Array2u, 4: mi.Array4u}[STEP]
 
         def position(i):
             rec = dr.gather(mi.Array4f, self._pos4, i, has)
@@ -118,11 +141,12 @@ class CandidateTable:
             return has & (j < steps)
 
         def body(j, *best):
-            # STEP candidates per step, their indices in one packet load.
-            ids = dr.gather(ids_t, self._table, slot * steps + j, has)
+            # STEP candidates per step: their offsets in one 8-byte load.
+            words = dr.gather(mi.Array2u, self._table, slot * steps + j, has)
             new = best
             for m in range(STEP):
-                s = position(ids[m])
+                o = (words[m // 2] >> (16 * (m % 2))) & SENTINEL
+                s = position(dr.select(o == SENTINEL, self._far_id, base + o))
                 d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
                 new = insert_sorted(new, d2, d2 < new[k - 1])
             # Sorted by distance to c: every later candidate is >= |s - c| - r from p.
