@@ -15,9 +15,9 @@ the bounds of a particle set instead of a voxel grid's maxima.
 
 A cell stores only what the bounds derive from, in 8 bytes: d_nearest(c) and d_k(c) as 16-bit
 codes of [0, R + h] (each bound takes the conservative end of its code's interval; the quantum
-is 1/65535 of R + h) and the start node. U and the search radius are recomputed at each lookup
-(two exponentials) instead of read: 8 bytes per cell instead of 20, as many cells as a grid
-volume of the same resolution holds voxels at 4 bytes.
+is 1/65535 of R + h) and the start node, whose top bit flags cells where no lookup searches. U
+and the search radius are recomputed at each lookup instead of read: 8 bytes per cell instead
+of 20, as many cells as a grid volume of the same resolution holds voxels at 4 bytes.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from ..kdtree import ParticleMap
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
 RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
 QMAX = 65535  # the centre's distances are stored as 16-bit codes of [0, far]
+NO_SEARCH = 1 << 31  # start-word flag: the cell's bound is negligible, lookups there search nothing
 UP = 1.0 + 1e-5  # float32 slack on upper bounds (device and host must never fall below the truth)
 
 
@@ -105,7 +106,9 @@ class BoundGrid:
         live = search > 0
         grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
         start[live] = pmap.start_nodes(centres[live] - grow, centres[live] + grow)
-        # One 8-byte record per cell, (codes, start node): a lookup reads one.
+        # One 8-byte record per cell, (codes, start node with bit 31 set where no lookup
+        # searches): a lookup reads one, and needs no exponential to know its radius.
+        start |= np.where(search > 0, 0, NO_SEARCH).astype(np.uint32)
         self._cells = mi.UInt32(np.stack([self._codes_np, start], 1).ravel())
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
@@ -174,17 +177,18 @@ class BoundGrid:
         return idx, inside
 
     def _record(self, idx, active):
-        """(dn_lo, dk_lo, dk_hi, start node) of cells ``idx``: one 8-byte gather."""
+        """(dn_lo, dk_lo, dk_hi, start word) of cells ``idx``: one 8-byte gather."""
         rec = dr.gather(mi.Array2u, self._cells, idx, active)
         qn, qk = mi.Float(rec[0] & 0xFFFF), mi.Float(rec[0] >> 16)
         return qn * self._qd, qk * self._qd, dr.minimum(qk + 1.0, QMAX) * self._qd, rec[1]
 
+    def _radius(self, dk_hi, word):
+        """The search radius from the N-th distance's upper end and the start word's flag."""
+        search = dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN)
+        return dr.select((word & NO_SEARCH) != 0, 0.0, search)
+
     def _cell_bound(self, dn_lo, dk_lo):
         return density(dr.maximum(dn_lo - self._hd, 0.0), dr.maximum(dk_lo - self._hd, 0.0), self.k2, self.w1) * UP
-
-    def _cell_search(self, bound, dk_hi):
-        search = dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN)
-        return dr.select(bound <= self.eps * (1.0 + 1e-6), 0.0, search)
 
     def bound(self, idx, active=True):
         """The bound U of cells ``idx`` (``mi.Float``)."""
@@ -193,12 +197,12 @@ class BoundGrid:
 
     def search_radius(self, idx, active=True):
         """The search radius of lookups in cells ``idx`` (``mi.Float``, world units; 0: none)."""
-        dn, dk, dk_hi, _ = self._record(idx, active)
-        return self._cell_search(self._cell_bound(dn, dk), dk_hi)
+        _, _, dk_hi, word = self._record(idx, active)
+        return self._radius(dk_hi, word)
 
     def start_node(self, idx, active=True):
         """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
-        return self._record(idx, active)[3]
+        return self._record(idx, active)[3] & (NO_SEARCH - 1)
 
     def point_bounds(self, p, active=True):
         """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
@@ -209,14 +213,14 @@ class BoundGrid:
         """
         idx, inside = self.cell_index(p)
         active = mi.Bool(active) & inside
-        dn_lo, dk_lo, dk_hi, _ = self._record(idx, active)
+        dn_lo, dk_lo, dk_hi, word = self._record(idx, active)
         dn_hi = dn_lo + self._qd
         c = self.cell_centre(p)
         r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
         upper = density(dr.maximum(dn_lo - r, 0.0), dr.maximum(dk_lo - r, 0.0), self.k2, self.w1)
         # A lookup finds the neighbours within the cell's search radius; the farthest of them is
         # within d(c) + r, so each term counts only where that stays inside the radius.
-        radius = self._cell_search(self._cell_bound(dn_lo, dk_lo), dk_hi)
+        radius = self._radius(dk_hi, word)
         near, kth = dn_hi + r, dk_hi + r
         lower = density(
             dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf), self.k2, self.w1

@@ -31,7 +31,7 @@ SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
 def default_candidates(neighbors: int) -> int:
     """Table size K for ``neighbors``: 48, at least ``neighbors``; 0 when that exceeds 63.
 
-    Larger tables certify more lookups and cost 4 bytes per candidate per busy cell; beyond 48
+    Larger tables certify more lookups and cost 2 bytes per candidate per busy cell; beyond 48
     the gain in render time was small on the smoke plume (see bench_render for the figures with
     and without tables).
     """

@@ -81,7 +81,7 @@ Particle map medium (:monosp:`particlemap`)
  * - candidates
    - |int|
    - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
-     memory) or neighbors..63. About 4 bytes per candidate per busy cell; results are identical
+     memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
      (Default: 48, at least ``neighbors``).
 
  * - lookup
