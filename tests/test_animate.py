@@ -18,6 +18,7 @@ so renders are bit for bit repeatable whatever the thread count):
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import signal
@@ -143,7 +144,18 @@ def _has_positions(scene_dir) -> bool:
     return anim.positions_key(mi.traverse(scene), anim.find_particlemap(scene)) is not None
 
 
-def test_inplace_update_equals_fresh_load(scene_dir, tmp_path):
+@pytest.fixture
+def kernel_history():
+    """Dr.Jit records launched kernels (``dr.kernel_history()``) only with this flag on."""
+    import drjit as dr
+
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    yield
+    dr.set_flag(dr.JitFlag.KernelHistory, old)
+
+
+def test_inplace_update_equals_fresh_load(scene_dir, tmp_path, kernel_history):
     if not _has_positions(scene_dir):
         pytest.skip(
             "NOT TESTED: the particlemap medium exposes no 'positions' parameter to "
@@ -160,11 +172,45 @@ def test_inplace_update_equals_fresh_load(scene_dir, tmp_path):
         params = anim.update_positions(scene, medium, pos, params)
         dr.kernel_history()  # clear
         img = np.asarray(mi.render(scene, seed=5, spp=2))
-        compiled = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
+        history = dr.kernel_history()
+        assert any(k.get("type") == dr.KernelType.JIT for k in history), "no kernel recorded"
+        compiled = [k for k in history if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
         fresh = anim.load_scene_with_particles(scene_dir / "gas.xml", pos, "gas", tmp_path / str(n))
         assert np.array_equal(img, np.asarray(mi.render(fresh, seed=5, spp=2)))
+        # The fresh scene's medium must be gone before the next render: volpath's symbolic call
+        # dispatches over every live medium, and one more instance is another kernel.
+        del fresh
+        gc.collect()
         if n == 650:
             assert not compiled, "the second update recompiled kernels"
+
+
+# Kernel reuse across in-place updates. Dr.Jit's LLVM backend compiles a gather of adjacent values
+# from a numpy-made buffer to one packet load only when the buffer happens to be 64-byte aligned,
+# so before the medium copied its tables into aligned memory the render kernel came in several
+# variants, one per alignment pattern of the rebuilt buffers: measured over 8 updates of a 30k
+# plume, 3 distinct render kernels under pmvolpath; lowalbedo also baked the default cylinder
+# radius (which changes with every map) into its kernel and compiled a new one every frame. The
+# kernels' hashes are compared, not the cache counters, so kernels cached on disk by an earlier
+# run cannot hide a variant.
+@pytest.mark.parametrize("integrator", ["pmvolpath", "volpath", "lowalbedo"])
+def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
+    import drjit as dr
+
+    scene = mi.load_file(str(scene_dir / "gas.xml"))
+    medium = anim.find_particlemap(scene)
+    integ = mi.load_dict({"type": integrator})
+    rng = np.random.default_rng(8)
+    params, kernels = None, []
+    for f, n in enumerate((900, 650, 1210, 777, 1033, 540, 1500)):
+        pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
+        params = anim.update_positions(scene, medium, pos, params)
+        dr.kernel_history()  # clear
+        np.asarray(mi.render(scene, integrator=integ, seed=f + 1, spp=1))
+        jit = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+        assert jit, "no kernel recorded: is JitFlag.KernelHistory on?"
+        kernels.append(frozenset(str(k["hash"]) for k in jit))
+    assert all(k == kernels[1] for k in kernels[1:]), [sorted(k) for k in kernels]
 
 
 def _stat(p):

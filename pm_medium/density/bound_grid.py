@@ -26,6 +26,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._memory import aligned_array
 from ..equations import density, negligible_radius
 from ..geometry import opaque3
 from ..kdtree import ParticleMap
@@ -109,7 +110,7 @@ class BoundGrid:
         # One 8-byte record per cell, (codes, start node with bit 31 set where no lookup
         # searches): a lookup reads one, and needs no exponential to know its radius.
         start |= np.where(search > 0, 0, NO_SEARCH).astype(np.uint32)
-        self._cells = mi.UInt32(np.stack([self._codes_np, start], 1).ravel())
+        self._cells = aligned_array(mi.UInt32, np.stack([self._codes_np, start], 1))
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
         self._hd = dr.opaque(mi.Float, h)

@@ -16,6 +16,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._memory import aligned_array
 from ..geometry import morton_cell
 from ..kdtree import NONE, TINY, ParticleMap, insert_sorted
 from .bound_grid import BoundGrid
@@ -89,11 +90,11 @@ class CandidateTable:
         pos4[:-1, :3] = pos[order]
         pos4[-1, :3] = 1e18  # the sentinel offset's particle: far, never inserted
         words = np.ascontiguousarray(off).view(np.uint32)  # two offsets per word, low first
-        self._table = mi.UInt32(words.ravel())
+        self._table = aligned_array(mi.UInt32, words)
         self._cert = mi.Float(cert)
         self._base = mi.UInt32(base.astype(np.uint32))
         self._slot = mi.UInt32(self.slot_np)
-        self._pos4 = mi.Float(pos4.ravel())
+        self._pos4 = aligned_array(mi.Float, pos4)
         self._far_id = dr.opaque(mi.UInt32, pmap.n)
         dr.eval(self._table, self._cert, self._base, self._slot, self._pos4)
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))

@@ -283,7 +283,9 @@ class ParticleMap:
         zero_u = dr.zeros(mi.UInt32, w)
         t_min = mi.Float(t_min) + dr.zeros(mi.Float, w)
         t_max = mi.Float(t_max) + dr.zeros(mi.Float, w)
-        r2 = radius * radius
+        # Opaque (kernel parameters): the default radius changes with every rebuilt map.
+        r2 = dr.opaque(mi.Float, radius * radius)
+        rad = dr.opaque(mi.Float, radius)
         n = self._n
         active = mi.Bool(active) & (zero_u == 0) & (t_min <= t_max)
 
@@ -297,7 +299,7 @@ class ParticleMap:
         def cull(lo, hi, count):
             # Slab test against the box grown by the radius, which holds every point within
             # `radius` of the box: conservative; the visit tests each particle exactly.
-            tn, tf = ray_box(o, d, lo - radius, hi + radius)
+            tn, tf = ray_box(o, d, lo - rad, hi + rad)
             return dr.maximum(tn, t_min) <= dr.minimum(tf, t_max)
 
         (count,) = walk(
