@@ -99,6 +99,8 @@ class BoundGrid:
         self._q = far / QMAX
         qn, qk = (np.clip(np.floor(d / self._q), 0, QMAX).astype(np.uint32) for d in (dn, dk))
         self._codes_np = qn | (qk << 16)
+        # Host copies for the build (majorant grid, tables), not kept on the device.
+        self.upper_np, self.search_np = self._host_bounds()
         self.max_bound = float(self.upper_np.max()) if self.size else 0.0
         search = self.search_np
         # Start node per cell: the deepest subtree holding every particle within the search
@@ -124,20 +126,15 @@ class BoundGrid:
         qn, qk = self._codes_np & 0xFFFF, self._codes_np >> 16
         return qn * self._q, qk * self._q, np.minimum(qk + 1.0, QMAX) * self._q
 
-    @property
-    def upper_np(self) -> np.ndarray:
-        """(cells,) float32 numpy: the bound U of eq. 4 over each cell (flat index, x fastest)."""
-        dn, dk, _ = self._distances_np()
+    def _host_bounds(self):
+        """(U, search radius) per cell, float32 numpy, from the stored codes (build time)."""
+        dn, dk, dk_hi = self._distances_np()
         h = self._h
-        return (density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1) * UP).astype(np.float32)
-
-    @property
-    def search_np(self) -> np.ndarray:
-        """(cells,) float32 numpy: the search radius of lookups in each cell (0: no search)."""
-        _, _, dk_hi = self._distances_np()
-        search = np.minimum(self.radius, (dk_hi + self._h) * RADIUS_MARGIN)
+        upper = (density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1) * UP).astype(np.float32)
+        search = np.minimum(self.radius, (dk_hi + h) * RADIUS_MARGIN)
         # Cells where even the bound is negligible get radius 0: no search at all.
-        return np.where(self.upper_np <= self.eps * (1.0 + 1e-6), 0.0, search).astype(np.float32)
+        search = np.where(upper <= self.eps * (1.0 + 1e-6), 0.0, search).astype(np.float32)
+        return upper, search
 
     @property
     def size(self) -> int:

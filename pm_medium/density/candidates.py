@@ -70,11 +70,12 @@ class CandidateTable:
         pos = pmap.positions_numpy()
         code = np.asarray(morton_cell(mi.Point3f(*(pos[:, a] for a in range(3))), pmap.bbox, 10))
         order = np.argsort(code, kind="stable")
-        rank = np.empty(pmap.n + 1, np.int64)
-        rank[order] = np.arange(pmap.n)
+        rank = np.empty(pmap.n + 1, np.int32)
+        rank[order] = np.arange(pmap.n, dtype=np.int32)
+        rank[pmap.n] = np.iinfo(np.int32).max
         valid = ids != NONE
         r = rank[np.where(valid, ids, pmap.n)]
-        base = np.where(valid, r, np.iinfo(np.int64).max).min(1)
+        base = r.min(1)
         span = np.where(valid, r - base[:, None], 0).max(1)
         fits = span < SENTINEL
         cells, ids, cert, valid, r, base = cells[fits], ids[fits], cert[fits], valid[fits], r[fits], base[fits]
