@@ -69,7 +69,7 @@ class CandidateTable:
         # table (its lookups walk the tree).
         pos = pmap.positions_numpy()
         code = np.asarray(morton_cell(mi.Point3f(*(pos[:, a] for a in range(3))), pmap.bbox, 10))
-        order = np.argsort(code, kind="stable")
+        order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
         rank = np.empty(pmap.n + 1, np.int32)
         rank[order] = np.arange(pmap.n, dtype=np.int32)
         rank[pmap.n] = np.iinfo(np.int32).max
