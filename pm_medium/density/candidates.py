@@ -51,7 +51,8 @@ class CandidateTable:
         cells: number of cells with a table.
         dropped: busy cells left without one (their candidates spanned more than 16 bits).
         slot_np: (grid cells,) uint32 numpy, each cell's table row (0xFFFFFFFF: none).
-        nbytes: device bytes (tables, certificates, slots and the particles' positions).
+        nbytes: device bytes (tables, certificates, bases, the occupancy bits and the particles'
+            positions).
     """
 
     def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
@@ -85,8 +86,15 @@ class CandidateTable:
         if K % STEP:  # lookups read candidates STEP at a time
             pad = np.full((len(cells), STEP - K % STEP), SENTINEL, np.uint16)
             off = np.concatenate([off, pad], 1)
-        self.slot_np = np.full(grid.size, NONE, np.uint32)
-        self.slot_np[cells] = np.arange(len(cells), dtype=np.uint32)
+        # Which cells have a table, one bit each, and per 32 cells the tables before them: a
+        # cell's row is that count plus the set bits below its own (8 bytes per 32 cells
+        # instead of a 4-byte row index per cell).
+        self._cells_np = cells
+        bits = np.zeros(-(-grid.size // 32) * 32, bool)
+        bits[cells] = True
+        mask = np.packbits(bits, bitorder="little").view("<u4").astype(np.uint32)
+        prefix = np.concatenate([[0], np.cumsum(bits.reshape(-1, 32).sum(1))[:-1]]).astype(np.uint32)
+        occupancy = np.stack([mask, prefix], 1)
         pos4 = np.zeros((pmap.n + 1, 4), np.float32)
         pos4[:-1, :3] = pos[order]
         pos4[-1, :3] = 1e18  # the sentinel offset's particle: far, never inserted
@@ -94,13 +102,20 @@ class CandidateTable:
         self._table = aligned_array(mi.UInt32, words)
         self._cert = mi.Float(cert)
         self._base = mi.UInt32(base.astype(np.uint32))
-        self._slot = mi.UInt32(self.slot_np)
+        self._occupancy = aligned_array(mi.UInt32, occupancy)
         self._pos4 = aligned_array(mi.Float, pos4)
         self._far_id = dr.opaque(mi.UInt32, pmap.n)
-        dr.eval(self._table, self._cert, self._base, self._slot, self._pos4)
+        dr.eval(self._table, self._cert, self._base, self._occupancy, self._pos4)
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
         self._steps = off.shape[1] // STEP
-        self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + self.slot_np.nbytes + pos4.nbytes
+        self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + occupancy.nbytes + pos4.nbytes
+
+    @property
+    def slot_np(self) -> np.ndarray:
+        """(grid cells,) uint32 numpy, each cell's table row (0xFFFFFFFF: none); host only."""
+        slot = np.full(self.grid.size, NONE, np.uint32)
+        slot[self._cells_np] = np.arange(len(self._cells_np), dtype=np.uint32)
+        return slot
 
     @classmethod
     def build(cls, pmap: ParticleMap, grid: BoundGrid, neighbors: int, candidates: int):
@@ -125,8 +140,10 @@ class CandidateTable:
             distances, same strict insertion).
         """
         k = self.neighbors
-        slot = dr.gather(mi.UInt32, self._slot, idx, active)
-        has = active & (slot != NONE)
+        occ = dr.gather(mi.Array2u, self._occupancy, idx >> 5, active)
+        bit = idx & 31
+        has = active & (((occ[0] >> bit) & 1) != 0)
+        slot = occ[1] + dr.popcnt(occ[0] & ((mi.UInt32(1) << bit) - 1))
         base = dr.gather(mi.UInt32, self._base, slot, has)
         c = self.grid.cell_centre(p)
         # r, rounded up: float32 centres and norms may differ from the build's by an ulp or so.
