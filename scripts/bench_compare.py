@@ -45,12 +45,11 @@ mode renders heterogeneous grid media too. For ``attenuation=beer`` runs this sc
 integrator's class from that one ``isinstance`` check (``_lowalbedo_grids_allowed``), and stops
 doing so by itself once pm-compare no longer has the refusal.
 
-Size and time (2 shared cores, load average about 4): the full run is 30 pm-compare runs, each
-4 methods x 3 spp x 2 seeds plus a 256-spp reference at 64x64; measured: the spiral's six runs
-took 8.9 min, and map-only probes of the other cases put the whole run at about 35 min (smoke
-trails and steam are cheaper per sample than the spiral, EG 99's close-up under lowalbedo the
-dearest). A rerun over a full cache (nothing to render) takes about 15 s per run. ``--quick``
-takes about 10 s.
+Size and time (2 shared cores): the full run is 30 pm-compare runs, each 4 methods x 3 spp x 2
+seeds plus a 256-spp reference at 64x64; measured from an empty cache: 7.8 min (12.8 min before
+lowalbedo's beer march took its points from the majorant). A rerun over a full cache (nothing to
+render) takes about 15 s per run, and reads the cached renders whatever the code: clear
+``--cache`` after changing the renderer. ``--quick`` takes about 10 s.
 
 JSON layout: ``machine`` (harness.machine_info), ``settings`` (res, spp_list, reference_spp,
 resolutions, cases with their defines and close-up targets, framings, integrators, time axes),
