@@ -315,28 +315,23 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
         if stride is not None:  # deterministic points: every one a candidate
             cand = cand | coll
             ub = dr.select(coll, mu, ub)
-            cross = run & ~coll
-            tau = dr.select(coll, stride, dr.select(cross, tau - need, tau))
-            t = dr.select(coll, t_c, dr.select(cross, t_cell, t))
-            _cross(cell, t_next, step, t_delta, cross)
-            inside = dr.all((cell >= 0) & (cell < g.res_v))
-            live = live & (~cross | (inside & (t_cell < t1)))
-            return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
-        u_c = sampler.next_1d(coll) * mu
-        if fine:
-            lower, upper = tm.bound(ray(t_c), coll)
-            upper = dr.minimum(upper, mu)  # float rounding at cell faces must not raise the rate
+            fresh = stride
         else:
-            lower, upper = dr.zeros(mi.Float, dr.width(mu)), mu
-        real = coll & (u_c < lower) if accept_below_lower else dr.zeros(mi.Bool, dr.width(mu))
-        found = coll & ~real & (u_c < upper)
-        hit = hit | real  # not in place: loop state must not alias
-        cand = cand | found
-        live = live & ~real
-        u_mu = dr.select(found, u_c, u_mu)
-        lb = dr.select(found, lower, lb)
-        ub = dr.select(found, upper, ub)
-        fresh = _exponential(sampler, coll)
+            u_c = sampler.next_1d(coll) * mu
+            if fine:
+                lower, upper = tm.bound(ray(t_c), coll)
+                upper = dr.minimum(upper, mu)  # float rounding at cell faces must not raise the rate
+            else:
+                lower, upper = dr.zeros(mi.Float, dr.width(mu)), mu
+            real = coll & (u_c < lower) if accept_below_lower else dr.zeros(mi.Bool, dr.width(mu))
+            found = coll & ~real & (u_c < upper)
+            hit = hit | real  # not in place: loop state must not alias
+            cand = cand | found
+            live = live & ~real
+            u_mu = dr.select(found, u_c, u_mu)
+            lb = dr.select(found, lower, lb)
+            ub = dr.select(found, upper, ub)
+            fresh = _exponential(sampler, coll)
         # Crossing the cell: consume its optical depth, step to the next cell along one axis.
         cross = run & ~coll
         tau = dr.select(coll, fresh, dr.select(cross, tau - need, tau))
