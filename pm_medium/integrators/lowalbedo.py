@@ -379,9 +379,8 @@ def integrator_class():
             reservoirs)."""
             W, res = self.empty_reservoirs(dr.width(t0))
 
-            def visit(sampler, k, t, dt, carry, mask):
+            def visit(sampler, k, t, dt, sigma_t, carry, mask):
                 L, depth, W, res = carry
-                sigma_t = tm.sigma_t(ray(t), mask)
                 # (a) optical depth to the point: its strata before, then xi of its own
                 T_eye = dr.exp(-(depth + sigma_t * xi * dt))
                 depth = dr.select(mask, depth + sigma_t * dt, depth)

@@ -371,6 +371,40 @@ def _count(stats, mask, slot):
         dr.scatter_add(stats, mi.UInt32(1), mi.UInt32(slot), mask)
 
 
+def _track(tm, ray, st, sampler, live, carry, step, label, accept_below_lower, stride=None, stats=None):
+    """The outer loop of delta tracking, ratio tracking and the majorant march.
+
+    Each step walks every live lane to its next candidate (``_advance``) and looks sigma_t up
+    there for all of them at once, one coherent lookup; ``step(sampler, t, cand, found, u_mu,
+    lb, ub, sigma, carry)`` then returns the new ``carry`` (a tuple of Dr.Jit arrays) and the
+    lanes that go on. ``stats``: see ``sample_free_flight``. Returns ``(t, carry)``.
+    """
+    carry = tuple(carry)
+
+    def cond(sampler, t, tau, cell, t_next, live, *carry):
+        return live
+
+    def body(sampler, t, tau, cell, t_next, live, *carry):
+        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
+        _count(stats, live, 0)
+        t, tau, cell, t_next, cand, found, u_mu, lb, ub, live = _advance(
+            tm, ray, st, sampler, live, accept_below_lower, stride
+        )
+        _count(stats, cand, 1)
+        sigma = tm.sigma_t(ray(t), cand)
+        carry, live = step(sampler, t, cand, found, u_mu, lb, ub, sigma, tuple(carry))
+        return (sampler, t, tau, cell, t_next, live, *carry)
+
+    out = dr.while_loop(
+        (sampler, st["t"], st["tau"], st["cell"], st["t_next"], mi.Bool(live), *carry),
+        cond,
+        body,
+        labels=("sampler", "t", "tau", "cell", "t_next", "live") + tuple(f"carry{i}" for i in range(len(carry))),
+        label=label,
+    )
+    return out[1], tuple(out[6:])
+
+
 def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
     """Delta tracking in ``tm`` along ``ray`` up to ``t_max``.
 
@@ -381,30 +415,15 @@ def sample_free_flight(tm: TrackedMedium, ray, t_max, sampler, active, stats=Non
     """
     t0, t1, act = _interval(tm, ray, t_max, active)
     st = _start(tm, ray, t0, t1, _exponential(sampler, act))
+
+    def step(sampler, t, cand, found, u_mu, lb, ub, sigma, carry):
+        (hit,) = carry
+        acc = cand & (u_mu < sigma)  # found: real below the lower bound, without a lookup
+        return (hit | found | acc,), cand & ~acc
+
     hit = dr.zeros(mi.Bool, dr.width(t0))
-
-    def cond(sampler, t, tau, cell, t_next, hit, live):
-        return live
-
-    def body(sampler, t, tau, cell, t_next, hit, live):
-        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
-        _count(stats, live, 0)
-        t, tau, cell, t_next, cand, found, u_mu, _, _, live = _advance(tm, ray, st, sampler, live, True)
-        _count(stats, cand, 1)
-        sigma = tm.sigma_t(ray(t), cand)  # one coherent lookup for every lane at a candidate
-        acc = cand & (u_mu < sigma)
-        hit = hit | found | acc
-        live = cand & ~acc
-        return sampler, t, tau, cell, t_next, hit, live
-
-    out = dr.while_loop(
-        (sampler, st["t"], st["tau"], st["cell"], st["t_next"], hit, mi.Bool(act)),
-        cond,
-        body,
-        labels=("sampler", "t", "tau", "cell", "t_next", "hit", "live"),
-        label="pm_medium.delta_tracking",
-    )
-    return out[1], out[5]
+    t, (hit,) = _track(tm, ray, st, sampler, act, (hit,), step, "pm_medium.delta_tracking", True, stats=stats)
+    return t, hit
 
 
 def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
@@ -412,22 +431,12 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
     estimate in [0, 1] (``mi.Float``; 1 for inactive lanes and outside the box)."""
     t0, t1, act = _interval(tm, ray, t_max, active)
     st = _start(tm, ray, t0, t1, _exponential(sampler, act))
-    T = dr.zeros(mi.Float, dr.width(t0)) + 1.0
 
-    def cond(sampler, t, tau, cell, t_next, T, live):
-        return live
-
-    def body(sampler, t, tau, cell, t_next, T, live):
-        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
-        _count(stats, live, 0)
+    def step(sampler, t, cand, absorbed, u_mu, lb, ub, sigma, carry):
+        (T,) = carry
         # Below the lower bound a collision absorbs (T = 0) without a lookup, with probability
         # lb / mu; above it the factor (ub - sigma) / (ub - lb) makes up the rest: the mean
         # factor per tentative collision is 1 - sigma / mu, as in plain ratio tracking.
-        t, tau, cell, t_next, cand, absorbed, u_mu, lb, ub, live = _advance(
-            tm, ray, st, sampler, live, ABSORB_BELOW_LOWER
-        )
-        _count(stats, cand, 1)
-        sigma = tm.sigma_t(ray(t), cand)
         lb = lb if ABSORB_BELOW_LOWER else 0.0
         T = dr.select(absorbed, 0.0, T)
         T = dr.select(cand, T * dr.clip((ub - sigma) / dr.maximum(ub - lb, 1e-30), 0.0, 1.0), T)
@@ -436,17 +445,11 @@ def transmittance(tm: TrackedMedium, ray, t_max, sampler, active, stats=None):
         low = cand & (T < RR_THRESHOLD)
         keep = sampler.next_1d(low) * RR_THRESHOLD < T
         T = dr.select(low, dr.select(keep, RR_THRESHOLD, 0.0), T)
-        live = cand & (T > 0.0)
-        return sampler, t, tau, cell, t_next, T, live
+        return (T,), cand & (T > 0.0)
 
-    out = dr.while_loop(
-        (sampler, st["t"], st["tau"], st["cell"], st["t_next"], T, mi.Bool(act)),
-        cond,
-        body,
-        labels=("sampler", "t", "tau", "cell", "t_next", "T", "live"),
-        label="pm_medium.ratio_tracking",
-    )
-    return out[5]
+    T = dr.zeros(mi.Float, dr.width(t0)) + 1.0
+    _, (T,) = _track(tm, ray, st, sampler, act, (T,), step, "pm_medium.ratio_tracking", ABSORB_BELOW_LOWER, stats=stats)
+    return T
 
 
 def majorant_depth(tm: TrackedMedium, ray, t0, t1, active):
@@ -488,9 +491,9 @@ def march_majorant(tm: TrackedMedium, ray, t0, t1, n, xi, sampler, active, visit
     sum sigma_t(t_k) dt_k estimates the integral of sigma_t without bias (stratified sampling
     with density mu / D).
 
-    ``visit(sampler, k, t, dt, carry, mask)`` (k: the point's index) is called for every lane at
-    its next point at the same loop step (one coherent lookup) and returns the new ``carry`` (a
-    tuple of Dr.Jit arrays).
+    ``visit(sampler, k, t, dt, sigma_t, carry, mask)`` (k: the point's index; sigma_t looked up
+    there) is called for every lane at its next point at the same loop step (one coherent
+    lookup) and returns the new ``carry`` (a tuple of Dr.Jit arrays).
     ``total``: D if the caller has it (``majorant_depth``). Returns ``(carry, D)``.
     """
     if total is None:
@@ -499,25 +502,13 @@ def march_majorant(tm: TrackedMedium, ray, t0, t1, n, xi, sampler, active, visit
     stride = total / mi.Float(n)
     act = mi.Bool(active) & (total > 0.0)
     st = _start(tm, ray, t0, t1, xi * stride)
-    carry = tuple(carry)
 
-    def cond(sampler, k, t, tau, cell, t_next, live, *carry):
-        return live
-
-    def body(sampler, k, t, tau, cell, t_next, live, *carry):
-        st.update(t=t, tau=tau, cell=cell, t_next=t_next)
-        t, tau, cell, t_next, cand, _, _, _, mu, live = _advance(tm, ray, st, sampler, live, False, stride)
-        carry = visit(sampler, k, t, stride / dr.maximum(mu, 1e-30), carry, cand)
+    def step(sampler, t, cand, found, u_mu, lb, mu, sigma, carry):
+        k, *carry = carry
+        carry = visit(sampler, k, t, stride / dr.maximum(mu, 1e-30), sigma, tuple(carry), cand)
         k = dr.select(cand, k + 1, k)
-        live = cand & (k < n)
-        return (sampler, k, t, tau, cell, t_next, live, *carry)
+        return (k, *carry), cand & (k < n)
 
-    w = dr.width(t0)
-    out = dr.while_loop(
-        (sampler, dr.zeros(mi.UInt32, w), st["t"], st["tau"], st["cell"], st["t_next"], act, *carry),
-        cond,
-        body,
-        labels=("sampler", "k", "t", "tau", "cell", "t_next", "live") + tuple(f"carry{i}" for i in range(len(carry))),
-        label="pm_medium.march_majorant",
-    )
-    return tuple(out[7:]), total
+    k = dr.zeros(mi.UInt32, dr.width(t0))
+    _, (_, *carry) = _track(tm, ray, st, sampler, act, (k, *carry), step, "pm_medium.march_majorant", False, stride)
+    return tuple(carry), total
