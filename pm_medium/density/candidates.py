@@ -56,7 +56,7 @@ class CandidateTable:
     """
 
     def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
-        self.neighbors, self.candidates, self.cells = int(neighbors), int(K), len(cells)
+        self.neighbors, self.candidates = int(neighbors), int(K)
         self.grid = grid
         reach = float(grid.search_np[cells].max()) + grid.half_diagonal  # nothing farther matters
         ids, dist = pmap.nearest(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
@@ -79,7 +79,7 @@ class CandidateTable:
         base = r.min(1)
         span = np.where(valid, r - base[:, None], 0).max(1)
         fits = span < SENTINEL
-        cells, ids, cert, valid, r, base = cells[fits], ids[fits], cert[fits], valid[fits], r[fits], base[fits]
+        cells, cert, valid, r, base = cells[fits], cert[fits], valid[fits], r[fits], base[fits]
         self.cells = len(cells)
         self.dropped = int((~fits).sum())
         off = np.where(valid, r - base[:, None], SENTINEL).astype(np.uint16)
