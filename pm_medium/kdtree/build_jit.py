@@ -9,11 +9,14 @@ readable reference; tests check that both build the same tree.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from .build import HeapKDTree, subtree_sizes
+from .traversal import AXIS, HI, LO, POINT, STRIDE
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
 
@@ -42,11 +45,40 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
     Returns the same ``HeapKDTree`` (numpy arrays) as ``build_heap_kdtree``.
     """
     pts = np.ascontiguousarray(points, dtype=np.float32)
+    nodes, perm = build_node_records(pts)
+    rec = np.asarray(nodes).reshape(len(pts), STRIDE)
+    return HeapKDTree(
+        points=rec[:, POINT : POINT + 3].copy(),
+        dim=rec[:, AXIS].astype(np.uint8),
+        lo=rec[:, LO : LO + 3].copy(),
+        hi=rec[:, HI : HI + 3].copy(),
+        perm=np.asarray(perm).astype(np.int64),
+    )
+
+
+def _argsorts(pts):
+    """The three axes' argsorts of (N, 3) points, side by side (numpy's sort releases the GIL)."""
+    cols = [np.ascontiguousarray(pts[:, d]) for d in range(3)]
+    if len(pts) < 1 << 16:
+        return [np.argsort(c).astype(np.uint32) for c in cols]
+    with ThreadPoolExecutor(3) as ex:
+        return list(ex.map(lambda c: np.argsort(c).astype(np.uint32), cols))
+
+
+def build_node_records(points: np.ndarray):
+    """Build the tree of ``points`` ((N, 3) float32, N >= 1) straight into its device layout.
+
+    Returns ``(nodes, perm)``: ``mi.Float`` of N * ``STRIDE`` node records (see ``traversal``)
+    and ``mi.UInt32`` (N,), the input index of each node's particle. Nothing per node goes
+    through the host: the records are assembled by one scatter kernel at the end.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32)
     n = int(pts.shape[0])
     UInt = mi.UInt32
     U64 = dr.uint64_array_t(UInt)
     cols = [mi.Float(np.ascontiguousarray(pts[:, d])) for d in range(3)]
-    order = [UInt(np.argsort(pts[:, d]).astype(np.uint32)) for d in range(3)]
+    order = [UInt(o) for o in _argsorts(pts)]
+    cols0 = cols  # by input index (relabelling renames particles in cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     side = dr.zeros(UInt, n)  # per particle
@@ -136,7 +168,12 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
         start_np = np.where(nxt % 2 == 0, mid_np[parent_local] + 1, start_np[parent_local])
         base = 2 * base + 1
 
-    perm = np.asarray(dr.gather(UInt, ids, order[0])).astype(np.int64)[median_pos]
-    lo = np.stack([np.asarray(v) for v in lo], 1)
-    hi = np.stack([np.asarray(v) for v in hi], 1)
-    return HeapKDTree(points=pts[perm], dim=np.asarray(dim).astype(np.uint8), lo=lo, hi=hi, perm=perm)
+    perm = dr.gather(UInt, dr.gather(UInt, ids, order[0]), UInt(median_pos.astype(np.uint32)))
+    # The records, (x, y, z, axis, lo xyz, hi xyz) per node, in one fused scatter kernel.
+    nodes = dr.empty(mi.Float, n * STRIDE)
+    at = dr.arange(UInt, n) * STRIDE
+    fields = [dr.gather(mi.Float, c, perm) for c in cols0] + [mi.Float(dim)] + lo + hi
+    for off, v in zip([POINT, POINT + 1, POINT + 2, AXIS, LO, LO + 1, LO + 2, HI, HI + 1, HI + 2], fields):
+        dr.scatter(nodes, v, at + off)
+    dr.eval(nodes, perm)
+    return nodes, perm

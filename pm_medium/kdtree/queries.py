@@ -19,7 +19,7 @@ import numpy as np
 from .._env import require_variant
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
-from .build_jit import build_heap_kdtree_jit
+from .build_jit import build_node_records
 from .traversal import AXIS, HI, LO, POINT, STRIDE, insert_sorted, walk
 
 TINY = 1.1754944e-38  # smallest normal float32: a squared radius never rounds to 0
@@ -61,24 +61,19 @@ class ParticleMap:
         require_variant()
         pts = validate_positions(positions, source=source)
         t0 = time.perf_counter()
-        tree = build_heap_kdtree_jit(pts)
+        self._nodes, perm = build_node_records(pts)
         self.n = int(pts.shape[0])
-        # One 40-byte record per node, (x, y, z, axis, lo xyz, hi xyz): a visit touches one cache
-        # line instead of ten arrays, which decides speed once the tree outgrows the caches.
-        rec = np.empty((self.n, STRIDE), np.float32)
-        rec[:, POINT : POINT + 3] = tree.points
-        rec[:, AXIS] = tree.dim
-        rec[:, LO : LO + 3] = tree.lo
-        rec[:, HI : HI + 3] = tree.hi
-        self._nodes = mi.Float(rec.ravel())
         self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
-        dr.eval(self._nodes)
         self.build_seconds = time.perf_counter() - t0
-        lo, hi = tree.lo[0], tree.hi[0]
+        rec = self._records_np()
+        lo, hi = rec[0, LO : LO + 3], rec[0, HI : HI + 3]  # the root's box: all particles
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
-        self.perm = tree.perm  # input index of each node's particle (host, for tools and tests)
-        self.tree = tree  # host copy (numpy), for building per-cell start nodes
+        self.perm = np.asarray(perm).astype(np.int64)  # input index of each node's particle (host)
+
+    def _records_np(self) -> np.ndarray:
+        """(N, STRIDE) float32 numpy view of the node records (a copy on CUDA)."""
+        return np.asarray(self._nodes).reshape(self.n, STRIDE)
 
     @property
     def nbytes(self) -> int:
@@ -87,7 +82,7 @@ class ParticleMap:
 
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
-        return np.asarray(self._nodes).reshape(self.n, STRIDE)[:, POINT : POINT + 3].copy()
+        return self._records_np()[:, POINT : POINT + 3].copy()
 
     def spacing(self) -> float:
         """Mean particle spacing: the median distance from a particle to its nearest other one
@@ -116,21 +111,28 @@ class ParticleMap:
         Descends while a box lies strictly on one side of a node's split plane: the node's own
         particle (on the plane) and all of the other side are then outside the box. A kNN
         bounded by a ball inside such a box can start its walk there. Returns (M,) uint32.
+        Boxes are rounded outwards to float32 (never losing a particle on their faces).
         """
-        t = self.tree
-        node = np.zeros(len(lo), np.int64)
-        live = np.ones(len(lo), bool)
-        while live.any():  # one pass per tree level, vectorised over boxes
-            i = node[live]
-            d = t.dim[i].astype(np.int64)
-            split = t.points[i, d]
-            go_l = hi[live, d] < split
-            go_r = lo[live, d] > split
-            child = 2 * i + 1 + go_r
-            move = (go_l | go_r) & (child < self.n)
-            node[np.nonzero(live)[0][move]] = child[move]
-            live[np.nonzero(live)[0][~move]] = False
-        return node.astype(np.uint32)
+        lo = np.nextafter(np.asarray(lo, np.float32), np.float32(-np.inf))
+        hi = np.nextafter(np.asarray(hi, np.float32), np.float32(np.inf))
+        lo, hi = as_point3f(lo), as_point3f(hi)
+        zero = dr.zeros(mi.UInt32, dr.width(lo))
+        nodes, n = self._nodes, self._n
+
+        def body(node, live):  # one tree level per step, every box at once
+            axis = mi.UInt32(dr.gather(mi.Float, nodes, node * STRIDE + AXIS, live))
+            split = dr.gather(mi.Float, nodes, node * STRIDE + POINT + axis, live)
+            b_lo = dr.select(axis == 0, lo.x, dr.select(axis == 1, lo.y, lo.z))
+            b_hi = dr.select(axis == 0, hi.x, dr.select(axis == 1, hi.y, hi.z))
+            go_l, go_r = b_hi < split, b_lo > split
+            child = 2 * node + 1 + mi.UInt32(go_r)
+            move = live & (go_l | go_r) & (child < n)
+            return dr.select(move, child, node), move
+
+        node, _ = dr.while_loop(
+            state=(zero, zero == 0), cond=lambda node, live: live, body=body, label="pm_medium.start_nodes"
+        )
+        return np.asarray(node).astype(np.uint32)
 
     def knn(self, points, k: int, max_radius: float = math.inf, active=True, start=None):
         """Distances to the nearest and the k-th nearest particle of each query point.
