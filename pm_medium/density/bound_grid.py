@@ -133,7 +133,9 @@ class BoundGrid:
         upper = (density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1) * UP).astype(np.float32)
         search = np.minimum(self.radius, (dk_hi + h) * RADIUS_MARGIN)
         # Cells where even the bound is negligible get radius 0: no search at all.
-        search = np.where(upper <= self.eps * (1.0 + 1e-6), 0.0, search).astype(np.float32)
+        # Cells with no particle within R + h of the centre have U = eps * UP exactly (see
+        # __init__): no particle lies within R of any point there, so they search nothing too.
+        search = np.where(upper <= self.eps * UP * (1.0 + 1e-6), 0.0, search).astype(np.float32)
         return upper, search
 
     @property
