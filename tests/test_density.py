@@ -152,8 +152,43 @@ def test_candidates_default_and_memory(gas):
     d = medium(gas).density
     # 16-bit offsets per candidate; this gas's cells all fit (none left without a table).
     assert d.candidates == 48 and d.table_bytes >= d.table_cells * 48 * 2 and d.table.dropped == 0
-    assert medium(gas, neighbors=50).density.candidates == 50  # at least neighbors
+    assert medium(gas, neighbors=50, candidates=50).density.candidates == 50  # at least neighbors
     assert medium(gas, neighbors=64).density.candidates == 0  # tables hold at most 63
+
+
+def certified_rate(density, rng, m=20000):
+    """Share of uniform lookups in cells with a table that the tables certify (their own verdict)."""
+    cells = np.nonzero(density.table.slot_np != 0xFFFFFFFF)[0]
+    cells = cells[rng.integers(0, len(cells), m)]
+    pts = density.grid.centres(cells) + (rng.random((m, 3)) - 0.5) * 0.999 * density.grid.cell
+    q = P3(pts.astype(np.float32))
+    idx, inside = density.grid.cell_index(q)
+    radius = density.grid.search_radius(idx)
+    has = inside & (radius > 0)
+    ok = np.asarray(density.table.knn(q, idx, radius, has)[0])
+    return ok.sum() / max(1, np.asarray(has).sum())
+
+
+@pytest.mark.parametrize(
+    "neighbors, n, res, built", [(8, 1500, None, True), (50, 1500, None, False), (8, 30000, 12, False)]
+)
+def test_default_tables_only_where_they_certify(neighbors, n, res, built):
+    """The default builds tables only where a sample says they certify >= TABLE_MIN_SHARE of
+    lookups. Checked against the tables' own verdicts on 20000 fresh uniform lookups, with the
+    tables forced (an explicit ``candidates``): the rule must agree with what they would do.
+    Cases: the test gas (measured 0.96-0.99 certified), K = k (the certificate needs K > k), and
+    30000 particles in 12 coarse cells (dense gas in coarse cells)."""
+    from pm_medium.density.candidates import TABLE_MIN_SHARE
+
+    world = blobs(1234, n)
+    extra = {} if res is None else {"majorant_resolution": res}
+    default = medium(world, neighbors=neighbors, **extra).density
+    forced = medium(world, neighbors=neighbors, candidates=max(48, neighbors), **extra).density
+    rate = certified_rate(forced, np.random.default_rng(5))
+    assert (default.table is not None) == built
+    # The sample (2048 cells x 8 points) and this measurement differ by noise; a margin of 0.1
+    # keeps the verdict away from the threshold in both directions.
+    assert rate >= TABLE_MIN_SHARE + 0.1 if built else rate <= TABLE_MIN_SHARE - 0.1, rate
 
 
 # -- 3. majorant and thinning ----------------------------------------------------------------------

@@ -24,6 +24,7 @@ from .bound_grid import BoundGrid
 CANDIDATES = 48  # default particles stored per cell (0: no tables)
 MAX_CANDIDATES = 63  # the build asks the tree for K + 1 <= 64 neighbours
 TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
+TABLE_MIN_SHARE = 0.8  # no tables when a sample says they would certify fewer lookups than this
 STEP = 4  # candidates tested per loop step (their indices read as one packet)
 _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
 SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
@@ -40,11 +41,39 @@ def default_candidates(neighbors: int) -> int:
     return k if k <= MAX_CANDIDATES else 0
 
 
+def certified_share(
+    pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 2048, points: int = 8
+):
+    """Share of lookups in ``cells`` that tables of K would certify, estimated on a sample.
+
+    Up to ``samples`` of the cells (evenly spaced in index order) get their table's certificate
+    D (the centre's (K+1)-th neighbour distance) and ``points`` fixed pseudo-random lookups each
+    (seeded: a rebuild of the same particles decides the same way); a lookup at x, r = |x - c|,
+    is certified when its k-th neighbour (within the cell's search radius) is closer than D - r,
+    as in ``CandidateTable.knn``. Returns a float in [0, 1].
+    """
+    pick = np.asarray(cells)[np.unique(np.linspace(0, len(cells) - 1, min(samples, len(cells))).astype(np.int64))]
+    search = grid.search_np[pick].astype(np.float64)
+    reach = float(search.max()) + grid.half_diagonal
+    centres = grid.centres(pick).astype(np.float64)
+    _, dist = pmap.nearest(centres, min(K + 1, pmap.n), max_radius=reach)
+    cert = dist[:, K].astype(np.float64) if K < pmap.n else np.full(len(pick), np.inf)
+    cert = np.where(np.isfinite(cert), cert, reach)
+    offsets = (np.random.default_rng(0).random((len(pick), points, 3)) - 0.5) * grid.cell
+    x = (centres[:, None, :] + offsets).reshape(-1, 3)
+    radius = np.repeat(search, points)
+    _, dk = pmap.knn(x, neighbors, max_radius=mi.Float(radius.astype(np.float32)))
+    dk = np.minimum(np.asarray(dk, np.float64), radius)
+    r = np.linalg.norm(offsets, axis=2).reshape(-1)
+    return float(np.mean(dk < np.repeat(cert, points) - r))
+
+
 class CandidateTable:
     """The K nearest particles of the centres of a bound grid's busy cells, with certificates.
 
-    Build with ``CandidateTable.build`` (None when no cell needs a table). Only cells that hold
-    most of the searches get one: a bound of at least ``TABLE_MIN_Q`` of the grid's maximum.
+    Build with ``CandidateTable.build`` (None when no cell needs a table, or when tables would
+    not pay: ``certified_share`` below ``TABLE_MIN_SHARE``). Only cells that hold most of the
+    searches get one: a bound of at least ``TABLE_MIN_Q`` of the grid's maximum.
 
     Attributes:
         candidates: K, particles per table.
@@ -118,14 +147,24 @@ class CandidateTable:
         return slot
 
     @classmethod
-    def build(cls, pmap: ParticleMap, grid: BoundGrid, neighbors: int, candidates: int):
+    def build(cls, pmap: ParticleMap, grid: BoundGrid, neighbors: int, candidates: int, check_share: bool = True):
         """The tables of ``grid``'s busy cells with ``candidates`` particles each, or None when
-        ``candidates`` (capped at the particle count) is below ``neighbors`` or no cell is busy."""
+        ``candidates`` (capped at the particle count) is below ``neighbors``, no cell is busy, or
+        (``check_share``) a sample of lookups says tables would certify fewer than
+        ``TABLE_MIN_SHARE`` of them."""
         K = min(int(candidates), pmap.n)
         if K < neighbors or grid.max_bound <= 0.0:
             return None
         cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
-        return cls(pmap, grid, neighbors, K, cells) if len(cells) else None
+        if not len(cells):
+            return None
+        # Dense gas in coarse cells (1M plume particles in 128 cells: tables certified 58% of a
+        # sample's lookups, against 96-99% on the benchmark scenes) makes most lookups read a
+        # table and then walk the tree: slower than no table (2.24 s against 2.04 s), and the
+        # build is most of a rebuild. So tables are built only where a sample says they pay.
+        if check_share and certified_share(pmap, grid, neighbors, K, cells) < TABLE_MIN_SHARE:
+            return None
+        return cls(pmap, grid, neighbors, K, cells)
 
     def knn(self, p, idx, radius, active):
         """kNN of world points ``p`` from their cell's table: (certified, d_nearest, d_kth).

@@ -49,7 +49,8 @@ class ParticleDensity:
             searches the ball of radius R from the root), ``naive`` (an unbounded kNN per lookup).
             The reference modes give the same density (``naive`` without the eps cut-off).
         candidates: K, particles kept per busy grid cell for table lookups (0: tree only; else
-            neighbors..63; None: ``default_candidates``). Only with ``search="grid"``.
+            neighbors..63; None: ``default_candidates``, built only where ``certified_share`` says
+            tables pay). Only with ``search="grid"``.
 
     Attributes:
         grid: the ``BoundGrid`` (always built: it gives the majorant).
@@ -75,6 +76,7 @@ class ParticleDensity:
         self.neighbors = pmap.check_k(neighbors)
         self.k2, self.w1, self.eps = float(k2), float(w1), float(eps)
         self.search = search
+        auto = candidates is None  # the default: tables only where they pay
         if candidates is None:
             candidates = default_candidates(self.neighbors)
         if (
@@ -88,7 +90,7 @@ class ParticleDensity:
             )
         self.grid = BoundGrid(pmap, self.neighbors, self.k2, self.w1, resolution, self.eps)
         self.table = (
-            CandidateTable.build(pmap, self.grid, self.neighbors, candidates)
+            CandidateTable.build(pmap, self.grid, self.neighbors, candidates, check_share=auto)
             if search == "grid" and candidates
             else None
         )

@@ -16,7 +16,6 @@ from ..density import (
     EPS,
     MAX_CANDIDATES,
     ParticleDensity,
-    default_candidates,
 )
 from ..equations import negligible_radius
 from ..geometry import opaque3, ray_box
@@ -82,7 +81,8 @@ Particle map medium (:monosp:`particlemap`)
    - |int|
    - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
      memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
-     (Default: 48, at least ``neighbors``).
+     (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
+     would certify fewer than 80% of them: dense gas in coarse cells, where they cost time).
 
  * - lookup
    - |string|
@@ -204,8 +204,9 @@ def read_parameters(props) -> dict:
     out["resolution"] = res = prm.integer("majorant_resolution", None)
     if res is not None and (res < 1 or res > 512):
         prm.fail("majorant_resolution", res, "must be in [1, 512]")
-    out["candidates"] = cand = prm.integer("candidates", default_candidates(nb))
-    if not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
+    # None: the default size, built only where a sample of lookups says tables pay
+    out["candidates"] = cand = prm.integer("candidates", None)
+    if cand is not None and not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
         prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
     out["to_world"] = props["to_world"] if "to_world" in prm else None
     out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
