@@ -31,9 +31,14 @@ recompiles shows there).
    the ratio of the two wall times. One untimed in-process frame first fills Dr.Jit's kernel
    cache on disk, which both runs then read.
 
+4. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
+   case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
+   upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
+   (``--tree-sizes``), best of 3, competitors rotated.
+
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
-targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, and the
-rebuild at 1M under 1 s.
+targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
+rebuild at 1M under 1 s, and the tree build within 1.5x of pykdtree's.
 
 Usage::
 
@@ -63,6 +68,7 @@ K2, SCALE, ALBEDO = 60.0, 12.0, 0.9
 ENV, SUN_DIR, SUN = [0.1, 0.12, 0.16], [-0.6, -1.0, -0.4], [3.0, 2.9, 2.7]
 TARGET_REBUILD_SHARE = 0.05
 TARGET_REBUILD_1M = 1.0
+TARGET_TREE_VS_PYKDTREE = 1.5
 
 
 # -- the gas ---------------------------------------------------------------------------------
@@ -97,6 +103,12 @@ def plume(n: int, seed: int = 0):
     them after a lifetime (so no pre-roll is needed), with uniform ages."""
     from pm_medium.dynamics import Simulation
 
+    pos, age = plume_positions(n, seed)
+    return Simulation(plume_settings(n, seed), initial=pos, initial_ages=age)
+
+
+def plume_positions(n: int, seed: int = 0):
+    """(positions (n, 3) float64, ages (n,)) of the plume as ``plume`` starts it."""
     rng = np.random.default_rng(seed + 1)
     age = rng.uniform(0.0, LIFETIME, n)
     r = 0.12 * np.sqrt(rng.uniform(0, 1, n)) + 0.09 * np.sqrt(age)
@@ -104,8 +116,7 @@ def plume(n: int, seed: int = 0):
     pos = np.stack([0.12 * age + r * np.cos(phi), 0.05 + 0.55 * age, r * np.sin(phi)], axis=1)
     pos += 0.02 * rng.standard_normal((n, 3))
     lo, hi = np.array(BOUNDS[0]) + 1e-3, np.array(BOUNDS[1]) - 1e-3
-    pos = np.clip(pos, lo, hi)
-    return Simulation(plume_settings(n, seed), initial=pos, initial_ages=age)
+    return np.clip(pos, lo, hi), age
 
 
 # -- scenes ----------------------------------------------------------------------------------
@@ -298,6 +309,12 @@ def bench_case(name, n, res, spp, args, integrator):
             f"({row['compile_pm']:.2f}), grid {row['misses_grid']} ({row['compile_grid']:.2f})",
             flush=True,
         )
+    parts = rebuild_parts(pos)
+    print(
+        "  rebuild parts (standalone, best of 3): "
+        + ", ".join(f"{k} {v:.3f} s" if k != "table cells" else f"{k} {v}" for k, v in parts.items()),
+        flush=True,
+    )
     timed = rows[1:]
     med = {
         k: statistics.median(r[k] for r in timed)
@@ -327,10 +344,72 @@ def bench_case(name, n, res, spp, args, integrator):
         "init_seconds": t_init,
         "frames": rows,
         "median": med,
+        "rebuild_parts": parts,
         "rebuild_share": med["rebuild"] / med["pm_total"],
         "grid_over_pm": med["grid_total"] / med["pm_total"],
         "timed_kernel_misses": {"pm": sum(r["misses_pm"] for r in timed), "grid": sum(r["misses_grid"] for r in timed)},
     }
+
+
+def rebuild_parts(positions, repeats: int = 3) -> dict:
+    """Seconds (best of ``repeats``) of the rebuild's parts, built standalone from ``positions``
+    as the medium builds them: the kd-tree (with upload), the bound grid, the candidate tables
+    (including the sample that decides whether to build them) and their count."""
+    import drjit as dr
+
+    from pm_medium.density import BoundGrid, CandidateTable, default_candidates
+    from pm_medium.kdtree import ParticleMap
+
+    pmap = ParticleMap(positions)
+    grid = BoundGrid(pmap, 8, K2, 0.5)
+
+    def timed(f):
+        def run():
+            out = f()
+            dr.sync_thread()
+            return out
+
+        return run
+
+    best, res = harness.best_of(
+        {
+            "tree": timed(lambda: ParticleMap(positions)),
+            "bound grid": timed(lambda: BoundGrid(pmap, 8, K2, 0.5)),
+            "tables": timed(lambda: CandidateTable.build(pmap, grid, 8, default_candidates(8))),
+        },
+        repeats,
+    )
+    table = res["tables"]
+    return best | {"table cells": table.cells if table else 0}
+
+
+def bench_tree(sizes, repeats: int) -> list:
+    """The kd-tree build (ours: ``ParticleMap``, build and upload) against pykdtree and scipy's
+    cKDTree on the plume's particles, best of ``repeats``, competitors rotated."""
+    from scipy.spatial import cKDTree
+
+    from pm_medium.kdtree import ParticleMap
+
+    try:
+        from pykdtree.kdtree import KDTree
+    except ImportError:  # the bench extra: pip install -e .[bench]
+        KDTree = None
+    out = []
+    for n in sizes:
+        pos = plume_positions(n)[0].astype(np.float32)
+        fns = {"ours": lambda p=pos: ParticleMap(p), "cKDTree": lambda p=pos: cKDTree(p)}
+        if KDTree is not None:
+            fns["pykdtree"] = lambda p=pos: KDTree(p)
+        best, _ = harness.best_of(fns, repeats)
+        row = {"particles": n, "seconds": best}
+        row |= {f"ours_over_{k}": best["ours"] / best[k] for k in best if k != "ours"}
+        print(
+            f"  tree build, {n:,} particles: ours {best['ours']:.3f} s, "
+            + ", ".join(f"{k} {best[k]:.3f} s (ours {best['ours'] / best[k]:.2f}x)" for k in best if k != "ours"),
+            flush=True,
+        )
+        out.append(row)
+    return out
 
 
 # -- Dask ------------------------------------------------------------------------------------
@@ -424,8 +503,20 @@ def _exr(folder: Path, f: int):
 # -- report ----------------------------------------------------------------------------------
 
 
-def targets(cases):
+def targets(cases, trees=()):
     out = []
+    for t in trees:
+        if "ours_over_pykdtree" in t:
+            r = t["ours_over_pykdtree"]
+            out.append(
+                harness.target(
+                    "tree build within 1.5x of pykdtree's",
+                    r <= TARGET_TREE_VS_PYKDTREE,
+                    f"{r:.2f}x ({t['seconds']['ours']:.3f} s against {t['seconds']['pykdtree']:.3f} s)",
+                    scene=f"{t['particles']:,} particles",
+                    value=r,
+                )
+            )
     for c in cases:
         share = c["rebuild_share"]
         out.append(
@@ -447,7 +538,7 @@ def targets(cases):
     return out
 
 
-def summary(cases, dask):
+def summary(cases, dask, trees=()):
     cols = [
         ("case", -6),
         ("particles", 9),
@@ -486,6 +577,17 @@ def summary(cases, dask):
     text = harness.table(cols, rows) + (
         "\n(seconds, median per timed frame; the grid's frame includes the step and the map build it voxelises from)"
     )
+    for c in cases:
+        p = c["rebuild_parts"]
+        text += (
+            f"\n[{c['case']}] rebuild parts, standalone best of 3: tree {p['tree']:.3f} s, bound grid "
+            f"{p['bound grid']:.3f} s, tables {p['tables']:.3f} s ({p['table cells']} cells with a table)"
+        )
+    for t in trees:
+        sec = t["seconds"]
+        text += f"\ntree build, {t['particles']:,} particles: ours {sec['ours']:.3f} s" + "".join(
+            f", {k} {sec[k]:.3f} s (ours {sec['ours'] / sec[k]:.2f}x)" for k in sec if k != "ours"
+        )
     if dask:
         text += (
             f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
@@ -496,9 +598,9 @@ def summary(cases, dask):
     return text
 
 
-def plot(cases, dask, info, path: Path):
+def plot(cases, dask, info, path: Path, trees=()):
     plt = harness.pyplot()
-    panels = len(cases) + (1 if dask else 0)
+    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
     colours = {
         "step": "#999999",
@@ -545,6 +647,17 @@ def plot(cases, dask, info, path: Path):
         ax.set_xticks([0, 1], ["one process", "2 Dask workers"])
         ax.set_ylabel("seconds per frame (wall)")
         ax.set_title(f"pm-animate, {dask['particles']:,} particles: {dask['speedup']:.2f}x", fontsize=9)
+    if trees:
+        ax = axes[0][len(cases) + (1 if dask else 0)]
+        names = list(trees[0]["seconds"])
+        tones = {"ours": "#1f77b4", "pykdtree": "#ff7f0e", "cKDTree": "#7f7f7f"}
+        series = [(k, [t["seconds"][k] for t in trees], tones.get(k)) for k in names]
+        harness.grouped_bars(ax, series, 0.8 / len(names), fmt="{:.2f}")
+        ax.set_xticks(range(len(trees)), [f"{t['particles']:,}" for t in trees])
+        ax.set_yscale("log")
+        ax.set_ylabel("tree build seconds (best of 3)")
+        ax.set_title("kd-tree build, the plume's particles", fontsize=9)
+        ax.legend(fontsize=7)
     fig.suptitle(
         "Per frame: particle map rebuilt vs gridvolume re-voxelised; Dask\n" + harness.describe(info, chart=True),
         fontsize=9,
@@ -568,6 +681,9 @@ def main(argv=None):
     ap.add_argument("--integrator", default="volpath", help="volpath or pmvolpath (both media)")
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
+    ap.add_argument(
+        "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 1M 10M)"
+    )
     ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
     ap.add_argument("--dask-frames", type=int, default=None, help="default 8 (quick 4)")
     ap.add_argument("--dask-res", type=int, default=None, help="default 128 (quick 32)")
@@ -594,9 +710,11 @@ def main(argv=None):
     }
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
+    print("\n[tree build] the plume's particles", flush=True)
+    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [1_000_000, 10_000_000]), 3)
     dask = None if args.no_dask else bench_dask(args)
-    tg = targets(cases)
-    print("\n" + summary(cases, dask))
+    tg = targets(cases, trees)
+    print("\n" + summary(cases, dask, trees))
     harness.print_targets(tg)
     out_json, out_png = args.out / "bench_animate.json", args.out / "bench_animate.png"
     harness.write_json(
@@ -609,11 +727,12 @@ def main(argv=None):
             "settings": vars(args) | {"out": str(args.out)},
             "dynamics": plume_settings(0),
             "cases": cases,
+            "tree_build": trees,
             "dask": dask,
             "targets": tg,
         },
     )
-    plot(cases, dask, info, out_png)
+    plot(cases, dask, info, out_png, trees)
     harness.finish(
         time.perf_counter() - t_run, [out_json, out_png], [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]]
     )
