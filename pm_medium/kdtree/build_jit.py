@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .build import HeapKDTree, subtree_sizes
+from .build import HeapKDTree
 from .traversal import AXIS, HI, LO, POINT, STRIDE
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
@@ -58,11 +58,14 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
 
 def _argsorts(pts):
     """The three axes' argsorts of (N, 3) points, side by side (numpy's sort releases the GIL)."""
-    cols = [np.ascontiguousarray(pts[:, d]) for d in range(3)]
+
+    def one(d):
+        return np.argsort(np.ascontiguousarray(pts[:, d])).astype(np.uint32)
+
     if len(pts) < 1 << 16:
-        return [np.argsort(c).astype(np.uint32) for c in cols]
+        return [one(d) for d in range(3)]
     with ThreadPoolExecutor(3) as ex:
-        return list(ex.map(lambda c: np.argsort(c).astype(np.uint32), cols))
+        return list(ex.map(one, range(3)))
 
 
 def build_node_records(points: np.ndarray):
@@ -76,7 +79,11 @@ def build_node_records(points: np.ndarray):
     n = int(pts.shape[0])
     UInt = mi.UInt32
     U64 = dr.uint64_array_t(UInt)
-    cols = [mi.Float(np.ascontiguousarray(pts[:, d])) for d in range(3)]
+    # One upload, split into columns on the device (host column copies cost more at 10M).
+    flat = mi.Float(pts.ravel())
+    cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
+    dr.eval(cols)
+    del flat
     order = [UInt(o) for o in _argsorts(pts)]
     cols0 = cols  # by input index (relabelling renames particles in cols)
     pos = dr.arange(UInt, n)
@@ -84,27 +91,38 @@ def build_node_records(points: np.ndarray):
     side = dr.zeros(UInt, n)  # per particle
     placed = dr.zeros(mi.Bool, n)  # per position
 
-    # Per-node results stay on the device until the end: reading them back level by level made
-    # the host wait for every level's kernels (half the build time at 1M particles).
+    # Per-node results stay on the device until the end, and so does the per-level bookkeeping
+    # (node ranges, subtree sizes, range starts): host arrays of a level's nodes made the host
+    # wait for the device and compete with it for the cores (a third of the build at 10M).
     dim = dr.zeros(UInt, n)
     lo = [dr.zeros(mi.Float, n) for _ in range(3)]
     hi = [dr.zeros(mi.Float, n) for _ in range(3)]
-    median_pos = np.empty(n, np.int64)
+    median_pos = dr.zeros(UInt, n)
+    depth = n.bit_length() - 1  # levels 0..depth; all but the last are full
 
+    def sizes(i, d):
+        """Subtree sizes of heap nodes ``i`` (UInt32) at depth ``d``: full levels below, plus
+        their share of the last level, which fills from the left."""
+        w = dr.opaque(UInt, 1 << (depth - d))
+        first = (i + 1) * w - 1  # the subtree's first slot on the last level
+        return w - 1 + dr.select(first < n_o, dr.minimum(n_o - first, w), 0)
+
+    n_o = dr.opaque(UInt, n)
     ids = dr.arange(UInt, n)  # input index of each particle label
-    start_np = np.zeros(1, np.int64)
+    start = dr.zeros(UInt, 1)
     base = 0
     level = 0
     while base < n:
         if level % 3 == 2:  # relabel particles by in-order position: see _relabel
             order, cols, side, ids = _relabel(order, cols, side, ids, pos)
+        count = min(2 * base + 1, n) - base
+        base_o = dr.opaque(UInt, base)
+        node_ids = dr.arange(UInt, count) + base_o
+        size = sizes(node_ids, level)
+        left = sizes(2 * node_ids + 1, level + 1) if level < depth else dr.zeros(UInt, count)
+        mid = start + left
+        last = start + size - 1
         level += 1
-        nodes = np.arange(base, min(2 * base + 1, n))
-        size = subtree_sizes(nodes, n)
-        left = subtree_sizes(2 * nodes + 1, n)
-        mid_np = start_np + left
-        start, last = UInt(start_np.astype(np.uint32)), UInt((start_np + size - 1).astype(np.uint32))
-        node_ids = UInt(nodes.astype(np.uint32))
         # Subtree bounds: first and last of each range in the d-order.
         lo_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)) for d in range(3)]
         hi_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)) for d in range(3)]
@@ -117,12 +135,10 @@ def build_node_records(points: np.ndarray):
             dr.scatter(lo[d], lo_l[d], node_ids)
             dr.scatter(hi[d], hi_l[d], node_ids)
         dr.scatter(dim, split, node_ids)
-        dr.eval(lo, hi, dim, split)
-        median_pos[nodes] = mid_np
+        dr.scatter(median_pos, mid, node_ids)
+        dr.eval(lo, hi, dim, split, median_pos, mid)
         if 2 * base + 1 >= n:
             break
-        mid = UInt(mid_np.astype(np.uint32))
-        base_o = dr.opaque(UInt, base)
 
         # Side of each active particle, read in the order of its node's split axis.
         act = ~placed
@@ -151,7 +167,7 @@ def build_node_records(points: np.ndarray):
             cr = UInt(c >> 32) - UInt(c0 >> 32)
             new = dr.select(is_l, s0 + cl, dr.select(is_r, m_p + 1 + cr, m_p))
             new = dr.select(act, new, pos)
-            reordered = dr.zeros(UInt, n)
+            reordered = dr.empty(UInt, n)  # new is a permutation: every entry is written
             dr.scatter(reordered, order[d], new)
             order[d] = reordered
             dr.eval(order[d])
@@ -163,12 +179,16 @@ def build_node_records(points: np.ndarray):
         placed = placed | now
         dr.scatter(side, _PLACED, dr.gather(UInt, order[0], pos), now)
         dr.eval(node_of_pos, placed, side)
-        nxt = np.arange(2 * base + 1, min(4 * base + 3, n))
-        parent_local = (nxt - 1) // 2 - base
-        start_np = np.where(nxt % 2 == 0, mid_np[parent_local] + 1, start_np[parent_local])
+        # The next level's range starts: a left child's is its parent's, a right child's
+        # follows its parent's median.
+        nxt = dr.arange(UInt, min(4 * base + 3, n) - (2 * base + 1)) + dr.opaque(UInt, 2 * base + 1)
+        parent_local = (nxt - 1) // 2 - base_o
+        right = (nxt & 1) == 0
+        start = dr.select(right, dr.gather(UInt, mid, parent_local) + 1, dr.gather(UInt, start, parent_local))
+        dr.eval(start)
         base = 2 * base + 1
 
-    perm = dr.gather(UInt, dr.gather(UInt, ids, order[0]), UInt(median_pos.astype(np.uint32)))
+    perm = dr.gather(UInt, dr.gather(UInt, ids, order[0]), median_pos)
     # The records, (x, y, z, axis, lo xyz, hi xyz) per node, in one fused scatter kernel.
     nodes = dr.empty(mi.Float, n * STRIDE)
     at = dr.arange(UInt, n) * STRIDE

@@ -69,7 +69,7 @@ class ParticleMap:
         lo, hi = rec[0, LO : LO + 3], rec[0, HI : HI + 3]  # the root's box: all particles
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
-        self.perm = np.asarray(perm).astype(np.int64)  # input index of each node's particle (host)
+        self.perm = np.array(perm, dtype=np.uint32)  # input index of each node's particle (host)
 
     def _records_np(self) -> np.ndarray:
         """(N, STRIDE) float32 numpy view of the node records (a copy on CUDA)."""
