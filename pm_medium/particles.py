@@ -75,8 +75,12 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     if n == 0:
         raise ValueError(f"{source}: contains zero particles (shape {arr.shape}); at least one is needed")
 
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
+    # One float64 sum finds any NaN or Inf (they propagate) without a temporary per value; it
+    # cannot overflow from float32 data. Only when it is not finite do we look row by row.
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: NaN, as wanted
+        total = arr.sum(dtype=np.float64)
+    bad = ~np.isfinite(arr).all(axis=1) if not np.isfinite(total) else None
+    if bad is not None and bad.any():
         first = int(np.argmax(bad))
         raise ValueError(
             f"{source}: {int(bad.sum())} of {n} rows contain NaN or Inf; the first is "
@@ -86,8 +90,10 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     with np.errstate(over="ignore"):  # overflow is detected below, with a better message
         out = np.array(arr, dtype=np.float32, order="C", copy=True)
     # Input was all finite, so any inf now is a float64 (or wider) value beyond float32's range.
-    over = np.isinf(out).any(axis=1)
-    if over.any():
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = out.sum(dtype=np.float64)
+    over = np.isinf(out).any(axis=1) if not np.isfinite(total) else None
+    if over is not None and over.any():
         first = int(np.argmax(over))
         raise ValueError(
             f"{source}: {int(over.sum())} of {n} rows hold values too large for float32 "
