@@ -20,7 +20,7 @@ from .._env import require_variant
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
 from .build_jit import build_node_records
-from .traversal import AXIS, HI, LO, POINT, STRIDE, insert_sorted, walk
+from .traversal import AXIS, HI, LO, POINT, STRIDE, distance_key, insert_keys, insert_sorted, key_distance, walk
 
 TINY = 1.1754944e-38  # smallest normal float32: a squared radius never rounds to 0
 NONE = 0xFFFFFFFF  # "no particle" index
@@ -199,19 +199,21 @@ class ParticleMap:
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         idx = np.empty((len(pts), k), np.uint32)
         dist = np.empty((len(pts), k), np.float32)
-        for a in range(0, len(pts), chunk):  # bounded memory: 2k state variables per lane
+        for a in range(0, len(pts), chunk):  # bounded memory: k state variables per lane
             q = as_point3f(pts[a : a + chunk])
-            (best, r2max), ids = self._walk(q, k, float(max_radius), True, None, with_index=True)
-            found = [b < r2max for b in best]
-            d = [dr.select(f, dr.sqrt(b), dr.inf) for f, b in zip(found, best)]
-            i = [dr.select(f, j, NONE) for f, j in zip(found, ids)]
-            dr.eval(d, i)
-            dist[a : a + chunk] = np.stack([np.asarray(x) for x in d], 1)
-            idx[a : a + chunk] = np.stack([np.asarray(x) for x in i], 1)
+            (keys, _), _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
+            dr.eval(keys)
+            keys = np.stack([np.asarray(x) for x in keys], 1)
+            ids = (keys & 0xFFFFFFFF).astype(np.uint32)
+            d2 = (keys >> 32).astype(np.uint32).view(np.float32)
+            idx[a : a + chunk] = ids
+            dist[a : a + chunk] = np.where(ids != NONE, np.sqrt(d2), np.float32(np.inf))
         return idx, dist
 
     def _walk(self, q, k, max_radius, active, start, with_index):
-        """The kNN walk: ((best squared distances ascending, r2max), node indices or None)."""
+        """The kNN walk: (best squared distances ascending, r2max), None; or, ``with_index``,
+        (best keys ascending, r2max), None, a key being a squared distance's float bits above a
+        node index (``insert_keys``; a missing entry's index is ``NONE``)."""
         # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
         # whose radius is <= 0 or NaN gets 0 and so finds nothing.
         if isinstance(max_radius, float):
@@ -222,22 +224,22 @@ class ParticleMap:
         # queries gives wrong lanes at top level; inside a symbolic call dr.width is 1 anyway).
         zero_u = dr.zeros(mi.UInt32, dr.width(q))
         zero_f = dr.zeros(mi.Float, dr.width(q))
-        best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
-        ids = tuple(zero_u + NONE for _ in range(k)) if with_index else ()
         nodes = self._nodes
+        if with_index:
+            best = tuple(distance_key(zero_f + r2max, zero_u + NONE) for _ in range(k))
+            radius2 = key_distance
+        else:
+            best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
+            radius2 = lambda b: b  # noqa: E731
 
-        def visit(curr, p, arrived, *st):
+        def visit(curr, p, arrived, *best):
             # The node's particle, on the way down: into the sorted k-best list.
-            best, ids = st[:k], st[k:]
             d2 = dr.squared_norm(p - q)
-            ins = arrived & (d2 < best[k - 1])
-            if with_index:
-                new, nid = insert_sorted(best, d2, ins, ids, curr)
-                return (*new, *nid)
-            return insert_sorted(best, d2, ins)
+            ins = arrived & (d2 < radius2(best[k - 1]))
+            return insert_keys(best, distance_key(d2, curr), ins) if with_index else insert_sorted(best, d2, ins)
 
-        def cull(lo, hi, *st):
-            return box_dist2(q, lo, hi) < st[k - 1]
+        def cull(lo, hi, *best):
+            return box_dist2(q, lo, hi) < radius2(best[k - 1])
 
         def close_right(curr, p):
             # The close child is on the query's side of the split plane.
@@ -245,11 +247,11 @@ class ParticleMap:
             diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
             return mi.UInt32(dr.select(diff >= 0.0, 1, 0))
 
-        labels = tuple(f"best{j}" for j in range(k)) + tuple(f"id{j}" for j in range(len(ids)))
+        labels = tuple(f"best{j}" for j in range(k))
         state = walk(
             nodes,
             self._n,
-            best + ids,
+            best,
             visit,
             cull,
             close_right,
@@ -258,7 +260,7 @@ class ParticleMap:
             labels=labels,
             label="pm_medium.knn",
         )
-        return (state[:k], r2max), (state[k:] if with_index else None)
+        return (state, r2max), None
 
     def count_in_cylinder(self, origin, direction, t_min, t_max, radius: float, active=True):
         """Number of particles in a finite cylinder around each ray (the paper's range search).
