@@ -186,7 +186,7 @@ def test_default_tables_only_where_they_certify(neighbors, n, res, built):
     forced = medium(world, neighbors=neighbors, candidates=max(48, neighbors), **extra).density
     rate = certified_rate(forced, np.random.default_rng(5))
     assert (default.table is not None) == built
-    # The sample (2048 cells x 8 points) and this measurement differ by noise; a margin of 0.1
+    # The sample (512 cells x 8 points) and this measurement differ by noise; a margin of 0.1
     # keeps the verdict away from the threshold in both directions.
     assert rate >= TABLE_MIN_SHARE + 0.1 if built else rate <= TABLE_MIN_SHARE - 0.1, rate
 

@@ -42,7 +42,7 @@ def default_candidates(neighbors: int) -> int:
 
 
 def certified_share(
-    pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 2048, points: int = 8
+    pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 512, points: int = 8
 ):
     """Share of lookups in ``cells`` that tables of K would certify, estimated on a sample.
 

@@ -203,11 +203,12 @@ class ParticleMap:
             q = as_point3f(pts[a : a + chunk])
             (keys, _), _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
             dr.eval(keys)
-            keys = np.stack([np.asarray(x) for x in keys], 1)
-            ids = (keys & 0xFFFFFFFF).astype(np.uint32)
-            d2 = (keys >> 32).astype(np.uint32).view(np.float32)
-            idx[a : a + chunk] = ids
-            dist[a : a + chunk] = np.where(ids != NONE, np.sqrt(d2), np.float32(np.inf))
+            # Little-endian halves of each key: (index, squared distance's bits).
+            halves = np.stack([np.asarray(x) for x in keys], 1).view(np.uint32).reshape(-1, k, 2)
+            ids, d = idx[a : a + chunk], dist[a : a + chunk]
+            ids[:] = halves[..., 0]
+            np.sqrt(halves[..., 1].view(np.float32), out=d)
+            d[ids == NONE] = np.inf
         return idx, dist
 
     def _walk(self, q, k, max_radius, active, start, with_index):
