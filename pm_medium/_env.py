@@ -1,6 +1,11 @@
-"""Environment checks: a usable libLLVM for the llvm_* variants, and a selected Mitsuba variant."""
+"""Environment checks: a usable libLLVM for the llvm_* variants, and a selected Mitsuba variant;
+and the identity of the installed source (for caches of rendered results)."""
 
 from __future__ import annotations
+
+import functools
+import hashlib
+from pathlib import Path
 
 MIN_LLVM = 16
 LLVM_FIX = (
@@ -51,3 +56,15 @@ def require_variant() -> str:
         )
     check_llvm(variant)
     return variant
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """16 hex digits identifying this copy of pm_medium's source: a SHA-256 of every ``.py``
+    file under the package (relative path and bytes). Caches of renders key on it, so a changed
+    renderer never reads the results of another (the version number changes only at releases)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]

@@ -273,6 +273,16 @@ def test_compare_resumes_without_rendering(full, tiny, renders, capsys):
     assert "At equal time" in capsys.readouterr().out
 
 
+def test_compare_renders_afresh_after_a_code_change(full, tiny, renders, monkeypatch):
+    """The cache is keyed on pm_medium's source: another build must not read this one's renders
+    (it did, keyed on the version number alone, which changes only at releases)."""
+    out, _ = full
+    monkeypatch.setattr(compare, "source_digest", lambda: "another build")
+    assert compare.main([str(tiny), "-o", str(out), *ARGS]) == 0
+    # The reference's two halves, then 3 methods x 2 spp x 2 seeds.
+    assert len(renders) == 2 + 3 * 2 * 2
+
+
 def test_compare_resumes_after_an_interrupt(tiny, tmp_path, monkeypatch):
     real = compare.render_passes
     calls = []

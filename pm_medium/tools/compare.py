@@ -14,8 +14,9 @@ same integrator: the scene's, or ``--integrator`` (``volpath``, ``pmvolpath``,
 so it cannot render the grids, while its beer mode renders both). Each image is measured
 against a reference: ``--reference REF.exr``, or a particle-map render of ``--reference-spp``
 samples (default 4x the largest spp) made in two independent halves and cached under
-OUT/reference/, keyed by the scene file, the particle file, the defines, the integrator and the
-settings, and reused by later runs.
+OUT/reference/, keyed by the scene file, the particle file, the defines, the integrator, the
+settings and pm_medium's source (``_env.source_digest``: a changed renderer renders afresh),
+and reused by later runs.
 
 Metrics (``pm_medium.tools.metrics``): RMSE, relMSE and FLIP, each split into noise (two seeds)
 and bias (what is left), with block standard errors. Times are reported apart: voxelisation,
@@ -56,6 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._env import source_digest
 from .._io import atomic_open, atomic_path
 from . import metrics as M
 from .cli import add_variant_defines, parse_defines, parse_passes, preview, use_variant
@@ -614,6 +616,7 @@ def _main(argv=None) -> int:
         "integrator": integ_text,
         "mitsuba": mi.__version__,
         "pm_medium": pm_medium.__version__,
+        "pm_medium_source": source_digest(),  # any code change re-renders (the version does not move)
         "film": [width, height],
         "passes": args.passes,
     }
@@ -660,7 +663,11 @@ def _main(argv=None) -> int:
         }
     }
     grid_dir = (
-        out / "grids" / _digest({k: settings[k] for k in ("scene", "particles", "defines", "variant", "pm_medium")})
+        out
+        / "grids"
+        / _digest(
+            {k: settings[k] for k in ("scene", "particles", "defines", "variant", "pm_medium", "pm_medium_source")}
+        )
     )
     for res in resolutions:
         name = f"grid{res}"
@@ -1003,6 +1010,7 @@ def _attrs(args, settings, spp, seed) -> dict:
         "integrator": settings["integrator"],
         "defines": " ".join(f"{k}={v}" for k, v in settings["defines"].items()),
         "pm_medium_version": settings["pm_medium"],
+        "pm_medium_source": settings["pm_medium_source"],
         "mitsuba_version": settings["mitsuba"],
     }
 
