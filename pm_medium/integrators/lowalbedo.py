@@ -9,7 +9,14 @@ from .._params import Params
 from .._variant import per_variant
 from ..equations import logistic
 from ..media import scene_media
-from .tracking import GridVolumeTracked, ParticleMapTracked, majorant_depth, march_majorant, transmittance
+from .tracking import (
+    GridVolumeTracked,
+    ParticleMapTracked,
+    majorant_depth,
+    march_majorant,
+    trace_once,
+    transmittance,
+)
 
 _DOC = r"""
 .. _integrator-lowalbedo:
@@ -427,6 +434,7 @@ def integrator_class():
 
         # -- eye rays ------------------------------------------------------------------------
 
+        @trace_once
         @dr.syntax
         def sample(self, scene, sampler, ray, medium=None, active=True):
             media = self.media(scene)

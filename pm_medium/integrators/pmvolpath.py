@@ -13,6 +13,7 @@ from .tracking import (
     GridVolumeTracked,
     ParticleMapTracked,
     sample_free_flight,
+    trace_once,
     transmittance,
 )
 
@@ -163,6 +164,7 @@ def integrator_class():
 
         # -- the path ------------------------------------------------------------------------
 
+        @trace_once
         @dr.syntax
         def sample(self, scene, sampler, ray, medium=None, active=True):
             tracked, other = self.tracked(scene)

@@ -31,6 +31,26 @@ ABSORB_BELOW_LOWER = True  # ratio tracking: collisions below the lower bound ab
 DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)
 
 
+def trace_once(method):
+    """Decorator for an integrator's ``sample``: trace its loops with Dr.Jit's ``OptimizeLoops``
+    off.
+
+    That flag re-traces a symbolic loop whose state holds a variable the body never changes (a
+    ray's time and wavelengths, for one) to bake it in as a constant. For these integrators the
+    second trace of the whole path loop, Python running every nested loop again, was 40% of a
+    128x128, 1 spp ``lowalbedo`` render (0.052 s against 0.030 s), and the baked constants bought
+    nothing at 256x256, 16 spp (0.84 s against 0.80 s; ``pmvolpath`` 0.635 against 0.639 s).
+    Images are identical. Scoped to the call: the user's own flags are left alone.
+    """
+
+    def sample(*args, **kwargs):
+        with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+            return method(*args, **kwargs)
+
+    sample.__name__, sample.__qualname__, sample.__doc__ = method.__name__, method.__qualname__, method.__doc__
+    return sample
+
+
 def _pool_max(values: np.ndarray, factor: int) -> np.ndarray:
     """Max over ``factor``^3 blocks of a (z, y, x) array (the last block may be partial)."""
     f = int(factor)
