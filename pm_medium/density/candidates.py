@@ -24,7 +24,7 @@ from .bound_grid import BoundGrid
 CANDIDATES = 48  # default particles stored per cell (0: no tables)
 MAX_CANDIDATES = 63  # the build asks the tree for K + 1 <= 64 neighbours
 TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep no table
-TABLE_MIN_SHARE = 0.8  # no tables when a sample says they would certify fewer lookups than this
+TABLE_MIN_SHARE = 0.65  # no tables when a sample says they would certify fewer lookups than this
 STEP = 4  # candidates tested per loop step (their indices read as one packet)
 _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
 SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
@@ -50,7 +50,8 @@ def certified_share(
     D (the centre's (K+1)-th neighbour distance) and ``points`` fixed pseudo-random lookups each
     (seeded: a rebuild of the same particles decides the same way); a lookup at x, r = |x - c|,
     is certified when its k-th neighbour (within the cell's search radius) is closer than D - r,
-    as in ``CandidateTable.knn``. Returns a float in [0, 1].
+    as in ``CandidateTable.knn``. ``cells``: flat indices of the busy cells (x fastest);
+    ``K``: table size; ``neighbors``: eq. 4's N. Returns a float in [0, 1].
     """
     pick = np.asarray(cells)[np.unique(np.linspace(0, len(cells) - 1, min(samples, len(cells))).astype(np.int64))]
     search = grid.search_np[pick].astype(np.float64)
@@ -158,10 +159,12 @@ class CandidateTable:
         cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
         if not len(cells):
             return None
-        # Dense gas in coarse cells (1M plume particles in 128 cells: tables certified 58% of a
-        # sample's lookups, against 96-99% on the benchmark scenes) makes most lookups read a
-        # table and then walk the tree: slower than no table (2.24 s against 2.04 s), and the
-        # build is most of a rebuild. So tables are built only where a sample says they pay.
+        # Dense gas in coarse cells makes most lookups read a table and then walk the tree
+        # anyway. Measured (plume, pmvolpath, 256x256, 16 spp; render time without tables over
+        # with): certified share 0.87 -> 1.23x, 0.80 -> 1.22x, 0.71 -> 1.08x, 0.62 -> 1.00x,
+        # 0.58 (1M particles, 128 cells along the box) -> 1.00x; EG 99 at 0.68 -> 1.04x (1.31x
+        # under volpath). Below the crossover the tables cost build time (most of a rebuild at
+        # 1M) and memory for nothing, so they are built only where a sample says they pay.
         if check_share and certified_share(pmap, grid, neighbors, K, cells) < TABLE_MIN_SHARE:
             return None
         return cls(pmap, grid, neighbors, K, cells)

@@ -82,7 +82,7 @@ Particle map medium (:monosp:`particlemap`)
    - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
      memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
      (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
-     would certify fewer than 80% of them: dense gas in coarse cells, where they cost time).
+     would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
 
  * - lookup
    - |string|
