@@ -78,7 +78,6 @@ def build_node_records(points: np.ndarray):
     pts = np.ascontiguousarray(points, dtype=np.float32)
     n = int(pts.shape[0])
     UInt = mi.UInt32
-    U64 = dr.uint64_array_t(UInt)
     # One upload, split into columns on the device (host column copies cost more at 10M).
     flat = mi.Float(pts.ravel())
     cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
@@ -159,12 +158,15 @@ def build_node_records(points: np.ndarray):
         for d in range(3):
             s = dr.gather(UInt, side, order[d])
             is_l, is_r = s == _L, s == _R
-            # One exclusive scan counts both sides: left in the low 32 bits, right in the high.
-            c = dr.prefix_sum(U64(is_l) | (U64(is_r) << 32))
-            dr.eval(c)
-            c0 = dr.gather(U64, c, s0)
-            cl = UInt(c & 0xFFFFFFFF) - UInt(c0 & 0xFFFFFFFF)
-            cr = UInt(c >> 32) - UInt(c0 >> 32)
+            # One 32-bit exclusive scan counts the left side; a right element's rank is what
+            # precedes it in its range minus the left ones and, if it came first, the median
+            # (whose position in this order the same kernel records per node).
+            medpos = dr.zeros(UInt, count)
+            dr.scatter(medpos, pos, ln, act & (s == _M))
+            c = dr.prefix_sum(UInt(is_l))
+            dr.eval(c, medpos)
+            cl = c - dr.gather(UInt, c, s0)
+            cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos, ln), 1, 0)
             new = dr.select(is_l, s0 + cl, dr.select(is_r, m_p + 1 + cr, m_p))
             new = dr.select(act, new, pos)
             reordered = dr.empty(UInt, n)  # new is a permutation: every entry is written
