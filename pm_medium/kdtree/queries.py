@@ -65,8 +65,10 @@ class ParticleMap:
         self.n = int(pts.shape[0])
         self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
         self.build_seconds = time.perf_counter() - t0
-        rec = self._records_np()
-        lo, hi = rec[0, LO : LO + 3], rec[0, HI : HI + 3]  # the root's box: all particles
+        # The root's box holds every particle: read its record alone (the whole array would be
+        # copied to the host on CUDA).
+        root = np.asarray(dr.gather(mi.Float, self._nodes, dr.arange(mi.UInt32, STRIDE)))
+        lo, hi = root[LO : LO + 3], root[HI : HI + 3]
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
         self.perm = np.array(perm, dtype=np.uint32)  # input index of each node's particle (host)
@@ -180,7 +182,7 @@ class ParticleMap:
         return self._knn(q, k, max_radius, active, start)
 
     def _knn(self, q, k, max_radius, active, start=None):
-        (best, r2max), _ = self._walk(q, k, max_radius, active, start, with_index=False)
+        best, r2max = self._walk(q, k, max_radius, active, start, with_index=False)
         d_near = dr.select(active & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
         d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
         return d_near, d_kth
@@ -201,7 +203,7 @@ class ParticleMap:
         dist = np.empty((len(pts), k), np.float32)
         for a in range(0, len(pts), chunk):  # bounded memory: k state variables per lane
             q = as_point3f(pts[a : a + chunk])
-            (keys, _), _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
+            keys, _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
             dr.eval(keys)
             # Little-endian halves of each key: (index, squared distance's bits).
             halves = np.stack([np.asarray(x) for x in keys], 1).view(np.uint32).reshape(-1, k, 2)
@@ -212,9 +214,9 @@ class ParticleMap:
         return idx, dist
 
     def _walk(self, q, k, max_radius, active, start, with_index):
-        """The kNN walk: (best squared distances ascending, r2max), None; or, ``with_index``,
-        (best keys ascending, r2max), None, a key being a squared distance's float bits above a
-        node index (``insert_keys``; a missing entry's index is ``NONE``)."""
+        """The kNN walk: (best squared distances ascending, r2max); or, ``with_index``, (best keys
+        ascending, r2max), a key being a squared distance's float bits above a node index
+        (``distance_key``; a missing entry's index is ``NONE``)."""
         # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
         # whose radius is <= 0 or NaN gets 0 and so finds nothing.
         if isinstance(max_radius, float):
@@ -261,7 +263,7 @@ class ParticleMap:
             labels=labels,
             label="pm_medium.knn",
         )
-        return (state, r2max), None
+        return state, r2max
 
     def count_in_cylinder(self, origin, direction, t_min, t_max, radius: float, active=True):
         """Number of particles in a finite cylinder around each ray (the paper's range search).
