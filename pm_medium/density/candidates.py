@@ -41,6 +41,20 @@ def default_candidates(neighbors: int) -> int:
     return k if k <= MAX_CANDIDATES else 0
 
 
+def centre_neighbours(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
+    """The K nearest particles of the centres of ``cells`` and their certificates.
+
+    Returns ``(ids, cert)``: (M, K) uint32 node indices ascending by distance (``NONE`` where
+    missing) and (M,) float32 D, the (K+1)-th neighbour distance (the search's reach where there
+    is none): every particle outside a cell's K is at least D from its centre. Nothing beyond
+    the cells' largest search radius plus a half-diagonal is looked for (no lookup needs it).
+    """
+    reach = float(grid.search_np[cells].max()) + grid.half_diagonal
+    ids, dist = pmap.nearest(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
+    cert = dist[:, K] if K < pmap.n else np.full(len(cells), np.inf, np.float32)
+    return ids[:, :K], np.where(np.isfinite(cert), cert, reach).astype(np.float32)
+
+
 def certified_share(
     pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 512, points: int = 8
 ):
@@ -55,11 +69,9 @@ def certified_share(
     """
     pick = np.asarray(cells)[np.unique(np.linspace(0, len(cells) - 1, min(samples, len(cells))).astype(np.int64))]
     search = grid.search_np[pick].astype(np.float64)
-    reach = float(search.max()) + grid.half_diagonal
     centres = grid.centres(pick).astype(np.float64)
-    _, dist = pmap.nearest(centres, min(K + 1, pmap.n), max_radius=reach)
-    cert = dist[:, K].astype(np.float64) if K < pmap.n else np.full(len(pick), np.inf)
-    cert = np.where(np.isfinite(cert), cert, reach)
+    _, cert = centre_neighbours(pmap, grid, pick, K)
+    cert = cert.astype(np.float64)
     offsets = (np.random.default_rng(0).random((len(pick), points, 3)) - 0.5) * grid.cell
     x = (centres[:, None, :] + offsets).reshape(-1, 3)
     radius = np.repeat(search, points)
@@ -88,12 +100,7 @@ class CandidateTable:
     def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
         self.neighbors, self.candidates = int(neighbors), int(K)
         self.grid = grid
-        reach = float(grid.search_np[cells].max()) + grid.half_diagonal  # nothing farther matters
-        ids, dist = pmap.nearest(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
-        # D: every particle outside the table is at least this far from the centre.
-        cert = dist[:, K] if K < pmap.n else np.full(len(cells), np.inf, np.float32)
-        cert = np.where(np.isfinite(cert), cert, reach).astype(np.float32)
-        ids = ids[:, :K]
+        ids, cert = centre_neighbours(pmap, grid, cells, K)
         # Candidates are stored as 16-bit offsets from a per-cell base into a copy of the
         # positions in Morton order, where a cell's nearest particles lie close together: half
         # the bytes of 32-bit indices. A cell whose candidates span more than 16 bits keeps no
