@@ -38,6 +38,13 @@ def _fmt_row(row: np.ndarray) -> str:
     return "(" + ", ".join(str(v) for v in row) + ")"
 
 
+def _sum_is_finite(a: np.ndarray) -> bool:
+    """True when ``a`` holds no NaN or Inf: one float64 sum (they propagate), no temporary per
+    value; it cannot overflow from float32 data. Only when it is False need rows be scanned."""
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: NaN, as wanted
+        return bool(np.isfinite(a.sum(dtype=np.float64)))
+
+
 def validate_positions(array, source: str = "positions") -> np.ndarray:
     """Check particle positions and return them as a new C-contiguous float32 array.
 
@@ -75,11 +82,7 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     if n == 0:
         raise ValueError(f"{source}: contains zero particles (shape {arr.shape}); at least one is needed")
 
-    # One float64 sum finds any NaN or Inf (they propagate) without a temporary per value; it
-    # cannot overflow from float32 data. Only when it is not finite do we look row by row.
-    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: NaN, as wanted
-        total = arr.sum(dtype=np.float64)
-    bad = ~np.isfinite(arr).all(axis=1) if not np.isfinite(total) else None
+    bad = None if _sum_is_finite(arr) else ~np.isfinite(arr).all(axis=1)
     if bad is not None and bad.any():
         first = int(np.argmax(bad))
         raise ValueError(
@@ -90,9 +93,7 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
     with np.errstate(over="ignore"):  # overflow is detected below, with a better message
         out = np.array(arr, dtype=np.float32, order="C", copy=True)
     # Input was all finite, so any inf now is a float64 (or wider) value beyond float32's range.
-    with np.errstate(invalid="ignore", over="ignore"):
-        total = out.sum(dtype=np.float64)
-    over = np.isinf(out).any(axis=1) if not np.isfinite(total) else None
+    over = None if _sum_is_finite(out) else np.isinf(out).any(axis=1)
     if over is not None and over.any():
         first = int(np.argmax(over))
         raise ValueError(

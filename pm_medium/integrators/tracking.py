@@ -18,6 +18,7 @@ rejections only), and the outer loop then looks the density up for all of those 
 
 from __future__ import annotations
 
+import functools
 import re
 
 import drjit as dr
@@ -43,11 +44,11 @@ def trace_once(method):
     Images are identical. Scoped to the call: the user's own flags are left alone.
     """
 
+    @functools.wraps(method)
     def sample(*args, **kwargs):
         with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
             return method(*args, **kwargs)
 
-    sample.__name__, sample.__qualname__, sample.__doc__ = method.__name__, method.__qualname__, method.__doc__
     return sample
 
 
