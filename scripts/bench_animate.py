@@ -310,11 +310,7 @@ def bench_case(name, n, res, spp, args, integrator):
             flush=True,
         )
     parts = rebuild_parts(pos)
-    print(
-        "  rebuild parts (standalone, best of 3): "
-        + ", ".join(f"{k} {v:.3f} s" if k != "table cells" else f"{k} {v}" for k, v in parts.items()),
-        flush=True,
-    )
+    print("  " + parts_line(parts), flush=True)
     timed = rows[1:]
     med = {
         k: statistics.median(r[k] for r in timed)
@@ -383,6 +379,22 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     return best | {"table cells": table.cells if table else 0}
 
 
+def parts_line(p: dict) -> str:
+    """One line of ``rebuild_parts``' figures."""
+    return (
+        f"rebuild parts, standalone best of 3: tree {p['tree']:.3f} s, bound grid {p['bound grid']:.3f} s, "
+        f"tables {p['tables']:.3f} s ({p['table cells']} cells with a table)"
+    )
+
+
+def tree_line(t: dict) -> str:
+    """One line of a ``bench_tree`` row: each competitor's seconds and ours over it."""
+    sec = t["seconds"]
+    return f"tree build, {t['particles']:,} particles: ours {sec['ours']:.3f} s" + "".join(
+        f", {k} {sec[k]:.3f} s (ours {sec['ours'] / sec[k]:.2f}x)" for k in sec if k != "ours"
+    )
+
+
 def bench_tree(sizes, repeats: int) -> list:
     """The kd-tree build (ours: ``ParticleMap``, build and upload) against pykdtree and scipy's
     cKDTree on the plume's particles, best of ``repeats``, competitors rotated."""
@@ -403,11 +415,7 @@ def bench_tree(sizes, repeats: int) -> list:
         best, _ = harness.best_of(fns, repeats)
         row = {"particles": n, "seconds": best}
         row |= {f"ours_over_{k}": best["ours"] / best[k] for k in best if k != "ours"}
-        print(
-            f"  tree build, {n:,} particles: ours {best['ours']:.3f} s, "
-            + ", ".join(f"{k} {best[k]:.3f} s (ours {best['ours'] / best[k]:.2f}x)" for k in best if k != "ours"),
-            flush=True,
-        )
+        print("  " + tree_line(row), flush=True)
         out.append(row)
     return out
 
@@ -578,16 +586,9 @@ def summary(cases, dask, trees=()):
         "\n(seconds, median per timed frame; the grid's frame includes the step and the map build it voxelises from)"
     )
     for c in cases:
-        p = c["rebuild_parts"]
-        text += (
-            f"\n[{c['case']}] rebuild parts, standalone best of 3: tree {p['tree']:.3f} s, bound grid "
-            f"{p['bound grid']:.3f} s, tables {p['tables']:.3f} s ({p['table cells']} cells with a table)"
-        )
+        text += f"\n[{c['case']}] " + parts_line(c["rebuild_parts"])
     for t in trees:
-        sec = t["seconds"]
-        text += f"\ntree build, {t['particles']:,} particles: ours {sec['ours']:.3f} s" + "".join(
-            f", {k} {sec[k]:.3f} s (ours {sec['ours'] / sec[k]:.2f}x)" for k in sec if k != "ours"
-        )
+        text += "\n" + tree_line(t)
     if dask:
         text += (
             f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
