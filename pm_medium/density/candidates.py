@@ -167,11 +167,11 @@ class CandidateTable:
         if not len(cells):
             return None
         # Dense gas in coarse cells makes most lookups read a table and then walk the tree
-        # anyway. Measured (plume, pmvolpath, 256x256, 16 spp; render time without tables over
-        # with): certified share 0.87 -> 1.23x, 0.80 -> 1.22x, 0.71 -> 1.08x, 0.62 -> 1.00x,
-        # 0.58 (1M particles, 128 cells along the box) -> 1.00x; EG 99 at 0.68 -> 1.04x (1.31x
-        # under volpath). Below the crossover the tables cost build time (most of a rebuild at
-        # 1M) and memory for nothing, so they are built only where a sample says they pay.
+        # anyway. scripts/bench_tables.py (plume, pmvolpath, 256x256, 16 spp; render time without
+        # tables over with): certified share 0.96 -> 1.99x, 0.87 -> 1.34x, 0.80 -> 1.22x,
+        # 0.71 -> 1.11x, 0.62 -> 1.03x, 0.58 (1M particles, 128 cells along the box) -> 0.95x;
+        # EG 99 at 0.68 -> 1.21x. Near and below the crossover the tables cost build time (most
+        # of a rebuild at 1M) and memory for little, so they are built only above 0.65.
         if check_share and certified_share(pmap, grid, neighbors, K, cells) < TABLE_MIN_SHARE:
             return None
         return cls(pmap, grid, neighbors, K, cells)
