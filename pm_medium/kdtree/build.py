@@ -10,7 +10,10 @@ axis, the particles in an order sorted by that axis *within* each current subtre
 occupies a fixed, contiguous range of those orders (its in-order range). So a subtree's bounds are
 read off the first and last entries of the three orders, its median along the split axis is at a
 known position, and moving to the next level is a stable partition of each order around that median:
-prefix sums, no sorting after the three initial argsorts, and no Python loop over nodes.
+prefix sums, no sorting after the three initial sorts, and no Python loop over nodes.
+
+Each axis' initial order is stable (equal coordinates keep their input order), so the tree is a
+function of the input alone and both builds agree node for node, ties included.
 """
 
 from __future__ import annotations
@@ -38,6 +41,24 @@ class HeapKDTree:
     perm: np.ndarray
 
 
+def sort_keys(col: np.ndarray) -> np.ndarray:
+    """(N,) uint64 keys of float32 values ``col`` whose ascending order is its stable argsort.
+
+    The high half is the value's bits made order-preserving as unsigned integers (negatives have
+    every bit flipped, others only the sign; -0.0 sorts just below +0.0), the low half the input
+    index, which breaks ties. Sorting 64-bit integers is several times faster than an argsort of
+    floats in numpy (a vectorised integer sort): 0.11 s against 0.5-0.6 s at 10M.
+    """
+    b = np.ascontiguousarray(col, dtype=np.float32).view(np.uint32)
+    flip = np.where(b >> 31 != 0, np.uint32(0xFFFFFFFF), np.uint32(0x80000000))
+    return ((b ^ flip).astype(np.uint64) << np.uint64(32)) | np.arange(len(b), dtype=np.uint64)
+
+
+def axis_order(col: np.ndarray) -> np.ndarray:
+    """(N,) uint32 stable argsort of float32 values ``col``, through ``sort_keys``."""
+    return (np.sort(sort_keys(col)) & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+
+
 def subtree_sizes(nodes: np.ndarray, n: int) -> np.ndarray:
     """Number of heap nodes below and including each of ``nodes`` in a heap of ``n`` nodes."""
     nodes = np.asarray(nodes, dtype=np.int64)
@@ -58,7 +79,7 @@ def build_heap_kdtree(points: np.ndarray) -> HeapKDTree:
     idx_t = np.int32 if n < 2**31 - 1 else np.int64
     cols = [np.ascontiguousarray(pts[:, d]) for d in range(3)]
     # order[d][p]: particle at in-order position p, sorted by axis d within each subtree's range.
-    order = [np.argsort(c).astype(idx_t) for c in cols]
+    order = [axis_order(c).astype(idx_t) for c in cols]
     pos = np.arange(n, dtype=idx_t)
 
     dim = np.zeros(n, np.uint8)

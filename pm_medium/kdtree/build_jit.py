@@ -3,8 +3,9 @@
 Each level's stable partitions are a few fused kernels (gathers, an exclusive prefix sum, a
 scatter) instead of some forty numpy passes: the build is memory-bound, and fusing the passes is
 what makes 1M particles a fraction of a second. Per-level scalars are opaque, so the kernels are
-compiled once and reused by every level and every later build. The numpy version stays as the
-readable reference; tests check that both build the same tree.
+compiled once and reused by every level and every later build. The last two levels need no
+partition (``_finish``), and the initial orders are 64-bit integer sorts (``_axis_orders``). The
+numpy version stays as the readable reference; tests check that both build the same tree.
 """
 
 from __future__ import annotations
@@ -56,16 +57,115 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
     )
 
 
-def _argsorts(pts):
-    """The three axes' argsorts of (N, 3) points, side by side (numpy's sort releases the GIL)."""
+def _axis_orders(cols):
+    """The three columns' stable argsorts (``mi.UInt32`` each), as ``build.axis_order``: keys
+    built on the device, sorted side by side on the host (numpy's integer sort releases the GIL
+    and is vectorised; Dr.Jit has no sort), and their low halves read back."""
+    keys = [np.asarray(_sort_keys(c)) for c in cols]
+    # In place: the keys are ours alone (on the CPU a view of the fresh kernel output, else a
+    # host copy), and a sorted copy would cost page faults on 8 bytes per particle per axis.
+    keys = [k if k.flags.writeable else k.copy() for k in keys]
+    if len(keys[0]) < 1 << 16:
+        for k in keys:
+            k.sort()
+    else:
+        with ThreadPoolExecutor(3) as ex:
+            list(ex.map(np.ndarray.sort, keys))
+    return [mi.UInt32(mi.UInt64(k)) for k in keys]
 
-    def one(d):
-        return np.argsort(np.ascontiguousarray(pts[:, d])).astype(np.uint32)
 
-    if len(pts) < 1 << 16:
-        return [one(d) for d in range(3)]
-    with ThreadPoolExecutor(3) as ex:
-        return list(ex.map(one, range(3)))
+def _sortable(v):
+    """``build.sort_keys``'s high half: float32 bits that order as unsigned integers."""
+    b = dr.reinterpret_array(mi.UInt32, v)
+    return b ^ dr.select((b >> 31) != 0, mi.UInt32(0xFFFFFFFF), mi.UInt32(0x80000000))
+
+
+def _sort_keys(col):
+    """``build.sort_keys`` of a ``mi.Float`` column, on the device (``mi.UInt64``): one fused
+    kernel instead of several numpy passes (0.4-0.6 s at 10M on the host)."""
+    return (mi.UInt64(_sortable(col)) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(col)))
+
+
+def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
+    """Finish the tree at the level starting at heap index ``base`` when at most two levels lie
+    below it; returns each node's particle label (``mi.UInt32`` (n,)).
+
+    The level's children then hold at most three particles each: a contiguous run of their
+    parent's split-axis order, which is already partitioned around the parent's median. Each
+    child's box, split axis and median follow from its (up to) three particles directly (a
+    three-element sorting network on the split axis, ties by input index as in the stable
+    orders), and so do its leaf children. That saves the last two levels' partitions, each a
+    pass over every particle. The level's own particles sit at the median of their split
+    axis' order; nodes placed earlier at their median in every order. Writes the boxes and axes
+    of every node below ``base``'s level (leaves get their point and axis 0, as numpy's argmax
+    of zero extents).
+    """
+    UInt = mi.UInt32
+
+    def by_axis(ax, at, active=True):
+        """order[ax][at], per lane."""
+        a = [dr.gather(UInt, order[d], at, (ax == d) & active) for d in range(3)]
+        return dr.select(ax == 0, a[0], dr.select(ax == 1, a[1], a[2]))
+
+    level = (base + 1).bit_length() - 1
+    node_label = dr.gather(UInt, order[0], median_pos)
+    base_o = dr.opaque(UInt, base)
+    dr.scatter(node_label, by_axis(split, mid), dr.arange(UInt, dr.width(mid)) + base_o)
+
+    first_child = 2 * base + 1
+    child = dr.arange(UInt, min(2 * first_child + 1, n) - first_child) + dr.opaque(UInt, first_child)
+    parent = (child - 1) // 2 - base_o
+    ax_p = dr.gather(UInt, split, parent)
+    run = dr.select((child & 1) == 0, dr.gather(UInt, mid, parent) + 1, dr.gather(UInt, start, parent))
+    size = sizes(child, level + 1)  # 1..3
+    lab = [by_axis(ax_p, run + j, j < size) for j in range(3)]
+    xyz = [[dr.gather(mi.Float, cols[d], lab[j]) for d in range(3)] for j in range(3)]
+    inf = dr.inf
+    box_lo = [
+        dr.minimum(xyz[0][d], dr.select(size > 1, dr.minimum(xyz[1][d], dr.select(size > 2, xyz[2][d], inf)), inf))
+        for d in range(3)
+    ]
+    box_hi = [
+        dr.maximum(xyz[0][d], dr.select(size > 1, dr.maximum(xyz[1][d], dr.select(size > 2, xyz[2][d], -inf)), -inf))
+        for d in range(3)
+    ]
+    ext = [b - a for a, b in zip(box_lo, box_hi)]
+    ax = dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+    # Sort the run on the child's axis by (value, input index); absent slots sort last.
+    big = UInt(0xFFFFFFFF)
+    key = [
+        (
+            dr.select(
+                j < size, _sortable(dr.select(ax == 0, xyz[j][0], dr.select(ax == 1, xyz[j][1], xyz[j][2]))), big
+            ),
+            dr.select(j < size, dr.gather(UInt, ids, lab[j]), big),
+            lab[j],
+        )
+        for j in range(3)
+    ]
+
+    def swap(a, b):
+        lt = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
+        return tuple(dr.select(lt, y, x) for x, y in zip(a, b)), tuple(dr.select(lt, x, y) for x, y in zip(a, b))
+
+    key[0], key[1] = swap(key[0], key[1])
+    key[1], key[2] = swap(key[1], key[2])
+    key[0], key[1] = swap(key[0], key[1])
+    # A left-balanced child of 2 or 3 has one particle on its left; of 1, none.
+    dr.scatter(node_label, dr.select(size > 1, key[1][2], key[0][2]), child)
+    for d in range(3):
+        dr.scatter(lo[d], box_lo[d], child)
+        dr.scatter(hi[d], box_hi[d], child)
+    dr.scatter(dim, ax, child)
+    for leaf, j in ((2 * child + 1, 0), (2 * child + 2, 2)):
+        has = leaf < dr.opaque(UInt, n)
+        dr.scatter(node_label, key[j][2], leaf, has)
+        for d in range(3):
+            v = dr.gather(mi.Float, cols[d], key[j][2], has)
+            dr.scatter(lo[d], v, leaf, has)
+            dr.scatter(hi[d], v, leaf, has)
+    dr.eval(node_label, lo, hi, dim)
+    return node_label
 
 
 def build_node_records(points: np.ndarray):
@@ -83,7 +183,7 @@ def build_node_records(points: np.ndarray):
     cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
     dr.eval(cols)
     del flat
-    order = [UInt(o) for o in _argsorts(pts)]
+    order = _axis_orders(cols)
     cols0 = cols  # by input index (relabelling renames particles in cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
@@ -136,7 +236,11 @@ def build_node_records(points: np.ndarray):
         dr.scatter(dim, split, node_ids)
         dr.scatter(median_pos, mid, node_ids)
         dr.eval(lo, hi, dim, split, median_pos, mid)
-        if 2 * base + 1 >= n:
+        if 2 * base + 1 >= n:  # a single particle: the root is a leaf
+            node_label = dr.gather(UInt, order[0], median_pos)
+            break
+        if 8 * base + 7 >= n:  # at most two levels below: see _finish
+            node_label = _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n)
             break
 
         # Side of each active particle, read in the order of its node's split axis.
@@ -146,25 +250,32 @@ def build_node_records(points: np.ndarray):
         ax = dr.gather(UInt, split, ln)
         part = dr.select(
             ax == 0,
-            dr.gather(UInt, order[0], pos),
-            dr.select(ax == 1, dr.gather(UInt, order[1], pos), dr.gather(UInt, order[2], pos)),
+            dr.gather(UInt, order[0], pos, ax == 0),
+            dr.select(ax == 1, dr.gather(UInt, order[1], pos, ax == 1), dr.gather(UInt, order[2], pos, ax == 2)),
         )
-        rel = dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R))
-        dr.scatter(side, UInt(rel), part, act)
+        rel = UInt(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
+        dr.scatter(side, rel, part, act)
         dr.eval(side)
 
         # Stable partition of each order around the medians: ranks from exclusive prefix sums.
         s0 = dr.gather(UInt, start, ln)
         for d in range(3):
-            s = dr.gather(UInt, side, order[d])
+            # In its own split axis' order a node's particles are already partitioned: their
+            # side follows from their position, and only the other nodes' need the gather.
+            own = act & (ax == d)
+            s = dr.select(own, rel, dr.gather(UInt, side, order[d], ~own))
             is_l, is_r = s == _L, s == _R
             # One 32-bit exclusive scan counts the left side; a right element's rank is what
             # precedes it in its range minus the left ones and, if it came first, the median
             # (whose position in this order the same kernel records per node).
             medpos = dr.zeros(UInt, count)
             dr.scatter(medpos, pos, ln, act & (s == _M))
-            c = dr.prefix_sum(UInt(is_l))
-            dr.eval(c, medpos)
+            # s is stored (read back in order) rather than gathered again through order[d]
+            # below: a second random gather cost more than the write and the read.
+            flag = UInt(is_l)
+            dr.eval(s, flag, medpos)
+            c = dr.prefix_sum(flag)
+            dr.eval(c)
             cl = c - dr.gather(UInt, c, s0)
             cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos, ln), 1, 0)
             new = dr.select(is_l, s0 + cl, dr.select(is_r, m_p + 1 + cr, m_p))
@@ -190,7 +301,7 @@ def build_node_records(points: np.ndarray):
         dr.eval(start)
         base = 2 * base + 1
 
-    perm = dr.gather(UInt, dr.gather(UInt, ids, order[0]), median_pos)
+    perm = dr.gather(UInt, ids, node_label)
     # The records, (x, y, z, axis, lo xyz, hi xyz) per node, in one fused scatter kernel.
     nodes = dr.empty(mi.Float, n * STRIDE)
     at = dr.arange(UInt, n) * STRIDE
