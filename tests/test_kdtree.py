@@ -476,6 +476,20 @@ def test_knn_numpy_and_single_point_input():
     np.testing.assert_allclose(dk1, ek[3:4], rtol=RTOL, atol=ATOL)
 
 
+def test_queries_with_no_points():
+    """Zero query points (an empty selection, a grid with no busy cell) get empty answers of the
+    right shapes, not a Dr.Jit width error from a width-0 loop beside width-1 constants."""
+    pm = ParticleMap(uniform(np.random.default_rng(7), 50))
+    none = np.zeros((0, 3), np.float32)
+    for radius in (math.inf, 0.1):
+        dn, dk = pm.knn(none, 4, max_radius=radius)
+        assert np.asarray(dn).shape == np.asarray(dk).shape == (0,)
+    assert pm.start_nodes(none, none).shape == (0,)
+    idx, dist = pm.nearest(none, 4)
+    assert idx.shape == dist.shape == (0, 4)
+    assert np.asarray(pm.count_in_cylinder(none, none, 0.0, 1.0, 0.1)).shape == (0,)
+
+
 def test_knn_active_mask():
     rng = np.random.default_rng(7)
     p = uniform(rng, 500)

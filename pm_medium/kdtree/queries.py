@@ -117,6 +117,8 @@ class ParticleMap:
         """
         lo = np.nextafter(np.asarray(lo, np.float32), np.float32(-np.inf))
         hi = np.nextafter(np.asarray(hi, np.float32), np.float32(np.inf))
+        if lo.size == 0:  # no boxes (a width-0 loop would mix widths 0 and 1)
+            return np.zeros(0, np.uint32)
         lo, hi = as_point3f(lo), as_point3f(hi)
         zero = dr.zeros(mi.UInt32, dr.width(lo))
         nodes, n = self._nodes, self._n
@@ -161,6 +163,8 @@ class ParticleMap:
             if not max_radius > 0.0:  # also catches NaN
                 raise ValueError(f"knn: max_radius must be > 0, got {max_radius!r}")
         q = as_point3f(points)
+        if dr.width(q) == 0:  # no queries: empty answers, not a width-0 loop
+            return mi.Float(), mi.Float()
         if reorder_queries(q):
             w = dr.width(q)
             dest = coherent_order(q, self.bbox)
@@ -287,6 +291,8 @@ class ParticleMap:
         o = as_point3f(origin)
         d = mi.Vector3f(as_point3f(direction))
         w = max(dr.width(o), dr.width(d), dr.width(t_min), dr.width(t_max))
+        if min(dr.width(o), dr.width(d)) == 0:  # no rays: no counts, not a width-0 loop
+            return mi.UInt32()
         zero_u = dr.zeros(mi.UInt32, w)
         t_min = mi.Float(t_min) + dr.zeros(mi.Float, w)
         t_max = mi.Float(t_max) + dr.zeros(mi.Float, w)
