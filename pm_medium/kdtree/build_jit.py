@@ -259,39 +259,42 @@ def build_node_records(points: np.ndarray):
 
         # Stable partition of each order around the medians: ranks from exclusive prefix sums.
         s0 = dr.gather(UInt, start, ln)
+        # The three axes side by side: each phase is one kernel for all three orders, so the
+        # per-position reads (node, median, range start) are shared.
+        own = [act & (ax == d) for d in range(3)]
+        # In its own split axis' order a node's particles are already partitioned: their side
+        # follows from their position, and only the other nodes' need the gather.
+        sd = [dr.select(own[d], rel, dr.gather(UInt, side, order[d], ~own[d])) for d in range(3)]
+        # One 32-bit exclusive scan counts the left side; a right element's rank is what
+        # precedes it in its range minus the left ones and, if it came first, the median
+        # (whose position in this order the same kernel records per node).
+        medpos = [dr.zeros(UInt, count) for _ in range(3)]
         for d in range(3):
-            # In its own split axis' order a node's particles are already partitioned: their
-            # side follows from their position, and only the other nodes' need the gather.
-            own = act & (ax == d)
-            s = dr.select(own, rel, dr.gather(UInt, side, order[d], ~own))
-            is_l, is_r = s == _L, s == _R
-            # One 32-bit exclusive scan counts the left side; a right element's rank is what
-            # precedes it in its range minus the left ones and, if it came first, the median
-            # (whose position in this order the same kernel records per node).
-            medpos = dr.zeros(UInt, count)
-            dr.scatter(medpos, pos, ln, act & (s == _M))
-            # s is stored (read back in order) rather than gathered again through order[d]
-            # below: a second random gather cost more than the write and the read.
-            flag = UInt(is_l)
-            dr.eval(s, flag, medpos)
-            c = dr.prefix_sum(flag)
-            dr.eval(c)
+            dr.scatter(medpos[d], pos, ln, act & (sd[d] == _M))
+        # s is stored (read back in order) rather than gathered again through order[d]
+        # below: a second random gather cost more than the write and the read.
+        flag = [UInt(x == _L) for x in sd]
+        dr.eval(sd, flag, medpos)
+        cs = [dr.prefix_sum(f) for f in flag]
+        dr.eval(cs)
+        new_order = []
+        for d in range(3):
+            s, c = sd[d], cs[d]
             cl = c - dr.gather(UInt, c, s0)
-            cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos, ln), 1, 0)
-            new = dr.select(is_l, s0 + cl, dr.select(is_r, m_p + 1 + cr, m_p))
+            cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos[d], ln), 1, 0)
+            new = dr.select(s == _L, s0 + cl, dr.select(s == _R, m_p + 1 + cr, m_p))
             new = dr.select(act, new, pos)
             reordered = dr.empty(UInt, n)  # new is a permutation: every entry is written
             dr.scatter(reordered, order[d], new)
-            order[d] = reordered
-            dr.eval(order[d])
-
-        # Next level: left of a median -> child 2i+1, right -> 2i+2; the median is placed.
+            new_order.append(reordered)
+        # Next level, in the same kernel: left of a median -> child 2i+1, right -> 2i+2; the
+        # median is placed (its particle is the one of side M, wherever it stood in order[0]).
         node = node_of_pos
         node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
-        now = act & (pos == m_p)
-        placed = placed | now
-        dr.scatter(side, _PLACED, dr.gather(UInt, order[0], pos), now)
-        dr.eval(node_of_pos, placed, side)
+        placed = placed | (act & (pos == m_p))
+        dr.scatter(side, _PLACED, order[0], act & (sd[0] == _M))
+        order = new_order
+        dr.eval(order, node_of_pos, placed, side)
         # The next level's range starts: a left child's is its parent's, a right child's
         # follows its parent's median.
         nxt = dr.arange(UInt, min(4 * base + 3, n) - (2 * base + 1)) + dr.opaque(UInt, 2 * base + 1)
