@@ -184,7 +184,6 @@ def build_node_records(points: np.ndarray):
     dr.eval(cols)
     del flat
     order = _axis_orders(cols)
-    cols0 = cols  # by input index (relabelling renames particles in cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     side = dr.zeros(UInt, n)  # per particle
@@ -308,7 +307,9 @@ def build_node_records(points: np.ndarray):
     # The records, (x, y, z, axis, lo xyz, hi xyz) per node, in one fused scatter kernel.
     nodes = dr.empty(mi.Float, n * STRIDE)
     at = dr.arange(UInt, n) * STRIDE
-    fields = [dr.gather(mi.Float, c, perm) for c in cols0] + [mi.Float(dim)] + lo + hi
+    # Points through the current labels: the input-order columns need not outlive the first
+    # relabelling (12 bytes per particle less at the peak; as fast, measured).
+    fields = [dr.gather(mi.Float, c, node_label) for c in cols] + [mi.Float(dim)] + lo + hi
     for off, v in zip([POINT, POINT + 1, POINT + 2, AXIS, LO, LO + 1, LO + 2, HI, HI + 1, HI + 2], fields):
         dr.scatter(nodes, v, at + off)
     dr.eval(nodes, perm)
