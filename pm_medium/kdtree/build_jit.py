@@ -34,7 +34,7 @@ def _relabel(order, cols, side, ids, pos):
     dr.scatter(inv, pos, old)  # inv[old label] = new label
     order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
     cols = [dr.gather(mi.Float, c, old) for c in cols]
-    side = dr.gather(UInt, side, old)
+    side = dr.gather(type(side), side, old)
     ids = dr.gather(UInt, ids, old)
     dr.eval(order, cols, side, ids)
     return order, cols, side, ids
@@ -186,7 +186,7 @@ def build_node_records(points: np.ndarray):
     order = _axis_orders(cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
-    side = dr.zeros(UInt, n)  # per particle
+    side = dr.zeros(dr.uint8_array_t(UInt), n)  # per particle (one byte: a quarter of the traffic)
     placed = dr.zeros(mi.Bool, n)  # per position
 
     # Per-node results stay on the device until the end, and so does the per-level bookkeeping
@@ -252,7 +252,8 @@ def build_node_records(points: np.ndarray):
             dr.gather(UInt, order[0], pos, ax == 0),
             dr.select(ax == 1, dr.gather(UInt, order[1], pos, ax == 1), dr.gather(UInt, order[2], pos, ax == 2)),
         )
-        rel = UInt(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
+        Side = type(side)
+        rel = Side(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
         dr.scatter(side, rel, part, act)
         dr.eval(side)
 
@@ -263,7 +264,7 @@ def build_node_records(points: np.ndarray):
         own = [act & (ax == d) for d in range(3)]
         # In its own split axis' order a node's particles are already partitioned: their side
         # follows from their position, and only the other nodes' need the gather.
-        sd = [dr.select(own[d], rel, dr.gather(UInt, side, order[d], ~own[d])) for d in range(3)]
+        sd = [dr.select(own[d], rel, dr.gather(Side, side, order[d], ~own[d])) for d in range(3)]
         # One 32-bit exclusive scan counts the left side; a right element's rank is what
         # precedes it in its range minus the left ones and, if it came first, the median
         # (whose position in this order the same kernel records per node).
@@ -291,7 +292,7 @@ def build_node_records(points: np.ndarray):
         node = node_of_pos
         node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
         placed = placed | (act & (pos == m_p))
-        dr.scatter(side, _PLACED, order[0], act & (sd[0] == _M))
+        dr.scatter(side, Side(_PLACED), order[0], act & (sd[0] == _M))
         order = new_order
         dr.eval(order, node_of_pos, placed, side)
         # The next level's range starts: a left child's is its parent's, a right child's
