@@ -54,7 +54,7 @@ class ParticleMap:
     Attributes:
         n: number of particles.
         bbox: ``mi.ScalarBoundingBox3f`` of the particles.
-        build_seconds: wall time of the tree build (host) and upload.
+        build_seconds: wall time of the tree build and upload, until the device has finished.
     """
 
     def __init__(self, positions, source: str = "positions"):
@@ -64,10 +64,12 @@ class ParticleMap:
         self._nodes, perm = build_node_records(pts)
         self.n = int(pts.shape[0])
         self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
-        self.build_seconds = time.perf_counter() - t0
         # The root's box holds every particle: read its record alone (the whole array would be
         # copied to the host on CUDA).
         root = np.asarray(dr.gather(mi.Float, self._nodes, dr.arange(mi.UInt32, STRIDE)))
+        # Taken after that read, which waits for the device: the build's kernels run
+        # asynchronously, and before it this read 0.16 s of a 3.6 s build at 10M.
+        self.build_seconds = time.perf_counter() - t0
         lo, hi = root[LO : LO + 3], root[HI : HI + 3]
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
