@@ -86,6 +86,19 @@ def _sort_keys(col):
     return (mi.UInt64(_sortable(col)) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(col)))
 
 
+def _by_axis(order, ax, at, active=True):
+    """``order[ax][at]`` per lane (``mi.UInt32``): each lane reads only its own axis' order."""
+    a = [dr.gather(mi.UInt32, order[d], at, (ax == d) & active) for d in range(3)]
+    return dr.select(ax == 0, a[0], dr.select(ax == 1, a[1], a[2]))
+
+
+def _widest(ext):
+    """The axis (``mi.UInt32``) of the largest of three extents, the first of equals (as numpy's
+    argmax)."""
+    UInt = mi.UInt32
+    return dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+
+
 def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
     """Finish the tree at the level starting at heap index ``base`` when at most two levels lie
     below it; returns each node's particle label (``mi.UInt32`` (n,)).
@@ -101,16 +114,10 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
     of zero extents).
     """
     UInt = mi.UInt32
-
-    def by_axis(ax, at, active=True):
-        """order[ax][at], per lane."""
-        a = [dr.gather(UInt, order[d], at, (ax == d) & active) for d in range(3)]
-        return dr.select(ax == 0, a[0], dr.select(ax == 1, a[1], a[2]))
-
     level = (base + 1).bit_length() - 1
     node_label = dr.gather(UInt, order[0], median_pos)
     base_o = dr.opaque(UInt, base)
-    dr.scatter(node_label, by_axis(split, mid), dr.arange(UInt, dr.width(mid)) + base_o)
+    dr.scatter(node_label, _by_axis(order, split, mid), dr.arange(UInt, dr.width(mid)) + base_o)
 
     first_child = 2 * base + 1
     child = dr.arange(UInt, min(2 * first_child + 1, n) - first_child) + dr.opaque(UInt, first_child)
@@ -118,19 +125,18 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
     ax_p = dr.gather(UInt, split, parent)
     run = dr.select((child & 1) == 0, dr.gather(UInt, mid, parent) + 1, dr.gather(UInt, start, parent))
     size = sizes(child, level + 1)  # 1..3
-    lab = [by_axis(ax_p, run + j, j < size) for j in range(3)]
+    lab = [_by_axis(order, ax_p, run + j, j < size) for j in range(3)]
     xyz = [[dr.gather(mi.Float, cols[d], lab[j]) for d in range(3)] for j in range(3)]
-    inf = dr.inf
-    box_lo = [
-        dr.minimum(xyz[0][d], dr.select(size > 1, dr.minimum(xyz[1][d], dr.select(size > 2, xyz[2][d], inf)), inf))
-        for d in range(3)
-    ]
-    box_hi = [
-        dr.maximum(xyz[0][d], dr.select(size > 1, dr.maximum(xyz[1][d], dr.select(size > 2, xyz[2][d], -inf)), -inf))
-        for d in range(3)
-    ]
-    ext = [b - a for a, b in zip(box_lo, box_hi)]
-    ax = dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+
+    def over_run(op, fill):
+        """``op`` over the run's points per axis; absent slots (j >= size) read as ``fill``."""
+        return [
+            op(op(xyz[0][d], dr.select(size > 1, xyz[1][d], fill)), dr.select(size > 2, xyz[2][d], fill))
+            for d in range(3)
+        ]
+
+    box_lo, box_hi = over_run(dr.minimum, dr.inf), over_run(dr.maximum, -dr.inf)
+    ax = _widest([b - a for a, b in zip(box_lo, box_hi)])
     # Sort the run on the child's axis by (value, input index); absent slots sort last.
     big = UInt(0xFFFFFFFF)
     key = [
@@ -186,7 +192,8 @@ def build_node_records(points: np.ndarray):
     order = _axis_orders(cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
-    side = dr.zeros(dr.uint8_array_t(UInt), n)  # per particle (one byte: a quarter of the traffic)
+    Side = dr.uint8_array_t(UInt)  # one byte per particle: a quarter of the traffic
+    side = dr.zeros(Side, n)  # per particle
     placed = dr.zeros(mi.Bool, n)  # per position
 
     # Per-node results stay on the device until the end, and so does the per-level bookkeeping
@@ -224,11 +231,7 @@ def build_node_records(points: np.ndarray):
         # Subtree bounds: first and last of each range in the d-order.
         lo_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)) for d in range(3)]
         hi_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], last)) for d in range(3)]
-        ext = [b - a for a, b in zip(lo_l, hi_l)]
-        # The widest axis, the first of equals (as numpy's argmax).
-        split = dr.select(
-            (ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2))
-        )
+        split = _widest([b - a for a, b in zip(lo_l, hi_l)])
         for d in range(3):
             dr.scatter(lo[d], lo_l[d], node_ids)
             dr.scatter(hi[d], hi_l[d], node_ids)
@@ -247,12 +250,7 @@ def build_node_records(points: np.ndarray):
         ln = dr.select(act, node_of_pos - base_o, 0)
         m_p = dr.gather(UInt, mid, ln)
         ax = dr.gather(UInt, split, ln)
-        part = dr.select(
-            ax == 0,
-            dr.gather(UInt, order[0], pos, ax == 0),
-            dr.select(ax == 1, dr.gather(UInt, order[1], pos, ax == 1), dr.gather(UInt, order[2], pos, ax == 2)),
-        )
-        Side = type(side)
+        part = _by_axis(order, ax, pos)
         rel = Side(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
         dr.scatter(side, rel, part, act)
         dr.eval(side)
