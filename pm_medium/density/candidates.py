@@ -18,7 +18,7 @@ import numpy as np
 
 from .._memory import aligned_array
 from ..geometry import morton_cell
-from ..kdtree import NONE, TINY, ParticleMap, insert_sorted
+from ..kdtree import NONE, TINY, ParticleMap, insert_sorted, key_distance, key_index
 from .bound_grid import BoundGrid
 
 CANDIDATES = 48  # default particles stored per cell (0: no tables)
@@ -41,18 +41,23 @@ def default_candidates(neighbors: int) -> int:
     return k if k <= MAX_CANDIDATES else 0
 
 
-def centre_neighbours(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
-    """The K nearest particles of the centres of ``cells`` and their certificates.
+def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
+    """The K nearest particles of the centres of ``cells`` and their certificates, on the device.
 
-    Returns ``(ids, cert)``: (M, K) uint32 node indices ascending by distance (``NONE`` where
-    missing) and (M,) float32 D, the (K+1)-th neighbour distance (the search's reach where there
-    is none): every particle outside a cell's K is at least D from its centre. Nothing beyond
-    the cells' largest search radius plus a half-diagonal is looked for (no lookup needs it).
+    Returns ``(keys, cert)``: K ``UInt64`` arrays (``ParticleMap.nearest_keys``: ascending by
+    distance, index ``NONE`` where missing) and ``mi.Float`` D, the (K+1)-th neighbour distance
+    (the search's reach where there is none): every particle outside a cell's K is at least D
+    from its centre. Nothing beyond the cells' largest search radius plus a half-diagonal is
+    looked for (no lookup needs it).
     """
     reach = float(grid.search_np[cells].max()) + grid.half_diagonal
-    ids, dist = pmap.nearest(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
-    cert = dist[:, K] if K < pmap.n else np.full(len(cells), np.inf, np.float32)
-    return ids[:, :K], np.where(np.isfinite(cert), cert, reach).astype(np.float32)
+    keys = pmap.nearest_keys(grid.centres(cells), min(K + 1, pmap.n), max_radius=reach)
+    dr.eval(keys)  # the walk alone (a kernel that also used its outputs would rerun the loop)
+    if K < pmap.n:
+        cert = dr.select(key_index(keys[K]) == NONE, reach, dr.sqrt(key_distance(keys[K])))
+    else:
+        cert = dr.full(mi.Float, reach, len(cells))
+    return keys[:K], cert
 
 
 def certified_share(
@@ -70,8 +75,7 @@ def certified_share(
     pick = np.asarray(cells)[np.unique(np.linspace(0, len(cells) - 1, min(samples, len(cells))).astype(np.int64))]
     search = grid.search_np[pick].astype(np.float64)
     centres = grid.centres(pick).astype(np.float64)
-    _, cert = centre_neighbours(pmap, grid, pick, K)
-    cert = cert.astype(np.float64)
+    cert = np.asarray(centre_keys(pmap, grid, pick, K)[1], np.float64)
     offsets = (np.random.default_rng(0).random((len(pick), points, 3)) - 0.5) * grid.cell
     x = (centres[:, None, :] + offsets).reshape(-1, 3)
     radius = np.repeat(search, points)
@@ -100,7 +104,6 @@ class CandidateTable:
     def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
         self.neighbors, self.candidates = int(neighbors), int(K)
         self.grid = grid
-        ids, cert = centre_neighbours(pmap, grid, cells, K)
         # Candidates are stored as 16-bit offsets from a per-cell base into a copy of the
         # positions in Morton order, where a cell's nearest particles lie close together: half
         # the bytes of 32-bit indices. A cell whose candidates span more than 16 bits keeps no
@@ -108,21 +111,12 @@ class CandidateTable:
         pos = pmap.positions_numpy()
         code = np.asarray(morton_cell(mi.Point3f(*(pos[:, a] for a in range(3))), pmap.bbox, 10))
         order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
-        rank = np.empty(pmap.n + 1, np.int32)
-        rank[order] = np.arange(pmap.n, dtype=np.int32)
-        rank[pmap.n] = np.iinfo(np.int32).max
-        valid = ids != NONE
-        r = rank[np.where(valid, ids, pmap.n)]
-        base = r.min(1)
-        span = np.where(valid, r - base[:, None], 0).max(1)
-        fits = span < SENTINEL
-        cells, cert, valid, r, base = cells[fits], cert[fits], valid[fits], r[fits], base[fits]
+        rank = np.empty(pmap.n, np.uint32)
+        rank[order] = np.arange(pmap.n, dtype=np.uint32)
+        off, base, cert, fits = self._rows(pmap, grid, cells, K, mi.UInt32(rank))
+        cells, off, base, cert = cells[fits], off[fits], base[fits], cert[fits]
         self.cells = len(cells)
         self.dropped = int((~fits).sum())
-        off = np.where(valid, r - base[:, None], SENTINEL).astype(np.uint16)
-        if K % STEP:  # lookups read candidates STEP at a time
-            pad = np.full((len(cells), STEP - K % STEP), SENTINEL, np.uint16)
-            off = np.concatenate([off, pad], 1)
         # Which cells have a table, one bit each, and per 32 cells the tables before them: a
         # cell's row is that count plus the set bits below its own (8 bytes per 32 cells
         # instead of a 4-byte row index per cell).
@@ -135,7 +129,7 @@ class CandidateTable:
         pos4 = np.zeros((pmap.n + 1, 4), np.float32)
         pos4[:-1, :3] = pos[order]
         pos4[-1, :3] = 1e18  # the sentinel offset's particle: far, never inserted
-        words = np.ascontiguousarray(off).view(np.uint32)  # two offsets per word, low first
+        words = np.ascontiguousarray(off)  # two 16-bit offsets per word, low first
         self._table = aligned_array(mi.UInt32, words)
         self._cert = mi.Float(cert)
         self._base = mi.UInt32(base.astype(np.uint32))
@@ -144,8 +138,48 @@ class CandidateTable:
         self._far_id = dr.opaque(mi.UInt32, pmap.n)
         dr.eval(self._table, self._cert, self._base, self._occupancy, self._pos4)
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
-        self._steps = off.shape[1] // STEP
+        self._steps = 2 * off.shape[1] // STEP
         self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + occupancy.nbytes + pos4.nbytes
+
+    @staticmethod
+    def _rows(pmap, grid, cells, K, rank, chunk: int = 1 << 16):
+        """Each cell's table row, built on the device, ``chunk`` cells per kernel.
+
+        Returns host arrays: (M, W) uint32 words of 16-bit offsets (two per word, low first;
+        ``SENTINEL`` in empty slots, the row padded to a multiple of ``STEP``), (M,) uint32
+        bases (the smallest Morton rank of the row), (M,) float32 certificates and (M,) bool,
+        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node.
+        """
+        slots = -(-K // STEP) * STEP
+        W = slots // 2
+        words = np.empty((len(cells), W), np.uint32)
+        base = np.empty(len(cells), np.uint32)
+        cert = np.empty(len(cells), np.float32)
+        fits = np.empty(len(cells), bool)
+        for a in range(0, len(cells), chunk):
+            keys, d = centre_keys(pmap, grid, cells[a : a + chunk], K)
+            ids = [key_index(k) for k in keys]
+            r = [dr.gather(mi.UInt32, rank, i, i != NONE) for i in ids]
+            lo = mi.UInt32(NONE)
+            for i, ri in zip(ids, r):
+                lo = dr.minimum(lo, dr.select(i != NONE, ri, NONE))
+            span = mi.UInt32(0)
+            offs = []
+            for i, ri in zip(ids, r):
+                o = dr.select(i != NONE, ri - lo, SENTINEL)
+                span = dr.maximum(span, dr.select(i != NONE, o, 0))
+                offs.append(dr.minimum(o, SENTINEL))  # a row that does not fit is dropped
+            offs += [mi.UInt32(SENTINEL)] * (slots - K)
+            m = dr.width(d)
+            out = dr.empty(mi.UInt32, m * W)
+            at = dr.arange(mi.UInt32, m) * W
+            for w in range(W):
+                dr.scatter(out, offs[2 * w] | (offs[2 * w + 1] << 16), at + w)
+            ok = span < SENTINEL
+            dr.eval(out, lo, d, ok)
+            words[a : a + m] = np.asarray(out).reshape(m, W)
+            base[a : a + m], cert[a : a + m], fits[a : a + m] = np.asarray(lo), np.asarray(d), np.asarray(ok)
+        return words, base, cert, fits
 
     @property
     def slot_np(self) -> np.ndarray:

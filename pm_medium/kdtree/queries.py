@@ -20,7 +20,19 @@ from .._env import require_variant
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
 from .build_jit import build_node_records
-from .traversal import AXIS, HI, LO, POINT, STRIDE, distance_key, insert_keys, insert_sorted, key_distance, walk
+from .traversal import (
+    AXIS,
+    HI,
+    LO,
+    POINT,
+    STRIDE,
+    distance_key,
+    insert_keys,
+    insert_sorted,
+    key_distance,
+    key_index,
+    walk,
+)
 
 TINY = 1.1754944e-38  # smallest normal float32: a squared radius never rounds to 0
 NONE = 0xFFFFFFFF  # "no particle" index
@@ -193,10 +205,29 @@ class ParticleMap:
         d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
         return d_near, d_kth
 
+    def nearest_keys(self, points, k: int, max_radius: float = math.inf):
+        """The k nearest particles of each query point as sort keys, on the device.
+
+        For building lookup tables on the device. Args as for ``knn`` (scalar radius).
+
+        Returns:
+            A tuple of k ``UInt64`` arrays of the query width, ascending: key j of a lane is
+            its j-th neighbour's squared float32 distance (bits) above its node index
+            (``distance_key``; read them with ``key_index`` and ``key_distance``). Where fewer
+            than j + 1 particles lie within ``max_radius`` the index is ``NONE``.
+        """
+        k = self.check_k(k)
+        q = as_point3f(points)
+        if dr.width(q) == 0:
+            return tuple(dr.uint64_array_t(mi.UInt32)() for _ in range(k))
+        keys, _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
+        return tuple(keys)
+
     def nearest(self, points, k: int, max_radius: float = math.inf, chunk: int = 1 << 16):
         """The k nearest particles of each query point, with their distances (host arrays).
 
-        For building lookup tables, not for kernels. Args as for ``knn`` (scalar radius).
+        Args as for ``knn`` (scalar radius); ``chunk`` queries per kernel bound the memory of
+        the k keys per lane.
 
         Returns:
             ``(index, dist)``: (M, k) uint32 node indices (into ``positions_numpy()``; 0xFFFFFFFF
@@ -207,16 +238,20 @@ class ParticleMap:
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         idx = np.empty((len(pts), k), np.uint32)
         dist = np.empty((len(pts), k), np.float32)
-        for a in range(0, len(pts), chunk):  # bounded memory: k state variables per lane
-            q = as_point3f(pts[a : a + chunk])
-            keys, _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
-            dr.eval(keys)
-            # Little-endian halves of each key: (index, squared distance's bits).
-            halves = np.stack([np.asarray(x) for x in keys], 1).view(np.uint32).reshape(-1, k, 2)
-            ids, d = idx[a : a + chunk], dist[a : a + chunk]
-            ids[:] = halves[..., 0]
-            np.sqrt(halves[..., 1].view(np.float32), out=d)
-            d[ids == NONE] = np.inf
+        for a in range(0, len(pts), chunk):
+            keys = self.nearest_keys(pts[a : a + chunk], k, max_radius)
+            dr.eval(keys)  # the walk alone: a kernel that also scattered would loop per output
+            # Row-major on the device (one contiguous read each instead of k arrays stacked).
+            m = dr.width(keys[0])
+            ids, d = dr.empty(mi.UInt32, m * k), dr.empty(mi.Float, m * k)
+            at = dr.arange(mi.UInt32, m) * k
+            for j, key in enumerate(keys):
+                i = key_index(key)
+                dr.scatter(ids, i, at + j)
+                dr.scatter(d, dr.select(i == NONE, dr.inf, dr.sqrt(key_distance(key))), at + j)
+            dr.eval(ids, d)
+            idx[a : a + chunk] = np.asarray(ids).reshape(m, k)
+            dist[a : a + chunk] = np.asarray(d).reshape(m, k)
         return idx, dist
 
     def _walk(self, q, k, max_radius, active, start, with_index):

@@ -58,6 +58,11 @@ def key_distance(key):
     return dr.reinterpret_array(mi.Float, mi.UInt32(key >> 32))
 
 
+def key_index(key):
+    """The node index (``mi.UInt32``) of ``distance_key`` keys."""
+    return mi.UInt32(key & 0xFFFFFFFF)
+
+
 def insert_keys(best, key, mask):
     """Insert ``key`` into the ascending key list ``best`` where ``mask`` is set (min/max network;
     a masked lane inserts the largest key, which changes nothing)."""
