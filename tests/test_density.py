@@ -210,6 +210,23 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
 
 
+@pytest.mark.parametrize("k2", [20.0, 27.0, 30.0, 41.0, 60.0, 77.0, 100.0])
+def test_cells_far_from_gas_search_nothing(k2):
+    """Cells with no particle within R + h of their centre (cKDTree) are skipped by lookups
+    (search radius 0) and bound eq. 4 by eps: both need the centre's "none found" distance to
+    read as the top 16-bit code, which a float division can round one below for some R."""
+    from scipy.spatial import cKDTree
+
+    gas = blobs(7, 1500, k=3, sigma=0.04)
+    grid = medium(gas, neighbors=8, k2=k2).density.grid
+    centres = grid.centres(np.arange(grid.size)).astype(np.float64)
+    d, _ = cKDTree(gas.astype(np.float64)).query(centres, k=1)
+    far = d > (grid.radius + grid.half_diagonal) * (1 + 1e-4) + 1e-6
+    assert far.sum() > 0.2 * grid.size  # the test gas leaves a good part of its box empty
+    assert np.all(grid.search_np[far] == 0.0)
+    np.testing.assert_allclose(grid.upper_np[far], EPS, rtol=2e-5)
+
+
 @pytest.mark.parametrize(
     "k, k2, w1, lookup",
     [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"), (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")],

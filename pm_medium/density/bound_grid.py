@@ -97,7 +97,9 @@ class BoundGrid:
         # The centre's two distances, 16 bits each in [0, far]: the code Q says d is in
         # [Q q, (Q + 1) q), and every bound below takes the end that keeps it conservative.
         self._q = far / QMAX
-        qn, qk = (np.clip(np.floor(d / self._q), 0, QMAX).astype(np.uint32) for d in (dn, dk))
+        # "None within R + h" must read as the top code exactly: far / (far / QMAX) can round
+        # below QMAX, and such cells would then search (for nothing) instead of being skipped.
+        qn, qk = (np.where(d >= far, QMAX, np.clip(np.floor(d / self._q), 0, QMAX)).astype(np.uint32) for d in (dn, dk))
         self._codes_np = qn | (qk << 16)
         # Host copies for the build (majorant grid, tables), not kept on the device.
         self.upper_np, self.search_np = self._host_bounds()
