@@ -85,15 +85,18 @@ class BoundGrid:
         self._cell = opaque3(mi.Vector3f, self.cell)
         self._res = opaque3(mi.Vector3i, self.res)
 
-        centres = self.centres(np.arange(self.size))
         h = self.half_diagonal * RADIUS_MARGIN
         self._h = h
-        dn, dk = pmap.knn(centres, neighbors, max_radius=dr.opaque(mi.Float, self.radius + h))
+        far = self.radius + h
+        # Only cells that may have a particle within R + h of their centre need the query; the
+        # others get the answer it would give (none found).
+        near = np.nonzero(self._maybe_near(pmap, far))[0]
+        dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=dr.opaque(mi.Float, far))
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
-        far = self.radius + h
-        dn = np.where(np.isfinite(dn := np.asarray(dn, np.float64)), dn, far)
-        dk = np.where(np.isfinite(dk := np.asarray(dk, np.float64)), dk, far)
+        dn, dk = np.full(self.size, far), np.full(self.size, far)
+        dn[near] = np.where(np.isfinite(d := np.asarray(dn_near, np.float64)), d, far)
+        dk[near] = np.where(np.isfinite(d := np.asarray(dk_near, np.float64)), d, far)
         # The centre's two distances, 16 bits each in [0, far]: the code Q says d is in
         # [Q q, (Q + 1) q), and every bound below takes the end that keeps it conservative.
         self._q = far / QMAX
@@ -110,7 +113,8 @@ class BoundGrid:
         start = np.zeros(self.size, np.uint32)
         live = search > 0
         grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
-        start[live] = pmap.start_nodes(centres[live] - grow, centres[live] + grow)
+        centres = self.centres(np.nonzero(live)[0])
+        start[live] = pmap.start_nodes(centres - grow, centres + grow)
         # One 8-byte record per cell, (codes, start node with bit 31 set where no lookup
         # searches): a lookup reads one, and needs no exponential to know its radius.
         start |= np.where(search > 0, 0, NO_SEARCH).astype(np.uint32)
@@ -120,6 +124,27 @@ class BoundGrid:
         self._hd = dr.opaque(mi.Float, h)
         self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
         dr.eval(self._cells)
+
+    def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
+        """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
+
+        The particles' cells, dilated by a box of as many cells as ``reach`` spans along each
+        axis (and one more, for rounding): a particle within ``reach`` of a centre lies in it.
+        """
+        rx, ry, rz = (int(v) for v in self.res)
+        idx, _ = self.cell_index(pmap.positions())  # clamped: the box holds every particle anyway
+        hits = dr.zeros(mi.UInt32, self.size)
+        dr.scatter(hits, 1, idx)
+        occ = np.asarray(hits).reshape(rz, ry, rx) != 0
+        for axis, w in zip((2, 1, 0), np.ceil(reach / self.cell + 0.5).astype(int) + 1):
+            # Box dilation along one axis: any occupied cell within w, from a running count.
+            c = np.cumsum(occ, axis=axis, dtype=np.int32)
+            c = np.concatenate([np.zeros_like(np.take(c, [0], axis)), c], axis)
+            n = occ.shape[axis]
+            i = np.arange(n)
+            hi, lo_ = np.minimum(i + w + 1, n), np.maximum(i - w, 0)
+            occ = (np.take(c, hi, axis) - np.take(c, lo_, axis)) > 0
+        return occ.reshape(-1)  # flat index, x fastest
 
     # -- the cells' bounds, on the host (build time) -----------------------------------------
 
@@ -161,6 +186,14 @@ class BoundGrid:
         cells = np.asarray(cells)
         ijk = np.stack([cells % rx, (cells // rx) % ry, cells // (rx * ry)], 1).astype(np.float64)
         return (np.asarray(self.bbox.min, np.float64) + (ijk + 0.5) * self.cell).astype(np.float32)
+
+    def centre_points(self, cells):
+        """``mi.Point3f`` world centres of cells ``cells`` (flat indices), on the device, by the
+        formula lookups use (``cell_centre``), so builds and lookups agree to the bit."""
+        idx = mi.UInt32(np.asarray(cells, np.uint32))
+        rx, ry = self._res.x, self._res.y
+        ijk = mi.Vector3f(mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry))))
+        return self._lo + (ijk + 0.5) * self._cell
 
     def cell_coords(self, p):
         """Integer cell coordinates (``mi.Vector3i``, unclamped) of world points ``p``."""

@@ -27,6 +27,7 @@ from .traversal import (
     POINT,
     STRIDE,
     distance_key,
+    gather_point,
     insert_keys,
     insert_sorted,
     key_distance,
@@ -95,6 +96,10 @@ class ParticleMap:
     def nbytes(self) -> int:
         """Device bytes held by the tree."""
         return self.n * STRIDE * 4
+
+    def positions(self):
+        """``mi.Point3f`` of the N particle positions in node (heap) order, on the device."""
+        return gather_point(self._nodes, dr.arange(mi.UInt32, self.n), POINT, True)
 
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
