@@ -281,27 +281,33 @@ class CurlField:
         self.c = c * f
         self.active = f > 0
 
-    def _arg(self, x, t, i):
-        k = self.k[i]
-        return x[:, 0] * k[0] + x[:, 1] * k[1] + x[:, 2] * k[2] + (self.phase[i] + self.omega[i] * t)
+    _CHUNK = 1 << 18  # points per pass: bounds the (points, modes) temporaries
+
+    def _sum_modes(self, fn, weights, x, t: float) -> np.ndarray:
+        """sum_i fn(k_i . x + phase_i + omega_i t) weights_i at points ``x``: (N, 3) float64.
+
+        All modes of a chunk of points at once, (points, modes) phases and two small matrix
+        products, instead of a pass over the points per mode (2x faster at 1M points).
+        """
+        x = np.asarray(x, np.float64)
+        out = np.empty_like(x)
+        shift = self.phase + self.omega * t
+        for a in range(0, len(x), self._CHUNK):
+            arg = x[a : a + self._CHUNK] @ self.k.T
+            arg += shift
+            out[a : a + self._CHUNK] = fn(arg, out=arg) @ weights
+        return out
 
     def potential(self, x, t: float) -> np.ndarray:
         """The vector potential psi at points ``x`` (N, 3) and time ``t``."""
-        x = np.asarray(x, np.float64)
-        out = np.zeros_like(x)
-        for i in range(len(self.k)):
-            out += np.sin(self._arg(x, t, i))[:, None] * self.a[i]
-        return out
+        return self._sum_modes(np.sin, self.a, x, t)
 
     def velocity(self, x, t: float) -> np.ndarray:
-        """The flow ``curl psi`` at points ``x`` (N, 3) and time ``t``."""
-        x = np.asarray(x, np.float64)
-        out = np.zeros_like(x)
+        """The flow ``curl psi`` at points ``x`` (N, 3) and time ``t``: sum_i cos(k_i . x +
+        phase_i + omega_i t) (k_i x a_i)."""
         if not self.active:
-            return out
-        for i in range(len(self.k)):
-            out += np.cos(self._arg(x, t, i))[:, None] * self.c[i]
-        return out
+            return np.zeros_like(np.asarray(x, np.float64))
+        return self._sum_modes(np.cos, self.c, x, t)
 
 
 @dataclass(frozen=True)
