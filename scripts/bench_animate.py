@@ -34,7 +34,7 @@ recompiles shows there).
 4. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
    upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
-   (``--tree-sizes``), best of 3, competitors rotated.
+   (``--tree-sizes``), best of 9 up to 2M particles and of 3 above, competitors rotated.
 
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
 targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
@@ -395,9 +395,15 @@ def tree_line(t: dict) -> str:
     )
 
 
-def bench_tree(sizes, repeats: int) -> list:
+def tree_repeats(n: int) -> int:
+    """Timed builds per competitor at ``n`` particles: 9 up to 2M (a build takes a fraction of a
+    second, and on this shared machine single runs of the ratio spread over 1.39-1.56x), 3 above."""
+    return 9 if n <= 2_000_000 else 3
+
+
+def bench_tree(sizes) -> list:
     """The kd-tree build (ours: ``ParticleMap``, build and upload) against pykdtree and scipy's
-    cKDTree on the plume's particles, best of ``repeats``, competitors rotated."""
+    cKDTree on the plume's particles, best of ``tree_repeats``, competitors rotated."""
     from scipy.spatial import cKDTree
 
     from pm_medium.kdtree import ParticleMap
@@ -412,8 +418,8 @@ def bench_tree(sizes, repeats: int) -> list:
         fns = {"ours": lambda p=pos: ParticleMap(p), "cKDTree": lambda p=pos: cKDTree(p)}
         if KDTree is not None:
             fns["pykdtree"] = lambda p=pos: KDTree(p)
-        best, _ = harness.best_of(fns, repeats)
-        row = {"particles": n, "seconds": best}
+        best, _ = harness.best_of(fns, tree_repeats(n))
+        row = {"particles": n, "seconds": best, "repeats": tree_repeats(n)}
         row |= {f"ours_over_{k}": best["ours"] / best[k] for k in best if k != "ours"}
         print("  " + tree_line(row), flush=True)
         out.append(row)
@@ -656,7 +662,7 @@ def plot(cases, dask, info, path: Path, trees=()):
         harness.grouped_bars(ax, series, 0.8 / len(names), fmt="{:.2f}")
         ax.set_xticks(range(len(trees)), [f"{t['particles']:,}" for t in trees])
         ax.set_yscale("log")
-        ax.set_ylabel("tree build seconds (best of 3)")
+        ax.set_ylabel("tree build seconds (best of 9 up to 2M, else 3)")
         ax.set_title("kd-tree build, the plume's particles", fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle(
@@ -712,7 +718,7 @@ def main(argv=None):
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
     print("\n[tree build] the plume's particles", flush=True)
-    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [1_000_000, 10_000_000]), 3)
+    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [1_000_000, 10_000_000]))
     dask = None if args.no_dask else bench_dask(args)
     tg = targets(cases, trees)
     print("\n" + summary(cases, dask, trees))
