@@ -803,10 +803,17 @@ def test_llvm_ad_mono_variant():
 # -- the Dr.Jit build is the numpy build, fused ---------------------------------------------------
 
 
+@pytest.mark.parametrize("packed", [True, False])
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
-def test_jit_build_equals_numpy_build(n):
+def test_jit_build_equals_numpy_build(n, packed, monkeypatch):
     """ParticleMap builds with build_jit; the numpy build is the readable reference. Same input,
-    same argsort: the trees must be identical, node for node (ties included: rounded points)."""
+    same argsort: the trees must be identical, node for node (ties included: rounded points).
+    Both partition scans: the packed one (below PACK_LIMIT particles) and the three 32-bit ones
+    (above it, as at 10M)."""
+    from pm_medium.kdtree import build_jit
+
+    if not packed:
+        monkeypatch.setattr(build_jit, "PACK_LIMIT", 0)
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.random((n, 3)) * 3).astype(np.float32)):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)

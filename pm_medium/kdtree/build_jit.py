@@ -20,6 +20,7 @@ from .build import HeapKDTree
 from .traversal import AXIS, HI, LO, POINT, STRIDE
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
+PACK_LIMIT = 1 << 21  # below this many particles the three left counts share one 64-bit scan
 
 
 def _relabel(order, cols, side, ids, pos):
@@ -213,6 +214,7 @@ def build_node_records(points: np.ndarray):
         return w - 1 + dr.select(first < n_o, dr.minimum(n_o - first, w), 0)
 
     n_o = dr.opaque(UInt, n)
+    packed = n < PACK_LIMIT
     ids = dr.arange(UInt, n)  # input index of each particle label
     start = dr.zeros(UInt, 1)
     base = 0
@@ -271,14 +273,30 @@ def build_node_records(points: np.ndarray):
             dr.scatter(medpos[d], pos, ln, act & (sd[d] == _M))
         # s is stored (read back in order) rather than gathered again through order[d]
         # below: a second random gather cost more than the write and the read.
-        flag = [UInt(x == _L) for x in sd]
-        dr.eval(sd, flag, medpos)
-        cs = [dr.prefix_sum(f) for f in flag]
-        dr.eval(cs)
+        if packed:
+            # The three counts as 21-bit fields of one 64-bit scan (no field can carry: each
+            # sums to at most n < 2^21): one pass instead of three, 7-10% of the build at 1M.
+            flag = (
+                mi.UInt64(UInt(sd[0] == _L))
+                | (mi.UInt64(UInt(sd[1] == _L)) << 21)
+                | (mi.UInt64(UInt(sd[2] == _L)) << 42)
+            )
+            dr.eval(sd, flag, medpos)
+            c64 = dr.prefix_sum(flag)
+            dr.eval(c64)
+            # Fieldwise differences need no unpacking first: a prefix sum never falls, so no
+            # field borrows.
+            rel64 = c64 - dr.gather(mi.UInt64, c64, s0)
+            cls = [UInt((rel64 >> (21 * d)) & 0x1FFFFF) for d in range(3)]
+        else:
+            flag = [UInt(x == _L) for x in sd]
+            dr.eval(sd, flag, medpos)
+            cs = [dr.prefix_sum(f) for f in flag]
+            dr.eval(cs)
+            cls = [c - dr.gather(UInt, c, s0) for c in cs]
         new_order = []
         for d in range(3):
-            s, c = sd[d], cs[d]
-            cl = c - dr.gather(UInt, c, s0)
+            s, cl = sd[d], cls[d]
             cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos[d], ln), 1, 0)
             new = dr.select(s == _L, s0 + cl, dr.select(s == _R, m_p + 1 + cr, m_p))
             new = dr.select(act, new, pos)
