@@ -52,7 +52,7 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
     """
     reach = float(grid.search_np[cells].max()) + grid.half_diagonal
     keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach)
-    dr.eval(keys)  # the walk alone (a kernel that also used its outputs would rerun the loop)
+    dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
     if K < pmap.n:
         cert = dr.select(key_index(keys[K]) == NONE, reach, dr.sqrt(key_distance(keys[K])))
     else:

@@ -245,7 +245,7 @@ class ParticleMap:
         dist = np.empty((len(pts), k), np.float32)
         for a in range(0, len(pts), chunk):
             keys = self.nearest_keys(pts[a : a + chunk], k, max_radius)
-            dr.eval(keys)  # the walk alone: a kernel that also scattered would loop per output
+            dr.eval(keys)  # the walk alone: fused with the scatters below it ran 40x longer
             # Row-major on the device (one contiguous read each instead of k arrays stacked).
             m = dr.width(keys[0])
             ids, d = dr.empty(mi.UInt32, m * k), dr.empty(mi.Float, m * k)
