@@ -281,13 +281,17 @@ class CurlField:
         self.c = c * f
         self.active = f > 0
 
-    _CHUNK = 1 << 18  # points per pass: bounds the (points, modes) temporaries
+    _CHUNK = 1 << 13  # points per pass (see _sum_modes)
 
     def _sum_modes(self, fn, weights, x, t: float) -> np.ndarray:
         """sum_i fn(k_i . x + phase_i + omega_i t) weights_i at points ``x``: (N, 3) float64.
 
         All modes of a chunk of points at once, (points, modes) phases and two small matrix
-        products, instead of a pass over the points per mode (2x faster at 1M points).
+        products, instead of a pass over the points per mode (2x faster at 1M points). Chunks
+        of 8192 points keep each product below OpenBLAS's threading threshold (m n k < 2^18):
+        its threads, spinning after a threaded product, took a core from the map rebuild that
+        follows a step (100k particles: rebuild median 0.50-0.63 s against 0.45-0.46 s), and
+        the temporaries fit the L2 cache.
         """
         x = np.asarray(x, np.float64)
         out = np.empty_like(x)
