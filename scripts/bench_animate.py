@@ -645,9 +645,12 @@ def plot(cases, dask, info, path: Path, trees=()):
         ax.set_xticks([0, 1], list(stacks))
         ax.set_ylabel("seconds per frame (median)")
         ax.set_title(f"{c['case']}: {c['particles']:,} particles, {c['res']}^2, {c['spp']} spp", fontsize=9)
-        ax.legend(fontsize=7)
+        # Head room for the legend above the bars (it hid the grid's total).
+        top = max(sum(v for _, v in parts) for parts in stacks.values())
+        ax.set_ylim(0, 1.45 * top)
+        ax.legend(fontsize=7, ncol=3, loc="upper center")
     if dask:
-        ax = axes[0][-1]
+        ax = axes[0][len(cases)]  # the tree panel, if any, comes after it
         vals = [dask["local_seconds"] / dask["frames"], dask["dask_seconds"] / dask["frames"]]
         bars = ax.bar([0, 1], vals, 0.6, color=["#7f7f7f", "#9467bd"])
         ax.bar_label(bars, labels=[f"{v:.2f} s" for v in vals], fontsize=8)
