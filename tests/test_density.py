@@ -126,6 +126,21 @@ def table_points(rng, density, world, m=6000):
 def test_table_lookups_equal_tree_walks(k, cand, n):
     """With tables the lookup must give the tree walk's float32 answer exactly, and eq. 4 (from
     cKDTree) within EPS; both the certified and the fall-back path must have run."""
+    check_tables_equal_tree_walks(k, cand, n)
+
+
+def test_tables_built_in_chunks_equal_tree_walks(monkeypatch):
+    """The tables' rows are built on the device a chunk of cells at a time (65536 by default,
+    more than these gases have): in chunks of 97 cells, the last one partial, lookups must still
+    give the tree walk's answers."""
+    from pm_medium.density.candidates import CandidateTable
+
+    rows = CandidateTable._rows
+    monkeypatch.setattr(CandidateTable, "_rows", staticmethod(lambda *args: rows(*args, chunk=97)))
+    check_tables_equal_tree_walks(8, 48, 1500)
+
+
+def check_tables_equal_tree_walks(k, cand, n):
     world = blobs(99 + n, n)
     rng = np.random.default_rng(k + cand)
     tab = medium(world, neighbors=k, candidates=cand).density
