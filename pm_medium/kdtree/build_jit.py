@@ -23,18 +23,23 @@ _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's me
 PACK_LIMIT = 1 << 21  # below this many particles the three left counts share one 64-bit scan
 
 
-def _relabel(order, cols, side, ids, pos):
+def _relabel(order, cols, side, ids, pos, flat=None):
     """Rename particles by their in-order position (their place in order[0]).
 
     Gathers by particle label (side, coordinates) are then local to each subtree's range instead
-    of spread over the whole array: below the top levels they hit the caches.
+    of spread over the whole array: below the top levels they hit the caches. ``flat``: the
+    input's interleaved xyz, to read the coordinates from while labels are still input indices
+    (one cache line per particle instead of three).
     """
     UInt = mi.UInt32
     old = order[0]
     inv = dr.zeros(UInt, dr.width(old))
     dr.scatter(inv, pos, old)  # inv[old label] = new label
     order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
-    cols = [dr.gather(mi.Float, c, old) for c in cols]
+    if flat is not None:
+        cols = [dr.gather(mi.Float, flat, old * 3 + d) for d in range(3)]
+    else:
+        cols = [dr.gather(mi.Float, c, old) for c in cols]
     side = dr.gather(type(side), side, old)
     ids = dr.gather(UInt, ids, old)
     dr.eval(order, cols, side, ids)
@@ -189,7 +194,6 @@ def build_node_records(points: np.ndarray):
     flat = mi.Float(pts.ravel())
     cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
     dr.eval(cols)
-    del flat
     order = _axis_orders(cols)
     pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
@@ -221,7 +225,8 @@ def build_node_records(points: np.ndarray):
     level = 0
     while base < n:
         if level % 3 == 2:  # relabel particles by in-order position: see _relabel
-            order, cols, side, ids = _relabel(order, cols, side, ids, pos)
+            order, cols, side, ids = _relabel(order, cols, side, ids, pos, flat)
+            flat = None  # labels are no longer input indices
         count = min(2 * base + 1, n) - base
         base_o = dr.opaque(UInt, base)
         node_ids = dr.arange(UInt, count) + base_o
