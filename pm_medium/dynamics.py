@@ -283,23 +283,26 @@ class CurlField:
 
     _CHUNK = 1 << 13  # points per pass (see _sum_modes)
 
+    def _arg(self, x, t, i):
+        k = self.k[i]
+        return x[:, 0] * k[0] + x[:, 1] * k[1] + x[:, 2] * k[2] + (self.phase[i] + self.omega[i] * t)
+
     def _sum_modes(self, fn, weights, x, t: float) -> np.ndarray:
         """sum_i fn(k_i . x + phase_i + omega_i t) weights_i at points ``x``: (N, 3) float64.
 
-        All modes of a chunk of points at once, (points, modes) phases and two small matrix
-        products, instead of a pass over the points per mode (2x faster at 1M points). Chunks
-        of 8192 points keep each product below OpenBLAS's threading threshold (m n k < 2^18):
-        its threads, spinning after a threaded product, took a core from the map rebuild that
-        follows a step (100k particles: rebuild median 0.50-0.63 s against 0.45-0.46 s), and
-        the temporaries fit the L2 cache.
+        Mode by mode and elementwise, as the module promises: no BLAS, so each particle's sum
+        is the same operations in the same order whatever the particle count (a threaded
+        matrix product was faster, but its blocking may round edge rows differently, and its
+        spinning threads slowed the map rebuild after each step). Over chunks of 8192 points,
+        so that the per-mode passes stay in the L2 cache: the 1M-particle step 0.91 -> 0.65 s,
+        bit for bit the whole-array passes' result.
         """
         x = np.asarray(x, np.float64)
-        out = np.empty_like(x)
-        shift = self.phase + self.omega * t
+        out = np.zeros_like(x)
         for a in range(0, len(x), self._CHUNK):
-            arg = x[a : a + self._CHUNK] @ self.k.T
-            arg += shift
-            out[a : a + self._CHUNK] = fn(arg, out=arg) @ weights
+            xc, oc = x[a : a + self._CHUNK], out[a : a + self._CHUNK]
+            for i in range(len(self.k)):
+                oc += fn(self._arg(xc, t, i))[:, None] * weights[i]
         return out
 
     def potential(self, x, t: float) -> np.ndarray:

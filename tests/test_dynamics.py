@@ -67,6 +67,21 @@ def test_same_seed_same_states_other_seed_others():
     assert c.state.count != a.state.count or not np.array_equal(c.state.positions, a.state.positions)
 
 
+def test_a_particles_motion_does_not_depend_on_the_others():
+    """The module's promise: a step is the same operations per particle whatever the particle
+    count, so particles stepped alongside 30000 others move bit for bit as they do alone (a
+    BLAS product over the modes promises no such thing: its kernels may round rows by their
+    place in a block)."""
+    dyn = Dynamics(turbulence=CurlNoise(amplitude=0.4, scale=0.8, modes=12), wind=(0.1, 0.0, 0.0), drag=1.5)
+    rng = np.random.default_rng(3)
+    few = rng.uniform(-1, 1, (777, 3))
+    many = np.concatenate([rng.uniform(-1, 1, (12345, 3)), few, rng.uniform(-1, 1, (17000, 3))])
+    a = run(dyn, 3, initial=few)
+    b = run(dyn, 3, initial=many)
+    np.testing.assert_array_equal(b.state.positions[12345 : 12345 + 777], a.state.positions)
+    np.testing.assert_array_equal(b.state.velocities[12345 : 12345 + 777], a.state.velocities)
+
+
 def test_resume_equals_uninterrupted_bit_for_bit(tmp_path):
     dyn = plume(3, buoyancy_decay=0.5, wind=(0.1, 0, 0))
     init = {"initial": np.random.default_rng(0).normal(0, 0.2, (500, 3)), "initial_ages": "uniform"}
