@@ -20,7 +20,7 @@ Both render the same scene (camera, floor, lights, the gas's null cube fixed to 
 bounds) with the same integrator (``--integrator``, default ``volpath``, ``--max-depth`` 8), spp
 and seed. Cases: 100k particles at ``--res`` (256) and ``--spp`` (16), 1M at ``--res-1m`` (128)
 and ``--spp-1m`` (4). Timing: frame 0 is a warm-up (kernels compile; reported apart), then
-``--frames`` timed frames, the two competitors' order alternating frame to frame; per-frame
+``--frames`` (5) timed frames, the two competitors' order alternating frame to frame; per-frame
 medians reported, and Dr.Jit's kernel cache misses in timed renders (a rebuild that forced
 recompiles shows there).
 
@@ -681,7 +681,7 @@ def main(argv=None):
     ap.add_argument(
         "--quick", action="store_true", help="a smoke run: 20k and 100k particles, 32x32, 2 spp, 32^3 grid, 2 frames"
     )
-    ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 3)")
+    ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 5)")
     ap.add_argument("--grid-res", type=int, default=None, help="gridvolume resolution (default 128)")
     ap.add_argument("--res", type=int, default=None, help="100k case: image size (default 256)")
     ap.add_argument("--spp", type=int, default=None, help="100k case: samples per pixel (default 16)")
@@ -701,7 +701,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     q = args.quick
     pick = lambda v, full, quick: v if v is not None else (quick if q else full)  # noqa: E731
-    args.frames = pick(args.frames, 3, 2)
+    args.frames = pick(args.frames, 5, 2)  # 3 left the median to the first frames after warm-up
     args.grid_res = pick(args.grid_res, 128, 32)
     args.res, args.spp = pick(args.res, 256, 32), pick(args.spp, 16, 2)
     args.res_1m, args.spp_1m = pick(args.res_1m, 128, 32), pick(args.spp_1m, 4, 2)
