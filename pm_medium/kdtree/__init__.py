@@ -2,7 +2,7 @@
 
 - ``build``: the left-balanced kd-tree in heap order, built with numpy (the readable reference).
 - ``build_jit``: the same build as fused Dr.Jit kernels (what ``ParticleMap`` uses).
-- ``traversal``: the stack-free walk every query shares, and the sorted k-best insertion.
+- ``traversal``: the stack-free walk every query shares, and the sorted k-best insertions.
 - ``queries``: ``ParticleMap``, the public face: the tree on the device, kNN and cylinder counts.
 """
 

@@ -270,7 +270,7 @@ def build_node_records(points: np.ndarray):
         # In its own split axis' order a node's particles are already partitioned: their side
         # follows from their position, and only the other nodes' need the gather.
         sd = [dr.select(own[d], rel, dr.gather(Side, side, order[d], ~own[d])) for d in range(3)]
-        # One 32-bit exclusive scan counts the left side; a right element's rank is what
+        # An exclusive scan counts the left side; a right element's rank is what
         # precedes it in its range minus the left ones and, if it came first, the median
         # (whose position in this order the same kernel records per node).
         medpos = [dr.zeros(UInt, count) for _ in range(3)]

@@ -224,7 +224,7 @@ class ParticleMap:
         k = self.check_k(k)
         q = as_point3f(points)
         if dr.width(q) == 0:
-            return tuple(dr.uint64_array_t(mi.UInt32)() for _ in range(k))
+            return tuple(mi.UInt64() for _ in range(k))
         keys, _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
         return tuple(keys)
 

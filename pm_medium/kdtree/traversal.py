@@ -1,4 +1,5 @@
-"""The one stack-free traversal of a left-balanced kd-tree, and the sorted k-best insertion.
+"""The one stack-free traversal of a left-balanced kd-tree, and the sorted k-best insertions
+(of distances, and of 64-bit keys that carry each neighbour's index).
 
 I. Wald, "A Stack-Free Traversal Algorithm for Left-Balanced k-d Trees" (2022): nodes are in
 heap order (children of i at 2i+1 and 2i+2), so the walk needs no stack, only ``(curr, prev)``.
@@ -49,8 +50,7 @@ def distance_key(d2, index):
     k-best list of keys carries each neighbour's index through one min/max network instead of a
     select network per array (25-30% faster at k = 49, for the candidate tables).
     """
-    U64 = dr.uint64_array_t(mi.UInt32)
-    return (U64(dr.reinterpret_array(mi.UInt32, mi.Float(d2))) << 32) | U64(index)
+    return (mi.UInt64(dr.reinterpret_array(mi.UInt32, mi.Float(d2))) << 32) | mi.UInt64(index)
 
 
 def key_distance(key):
@@ -66,7 +66,7 @@ def key_index(key):
 def insert_keys(best, key, mask):
     """Insert ``key`` into the ascending key list ``best`` where ``mask`` is set (min/max network;
     a masked lane inserts the largest key, which changes nothing)."""
-    key = dr.select(mask, key, dr.uint64_array_t(mi.UInt32)(0xFFFFFFFFFFFFFFFF))
+    key = dr.select(mask, key, mi.UInt64(0xFFFFFFFFFFFFFFFF))
     new = [dr.minimum(best[0], key)]
     for j in range(1, len(best)):
         new.append(dr.minimum(best[j], dr.maximum(best[j - 1], key)))
