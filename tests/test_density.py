@@ -229,7 +229,7 @@ def test_majorant_bounds_density(gas, k, k2, w1):
 def test_cells_far_from_gas_search_nothing(k2):
     """Cells with no particle within R + h of their centre (cKDTree) are skipped by lookups
     (search radius 0) and bound eq. 4 by eps: both need the centre's "none found" distance to
-    read as the top 16-bit code, which a float division can round one below for some R."""
+    read as the top code, which a float division can round one below for some R."""
     from scipy.spatial import cKDTree
 
     gas = blobs(7, 1500, k=3, sigma=0.04)
@@ -249,7 +249,7 @@ def test_cells_far_from_gas_search_nothing(k2):
 def test_point_bounds_bracket_density(gas, k, k2, w1, lookup):
     """The bound grid's bounds at a point (the local-majorant tracker's): upper >= eq. 4 from
     cKDTree and >= the lookup, lower <= the lookup, upper <= the cell's bound; and tighter than the
-    cell's bound on average (what makes them worth their 8 bytes per cell)."""
+    cell's bound on average (what makes them worth their arithmetic at each tentative collision)."""
     med = medium(gas, neighbors=k, k2=k2, w1=w1, lookup=lookup)
     rng = np.random.default_rng(12)
     pts = np.concatenate(

@@ -403,6 +403,37 @@ def test_particlemap_layout():
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.max)), p.max(0))
 
 
+def depth(i):
+    """Level of heap node ``i`` (the root's is 0)."""
+    return int(math.floor(math.log2(i + 1)))
+
+
+@pytest.mark.parametrize("name", ["uniform", "clustered", "duplicates"])
+def test_start_nodes_hold_the_box_and_respect_the_limit(maps, name):
+    """Every particle inside a box lies in its start node's subtree (brute force over node
+    positions); a ``limit`` of 2^L - 1 returns the same descent's ancestor on level L - 1 at
+    most (the bound grid keeps the top 14 levels to fit its 4-byte cells)."""
+    pts, pm, _ = maps[name]
+    rng = np.random.default_rng(11)
+    nodes = pm.positions_numpy()
+    centre = nodes[rng.integers(0, len(nodes), 200)] + rng.normal(0, 0.01, (200, 3)).astype(np.float32)
+    half = rng.uniform(1e-4, 0.2, (200, 1)).astype(np.float32) * rng.uniform(0.3, 1, (200, 3)).astype(np.float32)
+    lo, hi = centre - half, centre + half
+    free = pm.start_nodes(lo, hi)
+    assert free.max() < pm.n and np.mean(free > 0) > 0.5  # most small boxes start below the root
+    for limit in (3, 31, 255):
+        capped = pm.start_nodes(lo, hi, limit=limit)
+        assert capped.max() < limit
+        for f, c in zip(free, capped):
+            a = int(f)
+            while depth(a) > depth(limit) - 1:
+                a = (a - 1) // 2
+            assert c == a
+    for b in range(len(lo)):
+        inside = np.nonzero(np.all((nodes >= lo[b]) & (nodes <= hi[b]), axis=1))[0]
+        assert np.isin(inside, subtree(int(free[b]), pm.n)).all()
+
+
 # -- kNN -------------------------------------------------------------------------------------------
 
 

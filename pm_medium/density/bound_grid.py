@@ -13,11 +13,14 @@ Searches never go beyond R = ln(1/eps)/k2, where both terms of eq. 4 are below e
 neglected anywhere is below ``eps`` of eq. 4's peak of 1. This is pbrt-v4's majorant grid with
 the bounds of a particle set instead of a voxel grid's maxima.
 
-A cell stores only what the bounds derive from, in 8 bytes: d_nearest(c) and d_k(c) as 16-bit
-codes of [0, R + h] (each bound takes the conservative end of its code's interval; the quantum
-is 1/65535 of R + h) and the start node, whose top bit flags cells where no lookup searches. U
-and the search radius are recomputed at each lookup instead of read: 8 bytes per cell instead
-of 20, as many cells as a grid volume of the same resolution holds voxels at 4 bytes.
+A cell stores only what the bounds derive from, in one 4-byte word, as a grid volume of the same
+resolution holds a float32 per voxel: d_nearest(c) and d_k(c) as 9-bit codes of [0, R + h] (each
+bound takes the conservative end of its code's interval; the quantum q is 1/511 of R + h, so a
+bound is at most exp(k2 q) ~ 1.02 looser than exact distances would give) and a 14-bit start node
+among the tree's top 14 levels, whose top value flags cells where no lookup searches. U and the
+search radius are recomputed at each lookup instead of read. (Measured against 16-bit codes and
+unrestricted start nodes, 8 bytes per cell, on the plume at 100k and 1M particles and the steam
+cup: render times within noise; 8-bit codes with 16-bit start nodes were 5-10% slower.)
 """
 
 from __future__ import annotations
@@ -33,8 +36,11 @@ from ..kdtree import ParticleMap
 
 EPS = 1e-4  # neglected fraction of eq. 4's peak (documented bound)
 RADIUS_MARGIN = 1.0 + 1e-4  # float32 slack so a bounded search never loses the k-th neighbour
-QMAX = 65535  # the centre's distances are stored as 16-bit codes of [0, far]
-NO_SEARCH = 1 << 31  # start-word flag: the cell's bound is negligible, lookups there search nothing
+CODE_BITS = 9  # the centre's two distances are stored as 9-bit codes of [0, far]
+QMAX = (1 << CODE_BITS) - 1
+START_SHIFT = 2 * CODE_BITS  # the start node fills the word's top 32 - 18 = 14 bits
+NO_SEARCH = (1 << (32 - START_SHIFT)) - 1  # start value: the bound is negligible, no search
+START_LIMIT = NO_SEARCH  # start nodes are below it: the tree's top 14 levels (heap order)
 UP = 1.0 + 1e-5  # float32 slack on upper bounds (device and host must never fall below the truth)
 
 
@@ -97,28 +103,29 @@ class BoundGrid:
         dn, dk = np.full(self.size, far), np.full(self.size, far)
         dn[near] = np.where(np.isfinite(d := np.asarray(dn_near, np.float64)), d, far)
         dk[near] = np.where(np.isfinite(d := np.asarray(dk_near, np.float64)), d, far)
-        # The centre's two distances, 16 bits each in [0, far]: the code Q says d is in
+        # The centre's two distances, 9 bits each in [0, far]: the code Q says d is in
         # [Q q, (Q + 1) q), and every bound below takes the end that keeps it conservative.
         self._q = far / QMAX
         # "None within R + h" must read as the top code exactly: far / (far / QMAX) can round
         # below QMAX, and such cells would then search (for nothing) instead of being skipped.
         qn, qk = (np.where(d >= far, QMAX, np.clip(np.floor(d / self._q), 0, QMAX)).astype(np.uint32) for d in (dn, dk))
-        self._codes_np = qn | (qk << 16)
+        self._codes_np = qn | (qk << CODE_BITS)
         # Host copies for the build (majorant grid, tables), not kept on the device.
         self.upper_np, self.search_np = self._host_bounds()
         self.max_bound = float(self.upper_np.max()) if self.size else 0.0
         search = self.search_np
-        # Start node per cell: the deepest subtree holding every particle within the search
-        # radius of any point of the cell, so searches skip the tree's top levels.
+        # Start node per cell: the deepest subtree (within the top 14 levels, to fit the word)
+        # holding every particle within the search radius of any point of the cell, so searches
+        # skip the tree's top levels.
         start = np.zeros(self.size, np.uint32)
         live = search > 0
         grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
         centres = self.centres(np.nonzero(live)[0])
-        start[live] = pmap.start_nodes(centres - grow, centres + grow)
-        # One 8-byte record per cell, (codes, start node with bit 31 set where no lookup
-        # searches): a lookup reads one, and needs no exponential to know its radius.
-        start |= np.where(search > 0, 0, NO_SEARCH).astype(np.uint32)
-        self._cells = aligned_array(mi.UInt32, np.stack([self._codes_np, start], 1))
+        start[live] = pmap.start_nodes(centres - grow, centres + grow, limit=START_LIMIT)
+        # One word per cell, (codes, start node; NO_SEARCH where no lookup searches): a lookup
+        # reads one, and needs no exponential to know its radius.
+        start = np.where(search > 0, start, NO_SEARCH).astype(np.uint32)
+        self._cells = aligned_array(mi.UInt32, self._codes_np | (start << START_SHIFT))
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
         self._hd = dr.opaque(mi.Float, h)
@@ -150,7 +157,7 @@ class BoundGrid:
 
     def _distances_np(self):
         """(dn_lo, dk_lo, dk_hi) float64 numpy: the ends of each cell's quantised distances."""
-        qn, qk = self._codes_np & 0xFFFF, self._codes_np >> 16
+        qn, qk = self._codes_np & QMAX, self._codes_np >> CODE_BITS
         return qn * self._q, qk * self._q, np.minimum(qk + 1.0, QMAX) * self._q
 
     def _host_bounds(self):
@@ -177,8 +184,9 @@ class BoundGrid:
 
     @property
     def nbytes(self) -> int:
-        """Device bytes: per cell the centre's two distances (16 bits each) and a start node."""
-        return 8 * self.size
+        """Device bytes: one word per cell, the centre's two distances (9 bits each) and a start
+        node (14 bits)."""
+        return 4 * self.size
 
     def centres(self, cells) -> np.ndarray:
         """(M, 3) float32 world centres of cells ``cells`` (flat indices, x fastest)."""
@@ -212,15 +220,15 @@ class BoundGrid:
         return idx, inside
 
     def _record(self, idx, active):
-        """(dn_lo, dk_lo, dk_hi, start word) of cells ``idx``: one 8-byte gather."""
-        rec = dr.gather(mi.Array2u, self._cells, idx, active)
-        qn, qk = mi.Float(rec[0] & 0xFFFF), mi.Float(rec[0] >> 16)
-        return qn * self._qd, qk * self._qd, dr.minimum(qk + 1.0, QMAX) * self._qd, rec[1]
+        """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cells ``idx``: one 4-byte gather."""
+        rec = dr.gather(mi.UInt32, self._cells, idx, active)
+        qn, qk = mi.Float(rec & QMAX), mi.Float((rec >> CODE_BITS) & QMAX)
+        return qn * self._qd, qk * self._qd, dr.minimum(qk + 1.0, QMAX) * self._qd, rec >> START_SHIFT
 
-    def _radius(self, dk_hi, word):
-        """The search radius from the N-th distance's upper end and the start word's flag."""
+    def _radius(self, dk_hi, start):
+        """The search radius from the N-th distance's upper end and the start node's flag."""
         search = dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN)
-        return dr.select((word & NO_SEARCH) != 0, 0.0, search)
+        return dr.select(start == NO_SEARCH, 0.0, search)
 
     def _cell_bound(self, dn_lo, dk_lo):
         return density(dr.maximum(dn_lo - self._hd, 0.0), dr.maximum(dk_lo - self._hd, 0.0), self.k2, self.w1) * UP
@@ -232,12 +240,13 @@ class BoundGrid:
 
     def search_radius(self, idx, active=True):
         """The search radius of lookups in cells ``idx`` (``mi.Float``, world units; 0: none)."""
-        _, _, dk_hi, word = self._record(idx, active)
-        return self._radius(dk_hi, word)
+        _, _, dk_hi, start = self._record(idx, active)
+        return self._radius(dk_hi, start)
 
     def start_node(self, idx, active=True):
         """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
-        return self._record(idx, active)[3] & (NO_SEARCH - 1)
+        start = self._record(idx, active)[3]
+        return dr.select(start == NO_SEARCH, 0, start)
 
     def point_bounds(self, p, active=True):
         """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
@@ -248,14 +257,14 @@ class BoundGrid:
         """
         idx, inside = self.cell_index(p)
         active = mi.Bool(active) & inside
-        dn_lo, dk_lo, dk_hi, word = self._record(idx, active)
+        dn_lo, dk_lo, dk_hi, start = self._record(idx, active)
         dn_hi = dn_lo + self._qd
         c = self.cell_centre(p)
         r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
         upper = density(dr.maximum(dn_lo - r, 0.0), dr.maximum(dk_lo - r, 0.0), self.k2, self.w1)
         # A lookup finds the neighbours within the cell's search radius; the farthest of them is
         # within d(c) + r, so each term counts only where that stays inside the radius.
-        radius = self._radius(dk_hi, word)
+        radius = self._radius(dk_hi, start)
         near, kth = dn_hi + r, dk_hi + r
         lower = density(
             dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf), self.k2, self.w1

@@ -126,12 +126,13 @@ class ParticleMap:
         """``k`` as an int if it is a valid neighbour count for this map (see ``check_k``)."""
         return check_k(k, self.n)
 
-    def start_nodes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def start_nodes(self, lo: np.ndarray, hi: np.ndarray, limit: int = NONE) -> np.ndarray:
         """Deepest node whose subtree holds every particle inside each box [lo, hi] ((M, 3)).
 
         Descends while a box lies strictly on one side of a node's split plane: the node's own
         particle (on the plane) and all of the other side are then outside the box. A kNN
-        bounded by a ball inside such a box can start its walk there. Returns (M,) uint32.
+        bounded by a ball inside such a box can start its walk there. Returns (M,) uint32, each
+        below ``limit`` (the descent stops above it: ``2**L - 1`` keeps the top L levels).
         Boxes are rounded outwards to float32 (never losing a particle on their faces).
         """
         lo = np.nextafter(np.asarray(lo, np.float32), np.float32(-np.inf))
@@ -140,7 +141,7 @@ class ParticleMap:
             return np.zeros(0, np.uint32)
         lo, hi = as_point3f(lo), as_point3f(hi)
         zero = dr.zeros(mi.UInt32, dr.width(lo))
-        nodes, n = self._nodes, self._n
+        nodes, n = self._nodes, dr.minimum(self._n, dr.opaque(mi.UInt32, min(int(limit), NONE)))
 
         def body(node, live):  # one tree level per step, every box at once
             axis = mi.UInt32(dr.gather(mi.Float, nodes, node * STRIDE + AXIS, live))
