@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from plyfile import PlyData, PlyElement
 
-from pm_medium.particles import SUPPORTED_EXTENSIONS, load_particles, validate_positions
+from pm_medium.particles import SUPPORTED_EXTENSIONS, column_bounds, load_particles, validate_positions
 
 # A small set with awkward values: negatives, -0, tiny, large, and ones not exact in binary.
 POINTS = np.array(
@@ -333,3 +333,13 @@ def test_non_numeric_dtype(bad, problem):
 def test_ragged_list():
     with pytest.raises(ValueError, match=r"^lst: cannot be read as an \(N, 3\) array"):
         validate_positions([[1, 2, 3], [4, 5]], source="lst")
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float32, st.tuples(st.integers(1, 300), st.just(3)), elements=st.floats(-1e6, 1e6, width=32)))
+def test_column_bounds_equal_numpys(points):
+    """The rebuild's column-by-column bounds equal numpy's ``min/max(axis=0)``, as float64."""
+    lo, hi = column_bounds(points)
+    assert lo.dtype == hi.dtype == np.float64
+    np.testing.assert_array_equal(lo, points.min(axis=0).astype(np.float64))
+    np.testing.assert_array_equal(hi, points.max(axis=0).astype(np.float64))

@@ -20,7 +20,7 @@ from ..density import (
 from ..equations import negligible_radius
 from ..geometry import opaque3, ray_box
 from ..kdtree import MAX_K, ParticleMap
-from ..particles import load_particles, validate_positions
+from ..particles import column_bounds, load_particles, validate_positions
 
 _DOC = r"""
 .. _medium-particlemap:
@@ -295,9 +295,8 @@ def medium_class():
             world = _to_world(positions, self._to_world)
             # Before any build: the padded box, in float64, and whether float32 resolves it.
             pad = negligible_radius(st["k2"], EPS)
-            check_float32(
-                self._where, world.min(0).astype(np.float64) - pad, world.max(0).astype(np.float64) + pad, st["k2"]
-            )
+            lo, hi = column_bounds(world)
+            check_float32(self._where, lo - pad, hi + pad, st["k2"])
             n = len(world)
             if st["neighbors"] > n:
                 raise ValueError(
