@@ -16,7 +16,8 @@ the bounds of a particle set instead of a voxel grid's maxima.
 A cell stores only what the bounds derive from, in one 4-byte word, as a grid volume of the same
 resolution holds a float32 per voxel: d_nearest(c) and d_k(c) as 9-bit codes of [0, R + h] (each
 bound takes the conservative end of its code's interval; the quantum q is 1/511 of R + h, so a
-bound is at most exp(k2 q) ~ 1.02 looser than exact distances would give) and a 14-bit start node
+bound is at most exp(k2 q) looser than exact distances would give, k2 q = (ln(1/eps) + k2 h)/511:
+1.02 on the benchmarks' plume) and a 14-bit start node
 among the tree's top 14 levels, whose top value flags cells where no lookup searches. U and the
 search radius are recomputed at each lookup instead of read. (Measured against 16-bit codes and
 unrestricted start nodes, 8 bytes per cell, on the plume at 100k and 1M particles and the steam
