@@ -41,6 +41,22 @@ def check_llvm(variant: str | None = None) -> None:
         )
 
 
+@functools.lru_cache(maxsize=1)
+def llvm_usable() -> bool:
+    """True when Dr.Jit's LLVM backend can run kernels here (it found a libLLVM >= 16), whatever
+    the Mitsuba variant: CPU-side array work (the dynamics) may use it, and fall back to numpy
+    where it cannot (with LLVM 14/15 a first kernel would abort the process)."""
+    import drjit as dr
+
+    try:
+        if not dr.has_backend(dr.JitBackend.LLVM):
+            return False
+        version = tuple(dr.detail.llvm_version())
+    except Exception:  # noqa: BLE001 -- no LLVM loaded at all
+        return False
+    return bool(version) and version[0] >= MIN_LLVM
+
+
 def require_variant() -> str:
     """Return the active Mitsuba variant, raising a clear error when none is set (or it is scalar)."""
     import mitsuba as mi

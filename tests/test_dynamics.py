@@ -207,8 +207,11 @@ def fd_jacobian(f, x, h):
     return np.stack(cols, axis=2)
 
 
-def test_curl_noise_is_divergence_free():
-    field = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4), np.random.default_rng(5))
+@pytest.mark.parametrize("backend", CurlField.BACKENDS)
+def test_curl_noise_is_divergence_free(backend):
+    field = CurlField(
+        CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4), np.random.default_rng(5), backend=backend
+    )
     x = np.random.default_rng(1).uniform(-2, 2, (3000, 3))
     t = 0.37
 
@@ -233,6 +236,37 @@ def test_curl_noise_is_divergence_free():
     # Normalised: the RMS speed over space is the amplitude.
     far = np.random.default_rng(2).uniform(-50, 50, (200000, 3))
     assert np.sqrt(np.mean(np.sum(field.velocity(far, t) ** 2, axis=1))) == pytest.approx(0.5, rel=0.05)
+
+
+def test_drjit_mode_sums_equal_numpys_and_compile_once():
+    """The Dr.Jit kernel (the default where its LLVM backend runs) against numpy's elementwise
+    passes, the same sums with numpy's sine and cosine: they agree to float64 rounding (a few
+    ulp of the largest term), and steps at other times and particle counts launch the same
+    compiled kernel (its constants and the time are opaque)."""
+    import drjit as dr
+
+    settings_ = CurlNoise(amplitude=0.5, scale=0.7, modes=12, frequency=0.4)
+    jit, ref = (CurlField(settings_, np.random.default_rng(5), backend=b) for b in ("drjit", "numpy"))
+    assert CurlField(settings_, np.random.default_rng(5)).backend == "drjit"  # LLVM >= 16 here (dev.sh)
+    rng = np.random.default_rng(9)
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        hashes = []
+        for n, t in ((5000, 0.0), (3001, 0.37), (12000, 2.5)):
+            x = rng.uniform(-3, 3, (n, 3))
+            dr.kernel_history()  # clear
+            v = jit.velocity(x, t)
+            hashes.append(frozenset(str(k["hash"]) for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT))
+            np.testing.assert_allclose(v, ref.velocity(x, t), rtol=0, atol=1e-14 * np.abs(ref.c).sum())
+            np.testing.assert_allclose(
+                jit.potential(x, t), ref.potential(x, t), rtol=0, atol=1e-14 * np.abs(ref.a).sum()
+            )
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    assert hashes[0] and all(h == hashes[0] for h in hashes), hashes
+    with pytest.raises(ValueError, match="backend='cupy' is not one of drjit, numpy"):
+        CurlField(settings_, np.random.default_rng(5), backend="cupy")
 
 
 def test_drift_follows_the_ode():
