@@ -202,10 +202,11 @@ class CandidateTable:
             return None
         # Dense gas in coarse cells makes most lookups read a table and then walk the tree
         # anyway. scripts/bench_tables.py (plume, pmvolpath, 256x256, 16 spp; render time without
-        # tables over with): certified share 0.96 -> 1.99x, 0.87 -> 1.34x, 0.80 -> 1.22x,
-        # 0.71 -> 1.11x, 0.62 -> 1.03x, 0.58 (1M particles, 128 cells along the box) -> 0.95x;
-        # EG 99 at 0.68 -> 1.21x. Near and below the crossover the tables cost build time (most
-        # of a rebuild at 1M) and memory for little, so they are built only above 0.65.
+        # tables over with): certified share 0.96 -> 1.96x, 0.87 -> 1.33x, 0.80 -> 1.27x,
+        # 0.70 -> 1.12x, 0.65 (700k) -> 1.11x, 0.60 (1M particles, 128 cells along the box) ->
+        # 0.97x; EG 99 at 0.67 -> 1.19x. Near and below the crossover the tables cost build
+        # time and memory for little (at 700k a 0.58 s build for 0.23 s of render: a loss in
+        # the time-step loop, which rebuilds every frame), so they are built only above 0.65.
         if check_share and certified_share(pmap, grid, neighbors, K, cells) < TABLE_MIN_SHARE:
             return None
         return cls(pmap, grid, neighbors, K, cells)
