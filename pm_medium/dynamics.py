@@ -303,8 +303,12 @@ class CurlField:
         k = self.k[i]
         return x[:, 0] * k[0] + x[:, 1] * k[1] + x[:, 2] * k[2] + (self.phase[i] + self.omega[i] * t)
 
-    def _sum_modes(self, fn, weights, x, t: float) -> np.ndarray:
-        """sum_i fn(k_i . x + phase_i + omega_i t) weights_i at points ``x``: (N, 3) float64.
+    # what -> (numpy's and Dr.Jit's fn, the weights' attribute) of the sums below
+    _SUMS = {"potential": (np.sin, dr.sin, "a"), "velocity": (np.cos, dr.cos, "c")}
+
+    def _sum_modes(self, what: str, x, t: float) -> np.ndarray:
+        """sum_i fn(k_i . x + phase_i + omega_i t) w_i at points ``x``: (N, 3) float64; fn, w:
+        sin and ``a`` for the ``"potential"``, cos and ``c`` for the ``"velocity"``.
 
         Mode by mode and elementwise, as the module promises: no BLAS, so each particle's sum
         is the same operations in the same order whatever the particle count (a threaded
@@ -315,7 +319,9 @@ class CurlField:
         """
         x = np.asarray(x, np.float64)
         if self.backend == "drjit" and len(x):
-            return self._sum_modes_drjit(fn, weights, x, t)
+            return self._sum_modes_drjit(what, x, t)
+        fn, _, name = self._SUMS[what]
+        weights = getattr(self, name)
         out = np.zeros_like(x)
         for a in range(0, len(x), self._CHUNK):
             xc, oc = x[a : a + self._CHUNK], out[a : a + self._CHUNK]
@@ -323,21 +329,16 @@ class CurlField:
                 oc += fn(self._arg(xc, t, i))[:, None] * weights[i]
         return out
 
-    def _sum_modes_drjit(self, fn, weights, x, t: float) -> np.ndarray:
+    def _sum_modes_drjit(self, what: str, x, t: float) -> np.ndarray:
         """``_sum_modes`` as one Dr.Jit kernel (LLVM backend, float64): the same operations per
         particle in the same order, fused, 8x faster than numpy's passes at 1M particles. The
         modes' constants and the time are opaque (kernel parameters), so every step reuses one
         compiled kernel."""
         F = dr.llvm.Float64
         if self._opaque is None:
-            op = lambda v: dr.opaque(F, float(v))  # noqa: E731
-            self._opaque = {
-                "k": [[op(v) for v in row] for row in self.k],
-                "a": [[op(v) for v in row] for row in self.a],
-                "c": [[op(v) for v in row] for row in self.c],
-            }
-        k, w = self._opaque["k"], self._opaque["a" if weights is self.a else "c"]
-        f = dr.sin if fn is np.sin else dr.cos
+            self._opaque = {n: [[dr.opaque(F, float(v)) for v in row] for row in getattr(self, n)] for n in "kac"}
+        _, f, name = self._SUMS[what]
+        k, w = self._opaque["k"], self._opaque[name]
         X = [aligned_array(F, x[:, a]) for a in range(3)]  # aligned: else a kernel per alignment
         out = [dr.zeros(F, len(x)) for _ in range(3)]
         for i in range(len(k)):
@@ -349,14 +350,14 @@ class CurlField:
 
     def potential(self, x, t: float) -> np.ndarray:
         """The vector potential psi at points ``x`` (N, 3) and time ``t``."""
-        return self._sum_modes(np.sin, self.a, x, t)
+        return self._sum_modes("potential", x, t)
 
     def velocity(self, x, t: float) -> np.ndarray:
         """The flow ``curl psi`` at points ``x`` (N, 3) and time ``t``: sum_i cos(k_i . x +
         phase_i + omega_i t) (k_i x a_i)."""
         if not self.active:
             return np.zeros_like(np.asarray(x, np.float64))
-        return self._sum_modes(np.cos, self.c, x, t)
+        return self._sum_modes("velocity", x, t)
 
 
 @dataclass(frozen=True)
