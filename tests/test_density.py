@@ -140,6 +140,17 @@ def test_tables_built_in_chunks_equal_tree_walks(monkeypatch):
     check_tables_equal_tree_walks(8, 48, 1500)
 
 
+@pytest.mark.parametrize("k, cand", [(8, 48), (20, 20)])
+def test_tables_from_wide_keys_equal_tree_walks(monkeypatch, k, cand):
+    """Maps of ``CompactKeys.limit`` particles or more build their tables from exact 64-bit keys
+    (``WideKeys``); the test gases are smaller, so that path is forced here."""
+    from pm_medium.density import candidates
+    from pm_medium.kdtree import WideKeys
+
+    monkeypatch.setattr(candidates, "key_codec", lambda pmap, reach: WideKeys)
+    check_tables_equal_tree_walks(k, cand, 1500)
+
+
 def check_tables_equal_tree_walks(k, cand, n):
     world = blobs(99 + n, n)
     rng = np.random.default_rng(k + cand)

@@ -874,3 +874,46 @@ def test_nearest_indices_match_ckdtree(k, r):
     ours = np.linalg.norm(node_pts[idx[found].astype(np.int64)] - q[np.nonzero(found)[0]], axis=1)
     np.testing.assert_allclose(ours[~same], d[found][~same], rtol=1e-6, atol=1e-7)
     assert same.mean() > 0.999
+
+
+@pytest.mark.parametrize("k, r", [(9, 0.3), (49, 0.3), (64, 0.05)])
+def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
+    """``CompactKeys`` (the table walk's 32-bit keys) against brute-force float32 distances: each
+    key's interval [d2_lo, d2_hi] holds its particle's squared distance and is at most 2^-8 of
+    it wide; keys ascend; and every particle left out that lies within r is no closer than the
+    k-th key's d2_lo (the k smallest up to one quantum), while every one kept is within r of the
+    query or in r's own quantum. Missing neighbours read NONE."""
+    from pm_medium.kdtree import CompactKeys
+
+    rng = np.random.default_rng(k + 1)
+    pts = clustered(rng, 3000)
+    pm = ParticleMap(pts)
+    q = np.concatenate([uniform(rng, 400), pts[:200] + rng.normal(0, 0.005, (200, 3))]).astype(np.float32)
+    codec = CompactKeys(r * r)
+    keys = pm.nearest_keys(q, k, r, keys=codec)
+    idx = np.stack([np.asarray(codec.index(key)) for key in keys], 1)
+    lo = np.stack([np.asarray(codec.d2_lo(key)) for key in keys], 1).astype(np.float64)
+    hi = np.stack([np.asarray(codec.d2_hi(key)) for key in keys], 1).astype(np.float64)
+    raw = np.stack([np.asarray(key) for key in keys], 1)
+    node = pm.positions_numpy()
+    d2 = np.sum(np.square(node[None, :, :] - q[:, None, :]), axis=2, dtype=np.float32).astype(np.float64)
+    found = idx != 0xFFFFFFFF
+    assert found.any() and (~found).any() or k == 1
+    step = np.diff(raw.astype(np.int64), axis=1)
+    assert np.all(step >= 0) and np.all(step[found[:, 1:]] > 0)  # ascending; found ones strictly
+    rows, cols = np.nonzero(found)
+    mine = d2[rows, idx[rows, cols].astype(np.int64)]
+    assert np.all(lo[found] <= mine) and np.all(mine <= hi[found])
+    assert np.all(hi[found] - lo[found] <= 2.0**-8 * np.maximum(hi[found], 1e-30))
+    assert np.all(mine < r * r * (1 + 2.0**-7))  # within r, or within r's quantum
+    for m in range(len(q)):
+        kept = idx[m][found[m]].astype(np.int64)
+        out = np.setdiff1d(np.nonzero(d2[m] < r * r)[0], kept)
+        if len(kept) < k:
+            assert len(out) == 0  # fewer than k within r: all of them are kept
+        elif len(out):
+            assert d2[m, out].min() >= lo[m, k - 1]
+    small = ParticleMap(pts[:300])
+    codec.limit = 300  # a map of as many particles as the keys' index field holds: refused
+    with pytest.raises(ValueError, match="hold node indices below 300; the map has 300"):
+        small.nearest_keys(q, 4, r, keys=codec)

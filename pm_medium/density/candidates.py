@@ -18,7 +18,7 @@ import numpy as np
 
 from .._memory import aligned_array
 from ..geometry import morton_cell
-from ..kdtree import NONE, TINY, ParticleMap, insert_sorted, key_distance, key_index
+from ..kdtree import NONE, TINY, CompactKeys, ParticleMap, WideKeys, insert_sorted
 from .bound_grid import BoundGrid
 
 CANDIDATES = 48  # default particles stored per cell (0: no tables)
@@ -27,6 +27,9 @@ TABLE_MIN_Q = 0.03  # cells whose bound is below this fraction of the max keep n
 TABLE_MIN_SHARE = 0.65  # no tables when a sample says they would certify fewer lookups than this
 STEP = 4  # candidates tested per loop step (their indices read as one packet)
 _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
+# Rows built from compact keys are in distance order only to within their quantum (d^2 to 2^-8):
+# a later candidate is at least this fraction (< sqrt(1 - 2^-8)) of an earlier one's distance.
+_ORDER_SLACK = 0.998
 SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
 
 
@@ -41,23 +44,31 @@ def default_candidates(neighbors: int) -> int:
     return k if k <= MAX_CANDIDATES else 0
 
 
+def key_codec(pmap: ParticleMap, reach: float):
+    """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit, 1.37x faster)
+    where the map's node indices fit them, else ``WideKeys``."""
+    return CompactKeys(reach * reach) if pmap.n < CompactKeys.limit else WideKeys
+
+
 def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
     """The K nearest particles of the centres of ``cells`` and their certificates, on the device.
 
-    Returns ``(keys, cert)``: K ``UInt64`` arrays (``ParticleMap.nearest_keys``: ascending by
-    distance, index ``NONE`` where missing) and ``mi.Float`` D, the (K+1)-th neighbour distance
-    (the search's reach where there is none): every particle outside a cell's K is at least D
-    from its centre. Nothing beyond the cells' largest search radius plus a half-diagonal is
-    looked for (no lookup needs it).
+    Returns ``(ids, cert)``: K ``mi.UInt32`` arrays of node indices, ascending by distance
+    (``NONE`` where missing; with ``CompactKeys`` the K smallest keys, in distance order to
+    within their quantum), and ``mi.Float`` D, a lower bound of the (K+1)-th key's distance (the
+    search's reach where there is none): every particle outside a cell's K is at least D from
+    its centre. Nothing beyond the cells' largest search radius plus a half-diagonal is looked
+    for (no lookup needs it).
     """
     reach = float(grid.search_np[cells].max()) + grid.half_diagonal
-    keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach)
+    codec = key_codec(pmap, reach)
+    keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
     dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
     if K < pmap.n:
-        cert = dr.select(key_index(keys[K]) == NONE, reach, dr.sqrt(key_distance(keys[K])))
+        cert = dr.select(codec.index(keys[K]) == NONE, reach, dr.sqrt(codec.d2_lo(keys[K])))
     else:
         cert = dr.full(mi.Float, reach, len(cells))
-    return keys[:K], cert
+    return [codec.index(k) for k in keys[:K]], cert
 
 
 def certified_share(
@@ -157,8 +168,7 @@ class CandidateTable:
         cert = np.empty(len(cells), np.float32)
         fits = np.empty(len(cells), bool)
         for a in range(0, len(cells), chunk):
-            keys, d = centre_keys(pmap, grid, cells[a : a + chunk], K)
-            ids = [key_index(k) for k in keys]
+            ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K)
             r = [dr.gather(mi.UInt32, rank, i, i != NONE) for i in ids]
             lo = mi.UInt32(NONE)
             for i, ri in zip(ids, r):
@@ -252,8 +262,9 @@ class CandidateTable:
                 s = position(dr.select(o == SENTINEL, self._far_id, base + o))
                 d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
                 new = insert_sorted(new, d2, d2 < new[k - 1])
-            # Sorted by distance to c: every later candidate is >= |s - c| - r from p.
-            lb = (dr.norm(s - c) - rx) * _CERT_SLACK
+            # Sorted by distance to c: every later candidate is >= |s - c| - r from p (to within
+            # the compact keys' order).
+            lb = (dr.norm(s - c) * _ORDER_SLACK - rx) * _CERT_SLACK
             done = (lb > 0.0) & (dr.square(lb) > new[k - 1])
             return (dr.select(done, steps, j + 1), *new)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from .build import HeapKDTree, build_heap_kdtree, subtree_sizes
 from .build_jit import build_heap_kdtree_jit
 from .queries import MAX_K, NONE, TINY, ParticleMap, check_k
-from .traversal import insert_sorted, key_distance, key_index, walk
+from .traversal import CompactKeys, WideKeys, insert_sorted, key_distance, key_index, walk
 
 __all__ = [
     "HeapKDTree",
@@ -23,6 +23,8 @@ __all__ = [
     "NONE",
     "TINY",
     "check_k",
+    "CompactKeys",
+    "WideKeys",
     "insert_sorted",
     "key_distance",
     "key_index",

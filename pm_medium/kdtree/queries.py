@@ -26,7 +26,7 @@ from .traversal import (
     LO,
     POINT,
     STRIDE,
-    distance_key,
+    WideKeys,
     gather_point,
     insert_keys,
     insert_sorted,
@@ -206,28 +206,33 @@ class ParticleMap:
         return self._knn(q, k, max_radius, active, start)
 
     def _knn(self, q, k, max_radius, active, start=None):
-        best, r2max = self._walk(q, k, max_radius, active, start, with_index=False)
+        best, r2max = self._walk(q, k, max_radius, active, start)
         d_near = dr.select(active & (best[0] < r2max), dr.sqrt(best[0]), dr.inf)
         d_kth = dr.select(active & (best[k - 1] < r2max), dr.sqrt(best[k - 1]), dr.inf)
         return d_near, d_kth
 
-    def nearest_keys(self, points, k: int, max_radius: float = math.inf):
+    def nearest_keys(self, points, k: int, max_radius: float = math.inf, keys=WideKeys):
         """The k nearest particles of each query point as sort keys, on the device.
 
-        For building lookup tables on the device. Args as for ``knn`` (scalar radius).
+        For building lookup tables on the device. Args as for ``knn`` (scalar radius); ``keys``:
+        ``WideKeys`` (exact) or, for maps of fewer than ``CompactKeys.limit`` particles, a
+        ``CompactKeys(max_radius**2)`` (the k smallest 32-bit keys, nearest to within 2^-8 of
+        d^2).
 
         Returns:
-            A tuple of k ``UInt64`` arrays of the query width, ascending: key j of a lane is
-            its j-th neighbour's squared float32 distance (bits) above its node index
-            (``distance_key``; read them with ``key_index`` and ``key_distance``). Where fewer
-            than j + 1 particles lie within ``max_radius`` the index is ``NONE``.
+            A tuple of k key arrays of the query width, ascending: key j of a lane is its j-th
+            neighbour's squared float32 distance (bits) with its node index (read them with
+            ``keys.index``, ``keys.d2_lo`` and ``keys.d2_hi``). Where fewer than j + 1
+            particles lie within ``max_radius`` the index reads ``NONE``.
         """
         k = self.check_k(k)
+        if self.n >= keys.limit:
+            raise ValueError(f"nearest_keys: these keys hold node indices below {keys.limit}; the map has {self.n}")
         q = as_point3f(points)
         if dr.width(q) == 0:
-            return tuple(mi.UInt64() for _ in range(k))
-        keys, _ = self._walk(q, k, float(max_radius), True, None, with_index=True)
-        return tuple(keys)
+            return tuple(type(keys.top())() for _ in range(k))
+        best, _ = self._walk(q, k, float(max_radius), True, None, keys=keys)
+        return tuple(best)
 
     def nearest(self, points, k: int, max_radius: float = math.inf, chunk: int = 1 << 16):
         """The k nearest particles of each query point, with their distances (host arrays).
@@ -260,10 +265,10 @@ class ParticleMap:
             dist[a : a + chunk] = np.asarray(d).reshape(m, k)
         return idx, dist
 
-    def _walk(self, q, k, max_radius, active, start, with_index):
-        """The kNN walk: (best squared distances ascending, r2max); or, ``with_index``, (best keys
-        ascending, r2max), a key being a squared distance's float bits above a node index
-        (``distance_key``; a missing entry's index is ``NONE``)."""
+    def _walk(self, q, k, max_radius, active, start, keys=None):
+        """The kNN walk: (best squared distances ascending, r2max); or, with a key codec ``keys``
+        (``WideKeys``, ``CompactKeys``), (best keys ascending, r2max), a key being a squared
+        distance's float bits with a node index (a missing entry's index is ``NONE``)."""
         # Squared radius, never rounded to 0 (a particle at distance 0 must still count); a lane
         # whose radius is <= 0 or NaN gets 0 and so finds nothing.
         if isinstance(max_radius, float):
@@ -275,9 +280,9 @@ class ParticleMap:
         zero_u = dr.zeros(mi.UInt32, dr.width(q))
         zero_f = dr.zeros(mi.Float, dr.width(q))
         nodes = self._nodes
-        if with_index:
-            best = tuple(distance_key(zero_f + r2max, zero_u + NONE) for _ in range(k))
-            radius2 = key_distance
+        if keys is not None:
+            best = tuple(keys.make(zero_f + r2max, zero_u + NONE) for _ in range(k))
+            radius2 = keys.d2_hi  # a key's d^2 is at most this: culls keep what could insert
         else:
             best = tuple(zero_f + r2max for _ in range(k))  # squared distances, ascending
             radius2 = lambda b: b  # noqa: E731
@@ -286,7 +291,9 @@ class ParticleMap:
             # The node's particle, on the way down: into the sorted k-best list.
             d2 = dr.squared_norm(p - q)
             ins = arrived & (d2 < radius2(best[k - 1]))
-            return insert_keys(best, distance_key(d2, curr), ins) if with_index else insert_sorted(best, d2, ins)
+            if keys is None:
+                return insert_sorted(best, d2, ins)
+            return insert_keys(best, keys.make(d2, curr), ins, keys.top())
 
         def cull(lo, hi, *best):
             return box_dist2(q, lo, hi) < radius2(best[k - 1])

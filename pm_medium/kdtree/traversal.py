@@ -1,5 +1,6 @@
 """The one stack-free traversal of a left-balanced kd-tree, and the sorted k-best insertions
-(of distances, and of 64-bit keys that carry each neighbour's index).
+(of distances, and of keys that carry each neighbour's index: exact 64-bit ones, and 32-bit ones
+that quantise the distance, for the candidate tables of maps below 2^17 particles).
 
 I. Wald, "A Stack-Free Traversal Algorithm for Left-Balanced k-d Trees" (2022): nodes are in
 heap order (children of i at 2i+1 and 2i+2), so the walk needs no stack, only ``(curr, prev)``.
@@ -15,6 +16,8 @@ cache line): particle x y z, split axis, subtree box lo xyz, hi xyz.
 """
 
 from __future__ import annotations
+
+import math
 
 import drjit as dr
 import mitsuba as mi
@@ -63,10 +66,71 @@ def key_index(key):
     return mi.UInt32(key & 0xFFFFFFFF)
 
 
-def insert_keys(best, key, mask):
+COMPACT_BITS = 17  # node-index bits of a compact key
+COMPACT_NONE = (1 << COMPACT_BITS) - 1  # a compact key's "no particle" index field
+_KEEP = 0xFFFFFFFF ^ COMPACT_NONE  # a compact key's distance bits
+
+
+class WideKeys:
+    """64-bit k-best keys (``distance_key``): exact distances, any particle count."""
+
+    limit = 0xFFFFFFFF  # node indices below this (NONE marks a missing neighbour)
+    make = staticmethod(distance_key)
+    d2_lo = d2_hi = staticmethod(key_distance)
+    index = staticmethod(key_index)
+
+    @staticmethod
+    def top():
+        return mi.UInt64(0xFFFFFFFFFFFFFFFF)
+
+
+class CompactKeys:
+    """32-bit k-best keys for maps of fewer than ``COMPACT_NONE`` particles, for walks bounded by
+    a squared radius ``r2max``: the bits of d^2 / 2^e (a power of two taking ``r2max`` to at most
+    1/2, so the float's top two bits are zero and drop out), their top 15 (7 exponent bits and 8
+    mantissa bits: d^2 to within 2^-8 of itself) above a ``COMPACT_BITS``-bit node index. They
+    order by that quantised d^2, ties by index, so a k-best list holds the k smallest keys, a set
+    that can differ from the k nearest only within one quantum; ``d2_lo`` and ``d2_hi`` bracket a
+    key's exact d^2. Half the registers of 64-bit keys: the 49-neighbour table walk 1.37x faster
+    (0.184 -> 0.134 s over the 100k plume's busy cells). The scale is opaque, so walks of any
+    radius share one kernel.
+    """
+
+    limit = COMPACT_NONE
+    _LOW = (1 << (COMPACT_BITS - 2)) - 1  # the scaled float's bits below those a key keeps
+
+    def __init__(self, r2max: float):
+        if not (math.isfinite(r2max) and r2max > 0.0):
+            raise ValueError(f"CompactKeys: r2max must be finite and > 0, got {r2max!r}")
+        e = math.ceil(math.log2(r2max)) + 1
+        self._scale = dr.opaque(mi.Float, 2.0**-e)
+        self._inv = dr.opaque(mi.Float, 2.0**e)
+
+    def make(self, d2, index):
+        bits = dr.reinterpret_array(mi.UInt32, mi.Float(d2) * self._scale)  # exact: a power of 2
+        return ((bits << 2) & _KEEP) | (mi.UInt32(index) & COMPACT_NONE)  # NONE -> COMPACT_NONE
+
+    def d2_lo(self, key):
+        return dr.reinterpret_array(mi.Float, (mi.UInt32(key) & _KEEP) >> 2) * self._inv
+
+    def d2_hi(self, key):
+        return dr.reinterpret_array(mi.Float, ((mi.UInt32(key) & _KEEP) >> 2) | self._LOW) * self._inv
+
+    @staticmethod
+    def index(key):
+        i = mi.UInt32(key) & COMPACT_NONE
+        return dr.select(i == COMPACT_NONE, mi.UInt32(0xFFFFFFFF), i)
+
+    @staticmethod
+    def top():
+        return mi.UInt32(0xFFFFFFFF)
+
+
+def insert_keys(best, key, mask, top=None):
     """Insert ``key`` into the ascending key list ``best`` where ``mask`` is set (min/max network;
-    a masked lane inserts the largest key, which changes nothing)."""
-    key = dr.select(mask, key, mi.UInt64(0xFFFFFFFFFFFFFFFF))
+    a masked lane inserts the largest key ``top``, default the 64-bit one, which changes
+    nothing)."""
+    key = dr.select(mask, key, mi.UInt64(0xFFFFFFFFFFFFFFFF) if top is None else top)
     new = [dr.minimum(best[0], key)]
     for j in range(1, len(best)):
         new.append(dr.minimum(best[j], dr.maximum(best[j - 1], key)))
