@@ -917,3 +917,6 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
     codec.limit = 300  # a map of as many particles as the keys' index field holds: refused
     with pytest.raises(ValueError, match="hold node indices below 300; the map has 300"):
         small.nearest_keys(q, 4, r, keys=codec)
+    for bad in (0.0, math.inf, math.nan, 2.0**-110, 2.0**110):  # no normal float32 scale
+        with pytest.raises(ValueError, match="r2max must be in"):
+            CompactKeys(bad)

@@ -46,8 +46,9 @@ def default_candidates(neighbors: int) -> int:
 
 def key_codec(pmap: ParticleMap, reach: float):
     """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit, 1.37x faster)
-    where the map's node indices fit them, else ``WideKeys``."""
-    return CompactKeys(reach * reach) if pmap.n < CompactKeys.limit else WideKeys
+    where the map's node indices and the squared reach fit them, else ``WideKeys``."""
+    fits = pmap.n < CompactKeys.limit and CompactKeys.R2_MIN <= reach * reach <= CompactKeys.R2_MAX
+    return CompactKeys(reach * reach) if fits else WideKeys
 
 
 def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):

@@ -97,11 +97,12 @@ class CompactKeys:
     """
 
     limit = COMPACT_NONE
+    R2_MIN, R2_MAX = 2.0**-100, 2.0**100
     _LOW = (1 << (COMPACT_BITS - 2)) - 1  # the scaled float's bits below those a key keeps
 
     def __init__(self, r2max: float):
-        if not (math.isfinite(r2max) and r2max > 0.0):
-            raise ValueError(f"CompactKeys: r2max must be finite and > 0, got {r2max!r}")
+        if not (self.R2_MIN <= r2max <= self.R2_MAX):  # the scale must be a normal float32
+            raise ValueError(f"CompactKeys: r2max must be in [2^-100, 2^100], got {r2max!r}")
         e = math.ceil(math.log2(r2max)) + 1
         self._scale = dr.opaque(mi.Float, 2.0**-e)
         self._inv = dr.opaque(mi.Float, 2.0**e)
