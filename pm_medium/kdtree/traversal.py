@@ -127,11 +127,11 @@ class CompactKeys:
         return mi.UInt32(0xFFFFFFFF)
 
 
-def insert_keys(best, key, mask, top=None):
+def insert_keys(best, key, mask, top):
     """Insert ``key`` into the ascending key list ``best`` where ``mask`` is set (min/max network;
-    a masked lane inserts the largest key ``top``, default the 64-bit one, which changes
-    nothing)."""
-    key = dr.select(mask, key, mi.UInt64(0xFFFFFFFFFFFFFFFF) if top is None else top)
+    a masked lane inserts ``top``, the largest key of its type (``WideKeys.top()``,
+    ``CompactKeys.top()``), which changes nothing)."""
+    key = dr.select(mask, key, top)
     new = [dr.minimum(best[0], key)]
     for j in range(1, len(best)):
         new.append(dr.minimum(best[j], dr.maximum(best[j - 1], key)))
