@@ -56,6 +56,7 @@ import numpy as np
 from ._env import llvm_usable
 from ._io import atomic_open
 from ._memory import aligned_array
+from .particles import _sum_is_finite
 
 __all__ = [
     "STATE_VERSION",
@@ -677,8 +678,7 @@ class Simulation:
         if not keep.all():
             x_new, v_new, age_new = x_new[keep], v_new[keep], age_new[keep]
         # Rows are scanned only when a sum says something is not finite (NaN and Inf propagate).
-        with np.errstate(invalid="ignore", over="ignore"):
-            fine = np.isfinite(x_new.sum()) and np.isfinite(v_new.sum())
+        fine = _sum_is_finite(x_new) and _sum_is_finite(v_new)
         ok = None if fine else np.isfinite(x_new).all(axis=1) & np.isfinite(v_new).all(axis=1)
         if ok is not None and not ok.all():
             i = int(np.argmax(~ok))
