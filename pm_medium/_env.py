@@ -14,23 +14,30 @@ LLVM_FIX = (
 )
 
 
+def _llvm_version() -> tuple:
+    """The libLLVM version Dr.Jit loaded, e.g. (19, 1, 7); () where it found none."""
+    import drjit as dr
+
+    try:
+        version = tuple(dr.detail.llvm_version())
+    except Exception:  # noqa: BLE001 -- no LLVM loaded at all
+        return ()
+    return version if version and version[0] != 0 else ()
+
+
 def check_llvm(variant: str | None = None) -> None:
     """Raise RuntimeError if an llvm_* variant would run on a libLLVM older than 16.
 
     With LLVM 14/15 (Debian 12's default) Dr.Jit aborts the process at the first kernel
     ("LLVM ERROR: Cannot select ... fminimum"); failing here with the fix is kinder.
     """
-    import drjit as dr
     import mitsuba as mi
 
     variant = variant or mi.variant()
     if not variant or not variant.startswith("llvm_"):
         return
-    try:
-        version = tuple(dr.detail.llvm_version())
-    except Exception:  # noqa: BLE001 -- no LLVM loaded at all
-        version = ()
-    if not version or version[0] == 0:
+    version = _llvm_version()
+    if not version:
         raise RuntimeError(
             f"pm_medium: variant {variant!r} needs libLLVM >= {MIN_LLVM}, but Dr.Jit found none; {LLVM_FIX}."
         )
@@ -51,9 +58,9 @@ def llvm_usable() -> bool:
     try:
         if not dr.has_backend(dr.JitBackend.LLVM):
             return False
-        version = tuple(dr.detail.llvm_version())
     except Exception:  # noqa: BLE001 -- no LLVM loaded at all
         return False
+    version = _llvm_version()
     return bool(version) and version[0] >= MIN_LLVM
 
 
