@@ -898,7 +898,7 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
     node = pm.positions_numpy()
     d2 = np.sum(np.square(node[None, :, :] - q[:, None, :]), axis=2, dtype=np.float32).astype(np.float64)
     found = idx != 0xFFFFFFFF
-    assert found.any() and (~found).any() or k == 1
+    assert found.any() and (~found).any()  # both kept and missing neighbours are checked
     step = np.diff(raw.astype(np.int64), axis=1)
     assert np.all(step >= 0) and np.all(step[found[:, 1:]] > 0)  # ascending; found ones strictly
     rows, cols = np.nonzero(found)
