@@ -253,6 +253,34 @@ def test_cells_far_from_gas_search_nothing(k2):
     np.testing.assert_allclose(grid.upper_np[far], EPS, rtol=2e-5)
 
 
+@pytest.mark.parametrize("k, k2", [(8, 30.0), (3, 60.0), (20, 13.0)])
+def test_cell_codes_bracket_the_centres_distances(k, k2):
+    """Each cell's 9-bit codes Q (built on the device in float32) bracket the distances from its
+    centre to the nearest and the k-th particle by cKDTree: Q q <= d < (Q + 1) q, as lookups
+    decode them, and "none within R + h" reads as the top code. Tolerance: 2e-6 world units,
+    float32 rounding of centres and distances near 1 (a code one off errs by q, 100x more)."""
+    from scipy.spatial import cKDTree
+
+    from pm_medium.density.bound_grid import QMAX
+
+    gas = blobs(5, 1200, k=3, sigma=0.05)
+    grid = medium(gas, neighbors=k, k2=k2).density.grid
+    centres = grid.centres(np.arange(grid.size)).astype(np.float64)
+    d, _ = cKDTree(gas.astype(np.float64)).query(centres, k=k)
+    d = d.reshape(len(centres), -1)
+    dn_lo, dk_lo, dk_hi, _ = (np.asarray(v, np.float64) for v in grid._record(mi.UInt32(np.arange(grid.size)), True))
+    q, far, tol = grid._q, grid._q * QMAX, 2e-6
+    assert q * k2 < 0.05  # fine codes: a one-off code would exceed tol many times over
+    for lo, true in ((dn_lo, d[:, 0]), (dk_lo, d[:, -1])):
+        inner = true < far - tol
+        assert inner.sum() > 0.3 * grid.size and (~inner).sum() > 0.1 * grid.size
+        assert np.all(lo[inner] <= true[inner] + tol)
+        assert np.all(true[inner] < lo[inner] + q + tol)
+        assert np.all(lo[true > far + tol] >= far * (1 - 1e-6))  # the top code
+    inner = d[:, -1] < far - q - tol
+    assert np.all(d[inner, -1] < dk_hi[inner] + tol)
+
+
 @pytest.mark.parametrize(
     "k, k2, w1, lookup",
     [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"), (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")],

@@ -30,7 +30,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._memory import aligned_array
 from ..equations import density, negligible_radius
 from ..geometry import opaque3
 from ..kdtree import ParticleMap
@@ -42,7 +41,7 @@ QMAX = (1 << CODE_BITS) - 1
 START_SHIFT = 2 * CODE_BITS  # the start node fills the word's top 32 - 18 = 14 bits
 NO_SEARCH = (1 << (32 - START_SHIFT)) - 1  # start value: the bound is negligible, no search
 START_LIMIT = NO_SEARCH  # start nodes are below it: the tree's top 14 levels (heap order)
-UP = 1.0 + 1e-5  # float32 slack on upper bounds (device and host must never fall below the truth)
+UP = 1.0 + 1e-5  # float32 slack on upper bounds (rounding must never take them below the truth)
 
 
 def default_resolution(n_particles: int) -> int:
@@ -97,41 +96,63 @@ class BoundGrid:
         far = self.radius + h
         # Only cells that may have a particle within R + h of their centre need the query; the
         # others get the answer it would give (none found).
-        near = np.nonzero(self._maybe_near(pmap, far))[0]
-        dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=dr.opaque(mi.Float, far))
-        # No neighbour within R + h of c means none within R of any x in the cell: that term is
-        # at most its weight * eps there, and counting it so keeps U above the *true* density.
-        dn, dk = np.full(self.size, far), np.full(self.size, far)
-        dn[near] = np.where(np.isfinite(d := np.asarray(dn_near, np.float64)), d, far)
-        dk[near] = np.where(np.isfinite(d := np.asarray(dk_near, np.float64)), d, far)
-        # The centre's two distances, 9 bits each in [0, far]: the code Q says d is in
-        # [Q q, (Q + 1) q), and every bound below takes the end that keeps it conservative.
+        near = np.nonzero(self._maybe_near(pmap, far))[0].astype(np.uint32)
         self._q = far / QMAX
-        # "None within R + h" must read as the top code exactly: far / (far / QMAX) can round
-        # below QMAX, and such cells would then search (for nothing) instead of being skipped.
-        qn, qk = (np.where(d >= far, QMAX, np.clip(np.floor(d / self._q), 0, QMAX)).astype(np.uint32) for d in (dn, dk))
-        self._codes_np = qn | (qk << CODE_BITS)
-        # Host copies for the build (majorant grid, tables), not kept on the device.
-        self.upper_np, self.search_np = self._host_bounds()
-        self.max_bound = float(self.upper_np.max()) if self.size else 0.0
-        search = self.search_np
-        # Start node per cell: the deepest subtree (within the top 14 levels, to fit the word)
-        # holding every particle within the search radius of any point of the cell, so searches
-        # skip the tree's top levels.
-        start = np.zeros(self.size, np.uint32)
-        live = search > 0
-        grow = (search[live] * RADIUS_MARGIN)[:, None] + 0.5 * self.cell[None, :]
-        centres = self.centres(np.nonzero(live)[0])
-        start[live] = pmap.start_nodes(centres - grow, centres + grow, limit=START_LIMIT)
-        # One word per cell, (codes, start node; NO_SEARCH where no lookup searches): a lookup
-        # reads one, and needs no exponential to know its radius.
-        start = np.where(search > 0, start, NO_SEARCH).astype(np.uint32)
-        self._cells = aligned_array(mi.UInt32, self._codes_np | (start << START_SHIFT))
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
         self._hd = dr.opaque(mi.Float, h)
         self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
-        dr.eval(self._cells)
+        dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
+        # The rest of the build runs on the device, in the float32 arithmetic lookups use, and
+        # returns the host copies of U and the search radius the majorant grid and tables need.
+        cells, upper, search = self._finish(pmap, mi.UInt32(near), dn_near, dk_near)
+        self._cells = cells
+        self.upper_np, self.search_np = np.asarray(upper), np.asarray(search)
+        self.max_bound = float(self.upper_np.max()) if self.size else 0.0
+
+    def _finish(self, pmap: ParticleMap, near, dn_near, dk_near):
+        """(cell words, U, search radius) of every cell, on the device, from the kNN at the
+        centres of cells ``near`` (``mi.UInt32``; other cells have no particle within R + h)."""
+        far, q = self._far, self._qd
+        # No neighbour within R + h of c means none within R of any x in the cell: that term is
+        # at most its weight * eps there, and counting it so keeps U above the *true* density.
+        dn, dk = (dr.zeros(mi.Float, self.size) + far for _ in range(2))
+        dr.scatter(dn, dr.minimum(dn_near, far), near)
+        dr.scatter(dk, dr.minimum(dk_near, far), near)
+
+        def code(d):
+            # The centre's distance d as a 9-bit code Q with Q q <= d < (Q + 1) q in the float32
+            # products lookups compute (a rounded d / q can be one off either way), and every
+            # bound takes the end of that interval that keeps it conservative. "None within
+            # R + h" reads as the top code exactly, so such cells are skipped, not searched.
+            c = dr.floor(d / q)
+            c = dr.select(c * q > d, c - 1.0, c)
+            c = dr.select((c + 1.0) * q <= d, c + 1.0, c)
+            return dr.select(d >= far, QMAX, mi.UInt32(dr.clip(c, 0.0, QMAX)))
+
+        qn, qk = code(dn), code(dk)
+        upper = self._cell_bound(mi.Float(qn) * q, mi.Float(qk) * q)
+        dk_hi = dr.minimum(mi.Float(qk) + 1.0, QMAX) * q
+        # Cells where even the bound is negligible get radius 0: no search at all, as do cells
+        # with no particle within R + h of the centre (U = eps * UP there, up to rounding).
+        live = (qn < QMAX) & (upper > self.eps * UP * (1.0 + 1e-6))
+        search = dr.select(live, dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN), 0.0)
+        dr.eval(qn, qk, upper, search)
+        # Start node per live cell: the deepest subtree (within the top 14 levels, to fit the
+        # word) holding every particle within the search radius of any point of the cell, so
+        # searches skip the tree's top levels. Boxes are grown by a float32 slack, outwards.
+        ids = dr.compress(live)
+        c = self.centre_points(ids)
+        grow = dr.gather(mi.Float, search, ids) * (RADIUS_MARGIN * (1.0 + 1e-5)) + 0.5 * self._cell
+        slack = dr.abs(c) * 1e-6 + self._r_slack
+        start = dr.zeros(mi.UInt32, self.size) + NO_SEARCH
+        if dr.width(ids):
+            dr.scatter(start, pmap.start_nodes_device(c - grow - slack, c + grow + slack, START_LIMIT), ids)
+        # One word per cell, (codes, start node; NO_SEARCH where no lookup searches): a lookup
+        # reads one, and needs no exponential to know its radius.
+        cells = qn | (qk << CODE_BITS) | (start << START_SHIFT)
+        dr.eval(cells)
+        return cells, upper, search
 
     def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
         """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
@@ -153,25 +174,6 @@ class BoundGrid:
             hi, lo_ = np.minimum(i + w + 1, n), np.maximum(i - w, 0)
             occ = (np.take(c, hi, axis) - np.take(c, lo_, axis)) > 0
         return occ.reshape(-1)  # flat index, x fastest
-
-    # -- the cells' bounds, on the host (build time) -----------------------------------------
-
-    def _distances_np(self):
-        """(dn_lo, dk_lo, dk_hi) float64 numpy: the ends of each cell's quantised distances."""
-        qn, qk = self._codes_np & QMAX, self._codes_np >> CODE_BITS
-        return qn * self._q, qk * self._q, np.minimum(qk + 1.0, QMAX) * self._q
-
-    def _host_bounds(self):
-        """(U, search radius) per cell, float32 numpy, from the stored codes (build time)."""
-        dn, dk, dk_hi = self._distances_np()
-        h = self._h
-        upper = (density(np.maximum(dn - h, 0.0), np.maximum(dk - h, 0.0), self.k2, self.w1) * UP).astype(np.float32)
-        search = np.minimum(self.radius, (dk_hi + h) * RADIUS_MARGIN)
-        # Cells where even the bound is negligible get radius 0: no search at all.
-        # Cells with no particle within R + h of the centre have U = eps * UP exactly (see
-        # __init__): no particle lies within R of any point there, so they search nothing too.
-        search = np.where(upper <= self.eps * UP * (1.0 + 1e-6), 0.0, search).astype(np.float32)
-        return upper, search
 
     @property
     def size(self) -> int:
@@ -197,9 +199,10 @@ class BoundGrid:
         return (np.asarray(self.bbox.min, np.float64) + (ijk + 0.5) * self.cell).astype(np.float32)
 
     def centre_points(self, cells):
-        """``mi.Point3f`` world centres of cells ``cells`` (flat indices), on the device, by the
+        """``mi.Point3f`` world centres of cells ``cells`` (flat indices, numpy or ``mi.UInt32``),
+        on the device, by the
         formula lookups use (``cell_centre``), so builds and lookups agree to the bit."""
-        idx = mi.UInt32(np.asarray(cells, np.uint32))
+        idx = cells if isinstance(cells, mi.UInt32) else mi.UInt32(np.asarray(cells, np.uint32))
         rx, ry = self._res.x, self._res.y
         ijk = mi.Vector3f(mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry))))
         return self._lo + (ijk + 0.5) * self._cell

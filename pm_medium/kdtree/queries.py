@@ -139,8 +139,12 @@ class ParticleMap:
         hi = np.nextafter(np.asarray(hi, np.float32), np.float32(np.inf))
         if lo.size == 0:  # no boxes (a width-0 loop would mix widths 0 and 1)
             return np.zeros(0, np.uint32)
-        lo, hi = as_point3f(lo), as_point3f(hi)
-        zero = dr.zeros(mi.UInt32, dr.width(lo))
+        return np.asarray(self.start_nodes_device(as_point3f(lo), as_point3f(hi), limit)).astype(np.uint32)
+
+    def start_nodes_device(self, lo, hi, limit: int = NONE):
+        """``start_nodes`` of boxes given as ``mi.Point3f`` corners (at least one box), on the
+        device: ``mi.UInt32``. The caller rounds the boxes outwards; they are taken as they are."""
+        zero = dr.zeros(mi.UInt32, max(dr.width(lo), dr.width(hi)))
         nodes, n = self._nodes, dr.minimum(self._n, dr.opaque(mi.UInt32, min(int(limit), NONE)))
 
         def body(node, live):  # one tree level per step, every box at once
@@ -156,7 +160,7 @@ class ParticleMap:
         node, _ = dr.while_loop(
             state=(zero, zero == 0), cond=lambda node, live: live, body=body, label="pm_medium.start_nodes"
         )
-        return np.asarray(node).astype(np.uint32)
+        return node
 
     def knn(self, points, k: int, max_radius: float = math.inf, active=True, start=None):
         """Distances to the nearest and the k-th nearest particle of each query point.
