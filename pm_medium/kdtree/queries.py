@@ -218,10 +218,10 @@ class ParticleMap:
     def nearest_keys(self, points, k: int, max_radius: float = math.inf, keys=WideKeys):
         """The k nearest particles of each query point as sort keys, on the device.
 
-        For building lookup tables on the device. Args as for ``knn`` (scalar radius); ``keys``:
-        ``WideKeys`` (exact) or, for maps of fewer than ``CompactKeys.limit`` particles, a
-        ``CompactKeys(max_radius**2)`` (the k smallest 32-bit keys, nearest to within 2^-8 of
-        d^2).
+        For building lookup tables on the device. Args as for ``knn`` (a scalar radius, or an
+        ``mi.Float`` per lane); ``keys``: ``WideKeys`` (exact) or, for maps of fewer than
+        ``CompactKeys.limit`` particles, a ``CompactKeys(r2)`` with r2 at least every lane's
+        squared radius (the k smallest 32-bit keys, nearest to within 2^-8 of d^2).
 
         Returns:
             A tuple of k key arrays of the query width, ascending: key j of a lane is its j-th
@@ -235,7 +235,8 @@ class ParticleMap:
         q = as_point3f(points)
         if dr.width(q) == 0:
             return tuple(type(keys.top())() for _ in range(k))
-        best, _ = self._walk(q, k, float(max_radius), True, None, keys=keys)
+        radius = max_radius if isinstance(max_radius, mi.Float) else float(max_radius)
+        best, _ = self._walk(q, k, radius, True, None, keys=keys)
         return tuple(best)
 
     def nearest(self, points, k: int, max_radius: float = math.inf, chunk: int = 1 << 16):
