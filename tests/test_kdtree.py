@@ -876,13 +876,14 @@ def test_nearest_indices_match_ckdtree(k, r):
     assert same.mean() > 0.999
 
 
-@pytest.mark.parametrize("k, r", [(9, 0.3), (49, 0.3), (64, 0.05)])
-def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
+@pytest.mark.parametrize("k, r, per_lane", [(9, 0.3, False), (49, 0.3, False), (64, 0.05, False), (49, 0.3, True)])
+def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r, per_lane):
     """``CompactKeys`` (the table walk's 32-bit keys) against brute-force float32 distances: each
     key's interval [d2_lo, d2_hi] holds its particle's squared distance and is at most 2^-8 of
     it wide; keys ascend; and every particle left out that lies within r is no closer than the
     k-th key's d2_lo (the k smallest up to one quantum), while every one kept is within r of the
-    query or in r's own quantum. Missing neighbours read NONE."""
+    query or in r's own quantum. Missing neighbours read NONE. ``per_lane``: each query has its
+    own radius in [0.2 r, r] (the tables' walks), the keys' scale set by r."""
     from pm_medium.kdtree import CompactKeys
 
     rng = np.random.default_rng(k + 1)
@@ -890,7 +891,9 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
     pm = ParticleMap(pts)
     q = np.concatenate([uniform(rng, 400), pts[:200] + rng.normal(0, 0.005, (200, 3))]).astype(np.float32)
     codec = CompactKeys(r * r)
-    keys = pm.nearest_keys(q, k, r, keys=codec)
+    rad = (rng.uniform(0.2, 1.0, len(q)) * r).astype(np.float32) if per_lane else np.full(len(q), r, np.float32)
+    keys = pm.nearest_keys(q, k, mi.Float(rad) if per_lane else r, keys=codec)
+    r2 = rad.astype(np.float64) ** 2
     idx = np.stack([np.asarray(codec.index(key)) for key in keys], 1)
     lo = np.stack([np.asarray(codec.d2_lo(key)) for key in keys], 1).astype(np.float64)
     hi = np.stack([np.asarray(codec.d2_hi(key)) for key in keys], 1).astype(np.float64)
@@ -905,10 +908,10 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r):
     mine = d2[rows, idx[rows, cols].astype(np.int64)]
     assert np.all(lo[found] <= mine) and np.all(mine <= hi[found])
     assert np.all(hi[found] - lo[found] <= 2.0**-8 * np.maximum(hi[found], 1e-30))
-    assert np.all(mine < r * r * (1 + 2.0**-7))  # within r, or within r's quantum
+    assert np.all(mine < r2[rows] * (1 + 2.0**-7))  # within r, or within r's quantum
     for m in range(len(q)):
         kept = idx[m][found[m]].astype(np.int64)
-        out = np.setdiff1d(np.nonzero(d2[m] < r * r)[0], kept)
+        out = np.setdiff1d(np.nonzero(d2[m] < r2[m])[0], kept)
         if len(kept) < k:
             assert len(out) == 0  # fewer than k within r: all of them are kept
         elif len(out):
