@@ -19,9 +19,9 @@ ALIGN = 64  # bytes
 def aligned_array(cls, values: np.ndarray):
     """A ``cls`` (flat Dr.Jit array type, e.g. ``mi.Float``) holding ``values`` (raveled), built
     from a 64-byte-aligned copy."""
-    values = np.ascontiguousarray(values).ravel()
+    values = np.asarray(values)
     raw = np.empty(values.nbytes + ALIGN, np.uint8)
     start = (-raw.ctypes.data) % ALIGN
-    buf = raw[start : start + values.nbytes].view(values.dtype)
-    buf[:] = values
-    return cls(buf)
+    buf = raw[start : start + values.nbytes].view(values.dtype).reshape(values.shape)
+    buf[...] = values  # one copy, also from a strided view (a column of an (M, 3) array)
+    return cls(buf.ravel())

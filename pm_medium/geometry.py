@@ -9,6 +9,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ._memory import aligned_array
+
 SORT_BITS = 6  # 32^3 cells for the coherent query order
 SORT_MIN_WIDTH = 1 << 14  # direct calls at least this wide are reordered (see reorder_queries)
 
@@ -30,7 +32,8 @@ def as_point3f(x):
             return mi.Point3f(*(float(v) for v in a))
         if a.ndim != 2 or a.shape[1] != 3:
             raise ValueError(f"query points must have shape (M, 3), got {a.shape}")
-        return mi.Point3f(*(np.ascontiguousarray(a[:, d]) for d in range(3)))
+        # Aligned copies: numpy's own memory is aligned by chance, and each alignment is a kernel.
+        return mi.Point3f(*(aligned_array(mi.Float, a[:, d]) for d in range(3)))
     return mi.Point3f(x)
 
 

@@ -192,7 +192,8 @@ def test_inplace_update_equals_fresh_load(scene_dir, tmp_path, kernel_history):
 # plume, 3 distinct render kernels under pmvolpath; lowalbedo also baked the default cylinder
 # radius (which changes with every map) into its kernel and compiled a new one every frame. The
 # kernels' hashes are compared, not the cache counters, so kernels cached on disk by an earlier
-# run cannot hide a variant.
+# run cannot hide a variant. The same held for the rebuild's own kernels, from numpy-made query
+# points, radii and indices: 2-8 of its ~80 kernels differed between two updates of a 100k plume.
 @pytest.mark.parametrize("integrator", ["pmvolpath", "volpath", "lowalbedo"])
 def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
     import drjit as dr
@@ -201,16 +202,23 @@ def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
     medium = anim.find_particlemap(scene)
     integ = mi.load_dict({"type": integrator})
     rng = np.random.default_rng(8)
-    params, kernels = None, []
-    for f, n in enumerate((900, 650, 1210, 777, 1033, 540, 1500)):
-        pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
-        params = anim.update_positions(scene, medium, pos, params)
-        dr.kernel_history()  # clear
-        np.asarray(mi.render(scene, integrator=integ, seed=f + 1, spp=1))
+    params, kernels, updates = None, [], []
+
+    def jit_hashes():
         jit = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
         assert jit, "no kernel recorded: is JitFlag.KernelHistory on?"
-        kernels.append(frozenset(str(k["hash"]) for k in jit))
+        return frozenset(str(k["hash"]) for k in jit)
+
+    for f, n in enumerate((900, 650, 1210, 777, 1033, 540, 1500)):
+        pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
+        dr.kernel_history()  # clear
+        params = anim.update_positions(scene, medium, pos, params)
+        dr.sync_thread()
+        updates.append(jit_hashes())  # the rebuild's own kernels: tree, bound grid, tables
+        np.asarray(mi.render(scene, integrator=integ, seed=f + 1, spp=1))
+        kernels.append(jit_hashes())
     assert all(k == kernels[1] for k in kernels[1:]), [sorted(k) for k in kernels]
+    assert all(u == updates[1] for u in updates[1:]), [len(u ^ updates[1]) for u in updates]
 
 
 def _stat(p):

@@ -30,6 +30,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._memory import aligned_array
 from ..equations import density, negligible_radius
 from ..geometry import opaque3
 from ..kdtree import ParticleMap
@@ -105,7 +106,7 @@ class BoundGrid:
         dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
         # The rest of the build runs on the device, in the float32 arithmetic lookups use, and
         # returns the host copies of U and the search radius the majorant grid and tables need.
-        cells, upper, search = self._finish(pmap, mi.UInt32(near), dn_near, dk_near)
+        cells, upper, search = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
         self._cells = cells
         self.upper_np, self.search_np = np.asarray(upper), np.asarray(search)
         self.max_bound = float(self.upper_np.max()) if self.size else 0.0
@@ -202,7 +203,7 @@ class BoundGrid:
         """``mi.Point3f`` world centres of cells ``cells`` (flat indices, numpy or ``mi.UInt32``),
         on the device, by the
         formula lookups use (``cell_centre``), so builds and lookups agree to the bit."""
-        idx = cells if isinstance(cells, mi.UInt32) else mi.UInt32(np.asarray(cells, np.uint32))
+        idx = cells if isinstance(cells, mi.UInt32) else aligned_array(mi.UInt32, np.asarray(cells, np.uint32))
         rx, ry = self._res.x, self._res.y
         ijk = mi.Vector3f(mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry))))
         return self._lo + (ijk + 0.5) * self._cell

@@ -17,7 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._memory import aligned_array
-from ..geometry import morton_cell
+from ..geometry import as_point3f, morton_cell
 from ..kdtree import NONE, TINY, CompactKeys, ParticleMap, WideKeys, insert_sorted
 from .bound_grid import BoundGrid
 
@@ -63,7 +63,7 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
     the table walk 1.16x faster than one reach for all, on the 100k plume's busy cells).
     """
     reach_np = (grid.search_np[cells].astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
-    reach = mi.Float(reach_np.astype(np.float32))
+    reach = aligned_array(mi.Float, reach_np.astype(np.float32))
     codec = key_codec(pmap, float(reach_np.max()) * (1.0 + 1e-5))  # bounds every lane's float32 reach
     keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
     dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
@@ -93,7 +93,7 @@ def certified_share(
     offsets = (np.random.default_rng(0).random((len(pick), points, 3)) - 0.5) * grid.cell
     x = (centres[:, None, :] + offsets).reshape(-1, 3)
     radius = np.repeat(search, points)
-    _, dk = pmap.knn(x, neighbors, max_radius=mi.Float(radius.astype(np.float32)))
+    _, dk = pmap.knn(x, neighbors, max_radius=aligned_array(mi.Float, radius.astype(np.float32)))
     dk = np.minimum(np.asarray(dk, np.float64), radius)
     r = np.linalg.norm(offsets, axis=2).reshape(-1)
     return float(np.mean(dk < np.repeat(cert, points) - r))
@@ -123,11 +123,11 @@ class CandidateTable:
         # the bytes of 32-bit indices. A cell whose candidates span more than 16 bits keeps no
         # table (its lookups walk the tree).
         pos = pmap.positions_numpy()
-        code = np.asarray(morton_cell(mi.Point3f(*(pos[:, a] for a in range(3))), pmap.bbox, 10))
+        code = np.asarray(morton_cell(as_point3f(pos), pmap.bbox, 10))
         order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
         rank = np.empty(pmap.n, np.uint32)
         rank[order] = np.arange(pmap.n, dtype=np.uint32)
-        off, base, cert, fits = self._rows(pmap, grid, cells, K, mi.UInt32(rank))
+        off, base, cert, fits = self._rows(pmap, grid, cells, K, aligned_array(mi.UInt32, rank))
         cells, off, base, cert = cells[fits], off[fits], base[fits], cert[fits]
         self.cells = len(cells)
         self.dropped = int((~fits).sum())
@@ -146,7 +146,7 @@ class CandidateTable:
         words = np.ascontiguousarray(off)  # two 16-bit offsets per word, low first
         self._table = aligned_array(mi.UInt32, words)
         self._cert = mi.Float(cert)
-        self._base = mi.UInt32(base.astype(np.uint32))
+        self._base = aligned_array(mi.UInt32, base.astype(np.uint32))
         self._occupancy = aligned_array(mi.UInt32, occupancy)
         self._pos4 = aligned_array(mi.Float, pos4)
         self._far_id = dr.opaque(mi.UInt32, pmap.n)

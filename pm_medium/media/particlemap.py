@@ -382,7 +382,8 @@ def medium_class():
                     mi.set_property(self.positions, self._built)  # bad particles lose nothing
                     raise
             self.scale = mi.Float(self.scale)
-            self._majorant = self.scale * self.density.max_bound
+            # max_bound as a literal would make this product a new width-1 kernel every frame.
+            self._majorant = self.scale * dr.opaque(mi.Float, self.density.max_bound)
             dr.make_opaque(self.scale, self._majorant, self.albedo)
             self._warn_surface_offset()
 
