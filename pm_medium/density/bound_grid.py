@@ -93,7 +93,6 @@ class BoundGrid:
         self._res = opaque3(mi.Vector3i, self.res)
 
         h = self.half_diagonal * RADIUS_MARGIN
-        self._h = h
         far = self.radius + h
         # Only cells that may have a particle within R + h of their centre need the query; the
         # others get the answer it would give (none found).
@@ -201,8 +200,8 @@ class BoundGrid:
 
     def centre_points(self, cells):
         """``mi.Point3f`` world centres of cells ``cells`` (flat indices, numpy or ``mi.UInt32``),
-        on the device, by the
-        formula lookups use (``cell_centre``), so builds and lookups agree to the bit."""
+        on the device, by the formula lookups use (``cell_centre``), so builds and lookups agree
+        to the bit."""
         idx = cells if isinstance(cells, mi.UInt32) else aligned_array(mi.UInt32, np.asarray(cells, np.uint32))
         rx, ry = self._res.x, self._res.y
         ijk = mi.Vector3f(mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry))))

@@ -145,7 +145,7 @@ class CandidateTable:
         pos4[-1, :3] = 1e18  # the sentinel offset's particle: far, never inserted
         words = np.ascontiguousarray(off)  # two 16-bit offsets per word, low first
         self._table = aligned_array(mi.UInt32, words)
-        self._cert = mi.Float(cert)
+        self._cert = aligned_array(mi.Float, cert)
         self._base = aligned_array(mi.UInt32, base.astype(np.uint32))
         self._occupancy = aligned_array(mi.UInt32, occupancy)
         self._pos4 = aligned_array(mi.Float, pos4)
