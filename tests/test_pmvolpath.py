@@ -408,12 +408,14 @@ def test_bad_parameters(kw, msg):
         mi.load_dict({"type": "pmvolpath", **kw})
 
 
-def test_mono_variant_fresh_process():
-    """Variant-agnostic: in llvm_ad_mono (a fresh process) the same scene renders finite and its
-    image mean matches volpath's within 5 standard errors (from 4 seeds each)."""
+@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
+def test_other_variant_fresh_process(variant):
+    """Variant-agnostic: in llvm_ad_mono and llvm_ad_spectral (a fresh process each) the same
+    scene renders finite and its image mean matches volpath's within 5 standard errors (from 4
+    seeds each)."""
     code = """
 import sys, numpy as np, mitsuba as mi
-mi.set_variant('llvm_ad_mono')
+mi.set_variant(sys.argv[2])
 sys.path.insert(0, sys.argv[1])
 import pm_medium
 from helpers import blobs
@@ -434,5 +436,36 @@ assert abs(a.mean() - b.mean()) < 5 * se, (a.mean(), b.mean(), se)
 assert abs(0.8 * b.mean() - a.mean()) > 5 * se  # the check has power
 """
     here = Path(__file__).resolve().parent
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(here), variant], capture_output=True, text=True, timeout=300, cwd=here
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_polarized_variant_is_refused_at_load():
+    """In a polarized variant pmvolpath is refused when it loads, naming the variant and the way
+    out (it used to fail inside the first render with a Dr.Jit type error); Mitsuba's volpath and
+    lowalbedo still render the particle map there, finite."""
+    code = """
+import sys, numpy as np, mitsuba as mi
+mi.set_variant('llvm_ad_mono_polarized')
+sys.path.insert(0, sys.argv[1])
+import pm_medium
+from helpers import blobs
+from test_pmvolpath import scene_emitters
+try:
+    pm_medium.load_dict(scene_emitters(blobs(77, 2000), {'type': 'pmvolpath'}))
+except Exception as e:
+    print('REFUSED', str(e).splitlines()[-1])
+for integ in ('volpath', 'lowalbedo'):
+    scene = pm_medium.load_dict(scene_emitters(blobs(77, 2000), {'type': integ}))
+    img = np.asarray(mi.render(scene, spp=4))
+    assert np.isfinite(img).all() and img.mean() > 0, integ
+print('RENDERED')
+"""
+    here = Path(__file__).resolve().parent
     r = subprocess.run([sys.executable, "-c", code, str(here)], capture_output=True, text=True, timeout=300, cwd=here)
     assert r.returncode == 0, r.stdout + r.stderr
+    refused = r.stdout.split("REFUSED", 1)[-1] if "REFUSED" in r.stdout else ""
+    assert "pmvolpath: variant 'llvm_ad_mono_polarized' tracks polarization" in refused, r.stdout
+    assert "use integrator 'volpath'" in refused and "RENDERED" in r.stdout, r.stdout

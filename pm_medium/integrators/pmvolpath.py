@@ -61,6 +61,12 @@ looks the density up only where that bound allows a real collision, for all lane
 packet at the same loop step. Other media (``homogeneous``, spectral or rotated grids) are
 tracked as ``volpath`` tracks them.
 
+.. warning::
+
+   This integrator is not supported in variants which track polarization states (like
+   Mitsuba's own ``prbvolpath``): loading it in a ``*_polarized`` variant raises an error.
+   Mitsuba's ``volpath`` renders ``particlemap`` media in those variants.
+
 .. tabs::
 
     .. code-tab:: xml
@@ -126,6 +132,14 @@ def integrator_class():
 
         def __init__(self, props):
             mi.SamplingIntegrator.__init__(self, props)
+            if mi.is_polarized:
+                # Its throughput is a spectrum, not a Mueller matrix in a tracked Stokes frame:
+                # say so at load, not with a Dr.Jit type error inside the first render.
+                raise ValueError(
+                    f"pmvolpath: variant {mi.variant()!r} tracks polarization, which pmvolpath "
+                    "does not support (as Mitsuba's prbvolpath does not); use integrator "
+                    "'volpath' or a variant without '_polarized'"
+                )
             p = read_parameters(props)
             self.max_depth = p["max_depth"] if p["max_depth"] >= 0 else 0xFFFFFFFF
             self.rr_depth = p["rr_depth"]
