@@ -221,6 +221,28 @@ def test_missing_scene_and_bad_scene(tmp_path, capsys, mitsuba_variant):
     assert cli.main([str(bad), "-m", mitsuba_variant, "-q"]) == 1
     err = capsys.readouterr().err
     assert "failed to load" in err and "nope.npy" in err
+    # A Python plugin's error: Mitsuba's parser embeds the traceback; the user gets the place
+    # in the file and the error, which names the parameter and the value.
+    bad.write_text(
+        '<scene version="3.0.0"><integrator type="pmvolpath"><integer name="max_depth" value="0"/></integrator></scene>'
+    )
+    assert cli.main([str(bad), "-m", mitsuba_variant, "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "bad.xml (line 1" in err and "'max_depth' = 0 must be" in err, err
+    assert "Traceback" not in err and 'File "' not in err, err
+
+
+def test_load_error_keeps_the_place_and_the_whole_message():
+    text = (
+        'At scene.xml (line 3, col 6): failed to instantiate medium plugin of type "particlemap": '
+        'Traceback (most recent call last):\n  File "x.py", line 1, in <module>\n    f()\n'
+        "ValueError: particlemap 'g': parameter 'k2' = -1\nmust be > 0"
+    )
+    assert cli.load_error(RuntimeError(text)) == (
+        'At scene.xml (line 3, col 6): failed to instantiate medium plugin of type "particlemap":\n'
+        "ValueError: particlemap 'g': parameter 'k2' = -1\nmust be > 0"
+    )
+    assert cli.load_error(RuntimeError("plain")) == "plain"
 
 
 def test_bad_define_and_spp(scene_dir, mitsuba_variant):

@@ -62,7 +62,7 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
-from .cli import add_variant_defines
+from .cli import add_variant_defines, load_error
 
 __all__ = [
     "AnimateError",
@@ -394,7 +394,7 @@ class FrameRenderer:
         try:
             self.scene = mi.load_file(spec.scene, **self.defines)
         except Exception as e:  # noqa: BLE001 -- Mitsuba raises RuntimeError with the parser's text
-            raise AnimateError(f"{spec.scene}: failed to load:\n{e}") from None
+            raise AnimateError(f"{spec.scene}: failed to load:\n{load_error(e)}") from None
         self.load_seconds = time.perf_counter() - t0
         self.medium = find_particlemap(self.scene, spec.medium, where=spec.scene)
         self.medium_id = self.medium.id()
@@ -643,7 +643,7 @@ def animate(
         try:
             gas_scene = mi.load_file(str(scene), **defines)
         except Exception as e:  # noqa: BLE001
-            raise AnimateError(f"{scene}: failed to load:\n{e}") from None
+            raise AnimateError(f"{scene}: failed to load:\n{load_error(e)}") from None
         gas = find_particlemap(gas_scene, medium, where=str(scene))
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update)
     neighbors = int(gas.density.neighbors)

@@ -17,6 +17,7 @@ same image on every run (``--passes 1`` is one ``mi.render``).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -54,6 +55,19 @@ def parse_defines(items, prog: str = "pm-render") -> dict:
             raise SystemExit(f"{prog}: -D expects key=value, got {item!r}")
         out[key] = value
     return out
+
+
+def load_error(e: BaseException) -> str:
+    """The text of a scene-loading error without the Python traceback Mitsuba's parser embeds
+    when a Python plugin raised: its location line(s), then the exception itself."""
+    text = str(e)
+    if "Traceback (most recent call last):" not in text:
+        return text
+    head, tail = text.split("Traceback (most recent call last):", 1)
+    lines = tail.strip().splitlines()
+    # The exception starts at the last unindented "SomeError: ..." line; its message may go on.
+    starts = [i for i, ln in enumerate(lines) if re.match(r"[A-Za-z_][\w.]*(Error|Exception)\b", ln)]
+    return (head.rstrip() + "\n" + "\n".join(lines[starts[-1] :] if starts else lines)).strip()
 
 
 def parse_passes(text: str):
@@ -180,7 +194,7 @@ def main(argv=None) -> int:
         scene = mi.load_file(str(args.scene), **defines)
         t_load = time.perf_counter() - t0
     except Exception as e:  # noqa: BLE001 -- Mitsuba raises RuntimeError with the parser's text
-        print(f"pm-render: failed to load {args.scene}:\n{e}", file=sys.stderr)
+        print(f"pm-render: failed to load {args.scene}:\n{load_error(e)}", file=sys.stderr)
         return 1
     if args.spp is not None and args.spp < 1:
         print(f"pm-render: --spp must be >= 1, got {args.spp}", file=sys.stderr)

@@ -60,7 +60,7 @@ import numpy as np
 from .._env import source_digest
 from .._io import atomic_open, atomic_path
 from . import metrics as M
-from .cli import add_variant_defines, parse_defines, parse_passes, preview, use_variant
+from .cli import add_variant_defines, load_error, parse_defines, parse_passes, preview, use_variant
 from .exr import read_exr, write_exr
 from .render import render_passes
 
@@ -571,7 +571,7 @@ def _main(argv=None) -> int:
     try:
         scene = mi.load_file(str(args.scene), **defines)
     except Exception as e:  # noqa: BLE001 -- the parser's or a plugin's message
-        print(f"{PROG}: failed to load {args.scene}:\n{e}", file=sys.stderr)
+        print(f"{PROG}: failed to load {args.scene}:\n{load_error(e)}", file=sys.stderr)
         return 2
     pm_load = time.perf_counter() - t0
     media = particlemap_media(scene)

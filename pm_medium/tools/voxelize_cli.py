@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import add_variant_defines, parse_defines, use_variant
+from .cli import add_variant_defines, load_error, parse_defines, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -175,7 +175,7 @@ def _main(argv=None) -> int:
         try:
             scene = mi.load_file(str(src), **defines)
         except Exception as e:  # noqa: BLE001 -- the parser's or a plugin's message
-            raise _Fail(f"failed to load {src}:\n{e}", code=1) from None
+            raise _Fail(f"failed to load {src}:\n{load_error(e)}", code=1) from None
         t_load = time.perf_counter() - t0
         try:
             vox = voxelize_scene(src, xml, res, vol_path=vol, defines=defines, scene=scene, progress=progress)
