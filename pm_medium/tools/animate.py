@@ -358,7 +358,8 @@ class RenderSpec:
     scene: absolute path of the scene file; defines: ((key, value), ...); variant; medium: the
     particlemap medium's id; spp: samples per pixel (None: the scene's); update: ``auto``
     (in place when the medium exposes ``positions``, else reload), ``inplace`` or ``reload``;
-    drjit_threads: Dr.Jit's thread count in the renderer's process (None: leave it).
+    drjit_threads: Dr.Jit's thread count in the renderer's process (None: on a Dask worker the
+    worker's own thread count, its share of the machine's cores; elsewhere Dr.Jit's default).
     """
 
     scene: str
@@ -386,8 +387,9 @@ class FrameRenderer:
 
         self.spec = spec
         mi.set_variant(spec.variant)
-        if spec.drjit_threads:
-            dr.set_thread_count(int(spec.drjit_threads))
+        threads = spec.drjit_threads or _dask_worker_threads()
+        if threads:
+            dr.set_thread_count(int(threads))
         pm_medium.register()
         self.defines = dict(spec.defines)
         t0 = time.perf_counter()
@@ -466,6 +468,21 @@ class FrameRenderer:
 
 
 _RENDERERS: dict = {}
+
+
+def _dask_worker_threads() -> int | None:
+    """The thread count of the Dask worker this runs in, or None outside one.
+
+    Dr.Jit's default is one thread per core of the machine, so two single-threaded workers on
+    two cores ran four (measured, 100k plume, 128x128, 8 spp: 0.56 s per frame against 0.52 s
+    in one process); a worker's threads are what Dask gives it of the machine.
+    """
+    try:
+        from distributed import get_worker
+
+        return int(get_worker().state.nthreads)
+    except (ImportError, ValueError, AttributeError):
+        return None
 
 
 def render_task(spec: RenderSpec, frame: int, positions, seed: int) -> dict:
