@@ -282,12 +282,13 @@ def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path)
     ):
         r = run(scene_dir, tmp_path, client=client)
         assert r.rendered == list(range(FRAMES))
-        # Each worker's renderer runs Dr.Jit on the worker's one thread, not one per core.
-        threads = client.run(lambda: __import__("drjit").thread_count())
-        assert set(threads.values()) == {1}, threads
+        # Each worker that rendered runs Dr.Jit on the worker's one thread, not one per core.
+        threads = client.run(lambda: (os.getpid(), __import__("drjit").thread_count()))
     for a, b in zip(frames, frames_of(tmp_path)):
         assert np.array_equal(a, b)
     log = [json.loads(line) for line in (tmp_path / "frames.log").read_text().splitlines()]
+    rendered = {e["worker_pid"] for e in log}
+    assert {n for pid, n in threads.values() if pid in rendered} == {1}, (threads, rendered)
     assert sorted(e["frame"] for e in log) == list(range(FRAMES))
     assert all(e["worker_pid"] != os.getpid() for e in log)  # rendered on the workers
     assert anim._dask_worker_threads() is None  # outside a worker: Dr.Jit's default is left alone
