@@ -308,8 +308,11 @@ def test_bad_sources(tmp_path):
     with pytest.raises(Exception, match=r"exactly one of 'filename' and 'positions'.*neither"):
         pm_medium.load_dict({"type": "particlemap"})
     missing = tmp_path / "no_such_particles.npy"
-    with pytest.raises(Exception, match="no_such_particles.npy"):
+    with pytest.raises(Exception, match=r"parameter 'filename' = '[^']*no_such_particles.npy': no such particle file"):
         pm_medium.load_dict({"type": "particlemap", "filename": str(missing)})
+    np.save(tmp_path / "flat.npy", SMALL[:, :2])
+    with pytest.raises(Exception, match=r"parameter 'filename' = '[^']*flat.npy': expected .*\(N, 3\)"):
+        pm_medium.load_dict({"type": "particlemap", "filename": str(tmp_path / "flat.npy")})
     bad = SMALL.copy()
     bad[7, 1] = np.nan
     with pytest.raises(Exception, match=r"positions.*NaN.*row 7"):

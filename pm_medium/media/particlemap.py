@@ -176,7 +176,16 @@ def read_parameters(props) -> dict:
         fname = str(props["filename"])
         resolved = Path(str(mi.file_resolver().resolve(fname)))
         out["source"] = str(resolved)
-        out["positions"] = load_particles(resolved)
+        where = f"{prm.where}: parameter 'filename' = {fname!r}"
+        if not resolved.exists():
+            raise FileNotFoundError(f"{where}: no such particle file, beside the scene or on Mitsuba's search path")
+        try:
+            out["positions"] = load_particles(resolved)
+        except ValueError as e:  # the file's own problem, with the parameter (and the resolved
+            msg = str(e)  # path where it differs from the value given)
+            if msg.startswith(f"{resolved}: ") and str(resolved) == fname:
+                msg = msg[len(f"{resolved}: ") :]
+            raise ValueError(f"{where}: {msg}") from None
     else:
         pos = props["positions"]
         out["source"] = "positions"
