@@ -280,6 +280,9 @@ BAD = [
     ({"scale": -1.0}, r"'scale' = -1\.0"),
     ({"k2": -2.0}, r"'k2' = -2\.0"),
     ({"k2": 0.0}, r"'k2' = 0\.0"),
+    # R = ln(1e4)/k2 pads the box past float32 squared distances: every search would find
+    # nothing (it rendered no gas at all, silently, before the check).
+    ({"k2": 1e-20}, r"padded by R = ln\(1e4\)/k2 = 9\.21e\+20 \(parameter 'k2' = 1e-20.*spans"),
     ({"w1": 1.5}, r"'w1' = 1\.5"),
     ({"w1": -0.1}, r"'w1' = -0\.1"),
     ({"neighbors": 0}, r"'neighbors' = 0"),
@@ -299,6 +302,23 @@ BAD = [
 def test_bad_parameters(extra, msg):
     with pytest.raises(Exception, match=msg):
         medium(SMALL, **extra)
+
+
+def test_gas_too_sparse_for_any_density_loads():
+    """w1 = 0 and 8 particles 10 falloff reaches apart: no point has its 8th neighbour within R,
+    so every cell's bound is negligible and no lookup searches (a width-0 set of live cells once
+    crashed Dr.Jit in the bound grid's start nodes); eq. 4 is below eps everywhere (cKDTree)."""
+    from scipy.spatial import cKDTree
+
+    from pm_medium.density import EPS
+
+    pts = (np.indices((2, 2, 2)).reshape(3, -1).T * 3.0).astype(np.float32)  # R = ln(1e4)/30 = 0.31
+    med = medium(pts, neighbors=8, w1=0.0)
+    assert not np.any(med.density.grid.search_np > 0)
+    q = (np.random.default_rng(3).random((2000, 3)) * 3.6 - 0.3).astype(np.float32)
+    d8, _ = cKDTree(pts.astype(np.float64)).query(q.astype(np.float64), k=8)
+    assert np.all(np.exp(-30.0 * d8[:, -1]) < EPS)  # the reference: negligible everywhere
+    assert np.all(med.density.eval_numpy(q) == 0.0)
 
 
 def test_bad_sources(tmp_path):
@@ -375,6 +395,16 @@ def test_bad_positions_update_keeps_the_map(gas):
     with pytest.raises(ValueError, match=r"'positions' holds 3 particles, fewer than 'neighbors' = 8"):
         params.update()
     assert med.particle_map.n == len(gas)
+    # Coordinates float32 cannot resolve at this k2: the float32 check's own error (its message
+    # once overflowed math.exp at delta > 709, and that OverflowError left the bad positions in
+    # the parameter).
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(gas + np.float32(1e30))
+    with pytest.raises(ValueError, match=r"\|coordinate\| = 1e\+30 .*'k2' = 30 .*more than 1e304"):
+        params.update()
+    assert med.particle_map.n == len(gas)
+    np.testing.assert_array_equal(np.asarray(med.positions), gas)
+    np.testing.assert_array_equal(render_checked(scene, seed=4), before)
 
 
 def test_traverse_scale_albedo(gas):

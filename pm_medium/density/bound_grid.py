@@ -142,11 +142,11 @@ class BoundGrid:
         # word) holding every particle within the search radius of any point of the cell, so
         # searches skip the tree's top levels. Boxes are grown by a float32 slack, outwards.
         ids = dr.compress(live)
-        c = self.centre_points(ids)
-        grow = dr.gather(mi.Float, search, ids) * (RADIUS_MARGIN * (1.0 + 1e-5)) + 0.5 * self._cell
-        slack = dr.abs(c) * 1e-6 + self._r_slack
         start = dr.zeros(mi.UInt32, self.size) + NO_SEARCH
-        if dr.width(ids):
+        if dr.width(ids):  # (no live cell at all: width-0 arrays would mix with width-1 ones)
+            c = self.centre_points(ids)
+            grow = dr.gather(mi.Float, search, ids) * (RADIUS_MARGIN * (1.0 + 1e-5)) + 0.5 * self._cell
+            slack = dr.abs(c) * 1e-6 + self._r_slack
             dr.scatter(start, pmap.start_nodes_device(c - grow - slack, c + grow + slack, START_LIMIT), ids)
         # One word per cell, (codes, start node; NO_SEARCH where no lookup searches): a lookup
         # reads one, and needs no exponential to know its radius.

@@ -229,6 +229,9 @@ def read_parameters(props) -> dict:
 # for each), and eq. 4's terms exp(-k2 d) then by a factor up to exp(delta), delta = sqrt(3) k2 u.
 # Measured (blobs, k2 = 30): delta 0.05 at 1e4 gave at most 2.4% off, delta 3.2 at 1e6 233%.
 MAX_FLOAT32_DELTA = 0.1
+# The kd-tree's squared distances are float32 (largest 3.4e38): a box wider than this would have
+# them overflow to inf between a cell centre and the particles, and searches find nothing.
+MAX_FLOAT32_SPAN = 1e18
 # Mitsuba offsets rays leaving a surface by RayEpsilon (1 + max |p|) along the normal.
 SURFACE_SKIP_WARN = 0.1
 
@@ -243,15 +246,25 @@ def float32_resolution(lo, hi, k2: float):
 
 def check_float32(where: str, lo, hi, k2: float) -> None:
     """ValueError naming ``k2`` and the box's magnitude when float32 positions cannot resolve
-    eq. 4 there (delta > MAX_FLOAT32_DELTA)."""
+    eq. 4 there (delta > MAX_FLOAT32_DELTA), or when the box is so large that float32 squared
+    distances across it overflow (every search would then find nothing: no gas, silently)."""
+    span = float(np.linalg.norm(np.asarray(hi, np.float64) - np.asarray(lo, np.float64)))
+    if not span <= MAX_FLOAT32_SPAN:
+        raise ValueError(
+            f"{where}: the gas's box, padded by R = ln(1e4)/k2 = {math.log(1e4) / k2:.3g} (parameter "
+            f"'k2' = {k2:g}; outside R eq. 4 is below 1e-4 of its peak), spans {span:.3g} world "
+            f"units, beyond the {MAX_FLOAT32_SPAN:g} whose squared distances float32 holds. Use a "
+            f"larger 'k2' (a shorter falloff) or scale the scene down, for instance with 'to_world'"
+        )
     M, u, delta = float32_resolution(lo, hi, k2)
     if delta > MAX_FLOAT32_DELTA:
         k2_max = MAX_FLOAT32_DELTA / (math.sqrt(3.0) * u)
+        factor = f"{math.exp(delta):.3g}" if delta < 700.0 else "more than 1e304"  # exp overflows
         raise ValueError(
             f"{where}: the gas's box reaches |coordinate| = {M:.6g} (world units), where float32 "
             f"positions (Mitsuba's rays and the particles) are {u:.3g} apart; with parameter "
             f"'k2' = {k2:g} (falloff length 1/k2 = {1.0 / k2:.3g}) eq. 4 can be off by a factor "
-            f"up to exp({delta:.3g}) = {math.exp(delta):.3g} there, so this gas cannot be "
+            f"up to exp({delta:.3g}) = {factor} there, so this gas cannot be "
             f"rendered where it is. Move it (and the scene) towards the origin, for instance "
             f"with 'to_world', or use 'k2' <= {k2_max:.3g} (delta <= {MAX_FLOAT32_DELTA})"
         )
@@ -387,8 +400,8 @@ def medium_class():
                 try:
                     pos = validate_positions(np.asarray(self.positions), source=f"{self._where}: parameter 'positions'")
                     self._build(pos, "positions")
-                except ValueError:
-                    mi.set_property(self.positions, self._built)  # bad particles lose nothing
+                except Exception:  # any failure, not only the checks': bad particles lose nothing
+                    mi.set_property(self.positions, self._built)
                     raise
             self.scale = mi.Float(self.scale)
             # max_bound as a literal would make this product a new width-1 kernel every frame.
