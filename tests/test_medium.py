@@ -304,6 +304,23 @@ def test_bad_parameters(extra, msg):
         medium(SMALL, **extra)
 
 
+def test_bad_to_world():
+    """A to_world the particles cannot follow is refused at load, naming it: a projective matrix
+    (its last row was dropped silently), NaN entries, and a scale that takes particles past
+    float32's range."""
+    T = mi.ScalarTransform4f
+    affine = r"parameter 'to_world' = \[\[.*\]\] must be a finite affine transform \(last row 0, 0, 0, 1\)"
+    for tw, msg in (
+        (mi.ScalarProjectiveTransform4f().perspective(30, 0.1, 10), affine),
+        (T().translate([float("nan"), 0.0, 0.0]), affine),
+        (T([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.5, 1]]), affine),
+        (T().scale(3e38), r"parameter 'to_world' takes particle \d+ \(.*\) to \(.*inf.*\), beyond float32's range"),
+    ):
+        with pytest.raises(Exception, match=msg):  # Mitsuba's parser wraps the ValueError
+            medium(SMALL + np.float32(5.0), to_world=tw)  # (5 * 3e38 is past float32's 3.4e38)
+    assert medium(SMALL, to_world=T().scale(2.0)).particle_map.n == len(SMALL)  # a good one loads
+
+
 def test_gas_too_sparse_for_any_density_loads():
     """w1 = 0 and 8 particles 10 falloff reaches apart: no point has its 8th neighbour within R,
     so every cell's bound is negligible and no lookup searches (a width-0 set of live cells once

@@ -20,7 +20,7 @@ from ..density import (
 from ..equations import negligible_radius
 from ..geometry import opaque3, ray_box
 from ..kdtree import MAX_K, ParticleMap
-from ..particles import column_bounds, load_particles, validate_positions
+from ..particles import _sum_is_finite, column_bounds, load_particles, validate_positions
 
 _DOC = r"""
 .. _medium-particlemap:
@@ -46,8 +46,8 @@ Particle map medium (:monosp:`particlemap`)
 
  * - to_world
    - |transform|
-   - Particle coordinates to world space, applied once before the kd-tree is built
-     (Default: identity).
+   - Particle coordinates to world space, an affine transform applied once before the kd-tree
+     is built (Default: identity).
 
  * - neighbors
    - |int|
@@ -217,7 +217,12 @@ def read_parameters(props) -> dict:
     out["candidates"] = cand = prm.integer("candidates", None)
     if cand is not None and not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
         prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
-    out["to_world"] = props["to_world"] if "to_world" in prm else None
+    out["to_world"] = tw = props["to_world"] if "to_world" in prm else None
+    if tw is not None:
+        m = np.array(tw.matrix, dtype=np.float64).reshape(4, 4)
+        # The particles are moved by its affine part only: a projective row would be dropped.
+        if not (np.isfinite(m).all() and np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0])):
+            prm.fail("to_world", m.round(6).tolist(), "must be a finite affine transform (last row 0, 0, 0, 1)")
     out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
     out["where"] = prm.where
     return out
@@ -285,7 +290,8 @@ def _to_world(points: np.ndarray, transform) -> np.ndarray:
         return points
     m = np.array(transform.matrix, dtype=np.float64).reshape(4, 4)
     p = points.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    return p.astype(np.float32)
+    with np.errstate(over="ignore"):  # beyond float32: inf, which the caller reports
+        return p.astype(np.float32)
 
 
 @per_variant
@@ -315,6 +321,13 @@ def medium_class():
             particles' own coordinates), replacing the current ones only once all are built."""
             st = self._settings
             world = _to_world(positions, self._to_world)
+            if self._to_world is not None and not _sum_is_finite(world):
+                bad = int(np.flatnonzero(~np.isfinite(world).all(1))[0])
+                raise ValueError(
+                    f"{self._where}: parameter 'to_world' takes particle {bad} "
+                    f"{tuple(float(v) for v in positions[bad])} to {tuple(float(v) for v in world[bad])}, "
+                    "beyond float32's range"
+                )
             # Before any build: the padded box, in float64, and whether float32 resolves it.
             pad = negligible_radius(st["k2"], EPS)
             lo, hi = column_bounds(world)
