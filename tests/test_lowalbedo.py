@@ -19,6 +19,7 @@ render in this file is checked to be finite.
 from __future__ import annotations
 
 import math
+import re
 
 import mitsuba as mi
 import numpy as np
@@ -924,9 +925,10 @@ BAD = [
     ({"k1": float("nan")}, r"'k1' = nan"),
     ({"radius": 0.0}, r"'radius' = 0\.0 must be finite and > 0"),
     ({"radius": -0.1}, r"'radius' = -0\.1"),
-    ({"steps": 0}, r"'steps' = 0 must be >= 1"),
+    ({"steps": 0}, r"'steps' = 0 must be in \[1, 65536\]"),
     ({"steps": -4}, r"'steps' = -4"),
     ({"steps": 2.5}, r"'steps' = 2\.5 must be an integer"),
+    ({"steps": 65537}, r"'steps' = 65537 must be in \[1, 65536\]"),
     ({"attenuation": "linear"}, r"'attenuation' = 'linear' is not one of sigmoid, beer"),
     ({"tau": -1.0}, r"'tau' = -1\.0 must be finite and >= 0"),
     ({"tau": float("inf")}, r"'tau' = inf"),
@@ -960,6 +962,22 @@ def test_bad_parameters(extra, msg):
 )
 def test_good_parameters(extra):
     assert "LowAlbedoIntegrator" in str(mi.load_dict({"type": "lowalbedo", **extra}))
+
+
+@pytest.mark.parametrize("mode", ["sigmoid", "beer"])
+def test_step_size_far_below_the_gas_is_refused_before_marching(mode):
+    """A step_size that would put millions of march points across the gas raises when the render
+    starts, naming the parameter, the medium and the step that would do (it marched for hours)."""
+    scene = sun_scene(None, 1, res=4)
+    scene["integrator"] = {"type": "lowalbedo", "attenuation": mode, "step_size": 1e-9}
+    with pytest.raises(Exception) as info:
+        mi.render(pm_medium.load_dict(scene))
+    e = info.value
+    while e.__cause__ is not None:  # Dr.Jit wraps it in a "see above"
+        e = e.__cause__
+    assert re.search(
+        r"'step_size' = 1e-09 gives up to .* march points .*more than 65536; use a step_size of at least", str(e)
+    ), e
 
 
 # -- 9. another variant ----------------------------------------------------------------------------------

@@ -51,13 +51,13 @@ Low-albedo particle-map integrator (:monosp:`lowalbedo`)
 
  * - steps
    - |int|
-   - March points per ray segment inside a medium, >= 1, jittered per sample; in beer mode the
-     most there are (Default: 64).
+   - March points per ray segment inside a medium, 1..65536, jittered per sample; in beer mode
+     the most there are (Default: 64).
 
  * - step_size
    - |float|
-   - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing
-     (Default: 0).
+   - If > 0, march points this far apart instead (world units); ``steps`` then caps nothing,
+     but a render whose media would take more than 65536 points across raises (Default: 0).
 
  * - step_depth
    - |float|
@@ -138,6 +138,9 @@ ATTENUATION_MODES = ("sigmoid", "beer")
 # majorants, and finer ones than pmvolpath's 8 put fewer points where there is no gas (measured on
 # the spiral at scale 8 and 60, 64x64: factor 4 took 0.57x and 0.60x the time of factor 8).
 MAJORANT_FACTOR = 4
+# March points per ray segment, at most: at this many a 256x256 image at 1 spp already looks the
+# density up 4e9 times per segment; past it a render runs for hours, which no image needs.
+MAX_STEPS = 1 << 16
 
 
 def read_parameters(props) -> dict:
@@ -149,8 +152,8 @@ def read_parameters(props) -> dict:
     p["radius"] = prm.positive("radius", None)
     p["tau"] = prm.positive("tau", 1.0, zero_ok=True)
     p["steps"] = steps = prm.integer("steps", 64)
-    if steps < 1:
-        prm.fail("steps", steps, "must be >= 1")
+    if not 1 <= steps <= MAX_STEPS:
+        prm.fail("steps", steps, f"must be in [1, {MAX_STEPS}]")
     p["step_size"] = prm.positive("step_size", 0.0, zero_ok=True, hint=" (0: use steps)")
     p["step_depth"] = prm.positive("step_depth", 0.25, zero_ok=True, hint=" (0: always steps)")
     p["shadow_rays"] = sr = prm.integer("shadow_rays", -1 if p["attenuation"] == "sigmoid" else 1)
@@ -214,6 +217,18 @@ def integrator_class():
                     tm = GridVolumeTracked.try_make(m, MAJORANT_FACTOR)
                     if tm is not None:
                         found.append(tm)
+            if self.step_size > 0:
+                # A step far below the gas's size would march for hours: say so before.
+                for tm in found:
+                    points = tm.diagonal / self.step_size
+                    if points > MAX_STEPS:
+                        raise ValueError(
+                            f"lowalbedo: parameter 'step_size' = {self.step_size:g} gives up to "
+                            f"{points:.3g} march points per ray segment through medium "
+                            f"{tm.medium.id() or type(tm.medium).__name__!r} (its box's diagonal is "
+                            f"{tm.diagonal:.3g}), more than {MAX_STEPS}; use a step_size of at least "
+                            f"{tm.diagonal / MAX_STEPS:.3g}, or 'steps'"
+                        )
             return found
 
         def radius_for(self, m) -> float:

@@ -133,7 +133,8 @@ class TrackedMedium:
     Attributes:
         ptr: the medium's ``mi.MediumPtr`` (which lanes are in it).
         grid: its ``MajorantGrid``.
-        lo, hi: ``mi.ScalarPoint3f``, the box outside which sigma_t is 0 (world units).
+        lo, hi: ``mi.Point3f`` (opaque), the box outside which sigma_t is 0 (world units).
+        diagonal: that box's diagonal (a Python float, world units).
     """
 
     has_fine_bound = False
@@ -143,6 +144,7 @@ class TrackedMedium:
         self.ptr = mi.MediumPtr(medium)
         self.grid = grid
         self.lo, self.hi = opaque3(mi.Point3f, lo), opaque3(mi.Point3f, hi)
+        self.diagonal = float(np.linalg.norm([float(b) - float(a) for a, b in zip(lo, hi)]))  # world units
 
     def scale(self):
         """Factor from grid values to sigma_t (``mi.Float``)."""
