@@ -232,6 +232,25 @@ def test_missing_scene_and_bad_scene(tmp_path, capsys, mitsuba_variant):
     assert "Traceback" not in err and 'File "' not in err, err
 
 
+def test_render_error_prints_its_cause(scene_dir, capsys, mitsuba_variant):
+    """An integrator's check that fails once the render starts (Dr.Jit wraps it in an error that
+    says only "see above") reaches the user as that check's own message, with exit code 1."""
+    xml = (
+        (scene_dir / "eg99.xml")
+        .read_text()
+        .replace(
+            '<integrator type="$integrator"/>',
+            '<integrator type="lowalbedo"><float name="step_size" value="1e-9"/></integrator>',
+        )
+    )
+    assert "step_size" in xml
+    (scene_dir / "tiny_step.xml").write_text(xml)
+    assert cli.main([str(scene_dir / "tiny_step.xml"), "-m", mitsuba_variant, "-q", "--spp", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "render failed:\nValueError: lowalbedo: parameter 'step_size' = 1e-09 gives up to" in err, err
+    assert "see above" not in err and "Traceback" not in err, err
+
+
 def test_load_error_keeps_the_place_and_the_whole_message():
     text = (
         'At scene.xml (line 3, col 6): failed to instantiate medium plugin of type "particlemap": '

@@ -70,6 +70,14 @@ def load_error(e: BaseException) -> str:
     return (head.rstrip() + "\n" + "\n".join(lines[starts[-1] :] if starts else lines)).strip()
 
 
+def render_error(e: BaseException) -> str:
+    """The error under a failed render: Dr.Jit wraps an exception raised while a Python
+    integrator traces (its checks of the scene) in ones that say only "see above"."""
+    while e.__cause__ is not None:
+        e = e.__cause__
+    return f"{type(e).__name__}: {e}"
+
+
 def parse_passes(text: str):
     """``--passes``: a positive integer, or ``auto`` (returned as None)."""
     if text == "auto":
@@ -207,7 +215,11 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 2
-    r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet, desc=args.scene.name)
+    try:
+        r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet, desc=args.scene.name)
+    except (ValueError, RuntimeError) as e:  # an integrator's check of the scene, or Mitsuba's
+        print(f"pm-render: {args.scene}: render failed:\n{render_error(e)}", file=sys.stderr)
+        return 1
     pixels, names, t_render = r.pixels, r.channels, r.seconds
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:  # never hand a user NaN pixels silently

@@ -60,7 +60,7 @@ import numpy as np
 from .._env import source_digest
 from .._io import atomic_open, atomic_path
 from . import metrics as M
-from .cli import add_variant_defines, load_error, parse_defines, parse_passes, preview, use_variant
+from .cli import add_variant_defines, load_error, parse_defines, parse_passes, preview, render_error, use_variant
 from .exr import read_exr, write_exr
 from .render import render_passes
 
@@ -831,6 +831,11 @@ def _main(argv=None) -> int:
             bar.close()
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 3
+    except (ValueError, RuntimeError) as e:  # an integrator's check of the scene, or Mitsuba's
+        if bar is not None:
+            bar.close()
+        print(f"{PROG}: {args.scene}: render failed:\n{render_error(e)}", file=sys.stderr)
+        return 1
     if bar is not None:
         bar.close()
     if ref_halves and not quiet:
