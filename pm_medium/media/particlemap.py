@@ -56,7 +56,9 @@ Particle map medium (:monosp:`particlemap`)
 
  * - k2
    - |float|
-   - Falloff of eq. 4, inverse world units, > 0 (Default: 30).
+   - Falloff of eq. 4, inverse world units, > 0. The gas's box is padded by R = ln(1e4)/k2,
+     beyond which eq. 4 is below 1e-4 of its peak; float32 must resolve 1/k2 at the box's
+     coordinates and hold squared distances across it, or loading raises (Default: 30).
 
  * - w1
    - |float|
