@@ -179,10 +179,12 @@ def read_parameters(props) -> dict:
         resolved = Path(str(mi.file_resolver().resolve(fname)))
         out["source"] = str(resolved)
         where = f"{prm.where}: parameter 'filename' = {fname!r}"
-        if not resolved.exists():
-            raise FileNotFoundError(f"{where}: no such particle file, beside the scene or on Mitsuba's search path")
         try:
             out["positions"] = load_particles(resolved)
+        except FileNotFoundError:
+            raise FileNotFoundError(
+                f"{where}: no such particle file, beside the scene or on Mitsuba's search path"
+            ) from None
         except ValueError as e:  # the file's own problem, with the parameter (and the resolved
             msg = str(e)  # path where it differs from the value given)
             if msg.startswith(f"{resolved}: ") and str(resolved) == fname:
@@ -219,12 +221,13 @@ def read_parameters(props) -> dict:
     out["candidates"] = cand = prm.integer("candidates", None)
     if cand is not None and not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
         prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
-    out["to_world"] = tw = props["to_world"] if "to_world" in prm else None
-    if tw is not None:
-        m = np.array(tw.matrix, dtype=np.float64).reshape(4, 4)
+    out["to_world"] = None  # else its (4, 4) float64 matrix
+    if "to_world" in prm:
+        m = np.array(props["to_world"].matrix, dtype=np.float64).reshape(4, 4)
         # The particles are moved by its affine part only: a projective row would be dropped.
         if not (np.isfinite(m).all() and np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0])):
             prm.fail("to_world", m.round(6).tolist(), "must be a finite affine transform (last row 0, 0, 0, 1)")
+        out["to_world"] = m
     out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
     out["where"] = prm.where
     return out
@@ -258,7 +261,7 @@ def check_float32(where: str, lo, hi, k2: float) -> None:
     span = float(np.linalg.norm(np.asarray(hi, np.float64) - np.asarray(lo, np.float64)))
     if not span <= MAX_FLOAT32_SPAN:
         raise ValueError(
-            f"{where}: the gas's box, padded by R = ln(1e4)/k2 = {math.log(1e4) / k2:.3g} (parameter "
+            f"{where}: the gas's box, padded by R = ln(1e4)/k2 = {negligible_radius(k2, EPS):.3g} (parameter "
             f"'k2' = {k2:g}; outside R eq. 4 is below 1e-4 of its peak), spans {span:.3g} world "
             f"units, beyond the {MAX_FLOAT32_SPAN:g} whose squared distances float32 holds. Use a "
             f"larger 'k2' (a shorter falloff) or scale the scene down, for instance with 'to_world'"
@@ -286,14 +289,21 @@ def surface_skip(lo, hi, k2: float, sigma_max: float):
     return offset, offset * max(k2, sigma_max)
 
 
-def _to_world(points: np.ndarray, transform) -> np.ndarray:
-    """Apply a Mitsuba (affine) transform to (N, 3) float32 points, in float64."""
-    if transform is None:
+def _to_world(points: np.ndarray, m, where: str) -> np.ndarray:
+    """(N, 3) float32 ``points`` moved by the affine (4, 4) matrix ``m`` (None: as they are),
+    in float64; ValueError naming 'to_world' when one lands beyond float32's range."""
+    if m is None:
         return points
-    m = np.array(transform.matrix, dtype=np.float64).reshape(4, 4)
     p = points.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    with np.errstate(over="ignore"):  # beyond float32: inf, which the caller reports
-        return p.astype(np.float32)
+    with np.errstate(over="ignore"):  # beyond float32: inf, reported below
+        world = p.astype(np.float32)
+    if not _sum_is_finite(world):
+        bad = int(np.flatnonzero(~np.isfinite(world).all(1))[0])
+        raise ValueError(
+            f"{where}: parameter 'to_world' takes particle {bad} {tuple(float(v) for v in points[bad])} "
+            f"to {tuple(float(v) for v in world[bad])}, beyond float32's range"
+        )
+    return world
 
 
 @per_variant
@@ -322,14 +332,7 @@ def medium_class():
             """The particle map, bound grid and tables of ``positions`` ((N, 3) float32, the
             particles' own coordinates), replacing the current ones only once all are built."""
             st = self._settings
-            world = _to_world(positions, self._to_world)
-            if self._to_world is not None and not _sum_is_finite(world):
-                bad = int(np.flatnonzero(~np.isfinite(world).all(1))[0])
-                raise ValueError(
-                    f"{self._where}: parameter 'to_world' takes particle {bad} "
-                    f"{tuple(float(v) for v in positions[bad])} to {tuple(float(v) for v in world[bad])}, "
-                    "beyond float32's range"
-                )
+            world = _to_world(positions, self._to_world, self._where)
             # Before any build: the padded box, in float64, and whether float32 resolves it.
             pad = negligible_radius(st["k2"], EPS)
             lo, hi = column_bounds(world)
