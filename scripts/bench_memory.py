@@ -91,7 +91,7 @@ def load_particlemap(src, label, params):
             ET.SubElement(e, "integer", name=k, value=str(int(v)))
 
     name = "pm_" + "".join(ch if ch.isalnum() else "_" for ch in label)
-    return mi.load_file(str(src._variant(name, edit)), **src.defines)
+    return mi.load_file(str(src.edited(name, edit)), **src.defines)
 
 
 def bench_scene(name, path, args, tqdm):

@@ -264,7 +264,9 @@ class XmlScene:
             "scale": self.scale,
         }
 
-    def _variant(self, name, edit):
+    def edited(self, name, edit):
+        """The scene file with ``edit(element, its parent)`` applied to its particlemap element,
+        written as ``name``.xml in the temporary folder; returns its path."""
         tree = ET.parse(self.path)
         root = tree.getroot()
         parent = {child: p for p in root.iter() for child in p}
@@ -292,7 +294,7 @@ class XmlScene:
                 else:
                     ET.SubElement(e, "string", name="lookup", value="naive")
 
-            return mi.load_file(str(self._variant(kind.replace(" ", "_").replace("=", "")[:24], edit)), **self.defines)
+            return mi.load_file(str(self.edited(kind.replace(" ", "_").replace("=", "")[:24], edit)), **self.defines)
         if kind in GRID_RES:
             out = Path(self.tmp.name) / f"grid{GRID_RES[kind]}.xml"
             vox = voxelize_scene(self.path, out, GRID_RES[kind], defines=self.defines, scene=self.base, progress=False)
@@ -311,7 +313,7 @@ class XmlScene:
                 up.remove(e)
                 up.insert(i, new)
 
-            return mi.load_file(str(self._variant("homogeneous", edit)), **self.defines)
+            return mi.load_file(str(self.edited("homogeneous", edit)), **self.defines)
         raise ValueError(kind)
 
     def close(self):
