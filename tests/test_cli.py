@@ -438,3 +438,16 @@ def test_bad_passes(scene_dir, mitsuba_variant, capsys):
         == 2
     )
     assert "--passes 5 is more than the 4 samples" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module", ["cli", "animate", "compare", "voxelize_cli"])
+def test_help_is_plain_text(module, capsys):
+    # --help prints argparse's text, where reST markup (``pm-render``) shows as it is.
+    import importlib
+
+    main = importlib.import_module(f"pm_medium.tools.{module}").main
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and out.startswith("usage: pm-")
+    assert "``" not in out

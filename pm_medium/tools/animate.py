@@ -62,7 +62,7 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
-from .cli import add_variant_defines, load_error
+from .cli import add_variant_defines, description, load_error
 
 __all__ = [
     "AnimateError",
@@ -908,7 +908,7 @@ def _point(text: str):
 
 
 def _parser():
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].strip('"`'))
+    ap = argparse.ArgumentParser(prog=PROG, description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
     ap.add_argument("-o", "--output", type=Path, required=True, help="folder for the frames")
     ap.add_argument("--frames", type=int, required=True, help="number of frames (>= 1)")

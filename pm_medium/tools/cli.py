@@ -47,6 +47,11 @@ def default_variant() -> str:
     return "cuda_ad_rgb" if cuda else "llvm_ad_rgb"
 
 
+def description(doc: str) -> str:
+    """The first paragraph of a module docstring as plain text for ``--help`` (no reST literals)."""
+    return " ".join(doc.split("\n\n")[0].replace("``", "").split())
+
+
 def parse_defines(items, prog: str = "pm-render") -> dict:
     out = {}
     for item in items or []:
@@ -167,7 +172,7 @@ def use_variant(variant, error=RuntimeError) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="pm-render", description=__doc__.split("\n")[0].strip('"`'))
+    ap = argparse.ArgumentParser(prog="pm-render", description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
     ap.add_argument("-o", "--output", type=Path, help="output .exr (default: SCENE.exr)")
     add_variant_defines(ap)
