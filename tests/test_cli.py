@@ -451,3 +451,20 @@ def test_help_is_plain_text(module, capsys):
     out = capsys.readouterr().out
     assert e.value.code == 0 and out.startswith("usage: pm-")
     assert "``" not in out
+
+
+def test_cuda_variant_without_a_device_names_the_cpu_one(mitsuba_variant):
+    # On a machine with a usable CUDA device the variant is selected; without one (CI) the
+    # error says so and names the llvm_ variant to use instead.
+    cuda = cli.default_variant() == "cuda_ad_rgb"
+    try:
+        try:
+            got = cli.use_variant("cuda_ad_mono", error=ValueError)
+        except ValueError as e:
+            assert not cuda
+            assert "'cuda_ad_mono'" in str(e) and "use llvm_ad_mono" in str(e)
+        else:
+            assert got == "cuda_ad_mono" and cuda
+    finally:
+        mi.set_variant(mitsuba_variant)
+        pm_medium.register()

@@ -161,7 +161,10 @@ def use_variant(variant, error=RuntimeError) -> str:
     try:
         mi.set_variant(variant)
     except Exception as e:  # noqa: BLE001 -- Mitsuba raises several types for unknown variants
-        raise error(f"cannot use variant {variant!r}: {e}") from None
+        hint = ""
+        if variant.startswith("cuda_") and default_variant() != "cuda_ad_rgb":
+            hint = f" (no usable CUDA device or driver here: use {variant.replace('cuda_', 'llvm_', 1)}, the CPU)"
+        raise error(f"cannot use variant {variant!r}{hint}: {e}") from None
     import pm_medium
 
     try:
