@@ -22,7 +22,9 @@ and seed. Cases: 100k particles at ``--res`` (256) and ``--spp`` (16), 1M at ``-
 and ``--spp-1m`` (4). Timing: frame 0 is a warm-up (kernels compile; reported apart), then
 ``--frames`` (5) timed frames, the two competitors' order alternating frame to frame; per-frame
 medians reported, and Dr.Jit's kernel cache misses in timed renders (a rebuild that forced
-recompiles shows there).
+recompiles shows there). Since the share depends on what a frame costs, the last frame is
+rendered again at 4x the spp (``frame_cost``: that render, the share it gives, and from the two
+spp the spp at which the rebuild would be the target's 5%, render time taken as linear in spp).
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -69,6 +71,7 @@ ENV, SUN_DIR, SUN = [0.1, 0.12, 0.16], [-0.6, -1.0, -0.4], [3.0, 2.9, 2.7]
 TARGET_REBUILD_SHARE = 0.05
 TARGET_REBUILD_1M = 1.0
 TARGET_TREE_VS_PYKDTREE = 1.5
+SPP_FACTOR = 4  # the share measured again at this many times the spp (frame_cost)
 
 
 # -- the gas ---------------------------------------------------------------------------------
@@ -312,6 +315,12 @@ def bench_case(name, n, res, spp, args, integrator):
     parts = rebuild_parts(pos)
     print("  " + parts_line(parts), flush=True)
     timed = rows[1:]
+    # The share depends on the frame's cost: the last frame again at SPP_FACTOR x the spp (a
+    # warm-up, then timed) gives render time as overhead + per-spp cost, and so the spp at which
+    # the rebuild would be the target share of this frame.
+    big = SPP_FACTOR * spp
+    harness.render(pm.scene, big, seed=0)
+    t_big, _, (_, _, miss_big, _) = harness.render(pm.scene, big, seed=1)
     med = {
         k: statistics.median(r[k] for r in timed)
         for k in (
@@ -326,9 +335,30 @@ def bench_case(name, n, res, spp, args, integrator):
             "grid_total",
         )
     }
+    per_spp = max(t_big - med["render_pm"], 1e-9) / (big - spp)
+    overhead = med["render_pm"] - spp * per_spp
+    fixed = med["step"] + med["rebuild"] + med["scene"]
+    need = med["rebuild"] / TARGET_REBUILD_SHARE - fixed  # render seconds at the target share
+    frame_cost = {
+        "spp": big,
+        "render_seconds": t_big,
+        "kernel_misses": miss_big,
+        "rebuild_share": med["rebuild"] / (fixed + t_big),
+        "render_seconds_per_spp": per_spp,
+        "render_overhead_seconds": overhead,
+        "spp_for_target_share": (need - overhead) / per_spp,
+    }
+    print(
+        f"  at {big} spp the render takes {t_big:.2f} s and the rebuild is "
+        f"{100 * frame_cost['rebuild_share']:.1f}% of the frame; it would be "
+        f"{100 * TARGET_REBUILD_SHARE:.0f}% at about {frame_cost['spp_for_target_share']:.0f} spp "
+        f"({res}x{res}; linear in spp, from {spp} and {big})",
+        flush=True,
+    )
     return {
         "case": name,
         "particles": n,
+        "frame_cost": frame_cost,
         "compile_seconds_median": {
             "pm": statistics.median(r["compile_pm"] for r in timed),
             "grid": statistics.median(r["compile_grid"] for r in timed),
@@ -537,7 +567,9 @@ def targets(cases, trees=()):
             harness.target(
                 "map rebuild under 5% of the frame",
                 share < TARGET_REBUILD_SHARE,
-                f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of {c['median']['pm_total']:.2f} s)",
+                f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of {c['median']['pm_total']:.2f} s; "
+                f"{100 * c['frame_cost']['rebuild_share']:.1f}% at {c['frame_cost']['spp']} spp, the "
+                f"target at about {c['frame_cost']['spp_for_target_share']:.0f} spp)",
                 scene=c["case"],
                 value=share,
             )
