@@ -453,18 +453,23 @@ def test_help_is_plain_text(module, capsys):
     assert "``" not in out
 
 
-def test_cuda_variant_without_a_device_names_the_cpu_one(mitsuba_variant):
+def test_cuda_variant_without_a_device_names_the_cpu_one():
     # On a machine with a usable CUDA device the variant is selected; without one (CI) the
-    # error says so and names the llvm_ variant to use instead.
-    cuda = cli.default_variant() == "cuda_ad_rgb"
-    try:
-        try:
-            got = cli.use_variant("cuda_ad_mono", error=ValueError)
-        except ValueError as e:
-            assert not cuda
-            assert "'cuda_ad_mono'" in str(e) and "use llvm_ad_mono" in str(e)
-        else:
-            assert got == "cuda_ad_mono" and cuda
-    finally:
-        mi.set_variant(mitsuba_variant)
-        pm_medium.register()
+    # error says so and names the llvm_ variant to use instead. In a fresh interpreter: a
+    # failed cuda_* import must not touch this test process's Dr.Jit state.
+    import subprocess
+    import sys
+
+    code = (
+        "from pm_medium.tools import cli\n"
+        "cuda = cli.default_variant() == 'cuda_ad_rgb'\n"
+        "try:\n"
+        "    print('selected', cli.use_variant('cuda_ad_mono', error=ValueError), cuda)\n"
+        "except ValueError as e:\n"
+        "    print('refused', cuda, e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stdout
+    if out.startswith("selected"):
+        assert out.split()[1:3] == ["cuda_ad_mono", "True"]
+    else:
+        assert out.startswith("refused False ") and "'cuda_ad_mono'" in out and "use llvm_ad_mono" in out, out
