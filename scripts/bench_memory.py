@@ -55,7 +55,7 @@ from bench_render import (
 )
 
 import harness
-from harness import render
+from harness import render, render_uncompiled
 
 DEFAULT = "default"
 VP_G128, PMV_G128 = "volpath gridvolume 128^3", "pmvolpath gridvolume 128^3"
@@ -100,8 +100,9 @@ def bench_scene(name, path, args, tqdm):
     from pm_medium.tools.voxelise import voxelise
 
     src = (XmlScene if path.suffix == ".xml" else DictScene)(path, args)
+    configs = settings(args.resolutions)
     scenes, load_secs = {}, {}
-    for label, params in tqdm(settings(args.resolutions).items(), desc=f"{name}: load", leave=False):
+    for label, params in tqdm(configs.items(), desc=f"{name}: load", leave=False):
         best = math.inf
         for _ in range(2):  # the second load reuses the first one's kernels: what a rebuild pays
             scenes[label] = None
@@ -130,7 +131,7 @@ def bench_scene(name, path, args, tqdm):
         if lbl in pm_labels:
             m = gas_medium(sc)
             c.update(
-                params=settings(args.resolutions)[lbl],
+                params=configs[lbl],
                 bound_grid_res_xyz=[int(v) for v in m.density.grid.res],
                 candidates=int(m.density.table.candidates) if m.density.table else 0,
                 medium_bytes=int(m.nbytes),
@@ -149,11 +150,9 @@ def bench_scene(name, path, args, tqdm):
     images = {}
     for _, lbl in tqdm(harness.rotation(comps, args.repeats), desc=f"{name}: timed", leave=False):
         c = comps[lbl]
-        while True:
-            secs, img, (_, _, miss, _) = render(scenes[lbl], args.spp, seed=1, integrator=integrators[lbl])
-            if not miss:
-                break
-            c["discarded_compiling_runs"] = c.get("discarded_compiling_runs", 0) + 1
+        secs, img, _, discarded = render_uncompiled(scenes[lbl], args.spp, seed=1, integrator=integrators[lbl])
+        if discarded:
+            c.setdefault("discarded_compiling_runs", []).append(discarded)
         c["render_seconds"] = min(c.get("render_seconds", math.inf), secs)
         images[lbl] = img
     ref_t = comps[VP_G128]["render_seconds"]

@@ -71,7 +71,7 @@ from pathlib import Path
 import numpy as np
 
 import harness
-from harness import ROOT, history_compile, render
+from harness import ROOT, history_compile, render, render_uncompiled
 
 SCENES = {
     "spiral": harness.SCENES / "spiral.npy",
@@ -517,14 +517,13 @@ def bench_scene(name, path, args, tqdm):
     for _, k in tqdm(harness.rotation(comps, args.repeats), desc=f"{name}: timed", unit="render", leave=False):
         c = comps[k]
         images[k] = None
-        secs, images[k], (comp, _, miss, _) = render(scenes[c["medium"]], c["spp_rendered"], integrator=integrators[k])
-        if miss:
-            # A kernel compiled inside the timed run: the warm-up at warmup_spp did not make it
-            # (pmvolpath in a scene with a gaussian filter bakes the spp in). Now that it is
-            # cached, time the render again and keep that run.
-            c["discarded_compiling_runs"].append({"seconds": secs, "compile_seconds": comp, "cache_misses": miss})
-            images[k] = None
-            secs, images[k], (_, _, miss, _) = render(scenes[c["medium"]], c["spp_rendered"], integrator=integrators[k])
+        # A kernel compiled inside the timed run when the warm-up at warmup_spp did not make it
+        # (pmvolpath in a scene with a gaussian filter bakes the spp in): that run is set aside.
+        secs, images[k], (_, _, miss, _), discarded = render_uncompiled(
+            scenes[c["medium"]], c["spp_rendered"], integrator=integrators[k]
+        )
+        if discarded:
+            c["discarded_compiling_runs"].append(discarded)
         c["render_runs"].append(secs)
         c["loadavg_1min_after_runs"].append(os.getloadavg()[0])  # > ~2 on 2 cores: contention
         c["timed_render_cache_misses"] += miss

@@ -116,6 +116,23 @@ def render(scene, spp: int, seed: int = 0, integrator=None):
     return secs, img, history_compile()
 
 
+def render_uncompiled(scene, spp: int, seed: int = 0, integrator=None):
+    """A timed render that compiled no kernel: ``render``, rendered once more when the first
+    compiled one (a warm-up at another spp did not make it; it is cached now).
+
+    Returns ``(seconds, image, history_compile(), discarded)``, those of the kept run, and
+    ``discarded``: None, or ``{"seconds", "compile_seconds", "cache_misses"}`` of the run set
+    aside.
+    """
+    secs, img, hist = render(scene, spp, seed, integrator)
+    if not hist[2]:
+        return secs, img, hist, None
+    discarded = {"seconds": secs, "compile_seconds": hist[0], "cache_misses": hist[2]}
+    img = None
+    secs, img, hist = render(scene, spp, seed, integrator)
+    return secs, img, hist, discarded
+
+
 def rmse(img, ref) -> float:
     """Root mean square difference over all pixels and channels, in float64."""
     d = img.astype(np.float64) - ref.astype(np.float64)
