@@ -69,10 +69,14 @@ class BoundGrid:
         radius: R = ln(1/eps) / k2, world units.
         res: (3,) int numpy, cells along x, y, z.
         cell: (3,) float64 numpy, cell size, world units.
-        upper_np: (cells,) float32 numpy, the bound U of each cell (flat index, x fastest).
+        upper_np: (cells,) float32 numpy, the bound U of each cell (flat index, x fastest),
+            decoded from the device words at each read (the grid keeps no host copy).
         search_np: (cells,) float32 numpy, the search radius of any lookup in the cell (0: the
-            bound is negligible, no search).
+            bound is negligible, no search), decoded likewise.
         max_bound: the largest U: a conservative maximum of eq. 4 over the box.
+
+    Only the cell words stay on the device (``nbytes``): U and the radius are decoded from them
+    where they are needed, so that no per-cell float outlives the build.
     """
 
     def __init__(
@@ -105,14 +109,12 @@ class BoundGrid:
         dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
         # The rest of the build runs on the device, in the float32 arithmetic lookups use, and
         # returns the host copies of U and the search radius the majorant grid and tables need.
-        cells, upper, search = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
-        self._cells = cells
-        self.upper_np, self.search_np = np.asarray(upper), np.asarray(search)
-        self.max_bound = float(self.upper_np.max()) if self.size else 0.0
+        self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
+        self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
 
     def _finish(self, pmap: ParticleMap, near, dn_near, dk_near):
-        """(cell words, U, search radius) of every cell, on the device, from the kNN at the
-        centres of cells ``near`` (``mi.UInt32``; other cells have no particle within R + h)."""
+        """(cell words, U) of every cell, on the device, from the kNN at the centres of cells
+        ``near`` (``mi.UInt32``; other cells have no particle within R + h)."""
         far, q = self._far, self._qd
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
@@ -152,7 +154,7 @@ class BoundGrid:
         # reads one, and needs no exponential to know its radius.
         cells = qn | (qk << CODE_BITS) | (start << START_SHIFT)
         dr.eval(cells)
-        return cells, upper, search
+        return cells, upper
 
     def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
         """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
@@ -174,6 +176,20 @@ class BoundGrid:
             hi, lo_ = np.minimum(i + w + 1, n), np.maximum(i - w, 0)
             occ = (np.take(c, hi, axis) - np.take(c, lo_, axis)) > 0
         return occ.reshape(-1)  # flat index, x fastest
+
+    @property
+    def upper_np(self) -> np.ndarray:
+        """(cells,) float32 numpy: the bound U of every cell, decoded from the device words."""
+        return self._host(self.bound(dr.arange(mi.UInt32, self.size)))
+
+    @property
+    def search_np(self) -> np.ndarray:
+        """(cells,) float32 numpy: the search radius of every cell (0: no search), decoded."""
+        return self._host(self.search_radius(dr.arange(mi.UInt32, self.size)))
+
+    def _host(self, values) -> np.ndarray:
+        # A copy: on LLVM numpy would otherwise view (and keep alive) the device array.
+        return np.array(values, dtype=np.float32, copy=True) if self.size else np.zeros(0, np.float32)
 
     @property
     def size(self) -> int:

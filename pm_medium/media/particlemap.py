@@ -358,7 +358,9 @@ def medium_class():
                 candidates=st["candidates"],
             )
             self.particle_map, self.density = pmap, density
-            self._built = mi.TensorXf(np.ascontiguousarray(positions, np.float32))  # a copy
+            # A host copy, to restore after a bad update: the device holds only the traversed
+            # tensor below (and, on LLVM, numpy would view a device array and keep it alive).
+            self._built = np.array(positions, dtype=np.float32, order="C", copy=True)
             if not hasattr(self, "positions"):
                 # The traversed tensor: mi.traverse's params write into this object in place,
                 # so it is created once and never replaced.
@@ -377,8 +379,15 @@ def medium_class():
 
         @property
         def nbytes(self) -> int:
-            """Device bytes held by the medium: tree, bound grid and candidate tables."""
-            return self.particle_map.nbytes + self.density.nbytes
+            """Device bytes held by the medium: tree, bound grid, candidate tables and the
+            traversed ``positions`` (``positions_nbytes``). Dr.Jit's own count of live variables
+            agrees (tests/test_medium.py)."""
+            return self.particle_map.nbytes + self.density.nbytes + self.positions_nbytes
+
+        @property
+        def positions_nbytes(self) -> int:
+            """Device bytes of the ``positions`` tensor ``mi.traverse`` exposes (12 per particle)."""
+            return 4 * dr.width(self.positions.array)
 
         def sigma_t(self, p, active=True, thinned=False, sample=None):
             """Extinction at world points ``p`` (``mi.Float``, inverse world units).
@@ -422,7 +431,7 @@ def medium_class():
                     pos = validate_positions(np.asarray(self.positions), source=f"{self._where}: parameter 'positions'")
                     self._build(pos, "positions")
                 except Exception:  # any failure, not only the checks': bad particles lose nothing
-                    mi.set_property(self.positions, self._built)
+                    mi.set_property(self.positions, mi.TensorXf(self._built))
                     raise
             self.scale = mi.Float(self.scale)
             # max_bound as a literal would make this product a new width-1 kernel every frame.

@@ -658,6 +658,7 @@ def _main(argv=None) -> int:
             "memory_bytes": int(medium.nbytes),
             "particle_map_bytes": int(medium.particle_map.nbytes),
             "density_bytes": int(medium.density.nbytes),
+            "positions_bytes": int(medium.positions_nbytes),
             "setup_seconds": pm_load,
             "resolution_arg": 0,
         }
@@ -1041,7 +1042,8 @@ def _print_table(configs, methods, pm_load) -> None:
     pm = methods[PM]
     line = (
         f"(particle map: {pm['particles']:,} particles, tree {_size(pm['particle_map_bytes'])}"
-        f" + bound grid/tables {_size(pm['density_bytes'])}; scene load {pm_load:.2f} s"
+        f" + bound grid/tables {_size(pm['density_bytes'])} + positions {_size(pm['positions_bytes'])}"
+        f"; scene load {pm_load:.2f} s"
     )
     grids = [f"{k} {v['voxelize_seconds']:.2f} s" for k, v in methods.items() if k != PM]
     print(line + (f"; voxelise {', '.join(grids)})" if grids else ")"))
