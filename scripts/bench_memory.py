@@ -4,9 +4,12 @@ settings meet the memory aim of issue 10 (no more than the 128^3 grid) and at wh
 
 A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (40 bytes per
 particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
-axis) and its candidate tables (``candidates``, about 2 bytes per candidate per busy cell), plus
-pmvolpath's majorant grid (a few KiB). Finer bound grids bound eq. 4 more tightly (fewer
-lookups search) and tables make the searches short, both at a cost in memory. So one run renders
+axis), its candidate tables (``candidates``, about 2 bytes per candidate per busy cell) and the
+``positions`` tensor it exposes to ``mi.traverse`` (12 bytes per particle), plus pmvolpath's
+majorant grid (a few KiB): ``medium.nbytes``, which equals what Dr.Jit itself counts as live
+(tests/test_medium.py), as the 128^3 grid's medium holds its voxels alone. Finer bound grids
+bound eq. 4 more tightly (fewer lookups search) and tables make the searches short, both at a
+cost in memory. So one run renders
 each scene of ``bench_render`` (spiral, plume, steam cup: same scenes, camera and lights) under
 ``pmvolpath`` with the particle map at every ``--resolutions`` value, with default tables and
 without (``candidates=0``), and the package's default settings, next to ``volpath`` over the
@@ -139,6 +142,7 @@ def bench_scene(name, path, args, tqdm):
                     "tree": int(m.particle_map.nbytes),
                     "bound_grid": int(m.density.grid.nbytes),
                     "candidate_tables": int(m.density.table_bytes),
+                    "positions": int(m.positions_nbytes),
                 },
                 load_seconds=load_secs[lbl],
             )

@@ -38,7 +38,7 @@ linearly to ``--spp`` ("extrapolated"). Scene loading (kd-tree, bound grid, tabl
 is reported but is in no total.
 
 Also measured: device memory of each medium (particle map with and without candidate tables:
-``medium.nbytes``, split into tree, bound grid and tables; grids: voxels x 4 bytes; pmvolpath's
+``medium.nbytes``, split into tree, bound grid, tables and the traversed positions; grids: voxels x 4 bytes; pmvolpath's
 majorant grids), and for each pmvolpath competitor, in one extra untimed render at
 ``--stats-spp``, the share of lanes that look the density up per step of the free-flight
 tracking loop (lookup lanes / lanes in the loop), next to what ``integrator.stats`` counts.
@@ -439,6 +439,7 @@ def bench_scene(name, path, args, tqdm):
         "particlemap_tree": med.particle_map.nbytes,
         "particlemap_bound_grid": med.density.grid.nbytes,
         "particlemap_candidate_tables": med.density.table_bytes,
+        "particlemap_positions": med.positions_nbytes,
     }
     if M_PM0 in scenes:
         m0 = gas_medium(scenes[M_PM0])
@@ -474,6 +475,7 @@ def bench_scene(name, path, args, tqdm):
                 "tree": m.particle_map.nbytes,
                 "bound_grid": m.density.grid.nbytes,
                 "candidate_tables": m.density.table_bytes,
+                "positions": m.positions_nbytes,
             }
 
     # Warm-up: one render at tiny spp per competitor compiles its kernels (reused at any spp).
