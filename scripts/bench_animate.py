@@ -11,10 +11,15 @@ and each frame is made two ways, side by side in one run, from the same particle
    ``params.update()`` when the medium exposes ``positions``, else a new medium from the
    particles through ``mi.load_dict``, the same build, and the scene re-assembled around it,
    timed apart as ``scene``) and the render;
-2. ``gridvolume R^3`` (``--grid-res``, default 128): the same step and map build (eq. 4 needs
-   the map), then ``pm_medium.tools.voxelise.voxelise(medium.density, R)``, the grid loaded as
+2. ``gridvolume R^3``: the same step and map build (eq. 4 needs the map), then
+   ``pm_medium.tools.voxelise.voxelise(medium.density, R)``, the grid loaded as
    ``heterogeneous`` + ``gridvolume`` (``grid_medium_dict``) in the same null cube, and the
-   render: what re-voxelising a texture-based gas costs per frame.
+   render: what re-voxelising a texture-based gas costs per frame. R is the resolution that
+   matches the particle map within noise, as the comparison tool says (issue 11): before the
+   frames, ``pm-compare`` renders the case's first particles (the same scene as an XML file, the
+   frame's size, spp and integrator; its reference at 4x the spp) with grids at
+   ``--compare-resolutions`` (32 64 96 128) and R is the coarsest whose relMSE bias is below its
+   noise at the frame's spp (the finest when none is). ``--grid-res R`` sets it instead.
 
 Both render the same scene (camera, floor, lights, the gas's null cube fixed to the simulation's
 bounds) with the same integrator (``--integrator``, default ``volpath``, ``--max-depth`` 8), spp
@@ -44,7 +49,8 @@ rebuild at 1M under 1 s, and the tree build within 1.5x of pykdtree's.
 
 Usage::
 
-    python scripts/bench_animate.py [--quick] [--frames 3] [--grid-res 128] [--res 256] [--spp 16]
+    python scripts/bench_animate.py [--quick] [--frames 3] [--grid-res R | --compare-resolutions 32 64 96 128]
+                                    [--res 256] [--spp 16]
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
                                     [--dask-frames 8] [--dask-res 128] [--dask-spp 8]
 """
@@ -54,6 +60,7 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -259,19 +266,70 @@ class ParticleMapFrames:
         return t1 - t0, time.perf_counter() - t1
 
 
+def matching_grid(positions, res: int, spp: int, args) -> dict:
+    """The grid resolution that matches the particle map within noise on this frame, by
+    ``pm-compare`` (``compare.main``, in this process): the coarsest of
+    ``args.compare_resolutions`` whose relMSE bias is below its noise at ``spp``, else the
+    finest. Returns {"resolution", "within_noise", "grids": {resolution: relMSE value, noise,
+    bias, below}, "seconds"}.
+
+    It runs as the command line, in a process of its own: run in this one, what its scenes left
+    to Python's garbage collector made every later frame of the quick run compile its render
+    kernels anew (a ``gc.collect()`` after it avoided that in a check).
+    """
+    from pm_medium.tools import compare
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        xml = write_scene_xml(Path(tmp), positions, args.integrator, args.max_depth)
+        out = Path(tmp) / "compare"
+        argv = [str(xml), "-o", str(out), "-m", args.variant, "-D", f"res={res}", "-D", f"spp={spp}"]
+        argv += ["--spp", str(spp), "--resolutions", ",".join(map(str, args.compare_resolutions)), "-q"]
+        run = subprocess.run([sys.executable, "-m", "pm_medium.tools.compare", *argv], capture_output=True, text=True)
+        if run.returncode != 0:
+            raise RuntimeError(f"pm-compare {' '.join(argv)} exited with {run.returncode}:\n{run.stderr[-2000:]}")
+        results = json.loads((out / "results.json").read_text())
+    methods = results["methods"]
+    grids = {}
+    for c in results["configurations"]:
+        if c["method"] != compare.PM and c["spp"] == spp:
+            m = c["metrics"]["relmse"]
+            grids[int(methods[c["method"]]["resolution_arg"])] = {
+                "relmse": m["value"],
+                "noise": m["noise"],
+                "bias": m["bias"],
+                "below": bool(c["bias_below_noise"]["relmse"]),
+            }
+    best = results["readings"]["coarsest_grid_within_noise"].get(str(spp))
+    r = int(methods[best]["resolution_arg"]) if best else max(grids)
+    return {"resolution": r, "within_noise": best is not None, "grids": grids, "seconds": time.perf_counter() - t0}
+
+
 def bench_case(name, n, res, spp, args, integrator):
     import drjit as dr
     import mitsuba as mi
 
     from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
-    print(
-        f"\n[{name}] {n} particles, {res}x{res}, {spp} spp, gridvolume {args.grid_res}^3, {args.frames} timed frames",
-        flush=True,
-    )
     t0 = time.perf_counter()
     sim = plume(n)
     t_init = time.perf_counter() - t0
+    if args.grid_res is None:
+        match = matching_grid(sim.state.positions_f32(), res, spp, args)
+        grid_res = match["resolution"]
+        print(
+            f"\n[{name}] pm-compare ({match['seconds']:.0f} s): relMSE bias / noise at {spp} spp "
+            + ", ".join(f"{r}^3 {g['bias']:.2e} / {g['noise']:.2e}" for r, g in sorted(match["grids"].items()))
+            + f": {grid_res}^3"
+            + (" is the coarsest within noise" if match["within_noise"] else " (none within noise)"),
+            flush=True,
+        )
+    else:
+        match, grid_res = None, args.grid_res
+    print(
+        f"\n[{name}] {n} particles, {res}x{res}, {spp} spp, gridvolume {grid_res}^3, {args.frames} timed frames",
+        flush=True,
+    )
     pm = ParticleMapFrames(sim.state.positions_f32(), res, spp, integrator)
     grid_scene = None
     rows = []
@@ -285,7 +343,7 @@ def bench_case(name, n, res, spp, args, integrator):
         row["rebuild"], row["scene"] = pm.rebuild(pos)
         # The grid: eq. 4 of this frame's map at the cell centres, a new heterogeneous medium.
         t0 = time.perf_counter()
-        grid, bbox, _ = voxelise(pm.medium.density, args.grid_res)
+        grid, bbox, _ = voxelise(pm.medium.density, grid_res)
         row["voxelise"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         grid_scene = None
@@ -365,7 +423,8 @@ def bench_case(name, n, res, spp, args, integrator):
         },
         "res": res,
         "spp": spp,
-        "grid_res": args.grid_res,
+        "grid_res": grid_res,
+        "grid_res_choice": match,
         "update": pm.mode,
         "init_seconds": t_init,
         "frames": rows,
@@ -714,7 +773,16 @@ def main(argv=None):
         "--quick", action="store_true", help="a smoke run: 20k and 100k particles, 32x32, 2 spp, 32^3 grid, 2 frames"
     )
     ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 5)")
-    ap.add_argument("--grid-res", type=int, default=None, help="gridvolume resolution (default 128)")
+    ap.add_argument(
+        "--grid-res", type=int, default=None, help="gridvolume resolution (default: pm-compare's choice, see above)"
+    )
+    ap.add_argument(
+        "--compare-resolutions",
+        type=int,
+        nargs="+",
+        default=None,
+        help="grid resolutions pm-compare tries (default 32 64 96 128; quick 16 32)",
+    )
     ap.add_argument("--res", type=int, default=None, help="100k case: image size (default 256)")
     ap.add_argument("--spp", type=int, default=None, help="100k case: samples per pixel (default 16)")
     ap.add_argument("--res-1m", type=int, default=None, help="1M case: image size (default 128)")
@@ -734,7 +802,9 @@ def main(argv=None):
     q = args.quick
     pick = lambda v, full, quick: v if v is not None else (quick if q else full)  # noqa: E731
     args.frames = pick(args.frames, 5, 2)  # 3 left the median to the first frames after warm-up
-    args.grid_res = pick(args.grid_res, 128, 32)
+    args.compare_resolutions = sorted(set(pick(args.compare_resolutions, [32, 64, 96, 128], [16, 32])))
+    if (args.grid_res is not None and args.grid_res < 1) or min(args.compare_resolutions) < 1:
+        ap.error("--grid-res and --compare-resolutions must be >= 1")
     args.res, args.spp = pick(args.res, 256, 32), pick(args.spp, 16, 2)
     args.res_1m, args.spp_1m = pick(args.res_1m, 128, 32), pick(args.spp_1m, 4, 2)
     args.dask_particles = pick(args.dask_particles, 100_000, 20_000)
