@@ -715,7 +715,9 @@ def summary_table(results):
         lines.append(
             f"[{s['scene']}] memory: particle map {_mib(m['particlemap'])} MiB ({mr['particlemap']:.2f}x "
             f"the 128^3 grid; tree {_mib(m['particlemap_tree'])}, bound grid "
-            f"{_mib(m['particlemap_bound_grid'])}, tables {_mib(m['particlemap_candidate_tables'])}), "
+            f"{_mib(m['particlemap_bound_grid'])}, tables {_mib(m['particlemap_candidate_tables'])}"
+            + (f", positions {_mib(m['particlemap_positions'])}" if "particlemap_positions" in m else "")
+            + "), "
             + (
                 f"candidates=0 {_mib(m['particlemap_candidates0'])} MiB ({mr['particlemap_candidates0']:.2f}x), "
                 if "particlemap_candidates0" in m
