@@ -85,9 +85,10 @@ Particle map medium (:monosp:`particlemap`)
      memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
      (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
      would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
-     For the least memory, 0 with ``majorant_resolution`` 64 holds less than a 128^3 grid
-     of the same gas on the benchmarks' scenes, at 2.4-3.8x the default's render time
-     (``scripts/bench_memory.py``).
+     For the least memory, 0 with ``majorant_resolution`` 64: 0.25-1.24x the memory of a
+     128^3 grid of the same gas on the benchmarks' scenes (the tree and the traversed
+     positions, 52 bytes per particle, are most of it), at 2.3-3.8x the default's render
+     time (``scripts/bench_memory.py``).
 
  * - lookup
    - |string|
