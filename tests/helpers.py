@@ -8,11 +8,27 @@ statistics are in ``render_stats``.
 
 from __future__ import annotations
 
+import gc
+import re
+
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 from scipy.spatial import cKDTree
 
 import pm_medium
+
+# -- Dr.Jit glue ------------------------------------------------------------------------------------
+
+
+def jit_storage() -> float:
+    """Bytes of all live Dr.Jit variables, as Dr.Jit's own ``whos`` reports them (4 significant
+    digits), after a garbage collection."""
+    gc.collect()
+    dr.sync_thread()
+    m = re.search(r"Storage\s*:\s*([\d.]+)\s*(B|KiB|MiB|GiB) on device", dr.whos(as_string=True))
+    return float(m[1]) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m[2]]
+
 
 # -- particle sets ---------------------------------------------------------------------------------
 

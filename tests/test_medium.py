@@ -12,13 +12,10 @@ Every render in this file is checked to be finite.
 
 from __future__ import annotations
 
-import gc
-import re
 import subprocess
 import sys
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -26,7 +23,7 @@ import pytest
 import pm_medium
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
-from helpers import blobs, constant_emitter, directional_emitter, medium, null_cube, perspective
+from helpers import blobs, constant_emitter, directional_emitter, jit_storage, medium, null_cube, perspective
 from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
 pytestmark = pytest.mark.usefixtures("registered")
@@ -427,14 +424,6 @@ def test_bad_positions_update_keeps_the_map(gas):
     np.testing.assert_array_equal(render_checked(scene, seed=4), before)
 
 
-def _jit_storage() -> float:
-    """Bytes of all live Dr.Jit variables, as Dr.Jit's own ``whos`` reports them (4 digits)."""
-    gc.collect()
-    dr.sync_thread()
-    m = re.search(r"Storage\s*:\s*([\d.]+)\s*(B|KiB|MiB|GiB) on device", dr.whos(as_string=True))
-    return float(m[1]) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m[2]]
-
-
 @pytest.mark.parametrize("extra", [{}, {"candidates": 0, "majorant_resolution": 48}])
 def test_nbytes_is_what_the_device_holds(extra):
     """``nbytes`` (the memory benchmark's figure) is all a medium keeps alive on the device,
@@ -442,18 +431,18 @@ def test_nbytes_is_what_the_device_holds(extra):
     with another count, and nothing once the medium is gone. (Host copies that viewed device
     arrays once kept two per-cell floats alive, 1.39x the figure on the spiral.)"""
     pos = np.load(Path(__file__).resolve().parents[1] / "scenes" / "spiral.npy")[:8000]
-    before = _jit_storage()
+    before = jit_storage()
     med = medium(pos, k2=60.0, **extra)
-    held = _jit_storage() - before
+    held = jit_storage() - before
     # whos prints 4 significant digits: up to 0.05% each side; 0.2% leaves room for them.
     assert held == pytest.approx(med.nbytes, rel=2e-3), (held, med.nbytes)
     params = mi.traverse(med)
     params["positions"] = mi.TensorXf(pos[:6000] * np.float32(1.1))
     params.update()
     assert med.particle_map.n == 6000
-    assert _jit_storage() - before == pytest.approx(med.nbytes, rel=2e-3)
+    assert jit_storage() - before == pytest.approx(med.nbytes, rel=2e-3)
     del med, params
-    assert _jit_storage() - before == pytest.approx(0.0, abs=1024)
+    assert jit_storage() - before == pytest.approx(0.0, abs=1024)
 
 
 def test_traverse_scale_albedo(gas):

@@ -40,6 +40,7 @@ from helpers import (
     constant_emitter,
     directional_emitter,
     eq4_reference,
+    jit_storage,
     look_at,
     medium,
     null_cube,
@@ -391,6 +392,37 @@ def test_thick_gas_is_finite_and_dark(cloud):
     scene["gas"]["scale"] = 1e4
     img = np.asarray(mi.render(pm_medium.load_dict(scene), spp=8), np.float64)
     assert np.all(np.isfinite(img)) and img.min() >= 0.0
+
+
+@pytest.mark.parametrize(
+    "integrator", [{"type": "pmvolpath", "max_depth": 4}, {"type": "lowalbedo", "attenuation": "beer"}]
+)
+def test_integrator_keeps_no_medium_alive(cloud, integrator, monkeypatch):
+    """One integrator rendering scene after scene (a new medium each, as a user loading each
+    frame would) holds none of them once the scenes are dropped: Dr.Jit's count of live
+    variables returns to where it was (both integrators once cached every medium they had
+    traced, 4.1 MiB per 5000-particle medium). The majorant grid is still built once per
+    bound grid: twice for two renders of one scene and one update of its particles."""
+    builds = []
+    real = MajorantGrid.from_bound_grid.__func__
+    monkeypatch.setattr(MajorantGrid, "from_bound_grid", classmethod(lambda cls, *a: builds.append(1) or real(cls, *a)))
+    integ = mi.load_dict(integrator)
+    before = jit_storage()
+    for i in range(3):
+        scene = pm_medium.load_dict(scene_emitters(cloud * np.float32(1.0 + 0.02 * i), integrator))
+        assert np.all(np.isfinite(np.asarray(mi.render(scene, spp=1, integrator=integ))))
+        del scene
+        assert jit_storage() - before == pytest.approx(0.0, abs=2048), f"scene {i}"
+    builds.clear()
+    scene = pm_medium.load_dict(scene_emitters(cloud, integrator))
+    for _ in range(2):
+        mi.render(scene, spp=1, integrator=integ)
+    assert len(builds) == 1
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(cloud[::2])
+    params.update()
+    mi.render(scene, spp=1, integrator=integ)
+    assert len(builds) == 2
 
 
 BAD = [

@@ -197,7 +197,6 @@ def integrator_class():
             self.shadow_rays = p["shadow_rays"]
             self.step_depth = p["step_depth"]
             self.hide_emitters = p["hide_emitters"]
-            self._tracked = {}
 
         # -- scene set-up (Python, at trace time) -------------------------------------------
 
@@ -209,10 +208,7 @@ def integrator_class():
             found = []
             for m in scene_media(scene):
                 if isinstance(m, medium_cls):
-                    hit = self._tracked.get(id(m))  # cached; rebuilt when its bound grid changes
-                    if hit is None or hit[0] is not m.bound_grid:
-                        hit = self._tracked[id(m)] = (m.bound_grid, ParticleMapTracked(m, MAJORANT_FACTOR))
-                    found.append(hit[1])
+                    found.append(ParticleMapTracked(m, MAJORANT_FACTOR))  # majorants built once
                 elif self.mode == "beer":
                     tm = GridVolumeTracked.try_make(m, MAJORANT_FACTOR)
                     if tm is not None:

@@ -151,23 +151,20 @@ def integrator_class():
             # lanes looking the density up at that step]. (A second counter for free flights made
             # Dr.Jit 1.5 fail with 'variable remains dirty'; bench_render counts those itself.)
             self.stats = None
-            self._cache = {}
 
         # -- scene set-up (Python, at trace time) -------------------------------------------
 
         def tracked(self, scene):
             """(tracked media, whether media tracked by Mitsuba remain) of ``scene``.
 
-            A particle map's majorant grid is cached and rebuilt when its bound grid changes; a
-            grid medium's is rebuilt at every trace, since its voxels may have been updated.
+            A particle map's majorant grid is built once per bound grid (``ParticleMapTracked``);
+            a grid medium's is rebuilt at every trace, since its voxels may have been updated.
+            Nothing is kept between traces: the integrator holds no medium of any scene.
             """
             tracked, other = [], False
             for m in scene_media(scene):
                 if isinstance(m, medium_cls):
-                    hit = self._cache.get(id(m))
-                    if hit is None or hit[0] is not m.bound_grid:
-                        hit = self._cache[id(m)] = (m.bound_grid, ParticleMapTracked(m, self.factor))
-                    tracked.append(hit[1])
+                    tracked.append(ParticleMapTracked(m, self.factor))
                     continue
                 tm = GridVolumeTracked.try_make(m, self.factor) if self.track_grids else None
                 if tm is None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import re
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -171,16 +172,33 @@ class TrackedMedium:
         return tn <= tf, tn, tf
 
 
+# Majorant grids of particle maps, per bound grid and factor. Weak keys: an entry lives as long
+# as its bound grid (its medium, until a rebuild replaces it), and nothing here keeps a medium
+# alive (integrators that cached the tracked media held every medium they had rendered).
+_MAJORANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _majorants_of(bound_grid, factor: int) -> MajorantGrid:
+    """``bound_grid`` max-pooled by ``factor``, built once per bound grid and factor."""
+    per_factor = _MAJORANTS.setdefault(bound_grid, {})
+    if factor not in per_factor:
+        per_factor[factor] = MajorantGrid.from_bound_grid(bound_grid, factor)
+    return per_factor[factor]
+
+
 class ParticleMapTracked(TrackedMedium):
     """A ``particlemap`` medium: the coarse grid is its bound grid max-pooled by ``factor``, the
     fine bounds come from the bound grid's per-cell centre distances at the point itself, and
-    sigma_t is the medium's exact eq. 4 lookup."""
+    sigma_t is the medium's exact eq. 4 lookup.
+
+    Cheap to make at every trace: the majorant grid is built once per bound grid (and factor)
+    and shared, and an integrator keeps no tracked medium beyond its trace."""
 
     has_fine_bound = True
 
     def __init__(self, medium, factor: int):
         bg = medium.bound_grid
-        super().__init__(medium, MajorantGrid.from_bound_grid(bg, factor), bg.bbox.min, bg.bbox.max)
+        super().__init__(medium, _majorants_of(bg, int(factor)), bg.bbox.min, bg.bbox.max)
 
     def scale(self):
         return self.medium.scale
