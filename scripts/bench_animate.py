@@ -273,9 +273,9 @@ def matching_grid(positions, res: int, spp: int, args) -> dict:
     finest. Returns {"resolution", "within_noise", "grids": {resolution: relMSE value, noise,
     bias, below}, "seconds"}.
 
-    It runs as the command line, in a process of its own: run in this one, what its scenes left
-    to Python's garbage collector made every later frame of the quick run compile its render
-    kernels anew (a ``gc.collect()`` after it avoided that in a check).
+    It runs as the command line, in a process of its own, so that nothing of its scenes stays in
+    this one: run in this one while the integrators still cached every medium they had traced,
+    the late release of those media made every later frame recompile its render kernels.
     """
     from pm_medium.tools import compare
 
