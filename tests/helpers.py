@@ -21,13 +21,23 @@ import pm_medium
 # -- Dr.Jit glue ------------------------------------------------------------------------------------
 
 
-def jit_storage() -> float:
-    """Bytes of all live Dr.Jit variables, as Dr.Jit's own ``whos`` reports them (4 significant
-    digits), after a garbage collection."""
+_ITEM_BYTES = {"bool": 1, "i8": 1, "u8": 1, "f16": 2, "i16": 2, "u16": 2, "f32": 4, "i32": 4, "u32": 4}
+
+
+def jit_storage() -> int:
+    """Bytes of all evaluated Dr.Jit variables, from Dr.Jit's own list of live variables
+    (``dr.whos``): each listed variable with storage counts its element count times its type's
+    size, exactly (the total ``whos`` prints has 4 significant digits, too coarse for the
+    differences tests take). After a garbage collection."""
     gc.collect()
     dr.sync_thread()
-    m = re.search(r"Storage\s*:\s*([\d.]+)\s*(B|KiB|MiB|GiB) on device", dr.whos(as_string=True))
-    return float(m[1]) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m[2]]
+    total = 0
+    for line in dr.whos(as_string=True).splitlines():
+        # ID, backend, type, status..., refs, size, storage (a number and a unit), label
+        m = re.match(r"\s*\d+\s+(?:LLVM|CUDA)\s+(\w+)\s+.*?\s(\d+)\s+(\d+)\s+[\d.]+ (?:B|KiB|MiB|GiB)\b", line)
+        if m:
+            total += int(m[3]) * _ITEM_BYTES.get(m[1], 8)
+    return total
 
 
 # -- particle sets ---------------------------------------------------------------------------------

@@ -434,13 +434,13 @@ def test_nbytes_is_what_the_device_holds(extra):
     before = jit_storage()
     med = medium(pos, k2=60.0, **extra)
     held = jit_storage() - before
-    # whos prints 4 significant digits: up to 0.05% each side; 0.2% leaves room for them.
-    assert held == pytest.approx(med.nbytes, rel=2e-3), (held, med.nbytes)
+    # Exact but for the medium's own few parameters (scale, albedo, phase: about 100 bytes).
+    assert held == pytest.approx(med.nbytes, abs=1024), (held, med.nbytes)
     params = mi.traverse(med)
     params["positions"] = mi.TensorXf(pos[:6000] * np.float32(1.1))
     params.update()
     assert med.particle_map.n == 6000
-    assert jit_storage() - before == pytest.approx(med.nbytes, rel=2e-3)
+    assert jit_storage() - before == pytest.approx(med.nbytes, abs=1024)
     del med, params
     assert jit_storage() - before == pytest.approx(0.0, abs=1024)
 
