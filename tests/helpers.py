@@ -31,12 +31,18 @@ def jit_storage() -> int:
     differences tests take). After a garbage collection."""
     gc.collect()
     dr.sync_thread()
+    text = dr.whos(as_string=True)
     total = 0
-    for line in dr.whos(as_string=True).splitlines():
+    for line in text.splitlines():
         # ID, backend, type, status..., refs, size, storage (a number and a unit), label
         m = re.match(r"\s*\d+\s+(?:LLVM|CUDA)\s+(\w+)\s+.*?\s(\d+)\s+(\d+)\s+[\d.]+ (?:B|KiB|MiB|GiB)\b", line)
         if m:
             total += int(m[3]) * _ITEM_BYTES.get(m[1], 8)
+    # The rows must add up to the total whos prints (to its 4 digits): a changed layout fails
+    # here instead of reading as no memory at all.
+    m = re.search(r"Storage\s*:\s*([\d.]+)\s*(B|KiB|MiB|GiB) on device", text)
+    printed = float(m[1]) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m[2]] if m else None
+    assert printed is not None and abs(total - printed) <= 0.01 * printed + 4096, (total, printed)
     return total
 
 
