@@ -1031,26 +1031,57 @@ def test_mono_variant_fresh_process():
     check_mono_against_rgb(mono, variant_renders())
 
 
+SWITCH_SCRIPT = r"""
+import json, sys
+import mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+sys.path.insert(0, sys.argv[1])
+import pm_medium
+from test_lowalbedo import variant_renders
+pm_medium.register()
+rgb = variant_renders()
+try:
+    mi.set_variant("llvm_ad_mono")
+    pm_medium.register()
+    mono = variant_renders()
+finally:
+    mi.set_variant("llvm_ad_rgb")
+    pm_medium.register()
+out = {"rgb": {k: v.tolist() for k, v in rgb.items()}, "mono": {k: v.tolist() for k, v in mono.items()}}
+out["variant"] = mi.variant()
+out["rgb_again"] = variant_renders()["beer"].tolist()  # the restored variant still renders
+print("RESULT " + json.dumps(out))
+"""
+
+
 def test_mono_variant_after_rgb():
     """Switching to llvm_ad_mono in a process that has already rendered llvm_ad_rgb, then back:
-    mono renders both modes and matches llvm_ad_rgb, and the session's variant is restored.
+    mono renders both modes and matches llvm_ad_rgb, and the session's variant is restored and
+    renders again.
 
     A regression test for the variant switch: the two variants share Mitsuba's BoundingBox3f
     binding, whose ray_intersect accepts only the first-loaded variant's Ray3f ("incompatible
     function arguments"), so the medium's box test is its own slab test
     (``ParticleMapMedium.ray_interval``, ``pm_medium.geometry.ray_box``), which this exercises
-    through the integrator's march and shadow rays.
+    through the integrator's march and shadow rays. In a process of its own: one full-suite run
+    died with SIGABRT inside this test's first render when it ran in pytest's process, and a
+    native abort there ends the whole run with no report.
     """
-    rgb_imgs = variant_renders()
-    try:
-        mi.set_variant("llvm_ad_mono")
-        pm_medium.register()
-        mono = variant_renders()
-    finally:
-        mi.set_variant("llvm_ad_rgb")
-        pm_medium.register()
-    check_mono_against_rgb(mono, rgb_imgs)
-    assert mi.variant() == "llvm_ad_rgb"
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    r = subprocess.run(
+        [sys.executable, "-c", SWITCH_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.rsplit("RESULT ", 1)[1])
+    rgb = {k: np.asarray(v, np.float64) for k, v in out["rgb"].items()}
+    check_mono_against_rgb(out["mono"], rgb)
+    assert out["variant"] == "llvm_ad_rgb"
+    np.testing.assert_array_equal(np.asarray(out["rgb_again"]), rgb["beer"])
 
 
 # -- every kind of Mitsuba emitter lights the gas --------------------------------------------------
