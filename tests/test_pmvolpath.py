@@ -425,6 +425,38 @@ def test_integrator_keeps_no_medium_alive(cloud, integrator, monkeypatch):
     assert len(builds) == 2
 
 
+def test_render_kernel_follows_volpath_across_spp(cloud):
+    """The render kernel of pmvolpath and lowalbedo (beer and sigmoid) is shared between sample
+    counts exactly where Mitsuba's volpath shares its own (on this scene, a homogeneous fog
+    beside the gas and a grid, volpath has one kernel for 1, 2, 4 and 8 spp). Python's ``dr.mean`` of a spectrum baked
+    the wavefront's width into the kernel, so pmvolpath (its Mitsuba-tracked media) and
+    lowalbedo's beer mode compiled a new kernel at every spp; fails before."""
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        patterns = {}
+        for name, d in (
+            ("volpath", {"type": "volpath", "max_depth": 4}),
+            ("pmvolpath", {"type": "pmvolpath", "max_depth": 4}),
+            ("beer", {"type": "lowalbedo", "attenuation": "beer"}),
+            ("sigmoid", {"type": "lowalbedo"}),
+        ):
+            scene = pm_medium.load_dict(scene_two_media(cloud, d))
+            hashes = []
+            for spp in (1, 2, 4, 8):
+                dr.kernel_history()  # clear
+                mi.render(scene, spp=spp)
+                dr.sync_thread()
+                jit = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+                hashes.append(str(max(jit, key=lambda k: k["operation_count"])["hash"]))  # the render kernel
+            patterns[name] = [[a == b for b in hashes] for a in hashes]  # which spp share a kernel
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    assert any(any(row[i + 1 :]) for i, row in enumerate(patterns["volpath"])), "volpath shared no kernel"
+    for name in ("pmvolpath", "beer", "sigmoid"):
+        assert patterns[name] == patterns["volpath"], (name, patterns)
+
+
 BAD = [
     ({"max_depth": 0}, r"'max_depth' = 0"),
     ({"max_depth": -2}, r"'max_depth' = -2"),

@@ -12,6 +12,7 @@ from ..media import scene_media
 from .tracking import (
     GridVolumeTracked,
     ParticleMapTracked,
+    channel_mean,
     majorant_depth,
     march_majorant,
     trace_once,
@@ -345,7 +346,7 @@ def integrator_class():
                 Ls = self.light_in_medium(scene, sampler, mei, tm.ptr, tm.medium.phase_function(), lit)
                 return dr.select(lit, f * Ls, 0.0), W, res
             S = len(res)
-            w = dr.select(lit, dr.mean(f), 0.0)
+            w = dr.select(lit, channel_mean(f), 0.0)
             W = W + w
             out = []
             for r, (t_r, f_r, w_r) in enumerate(res):  # unrolled at trace time

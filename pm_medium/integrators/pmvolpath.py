@@ -12,6 +12,7 @@ from .tracking import (
     DEFAULT_FACTOR,
     GridVolumeTracked,
     ParticleMapTracked,
+    channel_mean,
     sample_free_flight,
     trace_once,
     transmittance,
@@ -348,7 +349,7 @@ def integrator_class():
                 weight[act] = weight * dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
                 escaped |= act & ~mei_m.is_valid()
                 act &= mei_m.is_valid()
-                prob = dr.mean(mei_m.sigma_t / mei_m.combined_extinction)
+                prob = channel_mean(mei_m.sigma_t / mei_m.combined_extinction)
                 null = act & (sampler.next_1d(act) >= prob)
                 real = act & ~null
                 weight[null] = weight * mei_m.sigma_n / (1.0 - prob)

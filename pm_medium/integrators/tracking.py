@@ -33,6 +33,16 @@ ABSORB_BELOW_LOWER = True  # ratio tracking: collisions below the lower bound ab
 DEFAULT_FACTOR = 8  # fine bound-grid cells per coarse majorant cell, per axis (bench_render)
 
 
+def channel_mean(spec):
+    """The mean over a spectrum's channels, per lane (``mi.Float``), as C++ ``dr::mean`` is.
+
+    Dr.Jit 1.5's Python ``dr.mean`` of a ``Color3f`` multiplies by the array's width and divides
+    by three times it, both as literals: every render kernel that called it was compiled anew for
+    each image size and sample count (measured: a new lowalbedo kernel at every spp).
+    """
+    return dr.sum(spec, axis=0) * (1.0 / dr.size_v(spec))
+
+
 def trace_once(method):
     """Decorator for an integrator's ``sample``: trace its loops with Dr.Jit's ``OptimizeLoops``
     off.
