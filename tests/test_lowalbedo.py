@@ -1084,6 +1084,75 @@ def test_mono_variant_after_rgb():
     np.testing.assert_array_equal(np.asarray(out["rgb_again"]), rgb["beer"])
 
 
+GC_SCRIPT = r"""
+import gc, sys
+import numpy as np
+import mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+sys.path.insert(0, sys.argv[1])
+import pm_medium
+from helpers import T4, blobs, look_at, perspective
+from pm_medium.integrators.lowalbedo import integrator_class
+pm_medium.register()
+gas = blobs(21, 1500, k=3, sigma=0.08, spread=0.2, clip=0.5)
+
+
+def scene(albedo):
+    return pm_medium.load_dict({
+        "type": "scene",
+        "integrator": {"type": "lowalbedo", "attenuation": "beer", "steps": 16},
+        "sensor": perspective([0, 0, 3], [0, 0, 0], 12, 64, fov=35),
+        "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": 6.0},
+                  "to_world": look_at([0.5, 2.0, 0.5], [0, 0, 0], up=[0, 0, 1])},
+        "box": {"type": "cube", "to_world": T4().scale(0.9), "bsdf": {"type": "null"},
+                "interior": {"type": "particlemap", "positions": gas, "scale": 10.0, "albedo": albedo}},
+    })
+
+
+final = scene(0.9)
+for i in range(2):  # earlier scenes, rendered, then left in reference cycles (garbage)
+    s = scene(0.1 * i)
+    mi.render(s, spp=4)
+    cycle = [s]
+    cycle.append(cycle)
+    del s, cycle
+cls = integrator_class()
+direct_surface = cls.direct_surface
+
+
+def hooked(self, *args, **kwargs):
+    # Between the trace's first and second Emitter::eval: collect at nearly every allocation.
+    gc.set_threshold(1, 1, 1)
+    return direct_surface(self, *args, **kwargs)
+
+
+cls.direct_surface = hooked
+img = np.asarray(mi.render(final, spp=4, seed=12345))
+gc.set_threshold(700, 10, 10)
+print("RESULT", bool(np.isfinite(img).all()), float(img.mean()))
+"""
+
+
+def test_collection_mid_trace_does_not_abort():
+    """A garbage collection that frees an earlier scene's emitter in the middle of a kernel's
+    trace (Python's automatic collector, made to run there) leaves the render intact. It made
+    Dr.Jit emit one callable twice ("invalid redefinition of function"), and Dr.Jit aborted the
+    process: two full test runs died so, in this file's emitter tests. The integrators' traces
+    now run with automatic collection paused (``pm_medium._trace``). In a process of its own,
+    since the failure is an abort; fails before."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    r = subprocess.run(
+        [sys.executable, "-c", GC_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
+    )
+    assert r.returncode == 0, (r.returncode, r.stderr[-3000:])
+    finite, mean = r.stdout.rsplit("RESULT ", 1)[1].split()
+    assert finite == "True" and float(mean) > 0.0, r.stdout[-500:]
+
+
 # -- every kind of Mitsuba emitter lights the gas --------------------------------------------------
 
 EMITTERS = {

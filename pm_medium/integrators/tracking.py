@@ -26,6 +26,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._trace import gc_paused
 from ..geometry import opaque3
 
 RR_THRESHOLD = 0.1  # ratio tracking: below this transmittance, Russian roulette
@@ -52,10 +53,12 @@ def trace_once(method):
     second trace of the whole path loop, Python running every nested loop again, was 40% of a
     128x128, 1 spp ``lowalbedo`` render (0.052 s against 0.030 s), and the baked constants bought
     nothing at 256x256, 16 spp (0.84 s against 0.80 s; ``pmvolpath`` 0.635 against 0.639 s).
-    Images are identical. Scoped to the call: the user's own flags are left alone.
+    Images are identical. Scoped to the call: the user's own flags are left alone. Python's
+    automatic garbage collection is paused for the trace too (``pm_medium._trace``).
     """
 
     @functools.wraps(method)
+    @gc_paused  # see pm_medium._trace: a collection mid-trace can make Dr.Jit abort
     def sample(*args, **kwargs):
         with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
             return method(*args, **kwargs)

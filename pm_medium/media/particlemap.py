@@ -11,6 +11,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._params import Params
+from .._trace import gc_paused
 from .._variant import per_variant
 from ..density import (
     EPS,
@@ -474,9 +475,11 @@ def medium_class():
             # (N, 3) in the particles' own coordinates (to_world applies); N may change.
             callback.put("positions", self.positions, mi.ParamFlags.NonDifferentiable)
 
+        @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
         def get_majorant(self, mei, active=True):
             return mi.UnpolarizedSpectrum(self._majorant)
 
+        @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
         def get_scattering_coefficients(self, mei, active=True):
             # Tracking needs only an unbiased sigma_t below the majorant. Mitsuba passes no
             # sampler here, so thinning decides by the hash of the (random) position.
@@ -485,6 +488,7 @@ def medium_class():
             sigma_n = mi.UnpolarizedSpectrum(self._majorant) - sigma_t
             return sigma_s, sigma_n, sigma_t
 
+        @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
         def intersect_aabb(self, ray):
             return self.ray_interval(ray)
 
