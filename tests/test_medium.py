@@ -12,6 +12,7 @@ Every render in this file is checked to be finite.
 
 from __future__ import annotations
 
+import gc
 import subprocess
 import sys
 from pathlib import Path
@@ -500,6 +501,9 @@ def test_volpathmis_and_prbvolpath_render_the_medium():
     means = {}
     for integ in ("volpath", "volpathmis", "prbvolpath"):
         scene = mi.load_file(str(root / "scenes" / "eg99.xml"), res="16", spp="64", integrator=integ)
+        # prbvolpath traces in Python, where a collection mid-trace can abort Dr.Jit (see
+        # pm_medium._trace): nothing is left to collect once the previous scene is gone.
+        gc.collect()
         img = np.asarray(mi.render(scene, seed=7))
         assert np.isfinite(img).all()
         means[integ] = float(img.mean())
