@@ -107,8 +107,8 @@ class BoundGrid:
         self._hd = dr.opaque(mi.Float, h)
         self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
         dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
-        # The rest of the build runs on the device, in the float32 arithmetic lookups use, and
-        # returns the host copies of U and the search radius the majorant grid and tables need.
+        # The rest of the build runs on the device, in the float32 arithmetic lookups use; only
+        # the cell words stay (U and the search radius are decoded from them where needed).
         self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
         self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
 
