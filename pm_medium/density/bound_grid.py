@@ -187,6 +187,14 @@ class BoundGrid:
         """(cells,) float32 numpy: the search radius of every cell (0: no search), decoded."""
         return self._host(self.search_radius(dr.arange(mi.UInt32, self.size)))
 
+    def search_of(self, cells) -> np.ndarray:
+        """(M,) float32 numpy: the search radius of cells ``cells`` (flat indices, numpy),
+        decoded on the device for those cells alone."""
+        cells = np.asarray(cells, np.uint32)
+        return (
+            self._host(self.search_radius(aligned_array(mi.UInt32, cells))) if len(cells) else np.zeros(0, np.float32)
+        )
+
     def _host(self, values) -> np.ndarray:
         # A copy: on LLVM numpy would otherwise view (and keep alive) the device array.
         return np.array(values, dtype=np.float32, copy=True) if self.size else np.zeros(0, np.float32)

@@ -51,7 +51,7 @@ def key_codec(pmap: ParticleMap, reach: float):
     return CompactKeys(reach * reach) if fits else WideKeys
 
 
-def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int, search: np.ndarray):
+def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
     """The K nearest particles of the centres of ``cells`` and their certificates, on the device.
 
     Returns ``(ids, cert)``: K ``mi.UInt32`` arrays of node indices, ascending by distance
@@ -61,10 +61,8 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int, search: np.nd
     its centre. Each cell's walk reaches no farther than its own search radius plus a
     half-diagonal: no lookup in the cell looks beyond (and the tighter ball from the start made
     the table walk 1.16x faster than one reach for all, on the 100k plume's busy cells).
-    ``search``: (cells,) float32 numpy, ``grid.search_np`` of every grid cell (read once by the
-    caller: each read decodes the whole grid).
     """
-    reach_np = (search[cells].astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
+    reach_np = (grid.search_of(cells).astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
     reach = aligned_array(mi.Float, reach_np.astype(np.float32))
     codec = key_codec(pmap, float(reach_np.max()) * (1.0 + 1e-5))  # bounds every lane's float32 reach
     keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
@@ -77,14 +75,7 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int, search: np.nd
 
 
 def certified_share(
-    pmap: ParticleMap,
-    grid: BoundGrid,
-    neighbors: int,
-    K: int,
-    cells,
-    search: np.ndarray | None = None,
-    samples: int = 512,
-    points: int = 8,
+    pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 512, points: int = 8
 ):
     """Share of lookups in ``cells`` that tables of K would certify, estimated on a sample.
 
@@ -93,14 +84,12 @@ def certified_share(
     (seeded: a rebuild of the same particles decides the same way); a lookup at x, r = |x - c|,
     is certified when its k-th neighbour (within the cell's search radius) is closer than D - r,
     as in ``CandidateTable.knn``. ``cells``: flat indices of the busy cells (x fastest);
-    ``K``: table size; ``neighbors``: eq. 4's N; ``search``: ``grid.search_np`` if the caller
-    has it. Returns a float in [0, 1].
+    ``K``: table size; ``neighbors``: eq. 4's N. Returns a float in [0, 1].
     """
-    search_all = grid.search_np if search is None else search
     pick = np.asarray(cells)[np.unique(np.linspace(0, len(cells) - 1, min(samples, len(cells))).astype(np.int64))]
-    search = search_all[pick].astype(np.float64)
+    search = grid.search_of(pick).astype(np.float64)
     centres = grid.centres(pick).astype(np.float64)
-    cert = np.asarray(centre_keys(pmap, grid, pick, K, search_all)[1], np.float64)
+    cert = np.asarray(centre_keys(pmap, grid, pick, K)[1], np.float64)
     offsets = (np.random.default_rng(0).random((len(pick), points, 3)) - 0.5) * grid.cell
     x = (centres[:, None, :] + offsets).reshape(-1, 3)
     radius = np.repeat(search, points)
@@ -126,15 +115,7 @@ class CandidateTable:
             positions).
     """
 
-    def __init__(
-        self,
-        pmap: ParticleMap,
-        grid: BoundGrid,
-        neighbors: int,
-        K: int,
-        cells: np.ndarray,
-        search: np.ndarray | None = None,
-    ):
+    def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
         self.neighbors, self.candidates = int(neighbors), int(K)
         self.grid = grid
         # Candidates are stored as 16-bit offsets from a per-cell base into a copy of the
@@ -146,8 +127,7 @@ class CandidateTable:
         order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
         rank = np.empty(pmap.n, np.uint32)
         rank[order] = np.arange(pmap.n, dtype=np.uint32)
-        search = grid.search_np if search is None else search
-        off, base, cert, fits = self._rows(pmap, grid, cells, K, aligned_array(mi.UInt32, rank), search)
+        off, base, cert, fits = self._rows(pmap, grid, cells, K, aligned_array(mi.UInt32, rank))
         cells, off, base, cert = cells[fits], off[fits], base[fits], cert[fits]
         self.cells = len(cells)
         self.dropped = int((~fits).sum())
@@ -176,14 +156,13 @@ class CandidateTable:
         self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + occupancy.nbytes + pos4.nbytes
 
     @staticmethod
-    def _rows(pmap, grid, cells, K, rank, search, chunk: int = 1 << 16):
+    def _rows(pmap, grid, cells, K, rank, chunk: int = 1 << 16):
         """Each cell's table row, built on the device, ``chunk`` cells per kernel.
 
         Returns host arrays: (M, W) uint32 words of 16-bit offsets (two per word, low first;
         ``SENTINEL`` in empty slots, the row padded to a multiple of ``STEP``), (M,) uint32
         bases (the smallest Morton rank of the row), (M,) float32 certificates and (M,) bool,
-        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node;
-        ``search``: ``grid.search_np``.
+        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node.
         """
         slots = -(-K // STEP) * STEP
         W = slots // 2
@@ -192,7 +171,7 @@ class CandidateTable:
         cert = np.empty(len(cells), np.float32)
         fits = np.empty(len(cells), bool)
         for a in range(0, len(cells), chunk):
-            ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K, search)
+            ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K)
             r = [dr.gather(mi.UInt32, rank, i, i != NONE) for i in ids]
             lo = mi.UInt32(NONE)
             for i, ri in zip(ids, r):
@@ -231,8 +210,7 @@ class CandidateTable:
         K = min(int(candidates), pmap.n)
         if K < neighbors or grid.max_bound <= 0.0:
             return None
-        search = grid.search_np
-        cells = np.nonzero((search > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
+        cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
         if not len(cells):
             return None
         # Dense gas in coarse cells makes most lookups read a table and then walk the tree
@@ -242,9 +220,9 @@ class CandidateTable:
         # 0.97x; EG 99 at 0.67 -> 1.19x. Near and below the crossover the tables cost build
         # time and memory for little (at 700k a 0.58 s build for 0.23 s of render: a loss in
         # the time-step loop, which rebuilds every frame), so they are built only above 0.65.
-        if check_share and certified_share(pmap, grid, neighbors, K, cells, search) < TABLE_MIN_SHARE:
+        if check_share and certified_share(pmap, grid, neighbors, K, cells) < TABLE_MIN_SHARE:
             return None
-        return cls(pmap, grid, neighbors, K, cells, search)
+        return cls(pmap, grid, neighbors, K, cells)
 
     def knn(self, p, idx, radius, active):
         """kNN of world points ``p`` from their cell's table: (certified, d_nearest, d_kth).
