@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import gc
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -44,6 +47,27 @@ def jit_storage() -> int:
     printed = float(m[1]) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m[2]] if m else None
     assert printed is not None and abs(total - printed) <= 0.01 * printed + 4096, (total, printed)
     return total
+
+
+def run_python(code: str, *args, timeout: int = 300) -> str:
+    """Run ``code`` in a fresh interpreter from the repository root, with ``sys.argv[1]`` the tests
+    folder (so that it can import these helpers) and ``args`` after it; assert that it exits 0
+    (a native abort included) and return its standard output."""
+    here = Path(__file__).resolve().parent
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(here), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=here.parent,
+    )
+    assert r.returncode == 0, (r.returncode, r.stdout[-2000:], r.stderr[-3000:])
+    return r.stdout
+
+
+def script_result(stdout: str) -> str:
+    """What a script printed after its last ``RESULT `` (after any coloured log lines)."""
+    return stdout.rsplit("RESULT ", 1)[1]
 
 
 # -- particle sets ---------------------------------------------------------------------------------

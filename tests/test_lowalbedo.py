@@ -45,6 +45,8 @@ from helpers import (
     orthographic,
     perspective,
     rgb,
+    run_python,
+    script_result,
 )
 from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
@@ -1018,16 +1020,8 @@ def check_mono_against_rgb(mono, rgb_imgs):
 def test_mono_variant_fresh_process():
     """llvm_ad_mono as the process's first variant: it renders, and matches llvm_ad_rgb."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    here = Path(__file__).resolve().parent
-    r = subprocess.run(
-        [sys.executable, "-c", MONO_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    mono = json.loads(r.stdout.rsplit("RESULT ", 1)[1])  # after any coloured log lines
+    mono = json.loads(script_result(run_python(MONO_SCRIPT)))
     check_mono_against_rgb(mono, variant_renders())
 
 
@@ -1068,16 +1062,8 @@ def test_mono_variant_after_rgb():
     native abort there ends the whole run with no report.
     """
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    here = Path(__file__).resolve().parent
-    r = subprocess.run(
-        [sys.executable, "-c", SWITCH_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout.rsplit("RESULT ", 1)[1])
+    out = json.loads(script_result(run_python(SWITCH_SCRIPT)))
     rgb = {k: np.asarray(v, np.float64) for k, v in out["rgb"].items()}
     check_mono_against_rgb(out["mono"], rgb)
     assert out["variant"] == "llvm_ad_rgb"
@@ -1140,17 +1126,9 @@ def test_collection_mid_trace_does_not_abort():
     process: two full test runs died so, in this file's emitter tests. The integrators' traces
     now run with automatic collection paused (``pm_medium._trace``). In a process of its own,
     since the failure is an abort; fails before."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    here = Path(__file__).resolve().parent
-    r = subprocess.run(
-        [sys.executable, "-c", GC_SCRIPT, str(here)], capture_output=True, text=True, timeout=300, cwd=here.parent
-    )
-    assert r.returncode == 0, (r.returncode, r.stderr[-3000:])
-    finite, mean = r.stdout.rsplit("RESULT ", 1)[1].split()
-    assert finite == "True" and float(mean) > 0.0, r.stdout[-500:]
+    out = run_python(GC_SCRIPT)
+    finite, mean = script_result(out).split()
+    assert finite == "True" and float(mean) > 0.0, out[-500:]
 
 
 # -- every kind of Mitsuba emitter lights the gas --------------------------------------------------

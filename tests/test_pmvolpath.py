@@ -14,10 +14,6 @@ Every render is checked to be finite.
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -46,6 +42,7 @@ from helpers import (
     null_cube,
     perspective,
     rgb,
+    run_python,
 )
 from render_stats import MAX_FRAC, Z_MEAN, agree, combine, moments, statistics
 
@@ -499,11 +496,7 @@ print(a.mean(), b.mean(), se)
 assert abs(a.mean() - b.mean()) < 5 * se, (a.mean(), b.mean(), se)
 assert abs(0.8 * b.mean() - a.mean()) > 5 * se  # the check has power
 """
-    here = Path(__file__).resolve().parent
-    r = subprocess.run(
-        [sys.executable, "-c", code, str(here), variant], capture_output=True, text=True, timeout=300, cwd=here
-    )
-    assert r.returncode == 0, r.stdout + r.stderr
+    run_python(code, variant)
 
 
 def test_polarized_variant_is_refused_at_load():
@@ -527,9 +520,7 @@ for integ in ('volpath', 'lowalbedo'):
     assert np.isfinite(img).all() and img.mean() > 0, integ
 print('RENDERED')
 """
-    here = Path(__file__).resolve().parent
-    r = subprocess.run([sys.executable, "-c", code, str(here)], capture_output=True, text=True, timeout=300, cwd=here)
-    assert r.returncode == 0, r.stdout + r.stderr
-    refused = r.stdout.split("REFUSED", 1)[-1] if "REFUSED" in r.stdout else ""
-    assert "pmvolpath: variant 'llvm_ad_mono_polarized' tracks polarization" in refused, r.stdout
-    assert "use integrator 'volpath'" in refused and "RENDERED" in r.stdout, r.stdout
+    out = run_python(code)
+    refused = out.split("REFUSED", 1)[-1] if "REFUSED" in out else ""
+    assert "pmvolpath: variant 'llvm_ad_mono_polarized' tracks polarization" in refused, out
+    assert "use integrator 'volpath'" in refused and "RENDERED" in out, out
