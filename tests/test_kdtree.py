@@ -396,11 +396,46 @@ def test_particlemap_layout():
     rng = np.random.default_rng(5)
     p = clustered(rng, 300)
     pm = ParticleMap(p)
-    assert pm.n == 300 and pm.nbytes == 300 * 40
+    # 16-byte records and float32 boxes for the top 9 - 4 = 5 levels (31 nodes).
+    assert pm.n == 300 and pm.nbytes == 300 * 16 + 31 * 24
     np.testing.assert_array_equal(np.sort(pm.perm), np.arange(300))
     np.testing.assert_array_equal(pm.positions_numpy(), p[pm.perm])
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.min)), p.min(0))
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.max)), p.max(0))
+
+
+@pytest.mark.parametrize("name", ["uniform", "clustered", "line_axis", "duplicates", "far_offset"])
+def test_decoded_boxes_hold_their_subtrees(name):
+    """The walk's box of every node (5-bit codes on its anchor's grid) holds the node's whole
+    subtree, by brute force over heap order; and is close: within 1.5 quanta of the exact box
+    (half a quantum of grid offset, one of rounding down or up, a quarter of margin), a quantum
+    being 1/30 of the anchor's extent or 2^-14/30 of its magnitude. far_offset: a cloud 1e3 from
+    the origin, where float32 steps (6e-5) are not far below a deep box's extent."""
+    from pm_medium.kdtree.traversal import QMAX, anchor, node_box
+
+    rng = np.random.default_rng(21)
+    if name == "far_offset":
+        p = (1e3 + rng.random((3000, 3))).astype(np.float32)
+    else:
+        p = DATASETS[name](rng, 3000)
+    pm = ParticleMap(p)
+    n, nodes = pm.n, pm.positions_numpy()
+    lo_true = np.empty((n, 3), np.float32)
+    hi_true = np.empty((n, 3), np.float32)
+    for i in reversed(range(n)):  # children before parents: a subtree's box from its children's
+        kids = [c for c in (2 * i + 1, 2 * i + 2) if c < n]
+        lo_true[i] = np.min([nodes[i]] + [lo_true[c] for c in kids], axis=0)
+        hi_true[i] = np.max([nodes[i]] + [hi_true[c] for c in kids], axis=0)
+    idx = dr.arange(mi.UInt32, n)
+    lo, hi = node_box(pm._tree, idx, True)
+    lo, hi = np.stack([np.asarray(c) for c in lo], 1), np.stack([np.asarray(c) for c in hi], 1)
+    assert np.all(lo <= lo_true) and np.all(hi >= hi_true), f"{name}: a decoded box misses its subtree"
+    a = np.asarray(anchor(pm._tree, idx))
+    assert a.max() < pm._tree.boxed and np.all(a <= np.arange(n))
+    alo, ahi = lo_true[a].astype(np.float64), hi_true[a].astype(np.float64)
+    q = np.maximum(ahi - alo, 2.0**-14 * np.maximum(np.abs(alo), np.abs(ahi))) / (QMAX - 1)
+    slack = 1.5 * q + 1e-6 * np.abs(alo) + 1e-30
+    assert np.all(lo_true - lo <= slack) and np.all(hi - hi_true <= slack), f"{name}: decoded boxes too loose"
 
 
 def depth(i):

@@ -17,9 +17,10 @@ import mitsuba as mi
 import numpy as np
 
 from .build import HeapKDTree
-from .traversal import AXIS, HI, LO, POINT, STRIDE
+from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, QMAX, STRIDE, WORD, anchor, box_levels
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
+TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
 PACK_LIMIT = 1 << 21  # below this many particles the three left counts share one 64-bit scan
 
 
@@ -52,13 +53,13 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
     Returns the same ``HeapKDTree`` (numpy arrays) as ``build_heap_kdtree``.
     """
     pts = np.ascontiguousarray(points, dtype=np.float32)
-    nodes, perm = build_node_records(pts)
-    rec = np.asarray(nodes).reshape(len(pts), STRIDE)
+    xyz, dim, lo, hi, perm = _build(pts)
+    col = lambda v: np.stack([np.asarray(c) for c in v], axis=1)  # noqa: E731
     return HeapKDTree(
-        points=rec[:, POINT : POINT + 3].copy(),
-        dim=rec[:, AXIS].astype(np.uint8),
-        lo=rec[:, LO : LO + 3].copy(),
-        hi=rec[:, HI : HI + 3].copy(),
+        points=col(xyz),
+        dim=np.asarray(dim).astype(np.uint8),
+        lo=col(lo),
+        hi=col(hi),
         perm=np.asarray(perm).astype(np.int64),
     )
 
@@ -183,10 +184,64 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
 def build_node_records(points: np.ndarray):
     """Build the tree of ``points`` ((N, 3) float32, N >= 1) straight into its device layout.
 
-    Returns ``(nodes, perm)``: ``mi.Float`` of N * ``STRIDE`` node records (see ``traversal``)
-    and ``mi.UInt32`` (N,), the input index of each node's particle. Nothing per node goes
-    through the host: the records are assembled by one scatter kernel at the end.
+    Returns ``(nodes, boxes, root, perm)``: ``mi.UInt32`` of N * ``STRIDE`` words, the node
+    records, ``mi.Float`` of the top levels' code grids (see ``traversal``), ``mi.Float`` (6,)
+    the particles' box (lo xyz, hi xyz), and ``mi.UInt32`` (N,), the input index of each
+    node's particle. Nothing per node goes through the host: the records are
+    assembled by one scatter kernel at the end.
     """
+    xyz, dim, lo, hi, perm = _build(points)
+    n = dr.width(perm)
+    UInt = mi.UInt32
+    idx = dr.arange(UInt, n)
+
+    class _Shape:  # what ``anchor`` reads of a tree
+        last_level = dr.opaque(mi.Int32, box_levels(n) - 1)
+
+    a = anchor(_Shape, idx)
+    word = dim << AXIS_SHIFT
+    org, quantum = [], []
+    for j in range(3):
+        org_j, q_j = anchor_grid(lo[j], hi[j])  # per node: the grid its descendants' codes use
+        o, q = dr.gather(mi.Float, org_j, a), dr.gather(mi.Float, q_j, a)
+        # Outwards by a quarter quantum: the decode rounds by at most an eighth (anchor_grid).
+        c_lo = dr.clip(dr.floor((lo[j] - o) / q - _ROUND_MARGIN), 0.0, QMAX)
+        c_hi = dr.clip(dr.ceil((hi[j] - o) / q + _ROUND_MARGIN), 0.0, QMAX)
+        word |= (UInt(c_lo) << (CODE_BITS * j)) | (UInt(c_hi) << (CODE_BITS * (3 + j)))
+        org.append(org_j)
+        quantum.append(q_j)
+    # The records, (x, y, z, word) per node, in one fused scatter kernel.
+    nodes = dr.empty(UInt, n * STRIDE)
+    at = idx * STRIDE
+    for off, v in enumerate([dr.reinterpret_array(UInt, c) for c in xyz]):
+        dr.scatter(nodes, v, at + off)
+    dr.scatter(nodes, word, at + WORD)
+    nb = min(n, (1 << box_levels(n)) - 1)
+    boxes = dr.empty(mi.Float, nb * 6)
+    at_b = dr.arange(UInt, nb) * 6
+    for j, v in enumerate(org + quantum):
+        dr.scatter(boxes, dr.gather(mi.Float, v, dr.arange(UInt, nb)), at_b + j)
+    root = dr.empty(mi.Float, 6)  # the root's exact box: every particle's
+    for j, v in enumerate(lo + hi):
+        dr.scatter(root, dr.gather(mi.Float, v, UInt(0)), UInt(j))
+    dr.eval(nodes, boxes, root, perm)
+    return nodes, boxes, root, perm
+
+
+def anchor_grid(lo, hi):
+    """The code grid of boxes [lo, hi] (``mi.Float`` per axis): ``(origin, quantum)``, the
+    quantum ``max(hi - lo, 2^-14 |box|) / (QMAX - 1)`` and the origin half a quantum below lo,
+    so [lo, hi] is inside codes 0..QMAX with a quarter quantum to spare each side."""
+    mag = dr.maximum(dr.abs(lo), dr.abs(hi))
+    q = dr.maximum(hi - lo, mag * _MIN_Q_REL) * (1.0 / (QMAX - 1))
+    q = dr.maximum(q, TINY_Q)  # a box at the origin of zero extent still needs a step
+    return lo - 0.5 * q, q
+
+
+def _build(points: np.ndarray):
+    """The build proper: ``(xyz, dim, lo, hi, perm)`` on the device, per node in heap order:
+    the particle's coordinates (3 ``mi.Float``), split axis (``mi.UInt32``), subtree box
+    (3 + 3 ``mi.Float``) and input index (``mi.UInt32``)."""
     pts = np.ascontiguousarray(points, dtype=np.float32)
     n = int(pts.shape[0])
     UInt = mi.UInt32
@@ -326,13 +381,8 @@ def build_node_records(points: np.ndarray):
         base = 2 * base + 1
 
     perm = dr.gather(UInt, ids, node_label)
-    # The records, (x, y, z, axis, lo xyz, hi xyz) per node, in one fused scatter kernel.
-    nodes = dr.empty(mi.Float, n * STRIDE)
-    at = dr.arange(UInt, n) * STRIDE
     # Points through the current labels: the input-order columns need not outlive the first
     # relabelling (12 bytes per particle less at the peak; as fast, measured).
-    fields = [dr.gather(mi.Float, c, node_label) for c in cols] + [mi.Float(dim)] + lo + hi
-    for off, v in zip([POINT, POINT + 1, POINT + 2, AXIS, LO, LO + 1, LO + 2, HI, HI + 1, HI + 2], fields):
-        dr.scatter(nodes, v, at + off)
-    dr.eval(nodes, perm)
-    return nodes, perm
+    xyz = [dr.gather(mi.Float, c, node_label) for c in cols]
+    dr.eval(xyz, perm)
+    return xyz, dim, lo, hi, perm

@@ -21,17 +21,15 @@ from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_q
 from ..particles import validate_positions
 from .build_jit import build_node_records
 from .traversal import (
-    AXIS,
-    HI,
-    LO,
-    POINT,
     STRIDE,
+    Tree,
     WideKeys,
     gather_point,
     insert_keys,
     insert_sorted,
     key_distance,
     key_index,
+    node_axis,
     walk,
 )
 
@@ -61,8 +59,9 @@ class ParticleMap:
             particles' own coordinates.
 
     Requires a vectorised Mitsuba variant (``llvm_*`` or ``cuda_*``) to be set; the tree lives in
-    that variant's arrays. Device memory is 40 bytes per particle: position (12), split axis (4),
-    subtree box (24), packed in one record per node.
+    that variant's arrays. Device memory is about 16.4 bytes per particle: a 16-byte record per
+    node (position, split axis and subtree box codes) and float32 boxes for the top levels (see
+    ``traversal``).
 
     Attributes:
         n: number of particles.
@@ -74,36 +73,32 @@ class ParticleMap:
         require_variant()
         pts = validate_positions(positions, source=source)
         t0 = time.perf_counter()
-        self._nodes, perm = build_node_records(pts)
+        nodes, boxes, root, perm = build_node_records(pts)
         self.n = int(pts.shape[0])
-        self._n = dr.opaque(mi.UInt32, self.n)  # opaque: a new map of another size reuses kernels
-        # The root's box holds every particle: read its record alone (the whole array would be
-        # copied to the host on CUDA).
-        root = np.asarray(dr.gather(mi.Float, self._nodes, dr.arange(mi.UInt32, STRIDE)))
+        self._tree = Tree(nodes, boxes, self.n)
+        self._n = self._tree.n  # opaque: a new map of another size reuses kernels
+        root = np.asarray(root)  # the particles' box, read alone (6 floats)
         # Taken after that read, which waits for the device: the build's kernels run
         # asynchronously, and before it this read 0.16 s of a 3.6 s build at 10M.
         self.build_seconds = time.perf_counter() - t0
-        lo, hi = root[LO : LO + 3], root[HI : HI + 3]
+        lo, hi = root[:3], root[3:]
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
         self.perm = np.array(perm, dtype=np.uint32)  # input index of each node's particle (host)
 
-    def _records_np(self) -> np.ndarray:
-        """(N, STRIDE) float32 numpy view of the node records (a copy on CUDA)."""
-        return np.asarray(self._nodes).reshape(self.n, STRIDE)
-
     @property
     def nbytes(self) -> int:
         """Device bytes held by the tree."""
-        return self.n * STRIDE * 4
+        return self._tree.nbytes
 
     def positions(self):
         """``mi.Point3f`` of the N particle positions in node (heap) order, on the device."""
-        return gather_point(self._nodes, dr.arange(mi.UInt32, self.n), POINT, True)
+        return gather_point(self._tree, dr.arange(mi.UInt32, self.n), True)
 
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
-        return self._records_np()[:, POINT : POINT + 3].copy()
+        words = np.asarray(self._tree.nodes).reshape(self.n, STRIDE)  # a copy on CUDA
+        return words[:, :3].view(np.float32).copy()
 
     def spacing(self) -> float:
         """Mean particle spacing: the median distance from a particle to its nearest other one
@@ -145,11 +140,11 @@ class ParticleMap:
         """``start_nodes`` of boxes given as ``mi.Point3f`` corners (at least one box), on the
         device: ``mi.UInt32``. The caller rounds the boxes outwards; they are taken as they are."""
         zero = dr.zeros(mi.UInt32, max(dr.width(lo), dr.width(hi)))
-        nodes, n = self._nodes, dr.minimum(self._n, dr.opaque(mi.UInt32, min(int(limit), NONE)))
+        tree, n = self._tree, dr.minimum(self._n, dr.opaque(mi.UInt32, min(int(limit), NONE)))
 
         def body(node, live):  # one tree level per step, every box at once
-            axis = mi.UInt32(dr.gather(mi.Float, nodes, node * STRIDE + AXIS, live))
-            split = dr.gather(mi.Float, nodes, node * STRIDE + POINT + axis, live)
+            axis = node_axis(tree, node, live)
+            split = dr.reinterpret_array(mi.Float, dr.gather(mi.UInt32, tree.nodes, node * STRIDE + axis, live))
             b_lo = dr.select(axis == 0, lo.x, dr.select(axis == 1, lo.y, lo.z))
             b_hi = dr.select(axis == 0, hi.x, dr.select(axis == 1, hi.y, hi.z))
             go_l, go_r = b_hi < split, b_lo > split
@@ -284,7 +279,7 @@ class ParticleMap:
         # queries gives wrong lanes at top level; inside a symbolic call dr.width is 1 anyway).
         zero_u = dr.zeros(mi.UInt32, dr.width(q))
         zero_f = dr.zeros(mi.Float, dr.width(q))
-        nodes = self._nodes
+        tree = self._tree
         if keys is not None:
             best = tuple(keys.make(zero_f + r2max, zero_u + NONE) for _ in range(k))
             radius2 = keys.d2_hi  # a key's d^2 is at most this: culls keep what could insert
@@ -303,16 +298,14 @@ class ParticleMap:
         def cull(lo, hi, *best):
             return box_dist2(q, lo, hi) < radius2(best[k - 1])
 
-        def close_right(curr, p):
+        def close_right(curr, p, axis):
             # The close child is on the query's side of the split plane.
-            axis = dr.gather(mi.Float, nodes, curr * STRIDE + AXIS, curr < self._n)
             diff = dr.select(axis == 0, q.x - p.x, dr.select(axis == 1, q.y - p.y, q.z - p.z))
             return mi.UInt32(dr.select(diff >= 0.0, 1, 0))
 
         labels = tuple(f"best{j}" for j in range(k))
         state = walk(
-            nodes,
-            self._n,
+            tree,
             best,
             visit,
             cull,
@@ -354,7 +347,6 @@ class ParticleMap:
         # Opaque (kernel parameters): the default radius changes with every rebuilt map.
         r2 = dr.opaque(mi.Float, radius * radius)
         rad = dr.opaque(mi.Float, radius)
-        n = self._n
         active = mi.Bool(active) & (zero_u == 0) & (t_min <= t_max)
 
         def visit(curr, p, arrived, count):
@@ -371,6 +363,6 @@ class ParticleMap:
             return dr.maximum(tn, t_min) <= dr.minimum(tf, t_max)
 
         (count,) = walk(
-            self._nodes, n, (zero_u,), visit, cull, active=active, labels=("count",), label="pm_medium.cylinder"
+            self._tree, (zero_u,), visit, cull, active=active, labels=("count",), label="pm_medium.cylinder"
         )
         return count
