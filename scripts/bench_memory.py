@@ -2,8 +2,8 @@
 """Benchmark the particle map's device memory against its render time under pmvolpath: which
 settings meet the memory aim of issue 10 (no more than the 128^3 grid) and at what speed.
 
-A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (40 bytes per
-particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
+A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (about 16.4 bytes
+per particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
 axis), its candidate tables (``candidates``, about 2 bytes per candidate per busy cell) and the
 ``positions`` tensor it exposes to ``mi.traverse`` (12 bytes per particle), plus pmvolpath's
 majorant grid (a few KiB): ``medium.nbytes``, which equals what Dr.Jit itself counts as live
@@ -31,7 +31,7 @@ scene, both relative to the 128^3 grid, the region meeting both marked) and prin
 Usage::
 
     python scripts/bench_memory.py [--quick] [--res 256] [--spp 16] [--repeats 2]
-                                   [--resolutions 48 64 96 128] [--scenes spiral plume steam_cup]
+                                   [--resolutions 48 64 80 96 128] [--scenes spiral plume steam_cup]
 """
 
 from __future__ import annotations
@@ -323,7 +323,7 @@ def main(argv=None):
     args.res = args.res or (64 if args.quick else 256)
     args.spp = args.spp or (2 if args.quick else 16)
     args.warmup_spp = args.warmup_spp or min(4, args.spp)
-    args.resolutions = args.resolutions or ([32, 64] if args.quick else [48, 64, 96, 128])
+    args.resolutions = args.resolutions or ([32, 64] if args.quick else [48, 64, 80, 96, 128])
     if any(not 1 <= r <= 512 for r in args.resolutions):
         ap.error(f"--resolutions must be in [1, 512], got {args.resolutions}")
 
