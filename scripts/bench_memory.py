@@ -2,8 +2,8 @@
 """Benchmark the particle map's device memory against its render time under pmvolpath: which
 settings meet the memory aim of issue 10 (no more than the 128^3 grid) and at what speed.
 
-A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (about 16.4 bytes
-per particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
+A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (40 or about 17.5
+bytes per particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
 axis), its candidate tables (``candidates``, about 2 bytes per candidate per busy cell) and the
 ``positions`` tensor it exposes to ``mi.traverse`` (12 bytes per particle), plus pmvolpath's
 majorant grid (a few KiB): ``medium.nbytes``, which equals what Dr.Jit itself counts as live
@@ -12,12 +12,13 @@ bound eq. 4 more tightly (fewer lookups search) and tables make the searches sho
 cost in memory. So one run renders
 each scene of ``bench_render`` (spiral, plume, steam cup: same scenes, camera and lights) under
 ``pmvolpath`` with the particle map at every ``--resolutions`` value, with default tables and
-without (``candidates=0``), and the package's default settings, next to ``volpath`` over the
-scene's gas voxelised to 128^3 (the speed reference of issue 10's targets) and ``pmvolpath``
-over that grid, at ``--res`` and ``--spp``: the best of ``--repeats`` timed renders after
-warm-ups (``bench_render``'s harness: competitors rotated, a timed render that compiled a kernel
-is set aside and rendered again). Load time (tree, bound grid, tables) is reported apart; it is
-what an animation pays per frame (issue 11).
+without (``candidates=0``), with each kd-tree layout of ``--trees`` (the medium's ``tree``:
+``fast``, 40 bytes per particle, or ``compact``, about 17.5), and the package's default
+settings, next to ``volpath`` over the scene's gas voxelised to 128^3 (the speed reference of
+issue 10's targets) and ``pmvolpath`` over that grid, at ``--res`` and ``--spp``: the best of
+``--repeats`` timed renders after warm-ups (``bench_render``'s harness: competitors rotated, a
+timed render that compiled a kernel is set aside and rendered again). Load time (tree, bound
+grid, tables) is reported apart; it is what an animation pays per frame (issue 11).
 
 Per setting: device bytes and their ratio to the 128^3 grid's voxels, render time and its ratio
 to volpath over the grid, load seconds, and the image's mean against the default setting's (the
@@ -32,10 +33,12 @@ Usage::
 
     python scripts/bench_memory.py [--quick] [--res 256] [--spp 16] [--repeats 2]
                                    [--resolutions 48 64 80 96 128] [--scenes spiral plume steam_cup]
+                                   [--trees fast compact]
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 import xml.etree.ElementTree as ET
@@ -66,18 +69,22 @@ AIM_MEMORY = 1.0  # device bytes <= this x the 128^3 grid's voxels (issue 10, "M
 TARGET_TIME = 1.0  # render <= this x volpath over the 128^3 grid (issue 10, "Benchmark")
 
 
-def settings(resolutions):
+def settings(resolutions, trees=("fast",)):
     """``{label: particlemap parameters}``: the default, then each resolution with and without
-    tables."""
-    out = {DEFAULT: {}, f"{DEFAULT} candidates=0": {"candidates": 0}}
+    tables, each with every tree layout in ``trees`` (labels name a layout other than fast)."""
+    base = {DEFAULT: {}, f"{DEFAULT} candidates=0": {"candidates": 0}}
     for r in resolutions:
-        out[f"res {r}"] = {"majorant_resolution": int(r)}
-        out[f"res {r} candidates=0"] = {"majorant_resolution": int(r), "candidates": 0}
+        base[f"res {r}"] = {"majorant_resolution": int(r)}
+        base[f"res {r} candidates=0"] = {"majorant_resolution": int(r), "candidates": 0}
+    out = {}
+    for tree in trees:
+        for lbl, prm in base.items():
+            out[lbl if tree == "fast" else f"{lbl} tree={tree}"] = prm if tree == "fast" else {**prm, "tree": tree}
     return out
 
 
 def load_particlemap(src, label, params):
-    """``src``'s scene with its particlemap medium given ``params`` (dict: name -> int)."""
+    """``src``'s scene with its particlemap medium given ``params`` (dict: name -> int or str)."""
     import mitsuba as mi
 
     import pm_medium
@@ -91,7 +98,8 @@ def load_particlemap(src, label, params):
         for child in [c for c in e if c.get("name") in params]:
             e.remove(child)
         for k, v in params.items():
-            ET.SubElement(e, "integer", name=k, value=str(int(v)))
+            kind = "string" if isinstance(v, str) else "integer"
+            ET.SubElement(e, kind, name=k, value=v if isinstance(v, str) else str(int(v)))
 
     name = "pm_" + "".join(ch if ch.isalnum() else "_" for ch in label)
     return mi.load_file(str(src.edited(name, edit)), **src.defines)
@@ -103,7 +111,7 @@ def bench_scene(name, path, args, tqdm):
     from pm_medium.tools.voxelise import voxelise
 
     src = (XmlScene if path.suffix == ".xml" else DictScene)(path, args)
-    configs = settings(args.resolutions)
+    configs = settings(args.resolutions, args.trees)
     scenes, load_secs = {}, {}
     for label, params in tqdm(configs.items(), desc=f"{name}: load", leave=False):
         best = math.inf
@@ -220,7 +228,7 @@ def targets(results):
 def summary_table(results):
     cols = [
         ("scene", -10),
-        ("setting", -26),
+        ("setting", -38),
         ("MiB", 7),
         ("x grid", 7),
         ("render s", 9),
@@ -261,11 +269,15 @@ def plot(results, info, args, path):
         ax.fill_between([lo_x, AIM_MEMORY], lo_y, TARGET_TIME, color="tab:green", alpha=0.12, lw=0)
         ax.axvline(AIM_MEMORY, color="tab:green", ls=":", lw=1.2)
         ax.axhline(TARGET_TIME, color="tab:green", ls=":", lw=1.2)
-        for tables, marker in ((True, "o"), (False, "s")):
+        for (tree, color), (tables, marker) in itertools.product(
+            (("fast", "tab:blue"), ("compact", "tab:purple")), ((True, "o"), (False, "s"))
+        ):
             pts = [
                 (c["memory_vs_grid128"], c["render_vs_volpath_grid128"], c["bound_grid_res_xyz"], c["candidates"])
                 for lbl, c in comps.items()
-                if lbl.startswith("res") and (c["params"].get("candidates") != 0) == tables
+                if lbl.startswith("res")
+                and (c["params"].get("candidates") != 0) == tables
+                and c["params"].get("tree", "fast") == tree
             ]
             pts.sort(key=lambda p: max(p[2]))
             if pts:
@@ -273,9 +285,10 @@ def plot(results, info, args, path):
                     [p[0] for p in pts],
                     [p[1] for p in pts],
                     marker=marker,
-                    mfc="tab:blue" if tables else "white",
-                    color="tab:blue",
-                    label="particle map, default tables" if tables else "particle map, candidates=0",
+                    mfc=color if tables else "white",
+                    color=color,
+                    ls="-" if tree == "fast" else "--",
+                    label=f"{tree} tree, " + ("default tables" if tables else "candidates=0"),
                 )
                 for x, y, res, k in pts:
                     note = str(max(res)) + (" no tables" if tables and k == 0 else "")
@@ -319,6 +332,13 @@ def main(argv=None):
     ap.add_argument("--scale", type=float, default=35.0, help="spiral and plume scale, as bench_render")
     ap.add_argument("--resolutions", type=int, nargs="+", default=None, help="majorant_resolution values")
     ap.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    ap.add_argument(
+        "--trees",
+        nargs="+",
+        choices=["fast", "compact"],
+        default=["fast", "compact"],
+        help="kd-tree layouts (the medium's 'tree' parameter)",
+    )
     args = ap.parse_args(argv)
     args.res = args.res or (64 if args.quick else 256)
     args.spp = args.spp or (2 if args.quick else 16)
@@ -353,6 +373,7 @@ def main(argv=None):
                     "warmup_spp": args.warmup_spp,
                     "majorant_factor": args.majorant_factor,
                     "resolutions": args.resolutions,
+                    "trees": args.trees,
                     "scale": args.scale,
                     "albedo": ALBEDO,
                     "aim_memory_vs_grid128": AIM_MEMORY,

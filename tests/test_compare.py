@@ -225,8 +225,7 @@ def test_compare_writes_results_images_and_chart(full):
     assert res["spp_list"] == [2, 8] and res["resolutions"] == [8, 16]
     assert len(res["configurations"]) == 6 and len(set(res["seeds"])) == 2
     pm = res["methods"]["particlemap"]
-    # 16-byte node records, and 24-byte code grids for the top 11 - 4 = 7 levels (traversal).
-    assert pm["particles"] == 1200 and pm["particle_map_bytes"] == 16 * 1200 + 24 * 127
+    assert pm["particles"] == 1200 and pm["particle_map_bytes"] == 40 * 1200  # the fast tree
     assert pm["positions_bytes"] == 12 * 1200  # the traversed (N, 3) float32 positions
     assert pm["memory_bytes"] == pm["particle_map_bytes"] + pm["density_bytes"] + pm["positions_bytes"]
     for g in ("grid8", "grid16"):

@@ -174,6 +174,28 @@ def check_tables_equal_tree_walks(k, cand, n):
         assert share < 1.0, share  # and the certificate does refuse some (corners, K = k)
 
 
+@pytest.mark.parametrize("cand", [0, 48])
+def test_compact_tree_answers_as_the_fast_one(cand):
+    """The compact tree (quantised subtree boxes) changes which subtrees a walk enters, never
+    what it finds: the bound grid's cells, the tables and eq. 4 at every point are the fast
+    tree's, bit for bit, with tables and without; and it holds less than half the memory."""
+    world = blobs(77, 3000)
+    fast = medium(world, candidates=cand).density
+    small = medium(world, candidates=cand, tree="compact").density
+    assert small.pmap.layout == "compact" and small.pmap.nbytes < 0.5 * fast.pmap.nbytes
+    np.testing.assert_array_equal(np.asarray(small.grid._cells), np.asarray(fast.grid._cells))
+    assert small.table_bytes == fast.table_bytes and small.candidates == fast.candidates
+    if cand:
+        assert fast.table_cells > 0
+        np.testing.assert_array_equal(np.asarray(small.table._table), np.asarray(fast.table._table))
+    rng = np.random.default_rng(cand)
+    lo, hi = world.min(0) - 0.1, world.max(0) + 0.1
+    pts = np.concatenate([lo + rng.random((4000, 3)) * (hi - lo), world[:2000] + rng.normal(0, 0.01, (2000, 3))])
+    pts = pts.astype(np.float32)
+    np.testing.assert_array_equal(traced_eval(small, pts), traced_eval(fast, pts))
+    np.testing.assert_array_equal(np.asarray(small.eval(P3(pts))), np.asarray(fast.eval(P3(pts))))
+
+
 def test_candidates_default_and_memory(gas):
     d = medium(gas).density
     # 16-bit offsets per candidate; this gas's cells all fit (none left without a table).

@@ -28,7 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from pm_medium.kdtree import MAX_K, ParticleMap, build_heap_kdtree, build_heap_kdtree_jit
+from pm_medium.kdtree import LAYOUTS, MAX_K, ParticleMap, build_heap_kdtree, build_heap_kdtree_jit
 
 from helpers import P3, V3, scatter_around
 
@@ -392,33 +392,43 @@ def test_tree_property(rows):
     check_tree(np.asarray(rows, np.float32))
 
 
-def test_particlemap_layout():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_particlemap_layout(layout):
     rng = np.random.default_rng(5)
     p = clustered(rng, 300)
-    pm = ParticleMap(p)
-    # 16-byte records and float32 boxes for the top 9 - 4 = 5 levels (31 nodes).
-    assert pm.n == 300 and pm.nbytes == 300 * 16 + 31 * 24
+    pm = ParticleMap(p, layout=layout)
+    # fast: 40-byte records; compact: 16-byte records and 24-byte grids for the top 9 - 4 = 5
+    # levels (31 nodes).
+    assert pm.n == 300 and pm.layout == layout
+    assert pm.nbytes == {"fast": 300 * 40, "compact": 300 * 16 + 31 * 24}[layout]
     np.testing.assert_array_equal(np.sort(pm.perm), np.arange(300))
     np.testing.assert_array_equal(pm.positions_numpy(), p[pm.perm])
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.min)), p.min(0))
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.max)), p.max(0))
 
 
+def test_layout_must_be_known():
+    with pytest.raises(ValueError, match=r"layout must be one of fast, compact, got 'tiny'"):
+        ParticleMap(uniform(np.random.default_rng(3), 20), layout="tiny")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("name", ["uniform", "clustered", "line_axis", "duplicates", "far_offset"])
-def test_decoded_boxes_hold_their_subtrees(name):
-    """The walk's box of every node (5-bit codes on its anchor's grid) holds the node's whole
-    subtree, by brute force over heap order; and is close: within 1.5 quanta of the exact box
-    (half a quantum of grid offset, one of rounding down or up, a quarter of margin), a quantum
-    being 1/30 of the anchor's extent or 2^-14/30 of its magnitude. far_offset: a cloud 1e3 from
-    the origin, where float32 steps (6e-5) are not far below a deep box's extent."""
-    from pm_medium.kdtree.traversal import QMAX, anchor, node_box
+def test_walk_boxes_hold_their_subtrees(name, layout):
+    """The box the walk culls each node by holds the node's whole subtree (brute force over
+    heap order): exactly it in the fast layout; in the compact one (5-bit codes on its
+    anchor's grid) close to it, within 1.2 quanta (one of rounding down or up, an eighth of
+    margin, float32 rounding), a quantum being (the anchor's extent, or 2^-13 of its magnitude
+    if larger) / (31 - 1/4). far_offset: a cloud 1e3 from the origin, where float32 steps
+    (6e-5) are not far below a deep box's extent."""
+    from pm_medium.kdtree.traversal import QMAX
 
     rng = np.random.default_rng(21)
     if name == "far_offset":
         p = (1e3 + rng.random((3000, 3))).astype(np.float32)
     else:
         p = DATASETS[name](rng, 3000)
-    pm = ParticleMap(p)
+    pm = ParticleMap(p, layout=layout)
     n, nodes = pm.n, pm.positions_numpy()
     lo_true = np.empty((n, 3), np.float32)
     hi_true = np.empty((n, 3), np.float32)
@@ -426,15 +436,20 @@ def test_decoded_boxes_hold_their_subtrees(name):
         kids = [c for c in (2 * i + 1, 2 * i + 2) if c < n]
         lo_true[i] = np.min([nodes[i]] + [lo_true[c] for c in kids], axis=0)
         hi_true[i] = np.max([nodes[i]] + [hi_true[c] for c in kids], axis=0)
+    tree = pm._tree
     idx = dr.arange(mi.UInt32, n)
-    lo, hi = node_box(pm._tree, idx, True)
+    lo, hi = tree.node_box(idx)
     lo, hi = np.stack([np.asarray(c) for c in lo], 1), np.stack([np.asarray(c) for c in hi], 1)
+    if layout == "fast":
+        np.testing.assert_array_equal(lo, lo_true)
+        np.testing.assert_array_equal(hi, hi_true)
+        return
     assert np.all(lo <= lo_true) and np.all(hi >= hi_true), f"{name}: a decoded box misses its subtree"
-    a = np.asarray(anchor(pm._tree, idx))
-    assert a.max() < pm._tree.boxed and np.all(a <= np.arange(n))
+    a = np.asarray(tree.code_anchor(idx))
+    assert a.max() < tree.anchors and np.all(a[1:] < np.arange(1, n))  # an ancestor (the root: itself)
     alo, ahi = lo_true[a].astype(np.float64), hi_true[a].astype(np.float64)
-    q = np.maximum(ahi - alo, 2.0**-14 * np.maximum(np.abs(alo), np.abs(ahi))) / (QMAX - 1)
-    slack = 1.5 * q + 1e-6 * np.abs(alo) + 1e-30
+    q = np.maximum(ahi - alo, 2.0**-13 * np.maximum(np.abs(alo), np.abs(ahi))) / (QMAX - 0.25)
+    slack = 1.2 * q + 1e-6 * np.abs(alo) + 1e-30
     assert np.all(lo_true - lo <= slack) and np.all(hi - hi_true <= slack), f"{name}: decoded boxes too loose"
 
 
@@ -472,14 +487,15 @@ def test_start_nodes_hold_the_box_and_respect_the_limit(maps, name):
 # -- kNN -------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def maps():
-    """name -> (points, ParticleMap, queries), built once."""
+@pytest.fixture(scope="module", params=LAYOUTS)
+def maps(request):
+    """name -> (points, ParticleMap, queries), built once per tree layout: every query test
+    runs on both."""
     out = {}
     for i, (name, f) in enumerate(DATASETS.items()):
         rng = np.random.default_rng(100 + i)
         p = f(rng)
-        out[name] = (p, ParticleMap(p), make_queries(rng, p))
+        out[name] = (p, ParticleMap(p, layout=request.param), make_queries(rng, p))
     return out
 
 
@@ -603,7 +619,8 @@ def test_knn_property(data):
     k = data.draw(st.sampled_from([k for k in (1, 2, 3, 5, 8) if k <= n]), label="k")
     r = data.draw(st.sampled_from([math.inf, 0.3, 1.0]), label="max_radius")
     mode = data.draw(st.sampled_from(["direct", "switch"]), label="mode")
-    check_knn(ParticleMap(pts), pts, q, k, r, modes=(mode,))
+    layout = data.draw(st.sampled_from(LAYOUTS), label="layout")
+    check_knn(ParticleMap(pts, layout=layout), pts, q, k, r, modes=(mode,))
 
 
 def test_knn_per_lane_max_radius():

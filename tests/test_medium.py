@@ -296,6 +296,7 @@ BAD = [
     ({"candidates": 1.5}, r"'candidates' = 1\.5 must be an integer"),
     ({"lookup": "fast"}, r"'lookup' = 'fast' is not one of thinned, exact, nogrid, naive"),
     ({"lookup": "use_grid"}, r"'lookup' = 'use_grid' is not one of"),
+    ({"tree": "small"}, r"'tree' = 'small' is not one of fast, compact"),
 ]
 
 

@@ -17,7 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from .build import HeapKDTree
-from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, QMAX, STRIDE, WORD, anchor, box_levels
+from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS, QMAX, CompactTree, FastTree
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
 TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
@@ -181,61 +181,81 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
     return node_label
 
 
-def build_node_records(points: np.ndarray):
-    """Build the tree of ``points`` ((N, 3) float32, N >= 1) straight into its device layout.
+def build_tree(points: np.ndarray, layout: str = "fast"):
+    """Build the tree of ``points`` ((N, 3) float32, N >= 1) straight into a device layout
+    (``traversal.LAYOUTS``).
 
-    Returns ``(nodes, boxes, root, perm)``: ``mi.UInt32`` of N * ``STRIDE`` words, the node
-    records, ``mi.Float`` of the top levels' code grids (see ``traversal``), ``mi.Float`` (6,)
-    the particles' box (lo xyz, hi xyz), and ``mi.UInt32`` (N,), the input index of each
-    node's particle. Nothing per node goes through the host: the records are
-    assembled by one scatter kernel at the end.
+    Returns ``(tree, root, perm)``: a ``traversal.FastTree`` or ``CompactTree``, ``mi.Float``
+    (6,) the particles' box (lo xyz, hi xyz), and ``mi.UInt32`` (N,), the input index of each
+    node's particle. Nothing per node goes through the host: the records are assembled by one
+    scatter kernel at the end.
     """
+    if layout not in LAYOUTS:
+        raise ValueError(f"kd-tree layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     xyz, dim, lo, hi, perm = _build(points)
     n = dr.width(perm)
+    tree = _pack_fast(xyz, dim, lo, hi, n) if layout == "fast" else _pack_compact(xyz, dim, lo, hi, n)
+    root = dr.empty(mi.Float, 6)  # the root's exact box: every particle's
+    for j, v in enumerate(lo + hi):
+        dr.scatter(root, dr.gather(mi.Float, v, mi.UInt32(0)), mi.UInt32(j))
+    dr.eval(root, perm)
+    return tree, root, perm
+
+
+def _pack_fast(xyz, dim, lo, hi, n):
+    """``FastTree`` records, (x, y, z, axis, lo xyz, hi xyz) per node, in one scatter kernel."""
+    S = FastTree.STRIDE
+    nodes = dr.empty(mi.Float, n * S)
+    at = dr.arange(mi.UInt32, n) * S
+    fields = xyz + [mi.Float(dim)] + lo + hi
+    offsets = [FastTree.POINT + a for a in range(3)] + [FastTree.AXIS]
+    offsets += [FastTree.LO + a for a in range(3)] + [FastTree.HI + a for a in range(3)]
+    for off, v in zip(offsets, fields):
+        dr.scatter(nodes, v, at + off)
+    dr.eval(nodes)
+    return FastTree(nodes, n)
+
+
+def _pack_compact(xyz, dim, lo, hi, n):
+    """``CompactTree`` records (x, y, z, word) and the anchors' grids."""
     UInt = mi.UInt32
     idx = dr.arange(UInt, n)
-
-    class _Shape:  # what ``anchor`` reads of a tree
-        last_level = dr.opaque(mi.Int32, box_levels(n) - 1)
-
-    a = anchor(_Shape, idx)
+    shape = CompactTree(None, None, n)  # what ``code_anchor`` reads
+    a = shape.code_anchor(idx)
     word = dim << AXIS_SHIFT
     org, quantum = [], []
     for j in range(3):
         org_j, q_j = anchor_grid(lo[j], hi[j])  # per node: the grid its descendants' codes use
         o, q = dr.gather(mi.Float, org_j, a), dr.gather(mi.Float, q_j, a)
-        # Outwards by a quarter quantum: the decode rounds by at most an eighth (anchor_grid).
+        # Outwards by the margin: the build's and the decode's rounding are well below it.
         c_lo = dr.clip(dr.floor((lo[j] - o) / q - _ROUND_MARGIN), 0.0, QMAX)
         c_hi = dr.clip(dr.ceil((hi[j] - o) / q + _ROUND_MARGIN), 0.0, QMAX)
         word |= (UInt(c_lo) << (CODE_BITS * j)) | (UInt(c_hi) << (CODE_BITS * (3 + j)))
         org.append(org_j)
         quantum.append(q_j)
-    # The records, (x, y, z, word) per node, in one fused scatter kernel.
-    nodes = dr.empty(UInt, n * STRIDE)
-    at = idx * STRIDE
+    S = CompactTree.STRIDE
+    nodes = dr.empty(UInt, n * S)
+    at = idx * S
     for off, v in enumerate([dr.reinterpret_array(UInt, c) for c in xyz]):
         dr.scatter(nodes, v, at + off)
-    dr.scatter(nodes, word, at + WORD)
-    nb = min(n, (1 << box_levels(n)) - 1)
-    boxes = dr.empty(mi.Float, nb * 6)
+    dr.scatter(nodes, word, at + CompactTree.WORD)
+    nb = shape.anchors
+    grids = dr.empty(mi.Float, nb * 6)  # per anchor: origin xyz, quantum xyz
     at_b = dr.arange(UInt, nb) * 6
+    first = dr.arange(UInt, nb)
     for j, v in enumerate(org + quantum):
-        dr.scatter(boxes, dr.gather(mi.Float, v, dr.arange(UInt, nb)), at_b + j)
-    root = dr.empty(mi.Float, 6)  # the root's exact box: every particle's
-    for j, v in enumerate(lo + hi):
-        dr.scatter(root, dr.gather(mi.Float, v, UInt(0)), UInt(j))
-    dr.eval(nodes, boxes, root, perm)
-    return nodes, boxes, root, perm
+        dr.scatter(grids, dr.gather(mi.Float, v, first), at_b + j)
+    dr.eval(nodes, grids)
+    return CompactTree(nodes, grids, n)
 
 
 def anchor_grid(lo, hi):
-    """The code grid of boxes [lo, hi] (``mi.Float`` per axis): ``(origin, quantum)``, the
-    quantum ``max(hi - lo, 2^-14 |box|) / (QMAX - 1)`` and the origin half a quantum below lo,
-    so [lo, hi] is inside codes 0..QMAX with a quarter quantum to spare each side."""
+    """The code grid of boxes [lo, hi] (``mi.Float`` per axis): ``(origin, quantum)``: codes
+    0..QMAX span [lo, hi] and a margin of ``_ROUND_MARGIN`` quanta each side, the quantum at
+    least ``2^-14 |box| / QMAX`` (so it spans many float32 steps there)."""
     mag = dr.maximum(dr.abs(lo), dr.abs(hi))
-    q = dr.maximum(hi - lo, mag * _MIN_Q_REL) * (1.0 / (QMAX - 1))
-    q = dr.maximum(q, TINY_Q)  # a box at the origin of zero extent still needs a step
-    return lo - 0.5 * q, q
+    q = dr.maximum(dr.maximum(hi - lo, mag * _MIN_Q_REL) * (1.0 / (QMAX - 2 * _ROUND_MARGIN)), TINY_Q)
+    return lo - _ROUND_MARGIN * q, q
 
 
 def _build(points: np.ndarray):

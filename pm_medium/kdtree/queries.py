@@ -19,17 +19,13 @@ import numpy as np
 from .._env import require_variant
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
-from .build_jit import build_node_records
+from .build_jit import build_tree
 from .traversal import (
-    STRIDE,
-    Tree,
     WideKeys,
-    gather_point,
     insert_keys,
     insert_sorted,
     key_distance,
     key_index,
-    node_axis,
     walk,
 )
 
@@ -57,11 +53,11 @@ class ParticleMap:
     Args:
         positions: particle positions, (N, 3) array-like (float32 after validation), in the
             particles' own coordinates.
+        layout: the tree's device layout, ``"fast"`` (40 bytes per particle) or ``"compact"``
+            (about 17.5 bytes per particle, walks about 1.17x slower): see ``traversal``.
 
     Requires a vectorised Mitsuba variant (``llvm_*`` or ``cuda_*``) to be set; the tree lives in
-    that variant's arrays. Device memory is about 16.4 bytes per particle: a 16-byte record per
-    node (position, split axis and subtree box codes) and float32 boxes for the top levels (see
-    ``traversal``).
+    that variant's arrays.
 
     Attributes:
         n: number of particles.
@@ -69,13 +65,13 @@ class ParticleMap:
         build_seconds: wall time of the tree build and upload, until the device has finished.
     """
 
-    def __init__(self, positions, source: str = "positions"):
+    def __init__(self, positions, source: str = "positions", layout: str = "fast"):
         require_variant()
         pts = validate_positions(positions, source=source)
         t0 = time.perf_counter()
-        nodes, boxes, root, perm = build_node_records(pts)
+        self._tree, root, perm = build_tree(pts, layout)
         self.n = int(pts.shape[0])
-        self._tree = Tree(nodes, boxes, self.n)
+        self.layout = layout
         self._n = self._tree.n  # opaque: a new map of another size reuses kernels
         root = np.asarray(root)  # the particles' box, read alone (6 floats)
         # Taken after that read, which waits for the device: the build's kernels run
@@ -93,12 +89,11 @@ class ParticleMap:
 
     def positions(self):
         """``mi.Point3f`` of the N particle positions in node (heap) order, on the device."""
-        return gather_point(self._tree, dr.arange(mi.UInt32, self.n), True)
+        return self._tree.record(dr.arange(mi.UInt32, self.n), True)[0]
 
     def positions_numpy(self) -> np.ndarray:
         """(N, 3) float32 particle positions in node (heap) order."""
-        words = np.asarray(self._tree.nodes).reshape(self.n, STRIDE)  # a copy on CUDA
-        return words[:, :3].view(np.float32).copy()
+        return self._tree.points_numpy()
 
     def spacing(self) -> float:
         """Mean particle spacing: the median distance from a particle to its nearest other one
@@ -113,7 +108,10 @@ class ParticleMap:
 
     def __repr__(self):
         b = self.bbox
-        return f"ParticleMap(n={self.n}, bbox=[{list(b.min)}, {list(b.max)}], memory={self.nbytes / 2**20:.1f} MiB)"
+        return (
+            f"ParticleMap(n={self.n}, bbox=[{list(b.min)}, {list(b.max)}], layout={self.layout}, "
+            f"memory={self.nbytes / 2**20:.1f} MiB)"
+        )
 
     # -- queries -----------------------------------------------------------------------------
 
@@ -143,8 +141,8 @@ class ParticleMap:
         tree, n = self._tree, dr.minimum(self._n, dr.opaque(mi.UInt32, min(int(limit), NONE)))
 
         def body(node, live):  # one tree level per step, every box at once
-            axis = node_axis(tree, node, live)
-            split = dr.reinterpret_array(mi.Float, dr.gather(mi.UInt32, tree.nodes, node * STRIDE + axis, live))
+            p, axis = tree.record(node, live)
+            split = dr.select(axis == 0, p.x, dr.select(axis == 1, p.y, p.z))
             b_lo = dr.select(axis == 0, lo.x, dr.select(axis == 1, lo.y, lo.z))
             b_hi = dr.select(axis == 0, hi.x, dr.select(axis == 1, hi.y, hi.z))
             go_l, go_r = b_hi < split, b_lo > split

@@ -11,19 +11,22 @@ subtree's bounding box. Every query (kNN, cylinder counts) is this walk with its
 cull, as in Wald's cudaKDTree, so it needs no ``dr.alloc_local`` and compiles inside a Mitsuba
 medium's methods (symbolic virtual calls) as well as at top level.
 
-Device layout (``Tree``): one 16-byte record per node, four 32-bit words: the particle's x y z
-(float32 bits) and a word packing the split axis (top 2 bits) with the node's subtree box as six
-5-bit codes (lo xyz, hi xyz) on the grid of its *anchor*: itself on the top ``levels`` levels,
-else its ancestor on the last of them. Each of those top nodes keeps its grid in float32
-(``boxes``: origin and quantum per axis, 24 bytes; see ``build_jit.anchor_grid``). Codes round
-outwards (lo down, hi up, beyond the decode's rounding), so a decoded box holds the exact one:
-culls stay conservative and queries exact. ``levels`` keeps every node within
-``ANCHOR_DEPTH`` levels of its anchor, where a subtree is still a good part of its anchor's box.
-About 16.4 bytes per particle against 40 for a float32 box per node. The walk's step reads five
-words and a (cached) anchor grid where it read ten words, and decodes: on the 100k plume a
-bounded 8-NN walk took 1.18x as long (400k queries: 0.160 against 0.135 s), a 49-NN walk 1.07x,
-the bound grid and tables 1.09x (0.47 against 0.43 s); renders without tables 1.09-1.17x, with
-them no slower.
+Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``child_box``):
+
+- ``FastTree`` ("fast", the default): one record of ten float32 per node, the particle x y z,
+  the split axis and the subtree box lo xyz, hi xyz: 40 bytes per particle.
+- ``CompactTree`` ("compact"): one 16-byte record per node, the particle x y z (float32 bits)
+  and a word packing the split axis (top 2 bits) with the node's subtree box as six 5-bit codes
+  (lo xyz, hi xyz) on the grid of its *anchor*: its parent if that is on the top ``levels``
+  levels, else its ancestor on the last of them. Each of those top nodes keeps its grid in
+  float32 (origin and quantum per axis, 24 bytes; ``build_jit.anchor_grid``); ``levels`` keeps
+  every node within ``ANCHOR_DEPTH`` levels of its anchor. Codes round outwards (lo down, hi
+  up, beyond the decode's rounding), so a decoded box holds the exact one: culls stay
+  conservative and queries exact. About 17.5 bytes per particle. Slower: on the spiral and the
+  plume, 8-NN walks (400k queries, near the particles or all over the box) took 1.16-1.18x as
+  long as with the fast layout, because quantised boxes cull less (6% more steps) and each
+  step decodes. Culling by split planes alone below the top 12 levels (16 bytes, no codes) was
+  tried: renders without tables 1.7x slower.
 """
 
 from __future__ import annotations
@@ -32,23 +35,23 @@ import math
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
-STRIDE = 4  # 32-bit words per node record: x, y, z, packed word
-WORD = 3  # offset of the packed word (axis, box codes) in a record
-CODE_BITS = 5  # bits per box coordinate code
+LAYOUTS = ("fast", "compact")  # ParticleMap(layout=...), the medium's 'tree' parameter
+CODE_BITS = 5  # bits per box coordinate code (compact)
 QMAX = (1 << CODE_BITS) - 1
-AXIS_SHIFT = 6 * CODE_BITS  # the axis fills the word's top 2 bits
-ANCHOR_DEPTH = 4  # a node is at most this many levels below its anchor (3-5: within 3% of each other)
-# An anchor's grid: its quantum is 1/(QMAX - 1) of its box's extent, but never below 2^-14 of
-# the box's magnitude (so a quantum spans at least 8 float32 ulps there and the decode's one
-# rounding stays below a quarter quantum); it starts half a quantum below the box.
-_MIN_Q_REL = 2.0**-14
-_ROUND_MARGIN = 0.25  # codes round outwards by this many quanta beyond the exact ones
+AXIS_SHIFT = 6 * CODE_BITS  # the axis fills a compact word's top 2 bits
+ANCHOR_DEPTH = 4  # a compact node is at most this many levels below its anchor (3-5: within 3%)
+# An anchor's grid: codes 0..QMAX span its box and _ROUND_MARGIN quanta each side; a quantum is
+# never below 2^-13 / QMAX of the box's magnitude, so it spans many float32 steps there and the
+# rounding of the build's and the decode's arithmetic stays well below the margin.
+_MIN_Q_REL = 2.0**-13
+_ROUND_MARGIN = 0.125  # codes round outwards by this many quanta beyond the exact ones
 
 
 def box_levels(n: int) -> int:
-    """Tree levels (from the root) whose nodes keep float32 boxes, for ``n`` nodes: at least 1,
-    and enough that the last level is at most ``ANCHOR_DEPTH`` below the last boxed one."""
+    """Tree levels (from the root) whose nodes are compact anchors, for ``n`` nodes: at least 1,
+    and enough that the last level is at most ``ANCHOR_DEPTH`` below the last of them."""
     return max(1, n.bit_length() - ANCHOR_DEPTH)
 
 
@@ -57,20 +60,71 @@ def parent(i):
     return ((i + 1) >> 1) - 1
 
 
-class Tree:
-    """A kd-tree's device arrays, as the walk reads them (see the module docstring).
+class FastTree:
+    """The fast layout's device array (see the module docstring).
+
+    Attributes:
+        nodes: ``mi.Float`` of ``n * STRIDE`` values, the node records in heap order.
+        n: node count, ``mi.UInt32`` (opaque: maps of other sizes reuse the kernels).
+        count: node count, int.
+    """
+
+    layout = "fast"
+    STRIDE = 10  # float32 values per node record
+    POINT, AXIS, LO, HI = 0, 3, 4, 7  # offsets in a node record
+
+    def __init__(self, nodes, n: int):
+        self.nodes = nodes
+        self.count = int(n)
+        self.n = dr.opaque(mi.UInt32, self.count)
+
+    @property
+    def nbytes(self) -> int:
+        """Device bytes of the records."""
+        return self.count * self.STRIDE * 4
+
+    def _point(self, idx, offset, active):
+        base = idx * self.STRIDE + offset
+        return mi.Point3f(*(dr.gather(mi.Float, self.nodes, base + a, active) for a in range(3)))
+
+    def record(self, idx, active):
+        """``(p, axis)``: the particle (``mi.Point3f``) and split axis (``mi.UInt32``) of
+        nodes ``idx``."""
+        axis = mi.UInt32(dr.gather(mi.Float, self.nodes, idx * self.STRIDE + self.AXIS, active))
+        return self._point(idx, self.POINT, active), axis
+
+    def child_box(self, child, parent_idx, active):
+        """``(lo, hi)``, two ``mi.Point3f``: the subtree boxes of nodes ``child`` (children of
+        ``parent_idx``, which this layout does not need)."""
+        return self._point(child, self.LO, active), self._point(child, self.HI, active)
+
+    def node_box(self, idx, active=True):
+        """The subtree boxes of nodes ``idx`` (any nodes)."""
+        return self.child_box(idx, None, active)
+
+    def points_numpy(self):
+        """(N, 3) float32 particles in heap order (a copy)."""
+        return np.asarray(self.nodes).reshape(self.count, self.STRIDE)[:, :3].copy()
+
+
+class CompactTree:
+    """The compact layout's device arrays (see the module docstring).
 
     Attributes:
         nodes: ``mi.UInt32`` of ``n * STRIDE`` words, the node records in heap order.
-        boxes: ``mi.Float`` of ``nb * 6`` values, the code grids of the first ``nb`` nodes
-            (origin xyz, quantum xyz: see ``build_jit.anchor_grid``).
-        n: node count, ``mi.UInt32`` (opaque: maps of other sizes reuse the kernels).
+        grids: ``mi.Float`` of ``nb * 6`` values, the code grids of the first ``nb`` nodes
+            (origin xyz, quantum xyz).
+        n, count: as ``FastTree``.
         levels: tree levels whose nodes are anchors (``box_levels``).
         last_level: ``levels - 1``, the anchors' last level, ``mi.Int32`` (opaque).
     """
 
-    def __init__(self, nodes, boxes, n: int):
-        self.nodes, self.boxes = nodes, boxes
+    layout = "compact"
+    STRIDE = 4  # 32-bit words per node record: x, y, z, packed word
+    WORD = 3
+
+    def __init__(self, nodes, grids, n: int):
+        self.nodes, self.grids = nodes, grids
         self.count = int(n)
         self.n = dr.opaque(mi.UInt32, self.count)
         self.levels = box_levels(self.count)
@@ -78,53 +132,55 @@ class Tree:
         self.last_level = dr.opaque(mi.Int32, self.levels - 1)
 
     @property
-    def boxed(self) -> int:
-        """Number of nodes with a float32 box (the top ``levels`` levels, at most n)."""
+    def anchors(self) -> int:
+        """Number of nodes with a grid (the top ``levels`` levels, at most n)."""
         return min(self.count, (1 << self.levels) - 1)
 
     @property
     def nbytes(self) -> int:
-        """Device bytes of the records and the boxes."""
-        return self.count * STRIDE * 4 + self.boxed * 6 * 4
+        """Device bytes of the records and the grids."""
+        return self.count * self.STRIDE * 4 + self.anchors * 6 * 4
 
+    def record(self, idx, active):
+        """As ``FastTree.record`` (four gathers: packet gathers measured no faster on LLVM)."""
+        rec = [dr.gather(mi.UInt32, self.nodes, idx * self.STRIDE + j, active) for j in range(self.STRIDE)]
+        p = mi.Point3f(*(dr.reinterpret_array(mi.Float, rec[a]) for a in range(3)))
+        return p, rec[self.WORD] >> AXIS_SHIFT
 
-def gather_record(tree, idx, active):
-    """``(p, axis)``: the particle (``mi.Point3f``) and split axis (``mi.UInt32``) of nodes
-    ``idx`` (four gathers: packet gathers of the records measured no faster on LLVM, and
-    of the anchor boxes 8% slower)."""
-    rec = [dr.gather(mi.UInt32, tree.nodes, idx * STRIDE + j, active) for j in range(STRIDE)]
-    p = mi.Point3f(*(dr.reinterpret_array(mi.Float, rec[a]) for a in range(3)))
-    return p, rec[3] >> AXIS_SHIFT
+    def anchor(self, idx):
+        """The node on whose grid the children of nodes ``idx`` are coded: ``idx`` itself on
+        the top ``levels`` levels, else its ancestor on the last of them."""
+        depth = mi.Int32(31 - dr.lzcnt(idx + 1))
+        shift = mi.UInt32(dr.maximum(depth - self.last_level, 0))
+        return ((idx + 1) >> shift) - 1
 
+    def code_anchor(self, idx):
+        """The node on whose grid nodes ``idx`` are coded: their parent's ``anchor`` (the
+        root's is itself)."""
+        return self.anchor(dr.select(idx == 0, 0, parent(idx)))
 
-def gather_point(tree, idx, active):
-    """``mi.Point3f``: the particles of nodes ``idx``."""
-    return gather_record(tree, idx, active)[0]
+    def child_box(self, child, parent_idx, active):
+        """As ``FastTree.child_box``, decoded on the grid of ``anchor(parent_idx)``, which the
+        walk knows before it knows which child."""
+        return self._decode(child, self.anchor(parent_idx), active)
 
+    def node_box(self, idx, active=True):
+        """The subtree boxes of nodes ``idx`` (any nodes)."""
+        return self._decode(idx, self.code_anchor(idx), active)
 
-def node_axis(tree, idx, active):
-    """``mi.UInt32`` split axis (0, 1, 2) of nodes ``idx``."""
-    return dr.gather(mi.UInt32, tree.nodes, idx * STRIDE + WORD, active) >> AXIS_SHIFT
+    def _decode(self, idx, grid, active):
+        base = grid * 6
+        org = [dr.gather(mi.Float, self.grids, base + j, active) for j in range(3)]
+        q = [dr.gather(mi.Float, self.grids, base + 3 + j, active) for j in range(3)]
+        word = dr.gather(mi.UInt32, self.nodes, idx * self.STRIDE + self.WORD, active)
+        lo = [dr.fma(mi.Float((word >> (CODE_BITS * j)) & QMAX), q[j], org[j]) for j in range(3)]
+        hi = [dr.fma(mi.Float((word >> (CODE_BITS * (3 + j))) & QMAX), q[j], org[j]) for j in range(3)]
+        return mi.Point3f(*lo), mi.Point3f(*hi)
 
-
-def anchor(tree, idx):
-    """The node whose float32 box bounds node ``idx``'s codes: itself on the boxed levels,
-    else its ancestor on the last boxed level."""
-    depth = mi.Int32(31 - dr.lzcnt(idx + 1))
-    shift = mi.UInt32(dr.maximum(depth - tree.last_level, 0))
-    return ((idx + 1) >> shift) - 1
-
-
-def node_box(tree, idx, active):
-    """``(lo, hi)``, two ``mi.Point3f``: boxes holding the subtrees of nodes ``idx``, decoded
-    from their codes on their anchor's grid (see ``anchor_grid``)."""
-    base = anchor(tree, idx) * 6
-    org = [dr.gather(mi.Float, tree.boxes, base + j, active) for j in range(3)]
-    q = [dr.gather(mi.Float, tree.boxes, base + 3 + j, active) for j in range(3)]
-    word = dr.gather(mi.UInt32, tree.nodes, idx * STRIDE + WORD, active)
-    lo = [dr.fma(mi.Float((word >> (CODE_BITS * j)) & QMAX), q[j], org[j]) for j in range(3)]
-    hi = [dr.fma(mi.Float((word >> (CODE_BITS * (3 + j))) & QMAX), q[j], org[j]) for j in range(3)]
-    return mi.Point3f(*lo), mi.Point3f(*hi)
+    def points_numpy(self):
+        """(N, 3) float32 particles in heap order (a copy)."""
+        words = np.asarray(self.nodes).reshape(self.count, self.STRIDE)
+        return words[:, :3].view(np.float32).copy()
 
 
 def insert_sorted(best, d2, mask):
@@ -239,10 +295,10 @@ def walk(
     labels=(),
     label="pm_medium.kdtree.walk",
 ):
-    """Walk ``tree`` (a ``Tree``, see the module docstring) for every lane.
+    """Walk ``tree`` (a ``FastTree`` or ``CompactTree``) for every lane.
 
     Args:
-        tree: the ``Tree``.
+        tree: the tree's device arrays.
         state: tuple of per-lane Dr.Jit arrays, the query's own loop state; its width sets the
             walk's width (all of it must be full width: see NOTES on width-1 loop state).
         visit: ``visit(curr, p, mask, *state) -> state``, called every step; ``mask`` is set on
@@ -270,7 +326,7 @@ def walk(
 
     def body(curr, prev, *st):
         valid = curr < n
-        p, axis = gather_record(tree, curr, valid)
+        p, axis = tree.record(curr, valid)
         par = parent(curr)
         from_parent = prev == par
         st = tuple(visit(curr, p, from_parent, *st))
@@ -284,7 +340,7 @@ def walk(
         from_close = prev == close
         target = dr.select(from_parent, close, far)
         want = (from_parent | from_close) & (target < n)
-        lo, hi = node_box(tree, target, want)
+        lo, hi = tree.child_box(target, curr, want)
         down = want & cull(lo, hi, *st)
         # Close child culled on the way down: pretend we came back from it, try the far one
         # (a leaf has neither, so it goes straight up: half the nodes visited are leaves).

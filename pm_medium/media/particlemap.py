@@ -20,7 +20,7 @@ from ..density import (
 )
 from ..equations import negligible_radius
 from ..geometry import opaque3, ray_box
-from ..kdtree import MAX_K, ParticleMap
+from ..kdtree import LAYOUTS, MAX_K, ParticleMap
 from ..particles import _sum_is_finite, column_bounds, load_particles, validate_positions
 
 _DOC = r"""
@@ -86,10 +86,18 @@ Particle map medium (:monosp:`particlemap`)
      memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
      (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
      would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
-     For the least memory, 0 with ``majorant_resolution`` 64: 0.25-1.24x the memory of a
-     128^3 grid of the same gas on the benchmarks' scenes (the tree and the traversed
-     positions, 52 bytes per particle, are most of it), at 2.3-3.8x the default's render
-     time (``scripts/bench_memory.py``).
+     For less memory than a 128^3 grid of the same gas, 0 with ``majorant_resolution`` 80:
+     0.32-0.89x its memory on the benchmarks' scenes (the tree and the traversed positions,
+     28 bytes per particle, are about half of it), at 2.4-3.3x the default's render time
+     (``scripts/bench_memory.py``).
+
+ * - tree
+   - |string|
+   - Device layout of the kd-tree: ``fast`` (40 bytes per particle) or ``compact`` (about 17.5
+     bytes per particle: subtree boxes as 5-bit codes). Answers are identical; the compact
+     tree's walks take about 1.17x as long, so renders without tables are slower and with
+     them about as fast, and loads about 1.1x (``scripts/bench_memory.py``) (Default:
+     ``fast``).
 
  * - lookup
    - |string|
@@ -233,6 +241,7 @@ def read_parameters(props) -> dict:
         if not (np.isfinite(m).all() and np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0])):
             prm.fail("to_world", m.round(6).tolist(), "must be a finite affine transform (last row 0, 0, 0, 1)")
         out["to_world"] = m
+    out["tree"] = prm.choice("tree", "fast", LAYOUTS)
     out["lookup"] = prm.choice("lookup", "thinned", LOOKUP_MODES)
     out["where"] = prm.where
     return out
@@ -326,7 +335,7 @@ def medium_class():
             self.source = p["source"]
             self.lookup = p["lookup"]
             self._where = f"{p['where']} ({p['source']})"
-            self._settings = {k: p[k] for k in ("neighbors", "k2", "w1", "resolution", "candidates")}
+            self._settings = {k: p[k] for k in ("neighbors", "k2", "w1", "resolution", "candidates", "tree")}
             self._to_world = p["to_world"]
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
@@ -348,7 +357,7 @@ def medium_class():
                     f"{self._where}: parameter 'positions' holds {n} particles, fewer than "
                     f"'neighbors' = {st['neighbors']}"
                 )
-            pmap = ParticleMap(world, source=source)
+            pmap = ParticleMap(world, source=source, layout=st["tree"])
             density = ParticleDensity(
                 pmap,
                 neighbors=st["neighbors"],
@@ -498,7 +507,7 @@ def medium_class():
                 f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.particle_map.n},\n"
                 f"  neighbors = {d.neighbors}, k2 = {d.k2}, w1 = {d.w1},\n"
                 f"  scale = {self.scale[0]}, majorant = {self._majorant[0]},\n"
-                f"  lookup = {self.lookup}, bbox = {self.bbox},\n"
+                f"  lookup = {self.lookup}, tree = {self.particle_map.layout}, bbox = {self.bbox},\n"
                 f"  grid = {tuple(int(v) for v in d.res)}\n]"
             )
 
