@@ -14,6 +14,10 @@ reports speed-ups ``t_competitor / t_ours``. Cases:
    (``cKDTree.query_ball_point`` at samples every radius/2 along each ray, union, exact filter)
    timed on a 2k-ray subset and scaled per ray; counts checked against brute force on 200 rays.
 
+Every case also times ours on the compact tree layout (``ParticleMap(layout="compact")``, the
+medium's ``tree``) beside the rest, and checks its answers are the fast layout's bit for bit;
+its time over the fast layout's is the table's "compact x" (the targets are the default's).
+
 Writes ``docs/bench_particlemap.json`` and ``docs/bench_particlemap.png`` and prints a summary
 table and the targets. ``--quick`` shrinks every size 10x for a smoke run.
 
@@ -43,6 +47,16 @@ CYL_EPS = 1e-3  # relative radius tolerance for float32 surface flips in the cou
 RTOL = 1e-4
 
 OURS, CK, PK = "ours", "cKDTree", "pykdtree"
+COMPACT = "ours compact"  # the same queries on the compact tree layout (timed beside ours)
+
+
+def compact_entry(secs, res, same) -> dict:
+    """Pop the compact layout's time and result from ``secs``/``res`` (so the speed-ups stay
+    ours against the references) and describe it: seconds, time over ours' and whether its
+    answers are ours bit for bit (``same(result)``)."""
+    t = secs.pop(COMPACT)
+    out = res.pop(COMPACT)
+    return {"seconds": t, "time_vs_fast": t / secs[OURS], "identical": bool(same(out))}
 
 
 def speedups(seconds: dict) -> dict:
@@ -99,14 +113,25 @@ def case_build(n, rng, repeats):
     p64 = p.astype(np.float64)  # cKDTree works in float64; convert outside its timing
     internal = []
 
-    def ours():
-        pm = ParticleMap(p)
+    def ours(layout="fast"):
+        pm = ParticleMap(p, layout=layout)
         dr.sync_thread()
-        internal.append(pm.build_seconds)
+        if layout == "fast":
+            internal.append(pm.build_seconds)
         return pm
 
-    secs, res = best_of({OURS: ours, CK: lambda: cKDTree(p64), PK: lambda: KDTree(p, leafsize=16)}, repeats)
+    secs, res = best_of(
+        {
+            OURS: ours,
+            COMPACT: lambda: ours("compact"),
+            CK: lambda: cKDTree(p64),
+            PK: lambda: KDTree(p, leafsize=16),
+        },
+        repeats,
+    )
     pm = res[OURS]
+    compact = compact_entry(secs, res, lambda c: np.array_equal(c.positions_numpy(), pm.positions_numpy()))
+    compact["bytes_per_particle"] = ParticleMap(p, layout="compact").nbytes / n
     return {
         "case": f"build N={n:,}",
         "kind": "build",
@@ -117,6 +142,7 @@ def case_build(n, rng, repeats):
         "speedup": speedups(secs),
         "ours_build_seconds_internal_min": min(internal),
         "ours_bytes_per_particle": pm.nbytes / n,
+        "compact": compact,
         "agree": True,
     }
 
@@ -136,6 +162,7 @@ def case_knn(name, points, queries, k, bound, repeats):
     from pm_medium.kdtree import ParticleMap
 
     pm = ParticleMap(points)
+    pm_c = ParticleMap(points, layout="compact")
     ck = cKDTree(points.astype(np.float64))
     pk = KDTree(points, leafsize=16)  # float32 data and queries: pykdtree's fast path
     q32 = np.ascontiguousarray(queries, np.float32)
@@ -143,8 +170,8 @@ def case_knn(name, points, queries, k, bound, repeats):
     qp = to_point3f(q32)
     ub = np.inf if math.isinf(bound) else bound
 
-    def ours():
-        dn, dk = pm.knn(qp, k, max_radius=bound)
+    def ours(tree=pm):
+        dn, dk = tree.knn(qp, k, max_radius=bound)
         dr.eval(dn, dk)
         dr.sync_thread()
         return dn, dk
@@ -152,6 +179,7 @@ def case_knn(name, points, queries, k, bound, repeats):
     secs, res = best_of(
         {
             OURS: ours,
+            COMPACT: lambda: ours(pm_c),
             CK: lambda: ck.query(q64, k, workers=-1, distance_upper_bound=ub)[0],
             # squared distances skip pykdtree's sqrt pass (its fastest setting); rooted below, untimed
             PK: lambda: pk.query(q32, k, distance_upper_bound=None if math.isinf(bound) else bound, sqr_dists=True)[0],
@@ -159,6 +187,11 @@ def case_knn(name, points, queries, k, bound, repeats):
         repeats,
     )
     dn, dk = res[OURS]
+    compact = compact_entry(
+        secs,
+        res,
+        lambda c: np.array_equal(np.asarray(c[0]), np.asarray(dn)) and np.array_equal(np.asarray(c[1]), np.asarray(dk)),
+    )
     ref = res[CK]
     ok, nbad = agree_kth(np.asarray(dk), ref[:, -1])
     ok_near, _ = agree_kth(np.asarray(dn), ref[:, 0])
@@ -183,6 +216,7 @@ def case_knn(name, points, queries, k, bound, repeats):
         "agree_nearest": ok_near,
         "agree_pykdtree_vs_cKDTree": ok_pk,
         "frac_kth_inf": float(np.mean(np.isinf(ref[:, -1]))),
+        "compact": compact,
     }
 
 
@@ -252,20 +286,29 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
     from pm_medium.kdtree import ParticleMap
 
     pm = ParticleMap(points)
+    pm_c = ParticleMap(points, layout="compact")
     p64 = points.astype(np.float64)
     ck = cKDTree(p64)
     o, d, t_max = make_rays(points, m, rng)
     op, dp = to_point3f(o), mi.Vector3f(to_point3f(d))
     ob, db = o[:m_base], d[:m_base]
 
-    def ours():
-        c = pm.count_in_cylinder(op, dp, 0.0, t_max, CYL_RADIUS)
+    def ours(tree=pm):
+        c = tree.count_in_cylinder(op, dp, 0.0, t_max, CYL_RADIUS)
         dr.eval(c)
         dr.sync_thread()
         return c
 
-    secs, res = best_of({OURS: ours, CK: lambda: scipy_cylinder_counts(ck, p64, ob, db, t_max, CYL_RADIUS)}, repeats)
+    secs, res = best_of(
+        {
+            OURS: ours,
+            COMPACT: lambda: ours(pm_c),
+            CK: lambda: scipy_cylinder_counts(ck, p64, ob, db, t_max, CYL_RADIUS),
+        },
+        repeats,
+    )
     counts = np.asarray(res[OURS]).astype(np.int64)
+    compact = compact_entry(secs, res, lambda c: np.array_equal(np.asarray(c).astype(np.int64), counts))
     # Ours works in float32, the references in float64: a particle within float32 rounding of
     # the cylinder's surface may flip. So ours must lie between the exact counts for radii
     # r(1 -/+ CYL_EPS), and the baseline must equal the brute force exactly.
@@ -302,6 +345,7 @@ def case_cylinder(name, points, m, m_base, m_brute, rng, repeats):
         "rays_not_exactly_equal_brute": int(np.count_nonzero(cb != brute[1])),
         "rays_not_exactly_equal_baseline": int(np.count_nonzero(cs != base3[1])),
         "mean_count": float(counts.mean()),
+        "compact": compact,
     }
 
 
@@ -326,6 +370,7 @@ def summary_table(cases):
         ("pykdtree s", 10),
         ("vs cKDTree", 11),
         ("vs pykdtree", 12),
+        ("compact x", 10),
         (" agree", 0),
     ]
     return harness.table(
@@ -338,7 +383,8 @@ def summary_table(cases):
                 fmt_s(c["seconds"].get(PK)),
                 fmt_x(c["speedup"].get("vs_cKDTree")),
                 fmt_x(c["speedup"].get("vs_pykdtree")),
-                " yes" if c["agree"] else " NO",
+                fmt_x(c["compact"]["time_vs_fast"]),
+                " yes" if c["agree"] and c["compact"]["identical"] else " NO",
             ]
             for c in cases
         ],
@@ -543,7 +589,10 @@ def main(argv=None):
     print(summary_table(cases))
     for c in cases:
         if c["kind"] == "build":
-            print(f"  ours {c['case']}: {c['ours_bytes_per_particle']:.0f} bytes/particle")
+            print(
+                f"  ours {c['case']}: {c['ours_bytes_per_particle']:.0f} bytes/particle "
+                f"(compact: {c['compact']['bytes_per_particle']:.1f})"
+            )
     print()
     harness.print_targets(tg)
     bad = [c["case"] for c in cases if not c["agree"]]
