@@ -22,11 +22,11 @@ Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``
   float32 (origin and quantum per axis, 24 bytes; ``build_jit.anchor_grid``); ``levels`` keeps
   every node within ``ANCHOR_DEPTH`` levels of its anchor. Codes round outwards (lo down, hi
   up, beyond the decode's rounding), so a decoded box holds the exact one: culls stay
-  conservative and queries exact. About 17.5 bytes per particle. Slower: on the spiral and the
-  plume, 8-NN walks (400k queries, near the particles or all over the box) took 1.16-1.18x as
-  long as with the fast layout, because quantised boxes cull less (6% more steps) and each
-  step decodes. Culling by split planes alone below the top 12 levels (16 bytes, no codes) was
-  tried: renders without tables 1.7x slower.
+  conservative and queries exact. About 17.5 bytes per particle. Slower, because quantised
+  boxes cull less (6% more steps for an 8-NN over the spiral's box) and each step decodes:
+  ``bench_particlemap`` times kNN at 1.00-1.13x the fast layout's, cylinder counts 1.12-1.18x.
+  Culling by split planes alone below the top 12 levels (16 bytes, no codes) was tried:
+  renders without tables 1.7x slower.
 """
 
 from __future__ import annotations
