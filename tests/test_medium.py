@@ -426,7 +426,25 @@ def test_bad_positions_update_keeps_the_map(gas):
     np.testing.assert_array_equal(render_checked(scene, seed=4), before)
 
 
-@pytest.mark.parametrize("extra", [{}, {"candidates": 0, "majorant_resolution": 48}])
+@pytest.mark.parametrize("integrator", ["volpath", "pmvolpath", "lowalbedo"])
+def test_compact_tree_renders_the_same_image(gas, integrator):
+    """The compact kd-tree answers every query as the fast one, so a scene renders the same
+    image bit for bit at the same seed: under Mitsuba's volpath (its own tracking, our lookups),
+    pmvolpath (tables and the walks they fall back to) and lowalbedo (cylinder counts)."""
+    integ = mi.load_dict({"type": integrator} if integrator == "lowalbedo" else {"type": integrator, "max_depth": 16})
+    images = []
+    for tree in ("fast", "compact"):
+        sc = plain_scene(gas, spp=4)
+        sc["gas"]["tree"] = tree
+        scene = pm_medium.load_dict(sc)
+        assert scene.shapes()[0].interior_medium().particle_map.layout == tree
+        images.append(render_checked(scene, integrator=integ, seed=5))
+    np.testing.assert_array_equal(images[1], images[0])
+
+
+@pytest.mark.parametrize(
+    "extra", [{}, {"candidates": 0, "majorant_resolution": 48}, {"tree": "compact", "majorant_resolution": 48}]
+)
 def test_nbytes_is_what_the_device_holds(extra):
     """``nbytes`` (the memory benchmark's figure) is all a medium keeps alive on the device,
     measured by Dr.Jit's own accounting of live variables: on load, after an in-place update
