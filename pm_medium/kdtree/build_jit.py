@@ -198,7 +198,10 @@ def build_tree(points: np.ndarray, layout: str = "fast"):
     root = dr.empty(mi.Float, 6)  # the root's exact box: every particle's
     for j, v in enumerate(lo + hi):
         dr.scatter(root, dr.gather(mi.Float, v, mi.UInt32(0)), mi.UInt32(j))
-    dr.eval(root, perm)
+    # One evaluation: the points' gathers through the build's last labels fuse into the
+    # records' scatter (the input-order columns need not outlive it: 12 bytes per particle less
+    # at the peak than evaluating the points first; as fast, measured).
+    dr.eval(tree.arrays(), root, perm)
     return tree, root, perm
 
 
@@ -212,7 +215,6 @@ def _pack_fast(xyz, dim, lo, hi, n):
     offsets += [FastTree.LO + a for a in range(3)] + [FastTree.HI + a for a in range(3)]
     for off, v in zip(offsets, fields):
         dr.scatter(nodes, v, at + off)
-    dr.eval(nodes)
     return FastTree(nodes, n)
 
 
@@ -245,14 +247,13 @@ def _pack_compact(xyz, dim, lo, hi, n):
     first = dr.arange(UInt, nb)
     for j, v in enumerate(org + quantum):
         dr.scatter(grids, dr.gather(mi.Float, v, first), at_b + j)
-    dr.eval(nodes, grids)
     return CompactTree(nodes, grids, n)
 
 
 def anchor_grid(lo, hi):
     """The code grid of boxes [lo, hi] (``mi.Float`` per axis): ``(origin, quantum)``: codes
     0..QMAX span [lo, hi] and a margin of ``_ROUND_MARGIN`` quanta each side, the quantum at
-    least ``2^-14 |box| / QMAX`` (so it spans many float32 steps there)."""
+    least ``_MIN_Q_REL |box| / QMAX`` (so it spans many float32 steps there)."""
     mag = dr.maximum(dr.abs(lo), dr.abs(hi))
     q = dr.maximum(dr.maximum(hi - lo, mag * _MIN_Q_REL) * (1.0 / (QMAX - 2 * _ROUND_MARGIN)), TINY_Q)
     return lo - _ROUND_MARGIN * q, q
@@ -261,7 +262,8 @@ def anchor_grid(lo, hi):
 def _build(points: np.ndarray):
     """The build proper: ``(xyz, dim, lo, hi, perm)`` on the device, per node in heap order:
     the particle's coordinates (3 ``mi.Float``), split axis (``mi.UInt32``), subtree box
-    (3 + 3 ``mi.Float``) and input index (``mi.UInt32``)."""
+    (3 + 3 ``mi.Float``) and input index (``mi.UInt32``); the points and indices not yet
+    evaluated (``build_tree`` fuses them into the records' kernel)."""
     pts = np.ascontiguousarray(points, dtype=np.float32)
     n = int(pts.shape[0])
     UInt = mi.UInt32
@@ -401,8 +403,5 @@ def _build(points: np.ndarray):
         base = 2 * base + 1
 
     perm = dr.gather(UInt, ids, node_label)
-    # Points through the current labels: the input-order columns need not outlive the first
-    # relabelling (12 bytes per particle less at the peak; as fast, measured).
-    xyz = [dr.gather(mi.Float, c, node_label) for c in cols]
-    dr.eval(xyz, perm)
+    xyz = [dr.gather(mi.Float, c, node_label) for c in cols]  # through the current labels
     return xyz, dim, lo, hi, perm

@@ -83,6 +83,10 @@ class FastTree:
         """Device bytes of the records."""
         return self.count * self.STRIDE * 4
 
+    def arrays(self) -> tuple:
+        """The device arrays (for ``dr.eval``)."""
+        return (self.nodes,)
+
     def _point(self, idx, offset, active):
         base = idx * self.STRIDE + offset
         return mi.Point3f(*(dr.gather(mi.Float, self.nodes, base + a, active) for a in range(3)))
@@ -140,6 +144,10 @@ class CompactTree:
     def nbytes(self) -> int:
         """Device bytes of the records and the grids."""
         return self.count * self.STRIDE * 4 + self.anchors * 6 * 4
+
+    def arrays(self) -> tuple:
+        """The device arrays (for ``dr.eval``)."""
+        return (self.nodes, self.grids)
 
     def record(self, idx, active):
         """As ``FastTree.record`` (four gathers: packet gathers measured no faster on LLVM)."""
