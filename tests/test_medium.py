@@ -260,17 +260,20 @@ def test_xml_two_media(tmp_path):
 
 
 def test_load_string(gas, tmp_path):
-    """mi.load_string, the medium nested in its shape, the particle file given by absolute path."""
+    """mi.load_string, the medium nested in its shape, the particle file given by absolute path;
+    the tree layout as an XML string."""
     np.save(tmp_path / "g.npy", gas)
     scene = mi.load_string(
         """<scene version="3.0.0">
       <shape type="cube"><bsdf type="null"/>
         <medium type="particlemap" name="interior">
           <string name="filename" value="%s"/><float name="scale" value="5"/>
+          <string name="tree" value="compact"/>
         </medium></shape></scene>"""
         % (tmp_path / "g.npy")
     )
-    assert scene.shapes()[0].interior_medium().particle_map.n == len(gas)
+    pmap = scene.shapes()[0].interior_medium().particle_map
+    assert pmap.n == len(gas) and pmap.layout == "compact"
 
 
 # -- 3. bad parameters ---------------------------------------------------------------------------
