@@ -224,29 +224,28 @@ def _pack_compact(xyz, dim, lo, hi, n):
     idx = dr.arange(UInt, n)
     shape = CompactTree(None, None, n)  # what ``code_anchor`` reads
     a = shape.code_anchor(idx)
+    # The grids of the anchors alone (the top levels: n/16 to n/8 nodes), then each node's codes
+    # on its anchor's.
+    first = dr.arange(UInt, shape.anchors)
+    grid = [anchor_grid(dr.gather(mi.Float, lo[j], first), dr.gather(mi.Float, hi[j], first)) for j in range(3)]
+    org, quantum = [g[0] for g in grid], [g[1] for g in grid]
+    dr.eval(org, quantum)
     word = dim << AXIS_SHIFT
-    org, quantum = [], []
     for j in range(3):
-        org_j, q_j = anchor_grid(lo[j], hi[j])  # per node: the grid its descendants' codes use
-        o, q = dr.gather(mi.Float, org_j, a), dr.gather(mi.Float, q_j, a)
+        o, q = dr.gather(mi.Float, org[j], a), dr.gather(mi.Float, quantum[j], a)
         # Outwards by the margin: the build's and the decode's rounding are well below it.
         c_lo = dr.clip(dr.floor((lo[j] - o) / q - _ROUND_MARGIN), 0.0, QMAX)
         c_hi = dr.clip(dr.ceil((hi[j] - o) / q + _ROUND_MARGIN), 0.0, QMAX)
         word |= (UInt(c_lo) << (CODE_BITS * j)) | (UInt(c_hi) << (CODE_BITS * (3 + j)))
-        org.append(org_j)
-        quantum.append(q_j)
     S = CompactTree.STRIDE
     nodes = dr.empty(UInt, n * S)
     at = idx * S
     for off, v in enumerate([dr.reinterpret_array(UInt, c) for c in xyz]):
         dr.scatter(nodes, v, at + off)
     dr.scatter(nodes, word, at + CompactTree.WORD)
-    nb = shape.anchors
-    grids = dr.empty(mi.Float, nb * 6)  # per anchor: origin xyz, quantum xyz
-    at_b = dr.arange(UInt, nb) * 6
-    first = dr.arange(UInt, nb)
+    grids = dr.empty(mi.Float, shape.anchors * 6)  # per anchor: origin xyz, quantum xyz
     for j, v in enumerate(org + quantum):
-        dr.scatter(grids, dr.gather(mi.Float, v, first), at_b + j)
+        dr.scatter(grids, v, first * 6 + j)
     return CompactTree(nodes, grids, n)
 
 

@@ -71,7 +71,6 @@ class ParticleMap:
         t0 = time.perf_counter()
         self._tree, root, perm = build_tree(pts, layout)
         self.n = int(pts.shape[0])
-        self.layout = layout
         self._n = self._tree.n  # opaque: a new map of another size reuses kernels
         root = np.asarray(root)  # the particles' box, read alone (6 floats)
         # Taken after that read, which waits for the device: the build's kernels run
@@ -81,6 +80,11 @@ class ParticleMap:
         self.bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(lo.tolist()), mi.ScalarPoint3f(hi.tolist()))
         self._spacing = None
         self.perm = np.array(perm, dtype=np.uint32)  # input index of each node's particle (host)
+
+    @property
+    def layout(self) -> str:
+        """The tree's device layout (``"fast"`` or ``"compact"``)."""
+        return self._tree.layout
 
     @property
     def nbytes(self) -> int:

@@ -88,8 +88,8 @@ Particle map medium (:monosp:`particlemap`)
      would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
      For less memory than a 128^3 grid of the same gas, 0 with ``majorant_resolution`` 80 and
      ``tree`` ``compact``: 0.32-0.89x its memory on the benchmarks' scenes (the tree and the
-     traversed positions, about 30 bytes per particle, are about half of it), at 2.2-3.5x the
-     default's render time (``scripts/bench_memory.py``).
+     traversed positions, about 30 bytes per particle, are a quarter to three quarters of it),
+     at 2.2-3.5x the default's render time (``scripts/bench_memory.py``).
 
  * - tree
    - |string|
