@@ -78,8 +78,8 @@ def settings(resolutions, trees=("fast",)):
         base[f"res {r} candidates=0"] = {"majorant_resolution": int(r), "candidates": 0}
     out = {}
     for tree in trees:
-        for lbl, prm in base.items():
-            out[lbl if tree == "fast" else f"{lbl} tree={tree}"] = prm if tree == "fast" else {**prm, "tree": tree}
+        tag, extra = ("", {}) if tree == "fast" else (f" tree={tree}", {"tree": tree})
+        out.update({lbl + tag: {**prm, **extra} for lbl, prm in base.items()})
     return out
 
 
@@ -98,8 +98,8 @@ def load_particlemap(src, label, params):
         for child in [c for c in e if c.get("name") in params]:
             e.remove(child)
         for k, v in params.items():
-            kind = "string" if isinstance(v, str) else "integer"
-            ET.SubElement(e, kind, name=k, value=v if isinstance(v, str) else str(int(v)))
+            kind, value = ("string", v) if isinstance(v, str) else ("integer", str(int(v)))
+            ET.SubElement(e, kind, name=k, value=value)
 
     name = "pm_" + "".join(ch if ch.isalnum() else "_" for ch in label)
     return mi.load_file(str(src.edited(name, edit)), **src.defines)

@@ -129,9 +129,9 @@ def case_build(n, rng, repeats):
         },
         repeats,
     )
-    pm = res[OURS]
+    pm, pm_c = res[OURS], res[COMPACT]
     compact = compact_entry(secs, res, lambda c: np.array_equal(c.positions_numpy(), pm.positions_numpy()))
-    compact["bytes_per_particle"] = ParticleMap(p, layout="compact").nbytes / n
+    compact["bytes_per_particle"] = pm_c.nbytes / n
     return {
         "case": f"build N={n:,}",
         "kind": "build",
