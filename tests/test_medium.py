@@ -459,7 +459,13 @@ def test_nbytes_is_what_the_device_holds(extra):
     held = jit_storage() - before
     # Exact but for the medium's own few parameters (scale, albedo, phase: about 100 bytes).
     assert held == pytest.approx(med.nbytes, abs=1024), (held, med.nbytes)
+    # Until traversed, the tree holds the only device copy of the points: the exposed tensor
+    # (12 bytes per particle) is made by mi.traverse, with the particles as loaded.
+    assert med.positions_nbytes == 0
     params = mi.traverse(med)
+    assert med.positions_nbytes == 12 * len(pos)
+    assert jit_storage() - before == pytest.approx(med.nbytes, abs=1024)
+    np.testing.assert_array_equal(np.asarray(params["positions"]), pos.astype(np.float32))
     params["positions"] = mi.TensorXf(pos[:6000] * np.float32(1.1))
     params.update()
     assert med.particle_map.n == 6000

@@ -42,7 +42,9 @@ Particle map medium (:monosp:`particlemap`)
    - (N, 3) particle positions from Python (``mi.TensorXf``; ``pm_medium.load_dict`` also takes
      a numpy array). Exposed also for a scene loaded from a file: set new positions through
      ``mi.traverse`` and ``params.update()`` and the tree, bound grid and tables are rebuilt (the
-     particle count may change; bad positions raise and keep the old ones).
+     particle count may change; bad positions raise and keep the old ones). The exposed
+     (N, 3) tensor is made on the device at the first ``mi.traverse`` (12 bytes per particle;
+     until then the tree's copy of the points is the only one there).
    - |exposed|
 
  * - to_world
@@ -335,6 +337,7 @@ def medium_class():
             self.lookup = p["lookup"]
             self._where = f"{p['where']} ({p['source']})"
             self._settings = {k: p[k] for k in ("neighbors", "k2", "w1", "resolution", "candidates", "tree")}
+            self._positions = None  # the traversed tensor, made when first read (``positions``)
             self._to_world = p["to_world"]
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
@@ -371,10 +374,6 @@ def medium_class():
             # A host copy, to restore after a bad update: the device holds only the traversed
             # tensor below (and, on LLVM, numpy would view a device array and keep it alive).
             self._built = np.array(positions, dtype=np.float32, order="C", copy=True)
-            if not hasattr(self, "positions"):
-                # The traversed tensor: mi.traverse's params write into this object in place,
-                # so it is created once and never replaced.
-                self.positions = mi.TensorXf(self._built)
             self.bbox = density.bbox
             self.default_radius = pmap.spacing()
             self._lo = opaque3(mi.Point3f, self.bbox.min)  # opaque: see geometry.opaque3
@@ -395,9 +394,20 @@ def medium_class():
             return self.particle_map.nbytes + self.density.nbytes + self.positions_nbytes
 
         @property
+        def positions(self):
+            """The (N, 3) ``mi.TensorXf`` that ``mi.traverse`` exposes, in the particles' own
+            coordinates. Made at the first read (``traverse`` reads it): a scene that is only
+            rendered keeps no second copy of the points on the device. mi.traverse's params
+            write into this object in place, so once made it is never replaced."""
+            if self._positions is None:
+                self._positions = mi.TensorXf(self._built)
+            return self._positions
+
+        @property
         def positions_nbytes(self) -> int:
-            """Device bytes of the ``positions`` tensor ``mi.traverse`` exposes (12 per particle)."""
-            return 4 * dr.width(self.positions.array)
+            """Device bytes of the ``positions`` tensor (12 per particle once ``mi.traverse``
+            has exposed it, else 0)."""
+            return 0 if self._positions is None else 4 * dr.width(self._positions.array)
 
         def sigma_t(self, p, active=True, thinned=False, sample=None):
             """Extinction at world points ``p`` (``mi.Float``, inverse world units).
