@@ -61,8 +61,7 @@ class Voxelization:
         particles: number of particles.
         particle_map_nbytes: device bytes of the kd-tree (the particle map itself).
         density_nbytes: device bytes of the density's acceleration (bound grid and candidate
-            tables) as built; a ``particlemap`` medium holds both, and its particles' positions:
-            ``medium_nbytes``.
+            tables) as built; a ``particlemap`` medium holds both: ``medium_nbytes``.
         neighbors, k2, w1: eq. 4's parameters used.
         build_seconds: wall time of building the particle map and its density, when
             ``voxelize`` built them (0 for a medium or density passed in).
@@ -102,8 +101,8 @@ class Voxelization:
     @property
     def medium_nbytes(self) -> int:
         """Device bytes of a ``particlemap`` medium of these particles: tree + bound grid +
-        tables + the ``positions`` tensor it exposes to ``mi.traverse`` (12 per particle)."""
-        return self.particle_map_nbytes + self.density_nbytes + 12 * self.particles
+        tables (12 per particle more once ``mi.traverse`` has exposed its ``positions``)."""
+        return self.particle_map_nbytes + self.density_nbytes
 
     def volume_grid(self):
         """The grid as an ``mi.VolumeGrid`` (one channel)."""
@@ -250,7 +249,7 @@ def voxelize(
     Returns:
         A ``Voxelization``: ``grid`` (z, y, x) float32 in [0, 1], ``bbox``, ``seconds``,
         ``nbytes`` (the grid's bytes), ``particle_map_nbytes`` (the tree's), ``density_nbytes``
-        and ``medium_nbytes`` (tree + bound grid + tables + positions), and the parameters.
+        and ``medium_nbytes`` (tree + bound grid + tables), and the parameters.
 
     The values are the density's exact lookups (``ParticleDensity.eval``): eq. 4 to within 1e-4
     of its peak (an absolute error, never an overestimate), whatever the medium's ``lookup``
