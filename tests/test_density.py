@@ -183,7 +183,7 @@ def test_compact_tree_answers_as_the_fast_one(cand):
     fast = medium(world, candidates=cand).density
     small = medium(world, candidates=cand, tree="compact").density
     assert small.pmap.layout == "compact" and small.pmap.nbytes < 0.5 * fast.pmap.nbytes
-    np.testing.assert_array_equal(np.asarray(small.grid._cells), np.asarray(fast.grid._cells))
+    np.testing.assert_array_equal(small.grid.words_np, fast.grid.words_np)
     assert small.table_bytes == fast.table_bytes and small.candidates == fast.candidates
     if cand:
         assert fast.table_cells > 0
@@ -258,13 +258,39 @@ def test_majorant_bounds_density(gas, k, k2, w1):
     assert np.all(ub >= ref * (1 - ROUND)), (pts[worst], ub[worst], ref[worst])
 
 
+def dense_words(monkeypatch):
+    """A list that receives, at every bound-grid build, its cells' words as built (flat, x
+    fastest; without tables the grid then stores them in bricks)."""
+    from pm_medium.density.bound_grid import BoundGrid
+
+    seen, finish = [], BoundGrid._finish
+
+    def spy(self, *args):
+        words, upper = finish(self, *args)
+        seen.append(np.array(words, dtype=np.uint32, copy=True))
+        return words, upper
+
+    monkeypatch.setattr(BoundGrid, "_finish", spy)
+    return seen
+
+
+def decode_words(grid, words):
+    """(dn_lo, dk_lo, searches) of words in numpy float64: the codes times the quantum."""
+    from pm_medium.density.bound_grid import CODE_BITS, NO_SEARCH, QMAX, START_SHIFT
+
+    w = np.asarray(words, np.uint64)
+    return (w & QMAX) * grid._q, ((w >> CODE_BITS) & QMAX) * grid._q, (w >> START_SHIFT) != NO_SEARCH
+
+
 @pytest.mark.parametrize("k2", [20.0, 27.0, 30.0, 41.0, 60.0, 77.0, 100.0])
-def test_cells_far_from_gas_search_nothing(k2):
+def test_cells_far_from_gas_search_nothing(monkeypatch, k2):
     """Cells with no particle within R + h of their centre (cKDTree) are skipped by lookups
-    (search radius 0) and bound eq. 4 by eps: both need the centre's "none found" distance to
-    read as the top code, which a float division can round one below for some R."""
+    (search radius 0) and bound eq. 4 by eps as built: both need the centre's "none found"
+    distance to read as the top code, which a float division can round one below for some R.
+    Stored in bricks, such a cell's bound is its brick's largest, still below 2 eps."""
     from scipy.spatial import cKDTree
 
+    seen = dense_words(monkeypatch)
     gas = blobs(7, 1500, k=3, sigma=0.04)
     grid = medium(gas, neighbors=8, k2=k2).density.grid
     centres = grid.centres(np.arange(grid.size)).astype(np.float64)
@@ -272,25 +298,62 @@ def test_cells_far_from_gas_search_nothing(k2):
     far = d > (grid.radius + grid.half_diagonal) * (1 + 1e-4) + 1e-6
     assert far.sum() > 0.2 * grid.size  # the test gas leaves a good part of its box empty
     assert np.all(grid.search_np[far] == 0.0)
-    np.testing.assert_allclose(grid.upper_np[far], EPS, rtol=2e-5)
+    dn_lo, dk_lo, _ = decode_words(grid, seen[-1])
+    np.testing.assert_allclose(dn_lo[far], grid._q * 511, rtol=1e-6)  # the top code ...
+    np.testing.assert_allclose(dk_lo[far], grid._q * 511, rtol=1e-6)  # ... for both distances
+    upper = grid.upper_np[far]
+    assert np.all(upper >= EPS * (1 - 2e-5)) and np.all(upper <= 2 * EPS * (1 + 2e-5))
+
+
+def test_bricks_hold_every_searching_cell(monkeypatch):
+    """The bricked grid answers as the dense one it was built from: the same word in every
+    cell where lookups search; elsewhere no search, and codes no larger than the cell's own
+    (a bound at least as high). It stores exactly the 4^3 bricks holding a searching cell
+    (counted here from the dense words), fewer than all on a gas with empty space. With tables
+    the grid stays dense."""
+    seen = dense_words(monkeypatch)
+    gas = blobs(7, 1500, k=3, sigma=0.04)
+    grid = medium(gas, neighbors=8, k2=30.0, majorant_resolution=45, candidates=0).density.grid
+    assert grid.bricks is not None  # no tables: in bricks
+    dense, got = seen[-1], grid.words_np
+    dn, dk, searches = decode_words(grid, dense)
+    gdn, gdk, gsearches = decode_words(grid, got)
+    np.testing.assert_array_equal(got[searches], dense[searches])
+    assert not gsearches[~searches].any()
+    assert np.all(gdn <= dn) and np.all(gdk <= dk)
+    rx, ry, rz = (int(v) for v in grid.res)
+    i = np.arange(grid.size)
+    brick = ((i // (rx * ry)) // 4 * 1000 + (i // rx) % ry // 4) * 1000 + (i % rx) // 4
+    stored = len(np.unique(brick[searches]))
+    assert 0 < stored < len(np.unique(brick))
+    assert grid.bricks == stored
+    assert grid.nbytes == 4 * (len(np.unique(brick)) + 64 * stored)
+    dense_grid = medium(gas, neighbors=8, k2=30.0, majorant_resolution=45, candidates=48).density
+    assert dense_grid.table is not None and dense_grid.grid.bricks is None
+    np.testing.assert_array_equal(dense_grid.grid.words_np, seen[-1])
+    assert dense_grid.grid.nbytes == 4 * grid.size
 
 
 @pytest.mark.parametrize("k, k2", [(8, 30.0), (3, 60.0), (20, 13.0)])
-def test_cell_codes_bracket_the_centres_distances(k, k2):
+def test_cell_codes_bracket_the_centres_distances(monkeypatch, k, k2):
     """Each cell's 9-bit codes Q (built on the device in float32) bracket the distances from its
     centre to the nearest and the k-th particle by cKDTree: Q q <= d < (Q + 1) q, as lookups
     decode them, and "none within R + h" reads as the top code. Tolerance: 2e-6 world units,
-    float32 rounding of centres and distances near 1 (a code one off errs by q, 100x more)."""
+    float32 rounding of centres and distances near 1 (a code one off errs by q, 100x more).
+    The words as built: stored in bricks, they stay so where lookups search
+    (test_bricks_hold_every_searching_cell)."""
     from scipy.spatial import cKDTree
 
     from pm_medium.density.bound_grid import QMAX
 
+    seen = dense_words(monkeypatch)
     gas = blobs(5, 1200, k=3, sigma=0.05)
     grid = medium(gas, neighbors=k, k2=k2).density.grid
     centres = grid.centres(np.arange(grid.size)).astype(np.float64)
     d, _ = cKDTree(gas.astype(np.float64)).query(centres, k=k)
     d = d.reshape(len(centres), -1)
-    dn_lo, dk_lo, dk_hi, _ = (np.asarray(v, np.float64) for v in grid._record(mi.UInt32(np.arange(grid.size)), True))
+    dn_lo, dk_lo, _ = decode_words(grid, seen[-1])
+    dk_hi = np.minimum(dk_lo / grid._q + 1.0, QMAX) * grid._q
     q, far, tol = grid._q, grid._q * QMAX, 2e-6
     assert q * k2 < 0.05  # fine codes: a one-off code would exceed tol many times over
     for lo, true in ((dn_lo, d[:, 0]), (dk_lo, d[:, -1])):

@@ -22,6 +22,16 @@ among the tree's top 14 levels, whose top value flags cells where no lookup sear
 search radius are recomputed at each lookup instead of read. (Measured against 16-bit codes and
 unrestricted start nodes, 8 bytes per cell, on the plume at 100k and 1M particles and the steam
 cup: render times within noise; 8-bit codes with 16-bit start nodes were 5-10% slower.)
+
+Without candidate tables, where the grid is most of the medium's memory, the words are stored
+in bricks of 4^3 cells behind a brick index of one word per brick, as a sparse voxel grid is
+(``store_in_bricks``): about half a padded box's cells are so far from the gas that no lookup
+searches there, and a brick of such cells is its index entry alone (a flag and, for the bound,
+the brick's smallest codes: U there is the brick's largest, a bound still, of a density lookups
+take as 0). So the grid holds 0.48-0.59 of the dense grid's bytes on the benchmarks' scenes. A
+lookup reads its brick's entry, then its word (no second read in a skipped brick): renders took
+about 2.5% longer (steam cup and plume, 16 of 16 settings slower), too much where tables (the
+default) already hold five sixths of the memory.
 """
 
 from __future__ import annotations
@@ -42,6 +52,10 @@ QMAX = (1 << CODE_BITS) - 1
 START_SHIFT = 2 * CODE_BITS  # the start node fills the word's top 32 - 18 = 14 bits
 NO_SEARCH = (1 << (32 - START_SHIFT)) - 1  # start value: the bound is negligible, no search
 START_LIMIT = NO_SEARCH  # start nodes are below it: the tree's top 14 levels (heap order)
+NO_SEARCH_WORD = NO_SEARCH << START_SHIFT  # the start bits of a word where no lookup searches
+BRICK_SHIFT = 2  # words are stored in bricks of 4^3 cells ...
+BRICK = 1 << BRICK_SHIFT
+UNIFORM = 1 << 31  # ... and a brick whose cells all skip the search is its index entry alone
 UP = 1.0 + 1e-5  # float32 slack on upper bounds (rounding must never take them below the truth)
 
 
@@ -95,6 +109,7 @@ class BoundGrid:
         self._inv_cell = opaque3(mi.Vector3f, 1.0 / self.cell)
         self._cell = opaque3(mi.Vector3f, self.cell)
         self._res = opaque3(mi.Vector3i, self.res)
+        self._bres = opaque3(mi.Vector3i, -(-self.res // BRICK))
 
         h = self.half_diagonal * RADIUS_MARGIN
         far = self.radius + h
@@ -111,6 +126,39 @@ class BoundGrid:
         # the cell words stay (U and the search radius are decoded from them where needed).
         self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
         self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
+        self._index = None  # dense until ``store_in_bricks``
+        self.bricks = None
+
+    def store_in_bricks(self):
+        """Keep the words in 4^3 bricks behind a brick index (see the module's docstring): 0.48-0.59
+        of the dense bytes on the benchmarks' scenes, for one more read per lookup (renders
+        about 2.5% slower). Worth it where the grid is most of the memory, without tables."""
+        if self._index is None:
+            self._index, self._cells = self._bricked(np.asarray(self._cells))
+            self.bricks = dr.width(self._cells) // BRICK**3
+
+    def _bricked(self, words: np.ndarray):
+        """(brick index, brick words) on the device, from the dense words (flat, x fastest).
+
+        Bricks are numbered x fastest, cells within a brick likewise. An entry is the brick's
+        slot among the stored bricks, or ``UNIFORM`` | the smallest codes of its cells where no
+        cell searches. Cells that pad the grid to whole bricks are never read (lookups clamp).
+        """
+        rx, ry, rz = (int(v) for v in self.res)
+        bx, by, bz = (int(v) for v in -(-self.res // BRICK))
+        pad = np.full((bz * BRICK, by * BRICK, bx * BRICK), 0xFFFFFFFF, np.uint32)  # no search, top codes
+        pad[:rz, :ry, :rx] = words.reshape(rz, ry, rx)
+        w = pad.reshape(bz, BRICK, by, BRICK, bx, BRICK).transpose(0, 2, 4, 1, 3, 5).reshape(-1, BRICK**3)
+        uniform = np.all((w >> START_SHIFT) == NO_SEARCH, axis=1)
+        codes = (w & QMAX).min(1) | (((w >> CODE_BITS) & QMAX).min(1) << CODE_BITS)
+        slot = np.cumsum(~uniform, dtype=np.uint32) - 1
+        index = np.where(uniform, UNIFORM | codes, slot).astype(np.uint32)
+        stored = w[~uniform]
+        if not len(stored):  # (a width-0 array would mix badly with width-1 ones in a gather)
+            stored = np.full((1, BRICK**3), 0xFFFFFFFF, np.uint32)
+        index, stored = aligned_array(mi.UInt32, index), aligned_array(mi.UInt32, stored)
+        dr.eval(index, stored)
+        return index, stored
 
     def _finish(self, pmap: ParticleMap, near, dn_near, dk_near):
         """(cell words, U) of every cell, on the device, from the kNN at the centres of cells
@@ -211,9 +259,9 @@ class BoundGrid:
 
     @property
     def nbytes(self) -> int:
-        """Device bytes: one word per cell, the centre's two distances (9 bits each) and a start
-        node (14 bits)."""
-        return 4 * self.size
+        """Device bytes: a word per cell (the centre's two distances, 9 bits each, and a start
+        node, 14 bits), of the stored bricks only once in bricks, and then the brick index."""
+        return 4 * (dr.width(self._cells) + (0 if self._index is None else dr.width(self._index)))
 
     def centres(self, cells) -> np.ndarray:
         """(M, 3) float32 world centres of cells ``cells`` (flat indices, x fastest)."""
@@ -247,9 +295,46 @@ class BoundGrid:
         idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
         return idx, inside
 
+    def _word(self, c, idx, active):
+        """The words of cells at (clamped) integer coordinates ``c`` (``mi.Vector3i``), flat
+        index ``idx``: in bricks, the brick's index entry, then (in a stored brick) the cell's."""
+        if self._index is None:
+            return dr.gather(mi.UInt32, self._cells, idx, active)
+        b = ((c.z >> BRICK_SHIFT) * self._bres.y + (c.y >> BRICK_SHIFT)) * self._bres.x + (c.x >> BRICK_SHIFT)
+        entry = dr.gather(mi.UInt32, self._index, mi.UInt32(b), active)
+        uniform = entry >= UNIFORM
+        m = BRICK - 1
+        local = mi.UInt32((((c.z & m) << BRICK_SHIFT) | (c.y & m)) << BRICK_SHIFT | (c.x & m))
+        word = dr.gather(mi.UInt32, self._cells, (entry << (3 * BRICK_SHIFT)) | local, active & ~uniform)
+        return dr.select(uniform, entry | NO_SEARCH_WORD, word)
+
+    def words(self, idx, active=True):
+        """The words of cells ``idx`` (flat indices, x fastest; ``mi.UInt32``)."""
+        rx, ry = mi.UInt32(self._res.x), mi.UInt32(self._res.y)
+        c = mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry)))
+        return self._word(c, idx, active)
+
+    @property
+    def words_np(self) -> np.ndarray:
+        """(cells,) uint32 numpy: every cell's word, as a dense grid would hold it."""
+        w = self.words(dr.arange(mi.UInt32, self.size)) if self.size else mi.UInt32()
+        return np.array(w, dtype=np.uint32, copy=True)
+
+    def locate(self, p, active=True):
+        """(flat cell index ``mi.UInt32``, the cell's word, ``mi.Bool`` inside the box) of
+        world points ``p``: the one read of the grid a lookup makes."""
+        c = self.cell_coords(p)
+        inside = dr.all((c >= 0) & (c < self._res))
+        c = dr.clip(c, 0, self._res - 1)
+        idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
+        return idx, self._word(c, idx, mi.Bool(active) & inside), inside
+
     def _record(self, idx, active):
-        """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cells ``idx``: one 4-byte gather."""
-        rec = dr.gather(mi.UInt32, self._cells, idx, active)
+        """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cells ``idx``."""
+        return self._decode(self.words(idx, active))
+
+    def _decode(self, rec):
+        """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cell words ``rec``."""
         qn, qk = mi.Float(rec & QMAX), mi.Float((rec >> CODE_BITS) & QMAX)
         return qn * self._qd, qk * self._qd, dr.minimum(qk + 1.0, QMAX) * self._qd, rec >> START_SHIFT
 
@@ -263,17 +348,30 @@ class BoundGrid:
 
     def bound(self, idx, active=True):
         """The bound U of cells ``idx`` (``mi.Float``)."""
-        dn, dk, _, _ = self._record(idx, active)
-        return self._cell_bound(dn, dk)
+        return self.bound_of(self.words(idx, active))
 
     def search_radius(self, idx, active=True):
         """The search radius of lookups in cells ``idx`` (``mi.Float``, world units; 0: none)."""
-        _, _, dk_hi, start = self._record(idx, active)
-        return self._radius(dk_hi, start)
+        return self.radius_of(self.words(idx, active))
 
     def start_node(self, idx, active=True):
         """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
-        start = self._record(idx, active)[3]
+        return self.start_of(self.words(idx, active))
+
+    def bound_of(self, rec):
+        """The bound U (``mi.Float``) of cells whose words are ``rec`` (``locate``)."""
+        dn, dk, _, _ = self._decode(rec)
+        return self._cell_bound(dn, dk)
+
+    def radius_of(self, rec):
+        """The search radius (``mi.Float``, world units; 0: none) of cells whose words are ``rec``."""
+        _, _, dk_hi, start = self._decode(rec)
+        return self._radius(dk_hi, start)
+
+    @staticmethod
+    def start_of(rec):
+        """The kd-tree node (``mi.UInt32``) where searches start in cells whose words are ``rec``."""
+        start = rec >> START_SHIFT
         return dr.select(start == NO_SEARCH, 0, start)
 
     def point_bounds(self, p, active=True):
@@ -283,9 +381,9 @@ class BoundGrid:
         than the cell's bound, which takes the worst r of the cell. The lower bound counts a term
         only where its distance stays within the search radius (lookups neglect what is beyond).
         """
-        idx, inside = self.cell_index(p)
+        _, rec, inside = self.locate(p, active)
         active = mi.Bool(active) & inside
-        dn_lo, dk_lo, dk_hi, start = self._record(idx, active)
+        dn_lo, dk_lo, dk_hi, start = self._decode(rec)
         dn_hi = dn_lo + self._qd
         c = self.cell_centre(p)
         r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
@@ -302,5 +400,5 @@ class BoundGrid:
 
     def upper_bound(self, p, active=True):
         """Upper bound of eq. 4 over the cell holding each world point ``p`` (0 outside the box)."""
-        idx, inside = self.cell_index(p)
-        return dr.select(inside, self.bound(idx, mi.Bool(active) & inside), 0.0)
+        _, rec, inside = self.locate(p, active)
+        return dr.select(inside, self.bound_of(rec), 0.0)

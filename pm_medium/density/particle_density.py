@@ -94,6 +94,8 @@ class ParticleDensity:
             if search == "grid" and candidates
             else None
         )
+        if self.table is None:  # the grid is then most of the memory: see BoundGrid.store_in_bricks
+            self.grid.store_in_bricks()
         self._inv_max = dr.opaque(mi.Float, 1.0 / self.grid.max_bound if self.grid.max_bound > 0 else 0.0)
 
     # -- what the grid and the tables say ------------------------------------------------------
@@ -131,15 +133,17 @@ class ParticleDensity:
         if self.search == "naive":
             d_near, d_far = self.pmap.knn(p, self.neighbors, active=active)
             return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
-        idx, inside = self.grid.cell_index(p)
-        return self._eval_in_cell(p, idx, active & inside)
-
-    def _eval_in_cell(self, p, idx, active):
-        """Eq. 4 at ``p`` whose grid cell ``idx`` the caller has found (bounded modes)."""
-        if self.search == "nogrid":
+        if self.search == "nogrid":  # every lookup in the box searches the ball of radius R
+            active &= self.grid.cell_index(p)[1]
             d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=self.radius, active=active)
             return dr.select(active, density(d_near, d_far, self.k2, self.w1), 0.0)
-        radius = self.grid.search_radius(idx, active)
+        idx, rec, inside = self.grid.locate(p, active)
+        return self._eval_in_cell(p, idx, rec, active & inside)
+
+    def _eval_in_cell(self, p, idx, rec, active):
+        """Eq. 4 at ``p`` whose grid cell ``idx`` and its word ``rec`` the caller has found
+        (``BoundGrid.locate``; mode ``grid``)."""
+        radius = self.grid.radius_of(rec)
         active &= radius > 0.0  # cells whose bound is below eps: nothing worth finding
         walk, walk_radius = active, radius
         # Wide direct calls walk the tree in Morton order (ParticleMap.knn), which beats the
@@ -150,7 +154,7 @@ class ParticleDensity:
             walk = active & ~ok
             # The table's k-th distance already bounds the true one: walk only that ball.
             walk_radius = dr.select(dr.isfinite(t_far), dr.minimum(radius, t_far * _WALK_SLACK), radius)
-        start = self.grid.start_node(idx, walk)
+        start = self.grid.start_of(rec)
         d_near, d_far = self.pmap.knn(p, self.neighbors, max_radius=walk_radius, active=walk, start=start)
         if use_table:
             d_near = dr.select(ok, t_near, d_near)
@@ -179,13 +183,12 @@ class ParticleDensity:
         active = mi.Bool(active)
         if self.search != "grid" or self.max_bound <= 0.0:
             return self.eval(p, active)
-        idx, inside = self.grid.cell_index(p)
+        idx, rec, inside = self.grid.locate(p, active)
         active &= inside
-        upper = self.grid.bound(idx, active)
-        q = dr.minimum(upper * self._inv_max, 1.0)
+        q = dr.minimum(self.grid.bound_of(rec) * self._inv_max, 1.0)
         u = hash01(p) if sample is None else sample
         keep = active & (u < q)
-        rho = self._eval_in_cell(p, idx, keep)
+        rho = self._eval_in_cell(p, idx, rec, keep)
         return dr.select(keep & (q > 0.0), rho / q, 0.0)
 
     def eval_numpy(self, points) -> np.ndarray:
