@@ -4,9 +4,10 @@ settings meet the memory aim of issue 10 (no more than the 128^3 grid) and at wh
 
 A benchmark, not a test. The memory of a ``particlemap`` medium is its kd-tree (40 or about 17.5
 bytes per particle), its bound grid (4 bytes per cell, ``majorant_resolution`` cells along the longest
-axis), its candidate tables (``candidates``, about 2 bytes per candidate per busy cell) and the
-``positions`` tensor it exposes to ``mi.traverse`` (12 bytes per particle), plus pmvolpath's
-majorant grid (a few KiB): ``medium.nbytes``, which equals what Dr.Jit itself counts as live
+axis; without tables only the 4^3 bricks where lookups search, about half) and its candidate
+tables (``candidates``, about 2 bytes per candidate per busy cell), plus pmvolpath's majorant
+grid (a few KiB); the ``positions`` tensor ``mi.traverse`` exposes (12 bytes per particle) is
+made only when traversed, which a render is not: ``medium.nbytes``, which equals what Dr.Jit itself counts as live
 (tests/test_medium.py), as the 128^3 grid's medium holds its voxels alone. Finer bound grids
 bound eq. 4 more tightly (fewer lookups search) and tables make the searches short, both at a
 cost in memory. So one run renders

@@ -38,7 +38,8 @@ linearly to ``--spp`` ("extrapolated"). Scene loading (kd-tree, bound grid, tabl
 is reported but is in no total.
 
 Also measured: device memory of each medium (particle map with and without candidate tables:
-``medium.nbytes``, split into tree, bound grid, tables and the traversed positions; grids: voxels x 4 bytes; pmvolpath's
+``medium.nbytes``, split into tree, bound grid, tables and the traversed positions, none until
+``mi.traverse`` exposes them; grids: voxels x 4 bytes; pmvolpath's
 majorant grids), and for each pmvolpath competitor, in one extra untimed render at
 ``--stats-spp``, the share of lanes that look the density up per step of the free-flight
 tracking loop (lookup lanes / lanes in the loop), next to what ``integrator.stats`` counts.
