@@ -607,7 +607,7 @@ SUMMARY_LEGEND = (
     "grid whose relMSE bias is below its noise, per spp; needs: that at the highest spp; z<2: the "
     "coarsest grid whose relMSE bias is not significant at the highest spp (bias / its standard "
     "error below 2); memory: "
-    "the map (tree + bound grid + tables + positions) against that grid."
+    "the map (tree + bound grid + tables) against that grid."
 )
 
 
@@ -933,7 +933,7 @@ def main(argv=None) -> int:
     print()
     print(harness.table(SUMMARY_COLUMNS, rows))
     print(SUMMARY_LEGEND)
-    print("\nMemory (particle map: tree + bound grid + tables + positions; grid: cells x 4 bytes):")
+    print("\nMemory (particle map: tree + bound grid + tables; grid: cells x 4 bytes):")
     for m in mem:
         gs = ", ".join(
             f"{g} {_size(v['bytes'])}" for g, v in sorted(m["grids"].items(), key=lambda kv: kv[1]["resolution_arg"])
