@@ -363,6 +363,24 @@ def test_render_agrees_with_volpath(cloud, name):
     assert agree(a, b), (name, statistics(a, b))
 
 
+@pytest.mark.parametrize("name", ["emitters", "inside"])
+def test_render_without_tables_agrees_with_volpath(cloud, name):
+    """Without candidate tables the bound grid is kept in bricks, a skipped brick bounding eq. 4
+    by its largest codes (local majorants and thinning decisions change there, the density
+    does not): pmvolpath's image still agrees with volpath's (with the default medium) within
+    the noise measured above; these two scenes are where that check has the most power."""
+    from pm_medium.media import particlemap_media
+
+    vp, pv = integrators()
+    lean = SCENES[name](cloud, pv)
+    lean["gas"]["candidates"] = 0
+    grid = particlemap_media(pm_medium.load_dict(lean))[0].bound_grid
+    assert grid.bricks is not None and 0 < grid.bricks * 64 < grid.size  # some bricks skipped
+    a = combine(moment_renders(SCENES[name](cloud, vp), (1, 2)))
+    b = combine(moment_renders(lean, (3, 4)))
+    assert agree(a, b), (name, statistics(a, b))
+
+
 @pytest.mark.parametrize("name", ["emitters", "nested", "inside"])
 def test_render_detects_wrong_scale(cloud, name):
     vp, pv = integrators()
