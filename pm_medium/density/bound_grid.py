@@ -287,17 +287,22 @@ class BoundGrid:
         """World centre (``mi.Point3f``) of the cell holding each world point ``p``."""
         return self._lo + (mi.Vector3f(self.cell_coords(p)) + 0.5) * self._cell
 
-    def cell_index(self, p):
-        """(``mi.UInt32`` flat cell index, ``mi.Bool`` inside the box) of world points ``p``."""
+    def _cell(self, p):
+        """(clamped integer coordinates, flat index, inside the box) of world points ``p``."""
         c = self.cell_coords(p)
         inside = dr.all((c >= 0) & (c < self._res))
         c = dr.clip(c, 0, self._res - 1)
-        idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
+        return c, mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x), inside
+
+    def cell_index(self, p):
+        """(``mi.UInt32`` flat cell index, ``mi.Bool`` inside the box) of world points ``p``."""
+        _, idx, inside = self._cell(p)
         return idx, inside
 
     def _word(self, c, idx, active):
-        """The words of cells at (clamped) integer coordinates ``c`` (``mi.Vector3i``), flat
-        index ``idx``: in bricks, the brick's index entry, then (in a stored brick) the cell's."""
+        """The words of cells at (clamped) integer coordinates ``c`` (``mi.Vector3i``; unused
+        while dense), flat index ``idx``: in bricks, the brick's index entry, then (in a stored
+        brick) the cell's."""
         if self._index is None:
             return dr.gather(mi.UInt32, self._cells, idx, active)
         b = ((c.z >> BRICK_SHIFT) * self._bres.y + (c.y >> BRICK_SHIFT)) * self._bres.x + (c.x >> BRICK_SHIFT)
@@ -310,6 +315,8 @@ class BoundGrid:
 
     def words(self, idx, active=True):
         """The words of cells ``idx`` (flat indices, x fastest; ``mi.UInt32``)."""
+        if self._index is None:
+            return self._word(None, idx, active)
         rx, ry = mi.UInt32(self._res.x), mi.UInt32(self._res.y)
         c = mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry)))
         return self._word(c, idx, active)
@@ -323,10 +330,7 @@ class BoundGrid:
     def locate(self, p, active=True):
         """(flat cell index ``mi.UInt32``, the cell's word, ``mi.Bool`` inside the box) of
         world points ``p``: the one read of the grid a lookup makes."""
-        c = self.cell_coords(p)
-        inside = dr.all((c >= 0) & (c < self._res))
-        c = dr.clip(c, 0, self._res - 1)
-        idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
+        c, idx, inside = self._cell(p)
         return idx, self._word(c, idx, mi.Bool(active) & inside), inside
 
     def _record(self, idx, active):
