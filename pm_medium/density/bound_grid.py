@@ -287,7 +287,7 @@ class BoundGrid:
         """World centre (``mi.Point3f``) of the cell holding each world point ``p``."""
         return self._lo + (mi.Vector3f(self.cell_coords(p)) + 0.5) * self._cell
 
-    def _cell(self, p):
+    def _cell_of(self, p):
         """(clamped integer coordinates, flat index, inside the box) of world points ``p``."""
         c = self.cell_coords(p)
         inside = dr.all((c >= 0) & (c < self._res))
@@ -296,7 +296,7 @@ class BoundGrid:
 
     def cell_index(self, p):
         """(``mi.UInt32`` flat cell index, ``mi.Bool`` inside the box) of world points ``p``."""
-        _, idx, inside = self._cell(p)
+        _, idx, inside = self._cell_of(p)
         return idx, inside
 
     def _word(self, c, idx, active):
@@ -330,7 +330,7 @@ class BoundGrid:
     def locate(self, p, active=True):
         """(flat cell index ``mi.UInt32``, the cell's word, ``mi.Bool`` inside the box) of
         world points ``p``: the one read of the grid a lookup makes."""
-        c, idx, inside = self._cell(p)
+        c, idx, inside = self._cell_of(p)
         return idx, self._word(c, idx, mi.Bool(active) & inside), inside
 
     def _record(self, idx, active):
