@@ -127,7 +127,6 @@ class BoundGrid:
         self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
         self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
         self._index = None  # dense until ``store_in_bricks``
-        self.bricks = None
 
     def store_in_bricks(self):
         """Keep the words in 4^3 bricks behind a brick index (see the module's docstring): 0.48-0.59
@@ -135,7 +134,11 @@ class BoundGrid:
         about 2.5% slower). Worth it where the grid is most of the memory, without tables."""
         if self._index is None:
             self._index, self._cells = self._bricked(np.asarray(self._cells))
-            self.bricks = dr.width(self._cells) // BRICK**3
+
+    @property
+    def bricks(self):
+        """Stored 4^3 bricks (int), or None while the grid is dense."""
+        return None if self._index is None else dr.width(self._cells) // BRICK**3
 
     def _bricked(self, words: np.ndarray):
         """(brick index, brick words) on the device, from the dense words (flat, x fastest).
@@ -333,10 +336,6 @@ class BoundGrid:
         c, idx, inside = self._cell_of(p)
         return idx, self._word(c, idx, mi.Bool(active) & inside), inside
 
-    def _record(self, idx, active):
-        """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cells ``idx``."""
-        return self._decode(self.words(idx, active))
-
     def _decode(self, rec):
         """(dn_lo, dk_lo, dk_hi, start node or NO_SEARCH) of cell words ``rec``."""
         qn, qk = mi.Float(rec & QMAX), mi.Float((rec >> CODE_BITS) & QMAX)
@@ -357,10 +356,6 @@ class BoundGrid:
     def search_radius(self, idx, active=True):
         """The search radius of lookups in cells ``idx`` (``mi.Float``, world units; 0: none)."""
         return self.radius_of(self.words(idx, active))
-
-    def start_node(self, idx, active=True):
-        """The kd-tree node where searches in cells ``idx`` start (``mi.UInt32``)."""
-        return self.start_of(self.words(idx, active))
 
     def bound_of(self, rec):
         """The bound U (``mi.Float``) of cells whose words are ``rec`` (``locate``)."""

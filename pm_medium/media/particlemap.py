@@ -371,8 +371,9 @@ def medium_class():
                 candidates=st["candidates"],
             )
             self.particle_map, self.density = pmap, density
-            # A host copy, to restore after a bad update: the device holds only the traversed
-            # tensor below (and, on LLVM, numpy would view a device array and keep it alive).
+            # A host copy: the traversed tensor is made from it (``positions``) and restored
+            # from it after a bad update (on LLVM, numpy would view a device array and keep it
+            # alive).
             self._built = np.array(positions, dtype=np.float32, order="C", copy=True)
             self.bbox = density.bbox
             self.default_radius = pmap.spacing()
