@@ -41,7 +41,9 @@ spp the spp at which the rebuild would be the target's 5%, render time taken as 
 4. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
    upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
-   (``--tree-sizes``), best of 9 up to 2M particles and of 3 above, competitors rotated.
+   (``--tree-sizes``, default 100k, 1M and 10M), best of 9 up to 2M particles and of 3 above,
+   competitors rotated. pykdtree's build of a case's particle count is the least any kd-tree
+   rebuild costs here: its share of the case's frame (the target's detail) is the share's floor.
 
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
 targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
@@ -78,6 +80,7 @@ ENV, SUN_DIR, SUN = [0.1, 0.12, 0.16], [-0.6, -1.0, -0.4], [3.0, 2.9, 2.7]
 TARGET_REBUILD_SHARE = 0.05
 TARGET_REBUILD_1M = 1.0
 TARGET_TREE_VS_PYKDTREE = 1.5
+TREE_TARGET_MIN = 1_000_000  # the tree-build target is at 1M and 10M; smaller sizes are timed for the share's floor
 SPP_FACTOR = 4  # the share measured again at this many times the spp (frame_cost)
 
 
@@ -608,8 +611,11 @@ def _exr(folder: Path, f: int):
 
 def targets(cases, trees=()):
     out = []
+    # pykdtree's build of a case's particle count, where timed: the least a rebuild of any
+    # kd-tree costs on this CPU, so the floor of the rebuild's share of that case's frame.
+    floor = {t["particles"]: t["seconds"]["pykdtree"] for t in trees if "pykdtree" in t["seconds"]}
     for t in trees:
-        if "ours_over_pykdtree" in t:
+        if "ours_over_pykdtree" in t and t["particles"] >= TREE_TARGET_MIN:
             r = t["ours_over_pykdtree"]
             out.append(
                 harness.target(
@@ -622,13 +628,15 @@ def targets(cases, trees=()):
             )
     for c in cases:
         share = c["rebuild_share"]
+        pk = floor.get(c["particles"])
+        pk_note = "" if pk is None else f"; pykdtree's build alone {100 * pk / c['median']['pm_total']:.1f}%"
         out.append(
             harness.target(
                 "map rebuild under 5% of the frame",
                 share < TARGET_REBUILD_SHARE,
                 f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of {c['median']['pm_total']:.2f} s; "
                 f"{100 * c['frame_cost']['rebuild_share']:.1f}% at {c['frame_cost']['spp']} spp, the "
-                f"target at about {c['frame_cost']['spp_for_target_share']:.0f} spp)",
+                f"target at about {c['frame_cost']['spp_for_target_share']:.0f} spp{pk_note})",
                 scene=c["case"],
                 value=share,
             )
@@ -792,7 +800,7 @@ def main(argv=None):
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
     ap.add_argument(
-        "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 1M 10M)"
+        "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 100k 1M 10M)"
     )
     ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
     ap.add_argument("--dask-frames", type=int, default=None, help="default 8 (quick 4)")
@@ -823,7 +831,7 @@ def main(argv=None):
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
     print("\n[tree build] the plume's particles", flush=True)
-    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [1_000_000, 10_000_000]))
+    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]))
     dask = None if args.no_dask else bench_dask(args)
     tg = targets(cases, trees)
     print("\n" + summary(cases, dask, trees))
