@@ -32,20 +32,28 @@ def register() -> None:
 
 
 def load_dict(scene: dict, **kwargs):
-    """``mi.load_dict`` that also accepts numpy arrays for ``positions`` (converted to TensorXf)."""
+    """``mi.load_dict`` that also accepts numpy arrays for ``positions`` (converted to TensorXf).
+
+    A parameter whose value is None is refused with a ValueError naming it: Mitsuba 3.9.1's own
+    ``load_dict`` crashes the process on one (a segmentation fault)."""
     import numpy as np
 
-    def convert(node):
+    def convert(node, path):
         if isinstance(node, dict):
-            return {
-                k: (
-                    mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
-                    if k == "positions" and isinstance(v, np.ndarray)
-                    else convert(v)
-                )
-                for k, v in node.items()
-            }
+            out = {}
+            for k, v in node.items():
+                if v is None:
+                    kind = node.get("type", "?")
+                    raise ValueError(
+                        f"load_dict: parameter {k!r} of {kind!r} at {path or 'the top'} is None: "
+                        "give a value or leave it out"
+                    )
+                if k == "positions" and isinstance(v, np.ndarray):
+                    out[k] = mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
+                else:
+                    out[k] = convert(v, f"{path}.{k}" if path else str(k))
+            return out
         return node
 
     register()
-    return mi.load_dict(convert(scene), **kwargs)
+    return mi.load_dict(convert(scene, ""), **kwargs)

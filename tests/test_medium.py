@@ -309,6 +309,16 @@ def test_bad_parameters(extra, msg):
         medium(SMALL, **extra)
 
 
+def test_none_value_is_refused_by_load_dict():
+    """A parameter given as None (a Python default passed on) is a ValueError naming it and its
+    place, before Mitsuba 3.9.1's load_dict, which crashes the process on one (segfault)."""
+    with pytest.raises(ValueError, match=r"parameter 'k2' of 'particlemap' at the top is None"):
+        medium(SMALL, k2=None)
+    scene = {"type": "scene", "gas": {"type": "particlemap", "positions": SMALL, "phase": {"type": "hg", "g": None}}}
+    with pytest.raises(ValueError, match=r"parameter 'g' of 'hg' at gas.phase is None"):
+        pm_medium.load_dict(scene)
+
+
 def test_bad_to_world():
     """A to_world the particles cannot follow is refused at load, naming it: a projective matrix
     (its last row was dropped silently), NaN entries, and a scale that takes particles past
