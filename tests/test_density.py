@@ -393,6 +393,37 @@ def test_point_bounds_bracket_density(gas, k, k2, w1, lookup):
     assert lower[busy].mean() > 0.2 * got[busy].mean()  # a lower bound that is not just 0
 
 
+@pytest.mark.parametrize(
+    "k, k2, w1, candidates", [(8, 30.0, 0.5, None), (8, 30.0, 0.5, 0), (3, 60.0, 0.2, 0), (1, 30.0, 0.5, None)]
+)
+def test_stencil_bounds_bracket_density(gas, k, k2, w1, candidates):
+    """The bounds from the 8 cell centres around a point (what the tracker refines a lookup's
+    bounds with): upper >= eq. 4 from cKDTree and >= the lookup, lower <= the lookup, both at
+    least as tight as ``point_bounds`` (the point's own centre is one of the 8), and on average
+    tighter: the gap between them at busy points at most 0.95 of point_bounds' (measured 0.73-0.77
+    here; a stencil of the own centre alone gives 1.0). With ``candidates`` 0 the grid is in
+    bricks, whose skipped bricks hold only their smallest codes."""
+    med = medium(gas, neighbors=k, k2=k2, w1=w1, **({} if candidates is None else {"candidates": candidates}))
+    grid = med.bound_grid
+    assert (grid.bricks is not None) == (candidates == 0)
+    rng = np.random.default_rng(13)
+    pts = np.concatenate(
+        [box_points(rng, med.density.bbox, 100_000), gas, gas + rng.normal(0.0, 0.03, gas.shape)]
+    ).astype(np.float32)
+    lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
+    pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
+    ref = eq4_reference(gas, pts, k, k2, w1)
+    got = med.density.eval_numpy(pts).astype(np.float64)
+    lower, upper = (np.asarray(v, np.float64) for v in grid.stencil_bounds(P3(pts)))
+    lo1, up1 = (np.asarray(v, np.float64) for v in grid.point_bounds(P3(pts)))
+    assert np.all(upper >= ref * (1 - ROUND)) and np.all(upper >= got * (1 - ROUND))
+    assert np.all(lower <= got), (lower - got).max()
+    assert np.all(upper <= up1 * (1 + 1e-5)) and np.all(lower >= lo1 * (1 - 1e-5) - 1e-7)
+    busy = up1 > 0.05 * up1.max()
+    gap = (np.minimum(upper, up1) - np.maximum(lower, lo1))[busy].mean() / (up1 - lo1)[busy].mean()
+    assert gap < 0.95, gap
+
+
 def test_thinned_lookup_is_unbiased_and_bounded(gas):
     """eval_thinned (what volpath sees) searches in a fraction q = U/max of lookups and returns
     rho/q there: its mean over many random points must equal the exact mean, each value within

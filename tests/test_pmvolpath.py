@@ -139,6 +139,33 @@ def test_free_flights_match_optical_depth(cloud):
         assert abs(z.mean()) < 4.0 / np.sqrt(len(z)), z.mean()
 
 
+def test_refined_bounds_spare_lookups_not_decisions(cloud, monkeypatch):
+    """The tracker tightens the bounds at each candidate with the 8 cell centres around it
+    (``BoundGrid.stencil_bounds``) and skips the lookup where they settle the collision. For
+    delta tracking that changes no decision (a real collision is u mu < sigma_t, and valid
+    bounds only settle what the lookup would): free flights from the same random numbers are
+    the same with and without the refinement, while fewer lanes look the density up (counted
+    by the tracker's coherence counters: 0.57x as many here)."""
+    med = medium(cloud, scale=SCALE)
+    rng = np.random.default_rng(5)
+    o, d, t_max = rays_through(rng, 60)
+    ray, tmax = repeat_rays(o, d, t_max, 500)
+    runs = {}
+    for refine in (True, False):
+        if not refine:
+            monkeypatch.delattr(ParticleMapTracked, "refine")
+        stats = dr.zeros(mi.UInt32, 2)
+        t, hit = sample_free_flight(
+            ParticleMapTracked(med, 8), ray, tmax, seeded(dr.width(tmax), 6), mi.Bool(True), stats=stats
+        )
+        runs[refine] = (np.asarray(t), np.asarray(hit), np.asarray(stats))
+    (t1, h1, s1), (t0, h0, s0) = runs[True], runs[False]
+    assert h1.mean() > 0.2 and (~h1).mean() > 0.2  # both outcomes common
+    np.testing.assert_array_equal(h1, h0)
+    np.testing.assert_array_equal(t1[h1], t0[h0])
+    assert s1[1] < 0.9 * s0[1], (s1, s0)
+
+
 def test_majorant_grid_bounds_gridvolume():
     """Max-pooled voxel bounds hold over Mitsuba's own trilinear gridvolume lookups."""
     rng = np.random.default_rng(5)

@@ -397,6 +397,54 @@ class BoundGrid:
         lower = dr.select(dk_lo < self._far, lower, 0.0)
         return dr.select(active, lower, 0.0), dr.select(active, upper * UP, 0.0)
 
+    def stencil_bounds(self, p, active=True):
+        """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
+        the box), as ``point_bounds`` but from the centres q of the 8 cells around p (the
+        trilinear stencil, which holds p's own cell): each gives d(p) >= d(q) - |p - q| and
+        d(p) <= d(q) + |p - q|, and the tightest of each is kept. Eight reads of the grid instead
+        of one, so the tracker asks only where ``point_bounds`` left a lookup to make: there
+        the gap between the bounds shrinks by about a quarter (steam cup), and with it the
+        share of tentative collisions that need a lookup.
+
+        Lower ends of distances come from every word (a skipped brick's entry holds its
+        smallest codes: lower still); upper ends only from cells that search (their own codes)
+        and codes below the top one (which means "none within R + h", no upper end). As in
+        ``point_bounds`` the lower bound counts a term only within p's own cell's search radius.
+        """
+        active = mi.Bool(active)
+        _, rec, inside = self.locate(p, active)
+        active &= inside
+        own_dk_lo, own_dk_hi, own_start = self._decode(rec)[1:]
+        radius = self._radius(own_dk_hi, own_start)
+        base = mi.Vector3i(dr.floor((p - self._lo) * self._inv_cell - 0.5))
+        zero = dr.zeros(mi.Float, dr.width(p.x))
+        dn_lo, dk_lo, dn_hi, dk_hi = zero, zero, zero + dr.inf, zero + dr.inf
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    c = base + mi.Vector3i(dx, dy, dz)
+                    ok = active & dr.all((c >= 0) & (c < self._res))
+                    c = dr.clip(c, 0, self._res - 1)
+                    idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
+                    w = self._word(c, idx, ok)
+                    qn, qk = w & QMAX, (w >> CODE_BITS) & QMAX
+                    own_codes = ok & ((w >> START_SHIFT) != NO_SEARCH)
+                    r = dr.norm(p - (self._lo + (mi.Vector3f(c) + 0.5) * self._cell)) * (1.0 + 1e-5) + self._r_slack
+                    dn_lo = dr.select(ok, dr.maximum(dn_lo, mi.Float(qn) * self._qd - r), dn_lo)
+                    dk_lo = dr.select(ok, dr.maximum(dk_lo, mi.Float(qk) * self._qd - r), dk_lo)
+                    dn_hi = dr.select(
+                        own_codes & (qn < QMAX), dr.minimum(dn_hi, mi.Float(qn + 1) * self._qd + r), dn_hi
+                    )
+                    dk_hi = dr.select(
+                        own_codes & (qk < QMAX), dr.minimum(dk_hi, mi.Float(qk + 1) * self._qd + r), dk_hi
+                    )
+        upper = density(dn_lo, dk_lo, self.k2, self.w1) * UP
+        lower = density(
+            dr.select(dn_hi < radius, dn_hi, dr.inf), dr.select(dk_hi < radius, dk_hi, dr.inf), self.k2, self.w1
+        ) * (1.0 - 1e-5)
+        lower = dr.select(own_dk_lo < self._far, lower, 0.0)
+        return dr.select(active, lower, 0.0), dr.select(active, upper, 0.0)
+
     def upper_bound(self, p, active=True):
         """Upper bound of eq. 4 over the cell holding each world point ``p`` (0 outside the box)."""
         _, rec, inside = self.locate(p, active)

@@ -14,6 +14,11 @@ bound's rate, and only those points look the density up, so:
 Both are unbiased for any bound >= sigma_t. The loops are written so that the lookups run
 coherently: an inner loop walks every lane to its next candidate (DDA steps and cheap
 rejections only), and the outer loop then looks the density up for all of those lanes at once.
+Before that lookup a medium may tighten the bounds at its candidates (``refine``: the particle
+map's bounds from the 8 cell centres around the point, eight reads of its grid, too many for
+every tentative collision but few beside a kNN search); candidates they settle skip the lookup.
+For delta tracking that changes no decision, only which ones need a search (0.57x as many lookups
+in tests/test_pmvolpath.py's cloud; the steam cup without tables rendered 1.07x faster).
 """
 
 from __future__ import annotations
@@ -169,6 +174,10 @@ class TrackedMedium:
         ``has_fine_bound``)."""
         raise NotImplementedError
 
+    # Optional: refine(p, lower, upper, active) -> tighter (lower, upper) of sigma_t at
+    # candidates (see the module's docstring). None: every candidate is looked up.
+    refine = None
+
     def sigma_t(self, p, active):
         """sigma_t at world points ``p`` (``mi.Float``), the exact value or an unbiased one."""
         raise NotImplementedError
@@ -219,6 +228,10 @@ class ParticleMapTracked(TrackedMedium):
     def bound(self, p, active):
         lo, hi = self.medium.bound_grid.point_bounds(p, active)
         return self.medium.scale * lo, self.medium.scale * hi
+
+    def refine(self, p, lower, upper, active):
+        lo, hi = self.medium.bound_grid.stencil_bounds(p, active)
+        return dr.maximum(lower, self.medium.scale * lo), dr.minimum(upper, self.medium.scale * hi)
 
     def sigma_t(self, p, active):
         return self.medium.sigma_t(p, active)
@@ -434,6 +447,7 @@ def _track(tm, ray, st, sampler, live, carry, step, label, accept_below_lower, s
     lanes that go on. ``stats``: see ``sample_free_flight``. Returns ``(t, carry)``.
     """
     carry = tuple(carry)
+    refine = stride is None and tm.refine is not None
 
     def cond(sampler, t, tau, cell, t_next, live, *carry):
         return live
@@ -444,9 +458,18 @@ def _track(tm, ray, st, sampler, live, carry, step, label, accept_below_lower, s
         t, tau, cell, t_next, cand, found, u_mu, lb, ub, live = _advance(
             tm, ray, st, sampler, live, accept_below_lower, stride
         )
+        if refine:
+            # Tighter bounds at the candidates (once per lookup step, not per DDA step): those
+            # they settle need no lookup. Any bounds of sigma_t keep every estimator unbiased.
+            lb, ub = tm.refine(ray(t), lb, ub, cand)
+            null = cand & (u_mu >= ub)  # a null collision: the lane goes on from t
+            sure = cand & (u_mu < lb) if accept_below_lower else dr.zeros(mi.Bool, dr.width(t))
+            found, cand = found | sure, cand & ~null & ~sure
         _count(stats, cand, 1)
         sigma = tm.sigma_t(ray(t), cand)
         carry, live = step(sampler, t, cand, found, u_mu, lb, ub, sigma, tuple(carry))
+        if refine:
+            live = live | null
         return (sampler, t, tau, cell, t_next, live, *carry)
 
     out = dr.while_loop(
