@@ -366,6 +366,19 @@ def test_cell_codes_bracket_the_centres_distances(monkeypatch, k, k2):
     assert np.all(d[inner, -1] < dk_hi[inner] + tol)
 
 
+def bound_test_points(gas, med, k, k2, w1, seed):
+    """Points for the bound tests: 100k uniform in the medium's box, the particles and the
+    particles jittered by 0.03 (those inside the box), with eq. 4 there by cKDTree (float64) and
+    by the medium's lookup: (pts float32 (M, 3), ref, got)."""
+    rng = np.random.default_rng(seed)
+    pts = np.concatenate(
+        [box_points(rng, med.density.bbox, 100_000), gas, gas + rng.normal(0.0, 0.03, gas.shape)]
+    ).astype(np.float32)
+    lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
+    pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
+    return pts, eq4_reference(gas, pts, k, k2, w1), med.density.eval_numpy(pts).astype(np.float64)
+
+
 @pytest.mark.parametrize(
     "k, k2, w1, lookup",
     [(8, 30.0, 0.5, "thinned"), (3, 60.0, 0.2, "thinned"), (1, 30.0, 0.5, "thinned"), (8, 30.0, 0.5, "naive")],
@@ -375,14 +388,7 @@ def test_point_bounds_bracket_density(gas, k, k2, w1, lookup):
     cKDTree and >= the lookup, lower <= the lookup, upper <= the cell's bound; and tighter than the
     cell's bound on average (what makes them worth their arithmetic at each tentative collision)."""
     med = medium(gas, neighbors=k, k2=k2, w1=w1, lookup=lookup)
-    rng = np.random.default_rng(12)
-    pts = np.concatenate(
-        [box_points(rng, med.density.bbox, 100_000), gas, gas + rng.normal(0.0, 0.03, gas.shape)]
-    ).astype(np.float32)
-    lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
-    pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
-    ref = eq4_reference(gas, pts, k, k2, w1)
-    got = med.density.eval_numpy(pts).astype(np.float64)
+    pts, ref, got = bound_test_points(gas, med, k, k2, w1, seed=12)
     lower, upper = (np.asarray(v, np.float64) for v in med.bound_grid.point_bounds(P3(pts)))
     cell = np.asarray(med.density.upper_bound(P3(pts)), np.float64)
     assert np.all(upper >= ref * (1 - ROUND)) and np.all(upper >= got * (1 - ROUND))
@@ -406,14 +412,7 @@ def test_stencil_bounds_bracket_density(gas, k, k2, w1, candidates):
     med = medium(gas, neighbors=k, k2=k2, w1=w1, **({} if candidates is None else {"candidates": candidates}))
     grid = med.bound_grid
     assert (grid.bricks is not None) == (candidates == 0)
-    rng = np.random.default_rng(13)
-    pts = np.concatenate(
-        [box_points(rng, med.density.bbox, 100_000), gas, gas + rng.normal(0.0, 0.03, gas.shape)]
-    ).astype(np.float32)
-    lo_b, hi_b = np.asarray(med.density.bbox.min), np.asarray(med.density.bbox.max)
-    pts = pts[np.all((pts >= lo_b) & (pts <= hi_b), axis=1)]
-    ref = eq4_reference(gas, pts, k, k2, w1)
-    got = med.density.eval_numpy(pts).astype(np.float64)
+    pts, ref, got = bound_test_points(gas, med, k, k2, w1, seed=13)
     lower, upper = (np.asarray(v, np.float64) for v in grid.stencil_bounds(P3(pts)))
     lo1, up1 = (np.asarray(v, np.float64) for v in grid.point_bounds(P3(pts)))
     assert np.all(upper >= ref * (1 - ROUND)) and np.all(upper >= got * (1 - ROUND))
