@@ -90,15 +90,15 @@ Particle map medium (:monosp:`particlemap`)
      would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
      For less memory than a 128^3 grid of the same gas, 0 with ``tree`` ``compact``: 0.28-0.97x
      its memory on the benchmarks' scenes (the bound grid then keeps only its 4^3 bricks where
-     lookups search, and the tree is 16-40% of the rest), at 1.9-2.3x the default's render
+     lookups search, and the tree is 16-40% of the rest), at 1.7-2.1x the default's render
      time (``scripts/bench_memory.py``).
 
  * - tree
    - |string|
    - Device layout of the kd-tree: ``fast`` (40 bytes per particle) or ``compact`` (about 17.5
      bytes per particle: subtree boxes as 5-bit codes). Answers are identical; the compact
-     tree's walks take 1.00-1.18x as long: renders without tables 0.96-1.11x, with them
-     1.00-1.09x, loads 0.86-1.31x (``scripts/bench_memory.py``) (Default: ``fast``).
+     tree's walks take 1.00-1.18x as long: renders 0.97-1.12x, loads 0.76-1.17x
+     (``scripts/bench_memory.py``) (Default: ``fast``).
 
  * - lookup
    - |string|
