@@ -210,8 +210,9 @@ def _majorants_of(bound_grid, factor: int) -> MajorantGrid:
 
 class ParticleMapTracked(TrackedMedium):
     """A ``particlemap`` medium: the coarse grid is its bound grid max-pooled by ``factor``, the
-    fine bounds come from the bound grid's per-cell centre distances at the point itself, and
-    sigma_t is the medium's exact eq. 4 lookup.
+    fine bounds come from the bound grid's per-cell centre distances at the point itself (at
+    candidates, from the 8 cell centres around it: ``refine``), and sigma_t is the medium's
+    exact eq. 4 lookup.
 
     Cheap to make at every trace: the majorant grid is built once per bound grid (and factor)
     and shared, and an integrator keeps no tracked medium beyond its trace."""
