@@ -278,9 +278,7 @@ class BoundGrid:
         on the device, by the formula lookups use (``cell_centre``), so builds and lookups agree
         to the bit."""
         idx = cells if isinstance(cells, mi.UInt32) else aligned_array(mi.UInt32, np.asarray(cells, np.uint32))
-        rx, ry = self._res.x, self._res.y
-        ijk = mi.Vector3f(mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry))))
-        return self._lo + (ijk + 0.5) * self._cell
+        return self._centre_of(self._coords_of(idx))
 
     def cell_coords(self, p):
         """Integer cell coordinates (``mi.Vector3i``, unclamped) of world points ``p``."""
@@ -288,14 +286,32 @@ class BoundGrid:
 
     def cell_centre(self, p):
         """World centre (``mi.Point3f``) of the cell holding each world point ``p``."""
-        return self._lo + (mi.Vector3f(self.cell_coords(p)) + 0.5) * self._cell
+        return self._centre_of(self.cell_coords(p))
+
+    def _centre_of(self, c):
+        """World centres (``mi.Point3f``) of cells at integer coordinates ``c`` (``mi.Vector3i``)."""
+        return self._lo + (mi.Vector3f(c) + 0.5) * self._cell
+
+    def _flat(self, c):
+        """Flat indices (x fastest, ``mi.UInt32``) of cells at integer coordinates ``c``."""
+        return mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
+
+    def _coords_of(self, idx):
+        """Integer coordinates (``mi.Vector3i``) of cells with flat indices ``idx``."""
+        rx, ry = mi.UInt32(self._res.x), mi.UInt32(self._res.y)
+        return mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry)))
+
+    def _reach(self, p, centre):
+        """|p - centre| rounded up (``mi.Float``): float32 centres and norms must never take a
+        distance bound below the truth."""
+        return dr.norm(p - centre) * (1.0 + 1e-5) + self._r_slack
 
     def _cell_of(self, p):
         """(clamped integer coordinates, flat index, inside the box) of world points ``p``."""
         c = self.cell_coords(p)
         inside = dr.all((c >= 0) & (c < self._res))
         c = dr.clip(c, 0, self._res - 1)
-        return c, mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x), inside
+        return c, self._flat(c), inside
 
     def cell_index(self, p):
         """(``mi.UInt32`` flat cell index, ``mi.Bool`` inside the box) of world points ``p``."""
@@ -320,9 +336,7 @@ class BoundGrid:
         """The words of cells ``idx`` (flat indices, x fastest; ``mi.UInt32``)."""
         if self._index is None:
             return self._word(None, idx, active)
-        rx, ry = mi.UInt32(self._res.x), mi.UInt32(self._res.y)
-        c = mi.Vector3i(mi.Int32(idx % rx), mi.Int32((idx // rx) % ry), mi.Int32(idx // (rx * ry)))
-        return self._word(c, idx, active)
+        return self._word(self._coords_of(idx), idx, active)
 
     @property
     def words_np(self) -> np.ndarray:
@@ -384,8 +398,7 @@ class BoundGrid:
         active = mi.Bool(active) & inside
         dn_lo, dk_lo, dk_hi, start = self._decode(rec)
         dn_hi = dn_lo + self._qd
-        c = self.cell_centre(p)
-        r = dr.norm(p - c) * (1.0 + 1e-5) + self._r_slack
+        r = self._reach(p, self.cell_centre(p))
         upper = density(dr.maximum(dn_lo - r, 0.0), dr.maximum(dk_lo - r, 0.0), self.k2, self.w1)
         # A lookup finds the neighbours within the cell's search radius; the farthest of them is
         # within d(c) + r, so each term counts only where that stays inside the radius.
@@ -414,8 +427,8 @@ class BoundGrid:
         active = mi.Bool(active)
         _, rec, inside = self.locate(p, active)
         active &= inside
-        own_dk_lo, own_dk_hi, own_start = self._decode(rec)[1:]
-        radius = self._radius(own_dk_hi, own_start)
+        own_dk_lo = self._decode(rec)[1]
+        radius = self.radius_of(rec)
         base = mi.Vector3i(dr.floor((p - self._lo) * self._inv_cell - 0.5))
         zero = dr.zeros(mi.Float, dr.width(p.x))
         dn_lo, dk_lo, dn_hi, dk_hi = zero, zero, zero + dr.inf, zero + dr.inf
@@ -425,11 +438,10 @@ class BoundGrid:
                     c = base + mi.Vector3i(dx, dy, dz)
                     ok = active & dr.all((c >= 0) & (c < self._res))
                     c = dr.clip(c, 0, self._res - 1)
-                    idx = mi.UInt32((c.z * self._res.y + c.y) * self._res.x + c.x)
-                    w = self._word(c, idx, ok)
+                    w = self._word(c, self._flat(c), ok)
                     qn, qk = w & QMAX, (w >> CODE_BITS) & QMAX
                     own_codes = ok & ((w >> START_SHIFT) != NO_SEARCH)
-                    r = dr.norm(p - (self._lo + (mi.Vector3f(c) + 0.5) * self._cell)) * (1.0 + 1e-5) + self._r_slack
+                    r = self._reach(p, self._centre_of(c))
                     dn_lo = dr.select(ok, dr.maximum(dn_lo, mi.Float(qn) * self._qd - r), dn_lo)
                     dk_lo = dr.select(ok, dr.maximum(dk_lo, mi.Float(qk) * self._qd - r), dk_lo)
                     dn_hi = dr.select(
