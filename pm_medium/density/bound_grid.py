@@ -31,7 +31,7 @@ the brick's smallest codes: U there is the brick's largest, a bound still, of a 
 take as 0). So the grid holds 0.48-0.59 of the dense grid's bytes on the benchmarks' scenes. A
 lookup reads its brick's entry, then its word (no second read in a skipped brick): renders took
 about 2.5% longer (steam cup and plume, 16 of 16 settings slower), too much where tables (the
-default) already hold five sixths of the memory.
+default) already hold three quarters of the memory.
 """
 
 from __future__ import annotations

@@ -37,8 +37,8 @@ def default_candidates(neighbors: int) -> int:
     """Table size K for ``neighbors``: 48, at least ``neighbors``; 0 when that exceeds 63.
 
     Larger tables certify more lookups and cost 2 bytes per candidate per busy cell; beyond 48
-    the gain in render time was small on the smoke plume (see bench_render for the figures with
-    and without tables).
+    the gain in render time was small on the smoke plume, and 32 rendered 6-10% slower (ad hoc
+    runs, quoted in the README; bench_render times 48 against no tables).
     """
     k = max(CANDIDATES, int(neighbors))
     return k if k <= MAX_CANDIDATES else 0
