@@ -21,6 +21,7 @@ from __future__ import annotations
 import errno
 import os
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ __all__ = ["SUPPORTED_EXTENSIONS", "column_bounds", "load_particles", "validate_
 SUPPORTED_EXTENSIONS = (".csv", ".npy", ".npz", ".ply")
 
 # Errors numpy / plyfile raise for unreadable or corrupt files; re-raised as ValueError naming the file.
-_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, UnicodeDecodeError)
+_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, UnicodeDecodeError, zlib.error)
 
 
 def _fmt_row(row: np.ndarray) -> str:

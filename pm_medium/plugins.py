@@ -38,6 +38,8 @@ def load_dict(scene: dict, **kwargs):
     ``load_dict`` crashes the process on one (a segmentation fault)."""
     import numpy as np
 
+    from .particles import validate_positions
+
     def convert(node, path):
         if isinstance(node, dict):
             out = {}
@@ -49,7 +51,10 @@ def load_dict(scene: dict, **kwargs):
                         "give a value or leave it out"
                     )
                 if k == "positions" and isinstance(v, np.ndarray):
-                    out[k] = mi.TensorXf(np.ascontiguousarray(v, dtype=np.float32))
+                    # Checked before float32: a cast would read strings, bools and complex
+                    # numbers, and turn values beyond float32 into inf.
+                    where = f"load_dict: parameter 'positions' of {node.get('type', '?')!r} at {path or 'the top'}"
+                    out[k] = mi.TensorXf(validate_positions(v, source=where))
                 else:
                     out[k] = convert(v, f"{path}.{k}" if path else str(k))
             return out

@@ -300,6 +300,11 @@ BAD = [
     ({"lookup": "fast"}, r"'lookup' = 'fast' is not one of thinned, exact, nogrid, naive"),
     ({"lookup": "use_grid"}, r"'lookup' = 'use_grid' is not one of"),
     ({"tree": "small"}, r"'tree' = 'small' is not one of fast, compact"),
+    # A string's characters were read as channels ('101' -> (1, 0, 1)).
+    ({"albedo": "101"}, r"'albedo' = '101' must be a float or an RGB value, not a string"),
+    # A mean free path below float32's steps at the box's coordinates: trackers cannot advance
+    # rays (16x16 at 1 spp took 43 s at 1e8; at 1e12 a render did not end).
+    ({"scale": 1e12}, r"'scale' = 1e\+12 gives the gas a majorant sigma_t of .* float32 steps"),
 ]
 
 
@@ -317,6 +322,23 @@ def test_none_value_is_refused_by_load_dict():
     scene = {"type": "scene", "gas": {"type": "particlemap", "positions": SMALL, "phase": {"type": "hg", "g": None}}}
     with pytest.raises(ValueError, match=r"parameter 'g' of 'hg' at gas.phase is None"):
         pm_medium.load_dict(scene)
+
+
+@pytest.mark.parametrize(
+    "bad, problem",
+    [
+        (np.array([["a", "b", "c"]]), "dtype <U1"),
+        (np.array([[True, False, True]] * 20), "dtype bool"),
+        (np.full((20, 3), 1e300), "too large for float32"),
+        (np.zeros((20, 2)), r"shape \(N, 3\), found shape \(20, 2\)"),
+    ],
+)
+def test_load_dict_checks_numpy_positions_before_float32(bad, problem):
+    """Numpy positions given to pm_medium.load_dict are checked as a file's are, before any
+    cast to float32 (which read strings and bools as numbers and 1e300 as inf), naming the
+    parameter."""
+    with pytest.raises(ValueError, match=r"load_dict: parameter 'positions' of 'particlemap' at gas: .*" + problem):
+        pm_medium.load_dict({"type": "scene", "gas": {"type": "particlemap", "positions": bad}})
 
 
 def test_bad_to_world():
@@ -504,6 +526,74 @@ def test_traverse_scale_albedo(gas):
     dark = render_checked(scene, seed=5)[..., :3].mean()
     assert dark < after - 0.01, (after, dark)
     assert med.particle_map is pmap
+
+
+def test_traverse_updates_equal_fresh_loads(gas):
+    """Every scale and albedo written through mi.traverse takes effect, also after a positions
+    update: the image equals that of a scene loaded with those values, bit for bit at the same
+    seed. (The medium once rebound its scale at each update, so from the second write on params
+    wrote into an object it no longer read.)"""
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    params = mi.traverse(scene)
+    cur = gas
+    for scale, albedo, pos in ((5.0, 0.75, None), (2 * SCALE, 0.75, None), (SCALE, 0.3, gas[::2]), (3.0, 0.9, None)):
+        if pos is not None:
+            params["gas.positions"] = mi.TensorXf(pos)
+            cur = pos
+        params["gas.scale"] = scale
+        params["gas.albedo"] = mi.Color3f(albedo)
+        params.update()
+        fresh = plain_scene(cur, spp=4)
+        fresh["gas"].update(scale=scale, albedo=albedo)
+        np.testing.assert_array_equal(
+            render_checked(scene, seed=6), render_checked(pm_medium.load_dict(fresh), seed=6), err_msg=str(scale)
+        )
+
+
+@pytest.mark.parametrize(
+    "key, value, msg",
+    [
+        ("scale", float("inf"), r"'scale' = \[inf\] must be one finite value >= 0"),
+        ("scale", float("nan"), r"'scale' = \[nan\]"),
+        ("scale", -5.0, r"'scale' = \[-5\.0\]"),
+        ("scale", 1e12, r"'scale' = 1e\+12 gives the gas a majorant .* float32 steps"),
+        ("albedo", (float("nan"),) * 3, r"'albedo' = \[nan, nan, nan\] must be 3 values in \[0, 1\]"),
+        ("albedo", (-1.0,) * 3, r"'albedo' = \[-1\.0"),
+        ("albedo", (0.5, 3.0, 0.5), r"'albedo' = \[0\.5, 3\.0, 0\.5\]"),
+    ],
+)
+def test_bad_scale_albedo_update_keeps_the_values(gas, key, value, msg):
+    """A bad scale or albedo through mi.traverse is an error naming it and the value (once: NaN
+    or Inf pixels, a render without end, negative or brighter-than-lit pixels), and loses
+    nothing: the image is as before, and the next good update takes effect."""
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    med = scene.shapes()[0].interior_medium()
+    before = render_checked(scene, seed=4)
+    params = mi.traverse(scene)
+    params[f"gas.{key}"] = mi.Color3f(*value) if key == "albedo" else value
+    with pytest.raises(ValueError, match=msg + r".*the previous 'scale' and 'albedo' are kept"):
+        params.update()
+    np.testing.assert_array_equal(render_checked(scene, seed=4), before)
+    params["gas.scale"] = 2 * SCALE
+    params.update()
+    assert float(np.asarray(med.scale).ravel()[0]) == 2 * SCALE
+
+
+def test_scale_limit_renders_finite():
+    """The largest scale the float32 check lets through still renders: half the limit its error
+    names loads, and renders finite pixels under Mitsuba's volpath and pmvolpath (16x16 at
+    1 spp, with the medium warning about surface offsets at that density)."""
+    with pytest.raises(Exception, match=r"'scale' <= ") as err:
+        medium(SMALL, scale=1e12)
+    limit = float(str(err.value).split("'scale' <= ")[1].split(",")[0])
+    assert 1e5 < limit < 1e8, limit  # |coordinate| about 1 (spacing 6e-8 to 1.2e-7), rho <= 1
+    for integrator in ("volpath", "pmvolpath"):
+        sc = plain_scene(SMALL, spp=1)
+        sc["gas"]["scale"] = 0.5 * limit
+        sc["integrator"] = {"type": integrator, "max_depth": 16}
+        with pytest.warns(UserWarning, match="Mitsuba moves rays leaving a surface"):
+            scene = pm_medium.load_dict(sc)
+        render_checked(scene, seed=1)  # asserts every pixel finite
 
 
 # -- 5. registration -------------------------------------------------------------------------------

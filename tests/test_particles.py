@@ -307,6 +307,17 @@ def test_corrupt_file(tmp_path, ext):
     assert str(path) in msg and "cannot" in msg
 
 
+def test_npz_with_a_corrupt_deflate_stream(tmp_path):
+    """A compressed archive whose deflate data is damaged (zlib's own error, not a zip one)."""
+    path = tmp_path / "damaged.npz"
+    np.savez_compressed(path, positions=np.random.default_rng(0).random((400, 3)))
+    data = bytearray(path.read_bytes())
+    data[200:1200] = bytes(b ^ 0xFF for b in data[200:1200])
+    path.write_bytes(bytes(data))
+    msg = load_error(path)
+    assert str(path) in msg and "cannot" in msg
+
+
 def test_npz_named_npy(tmp_path):
     path = tmp_path / "archive.npy"
     with open(path, "wb") as f:

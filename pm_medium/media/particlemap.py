@@ -219,6 +219,8 @@ def read_parameters(props) -> dict:
         prm.fail("w1", w1, "must lie in [0, 1]")
     out["scale"] = prm.positive("scale", 1.0, zero_ok=True)
     alb = props["albedo"] if "albedo" in prm else 0.75
+    if isinstance(alb, str):  # (its characters would be read as channels)
+        prm.fail("albedo", alb, "must be a float or an RGB value, not a string (<float> or <rgb>)")
     if isinstance(alb, (int, float)) and not isinstance(alb, bool):
         alb = [float(alb)] * 3
     elif isinstance(alb, mi.Texture) or not hasattr(alb, "__len__"):
@@ -259,6 +261,11 @@ MAX_FLOAT32_DELTA = 0.1
 MAX_FLOAT32_SPAN = 1e18
 # Mitsuba offsets rays leaving a surface by RayEpsilon (1 + max |p|) along the normal.
 SURFACE_SKIP_WARN = 0.1
+# Tracking steps rays by free paths: where the mean free path at the majorant spans few float32
+# steps of the box's coordinates, t + tau / mu rounds back to t and rays stop advancing. Measured
+# (1000-particle blob, |coordinate| < 1, pmvolpath, 16x16 at 1 spp): 0.23 s at 17 steps, 0.66 s at
+# 5.6, 7 s at 1.8, 43 s at 0.6, and no end at 6e-5 (scale 1e12). Below this many steps: refused.
+MIN_FREE_PATH_STEPS = 8.0
 
 
 def float32_resolution(lo, hi, k2: float):
@@ -292,6 +299,28 @@ def check_float32(where: str, lo, hi, k2: float) -> None:
             f"up to exp({delta:.3g}) = {factor} there, so this gas cannot be "
             f"rendered where it is. Move it (and the scene) towards the origin, for instance "
             f"with 'to_world', or use 'k2' <= {k2_max:.3g} (delta <= {MAX_FLOAT32_DELTA})"
+        )
+
+
+def check_tracking(where: str, lo, hi, k2: float, scale: float, max_bound: float) -> None:
+    """ValueError naming ``scale`` when the mean free path at the gas's majorant,
+    1 / (scale * max_bound) world units, spans fewer than ``MIN_FREE_PATH_STEPS`` float32 steps
+    at the box's largest |coordinate|: trackers (Mitsuba's volpath, pmvolpath) could not advance
+    rays through the gas, and a render would not end."""
+    sigma_max = scale * max_bound
+    if sigma_max <= 0.0:
+        return
+    M, u, _ = float32_resolution(lo, hi, k2)
+    steps = 1.0 / (sigma_max * u)
+    if not steps >= MIN_FREE_PATH_STEPS:
+        raise ValueError(
+            f"{where}: parameter 'scale' = {scale:g} gives the gas a majorant sigma_t of "
+            f"{sigma_max:.3g} (inverse world units), a mean free path of {1.0 / sigma_max:.3g} world "
+            f"units: {steps:.3g} float32 steps at the box's |coordinate| up to {M:.6g} (spacing "
+            f"{u:.3g}), below the {MIN_FREE_PATH_STEPS:g} in which tracking can still advance rays "
+            f"through the gas (a render would not end). Use 'scale' <= "
+            f"{1.0 / (MIN_FREE_PATH_STEPS * u * max_bound):.3g}, or move the gas towards the origin "
+            f"(for instance with 'to_world')"
         )
 
 
@@ -339,9 +368,11 @@ def medium_class():
             self._settings = {k: p[k] for k in ("neighbors", "k2", "w1", "resolution", "candidates", "tree")}
             self._positions = None  # the traversed tensor, made when first read (``positions``)
             self._to_world = p["to_world"]
+            self._scale_ok = p["scale"]  # the last valid values, restored after a bad update
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
+            self._albedo_ok = np.asarray(self.albedo, np.float64).ravel().tolist()  # per channel
             self.parameters_changed()
 
         def _build(self, positions, source):
@@ -370,6 +401,7 @@ def medium_class():
                 search=_SEARCH[self.lookup],
                 candidates=st["candidates"],
             )
+            check_tracking(self._where, density.bbox.min, density.bbox.max, st["k2"], self._scale_ok, density.max_bound)
             self.particle_map, self.density = pmap, density
             # A host copy: the traversed tensor is made from it (``positions``) and restored
             # from it after a bad update (on LLVM, numpy would view a device array and keep it
@@ -454,11 +486,36 @@ def medium_class():
                 except Exception:  # any failure, not only the checks': bad particles lose nothing
                     mi.set_property(self.positions, mi.TensorXf(self._built))
                     raise
-            self.scale = mi.Float(self.scale)
+            self._check_scale_albedo()
             # max_bound as a literal would make this product a new width-1 kernel every frame.
             self._majorant = self.scale * dr.opaque(mi.Float, self.density.max_bound)
             dr.make_opaque(self.scale, self._majorant, self.albedo)
             self._warn_surface_offset()
+
+        def _check_scale_albedo(self):
+            # mi.traverse writes into self.scale and self.albedo in place, so they are checked
+            # here, and never rebound (params would go on writing into the old objects). A bad
+            # value restores both as they were: the update loses nothing.
+            scale = np.asarray(self.scale, np.float64).ravel()
+            albedo = np.asarray(self.albedo, np.float64).ravel()
+            try:
+                if scale.size != 1 or not (np.isfinite(scale).all() and scale[0] >= 0.0):
+                    raise ValueError(
+                        f"{self._where}: parameter 'scale' = {scale.tolist()!r} must be one finite value >= 0"
+                    )
+                if albedo.size != len(self._albedo_ok) or not np.all((albedo >= 0.0) & (albedo <= 1.0)):
+                    raise ValueError(
+                        f"{self._where}: parameter 'albedo' = {albedo.tolist()!r} must be "
+                        f"{len(self._albedo_ok)} values in [0, 1]"
+                    )
+                d = self.density
+                check_tracking(self._where, d.bbox.min, d.bbox.max, d.k2, float(scale[0]), d.max_bound)
+            except ValueError as e:
+                ok = self._albedo_ok
+                mi.set_property(self.scale, mi.Float(self._scale_ok))
+                mi.set_property(self.albedo, type(self.albedo)(*ok))
+                raise ValueError(f"{e}; the previous 'scale' and 'albedo' are kept") from None
+            self._scale_ok, self._albedo_ok = float(scale[0]), albedo.tolist()
 
         def _warn_surface_offset(self):
             # Mitsuba moves rays leaving a surface by RayEpsilon (1 + |p|): a surface cutting
