@@ -982,6 +982,30 @@ def test_step_size_far_below_the_gas_is_refused_before_marching(mode):
     ), e
 
 
+def test_max_segments_counts_null_surfaces_crossed(gas):
+    """'max_segments' is the number of null surfaces an eye ray may cross, as documented: the
+    gas's null cube has two faces on every ray through it, so 2 renders the default's image bit
+    for bit, and 1 stops each ray at the back face, leaving out exactly the environment seen
+    through the cube: the image with hide_emitters (1 once rendered black, and 2 hid it)."""
+
+    def image(**extra):
+        scene = {
+            "type": "scene",
+            "integrator": {"type": "lowalbedo", **extra},
+            "gas": {"type": "particlemap", "positions": gas, "scale": 10.0},
+            "cube": null_cube("gas"),
+            "sensor": perspective([0, 0, 2.6], [0, 0, 0], 8, 4),
+            "env": constant_emitter(0.5),
+            "sun": directional_emitter([0.3, -1, -1], 1.0),
+        }
+        return render_checked(pm_medium.load_dict(scene), seed=2)
+
+    default = image()
+    np.testing.assert_array_equal(image(max_segments=2), default)
+    np.testing.assert_array_equal(image(max_segments=1), image(hide_emitters=True))
+    assert image(max_segments=1).mean() > 0.02 and default.mean() > image(max_segments=1).mean() + 0.1
+
+
 # -- 9. another variant ----------------------------------------------------------------------------------
 
 

@@ -478,7 +478,7 @@ def integrator_class():
                 medium[crossing] = si.target_medium(ray.d)
                 ray[null] = si.spawn_ray(ray.d)
                 seg += 1
-                active &= null & (seg < self.max_segments) & (T > 0.0)
+                active &= null & (seg <= self.max_segments) & (T > 0.0)  # crossed seg null surfaces
             return L, mi.Bool(True), []
 
         def to_string(self):
