@@ -76,6 +76,11 @@ EMITTER_SHAPES = ("box", "sphere", "disk", "point")
 # -- validation ------------------------------------------------------------------------------
 
 
+# Particles one emitter may add in one step: beyond this a step's arrays alone take gigabytes
+# (a rate of 1e12 asked numpy for 298 GiB).
+MAX_EMITTED = 5e7
+
+
 def _real(where: str, name: str, value, *, lo=None, lo_open=False, hi=None, inf_ok=False) -> float:
     """``value`` as a float, or ValueError naming ``where.name`` and the value."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -659,7 +664,12 @@ class Simulation:
         age_new = age + dt
         # 2. emit, each particle born at a uniform time within the step.
         parts_x, parts_v, parts_a = [x_new], [v_new], [age_new]
-        for em in d.emitters:
+        for i, em in enumerate(d.emitters):
+            if em.rate * dt > MAX_EMITTED:  # checked before the state changes: nothing is lost
+                raise ValueError(
+                    f"emitter {i}: parameter 'rate' = {em.rate:g} emits about {em.rate * dt:.3g} particles "
+                    f"in a step of dt = {dt:g} s, more than the {MAX_EMITTED:g} a step may add"
+                )
             n = int(s.rng.poisson(em.rate * dt)) if em.rate > 0 else 0
             if n == 0:
                 continue

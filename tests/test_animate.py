@@ -360,6 +360,8 @@ def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
         ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
         ({"substeps": 0}, "setting 'substeps' = 0 must be an integer >= 1"),
         ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
+        # (it asked numpy for 298 GiB and ended in a MemoryError traceback)
+        ({"emitters": [{"rate": 1e12}]}, "emitter 0: parameter 'rate' = 1e+12 emits about 1e+11 particles"),
     ],
 )
 def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
@@ -367,6 +369,19 @@ def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
     f.write_text(json.dumps(sim))
     assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", "--sim", str(f)) == 2
     assert message in capsys.readouterr().err
+
+
+def test_unreadable_sim_file_and_output(scene_dir, tmp_path, capsys):
+    """A binary --sim file and an -o that cannot be made are one-line errors naming them."""
+    sim = tmp_path / "sim.toml"
+    sim.write_bytes(b"\x93NUMPY\x01\x00")
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", "--sim", str(sim)) == 2
+    assert f"--sim {sim}: cannot read it as a text file" in capsys.readouterr().err
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    args = [str(scene_dir / "gas.xml"), "-o", str(blocked / "o"), "--local", "-q", "-m", mi.variant()]
+    assert anim.main([*args, "--frames", "2", "--dt", "0.1"]) == 2
+    assert f"-o {blocked / 'o'}: cannot make the folder" in capsys.readouterr().err
 
 
 def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):

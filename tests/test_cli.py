@@ -270,6 +270,33 @@ def test_bad_define_and_spp(scene_dir, mitsuba_variant):
     assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "--spp", "0", "-q"]) == 2
 
 
+def test_bad_seed_film_and_output(scene_dir, tmp_path, mitsuba_variant, capsys):
+    """User errors are one line naming the option and the value, before any render (they were
+    tracebacks from mi.sample_tea_32, mkdir, os.replace and Dr.Jit's kernel)."""
+    eg = str(scene_dir / "eg99.xml")
+    for seed in ("-5", str(2**32)):
+        assert cli.main([eg, "-m", mitsuba_variant, "--seed", seed, "-q"]) == 2
+        assert f"--seed must be in [0, 2^32 - 1], got {seed}" in capsys.readouterr().err
+    (tmp_path / "d.exr").mkdir()
+    assert cli.main([eg, "-m", mitsuba_variant, "-o", str(tmp_path / "d.exr"), "-q"]) == 2
+    assert "d.exr: is a folder" in capsys.readouterr().err
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    assert cli.main([eg, "-m", mitsuba_variant, "-o", str(blocked / "a.exr"), "-q"]) == 2
+    assert "cannot make its folder" in capsys.readouterr().err
+    assert cli.main([eg, "-m", mitsuba_variant, "-D", "res=0", "-q"]) == 2
+    assert "the film is 0x0 pixels" in capsys.readouterr().err
+
+
+def test_output_takes_the_exr_extension(scene_dir, tmp_path, mitsuba_variant):
+    """-o a.png writes a.exr and its PNG preview a.png, as Mitsuba's hdrfilm makes a file's
+    extension its format's (it once wrote the EXR to a.png and then the PNG over it)."""
+    out = tmp_path / "a.png"
+    assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-o", str(out), "--spp", "1", "-q"]) == 0
+    assert read_exr(tmp_path / "a.exr").shape[-1] >= 3
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_demo_describes_particle_maps(capsys, mitsuba_variant):
     assert demo.main(["--no-render", "-m", mitsuba_variant, str(ROOT / "scenes" / "eg99.npy")]) == 0
     out = capsys.readouterr().out

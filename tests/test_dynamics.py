@@ -324,6 +324,13 @@ def test_bad_input_names_parameter_and_value(make, message):
         make()
 
 
+def test_emission_beyond_what_a_step_can_hold_is_refused_losing_nothing():
+    sim = Simulation(Dynamics(emitters=[{"rate": 10.0}, {"rate": 1e12}]), initial=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"emitter 1: parameter 'rate' = 1e\+12 emits about 1e\+11 particles"):
+        sim.step(0.1)
+    assert sim.state.time == 0.0 and len(sim.state.positions) == 3
+
+
 def test_runaway_step_raises_instead_of_returning_inf():
     sim = Simulation(Dynamics(buoyancy=(0, 1e308, 0), drag=0.0), initial=np.zeros((3, 3)))
     with pytest.raises(FloatingPointError, match="step 1 .* non-finite"):

@@ -311,6 +311,7 @@ def test_pm_voxelize_errors_name_file_parameter_and_value(tmp_path, capsys):
         ([gas, "--resolution", "5000"], 2, ["resolution=5000", "4096"]),
         ([gas, "-o", str(tmp_path / "o.raw")], 2, ["o.raw", "must end in .vol"]),
         ([gas, "--xml", gas], 2, ["would overwrite the input"]),
+        ([gas, "-o", str(tmp_path / "gas.npy" / "o.vol")], 2, ["cannot make its folder"]),
     ]
     for argv, rc, words in cases:
         extra = [] if "-o" in argv else ["-o", vol]

@@ -285,7 +285,10 @@ def read_sim_file(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise AnimateError(f"--sim {path}: no such file")
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise AnimateError(f"--sim {path}: cannot read it as a text file ({e})") from None
     try:
         if path.suffix.lower() == ".toml":
             try:
@@ -685,8 +688,11 @@ def animate(
         "settings": settings,
         "frames": int(frames),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "states").mkdir(exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "states").mkdir(exist_ok=True)
+    except OSError as e:
+        raise AnimateError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
     _check_run(out, run)
     remove_stale_temporaries(out)
     old_frames = 0

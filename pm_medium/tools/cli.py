@@ -83,6 +83,17 @@ def render_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
+def output_problem(out: Path) -> str | None:
+    """Why ``out`` (an .exr) cannot take a render, or None; makes its folder."""
+    if out.is_dir():
+        return "is a folder"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return f"cannot make its folder {out.parent}: {e.strerror or e}"
+    return None
+
+
 def parse_passes(text: str):
     """``--passes``: a positive integer, or ``auto`` (returned as None)."""
     if text == "auto":
@@ -177,7 +188,9 @@ def use_variant(variant, error=RuntimeError) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pm-render", description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
-    ap.add_argument("-o", "--output", type=Path, help="output .exr (default: SCENE.exr)")
+    ap.add_argument(
+        "-o", "--output", type=Path, help="output .exr, the extension made .exr as Mitsuba does (default: SCENE.exr)"
+    )
     add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
     ap.add_argument("--seed", type=int, default=0, help="sampler seed")
@@ -191,6 +204,17 @@ def main(argv=None) -> int:
     )
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
+
+    if not 0 <= args.seed < 2**32:  # Mitsuba's sampler seeds are 32-bit
+        print(f"pm-render: --seed must be in [0, 2^32 - 1], got {args.seed}", file=sys.stderr)
+        return 2
+    # As Mitsuba's hdrfilm does: the file takes the format's extension (-o a.png writes a.exr,
+    # and the PNG preview beside it).
+    out = (args.output or args.scene).with_suffix(".exr")
+    problem = output_problem(out)
+    if problem:  # before loading and rendering, not after
+        print(f"pm-render: -o {out}: {problem}", file=sys.stderr)
+        return 2
 
     import mitsuba as mi
 
@@ -215,6 +239,10 @@ def main(argv=None) -> int:
     if args.spp is not None and args.spp < 1:
         print(f"pm-render: --spp must be >= 1, got {args.spp}", file=sys.stderr)
         return 2
+    size = [int(v) for v in scene.sensors()[0].film().size()]
+    if min(size) < 1:
+        print(f"pm-render: {args.scene}: the film is {size[0]}x{size[1]} pixels: nothing to render", file=sys.stderr)
+        return 2
     spp = args.spp or scene.sensors()[0].sampler().sample_count()
     if args.passes is not None and args.passes > spp:
         print(
@@ -233,22 +261,26 @@ def main(argv=None) -> int:
     if bad:  # never hand a user NaN pixels silently
         print(f"pm-render: error: {bad} non-finite pixel values in the render", file=sys.stderr)
         return 3
-    out = args.output or args.scene.with_suffix(".exr")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_exr(
-        out,
-        pixels,
-        names,
-        render_attributes(args.scene, mi.variant(), spp, args.seed, scene.integrator(), defines, t_render, r.pass_spp),
-    )
     png = out.with_suffix(".png")
-    bmp = preview(pixels, names)
-    if bmp is None:
-        print(f"pm-render: no PNG preview: the film has no colour channels ({', '.join(names)})", file=sys.stderr)
-        wrote = f"{out}"
-    else:
-        bmp.write(str(png))
-        wrote = f"{out} and {png}"
+    try:
+        write_exr(
+            out,
+            pixels,
+            names,
+            render_attributes(
+                args.scene, mi.variant(), spp, args.seed, scene.integrator(), defines, t_render, r.pass_spp
+            ),
+        )
+        bmp = preview(pixels, names)
+        if bmp is None:
+            print(f"pm-render: no PNG preview: the film has no colour channels ({', '.join(names)})", file=sys.stderr)
+            wrote = f"{out}"
+        else:
+            bmp.write(str(png))
+            wrote = f"{out} and {png}"
+    except OSError as e:
+        print(f"pm-render: cannot write {out}: {e.strerror or e}", file=sys.stderr)
+        return 1
     npass = f" in {r.passes} passes" if r.passes > 1 else ""
     print(
         f"pm-render: {args.scene.name}: loaded in {t_load:.2f} s, rendered {spp} spp{npass} "

@@ -582,7 +582,7 @@ def _main(argv=None) -> int:
         try:
             integrator = mi.load_dict(integ_dict)
         except Exception as e:  # noqa: BLE001
-            raise UsageError(f"--integrator {args.integrator!r}: {e}") from None
+            raise UsageError(f"--integrator {args.integrator!r}: {load_error(e)}") from None
     else:
         integrator = scene.integrator()
     from ..integrators.lowalbedo import integrator_class as lowalbedo_class

@@ -163,6 +163,13 @@ def _main(argv=None) -> int:
     xml = args.xml or vol.with_suffix(".xml")
     if xml.resolve() == src.resolve():
         raise _Fail(f"--xml {xml} would overwrite the input: choose another -o or --xml")
+    for f in (vol, xml):  # before the work, not after it
+        if f.is_dir():
+            raise _Fail(f"{f}: is a folder")
+        try:
+            f.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise _Fail(f"{f}: cannot make its folder {f.parent} ({e.strerror or e})") from None
 
     import mitsuba as mi
 
