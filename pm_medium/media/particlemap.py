@@ -69,7 +69,10 @@ Particle map medium (:monosp:`particlemap`)
 
  * - scale
    - |float|
-   - Extinction: sigma_t = scale * rho, with rho in [0, 1] from eq. 4; >= 0 (Default: 1).
+   - Extinction: sigma_t = scale * rho, with rho in [0, 1] from eq. 4; >= 0, and small enough
+     that the mean free path at the majorant spans 8 float32 steps of the box's coordinates
+     (about 2e6 for a gas within |coordinate| 1: beyond, tracking cannot advance rays). Exposed
+     to ``mi.traverse``, as ``albedo`` is; a bad update is refused and keeps both (Default: 1).
    - |exposed|
 
  * - albedo
