@@ -581,16 +581,19 @@ def test_bad_scale_albedo_update_keeps_the_values(gas, key, value, msg):
 
 def test_scale_limit_renders_finite():
     """The largest scale the float32 check lets through still renders: half the limit its error
-    names loads, and renders finite pixels under Mitsuba's volpath and pmvolpath (16x16 at
-    1 spp, with the medium warning about surface offsets at that density)."""
+    names loads, and renders finite pixels under pmvolpath and Mitsuba's volpath (4x4 at 1 spp,
+    with the medium warning about surface offsets at that density). Work grows with the scale:
+    Mitsuba's volpath tracks the whole box at the global majorant, millions of null collisions
+    per ray here (2 s for these 16 rays; 16x16 took 25 s)."""
     with pytest.raises(Exception, match=r"'scale' <= ") as err:
         medium(SMALL, scale=1e12)
     limit = float(str(err.value).split("'scale' <= ")[1].split(",")[0])
     assert 1e5 < limit < 1e8, limit  # |coordinate| about 1 (spacing 6e-8 to 1.2e-7), rho <= 1
-    for integrator in ("volpath", "pmvolpath"):
+    for integrator in ("pmvolpath", "volpath"):
         sc = plain_scene(SMALL, spp=1)
+        sc["sensor"] = perspective([0, 0, 2.6], [0, 0, 0], 4, 1)
         sc["gas"]["scale"] = 0.5 * limit
-        sc["integrator"] = {"type": integrator, "max_depth": 16}
+        sc["integrator"] = {"type": integrator, "max_depth": 4}
         with pytest.warns(UserWarning, match="Mitsuba moves rays leaving a surface"):
             scene = pm_medium.load_dict(sc)
         render_checked(scene, seed=1)  # asserts every pixel finite
