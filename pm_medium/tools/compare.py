@@ -471,7 +471,7 @@ def _parser():
         "--resolutions",
         default=None,
         metavar="R1,R2,...",
-        help="grid resolutions (cells along the box's longest axis), or 'none' "
+        help="grid resolutions (cells along the box's longest axis), or 'none' (or 0) "
         "(default 32,64,128; none in regression mode)",
     )
     ap.add_argument(
