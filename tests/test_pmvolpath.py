@@ -419,7 +419,7 @@ def test_render_detects_wrong_scale(cloud, name):
     assert not agree(a, b) and abs(z_mean) > Z_MEAN, (frac, z_mean)
 
 
-@pytest.mark.parametrize("kw", [{"max_depth": 2}, {"max_depth": 3, "hide_emitters": True}])
+@pytest.mark.parametrize("kw", [{"max_depth": 1}, {"max_depth": 2}, {"max_depth": 3, "hide_emitters": True}])
 def test_depth_and_hidden_emitters_as_volpath(cloud, kw):
     vp, pv = integrators(**kw)
     a = combine(moment_renders(scene_surfaces(cloud, vp), (1, 2)))

@@ -204,6 +204,9 @@ def integrator_class():
                 perform_rr = depth > self.rr_depth
                 active &= (sampler.next_1d(active) < q) | ~perform_rr
                 throughput[perform_rr] = throughput * dr.rcp(q)
+                # As volpath: a path that reached max_depth at a surface ends here (without
+                # this, the emitter it hit next was counted: one bounce too many).
+                active &= depth < self.max_depth
 
                 active_medium = active & (medium != None)  # noqa: E711 -- Dr.Jit pointer comparison
                 active_surface = active & ~active_medium
