@@ -579,6 +579,28 @@ def test_bad_scale_albedo_update_keeps_the_values(gas, key, value, msg):
     assert float(np.asarray(med.scale).ravel()[0]) == 2 * SCALE
 
 
+def test_update_of_positions_and_scale_together(gas):
+    """Positions and scale in one update are checked together: a scale too large for float32
+    tracking fails the update naming 'scale', and the particles, scale and albedo are as they
+    were; a valid pair takes effect as a fresh load would."""
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    med = scene.shapes()[0].interior_medium()
+    before = render_checked(scene, seed=7)
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(gas[::2])
+    params["gas.scale"] = 1e12
+    with pytest.raises(ValueError, match=r"'scale' = 1e\+12 gives the gas a majorant"):
+        params.update()
+    assert med.particle_map.n == len(gas) and float(np.asarray(med.scale).ravel()[0]) == SCALE
+    np.testing.assert_array_equal(render_checked(scene, seed=7), before)
+    params["gas.positions"] = mi.TensorXf(gas[::2])
+    params["gas.scale"] = 2 * SCALE
+    params.update()
+    fresh = plain_scene(gas[::2], spp=4)
+    fresh["gas"]["scale"] = 2 * SCALE
+    np.testing.assert_array_equal(render_checked(scene, seed=7), render_checked(pm_medium.load_dict(fresh), seed=7))
+
+
 def test_scale_limit_renders_finite():
     """The largest scale the float32 check lets through still renders: half the limit its error
     names loads, and renders finite pixels under pmvolpath and Mitsuba's volpath (4x4 at 1 spp,

@@ -404,7 +404,17 @@ def medium_class():
                 search=_SEARCH[self.lookup],
                 candidates=st["candidates"],
             )
-            check_tracking(self._where, density.bbox.min, density.bbox.max, st["k2"], self._scale_ok, density.max_bound)
+            # Against the scale this update brings, if it is a valid one (it is checked after).
+            scale = np.asarray(getattr(self, "scale", self._scale_ok), np.float64).ravel()
+            ok = scale.size == 1 and np.isfinite(scale[0]) and scale[0] >= 0.0
+            check_tracking(
+                self._where,
+                density.bbox.min,
+                density.bbox.max,
+                st["k2"],
+                float(scale[0]) if ok else self._scale_ok,
+                density.max_bound,
+            )
             self.particle_map, self.density = pmap, density
             # A host copy: the traversed tensor is made from it (``positions``) and restored
             # from it after a bad update (on LLVM, numpy would view a device array and keep it
@@ -488,6 +498,7 @@ def medium_class():
                     self._build(pos, "positions")
                 except Exception:  # any failure, not only the checks': bad particles lose nothing
                     mi.set_property(self.positions, mi.TensorXf(self._built))
+                    self._restore_scale_albedo()  # (an update may bring them too)
                     raise
             self._check_scale_albedo()
             # max_bound as a literal would make this product a new width-1 kernel every frame.
@@ -514,11 +525,13 @@ def medium_class():
                 d = self.density
                 check_tracking(self._where, d.bbox.min, d.bbox.max, d.k2, float(scale[0]), d.max_bound)
             except ValueError as e:
-                ok = self._albedo_ok
-                mi.set_property(self.scale, mi.Float(self._scale_ok))
-                mi.set_property(self.albedo, type(self.albedo)(*ok))
+                self._restore_scale_albedo()
                 raise ValueError(f"{e}; the previous 'scale' and 'albedo' are kept") from None
             self._scale_ok, self._albedo_ok = float(scale[0]), albedo.tolist()
+
+        def _restore_scale_albedo(self):
+            mi.set_property(self.scale, mi.Float(self._scale_ok))
+            mi.set_property(self.albedo, type(self.albedo)(*self._albedo_ok))
 
         def _warn_surface_offset(self):
             # Mitsuba moves rays leaving a surface by RayEpsilon (1 + |p|): a surface cutting
