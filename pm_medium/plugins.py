@@ -43,18 +43,14 @@ def load_dict(scene: dict, **kwargs):
     def convert(node, path):
         if isinstance(node, dict):
             out = {}
+            place = f"of {node.get('type', '?')!r} at {path or 'the top'}"
             for k, v in node.items():
                 if v is None:
-                    kind = node.get("type", "?")
-                    raise ValueError(
-                        f"load_dict: parameter {k!r} of {kind!r} at {path or 'the top'} is None: "
-                        "give a value or leave it out"
-                    )
+                    raise ValueError(f"load_dict: parameter {k!r} {place} is None: give a value or leave it out")
                 if k == "positions" and isinstance(v, np.ndarray):
                     # Checked before float32: a cast would read strings, bools and complex
                     # numbers, and turn values beyond float32 into inf.
-                    where = f"load_dict: parameter 'positions' of {node.get('type', '?')!r} at {path or 'the top'}"
-                    out[k] = mi.TensorXf(validate_positions(v, source=where))
+                    out[k] = mi.TensorXf(validate_positions(v, source=f"load_dict: parameter 'positions' {place}"))
                 else:
                     out[k] = convert(v, f"{path}.{k}" if path else str(k))
             return out

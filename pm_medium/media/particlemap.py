@@ -405,14 +405,13 @@ def medium_class():
                 candidates=st["candidates"],
             )
             # Against the scale this update brings, if it is a valid one (it is checked after).
-            scale = np.asarray(getattr(self, "scale", self._scale_ok), np.float64).ravel()
-            ok = scale.size == 1 and np.isfinite(scale[0]) and scale[0] >= 0.0
+            scale = self._scale_value()
             check_tracking(
                 self._where,
                 density.bbox.min,
                 density.bbox.max,
                 st["k2"],
-                float(scale[0]) if ok else self._scale_ok,
+                self._scale_ok if scale is None else scale,
                 density.max_bound,
             )
             self.particle_map, self.density = pmap, density
@@ -510,12 +509,13 @@ def medium_class():
             # mi.traverse writes into self.scale and self.albedo in place, so they are checked
             # here, and never rebound (params would go on writing into the old objects). A bad
             # value restores both as they were: the update loses nothing.
-            scale = np.asarray(self.scale, np.float64).ravel()
+            scale = self._scale_value()
             albedo = np.asarray(self.albedo, np.float64).ravel()
             try:
-                if scale.size != 1 or not (np.isfinite(scale).all() and scale[0] >= 0.0):
+                if scale is None:
                     raise ValueError(
-                        f"{self._where}: parameter 'scale' = {scale.tolist()!r} must be one finite value >= 0"
+                        f"{self._where}: parameter 'scale' = "
+                        f"{np.asarray(self.scale, np.float64).ravel().tolist()!r} must be one finite value >= 0"
                     )
                 if albedo.size != len(self._albedo_ok) or not np.all((albedo >= 0.0) & (albedo <= 1.0)):
                     raise ValueError(
@@ -523,11 +523,17 @@ def medium_class():
                         f"{len(self._albedo_ok)} values in [0, 1]"
                     )
                 d = self.density
-                check_tracking(self._where, d.bbox.min, d.bbox.max, d.k2, float(scale[0]), d.max_bound)
+                check_tracking(self._where, d.bbox.min, d.bbox.max, d.k2, scale, d.max_bound)
             except ValueError as e:
                 self._restore_scale_albedo()
                 raise ValueError(f"{e}; the previous 'scale' and 'albedo' are kept") from None
-            self._scale_ok, self._albedo_ok = float(scale[0]), albedo.tolist()
+            self._scale_ok, self._albedo_ok = scale, albedo.tolist()
+
+        def _scale_value(self):
+            # The current scale as a float, or None unless it is one finite value >= 0 (before
+            # __init__ sets it: the value read from the properties).
+            v = np.asarray(getattr(self, "scale", self._scale_ok), np.float64).ravel()
+            return float(v[0]) if v.size == 1 and np.isfinite(v[0]) and v[0] >= 0.0 else None
 
         def _restore_scale_albedo(self):
             mi.set_property(self.scale, mi.Float(self._scale_ok))

@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import add_variant_defines, load_error, parse_defines, use_variant
+from .cli import add_variant_defines, load_error, output_problem, parse_defines, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -164,12 +164,9 @@ def _main(argv=None) -> int:
     if xml.resolve() == src.resolve():
         raise _Fail(f"--xml {xml} would overwrite the input: choose another -o or --xml")
     for f in (vol, xml):  # before the work, not after it
-        if f.is_dir():
-            raise _Fail(f"{f}: is a folder")
-        try:
-            f.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise _Fail(f"{f}: cannot make its folder {f.parent} ({e.strerror or e})") from None
+        problem = output_problem(f)
+        if problem:
+            raise _Fail(f"{f}: {problem}")
 
     import mitsuba as mi
 
