@@ -662,3 +662,56 @@ def test_volpathmis_and_prbvolpath_render_the_medium():
         means[integ] = float(img.mean())
     assert abs(means["volpathmis"] - means["volpath"]) < 0.015, means
     assert abs(means["prbvolpath"] - means["volpath"]) < 0.015, means
+
+
+def test_thinned_out_points_keep_volpath_weights_finite(gas):
+    """Mitsuba 3.9.1's volpath (src/integrators/volpath.cpp) takes a null collision when its
+    sample is below sigma_n / majorant, else a real one weighted by sigma_s / sigma_t. Where
+    thinning finds no extinction that probability is exactly 1, and the stratified and
+    multijitter samplers can return exactly 1.0 ((p + jitter) / spp rounds up in float32, about
+    2^-24 of draws): a real collision with weight 0 / 0. That made NaN pixels (6 in 32 seeds
+    of a 16x16 stratified render at 1024 spp, 10 with multijitter). Where thinning finds none,
+    the medium now reports a tiny sigma_t with the albedo's sigma_s, and sigma_n equal to the
+    majorant as before: the same null-collision probability, a finite weight.
+    """
+    import drjit as dr
+
+    med = medium(gas, scale=SCALE, albedo=ALBEDO)
+    pts = np.random.default_rng(3).uniform(-0.6, 0.6, (20000, 3)).astype(np.float32)
+    p = mi.Point3f(*(pts[:, a] for a in range(3)))
+    mei = dr.zeros(mi.MediumInteraction3f, len(pts))
+    mei.p = p
+    sigma_s, sigma_n, sigma_t = (np.asarray(v[0], np.float64) for v in med.get_scattering_coefficients(mei))
+    majorant = float(np.asarray(med.get_majorant(mei)[0]).ravel()[0])
+    estimate = np.asarray(med.sigma_t(p, thinned=True), np.float64)  # what tracking samples
+    out = estimate == 0.0
+    assert 0.3 < out.mean() < 0.99, out.mean()  # both kinds of point occur
+    assert (sigma_t > 0.0).all()
+    np.testing.assert_allclose(sigma_s / sigma_t, ALBEDO, rtol=1e-6)  # volpath's real-collision weight
+    # The decisions: sigma_n / majorant is 1 where thinning found nothing, and elsewhere the
+    # estimate's complement, as before.
+    assert (sigma_n[out] == majorant).all()
+    np.testing.assert_allclose(sigma_n[~out], majorant - estimate[~out], rtol=1e-6)
+    np.testing.assert_array_equal(sigma_t[~out], estimate[~out].astype(np.float32))
+
+
+def test_volpath_with_a_stratified_sampler_renders_finite():
+    """The render the test above stands for: Mitsuba's volpath with the stratified sampler over
+    a 2000-particle gas (16x16 at 1024 spp, 2.3 s). Seed 4 gave 3 NaN pixels before the medium
+    reported a tiny sigma_t where thinning found none (on this repository's AMD EPYC machine;
+    which seeds meet a 1.0 sample depends on the CPU's float arithmetic, so elsewhere it may
+    pass either way: the test above is the one that fails everywhere)."""
+    scene = pm_medium.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "volpath", "max_depth": 8},
+            "sensor": perspective(
+                [0, 0, 1.6], [0, 0, 0], 16, 1024, sampler={"type": "stratified", "sample_count": 1024}
+            ),
+            "env": constant_emitter(1.0),
+            "gas": {"type": "particlemap", "positions": blobs(77, 2000), "scale": 25.0, "albedo": 0.85},
+            "cube": null_cube(),
+        }
+    )
+    img = np.asarray(mi.render(scene, seed=4))
+    assert np.isfinite(img).all(), np.argwhere(~np.isfinite(img).all(-1)).tolist()

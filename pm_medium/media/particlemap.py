@@ -269,6 +269,8 @@ SURFACE_SKIP_WARN = 0.1
 # (1000-particle blob, |coordinate| < 1, pmvolpath, 16x16 at 1 spp): 0.23 s at 17 steps, 0.66 s at
 # 5.6, 7 s at 1.8, 43 s at 0.6, and no end at 6e-5 (scale 1e12). Below this many steps: refused.
 MIN_FREE_PATH_STEPS = 8.0
+# sigma_t reported for thinned-out lookups (0): see get_scattering_coefficients.
+_TINY_SIGMA_T = 1e-20
 
 
 def float32_resolution(lo, hi, k2: float):
@@ -582,8 +584,14 @@ def medium_class():
             # Tracking needs only an unbiased sigma_t below the majorant. Mitsuba passes no
             # sampler here, so thinning decides by the hash of the (random) position.
             sigma_t = mi.UnpolarizedSpectrum(self.sigma_t(mei.p, active, thinned=True))
-            sigma_s = self.albedo * sigma_t
             sigma_n = mi.UnpolarizedSpectrum(self._majorant) - sigma_t
+            # volpath takes a real collision when its sample >= sigma_n / majorant and weights
+            # it by sigma_s / sigma_t: where thinning gives sigma_t = 0 that ratio is 1, and
+            # Mitsuba 3.9's stratified and multijitter samplers can return exactly 1.0, so
+            # 0 / 0 = NaN. A tiny sigma_t there (sigma_n unchanged: the same decisions) makes
+            # that weight the albedo.
+            sigma_t = dr.select(sigma_t > 0.0, sigma_t, _TINY_SIGMA_T)
+            sigma_s = self.albedo * sigma_t
             return sigma_s, sigma_n, sigma_t
 
         @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
