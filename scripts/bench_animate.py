@@ -11,25 +11,38 @@ and each frame is made two ways, side by side in one run, from the same particle
    ``params.update()`` when the medium exposes ``positions``, else a new medium from the
    particles through ``mi.load_dict``, the same build, and the scene re-assembled around it,
    timed apart as ``scene``) and the render;
-2. ``gridvolume R^3``: the same step and map build (eq. 4 needs the map), then
-   ``pm_medium.tools.voxelise.voxelise(medium.density, R)``, the grid loaded as
+2. ``gridvolume R^3``: the same step, then what voxelising eq. 4 needs of the particles and no
+   more (``voxel_source``: a kd-tree and a bound grid of R cells, no candidate tables; timed as
+   ``grid_source``), then ``pm_medium.tools.voxelise.voxelise(source, R)``, the grid loaded as
    ``heterogeneous`` + ``gridvolume`` (``grid_medium_dict``) in the same null cube, and the
    render: what re-voxelising a texture-based gas costs per frame. R is the resolution that
    matches the particle map within noise, as the comparison tool says (issue 11): before the
    frames, ``pm-compare`` renders the case's first particles (the same scene as an XML file, the
    frame's size, spp and integrator; its reference at 4x the spp) with grids at
    ``--compare-resolutions`` (32 64 96 128) and R is the coarsest whose relMSE bias is below its
-   noise at the frame's spp (the finest when none is). ``--grid-res R`` sets it instead.
+   noise at the frame's spp (the finest when none is). ``--grid-res R`` sets it instead. This
+   grid's box follows the gas, and Mitsuba 3.9's ``gridvolume`` bakes its ``to_world`` into the
+   render kernel, so each frame compiles one;
+2b. ``gridvolume, fixed box``: what a Mitsuba user animating a grid would rather do, one box for
+   the whole animation (the union of the timed frames' padded particle bounds, from a second run
+   of the same seeded simulation, timed apart), voxels no larger than R's, the voxels updated in
+   place each frame (``mi.traverse`` ``...sigma_t.data`` + ``params.update()``): its kernels
+   compile once.
 
 Both render the same scene (camera, floor, lights, the gas's null cube fixed to the simulation's
 bounds) with the same integrator (``--integrator``, default ``volpath``, ``--max-depth`` 8), spp
 and seed. Cases: 100k particles at ``--res`` (256) and ``--spp`` (16), 1M at ``--res-1m`` (128)
 and ``--spp-1m`` (4). Timing: frame 0 is a warm-up (kernels compile; reported apart), then
-``--frames`` (5) timed frames, the two competitors' order alternating frame to frame; per-frame
+``--frames`` (5) timed frames, the three competitors' order rotated frame to frame; per-frame
 medians reported, and Dr.Jit's kernel cache misses in timed renders (a rebuild that forced
-recompiles shows there). Since the share depends on what a frame costs, the last frame is
-rendered again at 4x the spp (``frame_cost``: that render, the share it gives, and from the two
-spp the spp at which the rebuild would be the target's 5%, render time taken as linear in spp).
+recompiles shows there). Dr.Jit's kernel cache starts empty (``--kernel-cache fresh``, a
+temporary ``DRJIT_CACHE_DIR``): with the user's cache, kernels compiled by earlier runs of the
+same seeded frames were read from disk, and the grid following the gas looked as cheap as a
+fixed box. (Frame 1 may compile once more on any side: seen only with the other competitors'
+scenes alive in the same process, not in a scene updated alone; the medians skip it.) Since the
+share depends on what a frame costs, the last frame is rendered again at 4x the spp
+(``frame_cost``: that render, the share it gives, and from the two spp the spp at which the
+rebuild would be the target's 5%, render time taken as linear in spp).
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -38,7 +51,11 @@ spp the spp at which the rebuild would be the target's 5%, render time taken as 
    the ratio of the two wall times. One untimed in-process frame first fills Dr.Jit's kernel
    cache on disk, which both runs then read.
 
-4. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
+4. What the rebuild buys (``--sweep-resolutions``, default 48 64 96 128 160): the 100k case's
+   frame with the medium's ``majorant_resolution`` at each value and once without tables,
+   in-place rebuild and render, best of 3: the rebuild's share against the frame's total.
+
+5. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
    upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
    (``--tree-sizes``, default 100k, 1M and 10M), best of 9 up to 2M particles and of 3 above,
@@ -55,12 +72,14 @@ Usage::
                                     [--res 256] [--spp 16]
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
                                     [--dask-frames 8] [--dask-res 128] [--dask-spp 8]
+                                    [--kernel-cache fresh|shared] [--sweep-resolutions 48 64 96 128 160]
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -69,6 +88,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 import harness
 
@@ -167,10 +187,12 @@ def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
     }
 
 
-def pm_medium_dict(positions) -> dict:
+def pm_medium_dict(positions, **params) -> dict:
+    """The benchmark's ``particlemap`` dict; ``params``: further medium parameters (the sweep's)."""
     import mitsuba as mi
 
-    return {"type": "particlemap", "positions": mi.TensorXf(positions), "k2": K2, "scale": SCALE, "albedo": ALBEDO}
+    d = {"type": "particlemap", "positions": mi.TensorXf(positions), "k2": K2, "scale": SCALE, "albedo": ALBEDO}
+    return d | params
 
 
 SCENE_XML = """<scene version="3.0.0">
@@ -237,13 +259,13 @@ def write_scene_xml(folder: Path, positions, integrator: str, max_depth: int) ->
 class ParticleMapFrames:
     """The particle map's frames: in place when the medium has ``positions``, else rebuilt."""
 
-    def __init__(self, positions, res, spp, integrator):
+    def __init__(self, positions, res, spp, integrator, **params):
         import mitsuba as mi
 
         from pm_medium.tools import animate
 
-        self.res, self.spp, self.integrator = res, spp, integrator
-        self.medium = mi.load_dict(pm_medium_dict(positions))
+        self.res, self.spp, self.integrator, self.params_ = res, spp, integrator, params
+        self.medium = mi.load_dict(pm_medium_dict(positions, **params))
         self.scene = mi.load_dict(scene_dict(self.medium, res, spp, integrator))
         self.params = mi.traverse(self.scene)
         self.inplace = animate.positions_key(self.params, self.medium) is not None
@@ -262,11 +284,95 @@ class ParticleMapFrames:
             dr.sync_thread()
             return time.perf_counter() - t0, 0.0
         self.medium = None
-        self.medium = mi.load_dict(pm_medium_dict(positions))
+        self.medium = mi.load_dict(pm_medium_dict(positions, **self.params_))
         dr.sync_thread()
         t1 = time.perf_counter()
         self.scene = mi.load_dict(scene_dict(self.medium, self.res, self.spp, self.integrator))
         return t1 - t0, time.perf_counter() - t1
+
+
+class FixedBoxGrid:
+    """The grid re-voxelised each frame into one box fixed for the whole animation, updated in
+    place (``mi.traverse(scene)[...sigma_t.data]`` + ``params.update()``), as a Mitsuba user
+    animating a grid would: Mitsuba 3.9's ``gridvolume`` bakes its ``to_world`` into the render
+    kernel, so a box that follows the gas compiles a new kernel each frame, and a fixed one
+    compiles once."""
+
+    def __init__(self, density, bbox, resolution: int, res, spp, integrator):
+        import mitsuba as mi
+
+        from pm_medium.tools.voxelise import grid_medium_dict, voxelise
+
+        self.bbox, self.resolution = bbox, int(resolution)
+        grid, _, _ = voxelise(density, self.resolution, bbox=bbox)
+        self.voxels = int(grid.size)
+        self.scene = mi.load_dict(scene_dict(grid_medium_dict(grid, bbox, SCALE, albedo=ALBEDO), res, spp, integrator))
+        self.params = mi.traverse(self.scene)
+        keys = [k for k in self.params.keys() if k.endswith("sigma_t.data")]
+        if len(keys) != 1:
+            raise RuntimeError(f"expected one gridvolume 'sigma_t.data' in the scene, found {keys}")
+        self.key = keys[0]
+
+    def update(self, density) -> tuple[float, float]:
+        """(voxelise seconds, in-place update seconds) for this frame's ``density``."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from pm_medium.tools.voxelise import voxelise
+
+        t0 = time.perf_counter()
+        grid, _, _ = voxelise(density, self.resolution, bbox=self.bbox)
+        t1 = time.perf_counter()
+        self.params[self.key] = mi.TensorXf(np.ascontiguousarray(grid)[..., None])
+        self.params.update()
+        dr.sync_thread()
+        return t1 - t0, time.perf_counter() - t1
+
+
+def voxel_source(positions, resolution: int):
+    """What voxelising eq. 4 needs of the particles, and no more: the kd-tree and a bound grid
+    of the voxels' own resolution (it gives the padded box and skips empty voxels), without
+    candidate tables (a ``ParticleDensity``; same neighbours, k2 and w1 as the medium). Returns
+    ``(density, seconds)``."""
+    import drjit as dr
+
+    from pm_medium.density import ParticleDensity
+    from pm_medium.kdtree import ParticleMap
+
+    t0 = time.perf_counter()
+    d = ParticleDensity(ParticleMap(positions), 8, K2, 0.5, resolution=resolution, candidates=0)
+    dr.sync_thread()
+    return d, time.perf_counter() - t0
+
+
+def animation_box(n: int, steps: int):
+    """The tightest box fixed for the benchmark's frames: the union, over the ``steps`` frames a
+    case renders, of the particles' bounds padded by eq. 4's negligible radius (as the bound
+    grid pads them), from a second run of the same seeded simulation. Returns
+    ``(mi.ScalarBoundingBox3f, seconds)``."""
+    import mitsuba as mi
+
+    from pm_medium.density.bound_grid import EPS
+    from pm_medium.equations import negligible_radius
+
+    t0 = time.perf_counter()
+    sim = plume(n)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for _ in range(steps):
+        sim.step(DT)
+        pos = sim.state.positions_f32()
+        lo, hi = np.minimum(lo, pos.min(axis=0)), np.maximum(hi, pos.max(axis=0))
+    pad = negligible_radius(K2, EPS)
+    box = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(*(lo - pad)), mi.ScalarPoint3f(*(hi + pad)))
+    return box, time.perf_counter() - t0
+
+
+def fixed_resolution(grid_res: int, gas_box, fixed_box) -> int:
+    """Cells along the fixed box's longest axis for voxels no larger than those of ``grid_res``
+    cells along the gas's own box (the resolution that matched the map within noise)."""
+    gas = float(np.max(np.asarray(gas_box.extents(), np.float64)))
+    fixed = float(np.max(np.asarray(fixed_box.extents(), np.float64)))
+    return int(math.ceil(grid_res * fixed / gas - 1e-9))
 
 
 def matching_grid(positions, res: int, spp: int, args) -> dict:
@@ -334,8 +440,19 @@ def bench_case(name, n, res, spp, args, integrator):
         flush=True,
     )
     pm = ParticleMapFrames(sim.state.positions_f32(), res, spp, integrator)
+    # The fixed-box grid: voxels no larger than the matched grid's, in the box of all the frames.
+    box, t_box = animation_box(n, args.frames + 1)
+    fixed_res = fixed_resolution(grid_res, pm.medium.density.bbox, box)
+    fixed_grid = FixedBoxGrid(pm.medium.density, box, fixed_res, res, spp, integrator)
+    print(
+        f"  fixed box ({', '.join(f'{v:.3f}' for v in box.min)}) - ({', '.join(f'{v:.3f}' for v in box.max)}), "
+        f"the frames' union ({t_box:.1f} s to simulate apart): gridvolume {fixed_res} cells along its "
+        f"longest axis, {fixed_grid.voxels:,} voxels",
+        flush=True,
+    )
     grid_scene = None
     rows = []
+    competitors = ["pm", "grid", "fixed"]
     for f in range(args.frames + 1):
         row = {"frame": f, "particles": None}
         t0 = time.perf_counter()
@@ -344,9 +461,12 @@ def bench_case(name, n, res, spp, args, integrator):
         pos = sim.state.positions_f32()
         row["particles"] = int(len(pos))
         row["rebuild"], row["scene"] = pm.rebuild(pos)
-        # The grid: eq. 4 of this frame's map at the cell centres, a new heterogeneous medium.
+        # The grids: eq. 4 of this frame's particles at the cell centres, from a tree and a
+        # coarse bound grid of their own (not the map's tables), as a new heterogeneous medium
+        # in the box of this frame's gas (it follows the gas) ...
+        source, row["grid_source"] = voxel_source(pos, grid_res)
         t0 = time.perf_counter()
-        grid, bbox, _ = voxelise(pm.medium.density, grid_res)
+        grid, bbox, _ = voxelise(source, grid_res)
         row["voxelise"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         grid_scene = None
@@ -354,23 +474,31 @@ def bench_case(name, n, res, spp, args, integrator):
         dr.sync_thread()
         row["grid_load"] = time.perf_counter() - t0
         row["voxels"] = int(grid.size)
-        order = ["pm", "grid"] if f % 2 == 0 else ["grid", "pm"]
-        for who in order:
-            secs, img, (comp, kernels, misses, _) = harness.render(pm.scene if who == "pm" else grid_scene, spp, seed=f)
+        # ... and in the fixed box, its voxels updated in place.
+        row["voxelise_fixed"], row["fixed_update"] = fixed_grid.update(source)
+        source = None
+        scenes = {"pm": pm.scene, "grid": grid_scene, "fixed": fixed_grid.scene}
+        for who in competitors[f % 3 :] + competitors[: f % 3]:  # order rotated frame to frame
+            secs, img, (comp, kernels, misses, _) = harness.render(scenes[who], spp, seed=f)
             row[f"render_{who}"] = secs
             row[f"compile_{who}"] = comp
             row[f"misses_{who}"] = misses
             row[f"mean_{who}"] = float(img[..., :3].mean())
         row["pm_total"] = row["step"] + row["rebuild"] + row["scene"] + row["render_pm"]
-        row["grid_total"] = row["step"] + row["rebuild"] + row["voxelise"] + row["grid_load"] + row["render_grid"]
+        row["grid_total"] = row["step"] + row["grid_source"] + row["voxelise"] + row["grid_load"] + row["render_grid"]
+        row["fixed_total"] = (
+            row["step"] + row["grid_source"] + row["voxelise_fixed"] + row["fixed_update"] + row["render_fixed"]
+        )
         rows.append(row)
         tag = "warm-up" if f == 0 else "timed"
         print(
             f"  frame {f} ({tag}): {row['particles']} particles; step {row['step']:.3f} s, map "
-            f"rebuild {row['rebuild']:.3f} s, render {row['render_pm']:.2f} s | voxelise "
-            f"{row['voxelise']:.2f} s, grid load {row['grid_load']:.3f} s, render "
-            f"{row['render_grid']:.2f} s; kernel misses (compile s) pm {row['misses_pm']} "
-            f"({row['compile_pm']:.2f}), grid {row['misses_grid']} ({row['compile_grid']:.2f})",
+            f"rebuild {row['rebuild']:.3f} s, render {row['render_pm']:.2f} s | grids' tree and bound grid "
+            f"{row['grid_source']:.3f} s; following the gas: voxelise {row['voxelise']:.2f} s, load "
+            f"{row['grid_load']:.3f} s, render {row['render_grid']:.2f} s | fixed box: voxelise "
+            f"{row['voxelise_fixed']:.2f} s, update {row['fixed_update']:.3f} s, render "
+            f"{row['render_fixed']:.2f} s; kernel misses (compile s) "
+            + ", ".join(f"{w} {row[f'misses_{w}']} ({row[f'compile_{w}']:.2f})" for w in competitors),
             flush=True,
         )
     parts = rebuild_parts(pos)
@@ -389,11 +517,16 @@ def bench_case(name, n, res, spp, args, integrator):
             "rebuild",
             "scene",
             "render_pm",
+            "grid_source",
             "voxelise",
             "grid_load",
             "render_grid",
+            "voxelise_fixed",
+            "fixed_update",
+            "render_fixed",
             "pm_total",
             "grid_total",
+            "fixed_total",
         )
     }
     per_spp = max(t_big - med["render_pm"], 1e-9) / (big - spp)
@@ -420,14 +553,18 @@ def bench_case(name, n, res, spp, args, integrator):
         "case": name,
         "particles": n,
         "frame_cost": frame_cost,
-        "compile_seconds_median": {
-            "pm": statistics.median(r["compile_pm"] for r in timed),
-            "grid": statistics.median(r["compile_grid"] for r in timed),
-        },
+        "compile_seconds_median": {w: statistics.median(r[f"compile_{w}"] for r in timed) for w in competitors},
         "res": res,
         "spp": spp,
         "grid_res": grid_res,
         "grid_res_choice": match,
+        "fixed_box": {
+            "min": [float(v) for v in box.min],
+            "max": [float(v) for v in box.max],
+            "resolution": fixed_res,
+            "voxels": fixed_grid.voxels,
+            "simulate_seconds": t_box,
+        },
         "update": pm.mode,
         "init_seconds": t_init,
         "frames": rows,
@@ -435,8 +572,68 @@ def bench_case(name, n, res, spp, args, integrator):
         "rebuild_parts": parts,
         "rebuild_share": med["rebuild"] / med["pm_total"],
         "grid_over_pm": med["grid_total"] / med["pm_total"],
-        "timed_kernel_misses": {"pm": sum(r["misses_pm"] for r in timed), "grid": sum(r["misses_grid"] for r in timed)},
+        "fixed_over_pm": med["fixed_total"] / med["pm_total"],
+        "timed_kernel_misses": {w: sum(r[f"misses_{w}"] for r in timed) for w in competitors},
     }
+
+
+def sweep_settings(resolutions) -> list[dict]:
+    """The sweep's medium settings: each ``majorant_resolution``, then the default's without
+    tables (``candidates`` 0)."""
+    return [{"majorant_resolution": int(r)} for r in resolutions] + [{"candidates": 0}]
+
+
+def setting_label(params: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in params.items()) or "default"
+
+
+def bench_sweep(n, res, spp, settings, integrator, updates: int = 3) -> dict:
+    """What the rebuild buys: for each medium setting, the in-place rebuild and the render of the
+    100k case's frame (best of ``updates`` after a warm-up; the same seeded frames for each), and
+    the rebuild's share of the two. A coarser bound grid, or no tables, rebuilds faster and
+    renders slower; the default (bound grid of ``default_resolution`` cells, tables) is not
+    chosen for this benchmark and is in the sweep as it is."""
+    from pm_medium.density import default_resolution
+
+    print(
+        f"\n[sweep] {n} particles, {res}x{res}, {spp} spp: the map's settings, rebuild against render "
+        f"(default bound grid {default_resolution(n)} cells)",
+        flush=True,
+    )
+    rows = []
+    for params in tqdm(settings, desc="sweep", unit="setting", leave=False):
+        sim = plume(n)
+        sim.step(DT)
+        pm = ParticleMapFrames(sim.state.positions_f32(), res, spp, integrator, **params)
+        harness.render(pm.scene, spp, seed=0)  # warm-up: kernels compile
+        rebuild, render, misses = math.inf, math.inf, 0
+        for f in range(updates):
+            sim.step(DT)
+            rebuild = min(rebuild, pm.rebuild(sim.state.positions_f32())[0])
+            secs, _, (_, _, miss, _) = harness.render(pm.scene, spp, seed=f + 1)
+            render, misses = min(render, secs), misses + miss
+        d = pm.medium.density
+        row = {
+            "params": params,
+            "bound_grid_res_xyz": [int(v) for v in d.res],
+            "table_cells": int(d.table_cells),
+            "medium_bytes": int(pm.medium.nbytes),
+            "rebuild": rebuild,
+            "render": render,
+            "frame": rebuild + render,
+            "rebuild_share": rebuild / (rebuild + render),
+            "kernel_misses": misses,
+        }
+        rows.append(row)
+        print(
+            f"  {setting_label(params):<28} rebuild {rebuild:.3f} s, render {render:.2f} s, both "
+            f"{row['frame']:.2f} s, share {100 * row['rebuild_share']:.1f}%"
+            + ("" if row["table_cells"] else " (no tables)"),
+            flush=True,
+        )
+        pm = None
+    best = min(rows, key=lambda r: r["frame"])
+    return {"particles": n, "res": res, "spp": spp, "updates": updates, "rows": rows, "fastest": best["params"]}
 
 
 def rebuild_parts(positions, repeats: int = 3) -> dict:
@@ -651,7 +848,32 @@ def targets(cases, trees=()):
     return out
 
 
-def summary(cases, dask, trees=()):
+def sweep_table(sweep) -> str:
+    """The sweep's rows as a table."""
+    cols = [("setting", -28), ("bound grid", -12), ("tables", 8), ("MiB", 6), ("rebuild", 8), ("render", 7)]
+    cols += [("both", 6), ("share %", 8)]
+    rows = [
+        [
+            setting_label(r["params"]),
+            "x".join(map(str, r["bound_grid_res_xyz"])),
+            str(r["table_cells"]),
+            f"{r['medium_bytes'] / 2**20:.1f}",
+            f"{r['rebuild']:.3f}",
+            f"{r['render']:.2f}",
+            f"{r['frame']:.2f}",
+            f"{100 * r['rebuild_share']:.1f}",
+        ]
+        for r in sweep["rows"]
+    ]
+    return (
+        f"sweep, {sweep['particles']:,} particles at {sweep['res']}x{sweep['res']}, {sweep['spp']} spp "
+        f"(best of {sweep['updates']} in-place updates and renders; tables: cells with one):\n"
+        + harness.table(cols, rows)
+        + f"\nshortest rebuild + render: {setting_label(sweep['fastest'])}"
+    )
+
+
+def summary(cases, dask, trees=(), sweep=None):
     cols = [
         ("case", -6),
         ("particles", 9),
@@ -660,11 +882,14 @@ def summary(cases, dask, trees=()):
         ("rebuild", 8),
         ("render", 7),
         ("PM frame", 9),
+        ("grid tree", 9),
         ("voxelise", 9),
         ("grid load", 9),
         ("render", 7),
         ("grid frame", 10),
         ("grid/PM", 8),
+        ("fixed frame", 11),
+        ("fixed/PM", 8),
         ("rebuild %", 9),
     ]
     rows = []
@@ -679,18 +904,29 @@ def summary(cases, dask, trees=()):
                 f"{m['rebuild'] + m['scene']:.3f}",
                 f"{m['render_pm']:.2f}",
                 f"{m['pm_total']:.2f}",
+                f"{m['grid_source']:.3f}",
                 f"{m['voxelise']:.2f}",
                 f"{m['grid_load']:.3f}",
                 f"{m['render_grid']:.2f}",
                 f"{m['grid_total']:.2f}",
                 f"{c['grid_over_pm']:.2f}x",
+                f"{m['fixed_total']:.2f}",
+                f"{c['fixed_over_pm']:.2f}x",
                 f"{100 * c['rebuild_share']:.1f}",
             ]
         )
     text = harness.table(cols, rows) + (
-        "\n(seconds, median per timed frame; the grid's frame includes the step and the map build it voxelises from)"
+        "\n(seconds, median per timed frame; the grids' frames include the step and what voxelising needs: "
+        "a tree and a bound grid of the voxels' resolution, no tables (grid tree); grid: a box following "
+        "the gas, loaded anew; fixed: one box for all frames, updated in place)"
     )
     for c in cases:
+        fb, k = c["fixed_box"], c["timed_kernel_misses"]
+        text += (
+            f"\n[{c['case']}] grid {c['grid_res']}^3 following the gas, fixed box {fb['resolution']} cells "
+            f"({fb['voxels']:,} voxels); kernel misses in timed renders: map {k['pm']}, grid {k['grid']}, "
+            f"fixed {k['fixed']}"
+        )
         text += f"\n[{c['case']}] " + parts_line(c["rebuild_parts"])
     for t in trees:
         text += "\n" + tree_line(t)
@@ -701,18 +937,21 @@ def summary(cases, dask, trees=()):
             f"{dask['speedup']:.2f}x (cluster start {dask['cluster_start_seconds']:.1f} s apart); once each "
             f"renderer is warm {dask['steady_speedup']:.2f}x"
         )
+    if sweep:
+        text += "\n" + sweep_table(sweep)
     return text
 
 
-def plot(cases, dask, info, path: Path, trees=()):
+def plot(cases, dask, info, path: Path, trees=(), sweep=None):
     plt = harness.pyplot()
-    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0)
+    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0) + (1 if sweep else 0)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
     colours = {
         "step": "#999999",
         "rebuild": "#1f77b4",
         "scene": "#aec7e8",
         "render": "#2ca02c",
+        "tree + coarse bounds": "#9467bd",
         "voxelise": "#d62728",
         "grid load": "#ff9896",
     }
@@ -725,12 +964,19 @@ def plot(cases, dask, info, path: Path, trees=()):
                 ("scene", m["scene"]),
                 ("render", m["render_pm"]),
             ],
-            f"grid {c['grid_res']}^3": [
+            f"grid {c['grid_res']}^3\nfollowing": [
                 ("step", m["step"]),
-                ("rebuild", m["rebuild"]),
+                ("tree + coarse bounds", m["grid_source"]),
                 ("voxelise", m["voxelise"]),
                 ("grid load", m["grid_load"]),
                 ("render", m["render_grid"]),
+            ],
+            f"grid {c['fixed_box']['resolution']}\nfixed box": [
+                ("step", m["step"]),
+                ("tree + coarse bounds", m["grid_source"]),
+                ("voxelise", m["voxelise_fixed"]),
+                ("grid load", m["fixed_update"]),
+                ("render", m["render_fixed"]),
             ],
         }
         seen = set()
@@ -741,7 +987,7 @@ def plot(cases, dask, info, path: Path, trees=()):
                 seen.add(part)
                 bottom += v
             ax.text(x, bottom, f"{bottom:.2f} s", ha="center", va="bottom", fontsize=8)
-        ax.set_xticks([0, 1], list(stacks))
+        ax.set_xticks(range(len(stacks)), list(stacks), fontsize=8)
         ax.set_ylabel("seconds per frame (median)")
         ax.set_title(f"{c['case']}: {c['particles']:,} particles, {c['res']}^2, {c['spp']} spp", fontsize=9)
         # Head room for the legend above the bars (it hid the grid's total).
@@ -766,6 +1012,26 @@ def plot(cases, dask, info, path: Path, trees=()):
         ax.set_yscale("log")
         ax.set_ylabel("tree build seconds (best of 9 up to 2M, else 3)")
         ax.set_title("kd-tree build, the plume's particles", fontsize=9)
+        ax.legend(fontsize=7)
+    if sweep:
+        ax = axes[0][-1]
+        rows = sweep["rows"]
+        x = np.arange(len(rows))
+        reb = [r["rebuild"] for r in rows]
+        ren = [r["render"] for r in rows]
+        ax.bar(x, reb, 0.6, color=colours["rebuild"], label="rebuild")
+        ax.bar(x, ren, 0.6, bottom=reb, color=colours["render"], label="render")
+        for i, r in enumerate(rows):
+            ax.text(i, r["frame"], f"{100 * r['rebuild_share']:.0f}%", ha="center", va="bottom", fontsize=7)
+        names = [
+            str(r["params"].get("majorant_resolution", "")) or ("no tables" if "candidates" in r["params"] else "?")
+            for r in rows
+        ]
+        ax.set_xticks(x, names, fontsize=7)
+        ax.set_xlabel("majorant_resolution; %: the rebuild's share", fontsize=8)
+        ax.set_ylabel("seconds: in-place rebuild + render")
+        ax.set_title(f"what the rebuild buys, {sweep['particles']:,} particles, {sweep['spp']} spp", fontsize=9)
+        ax.set_ylim(0, 1.25 * max(r["frame"] for r in rows))
         ax.legend(fontsize=7)
     fig.suptitle(
         "Per frame: particle map rebuilt vs gridvolume re-voxelised; Dask\n" + harness.describe(info, chart=True),
@@ -800,6 +1066,20 @@ def main(argv=None):
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
     ap.add_argument(
+        "--kernel-cache",
+        choices=("fresh", "shared"),
+        default="fresh",
+        help="fresh (default): Dr.Jit's kernel cache in an empty folder for this run, so that no "
+        "competitor reads kernels an earlier run compiled; shared: the user's ~/.drjit",
+    )
+    ap.add_argument(
+        "--sweep-resolutions",
+        type=int,
+        nargs="*",
+        default=None,
+        help="the 100k sweep's majorant_resolution settings (default 48 64 96 128 160; quick 32; none: no sweep)",
+    )
+    ap.add_argument(
         "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 100k 1M 10M)"
     )
     ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
@@ -819,8 +1099,20 @@ def main(argv=None):
     args.dask_frames = pick(args.dask_frames, 8, 4)
     args.dask_res, args.dask_spp = pick(args.dask_res, 128, 32), pick(args.dask_spp, 8, 2)
 
+    args.sweep_resolutions = pick(args.sweep_resolutions, [48, 64, 96, 128, 160], [32])
+    if any(r < 1 or r > 512 for r in args.sweep_resolutions):
+        ap.error("--sweep-resolutions must be in [1, 512]")
+
+    cache = None
+    if args.kernel_cache == "fresh":
+        # Read when Dr.Jit starts (and inherited by pm-compare's process and the Dask workers).
+        if "drjit" in sys.modules:
+            raise RuntimeError("Dr.Jit was imported before the kernel cache folder was set")
+        cache = tempfile.TemporaryDirectory(prefix="bench_animate_drjit_")
+        os.environ["DRJIT_CACHE_DIR"] = cache.name
     harness.setup(args.variant)
     info = harness.machine_info(args.variant, packages=("mitsuba", "drjit", "numpy", "dask", "distributed"))
+    info["kernel_cache"] = args.kernel_cache
     print(harness.describe(info), flush=True)
     integrator = {"type": args.integrator, "max_depth": int(args.max_depth)}
     t_run = time.perf_counter()
@@ -830,11 +1122,14 @@ def main(argv=None):
     }
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
+    sweep = None
+    if args.sweep_resolutions:
+        sweep = bench_sweep(*sizes["100k"], sweep_settings(args.sweep_resolutions), integrator)
     print("\n[tree build] the plume's particles", flush=True)
     trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]))
     dask = None if args.no_dask else bench_dask(args)
     tg = targets(cases, trees)
-    print("\n" + summary(cases, dask, trees))
+    print("\n" + summary(cases, dask, trees, sweep))
     harness.print_targets(tg)
     out_json, out_png = args.out / "bench_animate.json", args.out / "bench_animate.png"
     harness.write_json(
@@ -849,13 +1144,16 @@ def main(argv=None):
             "cases": cases,
             "tree_build": trees,
             "dask": dask,
+            "sweep": sweep,
             "targets": tg,
         },
     )
-    plot(cases, dask, info, out_png, trees)
+    plot(cases, dask, info, out_png, trees, sweep)
     harness.finish(
         time.perf_counter() - t_run, [out_json, out_png], [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]]
     )
+    if cache is not None:
+        cache.cleanup()
     return 0
 
 
