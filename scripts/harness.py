@@ -195,17 +195,35 @@ def machine_info(variant: str, packages=("mitsuba", "drjit", "numpy")) -> dict:
         "loadavg": load,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "llvm": ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else None,
+        "llvm_target": llvm_target() if variant.startswith("llvm") else None,
         "versions": {p: ver(p) for p in ("pm-medium",) + tuple(packages)},
     }
+
+
+def llvm_target():
+    """Dr.Jit's LLVM target: ``{"cpu": "znver3", "vector_width": 8}`` (16 lanes on AVX-512, 8 on
+    AVX2), read from libdrjit-core (its C API has no Python binding), or None. Timings from
+    machines of different widths are not comparable: the SIMD packets differ."""
+    import ctypes
+
+    import drjit as dr
+
+    try:
+        lib = ctypes.CDLL(str(Path(dr.__file__).parent / "libdrjit-core.so"))
+        cpu, width = lib._Z19jit_llvm_target_cpuv, lib._Z21jit_llvm_vector_widthv
+    except (OSError, AttributeError):
+        return None
+    cpu.restype, width.restype = ctypes.c_char_p, ctypes.c_uint32
+    return {"cpu": (cpu() or b"").decode(), "vector_width": int(width())}
 
 
 def describe(info: dict, packages=("mitsuba", "drjit"), chart: bool = False) -> str:
     """One line on the machine and versions: for the printed summary, or (``chart``) a title."""
     v = info["versions"]
     sep = ", variant " if chart else "; "
-    return f"{info['cpu_model']}, {info['cpu_count']} CPUs{sep}{info['variant']}; " + ", ".join(
-        f"{p} {v[p]}" for p in packages
-    )
+    t = info.get("llvm_target")
+    cpu = info["cpu_model"] + (f" ({t['cpu']}, {t['vector_width']} lanes)" if t else "")
+    return f"{cpu}, {info['cpu_count']} CPUs{sep}{info['variant']}; " + ", ".join(f"{p} {v[p]}" for p in packages)
 
 
 # -- report ----------------------------------------------------------------------------------
