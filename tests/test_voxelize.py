@@ -251,3 +251,34 @@ def test_grid_medium_dict_from_voxelization_renders(medium):
     assert "heterogeneous" in str(het).lower()
     ref = grid_medium_dict(v.grid, v.bbox, 12.5, v.albedo)
     assert ref["scale"] == d["scale"]
+
+
+def test_voxelising_again_reuses_its_kernel(pts):
+    """Re-voxelising (a frame of an animation) launches the kernel of the first call, whatever the
+    grid: its query points go through 64-byte-aligned copies (``as_point3f``). numpy aligns its
+    allocations to 16 bytes only, and Dr.Jit compiles an aligned and an unaligned input into two
+    kernels: before, the points were fresh numpy columns, and bench_animate's grids recompiled in
+    2 of 4 frames (0.06 s each). Kernel hashes are compared, not cache counters, so a variant an
+    earlier run left on disk cannot hide. Resolutions 9-16 make column buffers of 1-16 KB, which
+    numpy's allocator places at any 16-byte boundary (64-byte aligned one time in four): with
+    numpy's copies the 8 calls would share one kernel with probability about (3/4)^24 = 1e-3, every
+    column unaligned every time (measured: it failed in each of three runs, one of them with 5
+    distinct kernels in its first 6 calls)."""
+    import drjit as dr
+
+    from pm_medium.density import ParticleDensity
+    from pm_medium.kdtree import ParticleMap
+
+    density = ParticleDensity(ParticleMap(pts), K, K2, W1)
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        hashes = []
+        for res in range(9, 17):
+            dr.kernel_history()  # clear
+            voxelise(density, res)
+            hashes.append({k["hash"] for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT})
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    assert all(hashes), "no kernel recorded"
+    assert all(h == hashes[0] for h in hashes), [sorted(h) for h in hashes]

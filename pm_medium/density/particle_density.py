@@ -13,7 +13,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..equations import density
-from ..geometry import reorder_queries
+from ..geometry import as_point3f, reorder_queries
 from ..kdtree import ParticleMap
 from .bound_grid import EPS, BoundGrid
 from .candidates import MAX_CANDIDATES, CandidateTable, default_candidates
@@ -194,7 +194,7 @@ class ParticleDensity:
     def eval_numpy(self, points) -> np.ndarray:
         """Convenience: eq. 4 at (M, 3) world points -> (M,) float32 numpy."""
         p = np.ascontiguousarray(points, dtype=np.float32)
-        return np.asarray(self.eval(mi.Point3f(*(p[:, a] for a in range(3)))))
+        return np.asarray(self.eval(as_point3f(p)))
 
     def __repr__(self):
         return (

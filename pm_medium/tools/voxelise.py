@@ -37,6 +37,7 @@ import numpy as np
 
 from .._io import atomic_open, atomic_path
 from ..density import ParticleDensity
+from ..geometry import as_point3f
 from ..media import class_name, describe_media, particlemap_media
 
 #: eq. 4's parameters of the ``particlemap`` plugin, and its defaults (for messages).
@@ -214,7 +215,8 @@ def _sample(density, bbox, res, chunk: int, progress, desc: str) -> np.ndarray:
         for s in starts:
             e = min(n, s + chunk)
             p = cell_centres(bbox, res, s, e)
-            out[s:e] = np.asarray(density.eval(mi.Point3f(*(np.ascontiguousarray(p[:, a]) for a in range(3)))))
+            # as_point3f: aligned copies (numpy's alignment is chance, and each is a kernel of its own)
+            out[s:e] = np.asarray(density.eval(as_point3f(p)))
             if bar is not None:
                 bar.update(e - s)
         if bar is not None:
