@@ -942,6 +942,12 @@ def summary(cases, dask, trees=(), sweep=None):
     return text
 
 
+def grid_stack(m: dict, voxelise: str, load: str, render: str) -> list:
+    """A grid competitor's bar: the step, its tree and coarse bounds, then the medians named."""
+    parts = [("step", "step"), ("tree + coarse bounds", "grid_source"), ("voxelise", voxelise)]
+    return [(label, m[key]) for label, key in parts + [("grid load", load), ("render", render)]]
+
+
 def plot(cases, dask, info, path: Path, trees=(), sweep=None):
     plt = harness.pyplot()
     panels = len(cases) + (1 if dask else 0) + (1 if trees else 0) + (1 if sweep else 0)
@@ -964,20 +970,10 @@ def plot(cases, dask, info, path: Path, trees=(), sweep=None):
                 ("scene", m["scene"]),
                 ("render", m["render_pm"]),
             ],
-            f"grid {c['grid_res']}^3\nfollowing": [
-                ("step", m["step"]),
-                ("tree + coarse bounds", m["grid_source"]),
-                ("voxelise", m["voxelise"]),
-                ("grid load", m["grid_load"]),
-                ("render", m["render_grid"]),
-            ],
-            f"grid {c['fixed_box']['resolution']}\nfixed box": [
-                ("step", m["step"]),
-                ("tree + coarse bounds", m["grid_source"]),
-                ("voxelise", m["voxelise_fixed"]),
-                ("grid load", m["fixed_update"]),
-                ("render", m["render_fixed"]),
-            ],
+            f"grid {c['grid_res']}^3\nfollowing": grid_stack(m, "voxelise", "grid_load", "render_grid"),
+            f"grid {c['fixed_box']['resolution']}\nfixed box": grid_stack(
+                m, "voxelise_fixed", "fixed_update", "render_fixed"
+            ),
         }
         seen = set()
         for x, parts in enumerate(stacks.values()):
