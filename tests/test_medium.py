@@ -24,7 +24,7 @@ import pytest
 import pm_medium
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
 
-from helpers import blobs, constant_emitter, directional_emitter, jit_storage, medium, null_cube, perspective
+from helpers import P3, blobs, constant_emitter, directional_emitter, jit_storage, medium, null_cube, perspective
 from render_stats import agree, assert_seed_noise, combine, moments, render_checked, statistics
 
 pytestmark = pytest.mark.usefixtures("registered")
@@ -678,7 +678,7 @@ def test_thinned_out_points_keep_volpath_weights_finite(gas):
 
     med = medium(gas, scale=SCALE, albedo=ALBEDO)
     pts = np.random.default_rng(3).uniform(-0.6, 0.6, (20000, 3)).astype(np.float32)
-    p = mi.Point3f(*(pts[:, a] for a in range(3)))
+    p = P3(pts)
     mei = dr.zeros(mi.MediumInteraction3f, len(pts))
     mei.p = p
     sigma_s, sigma_n, sigma_t = (np.asarray(v[0], np.float64) for v in med.get_scattering_coefficients(mei))
