@@ -282,3 +282,61 @@ def test_voxelising_again_reuses_its_kernel(pts):
         dr.set_flag(dr.JitFlag.KernelHistory, old)
     assert all(hashes), "no kernel recorded"
     assert all(h == hashes[0] for h in hashes), [sorted(h) for h in hashes]
+
+
+def test_voxelised_cells_are_never_zero(pts):
+    """Cells where eq. 4 falls below the cut-off hold ``FLOOR``, not 0, and so does Mitsuba's
+    gridvolume between them: a sigma_t that Mitsuba's volpath may divide by (see the next test).
+    Everywhere else the grid is the density's own lookups, unchanged."""
+    from pm_medium.density import ParticleDensity
+    from pm_medium.kdtree import ParticleMap
+    from pm_medium.tools.voxelise import FLOOR
+
+    v = pm_medium.voxelize(pts, 20, neighbors=K, k2=K2, w1=W1)
+    density = ParticleDensity(ParticleMap(pts), K, K2, W1)
+    exact = density.eval_numpy(_centres(v.bbox, v.resolution).astype(np.float32)).reshape(v.grid.shape)
+    assert (exact == 0).mean() > 0.3  # a box mostly empty of gas, as the medium's padding makes it
+    np.testing.assert_array_equal(v.grid, np.maximum(exact, np.float32(FLOOR)))
+    vol = mi.load_dict(v.medium_dict()["sigma_t"])
+    si = mi.SurfaceInteraction3f()
+    lo, hi = np.array(v.bbox.min), np.array(v.bbox.max)
+    q = np.random.default_rng(2).uniform(lo, hi, (4096, 3)).astype(np.float32)
+    si.p = mi.Point3f(*(q[:, a] for a in range(3)))
+    assert np.asarray(vol.eval(si))[0].min() > 0.0
+
+
+def test_volpath_with_a_stratified_sampler_renders_a_voxelised_grid_finite():
+    """Mitsuba 3.9's volpath weights a real collision by sigma_s / sigma_t, and its stratified
+    sampler can draw exactly 1.0 (``(p + jitter) / spp`` rounds up in float32), which takes a real
+    collision even where sigma_t = 0 (null probability 1): 0/0. Over a voxelised grid with exact
+    zeros this seed gave one NaN pixel on the machine the test was written on (1 in 96 seeds,
+    16x16 at 1024 spp; which seeds meet a 1.0 depends on the CPU's arithmetic, hence the test
+    above); with the grid's floor, none. About 1 s."""
+    from pm_medium.tools.voxelise import grid_medium_dict
+
+    rng = np.random.default_rng(1)
+    blobs = np.concatenate([rng.normal(c, 0.08, (400, 3)) for c in rng.uniform(-0.5, 0.5, (5, 3))])
+    v = pm_medium.voxelize(blobs.astype(np.float32), 24, neighbors=8, k2=40.0, w1=0.5)
+    box = mi.ScalarTransform4f().translate(mi.ScalarPoint3f(v.bbox.center()))
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "volpath", "max_depth": 8},
+            "sensor": {
+                "type": "perspective",
+                "to_world": mi.ScalarTransform4f().look_at([0, 0, 3.5], [0, 0, 0], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                "sampler": {"type": "stratified", "sample_count": 1024},
+            },
+            "emitter": {"type": "constant"},
+            "cube": {
+                "type": "cube",
+                "bsdf": {"type": "null"},
+                "interior": grid_medium_dict(v.grid, v.bbox, 20.0, 0.9),
+                "to_world": box.scale(0.5 * mi.ScalarVector3f(v.bbox.extents())),
+            },
+        }
+    )
+    img = np.asarray(mi.render(scene, seed=75))
+    assert np.isfinite(img).all(), f"{int((~np.isfinite(img)).any(axis=2).sum())} non-finite pixels"
+    assert img.mean() > 0.1  # light came through: a render, not a black frame

@@ -46,6 +46,12 @@ MEDIUM_DEFAULTS = {"neighbors": 8, "k2": 30.0, "w1": 0.5}
 MAX_AXIS = 4096
 _VOL_MAGIC = b"VOL\x03"
 _VOL_HEADER = 48  # 'VOL' + version byte + 5 int32 + 6 float32
+#: Smallest value a voxelised cell holds. Mitsuba 3.9's volpath weights a real collision by
+#: sigma_s / sigma_t, and its stratified and multijitter samplers can draw exactly 1.0, which
+#: takes a real collision where sigma_t = 0: 0/0, a NaN pixel (measured: 1 pixel in 96 seeds of a
+#: 16x16, 1024-spp render; tests/test_voxelize.py). 1e-20 of eq. 4's peak is far below the 1e-4
+#: lookups neglect, and leaves every decision where sigma_t > 0 as it was.
+FLOOR = 1e-20
 
 
 # -- the voxeliser ---------------------------------------------------------------------------
@@ -56,7 +62,8 @@ class Voxelization:
     """A voxelised particle-map density, as ``voxelize`` returns it.
 
     Attributes:
-        grid: numpy (z, y, x) float32, rho of eq. 4 in [0, 1] at the cell centres.
+        grid: numpy (z, y, x) float32, rho of eq. 4 in [0, 1] at the cell centres (at least
+            ``FLOOR``, so that Mitsuba's volpath never divides by a zero sigma_t).
         bbox: ``mi.ScalarBoundingBox3f`` the grid spans (world units).
         seconds: wall time of the sampling (kernels included), without building the map.
         particles: number of particles.
@@ -249,13 +256,13 @@ def voxelize(
         chunk: cells per kernel launch (bounds memory; one bar step each).
 
     Returns:
-        A ``Voxelization``: ``grid`` (z, y, x) float32 in [0, 1], ``bbox``, ``seconds``,
+        A ``Voxelization``: ``grid`` (z, y, x) float32 in [FLOOR, 1], ``bbox``, ``seconds``,
         ``nbytes`` (the grid's bytes), ``particle_map_nbytes`` (the tree's), ``density_nbytes``
         and ``medium_nbytes`` (tree + bound grid + tables), and the parameters.
 
     The values are the density's exact lookups (``ParticleDensity.eval``): eq. 4 to within 1e-4
     of its peak (an absolute error, never an overestimate), whatever the medium's ``lookup``
-    mode.
+    mode, and never below ``FLOOR`` (see there).
     """
     params = {"neighbors": neighbors, "k2": k2, "w1": w1}
     given = [k for k, v in params.items() if v is not None]
@@ -303,7 +310,7 @@ def voxelize(
     bbox = density.bbox if bbox is None else _as_bbox(bbox)
     res = grid_resolution(resolution, bbox)
     t0 = time.perf_counter()
-    grid = _sample(density, bbox, res, chunk, progress, desc="voxelize")
+    grid = np.maximum(_sample(density, bbox, res, chunk, progress, desc="voxelize"), np.float32(FLOOR))
     seconds = time.perf_counter() - t0
     return Voxelization(
         grid=grid,
