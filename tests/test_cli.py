@@ -500,3 +500,38 @@ def test_cuda_variant_without_a_device_names_the_cpu_one():
         assert out.split()[1:3] == ["cuda_ad_mono", "True"]
     else:
         assert out.startswith("refused False ") and "'cuda_ad_mono'" in out and "use llvm_ad_mono" in out, out
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "independent"])
+def test_non_finite_pixels_are_refused_and_explained(tmp_path, mitsuba_variant, monkeypatch, capsys, sampler):
+    """A render with a NaN pixel writes no image (exit 3). With the stratified or multijitter
+    sampler the error says why Mitsuba's own volpath can make one (a sample of exactly 1.0 at
+    sigma_t = 0) and what to use instead; with the independent sampler it claims nothing."""
+    from pm_medium.tools import compare
+
+    xml = tmp_path / "s.xml"
+    xml.write_text(
+        TINY.format(integrator='<integrator type="path"/>').replace(
+            'sampler type="independent"', f'sampler type="{sampler}"'
+        )
+    )
+    render = mi.render
+
+    def with_a_nan(*args, **kwargs):
+        img = np.array(render(*args, **kwargs))
+        img[1, 2, 0] = np.nan
+        return mi.TensorXf(img)
+
+    monkeypatch.setattr(mi, "render", with_a_nan)
+    out = tmp_path / "o.exr"
+    assert cli.main([str(xml), "-o", str(out), "-m", mitsuba_variant, "-q"]) == 3
+    err = capsys.readouterr().err
+    assert "1 non-finite pixel values in the render" in err
+    assert not out.exists() and not out.with_suffix(".png").exists()
+    hinted = "'stratified' sampler can draw exactly 1.0" in err and "'independent'" in err
+    assert hinted == (sampler == "stratified"), err
+    scene = mi.load_file(str(xml))
+    with pytest.raises(compare._NonFinite) as e:
+        compare._check_finite(np.array([0.5, np.inf]), "grid32 at 4 spp (seed 0)", scene)
+    assert str(e.value).startswith("1 non-finite pixel values in grid32 at 4 spp (seed 0)")
+    assert ("volpath and volpathmis" in str(e.value)) == (sampler == "stratified")

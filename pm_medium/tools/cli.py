@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from .exr import write_exr
-from .render import film_output, render_passes
+from .render import film_output, nonfinite_hint, render_passes
 
 __all__ = [
     "default_variant",
@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     pixels, names, t_render = r.pixels, r.channels, r.seconds
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:  # never hand a user NaN pixels silently
-        print(f"pm-render: error: {bad} non-finite pixel values in the render", file=sys.stderr)
+        print(f"pm-render: error: {bad} non-finite pixel values in the render{nonfinite_hint(scene)}", file=sys.stderr)
         return 3
     png = out.with_suffix(".png")
     try:

@@ -62,7 +62,7 @@ from .._io import atomic_open, atomic_path
 from . import metrics as M
 from .cli import add_variant_defines, load_error, parse_defines, parse_passes, preview, render_error, use_variant
 from .exr import read_exr, write_exr
-from .render import render_passes
+from .render import nonfinite_hint, render_passes
 
 PROG = "pm-compare"
 #: Seeds of the made reference's two halves: apart from the small seeds of the test renders and
@@ -746,7 +746,7 @@ def _main(argv=None) -> int:
                 position=1,
                 desc="reference",
             )
-            _check_finite(r.pixels, f"the reference render (seed {s})")
+            _check_finite(r.pixels, f"the reference render (seed {s})", scene)
             ref_halves.append(r)
             if bar is not None:
                 bar.update(1)
@@ -788,7 +788,7 @@ def _main(argv=None) -> int:
                 position=1,
                 desc=f"{m} {spp} spp",
             )
-            _check_finite(r.pixels, f"{m} at {spp} spp (seed {s})")
+            _check_finite(r.pixels, f"{m} at {spp} spp (seed {s})", loaded[m])
             px, names = _colour(r.pixels, r.channels)
             p = run_path(m, spp, s)
             p.parent.mkdir(parents=True, exist_ok=True)
@@ -992,10 +992,10 @@ class _NonFinite(Exception):
     pass
 
 
-def _check_finite(pixels, what):
+def _check_finite(pixels, what, scene):
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:
-        raise _NonFinite(f"{bad} non-finite pixel values in {what}")
+        raise _NonFinite(f"{bad} non-finite pixel values in {what}{nonfinite_hint(scene)}")
 
 
 def _passes(passes, spp):

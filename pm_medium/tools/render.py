@@ -118,6 +118,32 @@ def scene_spp(scene, sensor=0) -> int:
     return int(scene.sensors()[sensor].sampler().sample_count())
 
 
+# Samplers whose samples can be exactly 1.0 in float32 (Mitsuba 3.9: stratified.cpp, multijitter.cpp).
+_SAMPLERS_REACHING_ONE = {"StratifiedSampler": "stratified", "MultijitterSampler": "multijitter"}
+
+
+def nonfinite_hint(scene, sensor=0) -> str:
+    """Why a render of ``scene`` may have non-finite pixels that are not ours to fix, or "".
+
+    Mitsuba 3.9's ``volpath`` and ``volpathmis`` weight a real collision by sigma_s / sigma_t,
+    and the stratified and multijitter samplers can draw exactly 1.0, which takes a real
+    collision where sigma_t = 0 (null probability 1): 0/0. The ``particlemap`` medium and the
+    grids ``pm_medium.voxelize`` writes never report sigma_t = 0 there; other media with zero
+    density can.
+    """
+    try:
+        name = scene.sensors()[sensor].sampler().class_name()
+    except (AttributeError, IndexError):
+        return ""
+    if name not in _SAMPLERS_REACHING_ONE:
+        return ""
+    return (
+        f" (the scene's {_SAMPLERS_REACHING_ONE[name]!r} sampler can draw exactly 1.0, which Mitsuba 3.9's "
+        "volpath and volpathmis turn into a NaN wherever a medium's sigma_t is 0; use sampler "
+        "'independent', or integrator 'pmvolpath')"
+    )
+
+
 def render_passes(
     scene,
     spp=None,
