@@ -210,9 +210,9 @@ def integrator_class():
 
                 active_medium = active & (medium != None)  # noqa: E711 -- Dr.Jit pointer comparison
                 active_surface = active & ~active_medium
-                intersect = needs_intersection & active_medium
+                intersect = needs_intersection & active
                 si[intersect] = scene.ray_intersect(ray, intersect)
-                needs_intersection &= ~active_medium
+                needs_intersection &= ~active
 
                 # -- the medium event: a real collision, a null one, or the medium's exit ------
                 mei, weight, scatter, stay, escaped = self.medium_event(
@@ -229,8 +229,6 @@ def integrator_class():
 
                 # -- surfaces and emitters hit --------------------------------------------------
                 active_surface |= escaped
-                intersect = active_surface & needs_intersection
-                si[intersect] = scene.ray_intersect(ray, intersect)
                 count_direct = (active_surface & (depth == 0)) | specular_chain
                 emitter = si.emitter(scene)
                 active_e = active_surface & (emitter != None)  # noqa: E711
