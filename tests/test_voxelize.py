@@ -18,6 +18,8 @@ from scipy.spatial import cKDTree
 import pm_medium
 from pm_medium.tools.voxelise import grid_medium_dict, read_vol, voxelise, write_vol
 
+from helpers import P3, T4, box_points, constant_emitter, null_cube, perspective
+
 pytestmark = pytest.mark.usefixtures("registered")
 
 K, K2, W1 = 6, 35.0, 0.4
@@ -50,6 +52,15 @@ def _eq4(pts, q):
 @pytest.fixture(scope="module")
 def pts():
     return _particles()
+
+
+@pytest.fixture(scope="module")
+def density(pts):
+    """The particles' eq. 4 as ``voxelize`` builds it from an array (tree and bound grid)."""
+    from pm_medium.density import ParticleDensity
+    from pm_medium.kdtree import ParticleMap
+
+    return ParticleDensity(ParticleMap(pts), K, K2, W1)
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +264,7 @@ def test_grid_medium_dict_from_voxelization_renders(medium):
     assert ref["scale"] == d["scale"]
 
 
-def test_voxelising_again_reuses_its_kernel(pts):
+def test_voxelising_again_reuses_its_kernel(density):
     """Re-voxelising (a frame of an animation) launches the kernel of the first call, whatever the
     grid: its query points go through 64-byte-aligned copies (``as_point3f``). numpy aligns its
     allocations to 16 bytes only, and Dr.Jit compiles an aligned and an unaligned input into two
@@ -266,10 +277,6 @@ def test_voxelising_again_reuses_its_kernel(pts):
     distinct kernels in its first 6 calls)."""
     import drjit as dr
 
-    from pm_medium.density import ParticleDensity
-    from pm_medium.kdtree import ParticleMap
-
-    density = ParticleDensity(ParticleMap(pts), K, K2, W1)
     old = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
@@ -284,24 +291,19 @@ def test_voxelising_again_reuses_its_kernel(pts):
     assert all(h == hashes[0] for h in hashes), [sorted(h) for h in hashes]
 
 
-def test_voxelised_cells_are_never_zero(pts):
+def test_voxelised_cells_are_never_zero(pts, density):
     """Cells where eq. 4 falls below the cut-off hold ``FLOOR``, not 0, and so does Mitsuba's
     gridvolume between them: a sigma_t that Mitsuba's volpath may divide by (see the next test).
     Everywhere else the grid is the density's own lookups, unchanged."""
-    from pm_medium.density import ParticleDensity
-    from pm_medium.kdtree import ParticleMap
     from pm_medium.tools.voxelise import FLOOR
 
     v = pm_medium.voxelize(pts, 20, neighbors=K, k2=K2, w1=W1)
-    density = ParticleDensity(ParticleMap(pts), K, K2, W1)
     exact = density.eval_numpy(_centres(v.bbox, v.resolution).astype(np.float32)).reshape(v.grid.shape)
     assert (exact == 0).mean() > 0.3  # a box mostly empty of gas, as the medium's padding makes it
     np.testing.assert_array_equal(v.grid, np.maximum(exact, np.float32(FLOOR)))
     vol = mi.load_dict(v.medium_dict()["sigma_t"])
     si = mi.SurfaceInteraction3f()
-    lo, hi = np.array(v.bbox.min), np.array(v.bbox.max)
-    q = np.random.default_rng(2).uniform(lo, hi, (4096, 3)).astype(np.float32)
-    si.p = mi.Point3f(*(q[:, a] for a in range(3)))
+    si.p = P3(box_points(np.random.default_rng(2), v.bbox, 4096))
     assert np.asarray(vol.eval(si))[0].min() > 0.0
 
 
@@ -309,34 +311,25 @@ def test_volpath_with_a_stratified_sampler_renders_a_voxelised_grid_finite():
     """Mitsuba 3.9's volpath weights a real collision by sigma_s / sigma_t, and its stratified
     sampler can draw exactly 1.0 (``(p + jitter) / spp`` rounds up in float32), which takes a real
     collision even where sigma_t = 0 (null probability 1): 0/0. Over a voxelised grid with exact
-    zeros this seed gave one NaN pixel on the machine the test was written on (1 in 96 seeds,
-    16x16 at 1024 spp; which seeds meet a 1.0 depends on the CPU's arithmetic, hence the test
-    above); with the grid's floor, none. About 1 s."""
+    zeros this seed gave one NaN pixel on the machine the test was written on (seeds 42 and 68 of
+    96, 16x16 at 1024 spp; which seeds meet a 1.0 depends on the CPU's arithmetic, hence the test
+    above); with the grid's floor, none in the 96. About 1 s."""
     from pm_medium.tools.voxelise import grid_medium_dict
 
     rng = np.random.default_rng(1)
     blobs = np.concatenate([rng.normal(c, 0.08, (400, 3)) for c in rng.uniform(-0.5, 0.5, (5, 3))])
     v = pm_medium.voxelize(blobs.astype(np.float32), 24, neighbors=8, k2=40.0, w1=0.5)
-    box = mi.ScalarTransform4f().translate(mi.ScalarPoint3f(v.bbox.center()))
+    box = T4().translate(mi.ScalarPoint3f(v.bbox.center())).scale(0.5 * mi.ScalarVector3f(v.bbox.extents()))
+    stratified = {"type": "stratified", "sample_count": 1024}
     scene = mi.load_dict(
         {
             "type": "scene",
             "integrator": {"type": "volpath", "max_depth": 8},
-            "sensor": {
-                "type": "perspective",
-                "to_world": mi.ScalarTransform4f().look_at([0, 0, 3.5], [0, 0, 0], [0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
-                "sampler": {"type": "stratified", "sample_count": 1024},
-            },
-            "emitter": {"type": "constant"},
-            "cube": {
-                "type": "cube",
-                "bsdf": {"type": "null"},
-                "interior": grid_medium_dict(v.grid, v.bbox, 20.0, 0.9),
-                "to_world": box.scale(0.5 * mi.ScalarVector3f(v.bbox.extents())),
-            },
+            "sensor": perspective([0, 0, 3.5], [0, 0, 0], 16, 1024, fov=40.0, sampler=stratified),
+            "emitter": constant_emitter(1.0),
+            "cube": null_cube(grid_medium_dict(v.grid, v.bbox, 20.0, 0.9), to_world=box),
         }
     )
-    img = np.asarray(mi.render(scene, seed=75))
+    img = np.asarray(mi.render(scene, seed=42))
     assert np.isfinite(img).all(), f"{int((~np.isfinite(img)).any(axis=2).sum())} non-finite pixels"
     assert img.mean() > 0.1  # light came through: a render, not a black frame

@@ -48,7 +48,7 @@ _VOL_MAGIC = b"VOL\x03"
 _VOL_HEADER = 48  # 'VOL' + version byte + 5 int32 + 6 float32
 #: Smallest value a voxelised cell holds. Mitsuba 3.9's volpath weights a real collision by
 #: sigma_s / sigma_t, and its stratified and multijitter samplers can draw exactly 1.0, which
-#: takes a real collision where sigma_t = 0: 0/0, a NaN pixel (measured: 1 pixel in 96 seeds of a
+#: takes a real collision where sigma_t = 0: 0/0, a NaN pixel (measured: 1-2 pixels in 96 seeds of a
 #: 16x16, 1024-spp render; tests/test_voxelize.py). 1e-20 of eq. 4's peak is far below the 1e-4
 #: lookups neglect, and leaves every decision where sigma_t > 0 as it was.
 FLOOR = 1e-20
