@@ -11,9 +11,11 @@ bound's rate, and only those points look the density up, so:
 - delta tracking (free flights) accepts a candidate with probability sigma_t / bound;
 - ratio tracking (transmittance) multiplies by 1 - sigma_t / bound at each candidate.
 
-Both are unbiased for any bound >= sigma_t. The loops are written so that the lookups run
-coherently: an inner loop walks every lane to its next candidate (DDA steps and cheap
-rejections only), and the outer loop then looks the density up for all of those lanes at once.
+Both are unbiased for any bound >= sigma_t. The loops are written so that each kind of work
+runs coherently, for all the lanes of a SIMD packet that need it at the same loop step: the
+innermost loop only crosses cells (DDA steps) to every lane's next tentative collision, the loop
+around it handles those collisions (samples, fine bounds, cheap rejections) until every lane
+stands at a candidate, and the outer loop then looks the density up for all of them at once.
 Before that lookup a medium may tighten the bounds at its candidates (``refine``: the particle
 map's bounds from the 8 cell centres around the point, eight reads of its grid, too many for
 every tentative collision but few beside a kNN search); candidates they settle skip the lookup.
@@ -348,14 +350,54 @@ def _cross(cell, t_next, step, t_delta, cross):
         t_next[a] = dr.select(mv, t_next[a] + t_delta[a], t_next[a])
 
 
+def _skip(g, scale, t1, step, t_delta, t, tau, cell, t_next, walking):
+    """Innermost loop: cross every cell whose majorant optical depth the lane's ``tau`` exceeds.
+
+    Only DDA steps (a gather, a comparison, a face crossing): the collision's work (samples,
+    fine bounds, the exponential) is left to the caller, once per tentative collision for all
+    the lanes that found one. In one loop, every DDA step of a SIMD packet paid for that work
+    whenever any lane had a collision (steam cup: 12.6 DDA steps per sample, 2.3 collisions).
+
+    Returns (t, tau, cell, t_next, mu, coll): ``coll`` the lanes stopped in a cell holding a
+    collision (at ``t + tau / mu``, ``mu`` that cell's majorant); the others left [t, t1].
+    """
+
+    def cond(t, tau, cell, t_next, mu, coll, walking):
+        return walking
+
+    def body(t, tau, cell, t_next, mu, coll, walking):
+        mu = scale * dr.gather(mi.Float, g.values, g.flat(cell), walking)
+        t_cell = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t1)
+        need = mu * dr.maximum(t_cell - t, 0.0)
+        coll = walking & (mu > 0.0) & (tau < need)
+        cross = walking & ~coll
+        tau = dr.select(cross, tau - need, tau)
+        t = dr.select(cross, t_cell, t)
+        _cross(cell, t_next, step, t_delta, cross)
+        inside = dr.all((cell >= 0) & (cell < g.res_v))
+        walking = cross & inside & (t_cell < t1)
+        return t, tau, cell, t_next, mu, coll, walking
+
+    w = dr.width(t)
+    out = dr.while_loop(
+        (t, tau, cell, t_next, dr.zeros(mi.Float, w), dr.zeros(mi.Bool, w), mi.Bool(walking)),
+        cond,
+        body,
+        labels=("t", "tau", "cell", "t_next", "mu", "coll", "walking"),
+        label="pm_medium.dda_skip",
+    )
+    return out[:6]
+
+
 def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
-    """Inner loop: walk each live lane to its next candidate, or out of [t0, t1].
+    """Walk each live lane to its next candidate, or out of [t0, t1].
 
     A tentative collision at or above the fine upper bound is null, without a lookup. With
     ``accept_below_lower`` (free flights) one below the fine lower bound is real, without a
     lookup: the lane stops with ``hit``. Every other collision is a *candidate*: the lane stops
     there and the caller looks the density up, so every lane left at the end of this loop needs
-    a lookup at the same step.
+    a lookup at the same step. Each step of this loop crosses cells to every lane's next
+    tentative collision (``_skip``), then handles those collisions together.
 
     Returns (t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live): ``u_mu`` is the candidate's
     uniform number times the cell's majorant, ``lb`` and ``ub`` the fine lower and upper bounds
@@ -374,11 +416,8 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
 
     def body(sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live):
         run = live & ~cand
-        mu = scale * dr.gather(mi.Float, g.values, g.flat(cell), run)
-        t_cell = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t1)
-        seg = dr.maximum(t_cell - t, 0.0)
-        need = mu * seg
-        coll = run & (mu > 0.0) & (tau < need)
+        t, tau, cell, t_next, mu, coll = _skip(g, scale, t1, step, t_delta, t, tau, cell, t_next, run)
+        coll &= run
         t_c = t + tau / mu
         if stride is not None:  # deterministic points: every one a candidate
             cand = cand | coll
@@ -400,13 +439,10 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
             lb = dr.select(found, lower, lb)
             ub = dr.select(found, upper, ub)
             fresh = _exponential(sampler, coll)
-        # Crossing the cell: consume its optical depth, step to the next cell along one axis.
-        cross = run & ~coll
-        tau = dr.select(coll, fresh, dr.select(cross, tau - need, tau))
-        t = dr.select(coll, t_c, dr.select(cross, t_cell, t))
-        _cross(cell, t_next, step, t_delta, cross)
-        inside = dr.all((cell >= 0) & (cell < g.res_v))
-        live = live & (~cross | (inside & (t_cell < t1)))
+        # The collision consumed the lane's optical depth: a fresh one from it, in the same cell.
+        tau = dr.select(coll, fresh, tau)
+        t = dr.select(coll, t_c, t)
+        live = live & (coll | ~run)  # lanes the walk took out of [t0, t1] are done
         return sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live
 
     w = dr.width(st["t"])
