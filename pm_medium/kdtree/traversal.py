@@ -193,10 +193,15 @@ class CompactTree:
 
 def insert_sorted(best, d2, mask):
     """Insert ``d2`` into the ascending list ``best`` (k values; the largest drops out) where
-    ``mask`` is set: a min/max network, no branches. Returns the new list."""
-    new = [dr.select(mask, dr.minimum(best[0], d2), best[0])]
+    ``mask`` is set: a min/max network, no branches. Returns the new list.
+
+    Masked-off lanes insert +inf, which the network leaves out: one select instead of one per
+    entry (2k + 1 operations per insertion instead of 3k; the lists are the same).
+    """
+    d2 = dr.select(mask, d2, dr.inf)
+    new = [dr.minimum(best[0], d2)]
     for j in range(1, len(best)):
-        new.append(dr.select(mask, dr.minimum(best[j], dr.maximum(best[j - 1], d2)), best[j]))
+        new.append(dr.minimum(best[j], dr.maximum(best[j - 1], d2)))
     return new
 
 
