@@ -417,7 +417,6 @@ def _advance(tm, ray, st, sampler, live, accept_below_lower, stride=None):
     def body(sampler, t, tau, cell, t_next, cand, hit, u_mu, lb, ub, live):
         run = live & ~cand
         t, tau, cell, t_next, mu, coll = _skip(g, scale, t1, step, t_delta, t, tau, cell, t_next, run)
-        coll &= run
         t_c = t + tau / mu
         if stride is not None:  # deterministic points: every one a candidate
             cand = cand | coll
