@@ -886,17 +886,21 @@ def test_llvm_ad_mono_variant():
 # -- the Dr.Jit build is the numpy build, fused ---------------------------------------------------
 
 
-@pytest.mark.parametrize("packed", [True, False])
+@pytest.mark.parametrize("scans", ["packed", "pair", "mixed"])
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
-def test_jit_build_equals_numpy_build(n, packed, monkeypatch):
+def test_jit_build_equals_numpy_build(n, scans, monkeypatch):
     """ParticleMap builds with build_jit; the numpy build is the readable reference. Same input,
     same argsort: the trees must be identical, node for node (ties included: rounded points).
-    Both partition scans: the packed one (below PACK_LIMIT particles) and the three 32-bit ones
-    (above it, as at 10M)."""
+    Both partition scans: the packed one (levels whose subtrees are below PACK_LIMIT particles),
+    the 64-bit and 32-bit pair (larger subtrees, as at the top of a 10M tree), and both in one
+    build (the packed scan's totals then carry between fields: only differences are exact)."""
     from pm_medium.kdtree import build_jit
 
-    if not packed:
+    if scans == "pair":
         monkeypatch.setattr(build_jit, "PACK_LIMIT", 0)
+    elif scans == "mixed":  # 6-bit fields: at n = 5000 the packed scan's totals carry
+        monkeypatch.setattr(build_jit, "FIELD", 6)
+        monkeypatch.setattr(build_jit, "PACK_LIMIT", 1 << 6)
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.random((n, 3)) * 3).astype(np.float32)):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)

@@ -6,6 +6,15 @@ what makes 1M particles a fraction of a second. Per-level scalars are opaque, so
 compiled once and reused by every level and every later build. The last two levels need no
 partition (``_finish``), and the initial orders are 64-bit integer sorts (``_axis_orders``). The
 numpy version stays as the readable reference; tests check that both build the same tree.
+
+Each kernel reads and writes few per-particle arrays in sequence. Dr.Jit's LLVM
+allocator starts every block of 2 MiB or more on a 2 MiB boundary, so element p of each such
+array falls in the same cache set, and a kernel that streams more than about eight of them
+evicts its own lines (the caches are 8-way). Below 2^20 particles the one-byte arrays are
+smaller and sit elsewhere; above, they joined the aligned streams, and the build took 1.45x as
+long at 1,048,574 particles as at 1,048,560 (AMD EPYC, 8-lane AVX2). Hence the three sides in
+one byte, no separate "placed" flags, the relabel in two kernels and at most two scans per
+level instead of three.
 """
 
 from __future__ import annotations
@@ -21,7 +30,8 @@ from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS
 
 _L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
 TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
-PACK_LIMIT = 1 << 21  # below this many particles the three left counts share one 64-bit scan
+FIELD = 21  # bits per left count in the packed scan (three fit a 64-bit word)
+PACK_LIMIT = 1 << FIELD  # levels whose subtrees are smaller share one 64-bit scan of the counts
 
 
 def _relabel(order, cols, side, ids, pos, flat=None):
@@ -37,6 +47,7 @@ def _relabel(order, cols, side, ids, pos, flat=None):
     inv = dr.zeros(UInt, dr.width(old))
     dr.scatter(inv, pos, old)  # inv[old label] = new label
     order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
+    dr.eval(order)  # a kernel of its own: with the columns' it streamed 11 arrays (module docstring)
     if flat is not None:
         cols = [dr.gather(mi.Float, flat, old * 3 + d) for d in range(3)]
     else:
@@ -104,6 +115,14 @@ def _widest(ext):
     argmax)."""
     UInt = mi.UInt32
     return dr.select((ext[0] >= ext[1]) & (ext[0] >= ext[2]), UInt(0), dr.select(ext[1] >= ext[2], UInt(1), UInt(2)))
+
+
+def _packed_sides(sd):
+    """``(packed, sides)``: the three orders' sides (``_L``, ``_M``, ``_R``) as 2-bit fields of
+    one byte array, to evaluate, and the three read back from it: one stream where there were
+    three (see the module docstring)."""
+    packed = type(sd[0])(mi.UInt32(sd[0]) | (mi.UInt32(sd[1]) << 2) | (mi.UInt32(sd[2]) << 4))
+    return packed, [(packed >> (2 * d)) & 3 for d in range(3)]
 
 
 def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
@@ -275,7 +294,6 @@ def _build(points: np.ndarray):
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     Side = dr.uint8_array_t(UInt)  # one byte per particle: a quarter of the traffic
     side = dr.zeros(Side, n)  # per particle
-    placed = dr.zeros(mi.Bool, n)  # per position
 
     # Per-node results stay on the device until the end, and so does the per-level bookkeeping
     # (node ranges, subtree sizes, range starts): host arrays of a level's nodes made the host
@@ -294,7 +312,6 @@ def _build(points: np.ndarray):
         return w - 1 + dr.select(first < n_o, dr.minimum(n_o - first, w), 0)
 
     n_o = dr.opaque(UInt, n)
-    packed = n < PACK_LIMIT
     ids = dr.arange(UInt, n)  # input index of each particle label
     start = dr.zeros(UInt, 1)
     base = 0
@@ -310,6 +327,7 @@ def _build(points: np.ndarray):
         left = sizes(2 * node_ids + 1, level + 1) if level < depth else dr.zeros(UInt, count)
         mid = start + left
         last = start + size - 1
+        packed = (2 << (depth - level)) - 1 < PACK_LIMIT  # this level's subtrees: see the scans
         level += 1
         # Subtree bounds: first and last of each range in the d-order.
         lo_l = [dr.gather(mi.Float, cols[d], dr.gather(UInt, order[d], start)) for d in range(3)]
@@ -328,8 +346,9 @@ def _build(points: np.ndarray):
             node_label = _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n)
             break
 
-        # Side of each active particle, read in the order of its node's split axis.
-        act = ~placed
+        # Side of each active particle, read in the order of its node's split axis. Positions
+        # placed at an earlier level keep that level's node, below this level's first.
+        act = node_of_pos >= base_o
         ln = dr.select(act, node_of_pos - base_o, 0)
         m_p = dr.gather(UInt, mid, ln)
         ax = dr.gather(UInt, split, ln)
@@ -355,26 +374,36 @@ def _build(points: np.ndarray):
         # s is stored (read back in order) rather than gathered again through order[d]
         # below: a second random gather cost more than the write and the read.
         if packed:
-            # The three counts as 21-bit fields of one 64-bit scan (no field can carry: each
-            # sums to at most n < 2^21): one pass instead of three, 7-10% of the build at 1M.
+            # The three counts as 21-bit fields of one 64-bit scan: one pass instead of three,
+            # 7-10% of the build at 1M. The totals may carry from field to field, but a node's
+            # counts are the difference of two scan values over its range, of fewer than
+            # PACK_LIMIT positions, so no field of the difference carries (mod 2^64). At 10M all
+            # but the top three levels scan so.
             flag = (
                 mi.UInt64(UInt(sd[0] == _L))
-                | (mi.UInt64(UInt(sd[1] == _L)) << 21)
-                | (mi.UInt64(UInt(sd[2] == _L)) << 42)
+                | (mi.UInt64(UInt(sd[1] == _L)) << FIELD)
+                | (mi.UInt64(UInt(sd[2] == _L)) << (2 * FIELD))
             )
-            dr.eval(sd, flag, medpos)
+            packed_sd, sd = _packed_sides(sd)
+            dr.eval(packed_sd, flag, medpos)
             c64 = dr.prefix_sum(flag)
             dr.eval(c64)
             # Fieldwise differences need no unpacking first: a prefix sum never falls, so no
             # field borrows.
             rel64 = c64 - dr.gather(mi.UInt64, c64, s0)
-            cls = [UInt((rel64 >> (21 * d)) & 0x1FFFFF) for d in range(3)]
+            cls = [UInt((rel64 >> (FIELD * d)) & ((1 << FIELD) - 1)) for d in range(3)]
         else:
-            flag = [UInt(x == _L) for x in sd]
-            dr.eval(sd, flag, medpos)
-            cs = [dr.prefix_sum(f) for f in flag]
-            dr.eval(cs)
-            cls = [c - dr.gather(UInt, c, s0) for c in cs]
+            # Two scans: the first two counts as 32-bit fields of one 64-bit scan (no carry:
+            # n < 2^32), the third alone. With the packed sides, 4M particles built 1.5-1.8x and
+            # 10M 1.45-1.55x faster than with three scans and three side arrays.
+            f01 = mi.UInt64(UInt(sd[0] == _L)) | (mi.UInt64(UInt(sd[1] == _L)) << 32)
+            f2 = UInt(sd[2] == _L)
+            packed_sd, sd = _packed_sides(sd)
+            dr.eval(packed_sd, f01, f2, medpos)
+            c01, c2 = dr.prefix_sum(f01), dr.prefix_sum(f2)
+            dr.eval(c01, c2)
+            r01 = c01 - dr.gather(mi.UInt64, c01, s0)
+            cls = [UInt(r01 & 0xFFFFFFFF), UInt(r01 >> 32), c2 - dr.gather(UInt, c2, s0)]
         new_order = []
         for d in range(3):
             s, cl = sd[d], cls[d]
@@ -388,10 +417,9 @@ def _build(points: np.ndarray):
         # median is placed (its particle is the one of side M, wherever it stood in order[0]).
         node = node_of_pos
         node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
-        placed = placed | (act & (pos == m_p))
         dr.scatter(side, Side(_PLACED), order[0], act & (sd[0] == _M))
         order = new_order
-        dr.eval(order, node_of_pos, placed, side)
+        dr.eval(order, node_of_pos, side)
         # The next level's range starts: a left child's is its parent's, a right child's
         # follows its parent's median.
         nxt = dr.arange(UInt, min(4 * base + 3, n) - (2 * base + 1)) + dr.opaque(UInt, 2 * base + 1)
