@@ -28,7 +28,7 @@ import numpy as np
 from .build import HeapKDTree
 from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS, QMAX, CompactTree, FastTree
 
-_L, _M, _R, _PLACED = 0, 1, 2, 3  # side of a particle relative to its node's median
+_L, _M, _R = 0, 1, 2  # side of a particle relative to its node's median
 TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
 FIELD = 21  # bits per left count in the packed scan (three fit a 64-bit word)
 PACK_LIMIT = 1 << FIELD  # levels whose subtrees are smaller share one 64-bit scan of the counts
@@ -416,12 +416,13 @@ def _build(points: np.ndarray):
             dr.scatter(reordered, order[d], new)
             new_order.append(reordered)
         # Next level, in the same kernel: left of a median -> child 2i+1, right -> 2i+2; the
-        # median is placed (its particle is the one of side M, wherever it stood in order[0]).
+        # median is placed. A placed particle's side goes stale, and need not be marked: it is
+        # read only at placed positions (an active node's range holds its own particles alone),
+        # whose flags no node's range difference counts (1.12x faster at 1M, 1.16x at 10M).
         node = node_of_pos
         node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
-        dr.scatter(side, Side(_PLACED), order[0], act & (sd[0] == _M))
         order = new_order
-        dr.eval(order, node_of_pos, side)
+        dr.eval(order, node_of_pos)
         # The next level's range starts: a left child's is its parent's, a right child's
         # follows its parent's median.
         nxt = dr.arange(UInt, min(4 * base + 3, n) - (2 * base + 1)) + dr.opaque(UInt, 2 * base + 1)
