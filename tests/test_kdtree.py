@@ -900,7 +900,7 @@ def test_jit_build_equals_numpy_build(n, scans, monkeypatch):
         monkeypatch.setattr(build_jit, "PACK_LIMIT", 0)
     elif scans == "mixed":  # 6-bit fields: at n = 5000 the packed scan's totals carry
         monkeypatch.setattr(build_jit, "FIELD", 6)
-        monkeypatch.setattr(build_jit, "PACK_LIMIT", 1 << 6)
+        monkeypatch.setattr(build_jit, "PACK_LIMIT", 1 << 5)
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.random((n, 3)) * 3).astype(np.float32)):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)

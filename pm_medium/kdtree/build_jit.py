@@ -30,8 +30,8 @@ from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS
 
 _L, _M, _R = 0, 1, 2  # side of a particle relative to its node's median
 TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
-FIELD = 21  # bits per left count in the packed scan (three fit a 64-bit word)
-PACK_LIMIT = 1 << FIELD  # levels whose subtrees are smaller share one 64-bit scan of the counts
+FIELD = 21  # bits per order in the packed scan (three fit a 64-bit word): a left count, a median bit
+PACK_LIMIT = 1 << (FIELD - 1)  # levels whose subtrees are smaller share one 64-bit scan
 
 
 def _relabel(order, cols, side, ids, pos, flat=None):
@@ -284,6 +284,8 @@ def _build(points: np.ndarray):
     evaluated (``build_tree`` fuses them into the records' kernel)."""
     pts = np.ascontiguousarray(points, dtype=np.float32)
     n = int(pts.shape[0])
+    if n >= 1 << 31:  # the scans' fields hold counts below 2^31
+        raise ValueError(f"kd-tree build: {n} particles; at most {(1 << 31) - 1} are supported")
     UInt = mi.UInt32
     # One upload, split into columns on the device (host column copies cost more at 10M).
     flat = mi.Float(pts.ravel())
@@ -367,49 +369,49 @@ def _build(points: np.ndarray):
         # In its own split axis' order a node's particles are already partitioned: their side
         # follows from their position, and only the other nodes' need the gather.
         sd = [dr.select(own[d], rel, dr.gather(Side, side, order[d], ~own[d])) for d in range(3)]
-        # An exclusive scan counts the left side; a right element's rank is what
-        # precedes it in its range minus the left ones and, if it came first, the median
-        # (whose position in this order the same kernel records per node).
-        medpos = [dr.zeros(UInt, count) for _ in range(3)]
-        for d in range(3):
-            dr.scatter(medpos[d], pos, ln, act & (sd[d] == _M))
+        # An exclusive scan counts, per order, the left side and the median: a left element's
+        # rank is the left ones before it in its node's range, a right element's what precedes
+        # it there minus those and, if it came first, the median. The median sets the top bit
+        # of its order's field (a range holds one), above a count that never reaches it.
         # s is stored (read back in order) rather than gathered again through order[d]
         # below: a second random gather cost more than the write and the read.
         if packed:
-            # The three counts as 21-bit fields of one 64-bit scan: one pass instead of three,
+            # The three orders as 21-bit fields of one 64-bit scan: one pass instead of three,
             # 7-10% of the build at 1M. The totals may carry from field to field, but a node's
             # counts are the difference of two scan values over its range, of fewer than
             # PACK_LIMIT positions, so no field of the difference carries (mod 2^64). At 10M all
-            # but the top three levels scan so.
-            flag = (
-                mi.UInt64(UInt(sd[0] == _L))
-                | (mi.UInt64(UInt(sd[1] == _L)) << FIELD)
-                | (mi.UInt64(UInt(sd[2] == _L)) << (2 * FIELD))
-            )
+            # but the top four levels scan so.
+            bits = FIELD
+            flag = mi.UInt64(0)
+            for d in range(3):
+                f = UInt(sd[d] == _L) | (UInt(sd[d] == _M) << (bits - 1))
+                flag |= mi.UInt64(f) << (bits * d)
             packed_sd, sd = _packed_sides(sd)
-            dr.eval(packed_sd, flag, medpos)
+            dr.eval(packed_sd, flag)
             c64 = dr.prefix_sum(flag)
             dr.eval(c64)
             # Fieldwise differences need no unpacking first: a prefix sum never falls, so no
             # field borrows.
             rel64 = c64 - dr.gather(mi.UInt64, c64, s0)
-            cls = [UInt((rel64 >> (FIELD * d)) & ((1 << FIELD) - 1)) for d in range(3)]
+            fields = [UInt((rel64 >> (bits * d)) & ((1 << bits) - 1)) for d in range(3)]
         else:
-            # Two scans: the first two counts as 32-bit fields of one 64-bit scan (no carry:
-            # n < 2^32), the third alone. With the packed sides, 4M particles built 1.5-1.8x and
+            # Two scans: the first two orders as 32-bit fields of one 64-bit scan (no carry:
+            # n < 2^31), the third alone. With the packed sides, 4M particles built 1.5-1.8x and
             # 10M 1.45-1.55x faster than with three scans and three side arrays.
-            f01 = mi.UInt64(UInt(sd[0] == _L)) | (mi.UInt64(UInt(sd[1] == _L)) << 32)
-            f2 = UInt(sd[2] == _L)
+            bits = 32
+            f = [UInt(sd[d] == _L) | (UInt(sd[d] == _M) << 31) for d in range(3)]
+            f01 = mi.UInt64(f[0]) | (mi.UInt64(f[1]) << 32)
             packed_sd, sd = _packed_sides(sd)
-            dr.eval(packed_sd, f01, f2, medpos)
-            c01, c2 = dr.prefix_sum(f01), dr.prefix_sum(f2)
+            dr.eval(packed_sd, f01, f[2])
+            c01, c2 = dr.prefix_sum(f01), dr.prefix_sum(f[2])
             dr.eval(c01, c2)
             r01 = c01 - dr.gather(mi.UInt64, c01, s0)
-            cls = [UInt(r01 & 0xFFFFFFFF), UInt(r01 >> 32), c2 - dr.gather(UInt, c2, s0)]
+            fields = [UInt(r01 & 0xFFFFFFFF), UInt(r01 >> 32), c2 - dr.gather(UInt, c2, s0)]
         new_order = []
         for d in range(3):
-            s, cl = sd[d], cls[d]
-            cr = pos - s0 - cl - dr.select(pos > dr.gather(UInt, medpos[d], ln), 1, 0)
+            s, v = sd[d], fields[d]
+            cl, median_before = v & ((1 << (bits - 1)) - 1), v >> (bits - 1)
+            cr = pos - s0 - cl - median_before
             new = dr.select(s == _L, s0 + cl, dr.select(s == _R, m_p + 1 + cr, m_p))
             new = dr.select(act, new, pos)
             reordered = dr.empty(UInt, n)  # new is a permutation: every entry is written
