@@ -375,18 +375,16 @@ def _build(points: np.ndarray):
         # of its order's field (a range holds one), above a count that never reaches it.
         # s is stored (read back in order) rather than gathered again through order[d]
         # below: a second random gather cost more than the write and the read.
+        bits = FIELD if packed else 32
+        f = [UInt(sd[d] == _L) | (UInt(sd[d] == _M) << (bits - 1)) for d in range(3)]
+        packed_sd, sd = _packed_sides(sd)
         if packed:
             # The three orders as 21-bit fields of one 64-bit scan: one pass instead of three,
             # 7-10% of the build at 1M. The totals may carry from field to field, but a node's
             # counts are the difference of two scan values over its range, of fewer than
             # PACK_LIMIT positions, so no field of the difference carries (mod 2^64). At 10M all
             # but the top four levels scan so.
-            bits = FIELD
-            flag = mi.UInt64(0)
-            for d in range(3):
-                f = UInt(sd[d] == _L) | (UInt(sd[d] == _M) << (bits - 1))
-                flag |= mi.UInt64(f) << (bits * d)
-            packed_sd, sd = _packed_sides(sd)
+            flag = mi.UInt64(f[0]) | (mi.UInt64(f[1]) << bits) | (mi.UInt64(f[2]) << (2 * bits))
             dr.eval(packed_sd, flag)
             c64 = dr.prefix_sum(flag)
             dr.eval(c64)
@@ -398,10 +396,7 @@ def _build(points: np.ndarray):
             # Two scans: the first two orders as 32-bit fields of one 64-bit scan (no carry:
             # n < 2^31), the third alone. With the packed sides, 4M particles built 1.5-1.8x and
             # 10M 1.45-1.55x faster than with three scans and three side arrays.
-            bits = 32
-            f = [UInt(sd[d] == _L) | (UInt(sd[d] == _M) << 31) for d in range(3)]
             f01 = mi.UInt64(f[0]) | (mi.UInt64(f[1]) << 32)
-            packed_sd, sd = _packed_sides(sd)
             dr.eval(packed_sd, f01, f[2])
             c01, c2 = dr.prefix_sum(f01), dr.prefix_sum(f[2])
             dr.eval(c01, c2)
