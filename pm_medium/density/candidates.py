@@ -17,6 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._memory import aligned_array
+from .._scatter import scatters_in_one_kernel
 from ..geometry import as_point3f, morton_cell
 from ..kdtree import NONE, TINY, CompactKeys, ParticleMap, WideKeys, insert_sorted
 from .bound_grid import BoundGrid
@@ -186,8 +187,13 @@ class CandidateTable:
             m = dr.width(d)
             out = dr.empty(mi.UInt32, m * W)
             at = dr.arange(mi.UInt32, m) * W
-            for w in range(W):
-                dr.scatter(out, offs[2 * w] | (offs[2 * w + 1] << 16), at + w)
+
+            def write(out=out, at=at, offs=offs):
+                for w in range(W):
+                    dr.scatter(out, offs[2 * w] | (offs[2 * w + 1] << 16), at + w)
+
+            # One kernel for the W words, not W that each redo the K rank gathers.
+            scatters_in_one_kernel(write)
             ok = span < SENTINEL
             dr.eval(out, lo, d, ok)
             words[a : a + m] = np.asarray(out).reshape(m, W)

@@ -25,6 +25,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._scatter import scatters_in_one_kernel
 from .build import HeapKDTree
 from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS, QMAX, CompactTree, FastTree
 
@@ -139,9 +140,20 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
     of every node below ``base``'s level (leaves get their point and axis 0, as numpy's argmax
     of zero extents).
     """
+    node_label = dr.gather(mi.UInt32, order[0], median_pos)
+    dr.eval(node_label)
+    # Four scatters into node_label and three into each box column: one kernel per child
+    # width instead of one per scatter (see pm_medium._scatter).
+    args = (order, cols, ids, lo, hi, dim, start, mid, split, node_label, base, sizes, n)
+    scatters_in_one_kernel(lambda: _finish_writes(*args))
+    dr.eval(node_label, lo, hi, dim)
+    return node_label
+
+
+def _finish_writes(order, cols, ids, lo, hi, dim, start, mid, split, node_label, base, sizes, n):
+    """``_finish``'s scatters: the level's particles, then its children and their leaves."""
     UInt = mi.UInt32
     level = (base + 1).bit_length() - 1
-    node_label = dr.gather(UInt, order[0], median_pos)
     base_o = dr.opaque(UInt, base)
     dr.scatter(node_label, _by_axis(order, split, mid), dr.arange(UInt, dr.width(mid)) + base_o)
 
@@ -196,8 +208,6 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
             v = dr.gather(mi.Float, cols[d], key[j][2], has)
             dr.scatter(lo[d], v, leaf, has)
             dr.scatter(hi[d], v, leaf, has)
-    dr.eval(node_label, lo, hi, dim)
-    return node_label
 
 
 def build_tree(points: np.ndarray, layout: str = "fast"):
@@ -215,8 +225,12 @@ def build_tree(points: np.ndarray, layout: str = "fast"):
     n = dr.width(perm)
     tree = _pack_fast(xyz, dim, lo, hi, n) if layout == "fast" else _pack_compact(xyz, dim, lo, hi, n)
     root = dr.empty(mi.Float, 6)  # the root's exact box: every particle's
-    for j, v in enumerate(lo + hi):
-        dr.scatter(root, dr.gather(mi.Float, v, mi.UInt32(0)), mi.UInt32(j))
+
+    def write_root():
+        for j, v in enumerate(lo + hi):
+            dr.scatter(root, dr.gather(mi.Float, v, mi.UInt32(0)), mi.UInt32(j))
+
+    scatters_in_one_kernel(write_root)
     # One evaluation: the points' gathers through the build's last labels fuse into the
     # records' scatter (the input-order columns need not outlive it: 12 bytes per particle less
     # at the peak than evaluating the points first; as fast, measured).
@@ -232,8 +246,12 @@ def _pack_fast(xyz, dim, lo, hi, n):
     fields = xyz + [mi.Float(dim)] + lo + hi
     offsets = [FastTree.POINT + a for a in range(3)] + [FastTree.AXIS]
     offsets += [FastTree.LO + a for a in range(3)] + [FastTree.HI + a for a in range(3)]
-    for off, v in zip(offsets, fields):
-        dr.scatter(nodes, v, at + off)
+
+    def write():
+        for off, v in zip(offsets, fields):
+            dr.scatter(nodes, v, at + off)
+
+    scatters_in_one_kernel(write)  # ten scatters into one array: one kernel, not ten
     return FastTree(nodes, n)
 
 
@@ -259,12 +277,16 @@ def _pack_compact(xyz, dim, lo, hi, n):
     S = CompactTree.STRIDE
     nodes = dr.empty(UInt, n * S)
     at = idx * S
-    for off, v in enumerate([dr.reinterpret_array(UInt, c) for c in xyz]):
-        dr.scatter(nodes, v, at + off)
-    dr.scatter(nodes, word, at + CompactTree.WORD)
     grids = dr.empty(mi.Float, shape.anchors * 6)  # per anchor: origin xyz, quantum xyz
-    for j, v in enumerate(org + quantum):
-        dr.scatter(grids, v, first * 6 + j)
+
+    def write():  # four scatters into the records, six into the grids: two kernels
+        for off, v in enumerate([dr.reinterpret_array(UInt, c) for c in xyz]):
+            dr.scatter(nodes, v, at + off)
+        dr.scatter(nodes, word, at + CompactTree.WORD)
+        for j, v in enumerate(org + quantum):
+            dr.scatter(grids, v, first * 6 + j)
+
+    scatters_in_one_kernel(write)
     return CompactTree(nodes, grids, n)
 
 
@@ -292,7 +314,6 @@ def _build(points: np.ndarray):
     cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
     dr.eval(cols)
     order = _axis_orders(cols)
-    pos = dr.arange(UInt, n)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     Side = dr.uint8_array_t(UInt)  # one byte per particle: a quarter of the traffic
     side = dr.zeros(Side, n)  # per particle
@@ -322,7 +343,7 @@ def _build(points: np.ndarray):
         # Relabel particles by in-order position (see _relabel) every fifth level: with the
         # streams above, 1.09x faster at 100k and 1M (median of 6 rounds) than every third.
         if level % 5 == 4:
-            order, cols, side, ids = _relabel(order, cols, side, ids, pos, flat)
+            order, cols, side, ids = _relabel(order, cols, side, ids, dr.arange(UInt, n), flat)
             flat = None  # labels are no longer input indices
         count = min(2 * base + 1, n) - base
         base_o = dr.opaque(UInt, base)
@@ -356,7 +377,10 @@ def _build(points: np.ndarray):
         ln = dr.select(act, node_of_pos - base_o, 0)
         m_p = dr.gather(UInt, mid, ln)
         ax = dr.gather(UInt, split, ln)
-        part = _by_axis(order, ax, pos)
+        # Positions as an index expression, not an array: an array would be one more stream,
+        # and order[ax][pos] would take three gathers where it is three loads.
+        pos = dr.arange(UInt, n)
+        part = dr.select(ax == 0, order[0], dr.select(ax == 1, order[1], order[2]))
         rel = Side(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
         dr.scatter(side, rel, part, act)
         dr.eval(side)

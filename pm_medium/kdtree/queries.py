@@ -17,6 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._env import require_variant
+from .._scatter import scatters_in_one_kernel
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
 from .build_jit import build_tree
@@ -258,10 +259,14 @@ class ParticleMap:
             m = dr.width(keys[0])
             ids, d = dr.empty(mi.UInt32, m * k), dr.empty(mi.Float, m * k)
             at = dr.arange(mi.UInt32, m) * k
-            for j, key in enumerate(keys):
-                i = key_index(key)
-                dr.scatter(ids, i, at + j)
-                dr.scatter(d, dr.select(i == NONE, dr.inf, dr.sqrt(key_distance(key))), at + j)
+
+            def write(ids=ids, d=d, at=at, keys=keys):
+                for j, key in enumerate(keys):
+                    i = key_index(key)
+                    dr.scatter(ids, i, at + j)
+                    dr.scatter(d, dr.select(i == NONE, dr.inf, dr.sqrt(key_distance(key))), at + j)
+
+            scatters_in_one_kernel(write)  # one kernel for the 2k scatters, not 2k
             dr.eval(ids, d)
             idx[a : a + chunk] = np.asarray(ids).reshape(m, k)
             dist[a : a + chunk] = np.asarray(d).reshape(m, k)
