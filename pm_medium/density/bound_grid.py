@@ -40,6 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._gather import hardware_gathers
 from .._memory import aligned_array
 from ..equations import density, negligible_radius
 from ..geometry import opaque3
@@ -121,7 +122,9 @@ class BoundGrid:
         self._qd = dr.opaque(mi.Float, self._q)
         self._hd = dr.opaque(mi.Float, h)
         self._r_slack = dr.opaque(mi.Float, 1e-6 * float(self.cell.min()))
-        dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
+        with hardware_gathers():  # the walk's masks vary by lane (see pm_medium._gather)
+            dn_near, dk_near = pmap.knn(self.centre_points(near), neighbors, max_radius=self._far)
+            dr.eval(dn_near, dk_near)
         # The rest of the build runs on the device, in the float32 arithmetic lookups use; only
         # the cell words stay (U and the search radius are decoded from them where needed).
         self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)

@@ -16,6 +16,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._gather import hardware_gathers
 from .._memory import aligned_array
 from .._scatter import scatters_in_one_kernel
 from ..geometry import as_point3f, morton_cell
@@ -66,8 +67,9 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
     reach_np = (grid.search_of(cells).astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
     reach = aligned_array(mi.Float, reach_np.astype(np.float32))
     codec = key_codec(pmap, float(reach_np.max()) * (1.0 + 1e-5))  # bounds every lane's float32 reach
-    keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
-    dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
+    with hardware_gathers():  # the walk's masks vary by lane (see pm_medium._gather)
+        keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
+        dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
     if K < pmap.n:
         cert = dr.select(codec.index(keys[K]) == NONE, reach, dr.sqrt(codec.d2_lo(keys[K])))
     else:

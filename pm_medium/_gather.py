@@ -1,0 +1,92 @@
+"""Hardware gathers for the build-time kd-tree walks, on CPUs where LLVM would not use them.
+
+Inside a symbolic loop every Dr.Jit gather is masked by the loop's active lanes. LLVM's cost
+model gives AMD Zen cores no "fast-gather" tuning, so on AVX2 it scalarises a masked gather into
+a branch per lane on its mask bit. The lanes of a kd-tree walk finish at different steps: their
+masks vary from lane to lane, and those branches mispredict. Measured on an AMD EPYC (Zen 3, 2
+cores): a masked 32-bit gather took 2.3 ns per element with a random mask against 0.4 ns with
+all lanes on, and 1.1 ns as the hardware gather (``vpgatherdd``). With the feature set while the
+bound grid's and the candidate tables' walks compile, the 100k plume's in-place rebuild took
+1/1.37 of the time and the 1M one 1/1.10 (median of 6 interleaved rounds), the grids and images
+bit for bit the same.
+
+Dr.Jit compiles for the CPU it detects; drjit-core's public ``jit_llvm_set_target`` changes the
+features, and its Python bindings do not expose it, so it is reached through ctypes (any failure
+leaves the target alone). The features are written into each kernel's IR, so kernels compiled
+under them are cached apart from the rest: Mitsuba's kernels and the render never see them.
+
+``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never; unset, only on
+the one CPU measured (``znver3``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import os
+
+FEATURE = "+fast-gather"
+MEASURED_CPUS = ("znver3",)
+ENV = "PM_MEDIUM_HARDWARE_GATHERS"
+
+
+class _LLVMTarget:
+    """drjit-core's target calls (C++ linkage: mangled names), through ctypes."""
+
+    def __init__(self, lib):
+        self._cpu = lib._Z19jit_llvm_target_cpuv
+        self._cpu.restype = ctypes.c_char_p
+        self._features = lib._Z24jit_llvm_target_featuresv
+        self._features.restype = ctypes.c_char_p
+        self._width = lib._Z21jit_llvm_vector_widthv
+        self._width.restype = ctypes.c_uint32
+        self._set = lib._Z19jit_llvm_set_targetPKcS0_j
+        self._set.argtypes = (ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32)
+        self._set.restype = None
+
+    def get(self):
+        """``(cpu, features, vector width)``; cpu None before the backend is initialised."""
+        return self._cpu(), self._features(), int(self._width())
+
+    def set(self, cpu: bytes, features: bytes | None, width: int) -> None:
+        self._set(cpu, features, width)
+
+
+@functools.lru_cache(maxsize=1)
+def _target() -> _LLVMTarget | None:
+    import drjit as dr
+
+    try:
+        return _LLVMTarget(ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so")))
+    except (OSError, AttributeError):  # another build or platform: leave the target alone
+        return None
+
+
+def wanted(cpu: str) -> bool:
+    """Whether to compile the walks with hardware gathers on LLVM target ``cpu`` (see the module
+    docstring for ``PM_MEDIUM_HARDWARE_GATHERS``)."""
+    choice = os.environ.get(ENV, "").strip()
+    if choice in ("0", "1"):
+        return choice == "1"
+    return cpu in MEASURED_CPUS
+
+
+@contextlib.contextmanager
+def hardware_gathers(force: bool | None = None):
+    """Compile the kernels evaluated inside with LLVM's ``+fast-gather`` (hardware gathers),
+    where ``wanted`` (or ``force``) says so and the variant is an LLVM one; the target is
+    restored on exit. Results are the same either way: only instruction selection changes."""
+    import mitsuba as mi
+
+    api = _target() if (mi.variant() or "").startswith("llvm_") else None
+    cpu, features, width = api.get() if api is not None else (None, None, 0)
+    on = cpu is not None and (force if force is not None else wanted(cpu.decode()))
+    on = on and FEATURE.encode() not in (features or b"").split(b",")
+    if on:
+        api.set(cpu, (features + b"," if features else b"") + FEATURE.encode(), width)
+    try:
+        yield on
+    finally:
+        if on:
+            api.set(cpu, features, width)

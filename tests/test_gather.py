@@ -1,0 +1,68 @@
+"""Tests for pm_medium._gather: the build-time walks compiled with hardware gathers build the
+same bound grid and candidate tables, bit for bit, as without; the switch reaches the kernels'
+IR and is undone on exit. (Whether it is faster is bench_animate's question, not a test's.)"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from pm_medium import _gather
+from pm_medium.density import BoundGrid, CandidateTable
+from pm_medium.kdtree import ParticleMap
+
+from helpers import blobs
+
+
+def _built(monkeypatch, choice: str, pmap):
+    """(bound grid words, table words, table cells) with PM_MEDIUM_HARDWARE_GATHERS=choice."""
+    monkeypatch.setenv(_gather.ENV, choice)
+    grid = BoundGrid(pmap, 8, 60.0, 0.5, resolution=40)
+    table = CandidateTable.build(pmap, grid, 8, 24, check_share=False)
+    return np.asarray(grid._cells).copy(), np.asarray(table._table).copy(), table._cells_np.copy()
+
+
+def test_same_grid_and_tables_either_way(monkeypatch):
+    pmap = ParticleMap(blobs(7, 4000).astype(np.float32))
+    off = _built(monkeypatch, "0", pmap)
+    on = _built(monkeypatch, "1", pmap)
+    assert len(off[2]) > 0  # tables were built at all
+    for a, b in zip(off, on):
+        np.testing.assert_array_equal(a, b)
+
+
+def _walk_irs(force):
+    """IR of the kNN walk kernels compiled inside ``hardware_gathers(force)``, and its flag."""
+    pmap = ParticleMap(blobs(8, 500).astype(np.float32))
+    q = mi.Point3f(*(mi.Float(np.linspace(-0.3, 0.3, 77, dtype=np.float32) + 0.01 * j) for j in range(3)))
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()  # clear
+        with _gather.hardware_gathers(force=force) as on:
+            dn, dk = pmap.knn(q, 5, max_radius=0.2 + 0.001 * force)  # a radius per case: no cache hit
+            dr.eval(dn, dk)
+        hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    irs = [str(k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else k["ir"]) for k in hist if k.get("ir")]
+    return irs, on
+
+
+def test_feature_reaches_the_kernels_and_is_undone():
+    before = _gather._target().get()
+    irs, on = _walk_irs(True)
+    assert on and irs and all(_gather.FEATURE in ir for ir in irs)
+    assert _gather._target().get() == before
+    irs, on = _walk_irs(False)
+    assert not on and irs and not any(_gather.FEATURE in ir for ir in irs)
+
+
+def test_choice(monkeypatch):
+    monkeypatch.setenv(_gather.ENV, "1")
+    assert _gather.wanted("skylake")
+    monkeypatch.setenv(_gather.ENV, "0")
+    assert not _gather.wanted("znver3")
+    monkeypatch.delenv(_gather.ENV)
+    assert _gather.wanted("znver3") and not _gather.wanted("znver4") and not _gather.wanted("skylake")
