@@ -1,19 +1,25 @@
-"""Hardware gathers for the build-time kd-tree walks, on CPUs where LLVM would not use them.
+"""Hardware gathers for kd-tree walks, on CPUs where LLVM would not use them.
 
 Inside a symbolic loop every Dr.Jit gather is masked by the loop's active lanes. LLVM's cost
 model gives AMD Zen cores no "fast-gather" tuning, so on AVX2 it scalarises a masked gather into
 a branch per lane on its mask bit. The lanes of a kd-tree walk finish at different steps: their
 masks vary from lane to lane, and those branches mispredict. Measured on an AMD EPYC (Zen 3, 2
 cores): a masked 32-bit gather took 2.3 ns per element with a random mask against 0.4 ns with
-all lanes on, and 1.1 ns as the hardware gather (``vpgatherdd``). With the feature set while the
-bound grid's and the candidate tables' walks compile, the 100k plume's in-place rebuild took
-1/1.37 of the time and the 1M one 1/1.10 (median of 6 interleaved rounds), the grids and images
-bit for bit the same.
+all lanes on, and 1.1 ns as the hardware gather (``vpgatherdd``). Compiled with the feature
+(median of 5-6 interleaved rounds in one process, results the same):
+
+- the bound grid's and the candidate tables' walks: the 100k plume's in-place rebuild 1.42x
+  faster, the 1M one 1.17x (grids and tables bit for bit the same);
+- the render kernels of ``pmvolpath`` and ``lowalbedo`` (their ``render``): the 100k plume
+  1.15-1.22x faster, the steam cup 1.17x, the chimney 1.11x, the spiral under ``lowalbedo``
+  1.31x; the 1M plume (no tables: its walks wait on memory) 0.95-1.04x. Images agree to the
+  film's own run-to-run differences.
 
 Dr.Jit compiles for the CPU it detects; drjit-core's public ``jit_llvm_set_target`` changes the
 features, and its Python bindings do not expose it, so it is reached through ctypes (any failure
 leaves the target alone). The features are written into each kernel's IR, so kernels compiled
-under them are cached apart from the rest: Mitsuba's kernels and the render never see them.
+under them are cached apart from the rest; kernels compiled outside these calls (Mitsuba's own
+integrators, ``volpath`` with our medium) never see them.
 
 ``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never; unset, only on
 the one CPU measured (``znver3``).

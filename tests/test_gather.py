@@ -7,6 +7,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+import pytest
 
 from pm_medium import _gather
 from pm_medium.density import BoundGrid, CandidateTable
@@ -66,3 +67,33 @@ def test_choice(monkeypatch):
     assert not _gather.wanted("znver3")
     monkeypatch.delenv(_gather.ENV)
     assert _gather.wanted("znver3") and not _gather.wanted("znver4") and not _gather.wanted("skylake")
+
+
+@pytest.mark.parametrize("integrator", ["pmvolpath", "lowalbedo"])
+def test_our_integrators_render_the_same_with_hardware_gathers(monkeypatch, integrator):
+    """Our integrators' render kernels compile with the feature when it is wanted, and without
+    when not; the images agree to the film's own run-to-run differences (its float sums arrive
+    in thread order: two renders of one setting differ by up to 1.4e-6 relative, measured on
+    the steam cup), so 1e-5 relative."""
+    from test_pmvolpath import scene_emitters
+
+    import pm_medium
+
+    scene = pm_medium.load_dict(scene_emitters(blobs(77, 2000), {"type": integrator}))
+    images, flags = {}, {}
+    for choice in ("0", "1"):
+        monkeypatch.setenv(_gather.ENV, choice)
+        old = dr.flag(dr.JitFlag.KernelHistory)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()
+            images[choice] = np.asarray(mi.render(scene, spp=4, seed=5), np.float64)
+            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and k.get("ir")]
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, old)
+        render = max(hist, key=lambda k: k["operation_count"])  # the path kernel
+        ir = render["ir"].getvalue() if hasattr(render["ir"], "getvalue") else str(render["ir"])
+        flags[choice] = _gather.FEATURE in ir
+    assert flags == {"0": False, "1": True}
+    assert np.isfinite(images["1"]).all() and images["0"].max() > 0
+    np.testing.assert_allclose(images["1"], images["0"], rtol=1e-5, atol=1e-7)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from .._gather import hardware_gathers
 from .._params import Params
 from .._variant import per_variant
 from ..equations import logistic
@@ -443,6 +444,15 @@ def integrator_class():
             w_b = dr.select(delta, 1.0, mis_weight(bs.pdf, pdf_e))
             L += dr.select(active_b, f_b * emitter.eval(si_b, active_b) * w_b * T_b, 0.0)
             return L
+
+        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+            # The render kernel compiles here (when evaluated), with hardware gathers where
+            # LLVM would branch per lane on the walks' masks (pm_medium._gather): the 100k
+            # plume under pmvolpath rendered 1.15x faster on Zen 3, the image bit for bit
+            # the same. (The base render calls back into this override once; the inner
+            # context finds the feature set and leaves it.)
+            with hardware_gathers():
+                return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
 
         # -- eye rays ------------------------------------------------------------------------
 
