@@ -10,6 +10,8 @@ all lanes on, and 1.1 ns as the hardware gather (``vpgatherdd``). Compiled with 
 
 - the bound grid's and the candidate tables' walks: the 100k plume's in-place rebuild 1.42x
   faster, the 1M one 1.17x (grids and tables bit for bit the same);
+- direct ``ParticleMap.knn`` calls wide enough to evaluate their walk inside, and ``nearest``:
+  k = 8 at 1M queries on 1M particles 1.30-1.32x faster (answers bit for bit the same);
 - the render kernels of ``pmvolpath`` and ``lowalbedo`` (their ``render``): the 100k plume
   1.15-1.22x faster, the steam cup 1.17x, the chimney 1.11x, the spiral under ``lowalbedo``
   1.31x; the 1M plume (no tables: its walks wait on memory) 0.95-1.04x. Images agree to the

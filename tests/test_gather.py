@@ -97,3 +97,31 @@ def test_our_integrators_render_the_same_with_hardware_gathers(monkeypatch, inte
     assert flags == {"0": False, "1": True}
     assert np.isfinite(images["1"]).all() and images["0"].max() > 0
     np.testing.assert_allclose(images["1"], images["0"], rtol=1e-5, atol=1e-7)
+
+
+def test_direct_knn_and_nearest_the_same_with_hardware_gathers(monkeypatch):
+    """Direct calls wide enough to be reordered evaluate their walk inside: with the feature
+    on and off they answer alike, bit for bit, and only 'on' compiles it into the walk."""
+    from pm_medium.geometry import SORT_MIN_WIDTH
+
+    pmap = ParticleMap(blobs(9, 3000).astype(np.float32))
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-0.5, 0.5, (SORT_MIN_WIDTH + 5, 3)).astype(np.float32)
+    out, flags = {}, {}
+    for choice in ("0", "1"):
+        monkeypatch.setenv(_gather.ENV, choice)
+        old = dr.flag(dr.JitFlag.KernelHistory)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()
+            dn, dk = pmap.knn(pts, 6)
+            idx, dist = pmap.nearest(pts[:500], 4)
+            out[choice] = (np.asarray(dn).copy(), np.asarray(dk).copy(), idx, dist)
+            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and k.get("ir")]
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, old)
+        irs = [k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else str(k["ir"]) for k in hist]
+        flags[choice] = sum(_gather.FEATURE in ir for ir in irs)
+    assert flags["0"] == 0 and flags["1"] >= 2  # the knn walk and the nearest walk
+    for a, b in zip(out["0"], out["1"]):
+        np.testing.assert_array_equal(a, b)

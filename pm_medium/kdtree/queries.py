@@ -17,6 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._env import require_variant
+from .._gather import hardware_gathers
 from .._scatter import scatters_in_one_kernel
 from ..geometry import as_point3f, box_dist2, coherent_order, ray_box, reorder_queries
 from ..particles import validate_positions
@@ -202,8 +203,9 @@ class ParticleMap:
                 st = dr.zeros(mi.UInt32, w)
                 dr.scatter(st, mi.UInt32(start) + dr.zeros(mi.UInt32, w), dest)
                 start = st
-            d_near, d_kth = self._knn(qs, k, max_radius, act, start)
-            dr.eval(d_near, d_kth)  # one loop kernel for both; two gathers would trace it twice
+            with hardware_gathers():  # the walk's masks vary by lane (see pm_medium._gather)
+                d_near, d_kth = self._knn(qs, k, max_radius, act, start)
+                dr.eval(d_near, d_kth)  # one loop kernel for both; two gathers would trace it twice
             return dr.gather(mi.Float, d_near, dest), dr.gather(mi.Float, d_kth, dest)
         return self._knn(q, k, max_radius, active, start)
 
@@ -253,8 +255,9 @@ class ParticleMap:
         idx = np.empty((len(pts), k), np.uint32)
         dist = np.empty((len(pts), k), np.float32)
         for a in range(0, len(pts), chunk):
-            keys = self.nearest_keys(pts[a : a + chunk], k, max_radius)
-            dr.eval(keys)  # the walk alone: fused with the scatters below it ran 40x longer
+            with hardware_gathers():
+                keys = self.nearest_keys(pts[a : a + chunk], k, max_radius)
+                dr.eval(keys)  # the walk alone: fused with the scatters below it ran 40x longer
             # Row-major on the device (one contiguous read each instead of k arrays stacked).
             m = dr.width(keys[0])
             ids, d = dr.empty(mi.UInt32, m * k), dr.empty(mi.Float, m * k)
