@@ -209,3 +209,18 @@ def null_cube(interior="gas", to_world=None):
     if to_world is not None:
         d["to_world"] = to_world
     return d
+
+
+def traced(run):
+    """``(run()'s result, [(operation count, IR text)] of the JIT kernels it launched)``."""
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()  # clear
+        out = run()
+        dr.sync_thread()
+        hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and k.get("ir")]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    ir = lambda k: k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else str(k["ir"])  # noqa: E731
+    return out, [(k["operation_count"], ir(k)) for k in hist]

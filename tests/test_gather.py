@@ -13,7 +13,7 @@ from pm_medium import _gather
 from pm_medium.density import BoundGrid, CandidateTable
 from pm_medium.kdtree import ParticleMap
 
-from helpers import blobs
+from helpers import blobs, traced
 
 
 def _built(monkeypatch, choice: str, pmap):
@@ -37,18 +37,15 @@ def _walk_irs(force):
     """IR of the kNN walk kernels compiled inside ``hardware_gathers(force)``, and its flag."""
     pmap = ParticleMap(blobs(8, 500).astype(np.float32))
     q = mi.Point3f(*(mi.Float(np.linspace(-0.3, 0.3, 77, dtype=np.float32) + 0.01 * j) for j in range(3)))
-    old = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()  # clear
+
+    def run():
         with _gather.hardware_gathers(force=force) as on:
             dn, dk = pmap.knn(q, 5, max_radius=0.2 + 0.001 * force)  # a radius per case: no cache hit
             dr.eval(dn, dk)
-        hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, old)
-    irs = [str(k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else k["ir"]) for k in hist if k.get("ir")]
-    return irs, on
+        return on
+
+    on, kernels = traced(run)
+    return [ir for _, ir in kernels], on
 
 
 def test_feature_reaches_the_kernels_and_is_undone():
@@ -83,17 +80,8 @@ def test_our_integrators_render_the_same_with_hardware_gathers(monkeypatch, inte
     images, flags = {}, {}
     for choice in ("0", "1"):
         monkeypatch.setenv(_gather.ENV, choice)
-        old = dr.flag(dr.JitFlag.KernelHistory)
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        try:
-            dr.kernel_history()
-            images[choice] = np.asarray(mi.render(scene, spp=4, seed=5), np.float64)
-            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and k.get("ir")]
-        finally:
-            dr.set_flag(dr.JitFlag.KernelHistory, old)
-        render = max(hist, key=lambda k: k["operation_count"])  # the path kernel
-        ir = render["ir"].getvalue() if hasattr(render["ir"], "getvalue") else str(render["ir"])
-        flags[choice] = _gather.FEATURE in ir
+        images[choice], kernels = traced(lambda: np.asarray(mi.render(scene, spp=4, seed=5), np.float64))
+        flags[choice] = _gather.FEATURE in max(kernels)[1]  # the path kernel: the most operations
     assert flags == {"0": False, "1": True}
     assert np.isfinite(images["1"]).all() and images["0"].max() > 0
     np.testing.assert_allclose(images["1"], images["0"], rtol=1e-5, atol=1e-7)
@@ -110,18 +98,14 @@ def test_direct_knn_and_nearest_the_same_with_hardware_gathers(monkeypatch):
     out, flags = {}, {}
     for choice in ("0", "1"):
         monkeypatch.setenv(_gather.ENV, choice)
-        old = dr.flag(dr.JitFlag.KernelHistory)
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        try:
-            dr.kernel_history()
+
+        def run():
             dn, dk = pmap.knn(pts, 6)
             idx, dist = pmap.nearest(pts[:500], 4)
-            out[choice] = (np.asarray(dn).copy(), np.asarray(dk).copy(), idx, dist)
-            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT and k.get("ir")]
-        finally:
-            dr.set_flag(dr.JitFlag.KernelHistory, old)
-        irs = [k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else str(k["ir"]) for k in hist]
-        flags[choice] = sum(_gather.FEATURE in ir for ir in irs)
+            return np.asarray(dn).copy(), np.asarray(dk).copy(), idx, dist
+
+        out[choice], kernels = traced(run)
+        flags[choice] = sum(_gather.FEATURE in ir for _, ir in kernels)
     assert flags["0"] == 0 and flags["1"] >= 2  # the knn walk and the nearest walk
     for a, b in zip(out["0"], out["1"]):
         np.testing.assert_array_equal(a, b)

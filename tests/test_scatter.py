@@ -9,18 +9,7 @@ import numpy as np
 
 from pm_medium._scatter import scatters_in_one_kernel
 
-
-def _jit_kernels(run):
-    """JIT kernels launched by ``run()`` (Dr.Jit's kernel history), and its result."""
-    old = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()  # clear
-        out = run()
-        dr.sync_thread()
-        return [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT], out
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, old)
+from helpers import traced
 
 
 def test_row_major_columns_in_one_kernel():
@@ -50,12 +39,12 @@ def test_row_major_columns_in_one_kernel():
         dr.eval(out)
         return np.asarray(out).reshape(m, w)
 
-    kernels, got = _jit_kernels(run)
+    got, kernels = traced(run)
     ref = np.zeros((m, w), np.float32)
     ref[:, : w - 1] = cols[: w - 1].T
     ref[keep, w - 1] = src[perm][keep]
     np.testing.assert_array_equal(got, ref)
-    assert len(kernels) == 1, [k["size"] for k in kernels]
+    assert len(kernels) == 1, [ops for ops, _ in kernels]
 
 
 def test_repeated_scatters_keep_their_order():
