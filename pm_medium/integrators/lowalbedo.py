@@ -5,7 +5,6 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .._gather import hardware_gathers
 from .._params import Params
 from .._variant import per_variant
 from ..equations import logistic
@@ -16,6 +15,7 @@ from .tracking import (
     channel_mean,
     majorant_depth,
     march_majorant,
+    render_with_hardware_gathers,
     trace_once,
     transmittance,
 )
@@ -445,14 +445,7 @@ def integrator_class():
             L += dr.select(active_b, f_b * emitter.eval(si_b, active_b) * w_b * T_b, 0.0)
             return L
 
-        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-            # The render kernel compiles here (when evaluated), with hardware gathers where
-            # LLVM would branch per lane on the walks' masks (pm_medium._gather): the 100k
-            # plume under pmvolpath rendered 1.15x faster on Zen 3, the image bit for bit
-            # the same. (The base render calls back into this override once; the inner
-            # context finds the feature set and leaves it.)
-            with hardware_gathers():
-                return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+        render = render_with_hardware_gathers  # see pm_medium._gather
 
         # -- eye rays ------------------------------------------------------------------------
 

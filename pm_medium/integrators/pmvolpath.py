@@ -5,7 +5,6 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .._gather import hardware_gathers
 from .._params import Params
 from .._variant import per_variant
 from ..media import scene_media
@@ -14,6 +13,7 @@ from .tracking import (
     GridVolumeTracked,
     ParticleMapTracked,
     channel_mean,
+    render_with_hardware_gathers,
     sample_free_flight,
     trace_once,
     transmittance,
@@ -175,14 +175,7 @@ def integrator_class():
                     tracked.append(tm)
             return tracked, other
 
-        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-            # The render kernel compiles here (when evaluated), with hardware gathers where
-            # LLVM would branch per lane on the walks' masks (pm_medium._gather): the 100k
-            # plume under pmvolpath rendered 1.15x faster on Zen 3, the image bit for bit
-            # the same. (The base render calls back into this override once; the inner
-            # context finds the feature set and leaves it.)
-            with hardware_gathers():
-                return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+        render = render_with_hardware_gathers  # see pm_medium._gather
 
         # -- the path ------------------------------------------------------------------------
 

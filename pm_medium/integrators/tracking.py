@@ -33,6 +33,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._gather import hardware_gathers
 from .._trace import gc_paused
 from ..geometry import opaque3
 
@@ -71,6 +72,17 @@ def trace_once(method):
             return method(*args, **kwargs)
 
     return sample
+
+
+def render_with_hardware_gathers(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+    """An integrator's ``render`` (assign it in the class: ``render = render_with_hardware_gathers``):
+    Mitsuba's ``SamplingIntegrator.render``, whose render kernel compiles here when evaluated,
+    with hardware gathers where LLVM would branch per lane on the walks' masks
+    (``pm_medium._gather``): the 100k plume under ``pmvolpath`` rendered 1.15-1.22x faster on
+    Zen 3, the image the same. (The base render calls back into the override once; the inner
+    context finds the feature set and leaves it.)"""
+    with hardware_gathers():
+        return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
 
 
 def _pool_max(values: np.ndarray, factor: int) -> np.ndarray:
