@@ -35,7 +35,7 @@ FIELD = 21  # bits per order in the packed scan (three fit a 64-bit word): a lef
 PACK_LIMIT = 1 << (FIELD - 1)  # levels whose subtrees are smaller share one 64-bit scan
 
 
-def _relabel(order, cols, side, ids, pos, flat=None):
+def _relabel(order, cols, side, ids, flat=None):
     """Rename particles by their in-order position (their place in order[0]).
 
     Gathers by particle label (side, coordinates) are then local to each subtree's range instead
@@ -45,6 +45,7 @@ def _relabel(order, cols, side, ids, pos, flat=None):
     """
     UInt = mi.UInt32
     old = order[0]
+    pos = dr.arange(UInt, dr.width(old))  # in-order positions: the new labels
     inv = dr.zeros(UInt, dr.width(old))
     dr.scatter(inv, pos, old)  # inv[old label] = new label
     order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
@@ -343,7 +344,7 @@ def _build(points: np.ndarray):
         # Relabel particles by in-order position (see _relabel) every fifth level: with the
         # streams above, 1.09x faster at 100k and 1M (median of 6 rounds) than every third.
         if level % 5 == 4:
-            order, cols, side, ids = _relabel(order, cols, side, ids, dr.arange(UInt, n), flat)
+            order, cols, side, ids = _relabel(order, cols, side, ids, flat)
             flat = None  # labels are no longer input indices
         count = min(2 * base + 1, n) - base
         base_o = dr.opaque(UInt, base)
