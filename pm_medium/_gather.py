@@ -23,7 +23,8 @@ leaves the target alone). The features are written into each kernel's IR, so ker
 under them are cached apart from the rest; kernels compiled outside these calls (Mitsuba's own
 integrators, ``volpath`` with our medium) never see them.
 
-``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never; unset, only on
+``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never (other values are
+refused with a ValueError naming it); unset, only on
 the one CPU measured (``znver3``). The target is process-wide: a kernel another Python thread
 compiles meanwhile takes the feature too (still correct), and drjit-core frees the old target
 strings when they change, so set ``0`` where several threads launch kernels at once.
@@ -77,7 +78,9 @@ def wanted(cpu: str) -> bool:
     """Whether to compile the walks with hardware gathers on LLVM target ``cpu`` (see the module
     docstring for ``PM_MEDIUM_HARDWARE_GATHERS``)."""
     choice = os.environ.get(ENV, "").strip()
-    if choice in ("0", "1"):
+    if choice not in ("", "0", "1"):
+        raise ValueError(f"{ENV} must be 0, 1 or unset, got {choice!r}")
+    if choice:
         return choice == "1"
     return cpu in MEASURED_CPUS
 

@@ -64,6 +64,9 @@ def test_choice(monkeypatch):
     assert not _gather.wanted("znver3")
     monkeypatch.delenv(_gather.ENV)
     assert _gather.wanted("znver3") and not _gather.wanted("znver4") and not _gather.wanted("skylake")
+    monkeypatch.setenv(_gather.ENV, "yes")
+    with pytest.raises(ValueError, match=r"PM_MEDIUM_HARDWARE_GATHERS must be 0, 1 or unset, got 'yes'"):
+        _gather.wanted("znver3")
 
 
 @pytest.mark.parametrize("integrator", ["pmvolpath", "lowalbedo"])
