@@ -71,7 +71,7 @@ Usage::
     python scripts/bench_animate.py [--quick] [--frames 3] [--grid-res R | --compare-resolutions 32 64 96 128]
                                     [--res 256] [--spp 16]
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
-                                    [--dask-frames 8] [--dask-res 128] [--dask-spp 8]
+                                    [--dask-frames 16] [--dask-res 128] [--dask-spp 8]
                                     [--kernel-cache fresh|shared] [--sweep-resolutions 48 64 96 128 160]
 """
 
@@ -469,7 +469,10 @@ def bench_case(name, n, res, spp, args, integrator):
         grid, bbox, _ = voxelise(source, grid_res)
         row["voxelise"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        grid_scene = None
+        # The previous frame's grid scene goes first, as an animating user's would: alive while
+        # the next one loads, its medium would take a new instance ID, and every scene's render
+        # kernel (a dispatch over the live media) would compile once more.
+        grid_scene = scenes = None
         grid_scene = mi.load_dict(scene_dict(grid_medium_dict(grid, bbox, SCALE, albedo=ALBEDO), res, spp, integrator))
         dr.sync_thread()
         row["grid_load"] = time.perf_counter() - t0
@@ -1079,7 +1082,7 @@ def main(argv=None):
         "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 100k 1M 10M)"
     )
     ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
-    ap.add_argument("--dask-frames", type=int, default=None, help="default 8 (quick 4)")
+    ap.add_argument("--dask-frames", type=int, default=None, help="default 16 (quick 4)")
     ap.add_argument("--dask-res", type=int, default=None, help="default 128 (quick 32)")
     ap.add_argument("--dask-spp", type=int, default=None, help="default 8 (quick 2)")
     args = ap.parse_args(argv)
@@ -1092,7 +1095,7 @@ def main(argv=None):
     args.res, args.spp = pick(args.res, 256, 32), pick(args.spp, 16, 2)
     args.res_1m, args.spp_1m = pick(args.res_1m, 128, 32), pick(args.spp_1m, 4, 2)
     args.dask_particles = pick(args.dask_particles, 100_000, 20_000)
-    args.dask_frames = pick(args.dask_frames, 8, 4)
+    args.dask_frames = pick(args.dask_frames, 16, 4)  # 8 read 0.75-1.23x once warm, run to run
     args.dask_res, args.dask_spp = pick(args.dask_res, 128, 32), pick(args.dask_spp, 8, 2)
 
     args.sweep_resolutions = pick(args.sweep_resolutions, [48, 64, 96, 128, 160], [32])
