@@ -24,10 +24,10 @@ under them are cached apart from the rest; kernels compiled outside these calls 
 integrators, ``volpath`` with our medium) never see them.
 
 ``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never (other values are
-refused with a ValueError naming it); unset, only on
-the one CPU measured (``znver3``). The target is process-wide: a kernel another Python thread
-compiles meanwhile takes the feature too (still correct), and drjit-core frees the old target
-strings when they change, so set ``0`` where several threads launch kernels at once.
+refused with a ValueError naming it); unset, only on the one CPU measured (``znver3``). The
+target is process-wide: a kernel another Python thread compiles meanwhile takes the feature too
+(still correct), and drjit-core frees the old target strings when they change, so set ``0``
+where several threads launch kernels at once.
 """
 
 from __future__ import annotations
