@@ -17,6 +17,12 @@ all lanes on, and 1.1 ns as the hardware gather (``vpgatherdd``). Compiled with 
   1.31x; the 1M plume (no tables: its walks wait on memory) 0.95-1.04x. Images agree to the
   film's own run-to-run differences.
 
+On an AMD EPYC of the first Zen generation (``znver1``, 2 cores; ``bench_gathers`` and an ad
+hoc script, December 24, best of 3 after a warm-up) the same: the bound grid's walks 1.28x
+faster at 100k and 1.22x at 1M, the tables' 1.42x, ``knn`` (k = 8, 1M queries) 1.25x, renders
+1.08x (100k plume under ``pmvolpath``), 1.16x (steam cup), 1.12-1.18x (chimney), 1.29x (spiral
+under ``lowalbedo``) and 0.96-0.98x on the 1M plume; outputs the same.
+
 Dr.Jit compiles for the CPU it detects; drjit-core's public ``jit_llvm_set_target`` changes the
 features, and its Python bindings do not expose it, so it is reached through ctypes (any failure
 leaves the target alone). The features are written into each kernel's IR, so kernels compiled
@@ -24,7 +30,7 @@ under them are cached apart from the rest; kernels compiled outside these calls 
 integrators, ``volpath`` with our medium) never see them.
 
 ``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never (other values are
-refused with a ValueError naming it); unset, only on the one CPU measured (``znver3``). The
+refused with a ValueError naming it); unset, only on the CPUs measured (``znver1``, ``znver3``). The
 target is process-wide: a kernel another Python thread compiles meanwhile takes the feature too
 (still correct), and drjit-core frees the old target strings when they change, so set ``0``
 where several threads launch kernels at once.
@@ -38,7 +44,7 @@ import functools
 import os
 
 FEATURE = "+fast-gather"
-MEASURED_CPUS = ("znver3",)
+MEASURED_CPUS = ("znver1", "znver3")  # Zen 2 and 4 not measured: left as LLVM compiles them
 ENV = "PM_MEDIUM_HARDWARE_GATHERS"
 
 

@@ -63,7 +63,8 @@ def test_choice(monkeypatch):
     monkeypatch.setenv(_gather.ENV, "0")
     assert not _gather.wanted("znver3")
     monkeypatch.delenv(_gather.ENV)
-    assert _gather.wanted("znver3") and not _gather.wanted("znver4") and not _gather.wanted("skylake")
+    assert _gather.wanted("znver3") and _gather.wanted("znver1")
+    assert not _gather.wanted("znver2") and not _gather.wanted("znver4") and not _gather.wanted("skylake")
     monkeypatch.setenv(_gather.ENV, "yes")
     with pytest.raises(ValueError, match=r"PM_MEDIUM_HARDWARE_GATHERS must be 0, 1 or unset, got 'yes'"):
         _gather.wanted("znver3")
