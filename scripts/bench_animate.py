@@ -53,7 +53,9 @@ rebuild would be the target's 5%, render time taken as linear in spp).
 
 4. What the rebuild buys (``--sweep-resolutions``, default 48 64 96 128 160): the 100k case's
    frame with the medium's ``majorant_resolution`` at each value and once without tables,
-   in-place rebuild and render, best of 3: the rebuild's share against the frame's total.
+   in-place rebuild and render, best of 3: the rebuild's share against the frame's total. The
+   same for the 1M case's frame (``--sweep-1m-resolutions``, default 64 96 128; it has no
+   tables, so no setting without them).
 
 5. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
@@ -73,6 +75,7 @@ Usage::
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
                                     [--dask-frames 16] [--dask-res 128] [--dask-spp 8]
                                     [--kernel-cache fresh|shared] [--sweep-resolutions 48 64 96 128 160]
+                                    [--sweep-1m-resolutions 64 96 128]
 """
 
 from __future__ import annotations
@@ -591,8 +594,8 @@ def setting_label(params: dict) -> str:
 
 
 def bench_sweep(n, res, spp, settings, integrator, updates: int = 3) -> dict:
-    """What the rebuild buys: for each medium setting, the in-place rebuild and the render of the
-    100k case's frame (best of ``updates`` after a warm-up; the same seeded frames for each), and
+    """What the rebuild buys: for each medium setting, the in-place rebuild and the render of a
+    case's frame (best of ``updates`` after a warm-up; the same seeded frames for each), and
     the rebuild's share of the two. A coarser bound grid, or no tables, rebuilds faster and
     renders slower; the default (bound grid of ``default_resolution`` cells, tables) is not
     chosen for this benchmark and is in the sweep as it is."""
@@ -876,7 +879,7 @@ def sweep_table(sweep) -> str:
     )
 
 
-def summary(cases, dask, trees=(), sweep=None):
+def summary(cases, dask, trees=(), sweeps=()):
     cols = [
         ("case", -6),
         ("particles", 9),
@@ -940,7 +943,7 @@ def summary(cases, dask, trees=(), sweep=None):
             f"{dask['speedup']:.2f}x (cluster start {dask['cluster_start_seconds']:.1f} s apart); once each "
             f"renderer is warm {dask['steady_speedup']:.2f}x"
         )
-    if sweep:
+    for sweep in sweeps:
         text += "\n" + sweep_table(sweep)
     return text
 
@@ -951,9 +954,9 @@ def grid_stack(m: dict, voxelise: str, load: str, render: str) -> list:
     return [(label, m[key]) for label, key in parts + [("grid load", load), ("render", render)]]
 
 
-def plot(cases, dask, info, path: Path, trees=(), sweep=None):
+def plot(cases, dask, info, path: Path, trees=(), sweeps=()):
     plt = harness.pyplot()
-    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0) + (1 if sweep else 0)
+    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0) + len(sweeps)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
     colours = {
         "step": "#999999",
@@ -1012,8 +1015,7 @@ def plot(cases, dask, info, path: Path, trees=(), sweep=None):
         ax.set_ylabel("tree build seconds (best of 9 up to 2M, else 3)")
         ax.set_title("kd-tree build, the plume's particles", fontsize=9)
         ax.legend(fontsize=7)
-    if sweep:
-        ax = axes[0][-1]
+    for ax, sweep in zip(axes[0][len(axes[0]) - len(sweeps) :], sweeps):
         rows = sweep["rows"]
         x = np.arange(len(rows))
         reb = [r["rebuild"] for r in rows]
@@ -1079,6 +1081,13 @@ def main(argv=None):
         help="the 100k sweep's majorant_resolution settings (default 48 64 96 128 160; quick 32; none: no sweep)",
     )
     ap.add_argument(
+        "--sweep-1m-resolutions",
+        type=int,
+        nargs="*",
+        default=None,
+        help="the 1M sweep's majorant_resolution settings (default 64 96 128; quick none; none: no sweep)",
+    )
+    ap.add_argument(
         "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 100k 1M 10M)"
     )
     ap.add_argument("--dask-particles", type=int, default=None, help="default 100000 (quick 20000)")
@@ -1099,8 +1108,9 @@ def main(argv=None):
     args.dask_res, args.dask_spp = pick(args.dask_res, 128, 32), pick(args.dask_spp, 8, 2)
 
     args.sweep_resolutions = pick(args.sweep_resolutions, [48, 64, 96, 128, 160], [32])
-    if any(r < 1 or r > 512 for r in args.sweep_resolutions):
-        ap.error("--sweep-resolutions must be in [1, 512]")
+    args.sweep_1m_resolutions = pick(args.sweep_1m_resolutions, [64, 96, 128], [])
+    if any(r < 1 or r > 512 for r in args.sweep_resolutions + args.sweep_1m_resolutions):
+        ap.error("--sweep-resolutions and --sweep-1m-resolutions must be in [1, 512]")
 
     cache = None
     if args.kernel_cache == "fresh":
@@ -1121,14 +1131,17 @@ def main(argv=None):
     }
     label = {"100k": "20k" if q else "100k", "1M": "100k" if q else "1M"}  # quick: smaller gases
     cases = [bench_case(label[name], *sizes[name], args, integrator) for name in args.cases]
-    sweep = None
+    sweep = sweep_1m = None
     if args.sweep_resolutions:
         sweep = bench_sweep(*sizes["100k"], sweep_settings(args.sweep_resolutions), integrator)
+    if args.sweep_1m_resolutions:  # no tables at 1M (the sample declines them), so no "candidates 0"
+        sweep_1m = bench_sweep(*sizes["1M"], sweep_settings(args.sweep_1m_resolutions)[:-1], integrator)
+    sweeps = [w for w in (sweep, sweep_1m) if w]
     print("\n[tree build] the plume's particles", flush=True)
     trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]))
     dask = None if args.no_dask else bench_dask(args)
     tg = targets(cases, trees)
-    print("\n" + summary(cases, dask, trees, sweep))
+    print("\n" + summary(cases, dask, trees, sweeps))
     harness.print_targets(tg)
     out_json, out_png = args.out / "bench_animate.json", args.out / "bench_animate.png"
     harness.write_json(
@@ -1144,10 +1157,11 @@ def main(argv=None):
             "tree_build": trees,
             "dask": dask,
             "sweep": sweep,
+            "sweep_1m": sweep_1m,
             "targets": tg,
         },
     )
-    plot(cases, dask, info, out_png, trees, sweep)
+    plot(cases, dask, info, out_png, trees, sweeps)
     harness.finish(
         time.perf_counter() - t_run, [out_json, out_png], [c["case"] for c in cases if c["timed_kernel_misses"]["pm"]]
     )
