@@ -30,10 +30,14 @@ under them are cached apart from the rest; kernels compiled outside these calls 
 integrators, ``volpath`` with our medium) never see them.
 
 ``PM_MEDIUM_HARDWARE_GATHERS``: ``1`` uses them on any LLVM target, ``0`` never (other values are
-refused with a ValueError naming it); unset, only on the CPUs measured (``znver1``, ``znver3``). The
-target is process-wide: a kernel another Python thread compiles meanwhile takes the feature too
-(still correct), and drjit-core frees the old target strings when they change, so set ``0``
-where several threads launch kernels at once.
+refused with a ValueError naming it); unset, only on the CPUs measured (``znver1``, ``znver3``).
+
+The target is process-wide, and drjit-core frees the old target strings when they change. So
+one thread at a time is inside ``hardware_gathers`` (a re-entrant lock, held for the whole
+context): Mitsuba builds an XML scene's plugins in parallel threads, and two particlemap media
+entering at once took the feature from each other mid-walk and read a freed CPU name (garbage,
+found in a full test run). Their builds take turns, as do our integrators' renders in two
+threads; a kernel that a thread outside compiles meanwhile takes the feature too (still correct).
 """
 
 from __future__ import annotations
@@ -42,10 +46,12 @@ import contextlib
 import ctypes
 import functools
 import os
+import threading
 
 FEATURE = "+fast-gather"
 MEASURED_CPUS = ("znver1", "znver3")  # Zen 2 and 4 not measured: left as LLVM compiles them
 ENV = "PM_MEDIUM_HARDWARE_GATHERS"
+_LOCK = threading.RLock()  # held for a whole hardware_gathers context (see the module docstring)
 
 
 class _LLVMTarget:
@@ -99,13 +105,19 @@ def hardware_gathers(force: bool | None = None):
     import mitsuba as mi
 
     api = _target() if (mi.variant() or "").startswith("llvm_") else None
-    cpu, features, width = api.get() if api is not None else (None, None, 0)
-    on = cpu is not None and (force if force is not None else wanted(cpu.decode()))
-    on = on and FEATURE.encode() not in (features or b"").split(b",")
-    if on:
-        api.set(cpu, (features + b"," if features else b"") + FEATURE.encode(), width)
-    try:
-        yield on
-    finally:
+    if api is None:
+        yield False
+        return
+    # One thread at a time, for the whole context: the target is process-wide, and drjit-core
+    # frees its strings on each change (see the module docstring).
+    with _LOCK:
+        cpu, features, width = api.get()
+        on = cpu is not None and (force if force is not None else wanted(cpu.decode()))
+        on = on and FEATURE.encode() not in (features or b"").split(b",")
         if on:
-            api.set(cpu, features, width)
+            api.set(cpu, (features + b"," if features else b"") + FEATURE.encode(), width)
+        try:
+            yield on
+        finally:
+            if on:
+                api.set(cpu, features, width)

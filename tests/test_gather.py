@@ -113,3 +113,36 @@ def test_direct_knn_and_nearest_the_same_with_hardware_gathers(monkeypatch):
     assert flags["0"] == 0 and flags["1"] >= 2  # the knn walk and the nearest walk
     for a, b in zip(out["0"], out["1"]):
         np.testing.assert_array_equal(a, b)
+
+
+def test_threads_entering_at_once_keep_the_target_whole():
+    """Mitsuba instantiates an XML scene's plugins in parallel threads, so two particlemap media
+    enter ``hardware_gathers`` at once. The target is process-wide: without a lock one thread's
+    restore took the feature away from another inside its context, and drjit-core freed the CPU
+    name another thread was reading (``cpu.decode()`` raised UnicodeDecodeError on its garbage,
+    in one full run of the suite). Each thread must see the feature for as long as it is inside,
+    and the target must come back as it was."""
+    import threading
+
+    api = _gather._target()
+    before = api.get()
+    errors = []
+
+    def enter():
+        try:
+            for _ in range(200):
+                with _gather.hardware_gathers(force=True) as on:
+                    for _ in range(3):
+                        cpu, features, _ = api.get()
+                        if not on or cpu != before[0] or _gather.FEATURE.encode() not in features.split(b","):
+                            errors.append((on, cpu, features[-40:]))
+        except Exception as e:  # noqa: BLE001 (any failure in a thread is the test's)
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=enter) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors[:3]
+    assert api.get() == before
