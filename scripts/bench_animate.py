@@ -30,19 +30,22 @@ and each frame is made two ways, side by side in one run, from the same particle
    compile once.
 
 Both render the same scene (camera, floor, lights, the gas's null cube fixed to the simulation's
-bounds) with the same integrator (``--integrator``, default ``volpath``, ``--max-depth`` 8), spp
-and seed. Cases: 100k particles at ``--res`` (256) and ``--spp`` (16), 1M at ``--res-1m`` (128)
-and ``--spp-1m`` (4). Timing: frame 0 is a warm-up (kernels compile; reported apart), then
-``--frames`` (5) timed frames, the three competitors' order rotated frame to frame; per-frame
-medians reported, and Dr.Jit's kernel cache misses in timed renders (a rebuild that forced
-recompiles shows there). Dr.Jit's kernel cache starts empty (``--kernel-cache fresh``, a
-temporary ``DRJIT_CACHE_DIR``): with the user's cache, kernels compiled by earlier runs of the
-same seeded frames were read from disk, and the grid following the gas looked as cheap as a
-fixed box. (Frame 1 may compile once more on any side: seen only with the other competitors'
-scenes alive in the same process, not in a scene updated alone; the medians skip it.) Since the
-share depends on what a frame costs, the last frame is rendered again at 4x the spp
-(``frame_cost``: that render, the share it gives, and from the two spp the spp at which the
-rebuild would be the target's 5%, render time taken as linear in spp).
+bounds) with the same integrator (``--integrator``, default ``pmvolpath``, ``--max-depth`` 8),
+spp and seed. (Under Mitsuba's ``volpath`` each frame's new grid medium, in the box that follows
+the gas, changes the media its symbolic call dispatches to, so every scene's render kernel, the
+map's included, compiles again in every frame: the timings then hold compiles.) Cases: 100k
+particles at ``--res`` (256) and ``--spp`` (16), 1M at ``--res-1m`` (128) and ``--spp-1m`` (4).
+Timing: frame 0 is a warm-up (kernels compile; reported apart), then ``--frames`` (5) timed
+frames, the three competitors' order rotated frame to frame; per-frame medians reported, and
+Dr.Jit's kernel cache misses in timed renders (a rebuild that forced recompiles shows there).
+Dr.Jit's kernel cache starts empty (``--kernel-cache fresh``, a temporary ``DRJIT_CACHE_DIR``):
+with the user's cache, kernels compiled by earlier runs of the same seeded frames were read from
+disk, and the grid following the gas looked as cheap as a fixed box. (Frame 1 may compile once
+more on any side: seen only with the other competitors' scenes alive in the same process, not in
+a scene updated alone; the medians skip it.) Since the share depends on what a frame costs, the
+last frame is rendered again at 4x the spp (``frame_cost``: that render, the share it gives, and
+from the two spp the spp at which the rebuild would be the target's 5%, render time taken as
+linear in spp).
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -1063,7 +1066,7 @@ def main(argv=None):
     ap.add_argument("--res-1m", type=int, default=None, help="1M case: image size (default 128)")
     ap.add_argument("--spp-1m", type=int, default=None, help="1M case: samples per pixel (default 4)")
     ap.add_argument("--cases", nargs="+", choices=("100k", "1M"), default=["100k", "1M"])
-    ap.add_argument("--integrator", default="volpath", help="volpath or pmvolpath (both media)")
+    ap.add_argument("--integrator", default="pmvolpath", help="pmvolpath (default) or volpath (both media; see above)")
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
     ap.add_argument(
