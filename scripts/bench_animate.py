@@ -40,12 +40,12 @@ frames, the three competitors' order rotated frame to frame; per-frame medians r
 Dr.Jit's kernel cache misses in timed renders (a rebuild that forced recompiles shows there).
 Dr.Jit's kernel cache starts empty (``--kernel-cache fresh``, a temporary ``DRJIT_CACHE_DIR``):
 with the user's cache, kernels compiled by earlier runs of the same seeded frames were read from
-disk, and the grid following the gas looked as cheap as a fixed box. (Frame 1 may compile once
-more on any side: seen only with the other competitors' scenes alive in the same process, not in
-a scene updated alone; the medians skip it.) Since the share depends on what a frame costs, the
-last frame is rendered again at 4x the spp (``frame_cost``: that render, the share it gives, and
-from the two spp the spp at which the rebuild would be the target's 5%, render time taken as
-linear in spp).
+disk, and the grid following the gas looked as cheap as a fixed box. (The previous frame's grid
+scene is dropped before the next one loads: alive, it compiled one more kernel on every side in
+frame 1. Under ``pmvolpath`` no timed frame now compiles a map or fixed-box kernel.) Since the
+share depends on what a frame costs, the last frame is rendered again at 4x the spp
+(``frame_cost``: that render, the share it gives, and from the two spp the spp at which the
+rebuild would be the target's 5%, render time taken as linear in spp).
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -586,10 +586,10 @@ def bench_case(name, n, res, spp, args, integrator):
     }
 
 
-def sweep_settings(resolutions) -> list[dict]:
-    """The sweep's medium settings: each ``majorant_resolution``, then the default's without
-    tables (``candidates`` 0)."""
-    return [{"majorant_resolution": int(r)} for r in resolutions] + [{"candidates": 0}]
+def sweep_settings(resolutions, without_tables: bool = True) -> list[dict]:
+    """The sweep's medium settings: each ``majorant_resolution``, then (``without_tables``) the
+    default's without tables (``candidates`` 0)."""
+    return [{"majorant_resolution": int(r)} for r in resolutions] + ([{"candidates": 0}] if without_tables else [])
 
 
 def setting_label(params: dict) -> str:
@@ -1138,7 +1138,8 @@ def main(argv=None):
     if args.sweep_resolutions:
         sweep = bench_sweep(*sizes["100k"], sweep_settings(args.sweep_resolutions), integrator)
     if args.sweep_1m_resolutions:  # no tables at 1M (the sample declines them), so no "candidates 0"
-        sweep_1m = bench_sweep(*sizes["1M"], sweep_settings(args.sweep_1m_resolutions)[:-1], integrator)
+        settings_1m = sweep_settings(args.sweep_1m_resolutions, without_tables=False)
+        sweep_1m = bench_sweep(*sizes["1M"], settings_1m, integrator)
     sweeps = [w for w in (sweep, sweep_1m) if w]
     print("\n[tree build] the plume's particles", flush=True)
     trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]))

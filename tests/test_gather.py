@@ -4,6 +4,8 @@ IR and is undone on exit. (Whether it is faster is bench_animate's question, not
 
 from __future__ import annotations
 
+import threading
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -122,8 +124,6 @@ def test_threads_entering_at_once_keep_the_target_whole():
     name another thread was reading (``cpu.decode()`` raised UnicodeDecodeError on its garbage,
     in one full run of the suite). Each thread must see the feature for as long as it is inside,
     and the target must come back as it was."""
-    import threading
-
     api = _gather._target()
     before = api.get()
     errors = []
