@@ -35,29 +35,34 @@ FIELD = 21  # bits per order in the packed scan (three fit a 64-bit word): a lef
 PACK_LIMIT = 1 << (FIELD - 1)  # levels whose subtrees are smaller share one 64-bit scan
 
 
-def _relabel(order, cols, side, ids, flat=None):
+def _relabel(order, cols, ids, flat=None):
     """Rename particles by their in-order position (their place in order[0]).
 
-    Gathers by particle label (side, coordinates) are then local to each subtree's range instead
-    of spread over the whole array: below the top levels they hit the caches. ``flat``: the
-    input's interleaved xyz, to read the coordinates from while labels are still input indices
-    (one cache line per particle instead of three).
+    Gathers by particle label (coordinates) are then local to each subtree's range instead of
+    spread over the whole array: below the top levels they hit the caches. ``flat``: the input's
+    interleaved xyz, to read the coordinates from while labels are still input indices (one
+    cache line per particle instead of three; ``ids`` is then the identity, and the new ids are
+    the old labels themselves). The sides are not carried over: each level writes every active
+    particle's side before it reads any, and placed particles' sides are never counted (see the
+    level loop), so a gather of them was a random read per particle for nothing. Without those
+    gathers and the memsets of arrays that are written whole, the build is 1.03-1.08x faster at
+    1M (median of 7-15 interleaved builds, three runs; the same tree bit for bit).
     """
     UInt = mi.UInt32
     old = order[0]
     pos = dr.arange(UInt, dr.width(old))  # in-order positions: the new labels
-    inv = dr.zeros(UInt, dr.width(old))
+    inv = dr.empty(UInt, dr.width(old))  # old is a permutation: every entry is written
     dr.scatter(inv, pos, old)  # inv[old label] = new label
     order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
     dr.eval(order)  # a kernel of its own: with the columns' it streamed 11 arrays (module docstring)
     if flat is not None:
         cols = [dr.gather(mi.Float, flat, old * 3 + d) for d in range(3)]
+        ids = old
     else:
         cols = [dr.gather(mi.Float, c, old) for c in cols]
-    side = dr.gather(type(side), side, old)
-    ids = dr.gather(UInt, ids, old)
-    dr.eval(order, cols, side, ids)
-    return order, cols, side, ids
+        ids = dr.gather(UInt, ids, old)
+    dr.eval(cols, ids)
+    return order, cols, ids
 
 
 def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
@@ -317,14 +322,16 @@ def _build(points: np.ndarray):
     order = _axis_orders(cols)
     node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     Side = dr.uint8_array_t(UInt)  # one byte per particle: a quarter of the traffic
-    side = dr.zeros(Side, n)  # per particle
+    side = dr.empty(Side, n)  # per particle; each level writes its active ones before reading
 
     # Per-node results stay on the device until the end, and so does the per-level bookkeeping
     # (node ranges, subtree sizes, range starts): host arrays of a level's nodes made the host
     # wait for the device and compete with it for the cores (a third of the build at 10M).
+    # Every node's box is written, by its level or by _finish: no memsets (6 n words). Leaves'
+    # axes are not (_finish leaves them at 0).
     dim = dr.zeros(UInt, n)
-    lo = [dr.zeros(mi.Float, n) for _ in range(3)]
-    hi = [dr.zeros(mi.Float, n) for _ in range(3)]
+    lo = [dr.empty(mi.Float, n) for _ in range(3)]
+    hi = [dr.empty(mi.Float, n) for _ in range(3)]
     median_pos = dr.zeros(UInt, n)
     depth = n.bit_length() - 1  # levels 0..depth; all but the last are full
 
@@ -344,7 +351,7 @@ def _build(points: np.ndarray):
         # Relabel particles by in-order position (see _relabel) every fifth level: with the
         # streams above, 1.09x faster at 100k and 1M (median of 6 rounds) than every third.
         if level % 5 == 4:
-            order, cols, side, ids = _relabel(order, cols, side, ids, flat)
+            order, cols, ids = _relabel(order, cols, ids, flat)
             flat = None  # labels are no longer input indices
         count = min(2 * base + 1, n) - base
         base_o = dr.opaque(UInt, base)
