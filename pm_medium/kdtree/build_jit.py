@@ -44,9 +44,7 @@ def _relabel(order, cols, ids, flat=None):
     cache line per particle instead of three; ``ids`` is then the identity, and the new ids are
     the old labels themselves). The sides are not carried over: each level writes every active
     particle's side before it reads any, and placed particles' sides are never counted (see the
-    level loop), so a gather of them was a random read per particle for nothing. Without those
-    gathers and the memsets of arrays that are written whole, the build is 1.03-1.08x faster at
-    1M (median of 7-15 interleaved builds, three runs; the same tree bit for bit).
+    level loop), so a gather of them was a random read per particle for nothing.
     """
     UInt = mi.UInt32
     old = order[0]
@@ -328,7 +326,8 @@ def _build(points: np.ndarray):
     # (node ranges, subtree sizes, range starts): host arrays of a level's nodes made the host
     # wait for the device and compete with it for the cores (a third of the build at 10M).
     # Every node's box is written, by its level or by _finish: no memsets (6 n words). Leaves'
-    # axes are not (_finish leaves them at 0).
+    # axes are not (_finish leaves them at 0). With the leaner relabelling (_relabel), the 1M
+    # build 1.03-1.08x faster (median of 7-15 interleaved builds, three runs; same tree).
     dim = dr.zeros(UInt, n)
     lo = [dr.empty(mi.Float, n) for _ in range(3)]
     hi = [dr.empty(mi.Float, n) for _ in range(3)]
