@@ -28,6 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
+from pm_medium.geometry import box_dist2, fmax, fmin
 from pm_medium.kdtree import LAYOUTS, MAX_K, ParticleMap, build_heap_kdtree, build_heap_kdtree_jit
 
 from helpers import P3, V3, scatter_around
@@ -673,6 +674,56 @@ def test_knn_nonpositive_per_lane_max_radius():
     np.testing.assert_array_equal(np.asarray(dn), [0.5, np.inf])
     dn, dk = pm.knn(q, 1, mi.Float([np.nan, 0.6]))
     np.testing.assert_array_equal(np.asarray(dn), [np.inf, 0.5])
+
+
+def test_cheap_min_max_agree_with_numpy_where_no_nan():
+    """``geometry.fmin``/``fmax`` (compare and select, the walks' min/max) give numpy's
+    minimum/maximum on every pair of non-NaN floats, infinities and signed zeros included (as
+    values: -0 == +0), and return a NaN first argument as it is. (No subnormals: Dr.Jit's CPU
+    kernels flush them to zero, whatever the operation.)"""
+    rng = np.random.default_rng(7)
+    special = np.array([0.0, -0.0, np.inf, -np.inf, 1.2e-38, -1.2e-38, 3.4e38], np.float32)
+    a = np.concatenate([rng.normal(0, 1e3, 4000).astype(np.float32), np.repeat(special, len(special))])
+    b = np.concatenate([rng.normal(0, 1e3, 4000).astype(np.float32), np.tile(special, len(special))])
+    b[:200] = a[:200]  # ties
+    fa, fb = mi.Float(a), mi.Float(b)
+    np.testing.assert_array_equal(np.asarray(fmin(fa, fb)), np.minimum(a, b))
+    np.testing.assert_array_equal(np.asarray(fmax(fa, fb)), np.maximum(a, b))
+    nan = mi.Float([np.nan, np.nan])
+    assert np.isnan(np.asarray(fmin(nan, mi.Float([1.0, -np.inf])))).all()
+    assert np.isnan(np.asarray(fmax(nan, mi.Float([1.0, np.inf])))).all()
+
+
+def test_box_distance_agrees_with_numpy():
+    """``geometry.box_dist2`` (the kNN's cull) against the squared distance to a box in float64
+    numpy: points inside (0), on faces, outside, at infinity; a NaN point gives NaN (so the walk
+    culls every subtree and finds nothing)."""
+    rng = np.random.default_rng(8)
+    lo = rng.random((3000, 3)).astype(np.float32)
+    hi = lo + rng.random((3000, 3)).astype(np.float32)
+    q = (rng.random((3000, 3)) * 3 - 1).astype(np.float32)
+    q[:300] = lo[:300]  # on a corner
+    q[300:400, 0] = np.inf
+    d = np.maximum(np.maximum(lo.astype(np.float64) - q, q - hi.astype(np.float64)), 0.0)
+    want = (d * d).sum(1)
+    got = np.asarray(box_dist2(P3(q), P3(lo), P3(hi)))
+    np.testing.assert_allclose(got, want, rtol=RTOL, atol=0)
+    got = np.asarray(box_dist2(mi.Point3f(np.nan, 0.5, 0.5), mi.Point3f(0, 0, 0), mi.Point3f(1, 1, 1)))
+    assert np.isnan(got).all()
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_knn_of_nan_and_infinite_points_finds_nothing(layout):
+    """A NaN or infinite query point has no neighbour at a finite distance (cKDTree's answer
+    for the finite radius): the walk ends at once instead of visiting the tree."""
+    p = uniform(np.random.default_rng(9))
+    pm = ParticleMap(p, layout=layout)
+    q = np.array([[np.nan, 0.5, 0.5], [0.5, np.inf, 0.5], [0.5, 0.5, 0.5]], np.float32)
+    dn, dk = pm.knn(P3(q), 4, max_radius=10.0)
+    want, _ = cKDTree(p.astype(np.float64)).query(q[2:].astype(np.float64), k=4)
+    np.testing.assert_array_equal(np.asarray(dn)[:2], [np.inf, np.inf])
+    np.testing.assert_array_equal(np.asarray(dk)[:2], [np.inf, np.inf])
+    np.testing.assert_allclose(np.asarray(dk)[2], want[0, 3], rtol=RTOL)
 
 
 def test_knn_tiny_max_radius_zero_distance():

@@ -37,6 +37,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..geometry import fmax, fmin
+
 LAYOUTS = ("fast", "compact")  # ParticleMap(layout=...), the medium's 'tree' parameter
 CODE_BITS = 5  # bits per box coordinate code (compact)
 QMAX = (1 << CODE_BITS) - 1
@@ -199,9 +201,9 @@ def insert_sorted(best, d2, mask):
     entry (2k + 1 operations per insertion instead of 3k; the lists are the same).
     """
     d2 = dr.select(mask, d2, dr.inf)
-    new = [dr.minimum(best[0], d2)]
+    new = [fmin(best[0], d2)]  # (no NaN here: the callers' masks compare d2 first)
     for j in range(1, len(best)):
-        new.append(dr.minimum(best[j], dr.maximum(best[j - 1], d2)))
+        new.append(fmin(best[j], fmax(best[j - 1], d2)))
     return new
 
 
