@@ -20,6 +20,7 @@ from pathlib import Path
 import mitsuba as mi
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import pm_medium
 from pm_medium.tools.voxelise import grid_medium_dict, voxelise
@@ -429,6 +430,23 @@ def test_positions_update_equals_fresh_load(gas, integrator):
         got = render_checked(scene, integrator=scene_int, seed=3)
         fresh = render_checked(pm_medium.load_dict(plain_scene(new)), integrator=scene_int, seed=3)
         np.testing.assert_array_equal(got, fresh, err_msg=f"update {i}")
+
+
+def test_default_radius_follows_the_particles(gas):
+    """The cylinder radius lowalbedo counts with by default is the particles' median
+    nearest-neighbour distance over every (n // 4096)-th node's particle (cKDTree over all of
+    them), and an in-place update gives the new particles'."""
+    scene = pm_medium.load_dict(plain_scene(gas))
+    med = scene.shapes()[0].interior_medium()
+    params = mi.traverse(scene)
+    for new in (None, gas[::2] * np.float32(1.7)):
+        if new is not None:
+            params["gas.positions"] = mi.TensorXf(new)
+            params.update()
+        pts = gas if new is None else new
+        sample = pts[med.particle_map.perm[:: max(1, len(pts) // 4096)]].astype(np.float64)
+        d, _ = cKDTree(pts.astype(np.float64)).query(sample, k=2)
+        assert med.default_radius == pytest.approx(np.median(d[:, 1]), rel=1e-6)
 
 
 def test_bad_positions_update_keeps_the_map(gas):

@@ -107,7 +107,8 @@ class ParticleMap:
         if self.n < 2:
             return 0.0
         if self._spacing is None:
-            pts = self.positions_numpy()[:: max(1, self.n // 4096)]
+            # The sampled nodes alone, read on the device (not a host copy of every record).
+            pts = self._tree.record(dr.arange(mi.UInt32, 0, self.n, max(1, self.n // 4096)), True)[0]
             _, d2 = self.knn(pts, 2)  # the nearest is the particle itself
             self._spacing = float(np.median(np.asarray(d2)))
         return self._spacing

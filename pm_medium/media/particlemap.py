@@ -422,6 +422,8 @@ def medium_class():
             # alive).
             self._built = np.array(positions, dtype=np.float32, order="C", copy=True)
             self.bbox = density.bbox
+            # At each rebuild, not at first use: integrators read it while tracing, where a kNN
+            # cannot be evaluated.
             self.default_radius = pmap.spacing()
             self._lo = opaque3(mi.Point3f, self.bbox.min)  # opaque: see geometry.opaque3
             self._hi = opaque3(mi.Point3f, self.bbox.max)
