@@ -45,7 +45,10 @@ def fmin(a, b):
     instructions and registers on x86; this is one ``minps``. With ``fmax``, in the k-best
     insertion and the box culls: ``pmvolpath`` renders of the plume 1.07x faster at 100k
     particles and 1.20x at 1M (AMD EPYC, znver1; median of 8 interleaved renders, 128^2 at 16
-    spp; images bit for bit the same); the bound grid's build and ``lowalbedo`` within noise.
+    spp; images bit for bit the same); the bound grid's build 0.84-1.19x in interleaved ad hoc
+    runs, as wide as this machine's noise (in ``bench_animate`` the 1M grid went from 0.70 s to
+    0.52 s while pykdtree's build, the yardstick, went from 0.240 s to 0.218 s), and
+    ``lowalbedo`` within noise.
     """
     return dr.select(b < a, b, a)
 
