@@ -60,8 +60,7 @@ def fmax(a, b):
 
 def box_dist2(q, lo, hi):
     """Squared distance from points ``q`` to boxes [lo, hi] (0 inside; NaN for a NaN ``q``)."""
-    d = [fmax(fmax(lo[a] - q[a], q[a] - hi[a]), 0.0) for a in range(3)]
-    return dr.squared_norm(mi.Vector3f(*d))
+    return dr.squared_norm(fmax(fmax(lo - q, q - hi), 0.0))
 
 
 def ray_box(o, d, lo, hi):
@@ -74,15 +73,15 @@ def ray_box(o, d, lo, hi):
     inv_d = dr.rcp(d)
     t0 = (lo - o) * inv_d
     t1 = (hi - o) * inv_d
-    near, far = [], []
+    near = fmin(t0, t1)
+    far = fmax(t0, t1)
     for a in range(3):
         # A parallel axis' t0 and t1 may be NaN (0 * inf): they are replaced here.
         par = d[a] == 0.0
         inside = (o[a] >= lo[a]) & (o[a] <= hi[a])
-        near.append(dr.select(par, dr.select(inside, -dr.inf, dr.inf), fmin(t0[a], t1[a])))
-        far.append(dr.select(par, dr.select(inside, dr.inf, -dr.inf), fmax(t0[a], t1[a])))
-    # IEEE reductions: a NaN ray (origin or direction) misses, as before the cheap min/max.
-    return dr.maximum(dr.maximum(near[0], near[1]), near[2]), dr.minimum(dr.minimum(far[0], far[1]), far[2])
+        near[a] = dr.select(par, dr.select(inside, -dr.inf, dr.inf), near[a])
+        far[a] = dr.select(par, dr.select(inside, dr.inf, -dr.inf), far[a])
+    return dr.max(near), dr.min(far)
 
 
 def morton_cell(q, bbox: mi.ScalarBoundingBox3f, bits: int = SORT_BITS):
