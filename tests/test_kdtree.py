@@ -959,6 +959,43 @@ def test_jit_build_equals_numpy_build(n, scans, monkeypatch):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
+def test_level_ranges_match_an_inorder_walk():
+    """``build_jit._level_ranges`` (each in-order position's node at a level, by arithmetic)
+    against an in-order walk of the left-balanced heap itself: for every n up to 300 and every
+    level the build partitions, the owning node, whether the position is in its subtree, the
+    subtree's first position and the node's own position (its median)."""
+    from pm_medium.kdtree.build_jit import _level_ranges
+
+    for n in range(2, 301):
+        inorder, stack, i = [], [], 0  # heap indices in in-order, by an explicit stack
+        while stack or i < n:
+            while i < n:
+                stack.append(i)
+                i = 2 * i + 1
+            i = stack.pop()
+            inorder.append(i)
+            i = 2 * i + 2
+        inorder = np.array(inorder)
+        pos_of = np.empty(n, np.int64)
+        pos_of[inorder] = np.arange(n)
+        depth = n.bit_length() - 1
+        level_of = np.floor(np.log2(inorder + 1)).astype(int)
+        for level in range(depth):
+            owner = inorder + 1
+            owner = np.where(level_of >= level, (owner >> np.maximum(level_of - level, 0)) - 1, -1)
+            act = owner >= 0
+            first = np.full(n, -1)
+            for node in np.unique(owner[act]):
+                first[owner == node] = np.flatnonzero(owner == node)[0]
+            pos = mi.UInt32(np.arange(n, dtype=np.uint32))
+            j, a, start, mid = (np.asarray(v) for v in _level_ranges(pos, depth - level, n - (1 << depth) + 1))
+            msg = f"n={n} level={level}"
+            np.testing.assert_array_equal(a, act, err_msg=msg)
+            np.testing.assert_array_equal(j[act], owner[act] - (2**level - 1), err_msg=msg)
+            np.testing.assert_array_equal(start[act], first[act], err_msg=msg)
+            np.testing.assert_array_equal(mid[act], pos_of[owner[act]], err_msg=msg)
+
+
 @pytest.mark.parametrize("k, r", [(1, math.inf), (9, math.inf), (49, math.inf), (33, 0.08), (64, 0.05)])
 def test_nearest_indices_match_ckdtree(k, r):
     """``nearest`` (the table builder's query): the k nearest node indices and distances, against

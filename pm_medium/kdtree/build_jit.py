@@ -130,6 +130,33 @@ def _packed_sides(sd):
     return packed, [(packed >> (2 * d)) & 3 for d in range(3)]
 
 
+def _level_ranges(pos, sh, r):
+    """Which node of a level owns each in-order position, from the positions alone.
+
+    ``pos``: ``mi.UInt32`` in-order positions; ``sh``: the level's subtrees span 2^sh - 1 slots
+    of the full levels (``depth - level``), ``r``: the nodes on the last level. Returns
+    ``(j, act, start, mid)``: the node's index within the level, whether the position is in its
+    subtree (not an ancestor's, placed earlier), the subtree's first position and its median's
+    (``mi.UInt32`` each). A left-balanced tree's last level fills from the left, so subtree j
+    holds w - 1 + clamp(r - j w, 0, w) particles (w = 2^sh) and starts at j w + min(r, j w),
+    one ancestor between each two: position arithmetic instead of a per-position node array
+    (a stream read and written per level) and two gathers by node per kernel.
+    """
+    UInt = mi.UInt32
+    w = 1 << sh
+    # Subtrees before b span 2 w slots each (theirs and an ancestor's), those after w; the one
+    # holding the last level's end gives the same j either way.
+    b = (r // w + 1) * w + r
+    sh_o, r_o, w_o = dr.opaque(UInt, sh), dr.opaque(UInt, r), dr.opaque(UInt, w)
+    j = dr.select(pos < dr.opaque(UInt, b), pos >> (sh_o + 1), (pos - r_o) >> sh_o)
+    jw = j << sh_o
+    start = jw + dr.minimum(r_o, jw)
+    rest = dr.select(jw < r_o, r_o - jw, 0)  # the subtree's share of the last level, before clamping
+    end = start + w_o - 1 + dr.minimum(rest, w_o)
+    mid = start + (w_o >> 1) - 1 + dr.minimum(rest, w_o >> 1)
+    return j, pos < end, start, mid
+
+
 def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
     """Finish the tree at the level starting at heap index ``base`` when at most two levels lie
     below it; returns each node's particle label (``mi.UInt32`` (n,)).
@@ -318,7 +345,6 @@ def _build(points: np.ndarray):
     cols = [dr.gather(mi.Float, flat, dr.arange(UInt, n) * 3 + d) for d in range(3)]
     dr.eval(cols)
     order = _axis_orders(cols)
-    node_of_pos = dr.zeros(UInt, n)  # heap index of the node owning in-order position p
     Side = dr.uint8_array_t(UInt)  # one byte per particle: a quarter of the traffic
     side = dr.empty(Side, n)  # per particle; each level writes its active ones before reading
 
@@ -379,23 +405,19 @@ def _build(points: np.ndarray):
             break
 
         # Side of each active particle, read in the order of its node's split axis. Positions
-        # placed at an earlier level keep that level's node, below this level's first.
-        act = node_of_pos >= base_o
-        ln = dr.select(act, node_of_pos - base_o, 0)
-        m_p = dr.gather(UInt, mid, ln)
-        ax = dr.gather(UInt, split, ln)
-        # Positions as an index expression, not an array: an array would be one more stream,
-        # and order[ax][pos] would take three gathers where it is three loads.
+        # as an index expression, not an array: an array would be one more stream, and
+        # order[ax][pos] would take three gathers where it is three loads.
         pos = dr.arange(UInt, n)
+        ln, act, s0, m_p = _level_ranges(pos, depth - level + 1, n - (1 << depth) + 1)
+        ax = dr.gather(UInt, split, ln, act)
         part = dr.select(ax == 0, order[0], dr.select(ax == 1, order[1], order[2]))
         rel = Side(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
         dr.scatter(side, rel, part, act)
         dr.eval(side)
 
         # Stable partition of each order around the medians: ranks from exclusive prefix sums.
-        s0 = dr.gather(UInt, start, ln)
         # The three axes side by side: each phase is one kernel for all three orders, so the
-        # per-position reads (node, median, range start) are shared.
+        # per-position work (node, median, range start) is shared.
         own = [act & (ax == d) for d in range(3)]
         # In its own split axis' order a node's particles are already partitioned: their side
         # follows from their position, and only the other nodes' need the gather.
@@ -443,14 +465,11 @@ def _build(points: np.ndarray):
             reordered = dr.empty(UInt, n)  # new is a permutation: every entry is written
             dr.scatter(reordered, order[d], new)
             new_order.append(reordered)
-        # Next level, in the same kernel: left of a median -> child 2i+1, right -> 2i+2; the
-        # median is placed. A placed particle's side goes stale, and need not be marked: it is
-        # read only at placed positions (an active node's range holds its own particles alone),
-        # whose flags no node's range difference counts (1.12x faster at 1M, 1.16x at 10M).
-        node = node_of_pos
-        node_of_pos = dr.select(act & (pos < m_p), 2 * node + 1, dr.select(act & (pos > m_p), 2 * node + 2, node))
+        # A placed particle's side goes stale, and need not be marked: it is read only at placed
+        # positions (an active node's range holds its own particles alone), whose flags no
+        # node's range difference counts (1.12x faster at 1M, 1.16x at 10M).
         order = new_order
-        dr.eval(order, node_of_pos)
+        dr.eval(order)
         # The next level's range starts: a left child's is its parent's, a right child's
         # follows its parent's median.
         nxt = dr.arange(UInt, min(4 * base + 3, n) - (2 * base + 1)) + dr.opaque(UInt, 2 * base + 1)
