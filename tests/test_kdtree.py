@@ -937,21 +937,27 @@ def test_llvm_ad_mono_variant():
 # -- the Dr.Jit build is the numpy build, fused ---------------------------------------------------
 
 
-@pytest.mark.parametrize("scans", ["packed", "pair", "mixed"])
+@pytest.mark.parametrize("scans", ["packed", "pair", "packed64", "mixed", "mixed32"])
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 100, 1000, 5000])
 def test_jit_build_equals_numpy_build(n, scans, monkeypatch):
     """ParticleMap builds with build_jit; the numpy build is the readable reference. Same input,
     same argsort: the trees must be identical, node for node (ties included: rounded points).
-    Both partition scans: the packed one (levels whose subtrees are below PACK_LIMIT particles),
-    the 64-bit and 32-bit pair (larger subtrees, as at the top of a 10M tree), and both in one
-    build (the packed scan's totals then carry between fields: only differences are exact)."""
+    Every partition scan: the packed ones (levels whose subtrees are below PACK32_LIMIT
+    particles scan 32-bit words, below PACK_LIMIT 64-bit ones), the 64-bit and 32-bit pair
+    (larger subtrees, as at the top of a 10M tree), and packed scans whose totals carry between
+    fields (narrow fields at n = 5000: only differences are exact)."""
     from pm_medium.kdtree import build_jit
 
+    if scans in ("pair", "packed64", "mixed"):
+        monkeypatch.setattr(build_jit, "PACK32_LIMIT", 0)
     if scans == "pair":
         monkeypatch.setattr(build_jit, "PACK_LIMIT", 0)
-    elif scans == "mixed":  # 6-bit fields: at n = 5000 the packed scan's totals carry
+    elif scans == "mixed":  # 6-bit fields
         monkeypatch.setattr(build_jit, "FIELD", 6)
         monkeypatch.setattr(build_jit, "PACK_LIMIT", 1 << 5)
+    elif scans == "mixed32":  # 4-bit fields
+        monkeypatch.setattr(build_jit, "FIELD32", 4)
+        monkeypatch.setattr(build_jit, "PACK32_LIMIT", 1 << 3)
     rng = np.random.default_rng(n)
     for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.random((n, 3)) * 3).astype(np.float32)):
         a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
@@ -963,8 +969,9 @@ def test_level_ranges_match_an_inorder_walk():
     """``build_jit._level_ranges`` (each in-order position's node at a level, by arithmetic)
     against an in-order walk of the left-balanced heap itself: for every n up to 300 and every
     level the build partitions, the owning node, whether the position is in its subtree, the
-    subtree's first position and the node's own position (its median)."""
-    from pm_medium.kdtree.build_jit import _level_ranges
+    subtree's first position and the node's own position (its median); and ``_left_before``,
+    the particles in the left subtrees of the level's earlier nodes."""
+    from pm_medium.kdtree.build_jit import _left_before, _level_ranges
 
     for n in range(2, 301):
         inorder, stack, i = [], [], 0  # heap indices in in-order, by an explicit stack
@@ -988,12 +995,17 @@ def test_level_ranges_match_an_inorder_walk():
             for node in np.unique(owner[act]):
                 first[owner == node] = np.flatnonzero(owner == node)[0]
             pos = mi.UInt32(np.arange(n, dtype=np.uint32))
-            j, a, start, mid = (np.asarray(v) for v in _level_ranges(pos, depth - level, n - (1 << depth) + 1))
+            r = n - (1 << depth) + 1  # nodes on the last level
+            j, a, start, mid = (np.asarray(v) for v in _level_ranges(pos, depth - level, r))
             msg = f"n={n} level={level}"
             np.testing.assert_array_equal(a, act, err_msg=msg)
             np.testing.assert_array_equal(j[act], owner[act] - (2**level - 1), err_msg=msg)
             np.testing.assert_array_equal(start[act], first[act], err_msg=msg)
             np.testing.assert_array_equal(mid[act], pos_of[owner[act]], err_msg=msg)
+            nodes = np.arange(2**level - 1, min(2 ** (level + 1) - 1, n))
+            left = np.array([pos_of[i] - first[owner == i][0] for i in nodes])
+            before = np.asarray(_left_before(mi.UInt32(np.arange(len(nodes), dtype=np.uint32)), depth - level, r))
+            np.testing.assert_array_equal(before, np.cumsum(left) - left, err_msg=msg)
 
 
 @pytest.mark.parametrize("k, r", [(1, math.inf), (9, math.inf), (49, math.inf), (33, 0.08), (64, 0.05)])
