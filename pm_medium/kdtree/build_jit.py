@@ -3,7 +3,7 @@
 Each level's stable partitions are a few fused kernels (gathers, an exclusive prefix sum, a
 scatter) instead of some forty numpy passes: the build is memory-bound, and fusing the passes is
 what makes 1M particles a fraction of a second. Per-level scalars are opaque, so the kernels are
-compiled once and reused by every level and every later build. The last two levels need no
+compiled once and reused by every level and every later build. The last three levels need no
 partition (``_finish``), and the initial orders are 64-bit integer sorts (``_axis_orders``). The
 numpy version stays as the readable reference; tests check that both build the same tree.
 
@@ -19,6 +19,7 @@ level instead of three.
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import ThreadPoolExecutor
 
 import drjit as dr
@@ -176,24 +177,81 @@ def _left_before(j, sh, r):
     return (j << sh1) - j + (dr.minimum(j, a_o) << sh1) + dr.select(j > a_o, dr.opaque(UInt, tail), 0)
 
 
-def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
-    """Finish the tree at the level starting at heap index ``base`` when at most two levels lie
-    below it; returns each node's particle label (``mi.UInt32`` (n,)).
+# Knuth's 16-comparator network for 7 elements (checked on all 2^7 inputs of zeros and ones).
+_NET7 = ((0, 6), (2, 3), (4, 5), (0, 2), (1, 4), (3, 6), (0, 1), (2, 5), (3, 4), (1, 2), (4, 6), (2, 3), (4, 5))
+_NET7 += ((1, 2), (3, 4), (5, 6))
 
-    The level's children then hold at most three particles each: a contiguous run of their
+
+def _sorted_on_axis(elems, present, ax):
+    """``elems`` (tuples (x, y, z, id, label) per slot, as lanes) sorted on axis ``ax`` by
+    (value, input index), as the stable orders; absent slots (``present`` False) sort last."""
+    UInt = mi.UInt32
+    big = UInt(0xFFFFFFFF)
+    keyed = []
+    for e, has in zip(elems, present):
+        v = dr.select(ax == 0, e[0], dr.select(ax == 1, e[1], e[2]))
+        keyed.append((dr.select(has, _sortable(v), big), dr.select(has, e[3], big)) + tuple(e))
+    net = {3: ((0, 1), (1, 2), (0, 1)), 7: _NET7}[len(keyed)]
+    for i, j in net:
+        a, b = keyed[i], keyed[j]
+        lt = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
+        keyed[i] = tuple(dr.select(lt, y, x) for x, y in zip(a, b))
+        keyed[j] = tuple(dr.select(lt, x, y) for x, y in zip(a, b))
+    return [k[2:] for k in keyed]
+
+
+def _box_and_axis(elems, present):
+    """The box (lo, hi: 3 ``mi.Float`` each) of the present slots and its widest axis."""
+    box_lo = [
+        functools.reduce(dr.minimum, [dr.select(h, e[d], dr.inf) for e, h in zip(elems, present)]) for d in range(3)
+    ]
+    box_hi = [
+        functools.reduce(dr.maximum, [dr.select(h, e[d], -dr.inf) for e, h in zip(elems, present)]) for d in range(3)
+    ]
+    return box_lo, box_hi, _widest([b - a for a, b in zip(box_lo, box_hi)])
+
+
+def _write_node(node_label, lo, hi, dim, node, elem, box_lo, box_hi, ax, active):
+    """Node ``node``'s particle, box and split axis (a leaf: its point, axis left at 0)."""
+    dr.scatter(node_label, elem[4], node, active)
+    for d in range(3):
+        dr.scatter(lo[d], elem[d] if box_lo is None else box_lo[d], node, active)
+        dr.scatter(hi[d], elem[d] if box_hi is None else box_hi[d], node, active)
+    if ax is not None:
+        dr.scatter(dim, ax, node, active)
+
+
+def _write_small(node_label, lo, hi, dim, node, elems, size, n_o, active):
+    """Node ``node`` of 1..3 particles (``elems``: 3 slots, the first ``size`` present) and its
+    leaves: its box, axis, median (the second of its sorted particles if it has two or three,
+    as a left-balanced subtree of 2 or 3 has one particle on its left) and the leaves' points."""
+    present = [active & (j < size) for j in range(3)]
+    box_lo, box_hi, ax = _box_and_axis(elems, present)
+    srt = _sorted_on_axis(elems, present, ax)
+    mid = [dr.select(size > 1, a, b) for a, b in zip(srt[1], srt[0])]
+    _write_node(node_label, lo, hi, dim, node, mid, box_lo, box_hi, ax, active)
+    for leaf, j in ((2 * node + 1, 0), (2 * node + 2, 2)):
+        _write_node(node_label, lo, hi, dim, leaf, srt[j], None, None, None, active & (leaf < n_o))
+
+
+def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n):
+    """Finish the tree at the level starting at heap index ``base`` when at most three levels
+    lie below it; returns each node's particle label (``mi.UInt32`` (n,)).
+
+    The level's children then hold at most seven particles each: a contiguous run of their
     parent's split-axis order, which is already partitioned around the parent's median. Each
-    child's box, split axis and median follow from its (up to) three particles directly (a
-    three-element sorting network on the split axis, ties by input index as in the stable
-    orders), and so do its leaf children. That saves the last two levels' partitions, each a
-    pass over every particle. The level's own particles sit at the median of their split
-    axis' order; nodes placed earlier at their median in every order. Writes the boxes and axes
-    of every node below ``base``'s level (leaves get their point and axis 0, as numpy's argmax
-    of zero extents).
+    child's box, split axis and median follow from its particles directly (a seven-element
+    sorting network on its axis, ties by input index as in the stable orders); its children
+    are the runs of that sorted list left and right of the median (at most three particles
+    each), whose boxes, axes, medians and leaves follow the same way (three-element networks).
+    That saves the last three levels' partitions, each a pass over every particle (against
+    finishing two levels so: the 1M build 0.97-0.98x the time, median of 16 paired builds). The
+    level's own particles sit at the median of their split axis' order; nodes placed earlier at
+    their median in every order. Writes the boxes and axes of every node below ``base``'s level
+    (leaves get their point and axis 0, as numpy's argmax of zero extents).
     """
     node_label = dr.gather(mi.UInt32, order[0], median_pos)
     dr.eval(node_label)
-    # Four scatters into node_label and three into each box column: one kernel per child
-    # width instead of one per scatter (see pm_medium._scatter).
     args = (order, cols, ids, lo, hi, dim, start, mid, split, node_label, base, sizes, n)
     scatters_in_one_kernel(lambda: _finish_writes(*args))
     dr.eval(node_label, lo, hi, dim)
@@ -201,10 +259,11 @@ def _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, 
 
 
 def _finish_writes(order, cols, ids, lo, hi, dim, start, mid, split, node_label, base, sizes, n):
-    """``_finish``'s scatters: the level's particles, then its children and their leaves."""
+    """``_finish``'s scatters: the level's particles, then its children, grandchildren and
+    their leaves."""
     UInt = mi.UInt32
     level = (base + 1).bit_length() - 1
-    base_o = dr.opaque(UInt, base)
+    base_o, n_o = dr.opaque(UInt, base), dr.opaque(UInt, n)
     dr.scatter(node_label, _by_axis(order, split, mid), dr.arange(UInt, dr.width(mid)) + base_o)
 
     first_child = 2 * base + 1
@@ -212,52 +271,30 @@ def _finish_writes(order, cols, ids, lo, hi, dim, start, mid, split, node_label,
     parent = (child - 1) // 2 - base_o
     ax_p = dr.gather(UInt, split, parent)
     run = dr.select((child & 1) == 0, dr.gather(UInt, mid, parent) + 1, dr.gather(UInt, start, parent))
-    size = sizes(child, level + 1)  # 1..3
-    lab = [_by_axis(order, ax_p, run + j, j < size) for j in range(3)]
-    xyz = [[dr.gather(mi.Float, cols[d], lab[j]) for d in range(3)] for j in range(3)]
-
-    def over_run(op, fill):
-        """``op`` over the run's points per axis; absent slots (j >= size) read as ``fill``."""
-        return [
-            op(op(xyz[0][d], dr.select(size > 1, xyz[1][d], fill)), dr.select(size > 2, xyz[2][d], fill))
-            for d in range(3)
-        ]
-
-    box_lo, box_hi = over_run(dr.minimum, dr.inf), over_run(dr.maximum, -dr.inf)
-    ax = _widest([b - a for a, b in zip(box_lo, box_hi)])
-    # Sort the run on the child's axis by (value, input index); absent slots sort last.
-    big = UInt(0xFFFFFFFF)
-    key = [
-        (
-            dr.select(
-                j < size, _sortable(dr.select(ax == 0, xyz[j][0], dr.select(ax == 1, xyz[j][1], xyz[j][2]))), big
-            ),
-            dr.select(j < size, dr.gather(UInt, ids, lab[j]), big),
-            lab[j],
-        )
-        for j in range(3)
+    size = sizes(child, level + 1)  # 1..7
+    present = [j < size for j in range(7)]
+    labs = [_by_axis(order, ax_p, run + j, present[j]) for j in range(7)]
+    elems = [
+        tuple(dr.gather(mi.Float, cols[d], lb, h) for d in range(3)) + (dr.gather(UInt, ids, lb, h), lb)
+        for lb, h in zip(labs, present)
     ]
+    box_lo, box_hi, ax = _box_and_axis(elems, present)
+    srt = _sorted_on_axis(elems, present, ax)
+    # The child's left subtree, 0..3 particles (none in a tree whose children are its leaves).
+    left = sizes(2 * child + 1, level + 2) if level + 2 < n.bit_length() else dr.zeros(UInt, dr.width(child))
 
-    def swap(a, b):
-        lt = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
-        return tuple(dr.select(lt, y, x) for x, y in zip(a, b)), tuple(dr.select(lt, x, y) for x, y in zip(a, b))
+    def at(k):
+        """Per lane, the sorted slot k (``mi.UInt32``, 0..6) as a tuple of fields."""
+        out = srt[6]
+        for i in range(5, -1, -1):
+            out = tuple(dr.select(k == i, a, b) for a, b in zip(srt[i], out))
+        return out
 
-    key[0], key[1] = swap(key[0], key[1])
-    key[1], key[2] = swap(key[1], key[2])
-    key[0], key[1] = swap(key[0], key[1])
-    # A left-balanced child of 2 or 3 has one particle on its left; of 1, none.
-    dr.scatter(node_label, dr.select(size > 1, key[1][2], key[0][2]), child)
-    for d in range(3):
-        dr.scatter(lo[d], box_lo[d], child)
-        dr.scatter(hi[d], box_hi[d], child)
-    dr.scatter(dim, ax, child)
-    for leaf, j in ((2 * child + 1, 0), (2 * child + 2, 2)):
-        has = leaf < dr.opaque(UInt, n)
-        dr.scatter(node_label, key[j][2], leaf, has)
-        for d in range(3):
-            v = dr.gather(mi.Float, cols[d], key[j][2], has)
-            dr.scatter(lo[d], v, leaf, has)
-            dr.scatter(hi[d], v, leaf, has)
+    _write_node(node_label, lo, hi, dim, child, at(left), box_lo, box_hi, ax, True)
+    g_left, g_right = 2 * child + 1, 2 * child + 2
+    _write_small(node_label, lo, hi, dim, g_left, srt[:3], left, n_o, g_left < n_o)
+    right = [at(left + 1 + j) for j in range(3)]
+    _write_small(node_label, lo, hi, dim, g_right, right, size - left - 1, n_o, g_right < n_o)
 
 
 def build_tree(points: np.ndarray, layout: str = "fast"):
@@ -420,7 +457,7 @@ def _build(points: np.ndarray):
         if 2 * base + 1 >= n:  # a single particle: the root is a leaf
             node_label = dr.gather(UInt, order[0], median_pos)
             break
-        if 8 * base + 7 >= n:  # at most two levels below: see _finish
+        if 16 * base + 15 >= n:  # at most three levels below: see _finish
             node_label = _finish(order, cols, ids, lo, hi, dim, start, mid, split, median_pos, base, sizes, n)
             break
 
