@@ -965,6 +965,20 @@ def test_jit_build_equals_numpy_build(n, scans, monkeypatch):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
+@pytest.mark.parametrize("n", [9, 1000, 70_000])
+def test_jit_build_with_integer_sort_keys(n, monkeypatch):
+    """Beyond F64_KEYS_LIMIT particles the sort keys sort as uint64 (32-bit index fields), not
+    float64: that path too builds the numpy build's tree (70k: the threaded sorts)."""
+    from pm_medium.kdtree import build_jit
+
+    monkeypatch.setattr(build_jit, "F64_KEYS_LIMIT", 0)
+    rng = np.random.default_rng(n)
+    p = np.round(rng.random((n, 3)) * 50).astype(np.float32)  # ties: the index decides
+    a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
+    for field in ("points", "dim", "lo", "hi", "perm"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
 def test_level_ranges_match_an_inorder_walk():
     """``build_jit._level_ranges`` (each in-order position's node at a level, by arithmetic)
     against an in-order walk of the left-balanced heap itself: for every n up to 300 and every

@@ -36,6 +36,7 @@ FIELD = 21  # bits per order in the packed scan (three fit a 64-bit word): a lef
 PACK_LIMIT = 1 << (FIELD - 1)  # levels whose subtrees are smaller share one 64-bit scan
 FIELD32 = 10  # the same in a 32-bit word
 PACK32_LIMIT = 1 << (FIELD32 - 1)  # levels whose subtrees are smaller share one 32-bit scan
+F64_KEYS_LIMIT = 1 << 30  # up to this many particles the sort keys sort as float64 (_axis_orders)
 
 
 def _relabel(order, cols, ids, flat=None):
@@ -85,19 +86,27 @@ def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
 
 def _axis_orders(cols):
     """The three columns' stable argsorts (``mi.UInt32`` each), as ``build.axis_order``: keys
-    built on the device, sorted side by side on the host (numpy's integer sort releases the GIL
-    and is vectorised; Dr.Jit has no sort), and their low halves read back."""
-    keys = [np.asarray(_sort_keys(c)) for c in cols]
+    built on the device, sorted side by side on the host (numpy's sort releases the GIL and is
+    vectorised; Dr.Jit has no sort), and their index fields read back.
+
+    Below 2^30 particles the keys are (value bits << 30 | index): their top two bits are clear,
+    so read as float64 they are positive, finite and ordered as the integers are, and numpy
+    sorts float64 fastest (1M keys: 21.8 ms against 31.6 ms as uint64, best of 15).
+    """
+    n = dr.width(cols[0])
+    shift = 30 if n <= F64_KEYS_LIMIT else 32
+    keys = [np.asarray(_sort_keys(c, shift)) for c in cols]
     # In place: the keys are ours alone (on the CPU a view of the fresh kernel output, else a
     # host copy), and a sorted copy would cost page faults on 8 bytes per particle per axis.
     keys = [k if k.flags.writeable else k.copy() for k in keys]
-    if len(keys[0]) < 1 << 16:
-        for k in keys:
+    views = [k.view(np.float64) if shift == 30 else k for k in keys]
+    if n < 1 << 16:
+        for k in views:
             k.sort()
     else:
         with ThreadPoolExecutor(3) as ex:
-            list(ex.map(np.ndarray.sort, keys))
-    return [mi.UInt32(mi.UInt64(k)) for k in keys]
+            list(ex.map(np.ndarray.sort, views))
+    return [mi.UInt32(mi.UInt64(k) & ((1 << shift) - 1)) for k in keys]
 
 
 def _sortable(v):
@@ -106,10 +115,11 @@ def _sortable(v):
     return b ^ dr.select((b >> 31) != 0, mi.UInt32(0xFFFFFFFF), mi.UInt32(0x80000000))
 
 
-def _sort_keys(col):
-    """``build.sort_keys`` of a ``mi.Float`` column, on the device (``mi.UInt64``): one fused
-    kernel instead of several numpy passes (0.4-0.6 s at 10M on the host)."""
-    return (mi.UInt64(_sortable(col)) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(col)))
+def _sort_keys(col, shift=32):
+    """``build.sort_keys`` of a ``mi.Float`` column, on the device (``mi.UInt64``), the value
+    bits shifted by ``shift`` (30 or 32) above the index: one fused kernel instead of several
+    numpy passes (0.4-0.6 s at 10M on the host)."""
+    return (mi.UInt64(_sortable(col)) << shift) | mi.UInt64(dr.arange(mi.UInt32, dr.width(col)))
 
 
 def _by_axis(order, ax, at, active=True):
