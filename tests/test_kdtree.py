@@ -979,6 +979,20 @@ def test_jit_build_with_integer_sort_keys(n, monkeypatch):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
+@pytest.mark.parametrize("n", [9, 100, 1000, 5000, 70_000])
+def test_jit_build_relabelling_from_the_root(n, monkeypatch):
+    """Trees beyond RELABEL_FROM_ROOT particles relabel at levels 0, 5, 10, ... instead of
+    4, 9, 14, ...: that schedule too builds the numpy build's tree (ties included)."""
+    from pm_medium.kdtree import build_jit
+
+    monkeypatch.setattr(build_jit, "RELABEL_FROM_ROOT", 0)
+    rng = np.random.default_rng(n + 1)
+    for p in (rng.random((n, 3)).astype(np.float32), np.round(rng.normal(0, 9, (n, 3))).astype(np.float32)):
+        a, b = build_heap_kdtree(p), build_heap_kdtree_jit(p)
+        for field in ("points", "dim", "lo", "hi", "perm"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
 def test_level_ranges_match_an_inorder_walk():
     """``build_jit._level_ranges`` (each in-order position's node at a level, by arithmetic)
     against an in-order walk of the left-balanced heap itself: for every n up to 300 and every

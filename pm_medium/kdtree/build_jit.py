@@ -39,23 +39,25 @@ PACK32_LIMIT = 1 << (FIELD32 - 1)  # levels whose subtrees are smaller share one
 F64_KEYS_LIMIT = 1 << 30  # up to this many particles the sort keys sort as float64 (_axis_orders)
 
 
-def _relabel(order, cols, ids, flat=None):
-    """Rename particles by their in-order position (their place in order[0]).
+def _relabel(old, ax, order, cols, ids, flat=None):
+    """Rename particles by their position in their node's split-axis order (``old``: the label
+    there per position, ``ax``: the node's axis per position, ``mi.UInt32`` each).
 
-    Gathers by particle label (coordinates) are then local to each subtree's range instead of
-    spread over the whole array: below the top levels they hit the caches. ``flat``: the input's
-    interleaved xyz, to read the coordinates from while labels are still input indices (one
-    cache line per particle instead of three; ``ids`` is then the identity, and the new ids are
-    the old labels themselves). The sides are not carried over: each level writes every active
-    particle's side before it reads any, and placed particles' sides are never counted (see the
-    level loop), so a gather of them was a random read per particle for nothing.
+    Gathers by particle label (coordinates, sides) are then local to each subtree's range
+    instead of spread over the whole array: below the top levels they hit the caches. And at
+    this level a particle's side is its label's place against its node's median: no side
+    array to write and gather (see the level loop). ``flat``: the input's interleaved xyz, to
+    read the coordinates from while labels are still input indices (one cache line per
+    particle instead of three; ``ids`` is then the identity, and the new ids are the old labels
+    themselves). Placed positions hold the same particle in every order, so ``old`` is a
+    permutation.
     """
     UInt = mi.UInt32
-    old = order[0]
-    pos = dr.arange(UInt, dr.width(old))  # in-order positions: the new labels
+    pos = dr.arange(UInt, dr.width(old))  # the new labels
     inv = dr.empty(UInt, dr.width(old))  # old is a permutation: every entry is written
     dr.scatter(inv, pos, old)  # inv[old label] = new label
-    order = [pos] + [dr.gather(UInt, inv, order[d]) for d in (1, 2)]
+    # In its node's own axis an order already reads the new labels in sequence.
+    order = [dr.select(ax == d, pos, dr.gather(UInt, inv, order[d], ax != d)) for d in range(3)]
     dr.eval(order)  # a kernel of its own: with the columns' it streamed 11 arrays (module docstring)
     if flat is not None:
         cols = [dr.gather(mi.Float, flat, old * 3 + d) for d in range(3)]
@@ -65,6 +67,15 @@ def _relabel(order, cols, ids, flat=None):
         ids = dr.gather(UInt, ids, old)
     dr.eval(cols, ids)
     return order, cols, ids
+
+
+RELABEL_FROM_ROOT = 1 << 22  # trees larger than this relabel at the root too (see the level loop)
+
+
+def _side_of(x, median, Side):
+    """``_L``, ``_M`` or ``_R`` (as ``Side``) of in-order position ``x`` (``mi.UInt32``) against its
+    node's median position; after a relabelling also of the particle labelled ``x``."""
+    return Side(dr.select(x < median, _L, dr.select(x == median, _M, _R)))
 
 
 def build_heap_kdtree_jit(points: np.ndarray) -> HeapKDTree:
@@ -439,11 +450,13 @@ def _build(points: np.ndarray):
     base = 0
     level = 0
     while base < n:
-        # Relabel particles by in-order position (see _relabel) every fifth level: with the
-        # streams above, 1.09x faster at 100k and 1M (median of 6 rounds) than every third.
-        if level % 5 == 4:
-            order, cols, ids = _relabel(order, cols, ids, flat)
-            flat = None  # labels are no longer input indices
+        # Relabel particles (see _relabel) every fifth level: with the streams above, 1.09x
+        # faster at 100k and 1M (median of 6 rounds) than every third. Beyond about 4M
+        # particles the side array outgrows the last-level cache, and the top levels' side
+        # gathers (labels still input indices) missed it: relabelling at the root first (levels
+        # 0, 5, 10, ...) made the 10M build 0.80-0.88x the time (paired medians of 3-4), 4M
+        # 0.98x; at 2M it was 1.03x, at 1M 1.01-1.04x (levels 4, 9, 14 there).
+        relabel = level % 5 == (0 if n > RELABEL_FROM_ROOT else 4)
         count = min(2 * base + 1, n) - base
         base_o = dr.opaque(UInt, base)
         node_ids = dr.arange(UInt, count) + base_o
@@ -478,17 +491,23 @@ def _build(points: np.ndarray):
         ln, act, s0, m_p = _level_ranges(pos, depth - level + 1, n - (1 << depth) + 1)
         ax = dr.gather(UInt, split, ln, act)
         part = dr.select(ax == 0, order[0], dr.select(ax == 1, order[1], order[2]))
-        rel = Side(dr.select(pos < m_p, _L, dr.select(pos == m_p, _M, _R)))
-        dr.scatter(side, rel, part, act)
-        dr.eval(side)
+
+        if relabel:
+            order, cols, ids = _relabel(part, ax, order, cols, ids, flat)
+            flat = None  # labels are no longer input indices
+            sd = [_side_of(order[d], m_p, Side) for d in range(3)]  # labels: positions in the split order
+        else:
+            rel = _side_of(pos, m_p, Side)
+            dr.scatter(side, rel, part, act)
+            dr.eval(side)
+            # In its own split axis' order a node's particles are already partitioned: their
+            # side follows from their position, and only the other nodes' need the gather.
+            own = [act & (ax == d) for d in range(3)]
+            sd = [dr.select(own[d], rel, dr.gather(Side, side, order[d], ~own[d])) for d in range(3)]
 
         # Stable partition of each order around the medians: ranks from exclusive prefix sums.
         # The three axes side by side: each phase is one kernel for all three orders, so the
         # per-position work (node, median, range start) is shared.
-        own = [act & (ax == d) for d in range(3)]
-        # In its own split axis' order a node's particles are already partitioned: their side
-        # follows from their position, and only the other nodes' need the gather.
-        sd = [dr.select(own[d], rel, dr.gather(Side, side, order[d], ~own[d])) for d in range(3)]
         # An exclusive scan counts, per order, the left side and the median: a left element's
         # rank is the left ones before it in its node's range, a right element's what precedes
         # it there minus those and, if it came first, the median. The median sets the top bit
