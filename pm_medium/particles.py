@@ -58,7 +58,7 @@ def column_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def validate_positions(array, source: str = "positions") -> np.ndarray:
+def validate_positions(array, source: str = "positions", copy: bool = True) -> np.ndarray:
     """Check particle positions and return them as a new C-contiguous float32 array.
 
     Parameters
@@ -68,11 +68,16 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
         dtype (float16/32/64, integers) is accepted and converted to float32.
     source:
         Where the data came from (a file path, a variable name); it starts every error message.
+    copy:
+        False: return ``array`` itself where it already is a C-contiguous float32 numpy array
+        (for callers that only read it, such as the kd-tree build: 12 bytes per particle less
+        to write).
 
     Returns
     -------
     numpy.ndarray
-        Shape ``(N, 3)``, dtype float32, C-contiguous, never a view of ``array``.
+        Shape ``(N, 3)``, dtype float32, C-contiguous, never a view of ``array`` unless ``copy``
+        is False.
 
     Raises
     ------
@@ -103,6 +108,8 @@ def validate_positions(array, source: str = "positions") -> np.ndarray:
             f"row {first}: {_fmt_row(arr[first])}"
         )
 
+    if not copy and arr.dtype == np.float32 and arr.flags.c_contiguous:
+        return arr  # finite float32 values: nothing can overflow
     with np.errstate(over="ignore"):  # overflow is detected below, with a better message
         out = np.array(arr, dtype=np.float32, order="C", copy=True)
     # Input was all finite, so any inf now is a float64 (or wider) value beyond float32's range.

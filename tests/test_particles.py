@@ -140,6 +140,23 @@ def test_validate_returns_a_copy():
     assert a[0, 0] == 0.0
 
 
+def test_validate_without_copy_passes_float32_through_and_still_checks():
+    """copy=False (the kd-tree build's reading): a C-contiguous float32 array comes back as
+    itself; anything else is converted as with copy=True; bad values still raise."""
+    a = POINTS.astype(np.float32)
+    assert validate_positions(a, copy=False) is a
+    for other in (POINTS.astype(np.float64), np.asfortranarray(a), a[::2]):
+        got = validate_positions(other, copy=False)
+        assert got is not other and got.dtype == np.float32 and got.flags.c_contiguous
+        assert_bits_equal(got, other.astype(np.float32))
+    bad = a.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="row 1"):
+        validate_positions(bad, copy=False)
+    with pytest.raises(ValueError, match="too large for float32"):
+        validate_positions(np.full((2, 3), 1e39), copy=False)
+
+
 def test_csv_header_in_other_order_is_honoured(tmp_path):
     path = tmp_path / "zyx.csv"
     np.savetxt(path, POINTS[:, ::-1], fmt="%.9g", delimiter=",", header="z,y,x", comments="")

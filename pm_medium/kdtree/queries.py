@@ -69,7 +69,7 @@ class ParticleMap:
 
     def __init__(self, positions, source: str = "positions", layout: str = "fast"):
         require_variant()
-        pts = validate_positions(positions, source=source)
+        pts = validate_positions(positions, source=source, copy=False)  # read, never kept
         t0 = time.perf_counter()
         self._tree, root, perm = build_tree(pts, layout)
         self.n = int(pts.shape[0])
