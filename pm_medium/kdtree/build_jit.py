@@ -4,7 +4,7 @@ Each level's stable partitions are a few fused kernels (gathers, an exclusive pr
 scatter) instead of some forty numpy passes: the build is memory-bound, and fusing the passes is
 what makes 1M particles a fraction of a second. Per-level scalars are opaque, so the kernels are
 compiled once and reused by every level and every later build. The last three levels need no
-partition (``_finish``), and the initial orders are 64-bit integer sorts (``_axis_orders``). The
+partition (``_finish``), and the initial orders are sorts of 64-bit keys (``_axis_orders``). The
 numpy version stays as the readable reference; tests check that both build the same tree.
 
 Each kernel reads and writes few per-particle arrays in sequence. Dr.Jit's LLVM
@@ -196,6 +196,12 @@ def _left_before(j, sh, r):
     tail = max(min(r - a * w, h), 0)  # node a's share
     sh1, a_o = dr.opaque(UInt, sh - 1), dr.opaque(UInt, a)
     return (j << sh1) - j + (dr.minimum(j, a_o) << sh1) + dr.select(j > a_o, dr.opaque(UInt, tail), 0)
+
+
+def _field_at_start(before, j, bits, T):
+    """One order's field of the flags' exclusive scan at node ``j``'s range start, as type ``T``:
+    ``before`` (``_left_before``) left-side particles, and j medians in the field's top bit."""
+    return T(before) + (T(j) << (bits - 1))
 
 
 # Knuth's 16-comparator network for 7 elements (checked on all 2^7 inputs of zeros and ones).
@@ -520,6 +526,7 @@ def _build(points: np.ndarray):
         f = [dr.select(act, UInt(sd[d] == _L) | (UInt(sd[d] == _M) << (bits - 1)), 0) for d in range(3)]
         packed_sd, sd = _packed_sides(sd)
         before = _left_before(ln, depth - level + 1, n - (1 << depth) + 1)
+
         if packed32:
             # As the 64-bit scan below, in 10-bit fields of a 32-bit word where the subtrees
             # are below PACK32_LIMIT: half the bytes (the 1M build's scans 30 -> 24 ms).
@@ -527,7 +534,7 @@ def _build(points: np.ndarray):
             dr.eval(packed_sd, flag)
             c32 = dr.prefix_sum(flag)
             dr.eval(c32)
-            x = before + (ln << (bits - 1))
+            x = _field_at_start(before, ln, bits, UInt)
             rel32 = c32 - (x + (x << bits) + (x << (2 * bits)))
             fields = [(rel32 >> (bits * d)) & ((1 << bits) - 1) for d in range(3)]
         elif packed:
@@ -542,7 +549,7 @@ def _build(points: np.ndarray):
             dr.eval(c64)
             # Fieldwise differences need no unpacking first: a prefix sum never falls, so no
             # field borrows.
-            x = mi.UInt64(before) + (mi.UInt64(ln) << (bits - 1))
+            x = _field_at_start(before, ln, bits, mi.UInt64)
             rel64 = c64 - (x + (x << bits) + (x << (2 * bits)))
             fields = [UInt((rel64 >> (bits * d)) & ((1 << bits) - 1)) for d in range(3)]
         else:
@@ -553,10 +560,9 @@ def _build(points: np.ndarray):
             dr.eval(packed_sd, f01, f[2])
             c01, c2 = dr.prefix_sum(f01), dr.prefix_sum(f[2])
             dr.eval(c01, c2)
-            x = before + (ln << 31)
-            x64 = mi.UInt64(before) + (mi.UInt64(ln) << 31)
+            x64 = _field_at_start(before, ln, bits, mi.UInt64)
             r01 = c01 - (x64 + (x64 << 32))
-            fields = [UInt(r01 & 0xFFFFFFFF), UInt(r01 >> 32), c2 - x]
+            fields = [UInt(r01 & 0xFFFFFFFF), UInt(r01 >> 32), c2 - _field_at_start(before, ln, bits, UInt)]
         new_order = []
         for d in range(3):
             s, v = sd[d], fields[d]
@@ -568,8 +574,8 @@ def _build(points: np.ndarray):
             dr.scatter(reordered, order[d], new)
             new_order.append(reordered)
         # A placed particle's side goes stale, and need not be marked: it is read only at placed
-        # positions (an active node's range holds its own particles alone), whose flags no
-        # node's range difference counts (1.12x faster at 1M, 1.16x at 10M).
+        # positions (an active node's range holds its own particles alone), which flag nothing
+        # (``f`` is masked by ``act``; 1.12x faster at 1M, 1.16x at 10M than marking them).
         order = new_order
         dr.eval(order)
         # The next level's range starts: a left child's is its parent's, a right child's
