@@ -63,9 +63,10 @@ rebuild would be the target's 5%, render time taken as linear in spp).
 5. The rebuild's parts (kd-tree, bound grid, candidate tables), built standalone from each
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
    upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
-   (``--tree-sizes``, default 100k, 1M and 10M), best of 9 up to 2M particles and of 3 above,
-   competitors rotated. pykdtree's build of a case's particle count is the least any kd-tree
-   rebuild costs here: its share of the case's frame (the target's detail) is the share's floor.
+   (``--tree-sizes``, default 100k, 1M and 10M) in paired rounds, as ``bench_tree`` times them
+   (15 rounds up to 2M particles, 5 above; the target reads the median of the rounds' ratios).
+   pykdtree's build of a case's particle count is the least any kd-tree rebuild costs here: its
+   share of the case's frame (the target's detail) is the share's floor.
 
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
 targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
@@ -96,6 +97,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+import bench_tree
 import harness
 
 DT = 1 / 24
@@ -105,8 +107,6 @@ K2, SCALE, ALBEDO = 60.0, 12.0, 0.9
 ENV, SUN_DIR, SUN = [0.1, 0.12, 0.16], [-0.6, -1.0, -0.4], [3.0, 2.9, 2.7]
 TARGET_REBUILD_SHARE = 0.05
 TARGET_REBUILD_1M = 1.0
-TARGET_TREE_VS_PYKDTREE = 1.5
-TREE_TARGET_MIN = 1_000_000  # the tree-build target is at 1M and 10M; smaller sizes are timed for the share's floor
 SPP_FACTOR = 4  # the share measured again at this many times the spp (frame_cost)
 
 
@@ -685,45 +685,6 @@ def parts_line(p: dict) -> str:
     )
 
 
-def tree_line(t: dict) -> str:
-    """One line of a ``bench_tree`` row: each competitor's seconds and ours over it."""
-    sec = t["seconds"]
-    return f"tree build, {t['particles']:,} particles: ours {sec['ours']:.3f} s" + "".join(
-        f", {k} {sec[k]:.3f} s (ours {sec['ours'] / sec[k]:.2f}x)" for k in sec if k != "ours"
-    )
-
-
-def tree_repeats(n: int) -> int:
-    """Timed builds per competitor at ``n`` particles: 9 up to 2M (a build takes a fraction of a
-    second, and on this shared machine single runs of the ratio spread over 1.39-1.56x), 3 above."""
-    return 9 if n <= 2_000_000 else 3
-
-
-def bench_tree(sizes) -> list:
-    """The kd-tree build (ours: ``ParticleMap``, build and upload) against pykdtree and scipy's
-    cKDTree on the plume's particles, best of ``tree_repeats``, competitors rotated."""
-    from scipy.spatial import cKDTree
-
-    from pm_medium.kdtree import ParticleMap
-
-    try:
-        from pykdtree.kdtree import KDTree
-    except ImportError:  # the bench extra: pip install -e .[bench]
-        KDTree = None
-    out = []
-    for n in sizes:
-        pos = plume_positions(n)[0].astype(np.float32)
-        fns = {"ours": lambda p=pos: ParticleMap(p), "cKDTree": lambda p=pos: cKDTree(p)}
-        if KDTree is not None:
-            fns["pykdtree"] = lambda p=pos: KDTree(p)
-        best, _ = harness.best_of(fns, tree_repeats(n))
-        row = {"particles": n, "seconds": best, "repeats": tree_repeats(n)}
-        row |= {f"ours_over_{k}": best["ours"] / best[k] for k in best if k != "ours"}
-        print("  " + tree_line(row), flush=True)
-        out.append(row)
-    return out
-
-
 # -- Dask ------------------------------------------------------------------------------------
 
 
@@ -820,18 +781,7 @@ def targets(cases, trees=()):
     # pykdtree's build of a case's particle count, where timed: the least a rebuild of any
     # kd-tree costs on this CPU, so the floor of the rebuild's share of that case's frame.
     floor = {t["particles"]: t["seconds"]["pykdtree"] for t in trees if "pykdtree" in t["seconds"]}
-    for t in trees:
-        if "ours_over_pykdtree" in t and t["particles"] >= TREE_TARGET_MIN:
-            r = t["ours_over_pykdtree"]
-            out.append(
-                harness.target(
-                    "tree build within 1.5x of pykdtree's",
-                    r <= TARGET_TREE_VS_PYKDTREE,
-                    f"{r:.2f}x ({t['seconds']['ours']:.3f} s against {t['seconds']['pykdtree']:.3f} s)",
-                    scene=f"{t['particles']:,} particles",
-                    value=r,
-                )
-            )
+    out += bench_tree.targets(trees)
     for c in cases:
         share = c["rebuild_share"]
         pk = floor.get(c["particles"])
@@ -938,7 +888,7 @@ def summary(cases, dask, trees=(), sweeps=()):
         )
         text += f"\n[{c['case']}] " + parts_line(c["rebuild_parts"])
     for t in trees:
-        text += "\n" + tree_line(t)
+        text += "\ntree build, " + bench_tree.line(t)
     if dask:
         text += (
             f"\nDask: {dask['frames']} frames of {dask['particles']} particles, one process "
@@ -1012,10 +962,10 @@ def plot(cases, dask, info, path: Path, trees=(), sweeps=()):
         names = list(trees[0]["seconds"])
         tones = {"ours": "#1f77b4", "pykdtree": "#ff7f0e", "cKDTree": "#7f7f7f"}
         series = [(k, [t["seconds"][k] for t in trees], tones.get(k)) for k in names]
-        harness.grouped_bars(ax, series, 0.8 / len(names), fmt="{:.2f}")
+        harness.grouped_bars(ax, series, 0.8 / len(names), fmt="{:.3g}")
         ax.set_xticks(range(len(trees)), [f"{t['particles']:,}" for t in trees])
         ax.set_yscale("log")
-        ax.set_ylabel("tree build seconds (best of 9 up to 2M, else 3)")
+        ax.set_ylabel("tree build seconds (best of the paired rounds)")
         ax.set_title("kd-tree build, the plume's particles", fontsize=9)
         ax.legend(fontsize=7)
     for ax, sweep in zip(axes[0][len(axes[0]) - len(sweeps) :], sweeps):
@@ -1142,7 +1092,9 @@ def main(argv=None):
         sweep_1m = bench_sweep(*sizes["1M"], settings_1m, integrator)
     sweeps = [w for w in (sweep, sweep_1m) if w]
     print("\n[tree build] the plume's particles", flush=True)
-    trees = bench_tree(args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]))
+    trees = bench_tree.compare(
+        args.tree_sizes or ([100_000, 1_000_000] if q else [100_000, 1_000_000, 10_000_000]), 3 if q else None
+    )
     dask = None if args.no_dask else bench_dask(args)
     tg = targets(cases, trees)
     print("\n" + summary(cases, dask, trees, sweeps))

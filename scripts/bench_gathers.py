@@ -26,9 +26,9 @@ import sys
 import time
 
 import numpy as np
-from bench_animate import K2, plume_positions, pm_medium_dict, scene_dict
 
 import harness
+from bench_animate import K2, plume_positions, pm_medium_dict, scene_dict
 
 ENV = "PM_MEDIUM_HARDWARE_GATHERS"
 

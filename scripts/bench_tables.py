@@ -26,9 +26,9 @@ import sys
 import time
 
 import numpy as np
-from bench_animate import plume_positions, pm_medium_dict, scene_dict
 
 import harness
+from bench_animate import plume_positions, pm_medium_dict, scene_dict
 
 
 def case(name, load, args):

@@ -7,7 +7,9 @@ A benchmark (``bench_*.py``) is a case file that says what it measures and impor
 
 Timing rules, the same in every benchmark: one untimed warm-up per competitor first (Dr.Jit
 compiles its kernels then), then the best of ``repeats`` runs, the competitors rotated within each
-repeat (``rotation``) so that noise from other work on the machine hits all of them alike.
+repeat (``rotation``) so that noise from other work on the machine hits all of them alike. Where a
+ratio is the target, ``rounds`` keeps every run and ``paired_ratio`` takes the median of the
+rounds' ratios: on this shared machine best-of ratios of the same code moved by 0.24 run to run.
 """
 
 from __future__ import annotations
@@ -84,6 +86,41 @@ def best_of(fns: dict, repeats: int) -> tuple[dict, dict]:
         results[n] = fns[n]()
         best[n] = min(best[n], time.perf_counter() - t0)
     return best, results
+
+
+def rounds(fns: dict, repeats: int) -> dict:
+    """Warm up each callable once, then ``repeats`` rounds of one call each, rotated within a
+    round (``rotation``). Returns ``{name: [seconds of round 0, 1, ...]}``.
+
+    For ratios on a shared machine: a round's calls run seconds apart, so contention that lasts
+    longer than a round slows every competitor of that round alike, and the median over rounds
+    of their per-round ratio (``paired_ratio``) ignores the rounds a burst hit one of them in.
+    """
+    for f in fns.values():
+        f()  # warm-up: Dr.Jit compiles kernels on first use
+    secs = {n: [0.0] * repeats for n in fns}
+    for r, n in rotation(fns, repeats):
+        t0 = time.perf_counter()
+        out = fns[n]()
+        secs[n][r] = time.perf_counter() - t0
+        del out  # before the next call (memory)
+    return secs
+
+
+def paired_ratio(num, den) -> dict:
+    """Per-round ratios ``num[r] / den[r]`` of two ``rounds`` lists: their median, quartiles,
+    extremes and count, and the best-of ratio ``min(num) / min(den)`` beside them."""
+    r = np.asarray(num, np.float64) / np.asarray(den, np.float64)
+    q1, med, q3 = np.percentile(r, [25, 50, 75])
+    return {
+        "median": float(med),
+        "q1": float(q1),
+        "q3": float(q3),
+        "min": float(r.min()),
+        "max": float(r.max()),
+        "rounds": int(len(r)),
+        "best_of": float(min(num) / min(den)),
+    }
 
 
 def history_compile():
