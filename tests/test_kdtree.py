@@ -766,6 +766,43 @@ def test_cylinder(maps, name, radius):
     assert upper.max() > 0  # the test is not vacuous
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 6, 7, 100, 3001])
+def test_fast_walk_visits_leaves_from_their_parents_with_the_same_answers(n, monkeypatch):
+    """The fast layout's walk visits leaves (nodes >= n // 2) from their parents instead of
+    stepping into them: kNN distances (k = 1, 8, n, and 8 within a radius), table keys and
+    cylinder counts equal those of the walk that steps into every node, which the compact
+    layout keeps (and brute force checks above), for every tree shape up to 7 nodes (k = n
+    up to 64)."""
+    from pm_medium.kdtree import WideKeys
+    from pm_medium.kdtree.traversal import FastTree
+
+    rng = np.random.default_rng(n)
+    p = clustered(rng, n) if n > 7 else rng.random((n, 3)).astype(np.float32)
+    pm = ParticleMap(p)
+    nodes = pm.positions_numpy()
+    lo, hi = pm._tree.node_box(dr.arange(mi.UInt32, n))
+    leaves = np.arange(n) >= n // 2
+    assert np.all(2 * np.arange(n)[leaves] + 1 >= n) and np.all(2 * np.arange(n)[~leaves] + 1 < n)
+    for c in (lo, hi):  # a leaf's box is its particle: the parent reads it from the box
+        np.testing.assert_array_equal(np.stack([np.asarray(v) for v in c], 1)[leaves], nodes[leaves])
+    q = make_queries(rng, p, m_box=200, m_near=50, m_exact=50, m_far=50)
+    o, d, tmin, tmax, _ = make_rays(rng, p, m=200)
+
+    def answers():
+        out = [np.asarray(v) for k in sorted({1, min(8, n), min(n, 64)}) for v in pm.knn(q, k)]
+        out += [np.asarray(v) for v in pm.knn(q, min(8, n), max_radius=0.2)]
+        out += [np.asarray(v) for v in pm.nearest_keys(q, min(9, n), max_radius=0.3, keys=WideKeys)]
+        out.append(np.asarray(pm.count_in_cylinder(o, d, mi.Float(tmin), mi.Float(tmax), 0.05)))
+        return out
+
+    assert FastTree.inline_leaves
+    inline = answers()
+    monkeypatch.setattr(FastTree, "inline_leaves", False)
+    stepped = answers()
+    for a, b in zip(inline, stepped):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_cylinder_in_plane_rays():
     """Particles on z=0, rays lying in that plane (d.z == 0 and o.z == 0 exactly)."""
     rng = np.random.default_rng(9)

@@ -7,9 +7,12 @@ heap order (children of i at 2i+1 and 2i+2), so the walk needs no stack, only ``
 Arriving at a node from its parent we *visit* its particle and go to the close child; back from
 the close child we go to the far child; back from the far child we go up; the walk ends on
 stepping above its start node. A child is entered only if the query's *cull* test accepts its
-subtree's bounding box. Every query (kNN, cylinder counts) is this walk with its own visit and
-cull, as in Wald's cudaKDTree, so it needs no ``dr.alloc_local`` and compiles inside a Mitsuba
-medium's methods (symbolic virtual calls) as well as at top level.
+subtree's bounding box. In the fast layout a child that is a leaf is never entered: the step
+that tries it visits its particle (read from its box, which is the particle), which saves the
+steps into and out of it (``FastTree.inline_leaves``). Every query (kNN, cylinder counts) is
+this walk with its own visit and cull, as in Wald's cudaKDTree, so it needs no
+``dr.alloc_local`` and compiles inside a Mitsuba medium's methods (symbolic virtual calls) as
+well as at top level.
 
 Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``child_box``):
 
@@ -72,6 +75,10 @@ class FastTree:
     """
 
     layout = "fast"
+    # Leaves are visited from their parent (``walk``): a leaf's box is its particle, so that
+    # costs no read. Paired against stepping into them: 8-NN at the bound grid's centres
+    # 0.86-0.93x the time, renders without tables 0.78x, the 1M plume's render 0.91x.
+    inline_leaves = True
     STRIDE = 10  # float32 values per node record
     POINT, AXIS, LO, HI = 0, 3, 4, 7  # offsets in a node record
 
@@ -104,6 +111,13 @@ class FastTree:
         ``parent_idx``, which this layout does not need)."""
         return self._point(child, self.LO, active), self._point(child, self.HI, active)
 
+    def child(self, child, parent_idx, want, leaf):
+        """``(lo, hi, p)``: the subtree boxes of nodes ``child`` where ``want`` (children of
+        ``parent_idx``), and the particle of those that are leaves (``leaf``): a leaf's box is
+        its particle, exactly, so that is the box's lower corner, no further read."""
+        lo, hi = self.child_box(child, parent_idx, want)
+        return lo, hi, lo
+
     def node_box(self, idx, active=True):
         """The subtree boxes of nodes ``idx`` (any nodes)."""
         return self.child_box(idx, None, active)
@@ -126,6 +140,9 @@ class CompactTree:
     """
 
     layout = "compact"
+    # Leaves are stepped into (``walk``): a coded box does not hold the particle, and reading
+    # it from the parent made 8-NN queries 1.05-1.07x and cylinder counts 1.19x slower.
+    inline_leaves = False
     STRIDE = 4  # 32-bit words per node record: x, y, z, packed word
     WORD = 3
 
@@ -323,8 +340,10 @@ def walk(
         tree: the tree's device arrays.
         state: tuple of per-lane Dr.Jit arrays, the query's own loop state; its width sets the
             walk's width (all of it must be full width: see NOTES on width-1 loop state).
-        visit: ``visit(curr, p, mask, *state) -> state``, called every step; ``mask`` is set on
-            the step that arrives at node ``curr`` from its parent, whose particle is ``p``.
+        visit: ``visit(curr, p, mask, *state) -> state``; ``mask`` is set where node ``curr``,
+            whose particle is ``p``, is visited: on arriving from its parent, or, in a tree
+            whose ``inline_leaves`` is set, for a leaf, when its parent tries it (called twice
+            a step then). It must test the particle exactly: such leaves are not culled.
         cull: ``cull(lo, hi, *state) -> Bool``: True where a subtree with box [lo, hi] may
             still hold an answer, given the state after the visit.
         close_right: ``close_right(curr, p, axis) -> UInt32`` 1 where the right child is the close
@@ -345,6 +364,8 @@ def walk(
         return active & (curr != stop)
 
     n = tree.n
+    half = n >> 1  # the first leaf
+    inline = tree.inline_leaves
 
     def body(curr, prev, *st):
         valid = curr < n
@@ -362,10 +383,20 @@ def walk(
         from_close = prev == close
         target = dr.select(from_parent, close, far)
         want = (from_parent | from_close) & (target < n)
-        lo, hi = tree.child_box(target, curr, want)
-        down = want & cull(lo, hi, *st)
-        # Close child culled on the way down: pretend we came back from it, try the far one
-        # (a leaf has neither, so it goes straight up: half the nodes visited are leaves).
+        if inline:
+            # A child that is a leaf (node i is one iff i >= n // 2 in a left-balanced heap)
+            # is visited from here, not stepped into: the visit tests its particle exactly, so
+            # it needs no cull, and the walk saves the step into the leaf and the one back.
+            leaf = want & (target >= half)
+            lo, hi, leaf_p = tree.child(target, curr, want, leaf)
+            st = tuple(visit(target, leaf_p, leaf, *st))
+            down = want & ~leaf & cull(lo, hi, *st)
+        else:
+            lo, hi = tree.child_box(target, curr, want)
+            down = want & cull(lo, hi, *st)
+        # Close child culled or visited on the way down: pretend we came back from it, try the
+        # far one (a leaf has neither, so it goes straight up; so does a node whose far child
+        # was a leaf visited now).
         retry = from_parent & ~down & (2 * curr + 1 < n)
         nxt = dr.select(down, target, dr.select(retry, curr, par))
         prv = dr.select(retry, close, curr)
