@@ -33,8 +33,6 @@ Usage::
 from __future__ import annotations
 
 import contextlib
-import importlib.util
-import subprocess
 import sys
 import time
 
@@ -54,26 +52,8 @@ def default_rounds(n: int) -> int:
 
 
 def build_module_at(rev: str):
-    """(module, commit) of ``BUILD_MODULE`` as of git revision ``rev``, imported beside the
-    checked-out one inside ``pm_medium.kdtree`` (so its relative imports resolve to today's)."""
-    git = ["git", "-C", str(harness.ROOT)]
-    try:
-        sha = subprocess.run(
-            git + ["rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True, check=True
-        )
-        src = subprocess.run(
-            git + ["show", f"{sha.stdout.strip()}:{BUILD_MODULE}"], capture_output=True, text=True, check=True
-        )
-    except subprocess.CalledProcessError as e:
-        raise SystemExit(f"bench_tree: --against {rev!r}: {e.stderr.strip() or e}") from None
-    sha = sha.stdout.strip()
-    name = f"pm_medium.kdtree._build_jit_{sha[:12]}"
-    spec = importlib.util.spec_from_loader(name, loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "pm_medium.kdtree"
-    sys.modules[name] = mod
-    exec(compile(src.stdout, f"{sha[:12]}:{BUILD_MODULE}", "exec"), mod.__dict__)
-    return mod, sha
+    """(module, commit) of ``BUILD_MODULE`` as of git revision ``rev`` (``harness.module_at``)."""
+    return harness.module_at(rev, BUILD_MODULE, "pm_medium.kdtree")
 
 
 @contextlib.contextmanager

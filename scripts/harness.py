@@ -123,6 +123,28 @@ def paired_ratio(num, den) -> dict:
     }
 
 
+def module_at(rev: str, path: str, package: str):
+    """(module, commit): the package module at ``path`` (e.g. ``pm_medium/kdtree/build_jit.py``)
+    as of git revision ``rev``, imported beside the checked-out one inside ``package`` (so its
+    relative imports resolve to today's modules). For benchmarks that time a change against its
+    parent in one process. Exits with git's message when ``rev`` or ``path`` is unknown."""
+    import importlib.util
+
+    git = ["git", "-C", str(ROOT)]
+    run = lambda *a: subprocess.run(git + list(a), capture_output=True, text=True, check=True)  # noqa: E731
+    try:
+        sha = run("rev-parse", "--verify", f"{rev}^{{commit}}").stdout.strip()
+        src = run("show", f"{sha}:{path}").stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"{Path(sys.argv[0]).name}: revision {rev!r}, {path}: {e.stderr.strip() or e}") from None
+    name = f"{package}._{Path(path).stem}_at_{sha[:12]}"
+    mod = importlib.util.module_from_spec(importlib.util.spec_from_loader(name, loader=None))
+    mod.__package__ = package
+    sys.modules[name] = mod
+    exec(compile(src, f"{sha[:12]}:{path}", "exec"), mod.__dict__)
+    return mod, sha
+
+
 def history_compile():
     """(compile seconds, JIT kernels, cache misses, disk-cache hits) from Dr.Jit's kernel history
     since it was last read (reading it clears it)."""

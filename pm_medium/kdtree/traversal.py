@@ -76,8 +76,9 @@ class FastTree:
 
     layout = "fast"
     # Leaves are visited from their parent (``walk``): a leaf's box is its particle, so that
-    # costs no read. Paired against stepping into them: 8-NN at the bound grid's centres
-    # 0.86-0.93x the time, renders without tables 0.78x, the 1M plume's render 0.91x.
+    # costs no read. Against stepping into them (bench_walk, paired, stop 35): 8-NN at the
+    # bound grid's centres 0.89-0.90x the time, cylinder counts 0.90x, renders 0.92-0.96x,
+    # table walks 0.98x; the compact layout's walk, unchanged, read 0.91-0.99x (the noise).
     inline_leaves = True
     STRIDE = 10  # float32 values per node record
     POINT, AXIS, LO, HI = 0, 3, 4, 7  # offsets in a node record
@@ -141,7 +142,8 @@ class CompactTree:
 
     layout = "compact"
     # Leaves are stepped into (``walk``): a coded box does not hold the particle, and reading
-    # it from the parent made 8-NN queries 1.05-1.07x and cylinder counts 1.19x slower.
+    # it from the parent made 8-NN queries 1.05-1.07x and cylinder counts 1.19x slower (ad
+    # hoc paired runs, stop 35).
     inline_leaves = False
     STRIDE = 4  # 32-bit words per node record: x, y, z, packed word
     WORD = 3
