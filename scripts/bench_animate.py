@@ -64,7 +64,7 @@ rebuild would be the target's 5%, render time taken as linear in spp).
    case's last particles, best of 3; and the kd-tree build alone (``ParticleMap``: build and
    upload) against pykdtree and scipy's cKDTree at 1M and 10M of the plume's particles
    (``--tree-sizes``, default 100k, 1M and 10M) in paired rounds, as ``bench_tree`` times them
-   (15 rounds up to 2M particles, 5 above; the target reads the median of the rounds' ratios).
+   (15 rounds up to 2M particles, 7 above; the target reads the median of the rounds' ratios).
    pykdtree's build of a case's particle count is the least any kd-tree rebuild costs here: its
    share of the case's frame (the target's detail) is the share's floor.
 

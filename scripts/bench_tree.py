@@ -8,8 +8,9 @@ device has finished; pykdtree's ``KDTree(positions)`` (leaf size 16, its default
 ``cKDTree(positions)`` build on the host.
 
 Timing (``harness.rounds``): per size, one untimed warm-up each, then ``--rounds`` rounds (default
-15 up to 2M particles, 5 above), each building once with every competitor, their order rotated
-round to round. A round's builds run seconds apart, so contention that outlasts a round slows
+15 up to 2M particles, 7 above), each building once with every competitor, their order rotated
+round to round (above 2M, cKDTree, which takes 15-25 s at 10M, builds twice after the rounds
+instead: best of 2, beside them). A round's builds run seconds apart, so contention that outlasts a round slows
 all of them alike: the target reads the **median of the rounds' ratios** ours/pykdtree (with
 quartiles), and the best-of ratio (fastest over fastest, what ``bench_animate`` reported before)
 stands beside it. On this shared 2-core machine best-of ratios of nearly the same code moved by
@@ -45,10 +46,13 @@ TARGET_MIN = 1_000_000  # the target's sizes: 1M and 10M (smaller ones are timed
 BUILD_MODULE = "pm_medium/kdtree/build_jit.py"
 
 
+ROUNDS_LIMIT = 2_000_000  # above it: fewer rounds, and cKDTree outside them
+
+
 def default_rounds(n: int) -> int:
-    """Rounds at ``n`` particles: 15 up to 2M (a build takes a fraction of a second), 5 above
-    (a 10M round takes about 25 s here, cKDTree's 16 s of it)."""
-    return 15 if n <= 2_000_000 else 5
+    """Rounds at ``n`` particles: 15 up to ``ROUNDS_LIMIT`` (a build takes a fraction of a
+    second), 7 above (a 10M round of ours and pykdtree takes about 10 s here)."""
+    return 15 if n <= ROUNDS_LIMIT else 7
 
 
 def build_module_at(rev: str):
@@ -120,19 +124,28 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
             fns[old_name] = synced(old)
         if "pykdtree" in competitors and KDTree is not None:
             fns["pykdtree"] = lambda p=pos: KDTree(p)
+        # Above ROUNDS_LIMIT cKDTree (15-25 s at 10M) builds twice after the rounds instead of
+        # in them: inside, it spread each round's pair of ours and pykdtree over half a minute.
+        aside = {}
         if "cKDTree" in competitors:
-            fns["cKDTree"] = lambda p=pos: cKDTree(p)
+            if n <= ROUNDS_LIMIT:
+                fns["cKDTree"] = lambda p=pos: cKDTree(p)
+            else:
+                aside["cKDTree"] = lambda p=pos: cKDTree(p)
         r = int(rounds or default_rounds(n))
         secs = harness.rounds(fns, r)
+        apart = {k: min(harness.rounds({k: f}, 2)[k]) for k, f in aside.items()}  # best of 2 (after a warm-up)
         row = {
             "particles": n,
             "rounds": r,
-            "seconds": {k: min(v) for k, v in secs.items()},
+            "seconds": {k: min(v) for k, v in secs.items()} | apart,
+            "outside_rounds": sorted(apart),
             "median_seconds": {k: float(np.median(v)) for k, v in secs.items()},
             "round_seconds": secs,
             "paired": {k: harness.paired_ratio(secs["ours"], secs[k]) for k in secs if k != "ours"},
         }
         row |= {f"ours_over_{k}": p["median"] for k, p in row["paired"].items()}
+        row |= {f"ours_over_{k}": row["seconds"]["ours"] / t for k, t in apart.items()}  # best-of only
         if old_name is not None:
             row["same_tree"] = same_tree(fns["ours"](), fns[old_name]())
         progress("  " + line(row))
@@ -149,6 +162,8 @@ def line(row: dict) -> str:
             f"; {k} {sec[k]:.3f} s: ours/{k} {p['median']:.2f}x (quartiles {p['q1']:.2f}-{p['q3']:.2f},"
             f" best-of {p['best_of']:.2f}x)"
         )
+    for k in row.get("outside_rounds", ()):
+        s += f"; {k} {sec[k]:.3f} s, best of 2 outside the rounds: ours/{k} {row[f'ours_over_{k}']:.2f}x (best-of)"
     if "same_tree" in row:
         s += f"; same tree: {row['same_tree']}"
     return s
@@ -183,25 +198,37 @@ def targets(rows) -> list:
 
 
 def table(rows) -> str:
-    names = [k for k in rows[0]["paired"]]
+    names = list(dict.fromkeys(k for t in rows for k in t["seconds"] if k != "ours"))
     cols = [("particles", 11), ("rounds", 7), ("ours s", 8)] + [(f"{k} s", max(10, len(k) + 3)) for k in names]
     cols += [(f"ours/{k}", max(12, len(k) + 6)) for k in names]
     body = []
     for t in rows:
         cells = [f"{t['particles']:,}", str(t["rounds"]), f"{t['seconds']['ours']:.3f}"]
-        cells += [f"{t['seconds'][k]:.3f}" for k in names]
-        cells += [f"{t['paired'][k]['median']:.2f}x" for k in names]
+        cells += [f"{t['seconds'][k]:.3f}" if k in t["seconds"] else "-" for k in names]
+        cells += [ratio_cell(t, k) for k in names]
         body.append(cells)
-    return harness.table(cols, body) + "\n(seconds: best of the rounds; ratios: median of the rounds' paired ratios)"
+    return harness.table(cols, body) + (
+        "\n(seconds: best of the rounds; ratios: median of the rounds' paired ratios; in brackets: "
+        "best-of, a competitor timed outside the rounds)"
+    )
+
+
+def ratio_cell(t: dict, k: str) -> str:
+    if k in t["paired"]:
+        return f"{t['paired'][k]['median']:.2f}x"
+    return f"({t[f'ours_over_{k}']:.2f}x)" if k in t["seconds"] else "-"
 
 
 def plot(rows, info, path) -> None:
     plt = harness.pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.6))
-    names = list(rows[0]["seconds"])
+    names = list(dict.fromkeys(k for t in rows for k in t["seconds"]))
     tones = {"ours": "tab:blue", "pykdtree": "tab:orange", "cKDTree": "tab:green"}
     x = harness.grouped_bars(
-        ax1, [(k, [t["seconds"][k] for t in rows], tones.get(k, "tab:gray")) for k in names], 0.8 / len(names), "{:.3g}"
+        ax1,
+        [(k, [t["seconds"].get(k) for t in rows], tones.get(k, "tab:gray")) for k in names],
+        0.8 / len(names),
+        "{:.3g}",
     )
     ax1.set_xticks(x, [f"{t['particles']:,}" for t in rows])
     ax1.set_yscale("log")
@@ -232,7 +259,7 @@ def plot(rows, info, path) -> None:
 def main(argv=None) -> int:
     ap = harness.arg_parser(__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="particle counts (default 100k 1M 10M)")
-    ap.add_argument("--rounds", type=int, default=None, help="rounds per size (default 15 up to 2M, 5 above)")
+    ap.add_argument("--rounds", type=int, default=None, help="rounds per size (default 15 up to 2M, 7 above)")
     ap.add_argument("--against", default=None, metavar="REV", help="also time the build module at git revision REV")
     ap.add_argument("--no-ckdtree", action="store_true", help="leave scipy's cKDTree out (the slowest)")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 20k and 100k particles, 3 rounds")
