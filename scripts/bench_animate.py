@@ -649,7 +649,6 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     """Seconds (best of ``repeats``) of the rebuild's parts, built standalone from ``positions``
     as the medium builds them: the kd-tree (with upload), the bound grid, the candidate tables
     (including the sample that decides whether to build them) and their count."""
-    import drjit as dr
 
     from pm_medium.density import BoundGrid, CandidateTable, default_candidates
     from pm_medium.kdtree import ParticleMap
@@ -657,14 +656,7 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     pmap = ParticleMap(positions)
     grid = BoundGrid(pmap, 8, K2, 0.5)
 
-    def timed(f):
-        def run():
-            out = f()
-            dr.sync_thread()
-            return out
-
-        return run
-
+    timed = harness.synced  # timed until the device is done
     best, res = harness.best_of(
         {
             "tree": timed(lambda: ParticleMap(positions)),

@@ -88,7 +88,6 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
     of ours over each other competitor), ``ours_over_<name>`` (its median: what the target reads)
     and, with ``against``, ``same_tree``.
     """
-    import drjit as dr
     from scipy.spatial import cKDTree
 
     from pm_medium.kdtree import ParticleMap
@@ -100,18 +99,10 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
     except ImportError:  # the bench extra: pip install -e .[bench]
         KDTree = None
 
-    def synced(f):
-        def run():
-            out = f()
-            dr.sync_thread()
-            return out
-
-        return run
-
     out = []
     for n in sizes:
         pos = plume_positions(n)[0].astype(np.float32)
-        fns = {"ours": synced(lambda p=pos: ParticleMap(p))}
+        fns = {"ours": harness.synced(lambda p=pos: ParticleMap(p))}
         old_name = None
         if against is not None:
             mod, sha = against
@@ -121,7 +112,7 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
                 with building_with(build):
                     return ParticleMap(p)
 
-            fns[old_name] = synced(old)
+            fns[old_name] = harness.synced(old)
         if "pykdtree" in competitors and KDTree is not None:
             fns["pykdtree"] = lambda p=pos: KDTree(p)
         # Above ROUNDS_LIMIT cKDTree (15-25 s at 10M) builds twice after the rounds instead of

@@ -74,18 +74,22 @@ def query_cases(n: int, which, layout: str = "fast") -> dict:
     grid = BoundGrid(pm, 8, K2, 0.5)
     tag = f"{n // 1000}k" + ("" if layout == "fast" else f" {layout}")
     out = {}
+
+    def knn8(points, radius):  # 8-NN within ``radius``, on hardware gathers as the medium's builds run them
+        def run():
+            with hardware_gathers():
+                a, b = pm.knn(points, 8, max_radius=radius)
+                dr.eval(a, b)
+            return np.asarray(a), np.asarray(b)
+
+        return run
+
     if "grid" in which:
         far = grid.radius + grid.half_diagonal * (1.0 + 1e-4)
         centres = grid.centre_points(np.nonzero(grid._maybe_near(pm, far))[0].astype(np.uint32))
         dr.eval(centres)
 
-        def grid_knn():
-            with hardware_gathers():
-                a, b = pm.knn(centres, 8, max_radius=grid._far)
-                dr.eval(a, b)
-            return np.asarray(a), np.asarray(b)
-
-        out[f"grid 8-NN {tag}"] = grid_knn
+        out[f"grid 8-NN {tag}"] = knn8(centres, grid._far)
     if "table" in which:
         cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= C.TABLE_MIN_Q * grid.max_bound))[0]
 
@@ -100,13 +104,7 @@ def query_cases(n: int, which, layout: str = "fast") -> dict:
     if "random" in which:
         x = rng.uniform(lo, hi, (400_000, 3)).astype(np.float32)
 
-        def random_knn():
-            with hardware_gathers():
-                a, b = pm.knn(x, 8, max_radius=grid.radius)
-                dr.eval(a, b)
-            return np.asarray(a), np.asarray(b)
-
-        out[f"random 8-NN {tag}"] = random_knn
+        out[f"random 8-NN {tag}"] = knn8(x, grid.radius)
     if "cylinder" in which:
         o = rng.uniform(lo, hi, (200_000, 3)).astype(np.float32)
         d = rng.normal(size=(200_000, 3)).astype(np.float32)

@@ -88,6 +88,20 @@ def best_of(fns: dict, repeats: int) -> tuple[dict, dict]:
     return best, results
 
 
+def synced(f):
+    """``f`` followed by ``dr.sync_thread()``: a Dr.Jit callable timed until the device is done
+    (kernels run asynchronously). Returns what ``f`` returns."""
+
+    def run():
+        import drjit as dr
+
+        out = f()
+        dr.sync_thread()
+        return out
+
+    return run
+
+
 def rounds(fns: dict, repeats: int) -> dict:
     """Warm up each callable once, then ``repeats`` rounds of one call each, rotated within a
     round (``rotation``). Returns ``{name: [seconds of round 0, 1, ...]}``.
