@@ -29,8 +29,9 @@ Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``
   boxes cull less (6% more steps for an 8-NN over the spiral's box) and each step decodes:
   ``bench_particlemap`` timed kNN at 1.00-1.13x the fast layout's, cylinder counts 1.12-1.18x,
   before the fast layout visited leaves from their parents; since, on znver1, 1.30-1.32x for
-  8-NN, 1.75-1.83x for 32-NN and 1.20-1.30x for cylinder counts. Culling by split planes alone below the top 12 levels (16 bytes, no codes) was tried:
-  renders without tables 1.7x slower.
+  8-NN, 1.75-1.83x for 32-NN and 1.20-1.30x for cylinder counts. Culling by split planes
+  alone below the top 12 levels (16 bytes, no codes) was tried: renders without tables 1.7x
+  slower.
 """
 
 from __future__ import annotations
