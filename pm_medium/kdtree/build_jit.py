@@ -527,31 +527,24 @@ def _build(points: np.ndarray):
         packed_sd, sd = _packed_sides(sd)
         before = _left_before(ln, depth - level + 1, n - (1 << depth) + 1)
 
-        if packed32:
-            # As the 64-bit scan below, in 10-bit fields of a 32-bit word where the subtrees
-            # are below PACK32_LIMIT: half the bytes (the 1M build's scans 30 -> 24 ms).
-            flag = f[0] | (f[1] << bits) | (f[2] << (2 * bits))
-            dr.eval(packed_sd, flag)
-            c32 = dr.prefix_sum(flag)
-            dr.eval(c32)
-            x = _field_at_start(before, ln, bits, UInt)
-            rel32 = c32 - (x + (x << bits) + (x << (2 * bits)))
-            fields = [(rel32 >> (bits * d)) & ((1 << bits) - 1) for d in range(3)]
-        elif packed:
-            # The three orders as 21-bit fields of one 64-bit scan: one pass instead of three,
-            # 7-10% of the build at 1M. The totals may carry from field to field, but a node's
+        if packed32 or packed:
+            # The three orders as fields of one scan word: one pass instead of three, 7-10% of
+            # the build at 1M; 10-bit fields of a 32-bit word where the subtrees are below
+            # PACK32_LIMIT (half the bytes: the 1M build's scans 30 -> 24 ms), else 21-bit
+            # fields of a 64-bit one. The totals may carry from field to field, but a node's
             # counts are the difference of the scan at a position and at its range's start, of
-            # fewer than PACK_LIMIT positions, so no field of the difference carries (mod 2^64).
-            # At 10M all but the top four levels scan so.
-            flag = mi.UInt64(f[0]) | (mi.UInt64(f[1]) << bits) | (mi.UInt64(f[2]) << (2 * bits))
+            # fewer than 2^(bits - 1) positions, so no field of the difference carries (mod the
+            # word). At 10M all but the top four levels scan so.
+            Word = UInt if packed32 else mi.UInt64
+            flag = Word(f[0]) | (Word(f[1]) << bits) | (Word(f[2]) << (2 * bits))
             dr.eval(packed_sd, flag)
-            c64 = dr.prefix_sum(flag)
-            dr.eval(c64)
+            c = dr.prefix_sum(flag)
+            dr.eval(c)
             # Fieldwise differences need no unpacking first: a prefix sum never falls, so no
             # field borrows.
-            x = _field_at_start(before, ln, bits, mi.UInt64)
-            rel64 = c64 - (x + (x << bits) + (x << (2 * bits)))
-            fields = [UInt((rel64 >> (bits * d)) & ((1 << bits) - 1)) for d in range(3)]
+            x = _field_at_start(before, ln, bits, Word)
+            rel = c - (x + (x << bits) + (x << (2 * bits)))
+            fields = [UInt((rel >> (bits * d)) & ((1 << bits) - 1)) for d in range(3)]
         else:
             # Two scans: the first two orders as 32-bit fields of one 64-bit scan (no carry:
             # n < 2^31), the third alone. With the packed sides, 4M particles built 1.5-1.8x and
