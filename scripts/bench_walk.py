@@ -139,26 +139,21 @@ def render_case(n: int, res: int, spp: int, **params):
 
 
 def paired(fn, walks: dict, rounds: int) -> dict:
-    """Same answers under both walks, then ``rounds`` paired rounds (order alternating)."""
-    import drjit as dr
+    """Same answers under both walks, then ``rounds`` paired rounds (``harness.rounds``)."""
 
-    answers = {}
-    for k, w in walks.items():
-        with walking_with(w):
-            answers[k] = fn()  # also the warm-up: each walk's kernels compile here
-    (a, b) = answers.values()
+    def under(walk):
+        def run():
+            with walking_with(walk):
+                return fn()
+
+        return harness.synced(run)
+
+    fns = {k: under(w) for k, w in walks.items()}
+    a, b = (f() for f in fns.values())  # also the warm-up: each walk's kernels compile here
     same = len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
-    names = list(walks)
-    secs = {k: [0.0] * rounds for k in names}
-    for r in range(rounds):
-        for k in names if r % 2 else names[::-1]:
-            with walking_with(walks[k]):
-                dr.sync_thread()
-                t0 = time.perf_counter()
-                fn()
-                dr.sync_thread()
-                secs[k][r] = time.perf_counter() - t0
-    return {"same": bool(same), "round_seconds": secs, "paired": harness.paired_ratio(secs[names[0]], secs[names[1]])}
+    secs = harness.rounds(fns, rounds, warm_up=False)
+    first, second = secs.values()
+    return {"same": bool(same), "round_seconds": secs, "paired": harness.paired_ratio(first, second)}
 
 
 def plot(rows, info, against: str, path) -> None:

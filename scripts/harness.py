@@ -102,16 +102,18 @@ def synced(f):
     return run
 
 
-def rounds(fns: dict, repeats: int) -> dict:
-    """Warm up each callable once, then ``repeats`` rounds of one call each, rotated within a
-    round (``rotation``). Returns ``{name: [seconds of round 0, 1, ...]}``.
+def rounds(fns: dict, repeats: int, warm_up: bool = True) -> dict:
+    """Warm up each callable once (unless the caller has: ``warm_up`` False), then ``repeats``
+    rounds of one call each, rotated within a round (``rotation``). Returns ``{name: [seconds
+    of round 0, 1, ...]}``.
 
     For ratios on a shared machine: a round's calls run seconds apart, so contention that lasts
     longer than a round slows every competitor of that round alike, and the median over rounds
     of their per-round ratio (``paired_ratio``) ignores the rounds a burst hit one of them in.
     """
-    for f in fns.values():
-        f()  # warm-up: Dr.Jit compiles kernels on first use
+    if warm_up:
+        for f in fns.values():
+            f()  # warm-up: Dr.Jit compiles kernels on first use
     secs = {n: [0.0] * repeats for n in fns}
     for r, n in rotation(fns, repeats):
         t0 = time.perf_counter()
