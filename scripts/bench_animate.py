@@ -649,19 +649,17 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     """Seconds (best of ``repeats``) of the rebuild's parts, built standalone from ``positions``
     as the medium builds them: the kd-tree (with upload), the bound grid, the candidate tables
     (including the sample that decides whether to build them) and their count."""
-
     from pm_medium.density import BoundGrid, CandidateTable, default_candidates
     from pm_medium.kdtree import ParticleMap
 
     pmap = ParticleMap(positions)
     grid = BoundGrid(pmap, 8, K2, 0.5)
 
-    timed = harness.synced  # timed until the device is done
     best, res = harness.best_of(
         {
-            "tree": timed(lambda: ParticleMap(positions)),
-            "bound grid": timed(lambda: BoundGrid(pmap, 8, K2, 0.5)),
-            "tables": timed(lambda: CandidateTable.build(pmap, grid, 8, default_candidates(8))),
+            "tree": harness.synced(lambda: ParticleMap(positions)),
+            "bound grid": harness.synced(lambda: BoundGrid(pmap, 8, K2, 0.5)),
+            "tables": harness.synced(lambda: CandidateTable.build(pmap, grid, 8, default_candidates(8))),
         },
         repeats,
     )

@@ -33,9 +33,9 @@ Usage::
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
+from unittest import mock
 
 import numpy as np
 
@@ -60,19 +60,6 @@ def build_module_at(rev: str):
     return harness.module_at(rev, BUILD_MODULE, "pm_medium.kdtree")
 
 
-@contextlib.contextmanager
-def building_with(build_tree):
-    """``ParticleMap`` builds with ``build_tree`` inside the block."""
-    from pm_medium.kdtree import queries
-
-    saved = queries.build_tree
-    queries.build_tree = build_tree
-    try:
-        yield
-    finally:
-        queries.build_tree = saved
-
-
 def same_tree(a, b) -> bool:
     """Whether two ``ParticleMap`` hold the same tree: records and permutation, bit for bit."""
     ra, rb = (np.asarray(m._tree.nodes).view(np.uint32) for m in (a, b))
@@ -90,7 +77,7 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
     """
     from scipy.spatial import cKDTree
 
-    from pm_medium.kdtree import ParticleMap
+    from pm_medium.kdtree import ParticleMap, queries
 
     from bench_animate import plume_positions
 
@@ -109,7 +96,7 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
             old_name = f"ours@{sha[:7]}"
 
             def old(p=pos, build=mod.build_tree):
-                with building_with(build):
+                with mock.patch.object(queries, "build_tree", build):  # ParticleMap builds with it
                     return ParticleMap(p)
 
             fns[old_name] = harness.synced(old)
@@ -125,7 +112,7 @@ def compare(sizes, rounds=None, against=None, competitors=("pykdtree", "cKDTree"
                 aside["cKDTree"] = lambda p=pos: cKDTree(p)
         r = int(rounds or default_rounds(n))
         secs = harness.rounds(fns, r)
-        apart = {k: min(harness.rounds({k: f}, 2)[k]) for k, f in aside.items()}  # best of 2 (after a warm-up)
+        apart = {k: min(harness.rounds({k: f}, 2, warm_up=False)[k]) for k, f in aside.items()}  # best of 2
         row = {
             "particles": n,
             "rounds": r,

@@ -32,9 +32,9 @@ Usage::
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
+from unittest import mock
 
 import numpy as np
 
@@ -42,19 +42,6 @@ import harness
 
 WALK_MODULE = "pm_medium/kdtree/traversal.py"
 CASES = ("grid", "table", "random", "cylinder", "render")
-
-
-@contextlib.contextmanager
-def walking_with(walk):
-    """``ParticleMap``'s queries walk with ``walk`` inside the block."""
-    from pm_medium.kdtree import queries
-
-    saved = queries.walk
-    queries.walk = walk
-    try:
-        yield
-    finally:
-        queries.walk = saved
 
 
 def query_cases(n: int, which, layout: str = "fast") -> dict:
@@ -141,9 +128,11 @@ def render_case(n: int, res: int, spp: int, **params):
 def paired(fn, walks: dict, rounds: int) -> dict:
     """Same answers under both walks, then ``rounds`` paired rounds (``harness.rounds``)."""
 
+    from pm_medium.kdtree import queries
+
     def under(walk):
         def run():
-            with walking_with(walk):
+            with mock.patch.object(queries, "walk", walk):  # ParticleMap's queries walk with it
                 return fn()
 
         return harness.synced(run)
