@@ -39,12 +39,6 @@ grids as resolution^3 x 4 bytes and as voxelised, the particle maps as lines at 
 and the maps' bytes against particle count), and prints a summary table. Where a grid wins, it
 says so in a "GRID WINS" list.
 
-Known limitation worked around here: pm-compare (as of affe8f2) refuses grids under
-``lowalbedo`` because that integrator used to render only particle maps; since affe8f2 its beer
-mode renders heterogeneous grid media too. For ``attenuation=beer`` runs this script hides the
-integrator's class from that one ``isinstance`` check (``_lowalbedo_grids_allowed``), and stops
-doing so by itself once pm-compare no longer has the refusal.
-
 Size and time (2 shared cores): the full run is 30 pm-compare runs, each 4 methods x 3 spp x 2
 seeds plus a 256-spp reference at 64x64; measured from an empty cache: 7.8 min (12.8 min before
 lowalbedo's beer march took its points from the majorant). A rerun over a full cache (nothing to
@@ -80,7 +74,6 @@ interrupted run (Ctrl-C) writes no docs: rerun the same command to resume.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import io
 import json
 import math
@@ -155,33 +148,6 @@ def short(method: str) -> str:
 # -- running pm-compare ------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _lowalbedo_grids_allowed(spec: str):
-    """Let pm-compare render grids under ``lowalbedo:attenuation=beer`` (see the module doc).
-
-    pm-compare's refusal is ``isinstance(integrator, lowalbedo.integrator_class())``, looked up
-    at call time; the plugins are registered (``harness.setup``) before this, and nothing else
-    calls ``integrator_class`` while pm-compare runs, so for the call it returns a class no
-    integrator is an instance of. Not applied for the sigmoid mode, which sees no grid."""
-    from pm_medium.integrators import lowalbedo
-    from pm_medium.tools import compare
-
-    refuses = "renders only particlemap media" in inspect.getsource(compare._main)
-    if not (refuses and spec.startswith("lowalbedo") and "attenuation=beer" in spec):
-        yield False
-        return
-
-    class _NoIntegrator:
-        pass
-
-    real = lowalbedo.integrator_class
-    lowalbedo.integrator_class = lambda: _NoIntegrator
-    try:
-        yield True
-    finally:
-        lowalbedo.integrator_class = real
-
-
 class _Tee(io.TextIOBase):
     def __init__(self, *streams):
         self.streams = streams
@@ -242,18 +208,16 @@ def run_cell(cfg, case_name, framing, integ, verbose) -> dict:
     }
     log = io.StringIO()
     t0 = time.perf_counter()
-    with _lowalbedo_grids_allowed(INTEGRATORS[integ]) as patched:
-        out = _Tee(log, sys.stdout) if verbose else log
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-            try:
-                rc = compare.main(argv)
-            except KeyboardInterrupt:
-                rc = 130
-            except Exception as e:  # noqa: BLE001 -- one failed cell must not stop the others
-                print(f"bench_compare: pm-compare raised {type(e).__name__}: {e}")
-                rc = -1
+    out = _Tee(log, sys.stdout) if verbose else log
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        try:
+            rc = compare.main(argv)
+        except KeyboardInterrupt:
+            rc = 130
+        except Exception as e:  # noqa: BLE001 -- one failed cell must not stop the others
+            print(f"bench_compare: pm-compare raised {type(e).__name__}: {e}")
+            rc = -1
     wall = time.perf_counter() - t0
-    cell["lowalbedo_check_bypassed"] = patched
     report.mkdir(parents=True, exist_ok=True)
     (report / "pm-compare.log").write_text(log.getvalue())
     for name in REPORT_FILES:
