@@ -40,8 +40,9 @@ and the maps' bytes against particle count), and prints a summary table. Where a
 says so in a "GRID WINS" list.
 
 Size and time (2 shared cores): the full run is 30 pm-compare runs, each 4 methods x 3 spp x 2
-seeds plus a 256-spp reference at 64x64; measured from an empty cache: 7.8 min (12.8 min before
-lowalbedo's beer march took its points from the majorant). A rerun over a full cache (nothing to
+seeds plus a 256-spp reference at 64x64; measured from an empty cache: 7.8 min on a Zen 3 EPYC
+(12.8 min before lowalbedo's beer march took its points from the majorant), 14.1 min on a
+first-generation one (``znver1``). A rerun over a full cache (nothing to
 render) takes about 15 s per run, and reads the cached renders whatever the code: clear
 ``--cache`` after changing the renderer. ``--quick`` takes about 10 s.
 
