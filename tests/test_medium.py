@@ -479,6 +479,23 @@ def test_bad_positions_update_keeps_the_map(gas):
     np.testing.assert_array_equal(render_checked(scene, seed=4), before)
 
 
+def test_bad_positions_update_restores_the_last_good_one(gas):
+    """After a good update with another count, a bad one restores the updated particles, not
+    the loaded ones: the host copy it restores from is replaced at every rebuild."""
+    scene = pm_medium.load_dict(plain_scene(gas))
+    med = scene.shapes()[0].interior_medium()
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(gas[::2])
+    params.update()
+    bad = gas.copy()
+    bad[3, 0] = np.inf
+    params["gas.positions"] = mi.TensorXf(bad)
+    with pytest.raises(ValueError, match=r"NaN or Inf.*row 3"):
+        params.update()
+    np.testing.assert_array_equal(np.asarray(med.positions), gas[::2])
+    assert med.particle_map.n == len(gas[::2])
+
+
 @pytest.mark.parametrize("integrator", ["volpath", "pmvolpath", "lowalbedo"])
 def test_compact_tree_renders_the_same_image(gas, integrator):
     """The compact kd-tree answers every query as the fast one, so a scene renders the same

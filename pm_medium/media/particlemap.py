@@ -382,7 +382,9 @@ def medium_class():
 
         def _build(self, positions, source):
             """The particle map, bound grid and tables of ``positions`` ((N, 3) float32, the
-            particles' own coordinates), replacing the current ones only once all are built."""
+            particles' own coordinates), replacing the current ones only once all are built.
+            ``positions`` is the medium's from here on: callers pass ``validate_positions``'s
+            fresh copy, kept as it is (a second copy cost 5 ms per rebuild at 1M)."""
             st = self._settings
             world = _to_world(positions, self._to_world, self._where)
             # Before any build: the padded box, in float64, and whether float32 resolves it.
@@ -417,10 +419,10 @@ def medium_class():
                 density.max_bound,
             )
             self.particle_map, self.density = pmap, density
-            # A host copy: the traversed tensor is made from it (``positions``) and restored
-            # from it after a bad update (on LLVM, numpy would view a device array and keep it
-            # alive).
-            self._built = np.array(positions, dtype=np.float32, order="C", copy=True)
+            # The host copy the traversed tensor is made from (``positions``) and restored from
+            # after a bad update: a numpy array, not a view of the device tensor (on LLVM, that
+            # would keep a device array alive).
+            self._built = positions
             self.bbox = density.bbox
             # At each rebuild, not at first use: integrators read it while tracing, where a kNN
             # cannot be evaluated.
