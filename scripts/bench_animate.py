@@ -45,7 +45,13 @@ scene is dropped before the next one loads: alive, it compiled one more kernel o
 frame 1. Under ``pmvolpath`` no timed frame now compiles a map or fixed-box kernel.) Since the
 share depends on what a frame costs, the last frame is rendered again at 4x the spp
 (``frame_cost``: that render, the share it gives, and from the two spp the spp at which the
-rebuild would be the target's 5%, render time taken as linear in spp).
+rebuild would be the target's 5%, render time taken as linear in spp). And since the benchmark's
+frames are small, each case's last frame is rendered once more at a frame a user would render
+(``--hd-frame``, default 1280x720 at 16 spp), by the map and by the fixed-box grid, each in a new
+scene of that film around the frame's medium (a 1-spp warm-up, then a timed render that compiled
+nothing): ``hd_frame``, the rebuild's measured share of the map's frame there and the grid's
+frame over the map's (the frames' other costs are the timed frames' medians). The target is
+still judged at the benchmark's frame; the full-size share stands beside it.
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -79,7 +85,7 @@ Usage::
                                     [--res-1m 128] [--spp-1m 4] [--cases 100k 1M] [--no-dask]
                                     [--dask-frames 16] [--dask-res 128] [--dask-spp 8]
                                     [--kernel-cache fresh|shared] [--sweep-resolutions 48 64 96 128 160]
-                                    [--sweep-1m-resolutions 64 96 128]
+                                    [--sweep-1m-resolutions 64 96 128] [--hd-frame 1280x720x16|none]
 """
 
 from __future__ import annotations
@@ -161,7 +167,8 @@ def plume_positions(n: int, seed: int = 0):
 # -- scenes ----------------------------------------------------------------------------------
 
 
-def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
+def scene_dict(medium, res: int, spp: int, integrator: dict, height: int | None = None) -> dict:
+    """The benchmark's scene around ``medium``: a film ``res`` wide and ``height`` (None: ``res``) high."""
     import mitsuba as mi
 
     T = mi.ScalarTransform4f
@@ -174,7 +181,7 @@ def scene_dict(medium, res: int, spp: int, integrator: dict) -> dict:
             "type": "perspective",
             "fov": 42.0,
             "to_world": T().look_at(origin=[float(c[0]), 1.7, 5.6], target=[float(c[0]), 1.35, 0.0], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": int(res), "height": int(res), "rfilter": {"type": "box"}},
+            "film": {"type": "hdrfilm", "width": int(res), "height": int(height or res), "rfilter": {"type": "box"}},
             "sampler": {"type": "independent", "sample_count": int(spp)},
         },
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": ENV}},
@@ -420,6 +427,52 @@ def matching_grid(positions, res: int, spp: int, args) -> dict:
     return {"resolution": r, "within_noise": best is not None, "grids": grids, "seconds": time.perf_counter() - t0}
 
 
+def parse_frame(text: str):
+    """``WxHxSPP`` (e.g. ``1280x720x16``) as (width, height, spp); ``none``: None."""
+    if text.lower() == "none":
+        return None
+    try:
+        w, h, spp = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--hd-frame: expected WIDTHxHEIGHTxSPP (e.g. 1280x720x16) or none, got {text!r}") from None
+    if min(w, h, spp) < 1:
+        raise ValueError(f"--hd-frame: width, height and spp must be >= 1, got {text!r}")
+    return w, h, spp
+
+
+def interior_medium(scene):
+    """The one shape interior medium of the benchmark's ``scene`` (the gas's)."""
+    media = [m for m in (sh.interior_medium() for sh in scene.shapes()) if m is not None]
+    if len(media) != 1:
+        raise RuntimeError(f"expected one interior medium in the scene, found {len(media)}")
+    return media[0]
+
+
+def hd_frame(media: dict, frame, fixed_seconds: dict, integrator) -> dict:
+    """The case's last frame rendered again at a full-size frame (``frame``: width, height, spp)
+    by each of ``media`` (name -> the medium object of the frame), in a new scene of that film
+    around the same medium: a 1-spp warm-up (compiles), then one timed render that compiled
+    nothing (``harness.render_uncompiled``). ``fixed_seconds``: name -> the frame's own median
+    seconds outside the render (step, rebuild or voxelising). Returns per medium the render
+    seconds and the frame's total, and the rebuild's share of the map's frame."""
+    import mitsuba as mi
+
+    w, h, spp = frame
+    out = {"width": w, "height": h, "spp": spp}
+    for who, medium in media.items():
+        scene = mi.load_dict(scene_dict(medium, w, spp, integrator, height=h))
+        harness.render(scene, 1, seed=0)
+        secs, _, (_, _, misses, _), discarded = harness.render_uncompiled(scene, spp, seed=1)
+        scene = None
+        out[who] = {
+            "render_seconds": secs,
+            "frame_seconds": fixed_seconds[who] + secs,
+            "kernel_misses": misses,
+            "discarded": discarded,
+        }
+    return out
+
+
 def bench_case(name, n, res, spp, args, integrator):
     import drjit as dr
     import mitsuba as mi
@@ -558,10 +611,30 @@ def bench_case(name, n, res, spp, args, integrator):
         f"({res}x{res}; linear in spp, from {spp} and {big})",
         flush=True,
     )
+    hd = None
+    if args.hd_frame:
+        # What the share is at a frame a user would render: the map and the fixed-box grid (the
+        # grid's best) at that size, each with its own frame's costs outside the render.
+        fixed_outside = med["fixed_total"] - med["render_fixed"]
+        hd = hd_frame(
+            {"pm": pm.medium, "fixed": interior_medium(fixed_grid.scene)},
+            args.hd_frame,
+            {"pm": fixed, "fixed": fixed_outside},
+            integrator,
+        )
+        hd["rebuild_share"] = med["rebuild"] / hd["pm"]["frame_seconds"]
+        hd["fixed_over_pm"] = hd["fixed"]["frame_seconds"] / hd["pm"]["frame_seconds"]
+        print(
+            f"  at {hd['width']}x{hd['height']}, {hd['spp']} spp: the map's render {hd['pm']['render_seconds']:.1f} s, "
+            f"the rebuild {100 * hd['rebuild_share']:.1f}% of its frame; the fixed-box grid's frame "
+            f"{hd['fixed_over_pm']:.2f}x the map's",
+            flush=True,
+        )
     return {
         "case": name,
         "particles": n,
         "frame_cost": frame_cost,
+        "hd_frame": hd,
         "compile_seconds_median": {w: statistics.median(r[f"compile_{w}"] for r in timed) for w in competitors},
         "res": res,
         "spp": spp,
@@ -776,6 +849,9 @@ def targets(cases, trees=()):
         share = c["rebuild_share"]
         pk = floor.get(c["particles"])
         pk_note = "" if pk is None else f"; pykdtree's build alone {100 * pk / c['median']['pm_total']:.1f}%"
+        hd = c.get("hd_frame")
+        if hd:
+            pk_note += f"; {100 * hd['rebuild_share']:.1f}% at {hd['width']}x{hd['height']}, {hd['spp']} spp"
         out.append(
             harness.target(
                 "map rebuild under 5% of the frame",
@@ -1010,6 +1086,12 @@ def main(argv=None):
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
     ap.add_argument(
+        "--hd-frame",
+        default=None,
+        help="each case's last frame rendered again at WIDTHxHEIGHTxSPP by the map and the fixed-box "
+        "grid, for the share at a full-size frame (default 1280x720x16; quick 64x36x2; none: skip)",
+    )
+    ap.add_argument(
         "--kernel-cache",
         choices=("fresh", "shared"),
         default="fresh",
@@ -1049,6 +1131,10 @@ def main(argv=None):
     args.dask_particles = pick(args.dask_particles, 100_000, 20_000)
     args.dask_frames = pick(args.dask_frames, 16, 4)  # 8 read 0.75-1.23x once warm, run to run
     args.dask_res, args.dask_spp = pick(args.dask_res, 128, 32), pick(args.dask_spp, 8, 2)
+    try:
+        args.hd_frame = parse_frame(pick(args.hd_frame, "1280x720x16", "64x36x2"))
+    except ValueError as e:
+        ap.error(str(e))
 
     args.sweep_resolutions = pick(args.sweep_resolutions, [48, 64, 96, 128, 160], [32])
     args.sweep_1m_resolutions = pick(args.sweep_1m_resolutions, [64, 96, 128], [])
