@@ -388,6 +388,29 @@ def test_unreadable_sim_file_and_output(scene_dir, tmp_path, capsys):
     assert f"-o {blocked / 'o'}: cannot make the folder" in capsys.readouterr().err
 
 
+def test_timing_summary_by_hand():
+    """Medians over the frames after the first (it compiles), and the update's share of
+    step + update + render, worked out by hand."""
+    t = {
+        0: {"step": 1.0, "update": 1.0, "render": 100.0},
+        1: {"step": 0.1, "update": 0.5, "render": 2.0},
+        2: {"step": 0.3, "update": 0.7, "render": 4.0},
+        3: {"step": 0.2, "update": 0.6, "render": 3.0},
+    }
+    line = anim.timing_summary(t)
+    # medians 0.2, 0.6, 3.0: the update is 0.6 / 3.8 = 15.8% of the frame
+    assert line == "per frame (median of 3): step 0.200 s, map update 0.600 s (15.8% of the frame), render 3.00 s"
+    assert "(median of 1): step 1.000 s, map update 1.000 s (1.0% of the frame)" in anim.timing_summary({0: t[0]})
+
+
+def test_cli_reports_per_frame_timings(scene_dir, tmp_path, capsys):
+    assert cli(scene_dir, tmp_path, "--frames", "3", "--dt", "0.05", "--no-preview") == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("pm-animate: gas.xml: 3 frames rendered in this process")
+    assert out[1].startswith("pm-animate: per frame (median of 2): step ")
+    assert "% of the frame), render " in out[1]
+
+
 def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):
     out, _, _ = reference
     assert (

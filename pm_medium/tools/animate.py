@@ -19,7 +19,9 @@ Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--see
 settings, the frame, its time, the particle count and the dynamics settings in the header) and
 ``frame_00000.png`` per frame, ``states/state_00000.npz`` per frame (``pm_medium.dynamics.State``:
 inspect, re-render or resume from it), ``run.json`` (the settings of the run), ``frames.log``
-(one JSON line per frame written) and, once every frame is there, ``preview.gif``.
+(one JSON line per frame written) and, once every frame is there, ``preview.gif``. Each EXR's
+header also holds the frame's step, update and render seconds; at the end the command prints
+their medians and the map update's share of the frame (``timing_summary``).
 
 Interrupted (Ctrl-C, a kill), the same command resumes: the simulation continues from the last
 saved state (bit for bit the uninterrupted run) and only missing frames are rendered. Every file
@@ -49,6 +51,7 @@ import json
 import math
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -993,7 +996,22 @@ def main(argv=None) -> int:
         f"{f', preview {r.preview}' if r.preview else ''}"
     )
     print(msg)
+    if r.timings:
+        print(f"{PROG}: {timing_summary(r.timings)}")
     return 0
+
+
+def timing_summary(timings: dict) -> str:
+    """One line of per-frame medians from ``AnimationResult.timings`` (seconds): the step, the
+    map's update (its share of step + update + render: the paper's loop per frame) and the
+    render. Frame 0's render compiles the kernels, so it is left out where later frames exist."""
+    rows = [t for f, t in sorted(timings.items()) if f > min(timings)] or list(timings.values())
+    med = {k: statistics.median(float(t[k]) for t in rows) for k in ("step", "update", "render")}
+    share = med["update"] / max(med["step"] + med["update"] + med["render"], 1e-12)
+    return (
+        f"per frame (median of {len(rows)}): step {med['step']:.3f} s, map update {med['update']:.3f} s "
+        f"({100 * share:.1f}% of the frame), render {med['render']:.2f} s"
+    )
 
 
 if __name__ == "__main__":
