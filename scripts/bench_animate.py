@@ -440,21 +440,23 @@ def parse_frame(text: str):
     return w, h, spp
 
 
-def interior_medium(scene):
-    """The one shape interior medium of the benchmark's ``scene`` (the gas's)."""
-    media = [m for m in (sh.interior_medium() for sh in scene.shapes()) if m is not None]
+def only_medium(scene):
+    """The one medium of the benchmark's ``scene`` (the gas's; ``pm_medium.media.scene_media``)."""
+    from pm_medium.media import scene_media
+
+    media = scene_media(scene)
     if len(media) != 1:
-        raise RuntimeError(f"expected one interior medium in the scene, found {len(media)}")
+        raise RuntimeError(f"expected one medium in the scene, found {len(media)}")
     return media[0]
 
 
-def hd_frame(media: dict, frame, fixed_seconds: dict, integrator) -> dict:
+def hd_frame(media: dict, frame, outside_seconds: dict, integrator) -> dict:
     """The case's last frame rendered again at a full-size frame (``frame``: width, height, spp)
     by each of ``media`` (name -> the medium object of the frame), in a new scene of that film
     around the same medium: a 1-spp warm-up (compiles), then one timed render that compiled
-    nothing (``harness.render_uncompiled``). ``fixed_seconds``: name -> the frame's own median
-    seconds outside the render (step, rebuild or voxelising). Returns per medium the render
-    seconds and the frame's total, and the rebuild's share of the map's frame."""
+    nothing (``harness.render_uncompiled``). ``outside_seconds``: name -> the frame's own median
+    seconds outside the render (step, rebuild or voxelising). Returns the frame's size and, per
+    medium, the render seconds, the frame's total and the render's kernel misses."""
     import mitsuba as mi
 
     w, h, spp = frame
@@ -466,7 +468,7 @@ def hd_frame(media: dict, frame, fixed_seconds: dict, integrator) -> dict:
         scene = None
         out[who] = {
             "render_seconds": secs,
-            "frame_seconds": fixed_seconds[who] + secs,
+            "frame_seconds": outside_seconds[who] + secs,
             "kernel_misses": misses,
             "discarded": discarded,
         }
@@ -617,7 +619,7 @@ def bench_case(name, n, res, spp, args, integrator):
         # grid's best) at that size, each with its own frame's costs outside the render.
         fixed_outside = med["fixed_total"] - med["render_fixed"]
         hd = hd_frame(
-            {"pm": pm.medium, "fixed": interior_medium(fixed_grid.scene)},
+            {"pm": pm.medium, "fixed": only_medium(fixed_grid.scene)},
             args.hd_frame,
             {"pm": fixed, "fixed": fixed_outside},
             integrator,

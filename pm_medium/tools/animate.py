@@ -1004,7 +1004,8 @@ def main(argv=None) -> int:
 def timing_summary(timings: dict) -> str:
     """One line of per-frame medians from ``AnimationResult.timings`` (seconds): the step, the
     map's update (its share of step + update + render: the paper's loop per frame) and the
-    render. Frame 0's render compiles the kernels, so it is left out where later frames exist."""
+    render. The first frame this run rendered compiles the kernels, so it is left out where
+    later frames exist."""
     rows = [t for f, t in sorted(timings.items()) if f > min(timings)] or list(timings.values())
     med = {k: statistics.median(float(t[k]) for t in rows) for k in ("step", "update", "render")}
     share = med["update"] / max(med["step"] + med["update"] + med["render"], 1e-12)
