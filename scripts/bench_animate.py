@@ -51,7 +51,12 @@ frames are small, each case's last frame is rendered once more at a frame a user
 scene of that film around the frame's medium (a 1-spp warm-up, then a timed render that compiled
 nothing): ``hd_frame``, the rebuild's measured share of the map's frame there and the grid's
 frame over the map's (the frames' other costs are the timed frames' medians). The target is
-still judged at the benchmark's frame; the full-size share stands beside it.
+still judged at the benchmark's frame; the full-size share stands beside it. The fixed-box grid
+there has the benchmark frame's R unless ``--hd-compare`` asks ``pm-compare`` again, at the
+full-size frame and spp with the last frame's particles: smaller pixels could show a bias that
+the small frames hid, and then the grid of the full-size frame is the coarsest within noise
+there, voxelised and timed (tree and bound grid, voxelise, in-place update; best of 2) apart.
+It costs about 6 min at 100k and 10 min at 1M here, so it is not on by default.
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -86,6 +91,7 @@ Usage::
                                     [--dask-frames 16] [--dask-res 128] [--dask-spp 8]
                                     [--kernel-cache fresh|shared] [--sweep-resolutions 48 64 96 128 160]
                                     [--sweep-1m-resolutions 64 96 128] [--hd-frame 1280x720x16|none]
+                                    [--hd-compare]
 """
 
 from __future__ import annotations
@@ -211,12 +217,13 @@ def pm_medium_dict(positions, **params) -> dict:
 SCENE_XML = """<scene version="3.0.0">
     <default name="spp" value="8"/>
     <default name="res" value="128"/>
+    <default name="height" value="$res"/>
     <integrator type="{integrator}"><integer name="max_depth" value="{max_depth}"/></integrator>
     <sensor type="perspective">
         <float name="fov" value="42"/>
         <transform name="to_world"><lookat origin="{cx}, 1.7, 5.6" target="{cx}, 1.35, 0" up="0, 1, 0"/></transform>
         <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
-        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$height"/>
             <rfilter type="box"/></film>
     </sensor>
     <medium type="particlemap" id="gas">
@@ -388,9 +395,9 @@ def fixed_resolution(grid_res: int, gas_box, fixed_box) -> int:
     return int(math.ceil(grid_res * fixed / gas - 1e-9))
 
 
-def matching_grid(positions, res: int, spp: int, args) -> dict:
-    """The grid resolution that matches the particle map within noise on this frame, by
-    ``pm-compare`` (``compare.main``, in this process): the coarsest of
+def matching_grid(positions, res: int, spp: int, args, height: int | None = None) -> dict:
+    """The grid resolution that matches the particle map within noise on this frame (``res``
+    wide, ``height`` high; None: square), by ``pm-compare``: the coarsest of
     ``args.compare_resolutions`` whose relMSE bias is below its noise at ``spp``, else the
     finest. Returns {"resolution", "within_noise", "grids": {resolution: relMSE value, noise,
     bias, below}, "seconds"}.
@@ -406,6 +413,7 @@ def matching_grid(positions, res: int, spp: int, args) -> dict:
         xml = write_scene_xml(Path(tmp), positions, args.integrator, args.max_depth)
         out = Path(tmp) / "compare"
         argv = [str(xml), "-o", str(out), "-m", args.variant, "-D", f"res={res}", "-D", f"spp={spp}"]
+        argv += ["-D", f"height={height or res}"]
         argv += ["--spp", str(spp), "--resolutions", ",".join(map(str, args.compare_resolutions)), "-q"]
         run = subprocess.run([sys.executable, "-m", "pm_medium.tools.compare", *argv], capture_output=True, text=True)
         if run.returncode != 0:
@@ -473,6 +481,35 @@ def hd_frame(media: dict, frame, outside_seconds: dict, integrator) -> dict:
             "discarded": discarded,
         }
     return out
+
+
+def hd_matched_grid(name, pos, grid_res, fixed_grid, box, pm, frame, args, integrator, step_seconds):
+    """``--hd-compare``: ``pm-compare`` at the full-size ``frame`` (width, height, spp) on the
+    last frame's particles ``pos``; when it picks another R than the benchmark frame's
+    ``grid_res``, a fixed-box grid of voxels no larger than its own, voxelised from ``pos``.
+    Returns (the match, the fixed-box grid to render, its frame's seconds outside the render:
+    ``step_seconds`` + tree and bound grid + voxelise + in-place update, best of 2; None when
+    the benchmark frame's grid is kept, whose timed frames' medians then stand)."""
+    w, h, spp = frame
+    match = matching_grid(pos, w, spp, args, height=h)
+    r = match["resolution"]
+    print(
+        f"  [{name}] pm-compare at {w}x{h}, {spp} spp ({match['seconds']:.0f} s): relMSE bias / noise "
+        + ", ".join(f"{q}^3 {g['bias']:.2e} / {g['noise']:.2e}" for q, g in sorted(match["grids"].items()))
+        + f": {r}^3"
+        + (" is the coarsest within noise" if match["within_noise"] else " (none within noise)"),
+        flush=True,
+    )
+    if r == grid_res:
+        return match, fixed_grid, None
+    # (The scene's film is never rendered: hd_frame puts the medium in a scene of its own.)
+    grid = FixedBoxGrid(pm.medium.density, box, fixed_resolution(r, pm.medium.density.bbox, box), 1, 1, integrator)
+    costs = []
+    for _ in range(2):
+        source, t_source = voxel_source(pos, r)
+        costs.append(t_source + sum(grid.update(source)))
+        source = None
+    return match, grid, step_seconds + min(costs)
 
 
 def bench_case(name, n, res, spp, args, integrator):
@@ -617,19 +654,26 @@ def bench_case(name, n, res, spp, args, integrator):
     if args.hd_frame:
         # What the share is at a frame a user would render: the map and the fixed-box grid (the
         # grid's best) at that size, each with its own frame's costs outside the render.
-        fixed_outside = med["fixed_total"] - med["render_fixed"]
+        hd_grid, hd_grid_outside, hd_match = fixed_grid, med["fixed_total"] - med["render_fixed"], None
+        if args.hd_compare:
+            hd_match, hd_grid, outside = hd_matched_grid(
+                name, pos, grid_res, fixed_grid, box, pm, args.hd_frame, args, integrator, med["step"]
+            )
+            hd_grid_outside = hd_grid_outside if outside is None else outside
         hd = hd_frame(
-            {"pm": pm.medium, "fixed": only_medium(fixed_grid.scene)},
+            {"pm": pm.medium, "fixed": only_medium(hd_grid.scene)},
             args.hd_frame,
-            {"pm": fixed, "fixed": fixed_outside},
+            {"pm": fixed, "fixed": hd_grid_outside},
             integrator,
         )
+        hd["grid_match"] = hd_match
+        hd["fixed_resolution"] = hd_grid.resolution
         hd["rebuild_share"] = med["rebuild"] / hd["pm"]["frame_seconds"]
         hd["fixed_over_pm"] = hd["fixed"]["frame_seconds"] / hd["pm"]["frame_seconds"]
         print(
             f"  at {hd['width']}x{hd['height']}, {hd['spp']} spp: the map's render {hd['pm']['render_seconds']:.1f} s, "
             f"the rebuild {100 * hd['rebuild_share']:.1f}% of its frame; the fixed-box grid's frame "
-            f"{hd['fixed_over_pm']:.2f}x the map's",
+            f"({hd_grid.resolution} cells) {hd['fixed_over_pm']:.2f}x the map's",
             flush=True,
         )
     return {
@@ -1094,6 +1138,12 @@ def main(argv=None):
         "grid, for the share at a full-size frame (default 1280x720x16; quick 64x36x2; none: skip)",
     )
     ap.add_argument(
+        "--hd-compare",
+        action="store_true",
+        help="pm-compare again at the --hd-frame for its grid (about 6 min at 100k, 10 min at 1M on 2 cores; "
+        "default: the benchmark frame's)",
+    )
+    ap.add_argument(
         "--kernel-cache",
         choices=("fresh", "shared"),
         default="fresh",
@@ -1137,6 +1187,8 @@ def main(argv=None):
         args.hd_frame = parse_frame(pick(args.hd_frame, "1280x720x16", "64x36x2"))
     except ValueError as e:
         ap.error(str(e))
+    if args.hd_compare and not args.hd_frame:
+        ap.error("--hd-compare needs an --hd-frame (it was none)")
 
     args.sweep_resolutions = pick(args.sweep_resolutions, [48, 64, 96, 128, 160], [32])
     args.sweep_1m_resolutions = pick(args.sweep_1m_resolutions, [64, 96, 128], [])
