@@ -56,7 +56,7 @@ there has the benchmark frame's R unless ``--hd-compare`` asks ``pm-compare`` ag
 full-size frame and spp with the last frame's particles: smaller pixels could show a bias that
 the small frames hid, and then the grid of the full-size frame is the coarsest within noise
 there, voxelised and timed (tree and bound grid, voxelise, in-place update; best of 2) apart.
-It costs about 6 min at 100k and 10 min at 1M here, so it is not on by default.
+It costs 6-8 min at 100k and 10-14 min at 1M here, so it is not on by default.
 
 3. Dask: the same plume (100k; ``--dask-particles``) animated by ``pm_medium.tools.animate``
    (``pm-animate``'s loop, files and all) for ``--dask-frames`` frames at ``--dask-res`` and
@@ -1140,7 +1140,7 @@ def main(argv=None):
     ap.add_argument(
         "--hd-compare",
         action="store_true",
-        help="pm-compare again at the --hd-frame for its grid (about 6 min at 100k, 10 min at 1M on 2 cores; "
+        help="pm-compare again at the --hd-frame for its grid (6-8 min at 100k, 10-14 min at 1M on 2 cores; "
         "default: the benchmark frame's)",
     )
     ap.add_argument(
