@@ -483,6 +483,13 @@ def hd_frame(media: dict, frame, outside_seconds: dict, integrator) -> dict:
     return out
 
 
+def match_line(match: dict) -> str:
+    """``matching_grid``'s answer in words: each grid's relMSE bias / noise, and its pick."""
+    grids = ", ".join(f"{q}^3 {g['bias']:.2e} / {g['noise']:.2e}" for q, g in sorted(match["grids"].items()))
+    verdict = " is the coarsest within noise" if match["within_noise"] else " (none within noise)"
+    return f"relMSE bias / noise {grids}: {match['resolution']}^3{verdict}"
+
+
 def hd_matched_grid(name, pos, grid_res, fixed_grid, box, pm, frame, args, integrator, step_seconds):
     """``--hd-compare``: ``pm-compare`` at the full-size ``frame`` (width, height, spp) on the
     last frame's particles ``pos``; when it picks another R than the benchmark frame's
@@ -493,13 +500,7 @@ def hd_matched_grid(name, pos, grid_res, fixed_grid, box, pm, frame, args, integ
     w, h, spp = frame
     match = matching_grid(pos, w, spp, args, height=h)
     r = match["resolution"]
-    print(
-        f"  [{name}] pm-compare at {w}x{h}, {spp} spp ({match['seconds']:.0f} s): relMSE bias / noise "
-        + ", ".join(f"{q}^3 {g['bias']:.2e} / {g['noise']:.2e}" for q, g in sorted(match["grids"].items()))
-        + f": {r}^3"
-        + (" is the coarsest within noise" if match["within_noise"] else " (none within noise)"),
-        flush=True,
-    )
+    print(f"  [{name}] pm-compare at {w}x{h}, {spp} spp ({match['seconds']:.0f} s): " + match_line(match), flush=True)
     if r == grid_res:
         return match, fixed_grid, None
     # (The scene's film is never rendered: hd_frame puts the medium in a scene of its own.)
@@ -524,13 +525,7 @@ def bench_case(name, n, res, spp, args, integrator):
     if args.grid_res is None:
         match = matching_grid(sim.state.positions_f32(), res, spp, args)
         grid_res = match["resolution"]
-        print(
-            f"\n[{name}] pm-compare ({match['seconds']:.0f} s): relMSE bias / noise at {spp} spp "
-            + ", ".join(f"{r}^3 {g['bias']:.2e} / {g['noise']:.2e}" for r, g in sorted(match["grids"].items()))
-            + f": {grid_res}^3"
-            + (" is the coarsest within noise" if match["within_noise"] else " (none within noise)"),
-            flush=True,
-        )
+        print(f"\n[{name}] pm-compare ({match['seconds']:.0f} s) at {spp} spp: " + match_line(match), flush=True)
     else:
         match, grid_res = None, args.grid_res
     print(
@@ -1155,14 +1150,15 @@ def main(argv=None):
         type=int,
         nargs="*",
         default=None,
-        help="the 100k sweep's majorant_resolution settings (default 48 64 96 128 160; quick 32; none: no sweep)",
+        help="the 100k sweep's majorant_resolution settings (default 48 64 96 128 160; quick 32; "
+        "the flag alone: no sweep)",
     )
     ap.add_argument(
         "--sweep-1m-resolutions",
         type=int,
         nargs="*",
         default=None,
-        help="the 1M sweep's majorant_resolution settings (default 64 96 128; quick none; none: no sweep)",
+        help="the 1M sweep's majorant_resolution settings (default 64 96 128; quick none; the flag alone: no sweep)",
     )
     ap.add_argument(
         "--tree-sizes", type=int, nargs="+", default=None, help="tree-build comparison sizes (default 100k 1M 10M)"
