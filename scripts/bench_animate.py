@@ -490,19 +490,19 @@ def match_line(match: dict) -> str:
     return f"relMSE bias / noise {grids}: {match['resolution']}^3{verdict}"
 
 
-def hd_matched_grid(name, pos, grid_res, fixed_grid, box, pm, frame, args, integrator, step_seconds):
+def hd_matched_grid(name, pos, grid_res, box, pm, frame, args, integrator, step_seconds):
     """``--hd-compare``: ``pm-compare`` at the full-size ``frame`` (width, height, spp) on the
     last frame's particles ``pos``; when it picks another R than the benchmark frame's
     ``grid_res``, a fixed-box grid of voxels no larger than its own, voxelised from ``pos``.
-    Returns (the match, the fixed-box grid to render, its frame's seconds outside the render:
-    ``step_seconds`` + tree and bound grid + voxelise + in-place update, best of 2; None when
-    the benchmark frame's grid is kept, whose timed frames' medians then stand)."""
+    Returns (the match, that grid, its frame's seconds outside the render: ``step_seconds`` +
+    tree and bound grid + voxelise + in-place update, best of 2); the last two are None when
+    the match is ``grid_res``: the benchmark frame's grid and its timed medians then stand."""
     w, h, spp = frame
     match = matching_grid(pos, w, spp, args, height=h)
     r = match["resolution"]
     print(f"  [{name}] pm-compare at {w}x{h}, {spp} spp ({match['seconds']:.0f} s): " + match_line(match), flush=True)
     if r == grid_res:
-        return match, fixed_grid, None
+        return match, None, None
     # (The scene's film is never rendered: hd_frame puts the medium in a scene of its own.)
     grid = FixedBoxGrid(pm.medium.density, box, fixed_resolution(r, pm.medium.density.bbox, box), 1, 1, integrator)
     costs = []
@@ -651,10 +651,11 @@ def bench_case(name, n, res, spp, args, integrator):
         # grid's best) at that size, each with its own frame's costs outside the render.
         hd_grid, hd_grid_outside, hd_match = fixed_grid, med["fixed_total"] - med["render_fixed"], None
         if args.hd_compare:
-            hd_match, hd_grid, outside = hd_matched_grid(
-                name, pos, grid_res, fixed_grid, box, pm, args.hd_frame, args, integrator, med["step"]
+            hd_match, grid, outside = hd_matched_grid(
+                name, pos, grid_res, box, pm, args.hd_frame, args, integrator, med["step"]
             )
-            hd_grid_outside = hd_grid_outside if outside is None else outside
+            if grid is not None:
+                hd_grid, hd_grid_outside = grid, outside
         hd = hd_frame(
             {"pm": pm.medium, "fixed": only_medium(hd_grid.scene)},
             args.hd_frame,
