@@ -151,6 +151,19 @@ def test_tables_from_wide_keys_equal_tree_walks(monkeypatch, k, cand):
     check_tables_equal_tree_walks(k, cand, 1500)
 
 
+@pytest.mark.parametrize("bits", [17, 22])
+def test_tables_from_other_compact_keys_equal_tree_walks(monkeypatch, bits):
+    """Tables from ``CompactKeys`` of other index widths: 17 bits keep every exponent (no
+    floor); 22 leave two (a floor at 42% of the widest reach), so the keys of a row's nearest
+    candidates share the lowest code and order by index alone, and the lookups' early exit must
+    not read them as sorted (without the floor in its bound, 3.8% of these lookups differed)."""
+    from pm_medium.density import candidates
+    from pm_medium.kdtree import CompactKeys
+
+    monkeypatch.setattr(candidates, "key_codec", lambda pmap, reach: CompactKeys(reach * reach, bits))
+    check_tables_equal_tree_walks(8, 48, 1500)
+
+
 def check_tables_equal_tree_walks(k, cand, n):
     world = blobs(99 + n, n)
     rng = np.random.default_rng(k + cand)

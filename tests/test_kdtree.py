@@ -1097,21 +1097,29 @@ def test_nearest_indices_match_ckdtree(k, r):
     assert same.mean() > 0.999
 
 
-@pytest.mark.parametrize("k, r, per_lane", [(9, 0.3, False), (49, 0.3, False), (64, 0.05, False), (49, 0.3, True)])
-def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r, per_lane):
+@pytest.mark.parametrize(
+    "k, r, per_lane, bits",
+    [(9, 0.3, False, 20), (49, 0.3, False, 20), (64, 0.05, False, 20), (49, 0.3, True, 20), (49, 0.3, False, 17)]
+    + [(9, 0.3, False, 22), (49, 0.3, True, 23)],
+)
+def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r, per_lane, bits):
     """``CompactKeys`` (the table walk's 32-bit keys) against brute-force float32 distances: each
     key's interval [d2_lo, d2_hi] holds its particle's squared distance and is at most 2^-8 of
-    it wide; keys ascend; and every particle left out that lies within r is no closer than the
-    k-th key's d2_lo (the k smallest up to one quantum), while every one kept is within r of the
-    query or in r's own quantum. Missing neighbours read NONE. ``per_lane``: each query has its
-    own radius in [0.2 r, r] (the tables' walks), the keys' scale set by r."""
+    it wide, or is the lowest code's [0, floor^2]; keys ascend; and every particle left out that
+    lies within r is no closer than the k-th key's d2_lo (the k smallest up to one quantum),
+    while every one kept is within r of the query or in r's own quantum. Missing neighbours read
+    NONE. ``per_lane``: each query has its own radius in [0.2 r, r] (the tables' walks), the
+    keys' scale set by r. ``bits``: index bits (20, the default; 17 keeps every exponent, so no
+    floor; 22 and 23 leave 2 and 1 exponent bits, floors at 42% and 83% of r, so that many keys
+    share the lowest code)."""
     from pm_medium.kdtree import CompactKeys
 
     rng = np.random.default_rng(k + 1)
     pts = clustered(rng, 3000)
     pm = ParticleMap(pts)
     q = np.concatenate([uniform(rng, 400), pts[:200] + rng.normal(0, 0.005, (200, 3))]).astype(np.float32)
-    codec = CompactKeys(r * r)
+    codec = CompactKeys(r * r, bits)
+    assert (codec.floor == 0.0) == (bits == 17) and codec.limit == (1 << bits) - 1
     rad = (rng.uniform(0.2, 1.0, len(q)) * r).astype(np.float32) if per_lane else np.full(len(q), r, np.float32)
     keys = pm.nearest_keys(q, k, mi.Float(rad) if per_lane else r, keys=codec)
     r2 = rad.astype(np.float64) ** 2
@@ -1128,8 +1136,12 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r, per_lane):
     rows, cols = np.nonzero(found)
     mine = d2[rows, idx[rows, cols].astype(np.int64)]
     assert np.all(lo[found] <= mine) and np.all(mine <= hi[found])
-    assert np.all(hi[found] - lo[found] <= 2.0**-8 * np.maximum(hi[found], 1e-30))
-    assert np.all(mine < r2[rows] * (1 + 2.0**-7))  # within r, or within r's quantum
+    lowest = found & (lo == 0.0)  # the lowest code: everything below the floor
+    assert np.all(hi[lowest] <= codec.floor**2)
+    assert np.all(hi[found & ~lowest] - lo[found & ~lowest] <= 2.0**-8 * hi[found & ~lowest])
+    if bits >= 22:
+        assert lowest.sum() > 100  # the floor is exercised
+    assert np.all(mine < np.maximum(r2[rows] * (1 + 2.0**-7), codec.floor**2))  # within r, or r's quantum
     for m in range(len(q)):
         kept = idx[m][found[m]].astype(np.int64)
         out = np.setdiff1d(np.nonzero(d2[m] < r2[m])[0], kept)
@@ -1144,3 +1156,6 @@ def test_compact_keys_hold_the_k_smallest_quantised_distances(k, r, per_lane):
     for bad in (0.0, math.inf, math.nan, 2.0**-110, 2.0**110):  # no normal float32 scale
         with pytest.raises(ValueError, match="r2max must be in"):
             CompactKeys(bad)
+    for bad in (16, 24):  # no exponent bit left, or more than a float has
+        with pytest.raises(ValueError, match="bits must be in 17..23, got"):
+            CompactKeys(1.0, bad)

@@ -47,26 +47,39 @@ def default_candidates(neighbors: int) -> int:
 
 
 def key_codec(pmap: ParticleMap, reach: float):
-    """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit, 1.37x faster)
-    where the map's node indices and the squared reach fit them, else ``WideKeys``."""
+    """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit; the walk
+    1.37x faster at 100k particles, 2.3-2.5x at 300k and 1M) where the map's node indices and
+    the squared reach fit them, else ``WideKeys``."""
     fits = pmap.n < CompactKeys.limit and CompactKeys.R2_MIN <= reach * reach <= CompactKeys.R2_MAX
     return CompactKeys(reach * reach) if fits else WideKeys
 
 
-def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int):
+def _reach(grid: BoundGrid, cells) -> np.ndarray:
+    """(len(cells),) float64: how far a table walk from each cell's centre looks (its search
+    radius plus a half-diagonal, rounded up)."""
+    return (grid.search_of(cells).astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
+
+
+def table_codec(pmap: ParticleMap, grid: BoundGrid, cells):
+    """``key_codec`` for the table walks of ``cells``: one scale for all of them."""
+    return key_codec(pmap, float(_reach(grid, cells).max()) * (1.0 + 1e-5))  # bounds every float32 reach
+
+
+def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int, codec=None):
     """The K nearest particles of the centres of ``cells`` and their certificates, on the device.
 
     Returns ``(ids, cert)``: K ``mi.UInt32`` arrays of node indices, ascending by distance
     (``NONE`` where missing; with ``CompactKeys`` the K smallest keys, in distance order to
-    within their quantum), and ``mi.Float`` D, a lower bound of the (K+1)-th key's distance (the
-    search's reach where there is none): every particle outside a cell's K is at least D from
-    its centre. Each cell's walk reaches no farther than its own search radius plus a
-    half-diagonal: no lookup in the cell looks beyond (and the tighter ball from the start made
-    the table walk 1.16x faster than one reach for all, on the 100k plume's busy cells).
+    within their quantum and ``floor``), and ``mi.Float`` D, a lower bound of the (K+1)-th key's
+    distance (the search's reach where there is none): every particle outside a cell's K is at
+    least D from its centre. Each cell's walk reaches no farther than its own search radius plus
+    a half-diagonal: no lookup in the cell looks beyond (and the tighter ball from the start
+    made the table walk 1.16x faster than one reach for all, on the 100k plume's busy cells).
+    ``codec``: the keys (None: ``table_codec`` of ``cells``).
     """
-    reach_np = (grid.search_of(cells).astype(np.float64) + grid.half_diagonal) * (1.0 + 1e-5)
+    reach_np = _reach(grid, cells)
     reach = aligned_array(mi.Float, reach_np.astype(np.float32))
-    codec = key_codec(pmap, float(reach_np.max()) * (1.0 + 1e-5))  # bounds every lane's float32 reach
+    codec = codec or table_codec(pmap, grid, cells)
     with hardware_gathers():  # the walk's masks vary by lane (see pm_medium._gather)
         keys = pmap.nearest_keys(grid.centre_points(cells), min(K + 1, pmap.n), max_radius=reach, keys=codec)
         dr.eval(keys)  # the walk alone: fused with the kernel that reads its keys it ran 40x longer
@@ -130,7 +143,8 @@ class CandidateTable:
         order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
         rank = np.empty(pmap.n, np.uint32)
         rank[order] = np.arange(pmap.n, dtype=np.uint32)
-        off, base, cert, fits = self._rows(pmap, grid, cells, K, aligned_array(mi.UInt32, rank))
+        codec = table_codec(pmap, grid, cells)
+        off, base, cert, fits = self._rows(pmap, grid, cells, K, aligned_array(mi.UInt32, rank), codec)
         cells, off, base, cert = cells[fits], off[fits], base[fits], cert[fits]
         self.cells = len(cells)
         self.dropped = int((~fits).sum())
@@ -155,17 +169,19 @@ class CandidateTable:
         self._far_id = dr.opaque(mi.UInt32, pmap.n)
         dr.eval(self._table, self._cert, self._base, self._occupancy, self._pos4)
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
+        self._floor = dr.opaque(mi.Float, codec.floor)  # rows order by distance only above it
         self._steps = 2 * off.shape[1] // STEP
         self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + occupancy.nbytes + pos4.nbytes
 
     @staticmethod
-    def _rows(pmap, grid, cells, K, rank, chunk: int = 1 << 16):
+    def _rows(pmap, grid, cells, K, rank, codec, chunk: int = 1 << 16):
         """Each cell's table row, built on the device, ``chunk`` cells per kernel.
 
         Returns host arrays: (M, W) uint32 words of 16-bit offsets (two per word, low first;
         ``SENTINEL`` in empty slots, the row padded to a multiple of ``STEP``), (M,) uint32
         bases (the smallest Morton rank of the row), (M,) float32 certificates and (M,) bool,
-        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node.
+        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node;
+        ``codec``: the walks' keys (``table_codec`` of all of ``cells``).
         """
         slots = -(-K // STEP) * STEP
         W = slots // 2
@@ -174,7 +190,7 @@ class CandidateTable:
         cert = np.empty(len(cells), np.float32)
         fits = np.empty(len(cells), bool)
         for a in range(0, len(cells), chunk):
-            ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K)
+            ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K, codec)
             r = [dr.gather(mi.UInt32, rank, i, i != NONE) for i in ids]
             lo = mi.UInt32(NONE)
             for i, ri in zip(ids, r):
@@ -274,8 +290,9 @@ class CandidateTable:
                 d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
                 new = insert_sorted(new, d2, d2 < new[k - 1])
             # Sorted by distance to c: every later candidate is >= |s - c| - r from p (to within
-            # the compact keys' order).
-            lb = (dr.norm(s - c) * _ORDER_SLACK - rx) * _CERT_SLACK
+            # the compact keys' order; below their floor they order by index, so there >= 0).
+            ds = dr.norm(s - c)
+            lb = (dr.minimum(ds * _ORDER_SLACK, ds - self._floor) - rx) * _CERT_SLACK
             done = (lb > 0.0) & (dr.square(lb) > new[k - 1])
             return (dr.select(done, steps, j + 1), *new)
 

@@ -1,6 +1,6 @@
 """The one stack-free traversal of a left-balanced kd-tree, and the sorted k-best insertions
 (of distances, and of keys that carry each neighbour's index: exact 64-bit ones, and 32-bit ones
-that quantise the distance, for the candidate tables of maps below 2^17 particles).
+that quantise the distance, for the candidate tables of maps below 2^20 - 1 particles).
 
 I. Wald, "A Stack-Free Traversal Algorithm for Left-Balanced k-d Trees" (2022): nodes are in
 heap order (children of i at 2i+1 and 2i+2), so the walk needs no stack, only ``(curr, prev)``.
@@ -248,15 +248,16 @@ def key_index(key):
     return mi.UInt32(key & 0xFFFFFFFF)
 
 
-COMPACT_BITS = 17  # node-index bits of a compact key
+COMPACT_BITS = 20  # node-index bits of a compact key: maps of up to 2^20 - 2 particles
 COMPACT_NONE = (1 << COMPACT_BITS) - 1  # a compact key's "no particle" index field
-_KEEP = 0xFFFFFFFF ^ COMPACT_NONE  # a compact key's distance bits
+MANTISSA_BITS = 8  # a compact key's d^2 to within 2^-8 of itself (above its floor)
 
 
 class WideKeys:
     """64-bit k-best keys (``distance_key``): exact distances, any particle count."""
 
     limit = 0xFFFFFFFF  # node indices below this (NONE marks a missing neighbour)
+    floor = 0.0  # keys order exactly by distance, down to 0
     make = staticmethod(distance_key)
     d2_lo = d2_hi = staticmethod(key_distance)
     index = staticmethod(key_index)
@@ -269,42 +270,67 @@ class WideKeys:
 
 
 class CompactKeys:
-    """32-bit k-best keys for maps of fewer than ``COMPACT_NONE`` particles, for walks bounded by
-    a squared radius ``r2max``: the bits of d^2 / 2^e (a power of two taking ``r2max`` to at most
-    1/2, so the float's top two bits are zero and drop out), their top 15 (7 exponent bits and 8
-    mantissa bits: d^2 to within 2^-8 of itself) above a ``COMPACT_BITS``-bit node index. They
-    order by that quantised d^2, ties by index, so a k-best list holds the k smallest keys, a set
-    that can differ from the k nearest only within one quantum; ``d2_lo`` and ``d2_hi`` bracket a
-    key's exact d^2. Half the registers of 64-bit keys: the 49-neighbour table walk 1.37x faster
-    (0.184 -> 0.134 s over the 100k plume's busy cells). The scale is opaque, so walks of any
-    radius share one kernel.
+    """32-bit k-best keys for maps of fewer than ``limit`` (2^bits - 1) particles, for walks
+    bounded by a squared radius ``r2max``.
+
+    A key codes d^2 / 2^e (a power of two taking ``r2max`` to at most 1/2, so the float's sign
+    and top exponent bit are zero) in its top 32 - ``bits`` bits, above a ``bits``-bit node
+    index: the float's top 8 mantissa bits (d^2 to within 2^-8 of itself) under its exponent,
+    counted in 24 - ``bits`` bits up from the lowest such a code reaches. Smaller d^2 (below
+    ``floor``^2: under 2^-14 r2max at 20 bits, so ``floor`` is under 0.8% of the walk's
+    radius; none at 17 bits, which keep all 7 exponent bits) share the lowest code, where keys
+    order by index alone. So keys order by
+    that quantised d^2, ties by index, and a k-best list holds the k smallest keys, a set that
+    can differ from the k nearest only within one quantum (or below the floor); ``d2_lo`` and
+    ``d2_hi`` bracket a key's exact d^2. Half the registers of 64-bit keys: the 49-neighbour
+    table walk 1.37x faster with 17 index bits (0.184 -> 0.134 s over the 100k plume's busy
+    cells); 20 bits (the default) cover the 1M plume, whose table walk took 2.3-2.5x as long
+    with 64-bit keys. The scale is opaque, so walks of any radius share one kernel.
     """
 
-    limit = COMPACT_NONE
+    limit = COMPACT_NONE  # the default keys' (an instance's own: 2^bits - 1)
     R2_MIN, R2_MAX = 2.0**-100, 2.0**100
-    _LOW = (1 << (COMPACT_BITS - 2)) - 1  # the scaled float's bits below those a key keeps
 
-    def __init__(self, r2max: float):
+    def __init__(self, r2max: float, bits: int = COMPACT_BITS):
         if not (self.R2_MIN <= r2max <= self.R2_MAX):  # the scale must be a normal float32
             raise ValueError(f"CompactKeys: r2max must be in [2^-100, 2^100], got {r2max!r}")
+        if not 17 <= bits <= 23:  # at least one exponent bit, at most the seven a float has
+            raise ValueError(f"CompactKeys: bits must be in 17..23, got {bits!r}")
         e = math.ceil(math.log2(r2max)) + 1
         self._scale = dr.opaque(mi.Float, 2.0**-e)
         self._inv = dr.opaque(mi.Float, 2.0**e)
+        self.bits = int(bits)
+        self.limit = self._none = (1 << self.bits) - 1  # also the "no particle" index field
+        self._shift = 23 - MANTISSA_BITS  # float bits below the kept mantissa
+        self._low = (1 << self._shift) - 1
+        # Lowest exponent kept (as the float's biased exponent field): 2^(32 - bits - 8) codes
+        # reach down from the top one a key can hold, 126; 7 exponent bits keep them all.
+        self._e_min = max(0, 127 - (1 << (32 - self.bits - MANTISSA_BITS)))
+        self._base = self._e_min << 23
+        # Every d^2 in the lowest code is below the code's top: that distance, rounded up.
+        top = 2.0 ** (self._e_min - 127 + e) * (1.0 + 2.0**-MANTISSA_BITS)
+        self.floor = 0.0 if self._e_min == 0 else math.sqrt(top) * (1.0 + 1e-5)
 
     def make(self, d2, index):
         bits = dr.reinterpret_array(mi.UInt32, mi.Float(d2) * self._scale)  # exact: a power of 2
-        return ((bits << 2) & _KEEP) | (mi.UInt32(index) & COMPACT_NONE)  # NONE -> COMPACT_NONE
+        code = dr.select(bits > self._base, bits - self._base, 0) >> self._shift
+        return (code << self.bits) | (mi.UInt32(index) & self._none)  # NONE -> all ones
+
+    def _code(self, key):
+        return mi.UInt32(key) >> self.bits
 
     def d2_lo(self, key):
-        return dr.reinterpret_array(mi.Float, (mi.UInt32(key) & _KEEP) >> 2) * self._inv
+        code = self._code(key)
+        lo = dr.reinterpret_array(mi.Float, (code << self._shift) + self._base) * self._inv
+        return dr.select(code == 0, 0.0, lo)  # the lowest code holds everything below it
 
     def d2_hi(self, key):
-        return dr.reinterpret_array(mi.Float, ((mi.UInt32(key) & _KEEP) >> 2) | self._LOW) * self._inv
+        bits = ((self._code(key) << self._shift) | self._low) + self._base
+        return dr.reinterpret_array(mi.Float, bits) * self._inv
 
-    @staticmethod
-    def index(key):
-        i = mi.UInt32(key) & COMPACT_NONE
-        return dr.select(i == COMPACT_NONE, mi.UInt32(0xFFFFFFFF), i)
+    def index(self, key):
+        i = mi.UInt32(key) & self._none
+        return dr.select(i == self._none, mi.UInt32(0xFFFFFFFF), i)
 
     @staticmethod
     def top():
