@@ -164,6 +164,22 @@ def test_tables_from_other_compact_keys_equal_tree_walks(monkeypatch, bits):
     check_tables_equal_tree_walks(8, 48, 1500)
 
 
+def test_tables_with_two_bases_equal_tree_walks(monkeypatch):
+    """Rows whose candidates' Morton ranks lie in two runs store offsets from two bases; the
+    test gases are too small for runs 2^15 apart, so the span each base covers is cut to 60:
+    most rows then need the second base and some none fits (they keep no table)."""
+    from pm_medium.density import candidates
+
+    monkeypatch.setattr(candidates, "SPAN", 60)
+    tab = check_tables_equal_tree_walks(8, 48, 1500)
+    rows = np.asarray(tab.table._table).reshape(tab.table.cells, -1)
+    offs = np.concatenate([rows & 0xFFFF, rows >> 16], axis=1)
+    second = (offs >= candidates.SEGMENT) & (offs != candidates.SENTINEL)
+    assert second.any(axis=1).mean() > 0.3 and (~second).any()  # both bases are read
+    assert np.all((offs[second] & 0x7FFF) < 60) and np.all(offs[offs < candidates.SEGMENT] < 60)
+    assert tab.table.dropped > 0  # and rows that need a third run are left to the tree walk
+
+
 def check_tables_equal_tree_walks(k, cand, n):
     world = blobs(99 + n, n)
     rng = np.random.default_rng(k + cand)
@@ -185,6 +201,7 @@ def check_tables_equal_tree_walks(k, cand, n):
     assert share > 0.3, share  # the tables answer most lookups in their cells
     if n > cand:
         assert share < 1.0, share  # and the certificate does refuse some (corners, K = k)
+    return tab
 
 
 @pytest.mark.parametrize("cand", [0, 48])

@@ -33,6 +33,8 @@ _CERT_SLACK = 1.0 - 1e-5  # float32 slack on the certificate and the early exit
 # a later candidate is at least this fraction (< sqrt(1 - 2^-8)) of an earlier one's distance.
 _ORDER_SLACK = 0.998
 SENTINEL = 0xFFFF  # a table's empty slot (offsets are 16 bits)
+SEGMENT = 0x8000  # an offset's top bit: from the row's second base (offsets are 15 bits)
+SPAN = SEGMENT - 1  # each base's offsets are below this (<= SEGMENT - 1: none reads SENTINEL)
 
 
 def default_candidates(neighbors: int) -> int:
@@ -134,10 +136,14 @@ class CandidateTable:
     def __init__(self, pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells: np.ndarray):
         self.neighbors, self.candidates = int(neighbors), int(K)
         self.grid = grid
-        # Candidates are stored as 16-bit offsets from a per-cell base into a copy of the
-        # positions in Morton order, where a cell's nearest particles lie close together: half
-        # the bytes of 32-bit indices. A cell whose candidates span more than 16 bits keeps no
-        # table (its lookups walk the tree).
+        # Candidates are stored as 16-bit offsets into a copy of the positions in Morton order,
+        # where a cell's nearest particles lie close together: half the bytes of 32-bit
+        # indices. Each is 15 bits from one of the row's two bases (the top bit says which):
+        # nearest particles that straddle a large Morton block sit in two runs of ranks, and
+        # one 16-bit base left 11-13% of the 300k plume's busy cells and 24-26% of the 1M
+        # plume's without a table; two cover all but 1% and 3-4%, and the plume rendered
+        # 1.10-1.15x faster at 300k, 1.03x at 1M and the same at 100k (paired medians of 24
+        # renders). A cell whose candidates need more keeps no table (its lookups walk the tree).
         pos = pmap.positions_numpy()
         code = np.asarray(morton_cell(as_point3f(pos), pmap.bbox, 10))
         order = np.argsort(code)  # any order of equal codes will do; introsort is 4x faster here
@@ -163,7 +169,7 @@ class CandidateTable:
         words = np.ascontiguousarray(off)  # two 16-bit offsets per word, low first
         self._table = aligned_array(mi.UInt32, words)
         self._cert = aligned_array(mi.Float, cert)
-        self._base = aligned_array(mi.UInt32, base.astype(np.uint32))
+        self._base = aligned_array(mi.UInt32, base.astype(np.uint32))  # (M, 2), one read per lookup
         self._occupancy = aligned_array(mi.UInt32, occupancy)
         self._pos4 = aligned_array(mi.Float, pos4)
         self._far_id = dr.opaque(mi.UInt32, pmap.n)
@@ -171,36 +177,44 @@ class CandidateTable:
         self._abs_slack = dr.opaque(mi.Float, 1e-5 * float(grid.cell.min()))
         self._floor = dr.opaque(mi.Float, codec.floor)  # rows order by distance only above it
         self._steps = 2 * off.shape[1] // STEP
-        self.nbytes = words.nbytes + cert.nbytes + 4 * len(base) + occupancy.nbytes + pos4.nbytes
+        self.nbytes = words.nbytes + cert.nbytes + base.nbytes + occupancy.nbytes + pos4.nbytes
 
     @staticmethod
     def _rows(pmap, grid, cells, K, rank, codec, chunk: int = 1 << 16):
         """Each cell's table row, built on the device, ``chunk`` cells per kernel.
 
         Returns host arrays: (M, W) uint32 words of 16-bit offsets (two per word, low first;
-        ``SENTINEL`` in empty slots, the row padded to a multiple of ``STEP``), (M,) uint32
-        bases (the smallest Morton rank of the row), (M,) float32 certificates and (M,) bool,
-        whether the row's offsets fit 16 bits. ``rank``: ``mi.UInt32`` Morton rank per node;
+        ``SENTINEL`` in empty slots, the row padded to a multiple of ``STEP``), (M, 2) uint32
+        bases (the row's smallest Morton rank, and its smallest at least ``SPAN`` above that:
+        offsets with the ``SEGMENT`` bit count from the second), (M,) float32 certificates and
+        (M,) bool, whether the row's offsets fit. ``rank``: ``mi.UInt32`` Morton rank per node;
         ``codec``: the walks' keys (``table_codec`` of all of ``cells``).
         """
         slots = -(-K // STEP) * STEP
         W = slots // 2
         words = np.empty((len(cells), W), np.uint32)
-        base = np.empty(len(cells), np.uint32)
+        base = np.empty((len(cells), 2), np.uint32)
         cert = np.empty(len(cells), np.float32)
         fits = np.empty(len(cells), bool)
         for a in range(0, len(cells), chunk):
             ids, d = centre_keys(pmap, grid, cells[a : a + chunk], K, codec)
             r = [dr.gather(mi.UInt32, rank, i, i != NONE) for i in ids]
+            # Two bases, greedily: the smallest rank, then the smallest beyond its reach (the
+            # fewest intervals of SPAN that cover a set of points start at its leftmost one).
             lo = mi.UInt32(NONE)
             for i, ri in zip(ids, r):
                 lo = dr.minimum(lo, dr.select(i != NONE, ri, NONE))
+            far = [(i != NONE) & (ri - lo >= SPAN) for i, ri in zip(ids, r)]
+            hi = mi.UInt32(NONE)
+            for f, ri in zip(far, r):
+                hi = dr.minimum(hi, dr.select(f, ri, NONE))
             span = mi.UInt32(0)
             offs = []
-            for i, ri in zip(ids, r):
-                o = dr.select(i != NONE, ri - lo, SENTINEL)
+            for i, ri, f in zip(ids, r, far):
+                o = dr.select(f, ri - hi, ri - lo)
                 span = dr.maximum(span, dr.select(i != NONE, o, 0))
-                offs.append(dr.minimum(o, SENTINEL))  # a row that does not fit is dropped
+                o = dr.minimum(dr.select(f, o | SEGMENT, o), SENTINEL)  # a row that does not fit is dropped
+                offs.append(dr.select(i != NONE, o, SENTINEL))
             offs += [mi.UInt32(SENTINEL)] * (slots - K)
             m = dr.width(d)
             out = dr.empty(mi.UInt32, m * W)
@@ -212,10 +226,12 @@ class CandidateTable:
 
             # One kernel for the W words, not W that each redo the K rank gathers.
             scatters_in_one_kernel(write)
-            ok = span < SENTINEL
-            dr.eval(out, lo, d, ok)
+            ok = span < SPAN
+            hi = dr.select(hi == NONE, lo, hi)
+            dr.eval(out, lo, hi, d, ok)
             words[a : a + m] = np.asarray(out).reshape(m, W)
-            base[a : a + m], cert[a : a + m], fits[a : a + m] = np.asarray(lo), np.asarray(d), np.asarray(ok)
+            base[a : a + m, 0], base[a : a + m, 1] = np.asarray(lo), np.asarray(hi)
+            cert[a : a + m], fits[a : a + m] = np.asarray(d), np.asarray(ok)
         return words, base, cert, fits
 
     @property
@@ -265,7 +281,7 @@ class CandidateTable:
         bit = idx & 31
         has = active & (((occ[0] >> bit) & 1) != 0)
         slot = occ[1] + dr.popcnt(occ[0] & ((mi.UInt32(1) << bit) - 1))
-        base = dr.gather(mi.UInt32, self._base, slot, has)
+        base = dr.gather(mi.Array2u, self._base, slot, has)
         c = self.grid.cell_centre(p)
         # r, rounded up: float32 centres and norms may differ from the build's by an ulp or so.
         rx = dr.norm(p - c) * (1.0 + 1e-5) + self._abs_slack
@@ -286,7 +302,8 @@ class CandidateTable:
             new = best
             for m in range(STEP):
                 o = (words[m // 2] >> (16 * (m % 2))) & SENTINEL
-                s = position(dr.select(o == SENTINEL, self._far_id, base + o))
+                at = dr.select(o >= SEGMENT, base[1] + (o & (SEGMENT - 1)), base[0] + o)
+                s = position(dr.select(o == SENTINEL, self._far_id, at))
                 d2 = dr.squared_norm(s - p)  # the tree's float32 distance, for identical answers
                 new = insert_sorted(new, d2, d2 < new[k - 1])
             # Sorted by distance to c: every later candidate is >= |s - c| - r from p (to within
