@@ -50,8 +50,8 @@ def default_candidates(neighbors: int) -> int:
 
 def key_codec(pmap: ParticleMap, reach: float):
     """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit; the walk
-    1.37x faster at 100k particles, 2.3-2.5x at 300k and 1M) where the map's node indices and
-    the squared reach fit them, else ``WideKeys``."""
+    2.7-2.9x faster than with 64-bit keys at 100k-1M particles on znver1, 1.37x at 100k on the
+    Xeon) where the map's node indices and the squared reach fit them, else ``WideKeys``."""
     fits = pmap.n < CompactKeys.limit and CompactKeys.R2_MIN <= reach * reach <= CompactKeys.R2_MAX
     return CompactKeys(reach * reach) if fits else WideKeys
 

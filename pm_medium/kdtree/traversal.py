@@ -279,13 +279,13 @@ class CompactKeys:
     counted in 24 - ``bits`` bits up from the lowest such a code reaches. Smaller d^2 (below
     ``floor``^2: under 2^-14 r2max at 20 bits, so ``floor`` is under 0.8% of the walk's
     radius; none at 17 bits, which keep all 7 exponent bits) share the lowest code, where keys
-    order by index alone. So keys order by
-    that quantised d^2, ties by index, and a k-best list holds the k smallest keys, a set that
-    can differ from the k nearest only within one quantum (or below the floor); ``d2_lo`` and
-    ``d2_hi`` bracket a key's exact d^2. Half the registers of 64-bit keys: the 49-neighbour
-    table walk 1.37x faster with 17 index bits (0.184 -> 0.134 s over the 100k plume's busy
-    cells); 20 bits (the default) cover the 1M plume, whose table walk took 2.3-2.5x as long
-    with 64-bit keys. The scale is opaque, so walks of any radius share one kernel.
+    order by index alone. So keys order by that quantised d^2, ties by index, and a k-best
+    list holds the k smallest keys, a set that can differ from the k nearest only within one
+    quantum (or below the floor); ``d2_lo`` and ``d2_hi`` bracket a key's exact d^2. Half the
+    registers of 64-bit keys: the 49-neighbour table walk 1.37x faster with 17 index bits on
+    the Xeon (0.184 -> 0.134 s over the 100k plume's busy cells), 2.7-2.9x on znver1; 20 bits
+    (the default) cover the 1M plume, whose table walk took 2.9x as long with 64-bit keys. The
+    scale is opaque, so walks of any radius share one kernel.
     """
 
     limit = COMPACT_NONE  # the default keys' (an instance's own: 2^bits - 1)

@@ -92,7 +92,8 @@ Particle map medium (:monosp:`particlemap`)
      (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
      would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
      Large frames can pay for them below that: 48 on the 1M plume (60%) rendered 1280x720,
-     16 spp 1.16-1.24x faster, for 1.3 s more load; at 256x256 it saved less than it cost.
+     16 spp 1.02-1.24x faster (two runs), for 1.3 s more load; at 256x256 it saved less than
+     it cost.
      For less memory than a 128^3 grid of the same gas, 0 with ``tree`` ``compact``: 0.28-0.97x
      its memory on the benchmarks' scenes (the bound grid then keeps only its 4^3 bricks where
      lookups search, and the tree is 16-40% of the rest), at 1.7-2.1x the default's render
