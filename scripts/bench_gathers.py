@@ -111,7 +111,7 @@ def main(argv=None):
     )
     render = lambda s: lambda: np.asarray(mi.render(s, seed=1), np.float64)  # noqa: E731
     rows.append(both_ways(f"render plume {small // 1000}k, pmvolpath", render(plume), close, args.repeats))
-    mi.Thread.thread().file_resolver().prepend(str(harness.SCENES))
+    mi.file_resolver().prepend(str(harness.SCENES))
     cup = mi.load_file(str(harness.SCENES / "steam_cup.xml"), res=str(res_cup))
     rows.append(both_ways("render steam cup, pmvolpath", render(cup), close, args.repeats))
     dr.sync_thread()

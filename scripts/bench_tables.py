@@ -11,28 +11,96 @@ after a warm-up, the two rotated. Images are identical either way (tables answer
 the tree walk does), so only time is compared. Per case: ``candidates.certified_share`` (the
 sample the default decides on), the table build time and the render ratio without / with.
 
+``--against REV`` also times today's tables against those of a git revision, as bench_walk and
+bench_tree do for their modules: ``pm_medium/density/candidates.py`` at REV is imported beside
+today's (``harness.module_at``), with the names it takes from ``pm_medium/kdtree/traversal.py``
+(the table walk's keys) bound to that module at REV too; everything else is today's. Per case,
+``--rounds`` (15) paired rounds of the table build and of the render with each revision's tables
+give the median of the rounds' ratios today / REV with quartiles, and the two images are
+compared (rows that differ only in ties within a key's quantum give the same lookups; the same
+seed then gives images equal but for float rounding in eq. 4's sums). Render differences of 5%
+needed about 24 paired rounds to resolve on this shared machine (stop 38).
+
 Writes ``docs/bench_tables.json`` and ``docs/bench_tables.png`` (the ratio against the share,
-with the default's threshold) and prints a table.
+with the default's threshold; with ``--against``, beside it, the ratios today / REV) and prints
+a table.
 
 Usage::
 
     python scripts/bench_tables.py [--sizes 100000 200000 300000 500000 700000 1000000]
                                    [--res 256] [--spp 16] [--repeats 2] [--quick]
+                                   [--against REV] [--rounds 15]
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from unittest import mock
 
 import numpy as np
 
 import harness
 from bench_animate import plume_positions, pm_medium_dict, scene_dict
 
+CANDIDATES_MODULE = "pm_medium/density/candidates.py"
+TRAVERSAL_MODULE = "pm_medium/kdtree/traversal.py"
 
-def case(name, load, args):
-    """Share, table build seconds and render seconds with / without tables for one gas;
+
+def tables_at(rev: str):
+    """(candidates module, commit) as of git revision ``rev``: ``CANDIDATES_MODULE`` imported
+    beside today's, its names from today's traversal module (the keys: ``CompactKeys``,
+    ``WideKeys``, ...) rebound to ``TRAVERSAL_MODULE`` at ``rev`` where that defines them, so
+    a change to the table walk's keys is timed with the keys it came with."""
+    from pm_medium.kdtree import traversal
+
+    mod, sha = harness.module_at(rev, CANDIDATES_MODULE, "pm_medium.density")
+    keys, _ = harness.module_at(sha, TRAVERSAL_MODULE, "pm_medium.kdtree")
+    for name, value in list(vars(mod).items()):
+        if getattr(traversal, name, None) is value and hasattr(keys, name):
+            setattr(mod, name, getattr(keys, name))  # looked up at call time: the functions see it
+    return mod, sha
+
+
+def against_rev(medium, scene, load, old, args) -> dict:
+    """Paired rounds of today's table build and render against those of ``old`` (a candidates
+    module, ``tables_at``) for one gas: ``medium`` and ``scene`` are today's with tables forced,
+    ``load(k)`` gives (medium, scene) with ``candidates`` = k, here loaded with ``old``'s tables."""
+    import drjit as dr
+
+    from pm_medium.density import candidates, particle_density
+
+    d = medium.density
+    with mock.patch.object(particle_density, "CandidateTable", old.CandidateTable):
+        m_old, s_old = load(48)
+    m_new, s_new = medium, scene
+    tabs = {"today": candidates.CandidateTable, "rev": old.CandidateTable}
+    builds = {
+        k: harness.synced(lambda t=t: t.build(d.pmap, d.grid, d.neighbors, 48, check_share=False))
+        for k, t in tabs.items()
+    }
+    renders = {k: (lambda s=s: harness.render(s, args.spp, seed=1)[1]) for k, s in (("today", s_new), ("rev", s_old))}
+    img = {k: np.asarray(f(), np.float64) for k, f in renders.items()}  # also the warm-up
+    b = harness.rounds(builds, args.rounds)
+    r = harness.rounds(renders, args.rounds, warm_up=False)
+    diff = np.abs(img["today"] - img["rev"])
+    t_new, t_old = (x.density.table for x in (m_new, m_old))
+    dr.sync_thread()
+    return {
+        "build": harness.paired_ratio(b["today"], b["rev"]),
+        "render": harness.paired_ratio(r["today"], r["rev"]),
+        "round_seconds": {"build": b, "render": r},
+        "images_identical": bool(np.array_equal(img["today"], img["rev"])),
+        "image_max_abs_diff": float(diff.max()),
+        "image_mean_rel_diff": float(abs(img["today"].mean() - img["rev"].mean()) / max(img["rev"].mean(), 1e-30)),
+        "table_cells": {"today": t_new.cells if t_new else 0, "rev": t_old.cells if t_old else 0},
+        "dropped": {"today": getattr(t_new, "dropped", None), "rev": getattr(t_old, "dropped", None)},
+    }
+
+
+def case(name, load, args, old=None):
+    """Share, table build seconds and render seconds with / without tables for one gas, and
+    with ``old`` (a candidates module, ``tables_at``) the paired ratios today / that revision;
     ``load(k)`` gives (medium, scene) with ``candidates`` = k."""
     import drjit as dr
 
@@ -66,7 +134,38 @@ def case(name, load, args):
         f"{best[0]:.3f} s without: {row['none_over_tables']:.2f}x",
         flush=True,
     )
+    if old is not None:
+        del media[0], scenes[0]  # (memory: the comparison loads a scene of its own)
+        row["against"] = a = against_rev(media[48], scenes[48], load, old, args)
+        print(
+            f"    today / REV: build {a['build']['median']:.3f}x (quartiles {a['build']['q1']:.2f}-"
+            f"{a['build']['q3']:.2f}), render {a['render']['median']:.3f}x (quartiles "
+            f"{a['render']['q1']:.2f}-{a['render']['q3']:.2f}); tables {a['table_cells']['today']} / "
+            f"{a['table_cells']['rev']} cells; images identical {a['images_identical']} "
+            f"(max diff {a['image_max_abs_diff']:.2g})",
+            flush=True,
+        )
     return row
+
+
+def plot_against(ax, rows, sha: str, args) -> None:
+    """Today / REV per case (build and render: medians of paired rounds, bars the quartiles)."""
+    y = np.arange(len(rows))[::-1]
+    for j, (what, colour) in enumerate((("build", "tab:orange"), ("render", "tab:blue"))):
+        med = np.array([r["against"][what]["median"] for r in rows])
+        err = np.array([[m - r["against"][what]["q1"], r["against"][what]["q3"] - m] for m, r in zip(med, rows)]).T
+        ax.barh(y + (0.2 if j == 0 else -0.2), med, height=0.38, xerr=err, color=colour, capsize=2, label=what)
+        for yi, m in zip(y, med):
+            ax.text(m, yi + (0.2 if j == 0 else -0.2), f" {m:.2f}x", va="center", fontsize=7)
+    ax.axvline(1.0, color="k", lw=0.8)
+    q = [r["against"][w][b] for r in rows for w in ("build", "render") for b in ("q1", "q3")]
+    ax.set_xlim(max(0.0, min(min(q), 1.0) - 0.1), max(max(q), 1.0) + 0.12)
+    ax.set_yticks(y, [r["case"] for r in rows], fontsize=8)
+    ax.set_xlabel("time today / time with the revision's tables")
+    ax.set_title(
+        f"Against the tables at {sha[:10]}: medians of {args.rounds} paired rounds (bars: quartiles)", fontsize=8
+    )
+    ax.legend(fontsize=7)
 
 
 def main(argv=None):
@@ -76,8 +175,13 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a smoke run: 20k and 50k particles, 32x32, 2 spp")
+    ap.add_argument("--against", metavar="REV", help="also time today's tables against this revision's")
+    ap.add_argument("--rounds", type=int, default=None, help="paired rounds with --against (default 15, quick 3)")
     args = ap.parse_args(argv)
     q = args.quick
+    args.rounds = args.rounds or (3 if q else 15)
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
     args.sizes = args.sizes or ([20_000, 50_000] if q else [100_000, 200_000, 300_000, 500_000, 700_000, 1_000_000])
     args.res = args.res or (32 if q else 256)
     args.spp = args.spp or (2 if q else 16)
@@ -88,6 +192,7 @@ def main(argv=None):
 
     info = harness.machine_info(args.variant)
     print(harness.describe(info), flush=True)
+    old, sha = tables_at(args.against) if args.against else (None, None)
     t_run = time.perf_counter()
     integ = {"type": "pmvolpath", "max_depth": 8}
     rows = []
@@ -98,14 +203,14 @@ def main(argv=None):
             m = mi.load_dict({**pm_medium_dict(p), "candidates": k})
             return m, mi.load_dict(scene_dict(m, args.res, args.spp, integ))
 
-        rows.append(case(f"plume {n // 1000}k", plume_case, args))
+        rows.append(case(f"plume {n // 1000}k", plume_case, args, old))
 
     # EG 99 as its scene file has it, with the candidates line added to its particlemap medium.
     from pm_medium.media import particlemap_media
 
     text = (harness.SCENES / "eg99.xml").read_text()
     tag = '<medium type="particlemap" id="gas">'
-    mi.Thread.thread().file_resolver().prepend(str(harness.SCENES))
+    mi.file_resolver().prepend(str(harness.SCENES))
 
     def eg99_case(k):
         sc = mi.load_string(
@@ -116,7 +221,7 @@ def main(argv=None):
         )
         return particlemap_media(sc)[0], sc
 
-    rows.append(case("eg99", eg99_case, args))
+    rows.append(case("eg99", eg99_case, args, old))
     cols = [
         ("case", -12),
         ("particles", 9),
@@ -125,7 +230,7 @@ def main(argv=None):
         ("tables s", 9),
         ("none s", 8),
         ("none/tab", 9),
-    ]
+    ] + ([("build/REV", 10), ("render/REV", 11), ("cells/REV", 14)] if old else [])
     table = [
         [
             r["case"],
@@ -136,10 +241,21 @@ def main(argv=None):
             f"{r['render_seconds']['none']:.3f}",
             f"{r['none_over_tables']:.2f}x",
         ]
+        + (
+            [
+                f"{r['against']['build']['median']:.3f}x",
+                f"{r['against']['render']['median']:.3f}x",
+                "{today}/{rev}".format(**r["against"]["table_cells"]),
+            ]
+            if old
+            else []
+        )
         for r in rows
     ]
     print("\n" + harness.table(cols, table))
     print(f"(default: tables where the share is at least {TABLE_MIN_SHARE})")
+    if old:
+        print(f"(today / tables at {sha[:10]}: medians of {args.rounds} paired rounds)")
     out_json, out_png = args.out / "bench_tables.json", args.out / "bench_tables.png"
     harness.write_json(
         out_json,
@@ -150,11 +266,13 @@ def main(argv=None):
             "machine": info,
             "settings": {k: v for k, v in vars(args).items() if k != "out"},
             "threshold": TABLE_MIN_SHARE,
+            "against": sha,
             "cases": rows,
         },
     )
     plt = harness.pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    fig, axes = plt.subplots(1, 2 if old else 1, figsize=(11, 4.2) if old else (5.5, 4.2), squeeze=False)
+    ax = axes[0, 0]
     for r in rows:
         ax.plot(r["certified_share"], r["none_over_tables"], "o", color="#1f77b4")
         ax.annotate(
@@ -173,6 +291,8 @@ def main(argv=None):
         fontsize=8,
     )
     ax.legend(fontsize=7)
+    if old:
+        plot_against(axes[0, 1], rows, sha, args)
     fig.tight_layout()
     harness.save_figure(fig, out_png, dpi=110)
     harness.finish(time.perf_counter() - t_run, [out_json, out_png])
