@@ -155,8 +155,8 @@ def plot_against(ax, rows, sha: str, args) -> None:
         med = np.array([r["against"][what]["median"] for r in rows])
         err = np.array([[m - r["against"][what]["q1"], r["against"][what]["q3"] - m] for m, r in zip(med, rows)]).T
         ax.barh(y + (0.2 if j == 0 else -0.2), med, height=0.38, xerr=err, color=colour, capsize=2, label=what)
-        for yi, m in zip(y, med):
-            ax.text(m, yi + (0.2 if j == 0 else -0.2), f" {m:.2f}x", va="center", fontsize=7)
+        for yi, m, r in zip(y, med, rows):  # (right of the quartile bar)
+            ax.text(r["against"][what]["q3"], yi + (0.2 if j == 0 else -0.2), f" {m:.2f}x", va="center", fontsize=7)
     ax.axvline(1.0, color="k", lw=0.8)
     q = [r["against"][w][b] for r in rows for w in ("build", "render") for b in ("q1", "q3")]
     ax.set_xlim(max(0.0, min(min(q), 1.0) - 0.1), max(max(q), 1.0) + 0.12)
@@ -166,6 +166,37 @@ def plot_against(ax, rows, sha: str, args) -> None:
         f"Against the tables at {sha[:10]}: medians of {args.rounds} paired rounds (bars: quartiles)", fontsize=8
     )
     ax.legend(fontsize=7)
+
+
+def plot(rows, info, args, sha, path) -> None:
+    """The chart: render ratio against certified share (and, with ``sha``, today / that revision)."""
+    from pm_medium.density.candidates import TABLE_MIN_SHARE
+
+    plt = harness.pyplot()
+    fig, axes = plt.subplots(1, 2 if sha else 1, figsize=(11, 4.2) if sha else (5.5, 4.2), squeeze=False)
+    ax = axes[0, 0]
+    for r in rows:
+        ax.plot(r["certified_share"], r["none_over_tables"], "o", color="#1f77b4")
+        ax.annotate(
+            r["case"],
+            (r["certified_share"], r["none_over_tables"]),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
+    ax.axhline(1.0, color="#999999", lw=0.8)
+    ax.axvline(TABLE_MIN_SHARE, color="#d62728", lw=0.8, ls="--", label=f"default threshold {TABLE_MIN_SHARE}")
+    ax.set_xlabel("certified share (sample of lookups)")
+    ax.set_ylabel("render time without tables / with")
+    ax.set_title(
+        f"Candidate tables, pmvolpath {args.res}x{args.res}, {args.spp} spp\n" + harness.describe(info, chart=True),
+        fontsize=8,
+    )
+    ax.legend(fontsize=7)
+    if sha:
+        plot_against(axes[0, 1], rows, sha, args)
+    fig.tight_layout()
+    harness.save_figure(fig, path, dpi=110)
 
 
 def main(argv=None):
@@ -270,31 +301,7 @@ def main(argv=None):
             "cases": rows,
         },
     )
-    plt = harness.pyplot()
-    fig, axes = plt.subplots(1, 2 if old else 1, figsize=(11, 4.2) if old else (5.5, 4.2), squeeze=False)
-    ax = axes[0, 0]
-    for r in rows:
-        ax.plot(r["certified_share"], r["none_over_tables"], "o", color="#1f77b4")
-        ax.annotate(
-            r["case"],
-            (r["certified_share"], r["none_over_tables"]),
-            fontsize=7,
-            xytext=(3, 3),
-            textcoords="offset points",
-        )
-    ax.axhline(1.0, color="#999999", lw=0.8)
-    ax.axvline(TABLE_MIN_SHARE, color="#d62728", lw=0.8, ls="--", label=f"default threshold {TABLE_MIN_SHARE}")
-    ax.set_xlabel("certified share (sample of lookups)")
-    ax.set_ylabel("render time without tables / with")
-    ax.set_title(
-        f"Candidate tables, pmvolpath {args.res}x{args.res}, {args.spp} spp\n" + harness.describe(info, chart=True),
-        fontsize=8,
-    )
-    ax.legend(fontsize=7)
-    if old:
-        plot_against(axes[0, 1], rows, sha, args)
-    fig.tight_layout()
-    harness.save_figure(fig, out_png, dpi=110)
+    plot(rows, info, args, sha, out_png)
     harness.finish(time.perf_counter() - t_run, [out_json, out_png])
     return 0
 
