@@ -16,8 +16,10 @@ bench_tree do for their modules: ``pm_medium/density/candidates.py`` at REV is i
 today's (``harness.module_at``), with the names it takes from ``pm_medium/kdtree/traversal.py``
 (the table walk's keys) bound to that module at REV too; everything else is today's. Per case,
 ``--rounds`` (15) paired rounds of the table build and of the render with each revision's tables
-give the median of the rounds' ratios today / REV with quartiles, and the two images are
-compared (rows that differ only in ties within a key's quantum give the same lookups; the same
+give the median of the rounds' ratios today / REV with quartiles, as do rounds of the tables'
+lookups alone (``LOOKUPS`` points in the busy cells, drawn in proportion to their bounds, in a
+kernel of their own: what the tables change in a render, with less around it), and the two
+images are compared (rows that differ only in ties within a key's quantum give the same lookups; the same
 seed then gives images equal but for float rounding in eq. 4's sums). Render differences of 5%
 needed about 24 paired rounds to resolve on this shared machine (stop 38).
 
@@ -62,6 +64,42 @@ def tables_at(rev: str):
     return mod, sha
 
 
+LOOKUPS = 1 << 21  # table lookups per round of the lookup-only comparison
+
+
+def lookup_points(grid, cells, n: int = LOOKUPS, seed: int = 0):
+    """``(points, cells, radii)`` on the device for ``n`` table lookups: each in one of ``cells``
+    (flat indices), picked in proportion to its bound (where tracking looks up density most),
+    uniform within it, with the cell's search radius."""
+    import drjit as dr
+    import mitsuba as mi
+
+    rng = np.random.default_rng(seed)
+    w = grid.upper_np[cells].astype(np.float64)
+    pick = rng.choice(cells, n, p=w / w.sum())
+    pts = grid.centres(pick) + (rng.random((n, 3)) - 0.5) * grid.cell
+    p = mi.Point3f(*(mi.Float(pts[:, a].astype(np.float32)) for a in range(3)))
+    idx, inside = grid.cell_index(p)
+    rad = dr.select(inside, grid.search_radius(idx), 0.0)
+    dr.eval(p, idx, rad)
+    return p, idx, rad
+
+
+def lookup_run(table, pts):
+    """A callable doing ``table``'s lookups at ``pts`` (``lookup_points``), returning host
+    (certified, d_kth)."""
+    import drjit as dr
+
+    p, idx, rad = pts
+
+    def run():
+        ok, _, dk = table.knn(p, idx, rad, rad > 0.0)
+        dr.eval(ok, dk)
+        return np.asarray(ok), np.asarray(dk)
+
+    return harness.synced(run)
+
+
 def against_rev(medium, scene, load, old, args) -> dict:
     """Paired rounds of today's table build and render against those of ``old`` (a candidates
     module, ``tables_at``) for one gas: ``medium`` and ``scene`` are today's with tables forced,
@@ -85,11 +123,28 @@ def against_rev(medium, scene, load, old, args) -> dict:
     r = harness.rounds(renders, args.rounds, warm_up=False)
     diff = np.abs(img["today"] - img["rev"])
     t_new, t_old = (x.density.table for x in (m_new, m_old))
+    out, q = {}, None
+    if t_new is not None and t_old is not None:
+        # The lookups alone, in a kernel of their own: what the tables change in a render, with
+        # less else around it to add noise. Both grids are the same (same particles, today's code).
+        g = d.grid
+        cells = np.nonzero((g.search_np > 0) & (g.upper_np >= candidates.TABLE_MIN_Q * g.max_bound))[0]
+        pts = lookup_points(g, cells)
+        runs = {"today": lookup_run(t_new, pts), "rev": lookup_run(t_old, pts)}
+        ans = {k: f() for k, f in runs.items()}  # also the warm-up
+        both = ans["today"][0] & ans["rev"][0]
+        q = harness.rounds(runs, args.rounds, warm_up=False)
+        out = {
+            "lookups": harness.paired_ratio(q["today"], q["rev"]),
+            "lookup_count": LOOKUPS,
+            "certified": {k: float(a[0].mean()) for k, a in ans.items()},
+            "lookups_same_where_both_certified": bool(np.array_equal(ans["today"][1][both], ans["rev"][1][both])),
+        }
     dr.sync_thread()
-    return {
+    return out | {
         "build": harness.paired_ratio(b["today"], b["rev"]),
         "render": harness.paired_ratio(r["today"], r["rev"]),
-        "round_seconds": {"build": b, "render": r},
+        "round_seconds": {"build": b, "render": r, "lookups": q},
         "images_identical": bool(np.array_equal(img["today"], img["rev"])),
         "image_max_abs_diff": float(diff.max()),
         "image_mean_rel_diff": float(abs(img["today"].mean() - img["rev"].mean()) / max(img["rev"].mean(), 1e-30)),
@@ -145,20 +200,34 @@ def case(name, load, args, old=None):
             f"(max diff {a['image_max_abs_diff']:.2g})",
             flush=True,
         )
+        if "lookups" in a:
+            print(
+                f"    lookups alone ({LOOKUPS} points): today / REV {a['lookups']['median']:.3f}x (quartiles "
+                f"{a['lookups']['q1']:.2f}-{a['lookups']['q3']:.2f}); certified {a['certified']['today']:.4f} / "
+                f"{a['certified']['rev']:.4f}; same answers where both certify "
+                f"{a['lookups_same_where_both_certified']}",
+                flush=True,
+            )
     return row
 
 
 def plot_against(ax, rows, sha: str, args) -> None:
-    """Today / REV per case (build and render: medians of paired rounds, bars the quartiles)."""
+    """Today / REV per case (build, render and the lookups alone: medians of paired rounds, bars
+    the quartiles)."""
     y = np.arange(len(rows))[::-1]
-    for j, (what, colour) in enumerate((("build", "tab:orange"), ("render", "tab:blue"))):
-        med = np.array([r["against"][what]["median"] for r in rows])
-        err = np.array([[m - r["against"][what]["q1"], r["against"][what]["q3"] - m] for m, r in zip(med, rows)]).T
-        ax.barh(y + (0.2 if j == 0 else -0.2), med, height=0.38, xerr=err, color=colour, capsize=2, label=what)
-        for yi, m, r in zip(y, med, rows):  # (right of the quartile bar)
-            ax.text(r["against"][what]["q3"], yi + (0.2 if j == 0 else -0.2), f" {m:.2f}x", va="center", fontsize=7)
+    kinds = (("build", "tab:orange", 0.27), ("render", "tab:blue", 0.0), ("lookups", "tab:green", -0.27))
+    for what, colour, dy in kinds:
+        got = [(yi, r["against"][what]) for yi, r in zip(y, rows) if what in r["against"]]
+        if not got:
+            continue
+        med = np.array([a["median"] for _, a in got])
+        err = np.array([[a["median"] - a["q1"], a["q3"] - a["median"]] for _, a in got]).T
+        ys = np.array([yi for yi, _ in got]) + dy
+        ax.barh(ys, med, height=0.25, xerr=err, color=colour, capsize=2, label=what)
+        for yi, (_, a) in zip(ys, got):  # (right of the quartile bar)
+            ax.text(a["q3"], yi, f" {a['median']:.2f}x", va="center", fontsize=7)
     ax.axvline(1.0, color="k", lw=0.8)
-    q = [r["against"][w][b] for r in rows for w in ("build", "render") for b in ("q1", "q3")]
+    q = [r["against"][w][b] for r in rows for w, _, _ in kinds if w in r["against"] for b in ("q1", "q3")]
     ax.set_xlim(max(0.0, min(min(q), 1.0) - 0.1), max(max(q), 1.0) + 0.12)
     ax.set_yticks(y, [r["case"] for r in rows], fontsize=8)
     ax.set_xlabel("time today / time with the revision's tables")
@@ -261,7 +330,7 @@ def main(argv=None):
         ("tables s", 9),
         ("none s", 8),
         ("none/tab", 9),
-    ] + ([("build/REV", 10), ("render/REV", 11), ("cells/REV", 14)] if old else [])
+    ] + ([("build/REV", 10), ("render/REV", 11), ("lookups/REV", 12), ("cells/REV", 14)] if old else [])
     table = [
         [
             r["case"],
@@ -276,6 +345,7 @@ def main(argv=None):
             [
                 f"{r['against']['build']['median']:.3f}x",
                 f"{r['against']['render']['median']:.3f}x",
+                f"{r['against']['lookups']['median']:.3f}x" if "lookups" in r["against"] else "-",
                 "{today}/{rev}".format(**r["against"]["table_cells"]),
             ]
             if old
