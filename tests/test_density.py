@@ -151,12 +151,31 @@ def test_tables_from_wide_keys_equal_tree_walks(monkeypatch, k, cand):
     check_tables_equal_tree_walks(k, cand, 1500)
 
 
-@pytest.mark.parametrize("bits", [17, 22])
+def test_table_keys_take_the_fewest_index_bits():
+    """The table walk's compact keys hold the fewest index bits the map needs (its indices and
+    the all-ones "no particle" code: n < 2^bits - 1), 17 at least and 20 at most, so that maps
+    below 2^17 - 1 particles keep every exponent (no floor); larger maps take exact 64-bit keys."""
+    from types import SimpleNamespace
+
+    from pm_medium.density.candidates import index_bits, key_codec
+    from pm_medium.kdtree import WideKeys
+
+    sizes = (1, 2**17 - 2, 2**17 - 1, 2**18 - 2, 2**18 - 1, 2**19 - 2, 2**19 - 1, 2**20 - 2)
+    assert [index_bits(n) for n in sizes] == [17, 17, 18, 18, 19, 19, 20, 20]
+    for n in sizes:
+        codec = key_codec(SimpleNamespace(n=n), 0.3)
+        assert codec.bits == index_bits(n) and n < codec.limit
+        assert (codec.floor == 0.0) == (codec.bits == 17)
+    assert key_codec(SimpleNamespace(n=2**20 - 1), 0.3) is WideKeys
+
+
+@pytest.mark.parametrize("bits", [20, 22])
 def test_tables_from_other_compact_keys_equal_tree_walks(monkeypatch, bits):
-    """Tables from ``CompactKeys`` of other index widths: 17 bits keep every exponent (no
-    floor); 22 leave two (a floor at 42% of the widest reach), so the keys of a row's nearest
-    candidates share the lowest code and order by index alone, and the lookups' early exit must
-    not read them as sorted (without the floor in its bound, 3.8% of these lookups differed)."""
+    """Tables from ``CompactKeys`` of other index widths than the test gases' 17 bits (which keep
+    every exponent: no floor): 20, the 1M plume's, leave four (a floor at 0.55% of the widest
+    reach); 22 leave two (a floor at 42%), so the keys of a row's nearest candidates share the
+    lowest code and order by index alone, and the lookups' early exit must not read them as
+    sorted (without the floor in its bound, 3.8% of these lookups differed at 22 bits)."""
     from pm_medium.density import candidates
     from pm_medium.kdtree import CompactKeys
 

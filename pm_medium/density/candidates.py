@@ -21,6 +21,7 @@ from .._memory import aligned_array
 from .._scatter import scatters_in_one_kernel
 from ..geometry import as_point3f, morton_cell
 from ..kdtree import NONE, TINY, CompactKeys, ParticleMap, WideKeys, insert_sorted
+from ..kdtree.traversal import COMPACT_BITS
 from .bound_grid import BoundGrid
 
 CANDIDATES = 48  # default particles stored per cell (0: no tables)
@@ -48,12 +49,25 @@ def default_candidates(neighbors: int) -> int:
     return k if k <= MAX_CANDIDATES else 0
 
 
+def index_bits(n: int) -> int:
+    """Node-index bits of the table walk's compact keys for a map of ``n`` particles: the fewest
+    that hold its indices (``n`` below 2^bits - 1), at least 17 and at most ``COMPACT_BITS``.
+
+    Fewer index bits leave the distance code more exponent range: no floor at 17 bits, one under
+    0.002% of the walk's radius at 19, 0.55% at 20. The lookups' early exit gives up that floor
+    (``CandidateTable.knn``), so the 100k plume's lookups took 0.955x the time with 17 bits than
+    with 20 (`bench_tables --against`, the lookups alone, quartiles 0.90-0.99; renders within
+    noise): small maps need not pay for the index range of large ones."""
+    return min(COMPACT_BITS, max(17, (int(n) + 1).bit_length()))
+
+
 def key_codec(pmap: ParticleMap, reach: float):
-    """The k-best keys of a table walk within ``reach``: ``CompactKeys`` (32-bit; the walk
-    2.7-2.9x faster than with 64-bit keys at 100k-1M particles on znver1, 1.37x at 100k on the
-    Xeon) where the map's node indices and the squared reach fit them, else ``WideKeys``."""
+    """The k-best keys of a table walk within ``reach``: ``CompactKeys`` of ``index_bits``
+    (32-bit; the walk 2.7-2.9x faster than with 64-bit keys at 100k-1M particles on znver1,
+    1.37x at 100k on the Xeon) where the map's node indices and the squared reach fit them,
+    else ``WideKeys``."""
     fits = pmap.n < CompactKeys.limit and CompactKeys.R2_MIN <= reach * reach <= CompactKeys.R2_MAX
-    return CompactKeys(reach * reach) if fits else WideKeys
+    return CompactKeys(reach * reach, index_bits(pmap.n)) if fits else WideKeys
 
 
 def _reach(grid: BoundGrid, cells) -> np.ndarray:

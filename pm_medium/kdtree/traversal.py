@@ -284,8 +284,10 @@ class CompactKeys:
     quantum (or below the floor); ``d2_lo`` and ``d2_hi`` bracket a key's exact d^2. Half the
     registers of 64-bit keys: the 49-neighbour table walk 1.37x faster with 17 index bits on
     the Xeon (0.184 -> 0.134 s over the 100k plume's busy cells), 2.7-2.9x on znver1; 20 bits
-    (the default) cover the 1M plume, whose table walk took 2.9x as long with 64-bit keys. The
-    scale is opaque, so walks of any radius share one kernel.
+    (the default) cover the 1M plume, whose table walk took 2.9x as long with 64-bit keys; the
+    tables take the fewest bits a map needs (``density.candidates.index_bits``), so smaller maps
+    keep more exponent range. The scale is opaque, so walks of any radius share one kernel (one
+    per index width).
     """
 
     limit = COMPACT_NONE  # the default keys' (an instance's own: 2^bits - 1)
