@@ -18,9 +18,11 @@ today's (``harness.module_at``), with the names it takes from ``pm_medium/kdtree
 ``--rounds`` (15) paired rounds of the table build and of the render with each revision's tables
 give the median of the rounds' ratios today / REV with quartiles, as do rounds of the tables'
 lookups alone (``LOOKUPS`` points in the busy cells, drawn in proportion to their bounds, in a
-kernel of their own: what the tables change in a render, with less around it), and the two
-images are compared (rows that differ only in ties within a key's quantum give the same lookups; the same
-seed then gives images equal but for float rounding in eq. 4's sums). Render differences of 5%
+kernel of their own: what the tables change in a render, with less around it; comparable
+only where both revisions' tables cover the same cells, since a lookup a table cannot certify
+returns at once here and walks the tree only in a render), and the two images are compared
+(rows that differ only in ties within a key's quantum give the same lookups; the same seed
+then gives images equal but for float rounding in eq. 4's sums). Render differences of 5%
 needed about 24 paired rounds to resolve on this shared machine (stop 38).
 
 Writes ``docs/bench_tables.json`` and ``docs/bench_tables.png`` (the ratio against the share,
