@@ -55,9 +55,9 @@ def index_bits(n: int) -> int:
 
     Fewer index bits leave the distance code more exponent range: no floor at 17 bits, one under
     0.002% of the walk's radius at 19, 0.55% at 20. The lookups' early exit gives up that floor
-    (``CandidateTable.knn``), so the 100k plume's lookups took 0.955x the time with 17 bits than
-    with 20 (`bench_tables --against`, the lookups alone, quartiles 0.90-0.99; renders within
-    noise): small maps need not pay for the index range of large ones."""
+    (``CandidateTable.knn``): with 17 bits the 100k plume's lookups took 0.955x their time with
+    20 (`bench_tables --against`, the lookups alone, quartiles 0.90-0.99; renders within
+    noise), so small maps need not pay for the index range of large ones."""
     return min(COMPACT_BITS, max(17, (int(n) + 1).bit_length()))
 
 
