@@ -102,10 +102,11 @@ def lookup_run(table, pts):
     return harness.synced(run)
 
 
-def against_rev(medium, scene, load, old, args) -> dict:
-    """Paired rounds of today's table build and render against those of ``old`` (a candidates
-    module, ``tables_at``) for one gas: ``medium`` and ``scene`` are today's with tables forced,
-    ``load(k)`` gives (medium, scene) with ``candidates`` = k, here loaded with ``old``'s tables."""
+def against_rev(medium, scene, cells, load, old, args) -> dict:
+    """Paired rounds of today's table build, render and lookups against those of ``old`` (a
+    candidates module, ``tables_at``) for one gas: ``medium`` and ``scene`` are today's with
+    tables forced, ``cells`` its busy cells (``busy_cells``), ``load(k)`` gives (medium, scene)
+    with ``candidates`` = k, here loaded with ``old``'s tables."""
     import drjit as dr
 
     from pm_medium.density import candidates, particle_density
@@ -129,9 +130,7 @@ def against_rev(medium, scene, load, old, args) -> dict:
     if t_new is not None and t_old is not None:
         # The lookups alone, in a kernel of their own: what the tables change in a render, with
         # less else around it to add noise. Both grids are the same (same particles, today's code).
-        g = d.grid
-        cells = np.nonzero((g.search_np > 0) & (g.upper_np >= candidates.TABLE_MIN_Q * g.max_bound))[0]
-        pts = lookup_points(g, cells)
+        pts = lookup_points(d.grid, cells)
         runs = {"today": lookup_run(t_new, pts), "rev": lookup_run(t_old, pts)}
         ans = {k: f() for k, f in runs.items()}  # also the warm-up
         both = ans["today"][0] & ans["rev"][0]
@@ -161,14 +160,14 @@ def case(name, load, args, old=None):
     ``load(k)`` gives (medium, scene) with ``candidates`` = k."""
     import drjit as dr
 
-    from pm_medium.density.candidates import TABLE_MIN_Q, CandidateTable, certified_share
+    from pm_medium.density.candidates import CandidateTable, busy_cells, certified_share
 
     media, scenes = {}, {}
     for k in (48, 0):
         media[k], scenes[k] = load(k)
     d = media[48].density
     g = d.grid
-    cells = np.nonzero((g.search_np > 0) & (g.upper_np >= TABLE_MIN_Q * g.max_bound))[0]
+    cells = busy_cells(g)
     share = certified_share(d.pmap, g, d.neighbors, 48, cells)
     t0 = time.perf_counter()
     CandidateTable.build(d.pmap, g, d.neighbors, 48, check_share=False)
@@ -193,7 +192,7 @@ def case(name, load, args, old=None):
     )
     if old is not None:
         del media[0], scenes[0]  # (memory: the comparison loads a scene of its own)
-        row["against"] = a = against_rev(media[48], scenes[48], load, old, args)
+        row["against"] = a = against_rev(media[48], scenes[48], cells, load, old, args)
         print(
             f"    today / REV: build {a['build']['median']:.3f}x (quartiles {a['build']['q1']:.2f}-"
             f"{a['build']['q3']:.2f}), render {a['render']['median']:.3f}x (quartiles "

@@ -78,7 +78,7 @@ def query_cases(n: int, which, layout: str = "fast") -> dict:
 
         out[f"grid 8-NN {tag}"] = knn8(centres, grid._far)
     if "table" in which:
-        cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= C.TABLE_MIN_Q * grid.max_bound))[0]
+        cells = C.busy_cells(grid)
 
         def table_walk():
             ids, cert = C.centre_keys(pm, grid, cells, C.CANDIDATES)

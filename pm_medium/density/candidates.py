@@ -106,6 +106,12 @@ def centre_keys(pmap: ParticleMap, grid: BoundGrid, cells, K: int, codec=None):
     return [codec.index(k) for k in keys[:K]], cert
 
 
+def busy_cells(grid: BoundGrid) -> np.ndarray:
+    """Flat indices (int64 numpy, ascending) of the cells that get a table: those where lookups
+    search and whose bound is at least ``TABLE_MIN_Q`` of the grid's largest."""
+    return np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
+
+
 def certified_share(
     pmap: ParticleMap, grid: BoundGrid, neighbors: int, K: int, cells, samples: int = 512, points: int = 8
 ):
@@ -264,7 +270,7 @@ class CandidateTable:
         K = min(int(candidates), pmap.n)
         if K < neighbors or grid.max_bound <= 0.0:
             return None
-        cells = np.nonzero((grid.search_np > 0) & (grid.upper_np >= TABLE_MIN_Q * grid.max_bound))[0]
+        cells = busy_cells(grid)
         if not len(cells):
             return None
         # Dense gas in coarse cells makes most lookups read a table and then walk the tree
