@@ -1,13 +1,16 @@
 #!/usr/bin/env python3
 """Benchmark the kd-tree walk against the walk of a git revision, in paired rounds, on the queries that use it.
 
-A benchmark, not a test: what a change to ``pm_medium/kdtree/traversal.py``'s ``walk`` buys.
-The walk of ``--against REV`` (default ``HEAD~1``) is imported beside today's
-(``harness.module_at``) and every query below runs with each in turn (``ParticleMap``'s queries
-call ``walk`` through ``pm_medium.kdtree.queries``, which is where it is swapped; the trees, the
-maps and everything else are today's). Each case first checks that both walks give the same
-answers, bit for bit (images too), then times ``--rounds`` (7) paired rounds, the two walks'
-order alternating, and reports the median of the rounds' ratios today/REV with quartiles. On
+A benchmark, not a test: what a change to ``pm_medium/kdtree/traversal.py`` buys, its ``walk``
+or its trees' device layouts. That module and ``pm_medium/kdtree/build_jit.py`` (which packs the
+layouts) as of ``--against REV`` (default ``HEAD~1``) are imported beside today's
+(``harness.module_at``; the revision's build packs the revision's layouts), and every case
+below builds its maps and runs its queries under each revision in turn: ``ParticleMap`` calls
+``build_tree`` and ``walk`` through ``pm_medium.kdtree.queries``, which is where they are
+swapped; everything else is today's. Each case first checks that both revisions give the same
+answers, bit for bit (images too), then times ``--rounds`` (7) paired rounds, the two
+revisions' order alternating, and reports the median of the rounds' ratios today/REV with
+quartiles. On
 this shared machine single timings of the same code moved by 1.3-1.5x; paired medians of the
 same comparison moved by 0.02-0.15 between runs (stop 35), so read differences below that as
 noise.
@@ -41,6 +44,7 @@ import numpy as np
 import harness
 
 WALK_MODULE = "pm_medium/kdtree/traversal.py"
+BUILD_MODULE = "pm_medium/kdtree/build_jit.py"
 CASES = ("grid", "table", "random", "cylinder", "render")
 
 
@@ -125,20 +129,54 @@ def render_case(n: int, res: int, spp: int, **params):
     return label, render
 
 
-def paired(fn, walks: dict, rounds: int) -> dict:
-    """Same answers under both walks, then ``rounds`` paired rounds (``harness.rounds``)."""
+def kdtree_at(rev: str):
+    """``((walk, build_tree), commit)``: the walk of ``WALK_MODULE`` and the build of
+    ``BUILD_MODULE`` as of ``rev``, the build's names from the traversal module (its layouts)
+    rebound to the revision's, so that it packs the trees that revision's walk reads."""
+    from pm_medium.kdtree import traversal
+
+    trav, sha = harness.module_at(rev, WALK_MODULE, "pm_medium.kdtree")
+    build, _ = harness.module_at(sha, BUILD_MODULE, "pm_medium.kdtree")
+    for name, value in list(vars(build).items()):
+        if hasattr(trav, name) and getattr(traversal, name, None) is value:
+            setattr(build, name, getattr(trav, name))
+    return (trav.walk, build.build_tree), sha
+
+
+def under(kdtree):
+    """A context in which ``ParticleMap`` builds and walks with ``kdtree`` ((walk, build_tree))."""
+    import contextlib
 
     from pm_medium.kdtree import queries
 
-    def under(walk):
-        def run():
-            with mock.patch.object(queries, "walk", walk):  # ParticleMap's queries walk with it
-                return fn()
+    walk, build_tree = kdtree
+    stack = contextlib.ExitStack()
+    stack.enter_context(mock.patch.object(queries, "walk", walk))
+    stack.enter_context(mock.patch.object(queries, "build_tree", build_tree))
+    return stack
 
-        return harness.synced(run)
 
-    fns = {k: under(w) for k, w in walks.items()}
-    a, b = (f() for f in fns.values())  # also the warm-up: each walk's kernels compile here
+def under_each(make, kdtrees: dict) -> dict:
+    """{revision: callable}: ``make()`` (a dict of name -> callable, whose maps it builds) run
+    under each revision's kd-tree, its callables wrapped to run under it too."""
+    out = {}
+    for rev, kd in kdtrees.items():
+        with under(kd):
+            fns = make()
+        for name, fn in fns.items():
+
+            def run(fn=fn, kd=kd):
+                with under(kd):
+                    return fn()
+
+            out.setdefault(name, {})[rev] = harness.synced(run)
+    return out
+
+
+def paired(fns: dict, rounds: int) -> dict:
+    """Same answers under both revisions (``fns``: revision -> callable), then ``rounds`` paired
+    rounds (``harness.rounds``)."""
+    a, b = (f() for f in fns.values())  # also the warm-up: each revision's kernels compile here
     same = len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
     secs = harness.rounds(fns, rounds, warm_up=False)
     first, second = secs.values()
@@ -159,14 +197,16 @@ def plot(rows, info, against: str, path) -> None:
     ax.set_xlim(max(0.0, min(lo, 1.0) - 0.1), max(1.0, max(r["paired"]["q3"] for r in rows)) + 0.08)
     ax.set_yticks(y, [r["case"] for r in rows], fontsize=8)
     ax.set_xlabel(f"time today / time at {against[:10]} (median of paired rounds; bars: quartiles)")
-    ax.set_title("kd-tree walk against a revision's: " + harness.describe(info, chart=True), fontsize=8)
+    ax.set_title("kd-tree walk and layout against a revision's: " + harness.describe(info, chart=True), fontsize=8)
     fig.tight_layout()
     harness.save_figure(fig, path, 110)
 
 
 def main(argv=None) -> int:
     ap = harness.arg_parser(__doc__)
-    ap.add_argument("--against", default="HEAD~1", metavar="REV", help="the revision whose walk to time (HEAD~1)")
+    ap.add_argument(
+        "--against", default="HEAD~1", metavar="REV", help="the revision whose walk and tree layouts to time (HEAD~1)"
+    )
     ap.add_argument("--rounds", type=int, default=None, help="paired rounds per case (default 7, quick 3)")
     ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     ap.add_argument("--compact", action="store_true", help="also the query cases on the compact tree layout")
@@ -178,26 +218,30 @@ def main(argv=None) -> int:
     harness.setup(args.variant)
     info = harness.machine_info(args.variant)
     print(harness.describe(info), flush=True)
-    old, sha = harness.module_at(args.against, WALK_MODULE, "pm_medium.kdtree")
-    from pm_medium.kdtree import traversal
+    old, sha = kdtree_at(args.against)
+    from pm_medium.kdtree import build_jit, traversal
 
-    walks = {"today": traversal.walk, f"at {sha[:10]}": old.walk}
+    kdtrees = {"today": (traversal.walk, build_jit.build_tree), f"at {sha[:10]}": old}
     small, big = (20_000, 100_000) if args.quick else (100_000, 1_000_000)
     res = 32 if args.quick else 128
     t_run = time.perf_counter()
-    fns = {}
-    if "grid" in args.cases:
-        fns |= query_cases(big, ("grid",))
-    fns |= query_cases(small, args.cases)
-    if args.compact:
-        fns |= query_cases(small, args.cases, layout="compact")
-    if "render" in args.cases:
-        for n, spp, params in ((small, 8, {}), (small, 8, {"candidates": 0}), (big, 4, {})):
-            label, fn = render_case(n, res, spp, **params)
-            fns[label] = fn
+
+    def make():
+        fns = {}
+        if "grid" in args.cases:
+            fns |= query_cases(big, ("grid",))
+        fns |= query_cases(small, args.cases)
+        if args.compact:
+            fns |= query_cases(small, args.cases, layout="compact")
+        if "render" in args.cases:
+            for n, spp, params in ((small, 8, {}), (small, 8, {"candidates": 0}), (big, 4, {})):
+                label, fn = render_case(n, res, spp, **params)
+                fns[label] = fn
+        return fns
+
     rows = []
-    for name, fn in fns.items():
-        row = {"case": name} | paired(fn, walks, rounds)
+    for name, fns in under_each(make, kdtrees).items():
+        row = {"case": name} | paired(fns, rounds)
         p = row["paired"]
         print(
             f"  {name:32s} same answers {row['same']}; today/{sha[:10]} {p['median']:.3f}x "
@@ -216,11 +260,11 @@ def main(argv=None) -> int:
         ]
         for r in rows
     ]
-    note = f"\n(time today / time with the walk at {sha[:10]}, {rounds} paired rounds)"
+    note = f"\n(time today / time with the kd-tree (walk and layout) at {sha[:10]}, {rounds} paired rounds)"
     print("\n" + harness.table(cols, body) + note)
     tg = [
         harness.target(
-            "the same answers as the revision's walk",
+            "the same answers as the revision's kd-tree",
             all(r["same"] for r in rows),
             ", ".join(r["case"] for r in rows if not r["same"]) or "every case",
         )
