@@ -225,7 +225,7 @@ def test_compare_writes_results_images_and_chart(full):
     assert res["spp_list"] == [2, 8] and res["resolutions"] == [8, 16]
     assert len(res["configurations"]) == 6 and len(set(res["seeds"])) == 2
     pm = res["methods"]["particlemap"]
-    assert pm["particles"] == 1200 and pm["particle_map_bytes"] == 40 * 1200  # the fast tree
+    assert pm["particles"] == 1200 and pm["particle_map_bytes"] == 64 * (1200 // 2 + 1)  # the fast tree
     assert pm["positions_bytes"] == 0  # never traversed: the tree holds the only device copy
     assert pm["memory_bytes"] == pm["particle_map_bytes"] + pm["density_bytes"] + pm["positions_bytes"]
     for g in ("grid8", "grid16"):

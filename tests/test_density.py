@@ -227,11 +227,12 @@ def check_tables_equal_tree_walks(k, cand, n):
 def test_compact_tree_answers_as_the_fast_one(cand):
     """The compact tree (quantised subtree boxes) changes which subtrees a walk enters, never
     what it finds: the bound grid's cells, the tables and eq. 4 at every point are the fast
-    tree's, bit for bit, with tables and without; and it holds less than half the memory."""
+    tree's, bit for bit, with tables and without; and it holds about 0.56x the memory (16 bytes
+    per node and the anchors' grids against 64 per internal node)."""
     world = blobs(77, 3000)
     fast = medium(world, candidates=cand).density
     small = medium(world, candidates=cand, tree="compact").density
-    assert small.pmap.layout == "compact" and small.pmap.nbytes < 0.5 * fast.pmap.nbytes
+    assert small.pmap.layout == "compact" and small.pmap.nbytes < 0.6 * fast.pmap.nbytes
     np.testing.assert_array_equal(small.grid.words_np, fast.grid.words_np)
     assert small.table_bytes == fast.table_bytes and small.candidates == fast.candidates
     if cand:

@@ -398,10 +398,10 @@ def test_particlemap_layout(layout):
     rng = np.random.default_rng(5)
     p = clustered(rng, 300)
     pm = ParticleMap(p, layout=layout)
-    # fast: 40-byte records; compact: 16-byte records and 24-byte grids for the top 9 - 4 = 5
-    # levels (31 nodes).
+    # fast: 64-byte records for the 150 internal nodes and the root's box; compact: 16-byte
+    # records and 24-byte grids for the top 9 - 4 = 5 levels (31 nodes).
     assert pm.n == 300 and pm.layout == layout
-    assert pm.nbytes == {"fast": 300 * 40, "compact": 300 * 16 + 31 * 24}[layout]
+    assert pm.nbytes == {"fast": 151 * 64, "compact": 300 * 16 + 31 * 24}[layout]
     np.testing.assert_array_equal(np.sort(pm.perm), np.arange(300))
     np.testing.assert_array_equal(pm.positions_numpy(), p[pm.perm])
     np.testing.assert_array_equal(np.asarray(list(pm.bbox.min)), p.min(0))

@@ -111,7 +111,7 @@ def test_medium_and_array_agree_and_memory_figures(pts, medium):
     assert va.scale is None and va.albedo is None
     assert vm.nbytes == 4 * 12 * 7 * 9 == vm.grid.nbytes
     assert vm.particles == len(pts) and vm.particle_map_nbytes == medium.particle_map.nbytes
-    assert vm.particle_map_nbytes == 40 * len(pts)  # the default (fast) tree: 40 B per particle
+    assert vm.particle_map_nbytes == 64 * (len(pts) // 2 + 1)  # the default (fast) tree: 64 B per internal node
     assert vm.medium_nbytes == medium.nbytes
     assert vm.seconds > 0 and va.build_seconds > 0 and vm.build_seconds == 0
     # The older call returns the same grid.

@@ -353,17 +353,24 @@ def build_tree(points: np.ndarray, layout: str = "fast"):
 
 
 def _pack_fast(xyz, dim, lo, hi, n):
-    """``FastTree`` records, (x, y, z, axis, lo xyz, hi xyz) per node, in one scatter kernel."""
-    S = FastTree.STRIDE
-    nodes = dr.empty(mi.Float, n * S)
-    at = dr.arange(mi.UInt32, n) * S
-    fields = xyz + [mi.Float(dim)] + lo + hi
-    offsets = [FastTree.POINT + a for a in range(3)] + [FastTree.AXIS]
-    offsets += [FastTree.LO + a for a in range(3)] + [FastTree.HI + a for a in range(3)]
+    """``FastTree`` records in one scatter kernel: each internal node's particle and axis in
+    its own slot, each node's box in its parent's (the root's in slot 0)."""
+    T = FastTree
+    nodes = dr.zeros(mi.Float, T.slots(n) * T.STRIDE)  # never-read places zero, not garbage
+    i = dr.arange(mi.UInt32, n)
+    own = (i + 1) * T.STRIDE  # internal nodes' slots (i < n // 2)
+    box = ((i + 1) >> 1) * T.STRIDE  # the parent's slot (the root's: 0)
+    right = mi.UInt32(T.is_right(i))
+    at_lo = box + T.PACKET * (T.BOX + right)
+    at_yz = box + 2 * (T.HI_YZ + right)
+    internal = i < dr.opaque(mi.UInt32, n >> 1)  # opaque: a map of another size reuses the kernel
+    fields = [(v, own + a, internal) for a, v in enumerate(xyz + [mi.Float(dim)])]
+    fields += [(v, at_lo + a, True) for a, v in enumerate(lo + hi[:1])]
+    fields += [(v, at_yz + a, True) for a, v in enumerate(hi[1:])]
 
     def write():
-        for off, v in zip(offsets, fields):
-            dr.scatter(nodes, v, at + off)
+        for v, at, mask in fields:
+            dr.scatter(nodes, v, at, mask)
 
     scatters_in_one_kernel(write)  # ten scatters into one array: one kernel, not ten
     return FastTree(nodes, n)

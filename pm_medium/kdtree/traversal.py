@@ -16,8 +16,10 @@ well as at top level.
 
 Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``child_box``):
 
-- ``FastTree`` ("fast", the default): one record of ten float32 per node, the particle x y z,
-  the split axis and the subtree box lo xyz, hi xyz: 40 bytes per particle.
+- ``FastTree`` ("fast", the default): one 64-byte record per internal node, the particle
+  x y z, the split axis and its two children's subtree boxes (float32), so that a walk step
+  reads one cache line; leaves need no record (a leaf's box is its particle): 32 bytes per
+  particle.
 - ``CompactTree`` ("compact"): one 16-byte record per node, the particle x y z (float32 bits)
   and a word packing the split axis (top 2 bits) with the node's subtree box as six 5-bit codes
   (lo xyz, hi xyz) on the grid of its *anchor*: its parent if that is on the top ``levels``
@@ -70,8 +72,17 @@ def parent(i):
 class FastTree:
     """The fast layout's device array (see the module docstring).
 
+    Internal node i (i < n // 2) has a 64-byte record, slot i + 1 of ``nodes``, in four
+    packets of four float32: its particle and split axis, then its children's subtree boxes,
+    left and right, as (lo xyz, hi x) each, then (hi y z) of both. Slot 0 holds the root's box
+    in its left place. Leaves have no record: a leaf's box is its particle, which its parent's
+    record holds. So a walk step reads one cache line, the node's, in three packet loads: 8-NN
+    at the bound grid's centres 0.55-0.65x the time of ten-float records (one per node, ten
+    separate gathers on two lines), the tables' walks 0.76-0.83x (/tmp/s40/cbox2.py, paired
+    medians of 6, znver1; answers bit for bit the same), in 32 bytes per particle instead of 40.
+
     Attributes:
-        nodes: ``mi.Float`` of ``n * STRIDE`` values, the node records in heap order.
+        nodes: ``mi.Float`` of ``(n // 2 + 1) * STRIDE`` values, the records.
         n: node count, ``mi.UInt32`` (opaque: maps of other sizes reuse the kernels).
         count: node count, int.
     """
@@ -82,37 +93,53 @@ class FastTree:
     # bound grid's centres 0.89-0.90x the time, cylinder counts 0.90x, renders 0.92-0.96x,
     # table walks 0.98x; the compact layout's walk, unchanged, read 0.91-0.99x (the noise).
     inline_leaves = True
-    STRIDE = 10  # float32 values per node record
-    POINT, AXIS, LO, HI = 0, 3, 4, 7  # offsets in a node record
+    STRIDE = 16  # float32 values per record (slot)
+    PACKET = 4  # float32 values per packet load
+    BOX = 1  # first packet of the children's boxes: (lo xyz, hi x), left then right
+    HI_YZ = 6  # the (hi y, hi z) pairs, left then right, in units of 2 values
 
     def __init__(self, nodes, n: int):
         self.nodes = nodes
         self.count = int(n)
         self.n = dr.opaque(mi.UInt32, self.count)
+        self._half = self.n >> 1  # the first leaf
+
+    @staticmethod
+    def slots(n: int) -> int:
+        """Records of a tree of ``n`` nodes: one per internal node, and slot 0 for the root's box."""
+        return n // 2 + 1
 
     @property
     def nbytes(self) -> int:
         """Device bytes of the records."""
-        return self.count * self.STRIDE * 4
+        return self.slots(self.count) * self.STRIDE * 4
 
     def arrays(self) -> tuple:
         """The device arrays (for ``dr.eval``)."""
         return (self.nodes,)
 
-    def _point(self, idx, offset, active):
-        base = idx * self.STRIDE + offset
-        return mi.Point3f(*(dr.gather(mi.Float, self.nodes, base + a, active) for a in range(3)))
+    @staticmethod
+    def is_right(idx):
+        """Whether nodes ``idx`` are right children (the root counts as its slot's left one)."""
+        return (idx != 0) & ((idx & 1) == 0)
 
     def record(self, idx, active):
-        """``(p, axis)``: the particle (``mi.Point3f``) and split axis (``mi.UInt32``) of
-        nodes ``idx``."""
-        axis = mi.UInt32(dr.gather(mi.Float, self.nodes, idx * self.STRIDE + self.AXIS, active))
-        return self._point(idx, self.POINT, active), axis
+        """``(p, axis)``: the particle (``mi.Point3f``) and split axis (``mi.UInt32``; 0 for a
+        leaf) of nodes ``idx``. A leaf's particle is its box's corner in its parent's record."""
+        leaf = idx >= self._half
+        slot = dr.select(leaf, parent(idx) + 1, idx + 1)
+        at = dr.select(leaf, self.BOX + mi.UInt32(self.is_right(idx)), 0)
+        r = dr.gather(mi.Array4f, self.nodes, slot * (self.STRIDE // self.PACKET) + at, active)
+        return mi.Point3f(r[0], r[1], r[2]), dr.select(leaf, 0, mi.UInt32(r[3]))
 
     def child_box(self, child, parent_idx, active):
-        """``(lo, hi)``, two ``mi.Point3f``: the subtree boxes of nodes ``child`` (children of
-        ``parent_idx``, which this layout does not need)."""
-        return self._point(child, self.LO, active), self._point(child, self.HI, active)
+        """``(lo, hi)``, two ``mi.Point3f``: the subtree boxes of nodes ``child``, children of
+        ``parent_idx`` (whose record holds them; the root's parent is slot 0)."""
+        right = mi.UInt32(self.is_right(child))
+        slot = parent_idx + 1
+        a = dr.gather(mi.Array4f, self.nodes, slot * (self.STRIDE // self.PACKET) + self.BOX + right, active)
+        b = dr.gather(mi.Array2f, self.nodes, slot * (self.STRIDE // 2) + self.HI_YZ + right, active)
+        return mi.Point3f(a[0], a[1], a[2]), mi.Point3f(a[3], b[0], b[1])
 
     def child(self, child, parent_idx, want, leaf):
         """``(lo, hi, p)``: the subtree boxes of nodes ``child`` where ``want`` (children of
@@ -123,11 +150,17 @@ class FastTree:
 
     def node_box(self, idx, active=True):
         """The subtree boxes of nodes ``idx`` (any nodes)."""
-        return self.child_box(idx, None, active)
+        return self.child_box(idx, parent(idx), active)
 
     def points_numpy(self):
         """(N, 3) float32 particles in heap order (a copy)."""
-        return np.asarray(self.nodes).reshape(self.count, self.STRIDE)[:, :3].copy()
+        rec = np.asarray(self.nodes).reshape(self.slots(self.count), self.STRIDE)
+        half = self.count // 2
+        i = np.arange(half, self.count)
+        right = (i != 0) & (i % 2 == 0)
+        cols = (self.PACKET * (self.BOX + right))[:, None] + np.arange(3)  # a leaf: its box's lower corner
+        leaves = rec[(i + 1) // 2][np.arange(len(i))[:, None], cols]
+        return np.concatenate([rec[1 : half + 1, :3], leaves])
 
 
 class CompactTree:
