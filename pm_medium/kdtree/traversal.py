@@ -31,7 +31,9 @@ Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``
   boxes cull less (6% more steps for an 8-NN over the spiral's box) and each step decodes:
   ``bench_particlemap`` timed kNN at 1.00-1.13x the fast layout's, cylinder counts 1.12-1.18x,
   before the fast layout visited leaves from their parents; since, on znver1, 1.30-1.32x for
-  8-NN, 1.75-1.83x for 32-NN and 1.20-1.30x for cylinder counts. Culling by split planes
+  8-NN, 1.75-1.83x for 32-NN and 1.20-1.30x for cylinder counts, against the fast layout's
+  earlier 40-byte records; its 64-byte records walk 1.3-2x faster still (``FastTree``), so the
+  gap is wider now (not remeasured as a ratio). Culling by split planes
   alone below the top 12 levels (16 bytes, no codes) was tried: renders without tables 1.7x
   slower.
 """
@@ -76,10 +78,12 @@ class FastTree:
     packets of four float32: its particle and split axis, then its children's subtree boxes,
     left and right, as (lo xyz, hi x) each, then (hi y z) of both. Slot 0 holds the root's box
     in its left place. Leaves have no record: a leaf's box is its particle, which its parent's
-    record holds. So a walk step reads one cache line, the node's, in three packet loads: 8-NN
-    at the bound grid's centres 0.55-0.65x the time of ten-float records (one per node, ten
-    separate gathers on two lines), the tables' walks 0.76-0.83x (/tmp/s40/cbox2.py, paired
-    medians of 6, znver1; answers bit for bit the same), in 32 bytes per particle instead of 40.
+    record holds. So a walk step reads one cache line, the node's, in three packet loads.
+    Against ten-float records per node (ten separate gathers over two lines; ``bench_walk
+    --against 5f2a15f``, paired medians of 7, znver1, answers bit for bit the same): 8-NN at the
+    bound grid's centres 0.48x the time at 1M and 0.54x at 100k, the tables' walks 0.76x,
+    cylinder counts 0.72x, renders 0.73x (1M plume) and 0.80x (100k, no tables); in 32 bytes
+    per particle instead of 40.
 
     Attributes:
         nodes: ``mi.Float`` of ``(n // 2 + 1) * STRIDE`` values, the records.
