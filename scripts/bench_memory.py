@@ -14,7 +14,7 @@ cost in memory. So one run renders
 each scene of ``bench_render`` (spiral, plume, steam cup: same scenes, camera and lights) under
 ``pmvolpath`` with the particle map at every ``--resolutions`` value, with default tables and
 without (``candidates=0``), with each kd-tree layout of ``--trees`` (the medium's ``tree``:
-``fast``, 40 bytes per particle, or ``compact``, about 17.5), and the package's default
+``fast``, 32 bytes per particle, or ``compact``, about 17.5), and the package's default
 settings, next to ``volpath`` over the scene's gas voxelised to 128^3 (the speed reference of
 issue 10's targets) and ``pmvolpath`` over that grid, at ``--res`` and ``--spp``: the best of
 ``--repeats`` timed renders after warm-ups (``bench_render``'s harness: competitors rotated, a

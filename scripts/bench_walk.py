@@ -10,10 +10,9 @@ below builds its maps and runs its queries under each revision in turn: ``Partic
 swapped; everything else is today's. Each case first checks that both revisions give the same
 answers, bit for bit (images too), then times ``--rounds`` (7) paired rounds, the two
 revisions' order alternating, and reports the median of the rounds' ratios today/REV with
-quartiles. On
-this shared machine single timings of the same code moved by 1.3-1.5x; paired medians of the
-same comparison moved by 0.02-0.15 between runs (stop 35), so read differences below that as
-noise.
+quartiles. On this shared machine single timings of the same code moved by 1.3-1.5x; paired
+medians of the same comparison moved by 0.02-0.15 between runs (stop 35), so read differences
+below that as noise.
 
 Cases, on ``bench_animate``'s plume (fast tree layout unless named ``compact``):
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from .._scatter import scatters_in_one_kernel
 from .build import HeapKDTree
-from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS, QMAX, CompactTree, FastTree
+from .traversal import _MIN_Q_REL, _ROUND_MARGIN, AXIS_SHIFT, CODE_BITS, LAYOUTS, QMAX, CompactTree, FastTree, parent
 
 _L, _M, _R = 0, 1, 2  # side of a particle relative to its node's median
 TINY_Q = 2.0**-120  # smallest quantum: normal float32, so codes times it stay exact
@@ -359,7 +359,7 @@ def _pack_fast(xyz, dim, lo, hi, n):
     nodes = dr.zeros(mi.Float, T.slots(n) * T.STRIDE)  # never-read places zero, not garbage
     i = dr.arange(mi.UInt32, n)
     own = (i + 1) * T.STRIDE  # internal nodes' slots (i < n // 2)
-    box = ((i + 1) >> 1) * T.STRIDE  # the parent's slot (the root's: 0)
+    box = (parent(i) + 1) * T.STRIDE  # the parent's slot (the root's: 0)
     right = mi.UInt32(T.is_right(i))
     at_lo = box + T.PACKET * (T.BOX + right)
     at_yz = box + 2 * (T.HI_YZ + right)

@@ -55,8 +55,8 @@ class ParticleMap:
     Args:
         positions: particle positions, (N, 3) array-like (float32 after validation), in the
             particles' own coordinates.
-        layout: the tree's device layout, ``"fast"`` (40 bytes per particle) or ``"compact"``
-            (about 17.5 bytes per particle, walks 1.00-1.18x slower): see ``traversal``.
+        layout: the tree's device layout, ``"fast"`` (32 bytes per particle) or ``"compact"``
+            (about 17.5 bytes per particle, slower walks): see ``traversal``.
 
     Requires a vectorised Mitsuba variant (``llvm_*`` or ``cuda_*``) to be set; the tree lives in
     that variant's arrays.

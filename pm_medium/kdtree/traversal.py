@@ -161,9 +161,8 @@ class FastTree:
         rec = np.asarray(self.nodes).reshape(self.slots(self.count), self.STRIDE)
         half = self.count // 2
         i = np.arange(half, self.count)
-        right = (i != 0) & (i % 2 == 0)
-        cols = (self.PACKET * (self.BOX + right))[:, None] + np.arange(3)  # a leaf: its box's lower corner
-        leaves = rec[(i + 1) // 2][np.arange(len(i))[:, None], cols]
+        cols = (self.PACKET * (self.BOX + self.is_right(i)))[:, None] + np.arange(3)  # a leaf: its box's lower corner
+        leaves = rec[parent(i) + 1][np.arange(len(i))[:, None], cols]
         return np.concatenate([rec[1 : half + 1, :3], leaves])
 
 

@@ -101,10 +101,11 @@ Particle map medium (:monosp:`particlemap`)
 
  * - tree
    - |string|
-   - Device layout of the kd-tree: ``fast`` (40 bytes per particle) or ``compact`` (about 17.5
+   - Device layout of the kd-tree: ``fast`` (32 bytes per particle) or ``compact`` (about 17.5
      bytes per particle: subtree boxes as 5-bit codes). Answers are identical; the compact
-     tree's walks take 1.00-1.18x as long: renders 0.97-1.12x, loads 0.76-1.17x
-     (``scripts/bench_memory.py``) (Default: ``fast``).
+     tree's walks took 1.00-1.18x as long as the fast tree's earlier 40-byte records (renders
+     0.97-1.12x, loads 0.76-1.17x, ``scripts/bench_memory.py``), whose walks the present
+     records make 1.3-2x faster (``scripts/bench_walk.py``) (Default: ``fast``).
 
  * - lookup
    - |string|
