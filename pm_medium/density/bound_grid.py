@@ -36,6 +36,8 @@ default) already hold three quarters of the memory.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -67,6 +69,73 @@ def default_resolution(n_particles: int) -> int:
     kNN per cell; past 128 cells the bound barely tightens.
     """
     return int(min(128, max(32, round(3.5 * n_particles ** (1.0 / 3.0)))))
+
+
+def _gaps(n: int, size: float, r2: float) -> list:
+    """(o, gap^2) for cells o = 1, 2, ... apart along an axis of ``n`` cells of ``size``, while
+    the gap between them, (o - 1) ``size``, is within reach (gap^2 <= ``r2``); float32 gaps."""
+    out = []
+    for o in range(1, n):
+        gap2 = ((o - 1) * size) ** 2
+        if gap2 > r2:
+            break
+        out.append((o, np.float32(gap2)))
+    return out
+
+
+def _row_gaps(occ: np.ndarray, size: float, r2: float) -> np.ndarray:
+    """The x pass of ``_maybe_near`` on the occupancy ``occ`` ((rz, ry, rx) bool): per cell,
+    the squared gap to the nearest occupied cell of its row (0 in an occupied one, 4 ``r2``
+    where none is within reach), float32.
+
+    The occupancy is binary, so this is the nearest occupied cell's index on either side (two
+    running extrema) looked up in a table of gaps: a few passes instead of two per offset.
+    """
+    rx = occ.shape[2]
+    idx = np.arange(rx, dtype=np.int32)
+    big = np.int32(1 << 30)
+    left = np.maximum.accumulate(np.where(occ, idx, -big), axis=2)
+    right = np.minimum.accumulate(np.where(occ, idx, big)[:, :, ::-1], axis=2)[:, :, ::-1]
+    table = np.full(rx + 1, np.float32(4.0 * r2))  # by cells to the nearest; rx: none in the row
+    table[0] = 0.0
+    for o, gap2 in _gaps(rx, size, r2):
+        table[o] = gap2
+    return table[np.minimum(np.minimum(idx - left, right - idx), rx)]
+
+
+def _min_plus(d2: np.ndarray, axis: int, size: float, r2: float) -> np.ndarray:
+    """One pass of ``_maybe_near`` along ``axis``: per cell, the least of d2 at a cell o apart
+    along the axis plus that gap squared (``_gaps``), float32."""
+    out = d2.copy()
+    tmp = np.empty_like(d2)  # reused: a fresh temporary per offset cost page faults
+    for o, gap2 in _gaps(d2.shape[axis], size, r2):
+        a, b = [slice(None)] * 3, [slice(None)] * 3
+        a[axis], b[axis] = slice(o, None), slice(None, -o)
+        a, b = tuple(a), tuple(b)
+        np.minimum(out[a], np.add(d2[b], gap2, out=tmp[a]), out=out[a])
+        np.minimum(out[b], np.add(d2[a], gap2, out=tmp[b]), out=out[b])
+    return out
+
+
+def _in_slabs(fn, a: np.ndarray, axis: int) -> np.ndarray:
+    """``fn`` applied to slabs of ``a`` along ``axis`` in as many threads as Dr.Jit uses
+    (numpy's ufuncs release the GIL), the results put together; ``fn`` must treat slabs along
+    that axis independently."""
+    threads = max(1, min(dr.thread_count(), 16))
+    if threads == 1 or a.size < 1 << 16 or a.shape[axis] < threads:
+        return fn(a)
+    out = np.empty_like(a)
+    cuts = np.linspace(0, a.shape[axis], threads + 1).astype(int)
+    slabs = [
+        tuple(slice(c0, c1) if d == axis else slice(None) for d in range(a.ndim)) for c0, c1 in zip(cuts, cuts[1:])
+    ]
+
+    def run(s):
+        out[s] = fn(a[s])
+
+    with ThreadPoolExecutor(threads) as ex:
+        list(ex.map(run, slabs))
+    return out
 
 
 class BoundGrid:
@@ -221,6 +290,10 @@ class BoundGrid:
         box of ``reach`` (whose corners lie sqrt(3) ``reach`` away), 23% fewer kNN queries on the
         benchmarks' plume at 100k and 1M, for 0.02 s more here: the grid's build 1.03-1.12x
         faster at 100k and 1.12-1.13x at 1M (median of 5, two runs; words bit for bit the same).
+        The x pass reads the occupancy's rows directly (``_row_gaps``), the y and z passes run
+        in slabs side by side (``_in_slabs``): on the chimney's 944k cells 0.43-0.48x the time of
+        two slice passes per offset and axis (0.18-0.20 s to 0.08 s of its 1.7 s rebuild; the
+        same cells; the plume's 365k cells 0.90-0.96x).
         """
         rx, ry, rz = (int(v) for v in self.res)
         idx, _ = self.cell_index(pmap.positions())  # clamped: the box holds every particle anyway
@@ -228,20 +301,11 @@ class BoundGrid:
         dr.scatter(hits, 1, idx)
         occ = np.asarray(hits).reshape(rz, ry, rx) != 0
         r2 = reach * reach
-        # Squared distances in float32; empty cells start at 4 r2, beyond any threshold.
-        d2 = np.where(occ, np.float32(0.0), np.float32(4.0 * r2))
-        for axis, size in zip((2, 1, 0), self.cell):
-            out = d2.copy()
-            for o in range(1, d2.shape[axis]):
-                gap2 = ((o - 1) * float(size)) ** 2  # cells o apart along this axis
-                if gap2 > r2:
-                    break
-                a, b = [slice(None)] * 3, [slice(None)] * 3
-                a[axis], b[axis] = slice(o, None), slice(None, -o)
-                a, b = tuple(a), tuple(b)
-                np.minimum(out[a], d2[b] + np.float32(gap2), out=out[a])
-                np.minimum(out[b], d2[a] + np.float32(gap2), out=out[b])
-            d2 = out
+        # Squared distances in float32 (empty cells at 4 r2, beyond any threshold): x, then y,
+        # then z, each pass adding its axis' gap to the last one's.
+        d2 = _row_gaps(occ, float(self.cell[0]), r2)
+        for axis, size in ((1, self.cell[1]), (0, self.cell[2])):
+            d2 = _in_slabs(lambda part, axis=axis, size=size: _min_plus(part, axis, float(size), r2), d2, 1 - axis)
         return (d2 <= np.float32(r2 * (1.0 + 1e-4))).reshape(-1)  # flat index, x fastest
 
     @property
