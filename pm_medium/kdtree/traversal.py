@@ -32,8 +32,8 @@ Two device layouts of the same tree (``LAYOUTS``), one interface (``record``, ``
   ``bench_particlemap`` timed kNN at 1.00-1.13x the fast layout's, cylinder counts 1.12-1.18x,
   before the fast layout visited leaves from their parents; since, on znver1, 1.30-1.32x for
   8-NN, 1.75-1.83x for 32-NN and 1.20-1.30x for cylinder counts, against the fast layout's
-  earlier 40-byte records; its 64-byte records walk 1.3-2x faster still (``FastTree``), so the
-  gap is wider now (not remeasured as a ratio). Culling by split planes
+  earlier 40-byte records; against its 64-byte records (``FastTree``), 1.67-2.07x for 8-NN,
+  2.08-2.71x for 32-NN and 1.75-2.36x for cylinder counts (stop 41). Culling by split planes
   alone below the top 12 levels (16 bytes, no codes) was tried: renders without tables 1.7x
   slower.
 """
