@@ -96,16 +96,16 @@ Particle map medium (:monosp:`particlemap`)
      it cost.
      For less memory than a 128^3 grid of the same gas, 0 with ``tree`` ``compact``: 0.28-0.97x
      its memory on the benchmarks' scenes (the bound grid then keeps only its 4^3 bricks where
-     lookups search, and the tree is 16-40% of the rest), at 1.7-2.1x the default's render
+     lookups search, and the tree is 16-40% of the rest), at 2.1-2.8x the default's render
      time (``scripts/bench_memory.py``).
 
  * - tree
    - |string|
    - Device layout of the kd-tree: ``fast`` (32 bytes per particle) or ``compact`` (about 17.5
      bytes per particle: subtree boxes as 5-bit codes). Answers are identical; the compact
-     tree's walks took 1.00-1.18x as long as the fast tree's earlier 40-byte records (renders
-     0.97-1.12x, loads 0.76-1.17x, ``scripts/bench_memory.py``), whose walks the present
-     records make 1.3-2x faster (``scripts/bench_walk.py``) (Default: ``fast``).
+     tree's kNN walks take 1.7-2.7x as long (``scripts/bench_particlemap.py``), renders
+     0.83-1.15x with tables and 1.34-1.55x without, loads 1.7-2.0x
+     (``scripts/bench_memory.py``) (Default: ``fast``).
 
  * - lookup
    - |string|
