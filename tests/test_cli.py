@@ -442,6 +442,21 @@ def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
     assert r.pass_spp == [2, 21]
 
 
+def test_passes_leave_the_scenes_sample_count(scene_dir, mitsuba_variant):
+    """A render in passes leaves the sensor's sampler at the scene's own count (Mitsuba's
+    ``mi.render(spp=n)`` sets it to n): a second render without an spp takes the scene's 16,
+    not the last pass's 4, and so does a plain ``mi.render`` after it."""
+    from pm_medium.tools import render as R
+
+    pm_medium.register()
+    scene = mi.load_file(str(scene_dir / "eg99.xml"), res="8", spp="16")
+    sampler = scene.sensors()[0].sampler()
+    assert sampler.sample_count() == 16
+    assert R.render_passes(scene, passes=4, progress=False).pass_spp == [4, 4, 4, 4]
+    assert sampler.sample_count() == 16
+    assert sum(R.render_passes(scene, progress=False).pass_spp) == 16
+
+
 def test_pass_seeds_never_collide():
     from pm_medium.tools.render import pass_seed, split_samples
 

@@ -196,6 +196,10 @@ def render_passes(
         )
     out = PassRender(pixels=None, channels=None, spp=spp, seed=int(seed))
     acc = None
+    # mi.render(spp=n) leaves the sensor's sampler at n (Mitsuba 3.9): restored afterwards, or
+    # the next render of this scene without an spp would take the last pass's count.
+    sampler = scene.sensors()[sensor].sampler()
+    own_spp = int(sampler.sample_count())
     try:
         i = 0
         while sum(out.pass_spp) < spp:
@@ -228,6 +232,7 @@ def render_passes(
                 plan = [n] + split_samples(rest, count)
             i += 1
     finally:
+        sampler.set_sample_count(own_spp)
         if bar is not None:
             bar.close()
     out.pixels = acc if acc.dtype == np.float32 else acc.astype(np.float32)
