@@ -444,8 +444,8 @@ def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
 
 def test_passes_leave_the_scenes_sample_count(scene_dir, mitsuba_variant):
     """A render in passes leaves the sensor's sampler at the scene's own count (Mitsuba's
-    ``mi.render(spp=n)`` sets it to n): a second render without an spp takes the scene's 16,
-    not the last pass's 4, and so does a plain ``mi.render`` after it."""
+    ``mi.render(spp=n)`` sets it to n): the sampler reads 16 again, and a second render without
+    an spp takes the scene's 16, not the last pass's 4."""
     from pm_medium.tools import render as R
 
     pm_medium.register()

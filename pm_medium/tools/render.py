@@ -174,7 +174,10 @@ def render_passes(
     """
     import mitsuba as mi
 
-    spp = scene_spp(scene, sensor) if spp is None else spp
+    # mi.render(spp=n) leaves the sensor's sampler at n (Mitsuba 3.9): its own count is restored
+    # afterwards, or the next render of this scene without an spp would take the last pass's.
+    own_spp = scene_spp(scene, sensor)
+    spp = own_spp if spp is None else spp
     if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1:
         raise ValueError(f"spp={spp!r} must be an integer >= 1")
     spp = int(spp)
@@ -196,10 +199,6 @@ def render_passes(
         )
     out = PassRender(pixels=None, channels=None, spp=spp, seed=int(seed))
     acc = None
-    # mi.render(spp=n) leaves the sensor's sampler at n (Mitsuba 3.9): restored afterwards, or
-    # the next render of this scene without an spp would take the last pass's count.
-    sampler = scene.sensors()[sensor].sampler()
-    own_spp = int(sampler.sample_count())
     try:
         i = 0
         while sum(out.pass_spp) < spp:
@@ -232,7 +231,7 @@ def render_passes(
                 plan = [n] + split_samples(rest, count)
             i += 1
     finally:
-        sampler.set_sample_count(own_spp)
+        scene.sensors()[sensor].sampler().set_sample_count(own_spp)
         if bar is not None:
             bar.close()
     out.pixels = acc if acc.dtype == np.float32 else acc.astype(np.float32)
