@@ -405,6 +405,33 @@ def test_bricks_hold_every_searching_cell(monkeypatch):
     assert dense_grid.grid.nbytes == 4 * grid.size
 
 
+def test_tracking_bounds_do_not_depend_on_the_storage():
+    """The bounds the trackers' majorant grids are pooled from are the same, bit for bit, with
+    tables (dense words) and without (bricks): U where lookups search, and elsewhere one floor,
+    which is at least eq. 4 there by cKDTree (float64; what the reference lookup modes find
+    there; grid lookups return 0). So images do not change with the tables."""
+    from scipy.spatial import cKDTree
+
+    gas = blobs(7, 1500, k=3, sigma=0.04)
+    dense = medium(gas, neighbors=8, k2=30.0, majorant_resolution=45, candidates=48).density.grid
+    bricked = medium(gas, neighbors=8, k2=30.0, majorant_resolution=45, candidates=0).density.grid
+    assert dense.bricks is None and bricked.bricks is not None
+    got = dense.tracking_upper_np
+    np.testing.assert_array_equal(got, bricked.tracking_upper_np)
+    searches = dense.search_np > 0
+    assert 0 < searches.sum() < dense.size
+    np.testing.assert_array_equal(got[searches], dense.upper_np[searches])
+    floor = got[~searches]
+    assert np.all(floor == floor[0]) and floor[0] >= dense.upper_np[~searches].max()
+    cells = np.nonzero(~searches)[0]
+    rng = np.random.default_rng(3)
+    pick = rng.choice(cells, 20000)
+    pts = dense.centres(pick) + (rng.random((len(pick), 3)) - 0.5) * dense.cell
+    d, _ = cKDTree(gas.astype(np.float64)).query(pts, k=8)
+    rho = 0.5 * np.exp(-30.0 * d[:, 0]) + 0.5 * np.exp(-30.0 * d[:, -1])  # eq. 4, w1 = 0.5
+    assert rho.max() <= floor[0], (rho.max(), floor[0])
+
+
 @pytest.mark.parametrize("k, k2", [(8, 30.0), (3, 60.0), (20, 13.0)])
 def test_cell_codes_bracket_the_centres_distances(monkeypatch, k, k2):
     """Each cell's 9-bit codes Q (built on the device in float32) bracket the distances from its

@@ -314,6 +314,19 @@ class BoundGrid:
         return self._host(self.bound(dr.arange(mi.UInt32, self.size)))
 
     @property
+    def tracking_upper_np(self) -> np.ndarray:
+        """(cells,) float32 numpy: U where lookups search, and where none does the floor that
+        bounds every such cell (``eps`` UP, the threshold below which a cell skips its search).
+        The trackers' majorant grids are pooled from this: the words of cells where no lookup
+        searches differ between dense storage (with candidate tables) and bricks (without),
+        those of cells that search do not, so the majorants, and the images, are the same with
+        tables and without (lookups return 0 in those cells either way; the floor keeps the
+        majorant above the density that the reference lookup modes find there).
+        """
+        floor = np.float32(self.eps * UP * (1.0 + 1e-6))
+        return np.where(self.search_np > 0, self.upper_np, floor)
+
+    @property
     def search_np(self) -> np.ndarray:
         """(cells,) float32 numpy: the search radius of every cell (0: no search), decoded."""
         return self._host(self.search_radius(dr.arange(mi.UInt32, self.size)))

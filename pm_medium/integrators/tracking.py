@@ -137,7 +137,7 @@ class MajorantGrid:
     def from_bound_grid(cls, bound_grid, factor: int):
         """Max-pool a particle map's ``BoundGrid`` by ``factor`` per axis (rho units)."""
         rx, ry, rz = (int(v) for v in bound_grid.res)
-        fine = bound_grid.upper_np.reshape(rz, ry, rx)
+        fine = bound_grid.tracking_upper_np.reshape(rz, ry, rx)  # the same with tables and without
         return cls(np.asarray(bound_grid.bbox.min, np.float64), bound_grid.cell * factor, _pool_max(fine, factor))
 
     @classmethod
