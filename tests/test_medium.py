@@ -294,9 +294,9 @@ BAD = [
     ({"neighbors": 21}, r"'neighbors' = 21"),
     ({"albedo": 1.5}, r"'albedo' = \[1\.5"),
     ({"albedo": {"type": "rgb", "value": [0.5, 1.2, 0.5]}}, r"'albedo' = \[0\.5, 1\.2"),
-    ({"candidates": 5}, r"'candidates' = 5 must be 0 or in \[neighbors=8, 63\]"),
+    ({"candidates": 5}, r"'candidates' = 5 must be -1 \(the default\), 0 \(no tables\) or in \[neighbors=8, 63\]"),
     ({"candidates": 64}, r"'candidates' = 64"),
-    ({"candidates": -1}, r"'candidates' = -1"),
+    ({"candidates": -2}, r"'candidates' = -2"),
     ({"candidates": 1.5}, r"'candidates' = 1\.5 must be an integer"),
     ({"lookup": "fast"}, r"'lookup' = 'fast' is not one of thinned, exact, nogrid, naive"),
     ({"lookup": "use_grid"}, r"'lookup' = 'use_grid' is not one of"),
@@ -634,6 +634,63 @@ def test_update_of_positions_and_scale_together(gas):
     fresh = plain_scene(gas[::2], spp=4)
     fresh["gas"]["scale"] = 2 * SCALE
     np.testing.assert_array_equal(render_checked(scene, seed=7), render_checked(pm_medium.load_dict(fresh), seed=7))
+
+
+def _integrator(name):
+    return mi.load_dict({"type": name} if name == "lowalbedo" else {"type": name, "max_depth": 16})
+
+
+@pytest.mark.parametrize("integrator", ["volpath", "pmvolpath", "lowalbedo"])
+def test_candidates_update_gives_the_same_image(gas, integrator):
+    """'candidates' through mi.traverse: 0 drops the tables and -1 (the default) builds them
+    again, each as a fresh load with that value; and the image is the same bit for bit with
+    tables and without (table lookups give the tree's float32 answer, and the trackers'
+    majorants do not depend on the grid's storage). pm-animate's --tables auto relies on it."""
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    med = scene.shapes()[0].interior_medium()
+    cells = med.density.table_cells
+    assert cells > 0  # the default builds tables for this gas, else nothing here is tested
+    integ = _integrator(integrator)
+    with_tables = render_checked(scene, integrator=integ, seed=8)
+    params = mi.traverse(scene)
+    assert int(np.asarray(params["gas.candidates"])[0]) == -1
+    params["gas.candidates"] = 0
+    params.update()
+    assert med.density.table_cells == 0 and med.density.grid.bricks is not None
+    fresh = plain_scene(gas, spp=4)
+    fresh["gas"]["candidates"] = 0
+    without = render_checked(scene, integrator=integ, seed=8)
+    np.testing.assert_array_equal(without, render_checked(pm_medium.load_dict(fresh), integrator=integ, seed=8))
+    np.testing.assert_array_equal(without, with_tables)
+    params["gas.candidates"] = -1
+    params.update()
+    assert med.density.table_cells == cells
+    fresh["gas"]["candidates"] = -1  # the default, also when written out
+    assert pm_medium.load_dict(fresh).shapes()[0].interior_medium().density.table_cells == cells
+    np.testing.assert_array_equal(render_checked(scene, integrator=integ, seed=8), with_tables)
+
+
+@pytest.mark.parametrize("value", [5, 64, -2])
+def test_bad_candidates_update_keeps_the_tables(gas, value):
+    """A bad 'candidates' through mi.traverse is an error naming it and the value, and loses
+    nothing: the tables, the value and the image are as before; with new positions in the same
+    update, the particles too."""
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    med = scene.shapes()[0].interior_medium()
+    cells, before = med.density.table_cells, render_checked(scene, seed=9)
+    params = mi.traverse(scene)
+    params["gas.candidates"] = value
+    params["gas.positions"] = mi.TensorXf(gas[::2])
+    with pytest.raises(
+        ValueError,
+        match=rf"parameter 'candidates' = \[{value}\] must be -1 \(the default\), 0 \(no tables\) or in "
+        r"\[neighbors=8, 63\]; the previous value is kept",
+    ):
+        params.update()
+    assert med.density.table_cells == cells and med.particle_map.n == len(gas)
+    assert int(np.asarray(params["gas.candidates"])[0]) == -1
+    np.testing.assert_array_equal(np.asarray(med.positions), gas)
+    np.testing.assert_array_equal(render_checked(scene, seed=9), before)
 
 
 def test_scale_limit_renders_finite():

@@ -88,9 +88,13 @@ Particle map medium (:monosp:`particlemap`)
  * - candidates
    - |int|
    - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
-     memory) or neighbors..63. About 2 bytes per candidate per busy cell; results are identical
-     (Default: 48, at least ``neighbors``, and no tables where a sample of lookups shows they
-     would certify fewer than 65% of them: dense gas in coarse cells, where they cost time).
+     memory), neighbors..63, or -1 for the default. About 2 bytes per candidate per busy cell;
+     results, and images, are identical with and without them (Default: -1: 48, at least
+     ``neighbors``, and no tables where a sample of lookups shows they would certify fewer than
+     65% of them: dense gas in coarse cells, where they cost time). Exposed: an update rebuilds
+     the tables (or drops them) for the particles the medium holds; a bad value raises and keeps
+     the old one. Whether they pay depends on the frame as well (small frames rarely repay their
+     build), so ``pm-animate`` tries both (``--tables``).
      Large frames can pay for them below that: 48 on the 1M plume (60%) rendered 1280x720,
      16 spp 1.02-1.24x faster (two runs), for 1.3 s more load; at 256x256 it saved less than
      it cost.
@@ -98,6 +102,7 @@ Particle map medium (:monosp:`particlemap`)
      its memory on the benchmarks' scenes (the bound grid then keeps only its 4^3 bricks where
      lookups search, and the tree is 16-40% of the rest), at 2.1-2.8x the default's render
      time (``scripts/bench_memory.py``).
+   - |exposed|
 
  * - tree
    - |string|
@@ -183,6 +188,18 @@ LOOKUP_MODES = ("thinned", "exact", "nogrid", "naive")
 _SEARCH = {"thinned": "grid", "exact": "grid", "nogrid": "nogrid", "naive": "naive"}
 
 
+AUTO_CANDIDATES = -1  # 'candidates' for the default: tables of 48 where a sample says they pay
+
+
+def candidates_ok(value, neighbors: int) -> bool:
+    """Whether ``value`` is a valid 'candidates': -1 (default), 0 (none) or in [neighbors, 63]."""
+    return value in (AUTO_CANDIDATES, 0) or neighbors <= value <= MAX_CANDIDATES
+
+
+def candidates_rule(neighbors: int) -> str:
+    return f"must be -1 (the default), 0 (no tables) or in [neighbors={neighbors}, {MAX_CANDIDATES}]"
+
+
 def read_parameters(props) -> dict:
     """Validate a ``particlemap`` Properties object; return plain Python values.
 
@@ -240,10 +257,11 @@ def read_parameters(props) -> dict:
     out["resolution"] = res = prm.integer("majorant_resolution", None)
     if res is not None and (res < 1 or res > 512):
         prm.fail("majorant_resolution", res, "must be in [1, 512]")
-    # None: the default size, built only where a sample of lookups says tables pay
-    out["candidates"] = cand = prm.integer("candidates", None)
-    if cand is not None and not (cand == 0 or nb <= cand <= MAX_CANDIDATES):
-        prm.fail("candidates", cand, f"must be 0 or in [neighbors={nb}, {MAX_CANDIDATES}]")
+    # None (-1): the default size, built only where a sample of lookups says tables pay
+    cand = prm.integer("candidates", AUTO_CANDIDATES)
+    if not candidates_ok(cand, nb):
+        prm.fail("candidates", cand, candidates_rule(nb))
+    out["candidates"] = None if cand == AUTO_CANDIDATES else cand
     out["to_world"] = None  # else its (4, 4) float64 matrix
     if "to_world" in prm:
         m = np.array(props["to_world"].matrix, dtype=np.float64).reshape(4, 4)
@@ -378,6 +396,9 @@ def medium_class():
             self._positions = None  # the traversed tensor, made when first read (``positions``)
             self._to_world = p["to_world"]
             self._scale_ok = p["scale"]  # the last valid values, restored after a bad update
+            cand = p["candidates"]
+            # Traversed, so an Int32 that params write into in place (a Python int would not be).
+            self._candidates = mi.Int32(AUTO_CANDIDATES if cand is None else cand)
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
@@ -501,12 +522,24 @@ def medium_class():
         # Majorant: the grid's largest upper bound of eq. 4, times scale. Opaque, so changing
         # scale through mi.traverse does not recompile kernels.
         def parameters_changed(self, keys=None):
-            if keys and "positions" in keys:  # new particles (the paper's time-step loop)
+            moved = bool(keys) and "positions" in keys  # new particles (the paper's time-step loop)
+            tables = bool(keys) and "candidates" in keys  # tables made or dropped: same particles
+            if moved or tables:
+                settings = dict(self._settings)
                 try:
-                    pos = validate_positions(np.asarray(self.positions), source=f"{self._where}: parameter 'positions'")
-                    self._build(pos, "positions")
-                except Exception:  # any failure, not only the checks': bad particles lose nothing
-                    mi.set_property(self.positions, mi.TensorXf(self._built))
+                    if tables:
+                        self._settings["candidates"] = self._candidates_value()
+                    if moved:
+                        where = f"{self._where}: parameter 'positions'"
+                        self._build(validate_positions(np.asarray(self.positions), source=where), "positions")
+                    else:
+                        self._build(self._built, "positions")  # (validated when they came)
+                except Exception:  # any failure, not only the checks': a bad update loses nothing
+                    self._settings = settings
+                    if moved:
+                        mi.set_property(self.positions, mi.TensorXf(self._built))
+                    old = settings["candidates"]
+                    mi.set_property(self._candidates, mi.Int32(AUTO_CANDIDATES if old is None else old))
                     self._restore_scale_albedo()  # (an update may bring them too)
                     raise
             self._check_scale_albedo()
@@ -514,6 +547,17 @@ def medium_class():
             self._majorant = self.scale * dr.opaque(mi.Float, self.density.max_bound)
             dr.make_opaque(self.scale, self._majorant, self.albedo)
             self._warn_surface_offset()
+
+        def _candidates_value(self):
+            # The traversed 'candidates' as the density's setting (None: the default), or raise.
+            v = np.asarray(self._candidates).ravel()
+            nb = self._settings["neighbors"]
+            if v.size != 1 or not candidates_ok(int(v[0]), nb):
+                raise ValueError(
+                    f"{self._where}: parameter 'candidates' = {v.tolist()!r} {candidates_rule(nb)}; "
+                    "the previous value is kept"
+                )
+            return None if int(v[0]) == AUTO_CANDIDATES else int(v[0])
 
         def _check_scale_albedo(self):
             # mi.traverse writes into self.scale and self.albedo in place, so they are checked
@@ -582,6 +626,7 @@ def medium_class():
             callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
             # (N, 3) in the particles' own coordinates (to_world applies); N may change.
             callback.put("positions", self.positions, mi.ParamFlags.NonDifferentiable)
+            callback.put("candidates", self._candidates, mi.ParamFlags.NonDifferentiable)
 
         @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
         def get_majorant(self, mei, active=True):
