@@ -12,6 +12,9 @@ so renders are bit for bit repeatable whatever the thread count):
   the frames finished before the kill untouched (same inode and mtime), no temporary files
   left, and the frames equal the uninterrupted run's;
 - a Dask LocalCluster of two worker processes renders the same frames as this process;
+- ``--tables auto`` (frames timed with and without candidate tables, the cheaper kept): the
+  trial's steps by hand, the same frames as ``--tables scene`` bit for bit, the tables in each
+  frame's header, its report on the command line; short runs try nothing;
 - bad input (zero frames, negative dt, a scene without a particlemap medium, bad settings, a
   folder of another run) is exit status 2 with a message naming what is wrong.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -409,6 +413,68 @@ def test_cli_reports_per_frame_timings(scene_dir, tmp_path, capsys):
     assert out[0].startswith("pm-animate: gas.xml: 3 frames rendered in this process")
     assert out[1].startswith("pm-animate: per frame (median of 2): step ")
     assert "% of the frame), render " in out[1]
+
+
+def test_table_trial_by_hand():
+    """--tables auto's choice in one renderer: frames 0 and 1 with the default tables (1 timed),
+    then candidates = 0 for frames 2 and 3 (3 timed), and from frame 4 the cheaper kept: -1
+    (the default) set again when tables were cheaper, nothing more when they were not; nothing
+    tried when frame 0 built no tables."""
+    for with_s, without_s, kept, at_4 in ((1.0, 2.0, "with", -1), (2.0, 1.0, "without", None)):
+        trial, set_values, reports = anim.TableTrial(), [], []
+        for f, secs in enumerate((9.0, with_s, 9.0, without_s, 0.5, 0.5)):
+            set_values.append(trial.before())
+            reports.append(trial.after(secs, table_cells=100 if set_values[-1] != 0 and f < 2 else 0))
+        assert set_values == [None, None, 0, None, at_4, None]
+        assert reports[:4] == [None] * 4 and reports[5] is None
+        assert reports[4] == {"kept": kept, "with": with_s, "without": without_s}
+    trial = anim.TableTrial()
+    trial.after(1.0, table_cells=0)
+    assert [trial.before() for _ in range(5)] == [None] * 5 and not trial.active
+
+
+def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
+    """pm-animate --tables auto (the default) on a run long enough for the trial: its frames
+    equal --tables scene's bit for bit, the trial is reported once, and the frames' headers
+    show the tables built (frames 0-1), dropped (2-3), and then as the trial chose."""
+    frames = anim.TABLE_TRIAL_MIN_FRAMES
+    auto = run(scene_dir, tmp_path / "auto", frames=frames, preview=False)
+    scene = run(scene_dir, tmp_path / "scene", frames=frames, preview=False, tables="scene")
+    for a, b in zip(frames_of(tmp_path / "auto", frames), frames_of(tmp_path / "scene", frames)):
+        assert np.array_equal(a, b)
+    assert scene.table_trials == [] and len(auto.table_trials) == 1
+    t = auto.table_trials[0]
+    assert t["kept"] in ("with", "without") and t["with"] > 0 and t["without"] > 0
+    assert t["kept"] == ("without" if t["without"] < t["with"] else "with")
+    cells = [read_exr(tmp_path / "auto" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
+    plain = [read_exr(tmp_path / "scene" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
+    assert all(c > 0 for c in plain)  # the scene's default builds tables here, else nothing is tried
+    assert cells[:2] == plain[:2] and cells[2:4] == [0, 0]
+    assert cells[4:] == (plain[4:] if t["kept"] == "with" else [0] * (frames - 4))
+
+
+def test_short_runs_and_bad_tables_mode(scene_dir, tmp_path, capsys):
+    """Runs shorter than the trial keep the scene's tables; a --tables value that is not a
+    mode is an error naming it."""
+    r = run(scene_dir, tmp_path / "short", frames=anim.TABLE_TRIAL_MIN_FRAMES - 1, preview=False)
+    assert r.table_trials == []
+    assert read_exr(tmp_path / "short" / "frame_00003.exr")[2]["table_cells"] > 0
+    with pytest.raises(anim.AnimateError, match=r"--tables must be one of auto, scene, got 'sometimes'"):
+        run(scene_dir, tmp_path / "bad", tables="sometimes")
+    with pytest.raises(SystemExit):
+        cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", "--tables", "sometimes")
+    assert "argument --tables: invalid choice: 'sometimes'" in capsys.readouterr().err
+
+
+def test_cli_reports_the_table_trial(scene_dir, tmp_path, capsys):
+    frames = str(anim.TABLE_TRIAL_MIN_FRAMES)
+    assert cli(scene_dir, tmp_path, "--frames", frames, "--dt", "0.05", "--no-preview") == 0
+    line = capsys.readouterr().out.splitlines()[2]
+    assert re.fullmatch(
+        r"pm-animate: candidate tables: a frame took \d+\.\d{3} s with them, \d+\.\d{3} s without; "
+        r"kept (with|without) them \(renderer \d+\)",
+        line,
+    ), line
 
 
 def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):

@@ -2,7 +2,8 @@
 
     pm-animate SCENE.xml --frames N --dt DT -o FRAMES/ [--sim FILE.json|.toml] [--source X,Y,Z]
                [-m VARIANT] [-D key=value ...] [--spp N] [--seed S] [--medium ID]
-               [--workers N | --local | --scheduler ADDRESS] [--no-preview] [-q]
+               [--workers N | --local | --scheduler ADDRESS] [--tables auto|scene]
+               [--no-preview] [-q]
 
 The scene's ``particlemap`` medium (``--medium ID`` when it has several) is the gas. Its
 particles are the initial state, moved by ``pm_medium.dynamics`` with defaults for steam rising
@@ -40,6 +41,15 @@ Updating the scene: ``params = mi.traverse(scene); params["<medium id>.positions
 mi.TensorXf(positions); params.update()`` (``update_positions``), when the medium exposes
 ``positions``; with a medium that does not, each frame reloads the scene with the particles
 written to a file (``load_scene_with_particles``), with a warning.
+
+Candidate tables (``--tables``): whether the medium's tables repay their build depends on the
+frame (the 100k chimney's, 0.15 s a frame here, save 0.6 s of a 960x960, 16-spp render and
+cost more than they save at 128x128, 8 spp), and the images are the same bit for bit with and
+without them. So by default (``auto``), where the scene leaves the medium's ``candidates`` at
+its default and the medium builds tables, each renderer times its second frame with tables and
+its fourth without (its first and third compile kernels), then keeps the cheaper for the rest
+(``TableTrial``); runs of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``,
+keep what the scene says.
 """
 
 from __future__ import annotations
@@ -65,6 +75,7 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
+from ..media.particlemap import AUTO_CANDIDATES
 from .cli import add_variant_defines, description, load_error
 
 __all__ = [
@@ -87,6 +98,10 @@ PROG = "pm-animate"
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
 PARTICLES_DEFINE = "pm_animate_particles"
+#: ``--tables`` choices: try frames with and without candidate tables, or keep the scene's.
+TABLE_MODES = ("auto", "scene")
+#: Runs shorter than this keep the scene's tables: the trial takes four frames.
+TABLE_TRIAL_MIN_FRAMES = 8
 
 
 class AnimateError(Exception):
@@ -375,11 +390,64 @@ class RenderSpec:
     spp: int | None = None
     update: str = "auto"
     drjit_threads: int | None = None
+    tables: str = "scene"
 
     def key(self) -> str:
         return hashlib.sha256(
-            json.dumps([self.scene, list(self.defines), self.variant, self.medium, self.spp, self.update]).encode()
+            json.dumps(
+                [self.scene, list(self.defines), self.variant, self.medium, self.spp, self.update, self.tables]
+            ).encode()
         ).hexdigest()[:16]
+
+
+def candidates_key(params, medium):
+    """The ``mi.traverse`` key of ``medium``'s ``candidates``, or None when it has none."""
+    key = positions_key(params, medium)
+    if key is None:
+        return None
+    key = key[: -len("positions")] + "candidates"
+    return key if key in params else None
+
+
+class TableTrial:
+    """``--tables auto`` in one renderer: frames with the medium's default tables, then
+    without, timed (the map's update plus the render), and the cheaper kept.
+
+    Frame 0 of the renderer builds tables as the scene says (and compiles); if it built none
+    there is nothing to try. Frame 1 is timed with them; frames 2 (which compiles the kernels
+    without tables) and 3 render without, frame 3 timed; from frame 4 on the cheaper setting
+    stays. The images are the same either way, so the choice changes only the time.
+    """
+
+    def __init__(self):
+        self.frames = 0
+        self.seconds = {}  # "with" / "without" -> the timed frame's update + render seconds
+        self.kept = None  # "with" or "without" once decided (None: trying, or nothing to try)
+        self.active = True
+
+    def before(self):
+        """The ``candidates`` value to set before the next frame's update, or None."""
+        if not self.active:
+            return None
+        if self.frames == 2:
+            return 0
+        if self.frames == 4:
+            self.kept = "without" if self.seconds["without"] < self.seconds["with"] else "with"
+            self.active = False
+            return None if self.kept == "without" else AUTO_CANDIDATES
+        return None
+
+    def after(self, seconds: float, table_cells: int) -> dict | None:
+        """Record a frame (its update + render seconds, the cells with a table); returns the
+        decision (``{"kept", "with", "without"}``, seconds) on the frame it was made for."""
+        if self.frames == 0 and table_cells == 0:
+            self.active = False  # the default built no tables: nothing to try
+        elif self.frames == 1:
+            self.seconds["with"] = seconds
+        elif self.frames == 3:
+            self.seconds["without"] = seconds
+        self.frames += 1
+        return {"kept": self.kept, **self.seconds} if self.frames == 5 and self.kept else None
 
 
 class FrameRenderer:
@@ -416,6 +484,12 @@ class FrameRenderer:
             )
         self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
         self._workdir = None
+        # --tables auto: only where frames update in place and the scene leaves the default.
+        self.tables_key = candidates_key(self.params, self.medium) if self.mode == "inplace" else None
+        self.trial = None
+        if spec.tables == "auto" and self.tables_key is not None:
+            if int(np.asarray(self.params[self.tables_key]).ravel()[0]) == AUTO_CANDIDATES:
+                self.trial = TableTrial()
         if self.mode == "reload" and spec.update == "auto":
             warnings.warn(
                 f"particlemap medium {self.medium_id!r} exposes no 'positions' parameter "
@@ -458,8 +532,16 @@ class FrameRenderer:
                 f"{n} particles, fewer than the medium's neighbors = {self.neighbors}: "
                 "nothing to render (raise the emitter rate or the pre-roll)"
             )
+        if self.trial is not None:
+            value = self.trial.before()
+            if value is not None:  # set with the positions: one rebuild for both
+                self.params[self.tables_key] = value
         t_update = self.set_positions(positions)
         r = render_passes(self.scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        cells = int(self.medium.density.table_cells)
+        trial = None
+        if self.trial is not None:
+            trial = self.trial.after(t_update + r.seconds, cells)
         return {
             "pixels": r.pixels,
             "channels": r.channels,
@@ -470,6 +552,8 @@ class FrameRenderer:
             "mode": self.mode,
             "particles": n,
             "pid": os.getpid(),
+            "table_cells": cells,
+            "tables_trial": trial,
         }
 
 
@@ -563,6 +647,7 @@ class AnimationResult:
     preview: Path | None = None
     mode: str = ""
     settings: dict = field(default_factory=dict)
+    table_trials: list = field(default_factory=list)  # per renderer: {"kept", "with", "without"}
 
 
 def _identity(run: dict) -> dict:
@@ -627,12 +712,14 @@ def animate(
     scheduler=None,
     client=None,
     update="auto",
+    tables="auto",
     progress=True,
     preview=True,
 ) -> AnimationResult:
     """Run the loop; see the module doc. ``sim``: a dict of settings (``--sim``'s table) or a
     path; ``workers``: 0 renders here, N > 0 on a new LocalCluster of N processes; ``scheduler``
-    an address, or ``client`` a ``dask.distributed.Client``, to render on an existing cluster."""
+    an address, or ``client`` a ``dask.distributed.Client``, to render on an existing cluster;
+    ``tables``: one of ``TABLE_MODES`` (``--tables``)."""
     import mitsuba as mi
 
     from .cli import render_attributes, use_variant
@@ -649,6 +736,9 @@ def animate(
         raise AnimateError(f"--spp must be an integer >= 1, got {spp!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise AnimateError(f"--workers must be an integer >= 0, got {workers!r}")
+    if tables not in TABLE_MODES:
+        raise AnimateError(f"--tables must be one of {', '.join(TABLE_MODES)}, got {tables!r}")
+    tables = tables if frames >= TABLE_TRIAL_MIN_FRAMES else "scene"  # too short to repay a trial
     if not scene.is_file():
         raise AnimateError(f"scene file not found: {scene}")
     defines = {k: str(v) for k, v in (defines or {}).items()}
@@ -657,7 +747,7 @@ def animate(
 
     # The scene, here: its gas (the initial state and the defaults), and the local renderer.
     local = workers == 0 and scheduler is None and client is None
-    spec = RenderSpec(str(scene.resolve()), tuple(sorted(defines.items())), variant, medium, spp, update)
+    spec = RenderSpec(str(scene.resolve()), tuple(sorted(defines.items())), variant, medium, spp, update, tables=tables)
     if local:
         renderer = FrameRenderer(spec)
         gas_scene, gas = renderer.scene, renderer.medium
@@ -668,7 +758,7 @@ def animate(
         except Exception as e:  # noqa: BLE001
             raise AnimateError(f"{scene}: failed to load:\n{load_error(e)}") from None
         gas = find_particlemap(gas_scene, medium, where=str(scene))
-    spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update)
+    spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
     neighbors = int(gas.density.neighbors)
     start = initial_positions(gas)
     settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user)
@@ -730,6 +820,7 @@ def animate(
                 "update": r["mode"],
                 "update_seconds": float(r["update_seconds"]),
                 "step_seconds": float(t_step),
+                "table_cells": int(r.get("table_cells", 0)),
             }
         )
         from .exr import write_exr
@@ -761,6 +852,8 @@ def animate(
             "particles": r["particles"],
         }
         result.mode = r["mode"]
+        if r.get("tables_trial"):
+            result.table_trials.append({"worker_pid": r["pid"], **r["tables_trial"]})
 
     bar = None
     if progress:
@@ -781,6 +874,7 @@ def animate(
                     spp,
                     update,
                     drjit_threads=max(1, (os.cpu_count() or 1) // workers),
+                    tables=tables,
                 )
         pending = {}  # future -> (frame, time, step seconds)
         ac = None
@@ -943,6 +1037,13 @@ def _parser():
         default="auto",
         help="how frames give the scene new particles (default: in place if the medium supports it)",
     )
+    ap.add_argument(
+        "--tables",
+        choices=TABLE_MODES,
+        default="auto",
+        help="candidate tables: time frames with and without them and keep the cheaper "
+        "(auto, the default; the images are the same) or as the scene says (scene)",
+    )
     ap.add_argument("--no-preview", action="store_true", help="no preview.gif")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return ap
@@ -973,6 +1074,7 @@ def main(argv=None) -> int:
             workers=workers,
             scheduler=args.scheduler,
             update=args.update,
+            tables=args.tables,
             progress=not args.quiet,
             preview=not args.no_preview,
         )
@@ -998,6 +1100,11 @@ def main(argv=None) -> int:
     print(msg)
     if r.timings:
         print(f"{PROG}: {timing_summary(r.timings)}")
+    for t in r.table_trials:
+        print(
+            f"{PROG}: candidate tables: a frame took {t['with']:.3f} s with them, {t['without']:.3f} s "
+            f"without; kept {t['kept']} them (renderer {t['worker_pid']})"
+        )
     return 0
 
 
