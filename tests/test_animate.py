@@ -416,27 +416,34 @@ def test_cli_reports_per_frame_timings(scene_dir, tmp_path, capsys):
 
 
 def test_table_trial_by_hand():
-    """--tables auto's choice in one renderer: frames 0 and 1 with the default tables (1 timed),
-    then candidates = 0 for frames 2 and 3 (3 timed), and from frame 4 the cheaper kept: -1
-    (the default) set again when tables were cheaper, nothing more when they were not; nothing
-    tried when frame 0 built no tables."""
-    for with_s, without_s, kept, at_4 in ((1.0, 2.0, "with", -1), (2.0, 1.0, "without", None)):
-        trial, set_values, reports = anim.TableTrial(), [], []
-        for f, secs in enumerate((9.0, with_s, 9.0, without_s, 0.5, 0.5)):
-            set_values.append(trial.before())
-            reports.append(trial.after(secs, table_cells=100 if set_values[-1] != 0 and f < 2 else 0))
-        assert set_values == [None, None, 0, None, at_4, None]
-        assert reports[:4] == [None] * 4 and reports[5] is None
-        assert reports[4] == {"kept": kept, "with": with_s, "without": without_s}
+    """--tables auto's choice in one renderer, worked out by hand: frames 0 (compiles) and 1
+    (timed, t1) with the default tables, then candidates = 0; frame 2 without them (t2, with
+    compiles c ~ t0 - t1) decides when t2 < t1 (without) or t2 - c > 1.25 t1 (with), else frame
+    3 does (t3 against t1); -1 (the default) is set again when tables won; nothing is tried
+    when frame 0 built none."""
+    cases = [  # (t0, t1, t2, t3), kept, the frame deciding, the values set before frames 0..5
+        ((3.0, 1.0, 0.9, 0.8), "without", 2, [None, None, 0, None, None, None]),
+        ((3.0, 1.0, 3.5, 1.0), "with", 2, [None, None, 0, -1, None, None]),  # 3.5 - 2 > 1.25
+        ((3.0, 1.0, 3.0, 1.1), "with", 3, [None, None, 0, None, -1, None]),  # 3.0 - 2 < 1.25
+        ((3.0, 1.0, 3.0, 0.9), "without", 3, [None, None, 0, None, None, None]),
+    ]
+    for times, kept, at, values in cases:
+        trial, got, reports = anim.TableTrial(), [], []
+        for secs in (*times, 0.5, 0.5):
+            got.append(trial.before())
+            reports.append(trial.after(secs, table_cells=100))
+        assert got == values, times
+        want = {"kept": kept, "with": 1.0, "without": times[at], "frames_without": at - 1}
+        assert reports == [want if f == at else None for f in range(6)], times
     trial = anim.TableTrial()
-    trial.after(1.0, table_cells=0)
-    assert [trial.before() for _ in range(5)] == [None] * 5 and not trial.active
+    assert trial.after(1.0, table_cells=0) is None
+    assert [(trial.before(), trial.after(1.0, 0)) for _ in range(5)] == [(None, None)] * 5 and not trial.active
 
 
 def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
     """pm-animate --tables auto (the default) on a run long enough for the trial: its frames
     equal --tables scene's bit for bit, the trial is reported once, and the frames' headers
-    show the tables built (frames 0-1), dropped (2-3), and then as the trial chose."""
+    show the tables built (frames 0-1), dropped (2, or 2-3), and then as the trial chose."""
     frames = anim.TABLE_TRIAL_MIN_FRAMES
     auto = run(scene_dir, tmp_path / "auto", frames=frames, preview=False)
     scene = run(scene_dir, tmp_path / "scene", frames=frames, preview=False, tables="scene")
@@ -445,12 +452,13 @@ def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
     assert scene.table_trials == [] and len(auto.table_trials) == 1
     t = auto.table_trials[0]
     assert t["kept"] in ("with", "without") and t["with"] > 0 and t["without"] > 0
-    assert t["kept"] == ("without" if t["without"] < t["with"] else "with")
+    n = t["frames_without"]
+    assert n in (1, 2) and (n == 2 or t["kept"] == "without" or t["without"] > 1.25 * t["with"])
     cells = [read_exr(tmp_path / "auto" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
     plain = [read_exr(tmp_path / "scene" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
     assert all(c > 0 for c in plain)  # the scene's default builds tables here, else nothing is tried
-    assert cells[:2] == plain[:2] and cells[2:4] == [0, 0]
-    assert cells[4:] == (plain[4:] if t["kept"] == "with" else [0] * (frames - 4))
+    assert cells[:2] == plain[:2] and cells[2 : 2 + n] == [0] * n
+    assert cells[2 + n :] == (plain[2 + n :] if t["kept"] == "with" else [0] * (frames - 2 - n))
 
 
 def test_short_runs_and_bad_tables_mode(scene_dir, tmp_path, capsys):
@@ -471,8 +479,8 @@ def test_cli_reports_the_table_trial(scene_dir, tmp_path, capsys):
     assert cli(scene_dir, tmp_path, "--frames", frames, "--dt", "0.05", "--no-preview") == 0
     line = capsys.readouterr().out.splitlines()[2]
     assert re.fullmatch(
-        r"pm-animate: candidate tables: a frame took \d+\.\d{3} s with them, \d+\.\d{3} s without; "
-        r"kept (with|without) them \(renderer \d+\)",
+        r"pm-animate: candidate tables: a frame took \d+\.\d{3} s with them, \d+\.\d{3} s without \(the "
+        r"(first without them, which compiled|second without them)\); kept (with|without) them \(renderer \d+\)",
         line,
     ), line
 

@@ -43,11 +43,11 @@ mi.TensorXf(positions); params.update()`` (``update_positions``), when the mediu
 written to a file (``load_scene_with_particles``), with a warning.
 
 Candidate tables (``--tables``): whether the medium's tables repay their build depends on the
-frame (the 100k chimney's, 0.15 s a frame here, save 0.6 s of a 960x960, 16-spp render and
-cost more than they save at 128x128, 8 spp), and the images are the same bit for bit with and
-without them. So by default (``auto``), where the scene leaves the medium's ``candidates`` at
-its default and the medium builds tables, each renderer times its second frame with tables and
-its fourth without (its first and third compile kernels), then keeps the cheaper for the rest
+frame (the 100k chimney's take 0.15-0.2 s a frame here, save about 2 s of a 960x960, 16-spp
+frame, and cost more than they save at 128x128, 8 spp), and the images are the same bit for
+bit with and without them. So by default (``auto``), where the scene leaves the medium's
+``candidates`` at its default and the medium builds tables, each renderer times its second
+frame with tables and its third (or fourth) without, then keeps the cheaper for the rest
 (``TableTrial``); runs of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``,
 keep what the scene says.
 """
@@ -413,41 +413,54 @@ class TableTrial:
     """``--tables auto`` in one renderer: frames with the medium's default tables, then
     without, timed (the map's update plus the render), and the cheaper kept.
 
-    Frame 0 of the renderer builds tables as the scene says (and compiles); if it built none
-    there is nothing to try. Frame 1 is timed with them; frames 2 (which compiles the kernels
-    without tables) and 3 render without, frame 3 timed; from frame 4 on the cheaper setting
-    stays. The images are the same either way, so the choice changes only the time.
+    Frame 0 builds tables as the scene says, and compiles; if it built none there is nothing to
+    try. Frame 1 is timed with them (t1); frame 0's excess over it, c, is about what compiling
+    costs. Frame 2 renders without them, compiling its own kernels (t2): if even t2 beats t1,
+    or t2 - c is more than ``EARLY`` t1 (tables clearly win: one frame without them, not two),
+    that decides; else frame 3, timed without them, does. The cheaper stays from then on. The
+    images are the same either way, so the choice changes only the time.
     """
 
+    EARLY = 1.25
+
     def __init__(self):
-        self.frames = 0
-        self.seconds = {}  # "with" / "without" -> the timed frame's update + render seconds
-        self.kept = None  # "with" or "without" once decided (None: trying, or nothing to try)
-        self.active = True
+        self.seconds = []  # per frame so far: update + render seconds
+        self.kept = None  # "with" or "without" once decided
+        self.active = True  # False once decided, or when there is nothing to try
+        self._pending = None  # the 'candidates' value for the next frame's update
 
     def before(self):
         """The ``candidates`` value to set before the next frame's update, or None."""
-        if not self.active:
-            return None
-        if self.frames == 2:
-            return 0
-        if self.frames == 4:
-            self.kept = "without" if self.seconds["without"] < self.seconds["with"] else "with"
-            self.active = False
-            return None if self.kept == "without" else AUTO_CANDIDATES
-        return None
+        value, self._pending = self._pending, None
+        return value
 
     def after(self, seconds: float, table_cells: int) -> dict | None:
         """Record a frame (its update + render seconds, the cells with a table); returns the
-        decision (``{"kept", "with", "without"}``, seconds) on the frame it was made for."""
-        if self.frames == 0 and table_cells == 0:
+        decision, ``{"kept", "with", "without", "frames_without"}`` (seconds), on the frame
+        that made it."""
+        self.seconds.append(float(seconds))
+        f = len(self.seconds) - 1
+        if not self.active:
+            return None
+        if f == 0 and table_cells == 0:
             self.active = False  # the default built no tables: nothing to try
-        elif self.frames == 1:
-            self.seconds["with"] = seconds
-        elif self.frames == 3:
-            self.seconds["without"] = seconds
-        self.frames += 1
-        return {"kept": self.kept, **self.seconds} if self.frames == 5 and self.kept else None
+        elif f == 1:
+            self._pending = 0
+        elif f == 2:
+            t0, t1, t2 = self.seconds
+            if t2 < t1:
+                return self._decide("without", t2)
+            if t2 - max(0.0, t0 - t1) > self.EARLY * t1:
+                return self._decide("with", t2)
+        elif f == 3:
+            return self._decide("without" if self.seconds[3] < self.seconds[1] else "with", self.seconds[3])
+        return None
+
+    def _decide(self, kept: str, without: float) -> dict:
+        self.kept, self.active = kept, False
+        if kept == "with":
+            self._pending = AUTO_CANDIDATES
+        return {"kept": kept, "with": self.seconds[1], "without": without, "frames_without": len(self.seconds) - 2}
 
 
 class FrameRenderer:
@@ -1101,9 +1114,10 @@ def main(argv=None) -> int:
     if r.timings:
         print(f"{PROG}: {timing_summary(r.timings)}")
     for t in r.table_trials:
+        which = "the first without them, which compiled" if t["frames_without"] == 1 else "the second without them"
         print(
             f"{PROG}: candidate tables: a frame took {t['with']:.3f} s with them, {t['without']:.3f} s "
-            f"without; kept {t['kept']} them (renderer {t['worker_pid']})"
+            f"without ({which}); kept {t['kept']} them (renderer {t['worker_pid']})"
         )
     return 0
 
