@@ -100,7 +100,7 @@ RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 PARTICLES_DEFINE = "pm_animate_particles"
 #: ``--tables`` choices: try frames with and without candidate tables, or keep the scene's.
 TABLE_MODES = ("auto", "scene")
-#: Runs shorter than this keep the scene's tables: the trial takes four frames.
+#: Runs shorter than this keep the scene's tables: the trial takes three or four frames.
 TABLE_TRIAL_MIN_FRAMES = 8
 
 
@@ -380,7 +380,8 @@ class RenderSpec:
     particlemap medium's id; spp: samples per pixel (None: the scene's); update: ``auto``
     (in place when the medium exposes ``positions``, else reload), ``inplace`` or ``reload``;
     drjit_threads: Dr.Jit's thread count in the renderer's process (None: on a Dask worker the
-    worker's own thread count, its share of the machine's cores; elsewhere Dr.Jit's default).
+    worker's own thread count, its share of the machine's cores; elsewhere Dr.Jit's default);
+    tables: ``auto`` (a ``TableTrial`` per renderer) or ``scene`` (the scene's tables as they are).
     """
 
     scene: str
@@ -660,7 +661,7 @@ class AnimationResult:
     preview: Path | None = None
     mode: str = ""
     settings: dict = field(default_factory=dict)
-    table_trials: list = field(default_factory=list)  # per renderer: {"kept", "with", "without"}
+    table_trials: list = field(default_factory=list)  # per renderer that tried: TableTrial's decision
 
 
 def _identity(run: dict) -> dict:
