@@ -89,9 +89,11 @@ Particle map medium (:monosp:`particlemap`)
    - |int|
    - Particles kept per busy grid cell for lookups without a tree walk: 0 (no tables, least
      memory), neighbors..63, or -1 for the default. About 2 bytes per candidate per busy cell;
-     results, and images, are identical with and without them (Default: -1: 48, at least
-     ``neighbors``, and no tables where a sample of lookups shows they would certify fewer than
-     65% of them: dense gas in coarse cells, where they cost time). Exposed: an update rebuilds
+     results are identical with and without them, and so are images wherever a render repeats
+     bit for bit (a box filter; a Gaussian's splats add up in a thread-dependent order)
+     (Default: -1: 48, at least ``neighbors``, and no tables where a sample of lookups shows
+     they would certify fewer than 65% of them: dense gas in coarse cells, where they cost
+     time). Exposed: an update rebuilds
      the tables (or drops them) for the particles the medium holds; a bad value raises and keeps
      the old one. Whether they pay depends on the frame as well (small frames rarely repay their
      build), so ``pm-animate`` tries both (``--tables``).

@@ -45,7 +45,8 @@ written to a file (``load_scene_with_particles``), with a warning.
 Candidate tables (``--tables``): whether the medium's tables repay their build depends on the
 frame (the 100k chimney's take 0.15-0.2 s a frame here, save about 2 s of a 960x960, 16-spp
 frame, and cost more than they save at 128x128, 8 spp), and the images are the same bit for
-bit with and without them. So by default (``auto``), where the scene leaves the medium's
+bit with and without them (with a box filter, which repeatable frames need anyway: a Gaussian
+filter's splats add up in a thread-dependent order). So by default (``auto``), where the scene leaves the medium's
 ``candidates`` at its default and the medium builds tables, each renderer times its second
 frame with tables and its third (or fourth) without, then keeps the cheaper for the rest
 (``TableTrial``); runs of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``,
