@@ -431,13 +431,49 @@ def test_table_trial_by_hand():
         trial, got, reports = anim.TableTrial(), [], []
         for secs in (*times, 0.5, 0.5):
             got.append(trial.before())
-            reports.append(trial.after(secs, table_cells=100))
+            reports.append(trial.after(secs, table_cells=100, particles=1000))
         assert got == values, times
         want = {"kept": kept, "with": 1.0, "without": times[at], "frames_without": at - 1}
+        want.update(compiled=at == 2, particles=1000)
         assert reports == [want if f == at else None for f in range(6)], times
     trial = anim.TableTrial()
-    assert trial.after(1.0, table_cells=0) is None
-    assert [(trial.before(), trial.after(1.0, 0)) for _ in range(5)] == [(None, None)] * 5 and not trial.active
+    assert trial.after(1.0, table_cells=0, particles=1000) is None
+    assert [(trial.before(), trial.after(1.0, 0, 1000)) for _ in range(5)] == [(None, None)] * 5 and not trial.active
+
+
+def test_table_trial_tries_again_when_the_gas_changes():
+    """After a decision the choice stays while the particle count stays within 25% of the
+    count then; beyond, one frame each way is timed again (both ways' kernels compiled by
+    then), and a renderer whose first frame built no tables tries once the gas has grown and
+    the default builds them (its first frame with tables compiles, so it is not timed)."""
+    trial = anim.TableTrial()
+    # frame: (seconds, table cells the frame had, particles) -> (value set before it, report)
+    steps = [
+        ((3.0, 100, 1000), (None, None)),
+        ((1.0, 100, 1000), (None, None)),
+        ((0.9, 0, 1000), (0, "without")),  # decides: no tables from here
+        ((0.9, 0, 1200), (None, None)),  # +20%: stays
+        ((0.9, 0, 1300), (None, None)),  # +30%: the next frame tries tables again
+        ((1.5, 100, 1300), (-1, None)),  # timed with (already compiled), then candidates = 0
+        ((1.0, 0, 1300), (0, "without")),  # timed without, compiled: decides at once
+    ]
+    for (secs, cells, n), (value, kept) in steps:
+        assert trial.before() == value
+        r = trial.after(secs, table_cells=cells, particles=n)
+        assert (r or {}).get("kept") == kept, (secs, cells, n, r)
+    want = {"kept": "without", "with": 1.5, "without": 1.0, "frames_without": 1, "compiled": False, "particles": 1300}
+    assert r == want
+    trial = anim.TableTrial()  # a gas too small for tables at first
+    seq = [(0.5, 0, 100), (0.5, 0, 110), (0.5, 0, 200), (2.0, 80, 200), (1.0, 80, 200), (3.0, 0, 200)]
+    got = []
+    for secs, cells, n in seq:
+        got.append(trial.before())
+        got.append(trial.after(secs, table_cells=cells, particles=n))
+    assert got[:8] == [None] * 8  # first frame without tables; +10%; +100%: tries; it compiles
+    assert got[8:11] == [None, None, 0]  # timed with (1.0 s), then candidates = 0
+    want = {"kept": "with", "with": 1.0, "without": 3.0, "frames_without": 1, "compiled": False, "particles": 200}
+    assert got[11] == want  # (its kernels without tables compiled on frame 0)
+    assert trial.before() == -1
 
 
 def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
@@ -479,8 +515,8 @@ def test_cli_reports_the_table_trial(scene_dir, tmp_path, capsys):
     assert cli(scene_dir, tmp_path, "--frames", frames, "--dt", "0.05", "--no-preview") == 0
     line = capsys.readouterr().out.splitlines()[2]
     assert re.fullmatch(
-        r"pm-animate: candidate tables: a frame took \d+\.\d{3} s with them, \d+\.\d{3} s without \(the "
-        r"(first without them, which compiled|second without them)\); kept (with|without) them \(renderer \d+\)",
+        r"pm-animate: candidate tables: a frame took \d+\.\d{3} s with them, \d+\.\d{3} s without"
+        r"( \(compiling its kernels\))?; kept (with|without) them at \d+ particles \(renderer \d+\)",
         line,
     ), line
 

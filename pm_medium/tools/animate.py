@@ -46,11 +46,12 @@ Candidate tables (``--tables``): whether the medium's tables repay their build d
 frame (the 100k chimney's take 0.15-0.2 s a frame here, save about 2 s of a 960x960, 16-spp
 frame, and cost more than they save at 128x128, 8 spp), and the images are the same bit for
 bit with and without them (with a box filter, which repeatable frames need anyway: a Gaussian
-filter's splats add up in a thread-dependent order). So by default (``auto``), where the scene leaves the medium's
-``candidates`` at its default and the medium builds tables, each renderer times its second
-frame with tables and its third (or fourth) without, then keeps the cheaper for the rest
-(``TableTrial``); runs of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``,
-keep what the scene says.
+filter's splats add up in a thread-dependent order). So by default (``auto``), where the scene
+leaves the medium's ``candidates`` at its default and the medium builds tables, each renderer
+times its second frame with tables and its third (or fourth) without, keeps the cheaper, and
+times both again when the particle count has moved by a quarter since (``TableTrial``); runs
+of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``, keep what the scene
+says.
 """
 
 from __future__ import annotations
@@ -419,50 +420,84 @@ class TableTrial:
     try. Frame 1 is timed with them (t1); frame 0's excess over it, c, is about what compiling
     costs. Frame 2 renders without them, compiling its own kernels (t2): if even t2 beats t1,
     or t2 - c is more than ``EARLY`` t1 (tables clearly win: one frame without them, not two),
-    that decides; else frame 3, timed without them, does. The cheaper stays from then on. The
-    images are the same either way, so the choice changes only the time.
+    that decides; else frame 3, timed without them, does. The cheaper stays until the particle
+    count moves by ``RETRY`` of what it was at the decision (a gas that grows or thins may
+    cross over): then one frame each way is timed again (without compiling, where both ways
+    have run before). The images are the same either way, so the choice changes only the time.
     """
 
     EARLY = 1.25
+    RETRY = 0.25
 
     def __init__(self):
         self.seconds = []  # per frame so far: update + render seconds
         self.kept = None  # "with" or "without" once decided
-        self.active = True  # False once decided, or when there is nothing to try
+        self.active = True  # False between decisions, and while there is nothing to try
         self._pending = None  # the 'candidates' value for the next frame's update
+        self._phase = "first"  # what the next frame is: first, with, without, or idle
+        self._compiled = {"with": False, "without": False}  # whose kernels have run
+        self._with = self._compile = None  # the timed frame with tables; frame 0's excess
+        self._particles = None  # the count at the last decision (or "nothing to try")
 
     def before(self):
         """The ``candidates`` value to set before the next frame's update, or None."""
         value, self._pending = self._pending, None
         return value
 
-    def after(self, seconds: float, table_cells: int) -> dict | None:
-        """Record a frame (its update + render seconds, the cells with a table); returns the
-        decision, ``{"kept", "with", "without", "frames_without"}`` (seconds), on the frame
-        that made it."""
-        self.seconds.append(float(seconds))
-        f = len(self.seconds) - 1
-        if not self.active:
-            return None
-        if f == 0 and table_cells == 0:
-            self.active = False  # the default built no tables: nothing to try
-        elif f == 1:
-            self._pending = 0
-        elif f == 2:
-            t0, t1, t2 = self.seconds
-            if t2 < t1:
-                return self._decide("without", t2)
-            if t2 - max(0.0, t0 - t1) > self.EARLY * t1:
-                return self._decide("with", t2)
-        elif f == 3:
-            return self._decide("without" if self.seconds[3] < self.seconds[1] else "with", self.seconds[3])
+    def after(self, seconds: float, table_cells: int, particles: int = 0) -> dict | None:
+        """Record a frame (its update + render seconds, the cells with a table, the particle
+        count); returns the decision, ``{"kept", "with", "without", "frames_without", "compiled",
+        "particles"}`` (seconds), on the frame that made it."""
+        seconds = float(seconds)
+        self.seconds.append(seconds)
+        phase = self._phase
+        if phase in ("first", "with_compile"):  # the default tables, compiling their kernels
+            self._compiled["with" if table_cells else "without"] = True
+            self._first = seconds  # (c is measured against the next frame)
+            self._phase = "with" if table_cells else self._idle(particles)
+        elif phase == "with":
+            if not table_cells:  # the default built none: nothing to try
+                self._compiled["without"] = True
+                self._phase = self._idle(particles)
+                return None
+            self._with, self._frames_without = seconds, 0
+            if self._compile is None:
+                self._compile = max(0.0, self._first - seconds)
+            self._pending, self._phase = 0, "without"
+        elif phase == "without":
+            self._frames_without += 1
+            first = not self._compiled["without"]
+            self._compiled["without"] = True
+            if first:  # it compiled: decide only where the answer is clear anyway
+                if seconds < self._with:
+                    return self._decide("without", seconds, particles, True)
+                if seconds - self._compile > self.EARLY * self._with:
+                    return self._decide("with", seconds, particles, True)
+                return None  # the next frame, without tables too, decides
+            return self._decide("without" if seconds < self._with else "with", seconds, particles, False)
+        elif self._particles is not None and abs(particles - self._particles) > self.RETRY * self._particles:
+            self.active = True  # idle, and the gas has changed: try again
+            if self.kept == "without":
+                self._pending = AUTO_CANDIDATES
+            self._phase = "with" if self._compiled["with"] else "with_compile"
         return None
 
-    def _decide(self, kept: str, without: float) -> dict:
-        self.kept, self.active = kept, False
+    def _idle(self, particles: int) -> str:
+        self.active, self._particles = False, int(particles)
+        return "idle"
+
+    def _decide(self, kept: str, without: float, particles: int, compiled: bool) -> dict:
+        self.kept, self._phase = kept, self._idle(particles)
         if kept == "with":
             self._pending = AUTO_CANDIDATES
-        return {"kept": kept, "with": self.seconds[1], "without": without, "frames_without": len(self.seconds) - 2}
+        return {
+            "kept": kept,
+            "with": self._with,
+            "without": without,
+            "frames_without": self._frames_without,
+            "compiled": compiled,  # the deciding frame without tables compiled their kernels
+            "particles": int(particles),
+        }
 
 
 class FrameRenderer:
@@ -556,7 +591,7 @@ class FrameRenderer:
         cells = int(self.medium.density.table_cells)
         trial = None
         if self.trial is not None:
-            trial = self.trial.after(t_update + r.seconds, cells)
+            trial = self.trial.after(t_update + r.seconds, cells, n)
         return {
             "pixels": r.pixels,
             "channels": r.channels,
@@ -1116,10 +1151,10 @@ def main(argv=None) -> int:
     if r.timings:
         print(f"{PROG}: {timing_summary(r.timings)}")
     for t in r.table_trials:
-        which = "the first without them, which compiled" if t["frames_without"] == 1 else "the second without them"
+        compiled = " (compiling its kernels)" if t["compiled"] else ""
         print(
             f"{PROG}: candidate tables: a frame took {t['with']:.3f} s with them, {t['without']:.3f} s "
-            f"without ({which}); kept {t['kept']} them (renderer {t['worker_pid']})"
+            f"without{compiled}; kept {t['kept']} them at {t['particles']} particles (renderer {t['worker_pid']})"
         )
     return 0
 
