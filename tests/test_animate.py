@@ -13,8 +13,9 @@ so renders are bit for bit repeatable whatever the thread count):
   left, and the frames equal the uninterrupted run's;
 - a Dask LocalCluster of two worker processes renders the same frames as this process;
 - ``--tables auto`` (frames timed with and without candidate tables, the cheaper kept): the
-  trial's steps by hand, the same frames as ``--tables scene`` bit for bit, the tables in each
-  frame's header, its report on the command line; short runs try nothing;
+  trial's steps by hand (and again when the gas changes), the same frames as ``--tables scene``
+  bit for bit in process and on Dask workers (each its own trial), the tables in each frame's
+  header, its report on the command line; short runs try nothing;
 - bad input (zero frames, negative dt, a scene without a particlemap medium, bad settings, a
   folder of another run) is exit status 2 with a message naming what is wrong.
 """
@@ -495,6 +496,28 @@ def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
     assert all(c > 0 for c in plain)  # the scene's default builds tables here, else nothing is tried
     assert cells[:2] == plain[:2] and cells[2 : 2 + n] == [0] * n
     assert cells[2 + n :] == (plain[2 + n :] if t["kept"] == "with" else [0] * (frames - 2 - n))
+
+
+def test_dask_workers_run_their_own_table_trials(scene_dir, tmp_path):
+    """On a Dask cluster each worker's renderer runs its own trial on the frames it gets: the
+    frames equal an in-process --tables scene run's bit for bit, and the trials reported come
+    from the workers."""
+    from dask.distributed import Client, LocalCluster
+
+    frames = anim.TABLE_TRIAL_MIN_FRAMES
+    scene = run(scene_dir, tmp_path / "scene", frames=frames, preview=False, tables="scene")
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        auto = run(scene_dir, tmp_path / "auto", frames=frames, preview=False, client=client)
+    assert scene.table_trials == [] and auto.rendered == list(range(frames))
+    for a, b in zip(frames_of(tmp_path / "auto", frames), frames_of(tmp_path / "scene", frames)):
+        assert np.array_equal(a, b)
+    log = [json.loads(line) for line in (tmp_path / "auto" / "frames.log").read_text().splitlines()]
+    workers = {e["worker_pid"] for e in log}
+    assert auto.table_trials and {t["worker_pid"] for t in auto.table_trials} <= workers
+    assert os.getpid() not in workers
 
 
 def test_short_runs_and_bad_tables_mode(scene_dir, tmp_path, capsys):
