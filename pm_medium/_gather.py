@@ -21,7 +21,9 @@ On an AMD EPYC of the first Zen generation (``znver1``, 2 cores; ``bench_gathers
 hoc script, December 24, best of 3 after a warm-up) the same: the bound grid's walks 1.28x
 faster at 100k and 1.22x at 1M, the tables' 1.42x, ``knn`` (k = 8, 1M queries) 1.25x, renders
 1.08x (100k plume under ``pmvolpath``), 1.16x (steam cup), 1.12-1.18x (chimney), 1.29x (spiral
-under ``lowalbedo``) and 0.96-0.98x on the 1M plume; outputs the same.
+under ``lowalbedo``) and 0.96-0.98x on the 1M plume; outputs the same. On a fifth-generation
+Zen EPYC (``znver5``, AVX-512; ``bench_gathers``, December 25) every case read 0.97-1.03x:
+with AVX-512 LLVM gathers masked lanes in hardware anyway, so the switch changes nothing there.
 
 Dr.Jit compiles for the CPU it detects; drjit-core's public ``jit_llvm_set_target`` changes the
 features, and its Python bindings do not expose it, so it is reached through ctypes (any failure
