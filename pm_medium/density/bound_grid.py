@@ -168,6 +168,8 @@ class BoundGrid:
     ):
         self.k2, self.w1, self.eps = float(k2), float(w1), float(eps)
         self.radius = negligible_radius(self.k2, self.eps)
+        # Cells whose bound is at most this skip their search (it bounds eq. 4 there).
+        self._no_search_bound = self.eps * UP * (1.0 + 1e-6)
         pad = mi.ScalarVector3f(self.radius)
         self.bbox = mi.ScalarBoundingBox3f(pmap.bbox.min - pad, pmap.bbox.max + pad)
         ext = np.asarray(self.bbox.extents(), dtype=np.float64)
@@ -260,7 +262,7 @@ class BoundGrid:
         dk_hi = dr.minimum(mi.Float(qk) + 1.0, QMAX) * q
         # Cells where even the bound is negligible get radius 0: no search at all, as do cells
         # with no particle within R + h of the centre (U = eps * UP there, up to rounding).
-        live = (qn < QMAX) & (upper > self.eps * UP * (1.0 + 1e-6))
+        live = (qn < QMAX) & (upper > self._no_search_bound)
         search = dr.select(live, dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN), 0.0)
         dr.eval(qn, qk, upper, search)
         # Start node per live cell: the deepest subtree (within the top 14 levels, to fit the
@@ -323,8 +325,7 @@ class BoundGrid:
         tables and without (lookups return 0 in those cells either way; the floor keeps the
         majorant above the density that the reference lookup modes find there).
         """
-        floor = np.float32(self.eps * UP * (1.0 + 1e-6))
-        return np.where(self.search_np > 0, self.upper_np, floor)
+        return np.where(self.search_np > 0, self.upper_np, np.float32(self._no_search_bound))
 
     @property
     def search_np(self) -> np.ndarray:

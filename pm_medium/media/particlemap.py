@@ -93,10 +93,9 @@ Particle map medium (:monosp:`particlemap`)
      bit for bit (a box filter; a Gaussian's splats add up in a thread-dependent order)
      (Default: -1: 48, at least ``neighbors``, and no tables where a sample of lookups shows
      they would certify fewer than 65% of them: dense gas in coarse cells, where they cost
-     time). Exposed: an update rebuilds
-     the tables (or drops them) for the particles the medium holds; a bad value raises and keeps
-     the old one. Whether they pay depends on the frame as well (small frames rarely repay their
-     build), so ``pm-animate`` tries both (``--tables``).
+     time). Exposed: an update rebuilds the tables (or drops them) for the particles the medium
+     holds; a bad value raises and keeps the old one. Whether they pay depends on the frame as
+     well (small frames rarely repay their build), so ``pm-animate`` tries both (``--tables``).
      Large frames can pay for them below that: 48 on the 1M plume (60%) rendered 1280x720,
      16 spp 1.02-1.24x faster (two runs), for 1.3 s more load; at 256x256 it saved less than
      it cost.

@@ -430,13 +430,14 @@ class TableTrial:
     RETRY = 0.25
 
     def __init__(self):
-        self.seconds = []  # per frame so far: update + render seconds
         self.kept = None  # "with" or "without" once decided
         self.active = True  # False between decisions, and while there is nothing to try
         self._pending = None  # the 'candidates' value for the next frame's update
-        self._phase = "first"  # what the next frame is: first, with, without, or idle
+        self._phase = "first"  # what the next frame is: first, with(_compile), without, or idle
         self._compiled = {"with": False, "without": False}  # whose kernels have run
+        self._first = None  # seconds of the last frame that compiled the tables' kernels
         self._with = self._compile = None  # the timed frame with tables; frame 0's excess
+        self._frames_without = 0  # frames without tables in the current try
         self._particles = None  # the count at the last decision (or "nothing to try")
 
     def before(self):
@@ -449,7 +450,6 @@ class TableTrial:
         count); returns the decision, ``{"kept", "with", "without", "frames_without", "compiled",
         "particles"}`` (seconds), on the frame that made it."""
         seconds = float(seconds)
-        self.seconds.append(seconds)
         phase = self._phase
         if phase in ("first", "with_compile"):  # the default tables, compiling their kernels
             self._compiled["with" if table_cells else "without"] = True
