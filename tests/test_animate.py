@@ -419,13 +419,14 @@ def test_cli_reports_per_frame_timings(scene_dir, tmp_path, capsys):
 def test_table_trial_by_hand():
     """--tables auto's choice in one renderer, worked out by hand: frames 0 (compiles) and 1
     (timed, t1) with the default tables, then candidates = 0; frame 2 without them (t2, with
-    compiles c ~ t0 - t1) decides when t2 < t1 (without) or t2 - c > 1.25 t1 (with), else frame
-    3 does (t3 against t1); -1 (the default) is set again when tables won; nothing is tried
-    when frame 0 built none."""
+    compiles) decides when t2 < t1 (without), else frame 3 does (t3 against t1), however much
+    slower t2 was; -1 (the default) is set again when tables won; nothing is tried when frame 0
+    built none."""
     cases = [  # (t0, t1, t2, t3), kept, the frame deciding, the values set before frames 0..5
         ((3.0, 1.0, 0.9, 0.8), "without", 2, [None, None, 0, None, None, None]),
-        ((3.0, 1.0, 3.5, 1.0), "with", 2, [None, None, 0, -1, None, None]),  # 3.5 - 2 > 1.25
-        ((3.0, 1.0, 3.0, 1.1), "with", 3, [None, None, 0, None, -1, None]),  # 3.0 - 2 < 1.25
+        ((3.0, 1.0, 3.5, 1.1), "with", 3, [None, None, 0, None, -1, None]),  # t2 compiled: not enough
+        ((3.0, 1.0, 3.5, 0.9), "without", 3, [None, None, 0, None, None, None]),  # slow only while compiling
+        ((3.0, 1.0, 3.0, 1.1), "with", 3, [None, None, 0, None, -1, None]),
         ((3.0, 1.0, 3.0, 0.9), "without", 3, [None, None, 0, None, None, None]),
     ]
     for times, kept, at, values in cases:
@@ -490,7 +491,7 @@ def test_table_trial_keeps_the_frames(scene_dir, tmp_path):
     t = auto.table_trials[0]
     assert t["kept"] in ("with", "without") and t["with"] > 0 and t["without"] > 0
     n = t["frames_without"]
-    assert n in (1, 2) and (n == 2 or t["kept"] == "without" or t["without"] > 1.25 * t["with"])
+    assert n in (1, 2) and (n == 2 or (t["kept"] == "without" and t["compiled"]))
     cells = [read_exr(tmp_path / "auto" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
     plain = [read_exr(tmp_path / "scene" / f"frame_{f:05d}.exr")[2]["table_cells"] for f in range(frames)]
     assert all(c > 0 for c in plain)  # the scene's default builds tables here, else nothing is tried

@@ -48,7 +48,8 @@ frame, and cost more than they save at 128x128, 8 spp), and the images are the s
 bit with and without them (with a box filter, which repeatable frames need anyway: a Gaussian
 filter's splats add up in a thread-dependent order). So by default (``auto``), where the scene
 leaves the medium's ``candidates`` at its default and the medium builds tables, each renderer
-times its second frame with tables and its third (or fourth) without, keeps the cheaper, and
+times its second frame with tables and its third (if faster even while compiling) or fourth
+without, keeps the cheaper, and
 times both again when the particle count has moved by a quarter since (``TableTrial``); runs
 of fewer than ``TABLE_TRIAL_MIN_FRAMES`` frames, and ``--tables scene``, keep what the scene
 says.
@@ -417,16 +418,16 @@ class TableTrial:
     without, timed (the map's update plus the render), and the cheaper kept.
 
     Frame 0 builds tables as the scene says, and compiles; if it built none there is nothing to
-    try. Frame 1 is timed with them (t1); frame 0's excess over it, c, is about what compiling
-    costs. Frame 2 renders without them, compiling its own kernels (t2): if even t2 beats t1,
-    or t2 - c is more than ``EARLY`` t1 (tables clearly win: one frame without them, not two),
-    that decides; else frame 3, timed without them, does. The cheaper stays until the particle
+    try. Frame 1 is timed with them (t1). Frame 2 renders without them, compiling its own
+    kernels (t2): if even t2 beats t1, that decides; else frame 3, timed without them, does
+    (frame 0's compile excess is no measure of frame 2's: a 64x64, 2-spp chimney frame without
+    tables took 1.0 s compiling against 0.38 s with them, and a rule that subtracted that
+    excess kept tables that made the run 1.31x as long). The cheaper stays until the particle
     count moves by ``RETRY`` of what it was at the decision (a gas that grows or thins may
     cross over): then one frame each way is timed again (without compiling, where both ways
     have run before). The images are the same either way, so the choice changes only the time.
     """
 
-    EARLY = 1.25
     RETRY = 0.25
 
     def __init__(self):
@@ -435,8 +436,7 @@ class TableTrial:
         self._pending = None  # the 'candidates' value for the next frame's update
         self._phase = "first"  # what the next frame is: first, with(_compile), without, or idle
         self._compiled = {"with": False, "without": False}  # whose kernels have run
-        self._first = None  # seconds of the last frame that compiled the tables' kernels
-        self._with = self._compile = None  # the timed frame with tables; frame 0's excess
+        self._with = None  # the timed frame with tables
         self._frames_without = 0  # frames without tables in the current try
         self._particles = None  # the count at the last decision (or "nothing to try")
 
@@ -453,7 +453,6 @@ class TableTrial:
         phase = self._phase
         if phase in ("first", "with_compile"):  # the default tables, compiling their kernels
             self._compiled["with" if table_cells else "without"] = True
-            self._first = seconds  # (c is measured against the next frame)
             self._phase = "with" if table_cells else self._idle(particles)
         elif phase == "with":
             if not table_cells:  # the default built none: nothing to try
@@ -461,18 +460,14 @@ class TableTrial:
                 self._phase = self._idle(particles)
                 return None
             self._with, self._frames_without = seconds, 0
-            if self._compile is None:
-                self._compile = max(0.0, self._first - seconds)
             self._pending, self._phase = 0, "without"
         elif phase == "without":
             self._frames_without += 1
             first = not self._compiled["without"]
             self._compiled["without"] = True
-            if first:  # it compiled: decide only where the answer is clear anyway
+            if first:  # it compiled: only a frame faster even so decides
                 if seconds < self._with:
                     return self._decide("without", seconds, particles, True)
-                if seconds - self._compile > self.EARLY * self._with:
-                    return self._decide("with", seconds, particles, True)
                 return None  # the next frame, without tables too, decides
             return self._decide("without" if seconds < self._with else "with", seconds, particles, False)
         elif self._particles is not None and abs(particles - self._particles) > self.RETRY * self._particles:
