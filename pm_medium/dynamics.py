@@ -464,6 +464,16 @@ class Dynamics:
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
+    def check_step(self, dt: float) -> None:
+        """ValueError naming the emitter and its rate when a step of ``dt`` seconds would emit
+        more than ``MAX_EMITTED`` particles (a caller can check before it writes anything)."""
+        for i, em in enumerate(self.emitters):
+            if em.rate * dt > MAX_EMITTED:
+                raise ValueError(
+                    f"emitter {i}: parameter 'rate' = {em.rate:g} emits about {em.rate * dt:.3g} particles "
+                    f"in a step of dt = {dt:g} s, more than the {MAX_EMITTED:g} a step may add"
+                )
+
 
 # -- state -----------------------------------------------------------------------------------
 
@@ -664,12 +674,8 @@ class Simulation:
         age_new = age + dt
         # 2. emit, each particle born at a uniform time within the step.
         parts_x, parts_v, parts_a = [x_new], [v_new], [age_new]
-        for i, em in enumerate(d.emitters):
-            if em.rate * dt > MAX_EMITTED:  # checked before the state changes: nothing is lost
-                raise ValueError(
-                    f"emitter {i}: parameter 'rate' = {em.rate:g} emits about {em.rate * dt:.3g} particles "
-                    f"in a step of dt = {dt:g} s, more than the {MAX_EMITTED:g} a step may add"
-                )
+        d.check_step(dt)  # before the state changes: nothing is lost
+        for em in d.emitters:
             n = int(s.rng.poisson(em.rate * dt)) if em.rate > 0 else 0
             if n == 0:
                 continue

@@ -377,7 +377,9 @@ def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
     f = tmp_path / "sim.json"
     f.write_text(json.dumps(sim))
     assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1", "--sim", str(f)) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and f"--sim {f}: " in err  # the file, the parameter and the value
+    assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
 def test_unreadable_sim_file_and_output(scene_dir, tmp_path, capsys):

@@ -806,8 +806,13 @@ def animate(
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
     neighbors = int(gas.density.neighbors)
     start = initial_positions(gas)
-    settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user)
+    where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
+    settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user, where)
     dyn = dynamics_of(settings)
+    try:  # here, before the output folder is touched, not at the first step
+        dyn.check_step(dt / int(settings["substeps"]))
+    except ValueError as e:
+        raise AnimateError(f"{where}: {e}") from None
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
     if not local:
