@@ -11,7 +11,8 @@ so renders are bit for bit repeatable whatever the thread count):
 - a run killed with SIGKILL mid-animation and run again: every frame there once (frames.log),
   the frames finished before the kill untouched (same inode and mtime), no temporary files
   left, and the frames equal the uninterrupted run's;
-- a Dask LocalCluster of two worker processes renders the same frames as this process;
+- a Dask LocalCluster of two worker processes renders the same frames as this process, given
+  as a client or as ``--scheduler ADDRESS`` (an unreachable address writes nothing);
 - ``--tables auto`` (frames timed with and without candidate tables, the cheaper kept): the
   trial's steps by hand (and again when the gas changes), the same frames as ``--tables scene``
   bit for bit in process and on Dask workers (each its own trial), the tables in each frame's
@@ -301,6 +302,37 @@ def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path)
     assert sorted(e["frame"] for e in log) == list(range(FRAMES))
     assert all(e["worker_pid"] != os.getpid() for e in log)  # rendered on the workers
     assert anim._dask_worker_threads() is None  # outside a worker: Dr.Jit's default is left alone
+
+
+def test_cli_renders_on_an_existing_scheduler(reference, scene_dir, tmp_path):
+    """``--scheduler ADDRESS``: the frames render on that cluster's workers, equal to this
+    process's; the command leaves the cluster running."""
+    from dask.distributed import Client, LocalCluster
+
+    _, _, frames = reference
+    args = [str(scene_dir / "gas.xml"), "-o", str(tmp_path), "-q", "-m", mi.variant(), "--no-preview"]
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        assert (
+            anim.main([*args, "--frames", str(FRAMES), "--dt", str(DT), "--scheduler", cluster.scheduler_address]) == 0
+        )
+        pids = set(client.run(os.getpid).values())  # the same two workers: still there
+    for a, b in zip(frames, frames_of(tmp_path)):
+        assert np.array_equal(a, b)
+    log = [json.loads(line) for line in (tmp_path / "frames.log").read_text().splitlines()]
+    assert sorted(e["frame"] for e in log) == list(range(FRAMES))
+    assert {e["worker_pid"] for e in log} <= pids
+
+
+def test_unreachable_scheduler_writes_nothing(scene_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(anim, "CONNECT_TIMEOUT", "1s")  # (20 s on the command line)
+    out = tmp_path / "o"
+    args = [str(scene_dir / "gas.xml"), "-o", str(out), "-q", "-m", mi.variant(), "--frames", "2", "--dt", "0.1"]
+    assert anim.main([*args, "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert "--scheduler tcp://127.0.0.1:9: cannot connect" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_dask_worker_killed_mid_run(reference, scene_dir, tmp_path):

@@ -97,6 +97,7 @@ __all__ = [
 ]
 
 PROG = "pm-animate"
+CONNECT_TIMEOUT = "20s"  # how long --scheduler ADDRESS may take to answer
 #: Settings of the run besides the ``Dynamics`` fields.
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
@@ -831,30 +832,39 @@ def animate(
         "settings": settings,
         "frames": int(frames),
     }
+    # An existing cluster is reached before anything is written: a wrong address leaves no folder.
+    own_client = None
+    if not local and client is None and scheduler:
+        client = own_client = _connect(scheduler, workers)[0]
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "states").mkdir(exist_ok=True)
-    except OSError as e:
-        raise AnimateError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
-    _check_run(out, run)
-    remove_stale_temporaries(out)
-    old_frames = 0
-    if (out / "run.json").exists():
-        old_frames = int(json.loads((out / "run.json").read_text()).get("frames", 0))
-    write_json_atomic(out / "run.json", {**run, "frames": max(int(frames), old_frames)})
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "states").mkdir(exist_ok=True)
+        except OSError as e:
+            raise AnimateError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
+        _check_run(out, run)
+        remove_stale_temporaries(out)
+        old_frames = 0
+        if (out / "run.json").exists():
+            old_frames = int(json.loads((out / "run.json").read_text()).get("frames", 0))
+        write_json_atomic(out / "run.json", {**run, "frames": max(int(frames), old_frames)})
 
-    done = {f for f in range(frames) if (out / f"{frame_name(f)}.exr").exists()}
-    result = AnimationResult(out, int(frames), skipped=sorted(done), settings=settings)
-    for f in sorted(done):  # an EXR whose PNG a kill left unwritten: the PNG from the EXR
-        png = out / f"{frame_name(f)}.png"
-        if not png.exists():
-            from .exr import read_exr
+        done = {f for f in range(frames) if (out / f"{frame_name(f)}.exr").exists()}
+        result = AnimationResult(out, int(frames), skipped=sorted(done), settings=settings)
+        for f in sorted(done):  # an EXR whose PNG a kill left unwritten: the PNG from the EXR
+            png = out / f"{frame_name(f)}.png"
+            if not png.exists():
+                from .exr import read_exr
 
-            px, names, _ = read_exr(out / f"{frame_name(f)}.exr")
-            write_png(png, px, names)
-    settings_json = json.dumps(settings, sort_keys=True, separators=(",", ":"))
-    substeps = int(settings["substeps"])
-    log = out / "frames.log"
+                px, names, _ = read_exr(out / f"{frame_name(f)}.exr")
+                write_png(png, px, names)
+        settings_json = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+        substeps = int(settings["substeps"])
+        log = out / "frames.log"
+    except BaseException:
+        if own_client is not None:
+            own_client.close()
+        raise
 
     def write_frame(f, r, st_time, t_step):
         attrs = render_attributes(scene, variant, r["spp"], seed + f, r["integrator"], defines, r["render_seconds"])
@@ -1012,6 +1022,8 @@ def animate(
         if own_cluster is not None:
             client.close()
             own_cluster.close()
+        if own_client is not None:
+            own_client.close()
     result.rendered.sort()
     if preview:
         result.preview = write_preview(out, frames, dt)
@@ -1036,7 +1048,7 @@ def _connect(scheduler, workers):
         raise AnimateError(f"rendering on Dask needs dask[distributed] ({e}); or use --local") from None
     if scheduler:
         try:
-            return Client(scheduler, timeout="20s"), None
+            return Client(scheduler, timeout=CONNECT_TIMEOUT), None
         except (OSError, TimeoutError) as e:
             raise AnimateError(f"--scheduler {scheduler}: cannot connect: {e}") from None
     import logging
