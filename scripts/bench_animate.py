@@ -77,7 +77,10 @@ It costs 6-8 min at 100k and 10-14 min at 1M here, so it is not on by default.
    (``--tree-sizes``, default 100k, 1M and 10M) in paired rounds, as ``bench_tree`` times them
    (15 rounds up to 2M particles, 7 above; the target reads the median of the rounds' ratios).
    pykdtree's build of a case's particle count is the least any kd-tree rebuild costs here: its
-   share of the case's frame (the target's detail) is the share's floor.
+   share of the case's frame (the target's detail) is the share's floor. The rebuild's two kNN
+   passes (8 nearest at the bound grid's queried cell centres, 49 at the busy cells' for the
+   tables) are timed against pykdtree's and cKDTree's answers to the same queries
+   (``rebuild_queries``): the target's detail also gives the pykdtree passes' share.
 
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
 targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
@@ -599,6 +602,8 @@ def bench_case(name, n, res, spp, args, integrator):
         )
     parts = rebuild_parts(pos)
     print("  " + parts_line(parts), flush=True)
+    queries = rebuild_queries(pos)
+    print("  " + queries_line(queries), flush=True)
     timed = rows[1:]
     # The share depends on the frame's cost: the last frame again at SPP_FACTOR x the spp (a
     # warm-up, then timed) gives render time as overhead + per-spp cost, and so the spp at which
@@ -694,6 +699,7 @@ def bench_case(name, n, res, spp, args, integrator):
         "frames": rows,
         "median": med,
         "rebuild_parts": parts,
+        "rebuild_queries": queries,
         "rebuild_share": med["rebuild"] / med["pm_total"],
         "grid_over_pm": med["grid_total"] / med["pm_total"],
         "fixed_over_pm": med["fixed_total"] / med["pm_total"],
@@ -780,6 +786,66 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     )
     table = res["tables"]
     return best | {"table cells": table.cells if table else 0}
+
+
+def rebuild_queries(positions, repeats: int = 3) -> dict:
+    """Seconds (best of ``repeats``) of the rebuild's two kNN passes, ours against pykdtree and
+    scipy's cKDTree (all cores) asked the same: 8 nearest at the centres of the bound grid's
+    queried cells within its query reach, and K + 1 = 49 nearest at the centres of the busy
+    cells (those that get a table) within the tables' largest reach (ours reach each cell's
+    own). Their trees are built before the clock; the points are the same float32 centres."""
+    import drjit as dr
+    import mitsuba as mi
+    from pykdtree.kdtree import KDTree
+    from scipy.spatial import cKDTree
+
+    from pm_medium._gather import hardware_gathers
+    from pm_medium._memory import aligned_array
+    from pm_medium.density import BoundGrid, default_candidates
+    from pm_medium.density.candidates import busy_cells, centre_keys
+    from pm_medium.kdtree import ParticleMap
+
+    pmap = ParticleMap(positions)
+    grid = BoundGrid(pmap, 8, K2, 0.5)
+    K = default_candidates(8)
+    near = aligned_array(mi.UInt32, grid.queried_cells(pmap))
+    busy = busy_cells(grid)
+    pts, pts_busy = grid.centre_points(near), grid.centre_points(aligned_array(mi.UInt32, busy.astype(np.uint32)))
+    dr.eval(pts, pts_busy)
+    host = [np.stack([np.asarray(c) for c in p], 1) for p in (pts, pts_busy)]
+    reach8 = grid.query_reach
+    reach49 = float((grid.search_of(busy).astype(np.float64) + grid.half_diagonal).max()) * (1 + 1e-5)
+    far = dr.opaque(mi.Float, reach8)
+
+    def ours_8nn():
+        with hardware_gathers():  # as the build runs it
+            return dr.eval(*pmap.knn(pts, 8, max_radius=far))
+
+    kd, ck = KDTree(positions), cKDTree(positions)
+    best, _ = harness.best_of(
+        {
+            "ours 8-NN": harness.synced(ours_8nn),
+            "pykdtree 8-NN": lambda: kd.query(host[0], k=8, distance_upper_bound=reach8),
+            "cKDTree 8-NN": lambda: ck.query(host[0], k=8, distance_upper_bound=reach8, workers=-1),
+            "ours 49-NN": harness.synced(lambda: centre_keys(pmap, grid, busy, K)),
+            "pykdtree 49-NN": lambda: kd.query(host[1], k=K + 1, distance_upper_bound=reach49),
+            "cKDTree 49-NN": lambda: ck.query(host[1], k=K + 1, distance_upper_bound=reach49, workers=-1),
+        },
+        repeats,
+    )
+    return best | {"queried cells": int(dr.width(near)), "busy cells": len(busy)}
+
+
+def queries_line(q: dict) -> str:
+    """One line of ``rebuild_queries``' figures."""
+    parts = []
+    for k, cells in (("8-NN", "queried cells"), ("49-NN", "busy cells")):
+        o = q[f"ours {k}"]
+        parts.append(
+            f"{k} at {q[cells]:,} cells: ours {o:.3f} s, pykdtree {q[f'pykdtree {k}']:.3f} s "
+            f"({q[f'pykdtree {k}'] / o:.2f}x ours), cKDTree {q[f'cKDTree {k}']:.3f} s ({q[f'cKDTree {k}'] / o:.2f}x)"
+        )
+    return "rebuild's queries, best of 3: " + "; ".join(parts)
 
 
 def parts_line(p: dict) -> str:
@@ -891,6 +957,10 @@ def targets(cases, trees=()):
         share = c["rebuild_share"]
         pk = floor.get(c["particles"])
         pk_note = "" if pk is None else f"; pykdtree's build alone {100 * pk / c['median']['pm_total']:.1f}%"
+        q = c.get("rebuild_queries")
+        if q:  # the same rebuild's kNN passes in pykdtree (the 49-NN where this case builds tables)
+            pq = q["pykdtree 8-NN"] + (q["pykdtree 49-NN"] if c["rebuild_parts"]["table cells"] else 0.0)
+            pk_note += f"; pykdtree's kNN passes of this rebuild {100 * pq / c['median']['pm_total']:.1f}%"
         hd = c.get("hd_frame")
         if hd:
             pk_note += f"; {100 * hd['rebuild_share']:.1f}% at {hd['width']}x{hd['height']}, {hd['spp']} spp"
@@ -995,6 +1065,8 @@ def summary(cases, dask, trees=(), sweeps=()):
             f"fixed {k['fixed']}"
         )
         text += f"\n[{c['case']}] " + parts_line(c["rebuild_parts"])
+        if "rebuild_queries" in c:
+            text += f"\n[{c['case']}] " + queries_line(c["rebuild_queries"])
     for t in trees:
         text += "\ntree build, " + bench_tree.line(t)
     if dask:

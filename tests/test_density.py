@@ -357,7 +357,7 @@ def test_cells_far_from_gas_search_nothing(monkeypatch, k2):
 
 @pytest.mark.parametrize("k2, res", [(15.0, 40), (30.0, 64), (60.0, 33)])
 def test_queried_cells_are_those_near_the_gas(k2, res):
-    """The cells the build queries (``_maybe_near``) hold every cell with a particle within
+    """The cells the build queries (``queried_cells``) hold every cell with a particle within
     R + h of its centre (cKDTree): the others are given "none found" unqueried. And only cells
     with one within R + h + 3 h (a cell's own extent, as the occupancy grid resolves it), where
     a box dilation by R + h kept cells up to sqrt(3) (R + h) away."""
@@ -366,8 +366,10 @@ def test_queried_cells_are_those_near_the_gas(k2, res):
     gas = blobs(7, 1500, k=3, sigma=0.04)
     dens = medium(gas, neighbors=8, k2=k2, majorant_resolution=res).density
     grid = dens.grid
-    reach = (grid.radius + grid.half_diagonal) * (1 + 1e-4)
-    keep = grid._maybe_near(dens.pmap, reach)
+    reach = grid.query_reach
+    assert reach >= grid.radius + grid.half_diagonal
+    keep = np.zeros(grid.size, bool)
+    keep[grid.queried_cells(dens.pmap)] = True
     centres = grid.centres(np.arange(grid.size)).astype(np.float64)
     d, _ = cKDTree(dens.pmap.positions_numpy().astype(np.float64)).query(centres, k=1)
     near = d < reach

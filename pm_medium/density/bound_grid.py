@@ -184,10 +184,10 @@ class BoundGrid:
         self._bres = opaque3(mi.Vector3i, -(-self.res // BRICK))
 
         h = self.half_diagonal * RADIUS_MARGIN
-        far = self.radius + h
+        far = self.query_reach
         # Only cells that may have a particle within R + h of their centre need the query; the
         # others get the answer it would give (none found).
-        near = np.nonzero(self._maybe_near(pmap, far))[0].astype(np.uint32)
+        near = self.queried_cells(pmap)
         self._q = far / QMAX
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
@@ -280,6 +280,17 @@ class BoundGrid:
         cells = qn | (qk << CODE_BITS) | (start << START_SHIFT)
         dr.eval(cells)
         return cells, upper
+
+    @property
+    def query_reach(self) -> float:
+        """R + h (world units, h the half-diagonal with its float32 margin): the build's kNN at a
+        cell's centre looks no farther, and cells with no particle this close get none."""
+        return self.radius + self.half_diagonal * RADIUS_MARGIN
+
+    def queried_cells(self, pmap: ParticleMap) -> np.ndarray:
+        """(M,) uint32 numpy, ascending: the flat indices of the cells whose centres the build
+        asks for their nearest particles (within ``query_reach``); recomputed from ``pmap``."""
+        return np.nonzero(self._maybe_near(pmap, self.query_reach))[0].astype(np.uint32)
 
     def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
         """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
