@@ -531,8 +531,27 @@ def test_knn_single_particle():
     check_knn(pm, p, q, 1, 0.4)
     dn, dk = knn_call(pm, p, 1, math.inf, "direct")
     assert dn[0] == 0.0 and dk[0] == 0.0
-    with pytest.raises(ValueError, match=r"k=2 is larger than the particle count N=1"):
-        pm.knn(P3(q), 2)
+    # k beyond the particle count: the missing neighbours are infinitely far, as cKDTree says
+    _, ek = check_knn(pm, p, q, 2, math.inf)
+    assert np.all(np.isinf(ek))
+
+
+@pytest.mark.parametrize("n", [3, 10])
+def test_knn_k_beyond_the_particle_count(n):
+    """k = 8 and 32 of 3 or 10 particles, bounded and not, in every call path, against cKDTree
+    (which pads with inf); ``nearest`` of n + 5 gives the n in order, then NONE at inf."""
+    rng = np.random.default_rng(n)
+    p = uniform(rng, n)
+    pm = ParticleMap(p)
+    q = np.concatenate([p, rng.uniform(-1.2, 1.2, (200, 3))]).astype(np.float32)
+    for k in (8, 32):
+        for r in (math.inf, 0.7):
+            check_knn(pm, p, q, k, r)
+    idx, dist = pm.nearest(q, n + 5)
+    ref, _ = cKDTree(p.astype(np.float64)).query(q.astype(np.float64), k=n)
+    np.testing.assert_allclose(dist[:, :n], ref, rtol=RTOL, atol=ATOL)
+    assert np.all(np.isinf(dist[:, n:])) and np.all(idx[:, n:] == 0xFFFFFFFF)
+    assert np.all(idx[:, :n] < n)
 
 
 def test_knn_duplicates_exact_zero():
@@ -889,7 +908,6 @@ def small_map():
     [
         (0, r"knn: k=0 is outside \[1, 64\]"),
         (-3, r"knn: k=-3 is outside \[1, 64\]"),
-        (11, r"knn: k=11 is larger than the particle count N=10"),
         (MAX_K + 1, r"knn: k=65 is outside \[1, 64\]"),
         (2.0, r"knn: k must be an integer, got 2\.0"),
         (2.5, r"knn: k must be an integer"),

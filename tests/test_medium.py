@@ -291,7 +291,7 @@ BAD = [
     ({"w1": 1.5}, r"'w1' = 1\.5"),
     ({"w1": -0.1}, r"'w1' = -0\.1"),
     ({"neighbors": 0}, r"'neighbors' = 0"),
-    ({"neighbors": 21}, r"'neighbors' = 21"),
+    ({"neighbors": 65}, r"'neighbors' = 65 must be in \[1, 64\]"),
     ({"albedo": 1.5}, r"'albedo' = \[1\.5"),
     ({"albedo": {"type": "rgb", "value": [0.5, 1.2, 0.5]}}, r"'albedo' = \[0\.5, 1\.2"),
     ({"candidates": 5}, r"'candidates' = 5 must be -1 \(the default\), 0 \(no tables\) or in \[neighbors=8, 63\]"),
@@ -417,12 +417,14 @@ def plain_scene(gas, spp=32):
 @pytest.mark.parametrize("integrator", ["volpath", "pmvolpath"])
 def test_positions_update_equals_fresh_load(gas, integrator):
     """New particles through mi.traverse (the time-step loop) give the image of a scene loaded
-    from them, bit for bit at the same seed, also when the count changes; twice in a row."""
+    from them, bit for bit at the same seed, also when the count changes (down to 5 particles,
+    fewer than neighbors = 8, and back); four times in a row."""
     scene = pm_medium.load_dict(plain_scene(gas))
     scene_int = mi.load_dict({"type": integrator, "max_depth": 16})
     params = mi.traverse(scene)
     assert params["gas.positions"].shape == (len(gas), 3)
-    for i, new in enumerate((gas[::2] + np.float32(0.05), gas[:700] * np.float32(0.9))):
+    updates = (gas[::2] + np.float32(0.05), gas[:700] * np.float32(0.9), gas[:5], gas[::3])
+    for i, new in enumerate(updates):
         params["gas.positions"] = mi.TensorXf(new)
         params.update()
         med = scene.shapes()[0].interior_medium()
@@ -462,11 +464,6 @@ def test_bad_positions_update_keeps_the_map(gas):
     assert med.particle_map.n == len(gas)
     np.testing.assert_array_equal(np.asarray(med.positions), gas)  # the old particles, restored
     np.testing.assert_array_equal(render_checked(scene, seed=4), before)
-    params = mi.traverse(scene)
-    params["gas.positions"] = mi.TensorXf(gas[:3])  # fewer than neighbors = 8
-    with pytest.raises(ValueError, match=r"'positions' holds 3 particles, fewer than 'neighbors' = 8"):
-        params.update()
-    assert med.particle_map.n == len(gas)
     # Coordinates float32 cannot resolve at this k2: the float32 check's own error (its message
     # once overflowed math.exp at delta > 709, and that OverflowError left the bad positions in
     # the parameter).

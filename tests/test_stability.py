@@ -4,7 +4,7 @@
   ``gridvolume`` holding the voxelised density, at 32^3, 64^3, 128^3, against a numpy
   single-scattering evaluation (eq. 4 from ``scipy.spatial.cKDTree``, integrated along each
   ray); each image's error split into noise (two seeds) and bias.
-* The particle map at its edges: neighbors = 1, neighbors = particle count, three particles,
+* The particle map at its edges: neighbors = 1, neighbors = particle count, three particles (with neighbors 3 and 8),
   thousands of exact duplicates, all particles on a plane, a tiny cluster in a huge box, an
   optically thick gas, coordinates far from the origin (float32), a camera inside the gas, rays
   grazing the box and a null cube's face, a floor through the gas. References: eq. 4 from
@@ -240,6 +240,7 @@ EDGE_CASES = {
     "neighbors=1": (GAS, {"neighbors": 1}),
     "neighbors=N": (GAS[:40], {"neighbors": 40}),
     "three particles": (THREE, {"neighbors": 3, "k2": 10.0}),
+    "three particles, neighbors 8": (THREE, {"k2": 10.0}),
     "6000 duplicates": (DUPLICATES, {}),
     "plane": (PLANE, {}),
     "cluster in a huge box": (HUGE_BOX, {}),
@@ -266,11 +267,17 @@ def test_edge_case_density_matches_eq4(case):
     assert got.max() <= med.density.max_bound * (1 + 1e-6)
 
 
-def test_too_few_particles_for_neighbors():
-    """Three particles with the default neighbors = 8: an error naming the parameter, value and
-    the particle count, not an image."""
-    with pytest.raises(Exception, match=r"'neighbors' = 8 must be in \[1, 3\] \(particle count 3"):
-        medium(THREE)
+def test_fewer_particles_than_neighbors_by_hand():
+    """Three particles with the default neighbors = 8 (a puff's last particles in pm-animate):
+    the five missing neighbours are infinitely far, so eq. 4's second term is 0 and at each
+    particle rho = w1 exp(0) = w1 exactly, in every lookup mode; with neighbors = 3 the same
+    points read w1 + w2 exp(-k2 d_3) by hand."""
+    d3 = np.linalg.norm(THREE[:, None] - THREE[None], axis=2).max(1).astype(np.float64)
+    for lookup in ("thinned", "exact", "nogrid", "naive"):
+        dens = medium(THREE, k2=10.0, w1=0.3, lookup=lookup).density
+        np.testing.assert_allclose(dens.eval_numpy(THREE), 0.3, rtol=1e-6, err_msg=lookup)
+        three = medium(THREE, k2=10.0, w1=0.3, neighbors=3, lookup=lookup).density
+        np.testing.assert_allclose(three.eval_numpy(THREE), 0.3 + 0.7 * np.exp(-10.0 * d3), rtol=1e-5, err_msg=lookup)
 
 
 # -- 3. particle-map edge cases: renders against Mitsuba's grid -------------------------------------
@@ -283,7 +290,14 @@ def test_too_few_particles_for_neighbors():
 # mode (32 spp) against volpath, 4x4 blocks: measured z_mean within +-1.0. Power: the same scenes at double
 # scale are rejected (test_edge_case_detects_wrong_scale). Cost: 2-3 s per case.
 EDGE_SCALE, EDGE_ALBEDO, EDGE_SPP, BEER_SPP = 25.0, 0.8, 64, 32
-RENDER_CASES = ["neighbors=1", "neighbors=N", "three particles", "6000 duplicates", "plane"]
+RENDER_CASES = [
+    "neighbors=1",
+    "neighbors=N",
+    "three particles",
+    "three particles, neighbors 8",
+    "6000 duplicates",
+    "plane",
+]
 
 
 @pytest.fixture(scope="module")

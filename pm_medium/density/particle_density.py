@@ -39,7 +39,8 @@ class ParticleDensity:
 
     Args:
         pmap: the particles' ``ParticleMap`` (world coordinates).
-        neighbors: N of eq. 4 (d_farthest is the N-th neighbour distance), 1..64, <= particles.
+        neighbors: N of eq. 4 (d_farthest is the N-th neighbour distance), 1..64; beyond the
+            particle count the missing neighbours are infinitely far (the second term is 0).
         k2: falloff of eq. 4, inverse world units, > 0.
         w1: weight of the nearest-particle term, in [0, 1]; w2 = 1 - w1.
         resolution: bound-grid cells along the longest axis (None: ``default_resolution``).

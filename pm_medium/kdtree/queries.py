@@ -36,16 +36,15 @@ NONE = 0xFFFFFFFF  # "no particle" index
 MAX_K = 64
 
 
-def check_k(k, n: int) -> int:
-    """``k`` as an int if it is a valid neighbour count for ``n`` particles (1..MAX_K, <= n),
-    else ValueError naming the value."""
+def check_k(k) -> int:
+    """``k`` as an int if it is a valid neighbour count (1..MAX_K), else ValueError naming the
+    value. It may exceed a map's particle count: the missing neighbours are infinitely far,
+    as those beyond a search's ``max_radius`` are (scipy's cKDTree answers so too)."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
         raise ValueError(f"knn: k must be an integer, got {k!r}")
     k = int(k)
     if k < 1 or k > MAX_K:
         raise ValueError(f"knn: k={k} is outside [1, {MAX_K}]")
-    if k > n:
-        raise ValueError(f"knn: k={k} is larger than the particle count N={n}")
     return k
 
 
@@ -124,7 +123,7 @@ class ParticleMap:
 
     def check_k(self, k) -> int:
         """``k`` as an int if it is a valid neighbour count for this map (see ``check_k``)."""
-        return check_k(k, self.n)
+        return check_k(k)
 
     def start_nodes(self, lo: np.ndarray, hi: np.ndarray, limit: int = NONE) -> np.ndarray:
         """Deepest node whose subtree holds every particle inside each box [lo, hi] ((M, 3)).
@@ -167,7 +166,7 @@ class ParticleMap:
 
         Args:
             points: ``mi.Point3f`` of query points (or (M, 3) numpy), particle coordinates.
-            k: neighbour count, 1..64 and at most N.
+            k: neighbour count, 1..64 (beyond N the missing neighbours are at ``inf``).
             max_radius: only particles closer than this count (strictly); bounds the search.
                 A scalar, or an ``mi.Float`` per lane.
             active: optional ``mi.Bool`` mask; inactive lanes return ``inf``.
@@ -176,7 +175,8 @@ class ParticleMap:
 
         Returns:
             ``(d_nearest, d_kth)``, two ``mi.Float`` of the query width, in the particles' units.
-            ``d_kth`` is ``inf`` where fewer than k particles lie within ``max_radius``, and
+            ``d_kth`` is ``inf`` where fewer than k particles lie within ``max_radius`` (or
+            exist), and
             ``d_nearest`` is ``inf`` where none does. Lanes of a per-lane radius that is <= 0
             or NaN find nothing. Squared distances are float32: distances beyond ~1.8e19 read
             as ``inf``.

@@ -54,8 +54,10 @@ Particle map medium (:monosp:`particlemap`)
 
  * - neighbors
    - |int|
-   - N of eq. 4: d_farthest is the distance to the N-th nearest particle, 1..64 and at most the
-     particle count (Default: 8).
+   - N of eq. 4: d_farthest is the distance to the N-th nearest particle, 1..64. Where the gas
+     has fewer than N particles (a puff dissipating in ``pm-animate``), the missing ones count
+     as infinitely far, as those beyond the searches' reach do: eq. 4's second term is 0
+     (Default: 8).
 
  * - k2
    - |float|
@@ -234,10 +236,9 @@ def read_parameters(props) -> dict:
         out["source"] = "positions"
         out["positions"] = validate_positions(np.asarray(pos), source="particlemap 'positions'")
 
-    n = out["positions"].shape[0]
     out["neighbors"] = nb = prm.integer("neighbors", 8)
-    if nb < 1 or nb > min(MAX_K, n):
-        prm.fail("neighbors", nb, f"must be in [1, {min(MAX_K, n)}] (particle count {n}, max {MAX_K})")
+    if nb < 1 or nb > MAX_K:
+        prm.fail("neighbors", nb, f"must be in [1, {MAX_K}]")
     out["k2"] = prm.positive("k2", 30.0)
     out["w1"] = w1 = prm.number("w1", 0.5)
     if not 0.0 <= w1 <= 1.0:
@@ -417,12 +418,6 @@ def medium_class():
             pad = negligible_radius(st["k2"], EPS)
             lo, hi = column_bounds(world)
             check_float32(self._where, lo - pad, hi + pad, st["k2"])
-            n = len(world)
-            if st["neighbors"] > n:
-                raise ValueError(
-                    f"{self._where}: parameter 'positions' holds {n} particles, fewer than "
-                    f"'neighbors' = {st['neighbors']}"
-                )
             pmap = ParticleMap(world, source=source, layout=st["tree"])
             density = ParticleDensity(
                 pmap,
