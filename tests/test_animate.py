@@ -17,6 +17,8 @@ so renders are bit for bit repeatable whatever the thread count):
   trial's steps by hand (and again when the gas changes), the same frames as ``--tables scene``
   bit for bit in process and on Dask workers (each its own trial), the tables in each frame's
   header, its report on the command line; short runs try nothing;
+- a gas that dies away and one that starts empty: frames without particles render through an
+  empty gas (every pixel the constant emitter's radiance) and the runs end;
 - bad input (zero frames, negative dt, a scene without a particlemap medium, bad settings, a
   folder of another run) is exit status 2 with a message naming what is wrong.
 """
@@ -135,6 +137,31 @@ def test_same_seed_same_frames(reference, scene_dir, tmp_path):
         a = State.load(out / "states" / f"state_{f:05d}.npz")
         b = State.load(tmp_path / "states" / f"state_{f:05d}.npz")
         assert np.array_equal(a.positions, b.positions) and a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+ENV = np.array([0.4, 0.45, 0.5], np.float32)  # the scene's constant emitter: all else in view is gas
+
+
+def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
+    """A gas that dies away (ages from 0, a lifetime of 2.5 steps, no emitter) and one that
+    starts empty (an emitter, no pre-roll): the frames without particles render through an
+    empty gas (Mitsuba's homogeneous medium of sigma_t = 0 in its place), so with nothing else
+    in view every pixel is the constant emitter's radiance; frames with particles show them.
+    Both runs end, writing every frame (they stopped at the first empty frame before)."""
+    dies = {"initial": "scene", "initial_ages": "zero", "lifetime": 0.25, "emitters": [], "preroll": 0.0}
+    r = run(scene_dir, tmp_path / "dies", sim=dies)
+    starts = {"initial": "none", "preroll": 0.0, "emitters": [{"center": [0, -0.3, 0], "size": 0.2, "rate": 4000}]}
+    s = run(scene_dir, tmp_path / "starts", sim=starts)
+    for res, out, empty in ((r, tmp_path / "dies", {3}), (s, tmp_path / "starts", {0})):
+        assert res.rendered == list(range(FRAMES))
+        for f in range(FRAMES):
+            img, _, hdr = read_exr(out / f"frame_{f:05d}.exr")
+            assert (hdr["particles"] == 0) == (f in empty), (f, hdr["particles"])
+            assert (hdr["update"] == "empty") == (f in empty)
+            if f in empty:
+                np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
+            else:
+                assert np.abs(img - ENV).max() > 0.05  # the gas is in view
 
 
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):

@@ -40,7 +40,11 @@ the files, so a task that Dask retries after a worker died writes nothing twice.
 Updating the scene: ``params = mi.traverse(scene); params["<medium id>.positions"] =
 mi.TensorXf(positions); params.update()`` (``update_positions``), when the medium exposes
 ``positions``; with a medium that does not, each frame reloads the scene with the particles
-written to a file (``load_scene_with_particles``), with a warning.
+written to a file (``load_scene_with_particles``), with a warning. The count may fall below the
+medium's ``neighbors`` (eq. 4 then takes the missing ones as infinitely far) and to none: a
+frame without particles (a gas not yet emitted, or died away) renders the scene with Mitsuba's
+``homogeneous`` medium of sigma_t = 0 in the gas's place (``load_empty_scene``), its header's
+``update`` reading ``empty``.
 
 Candidate tables (``--tables``): whether the medium's tables repay their build depends on the
 frame (the 100k chimney's take 0.15-0.2 s a frame here, save about 2 s of a 960x960, 16-spp
@@ -63,6 +67,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import statistics
 import sys
@@ -201,35 +206,72 @@ def update_positions(scene, medium, positions, params=None):
     return params
 
 
-def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
-    """A copy of ``scene_xml`` (for ``load_scene_with_particles``) whose particlemap medium
-    ``medium_id`` reads its particles from the file named by the define ``pm_animate_particles``;
-    relative paths still resolve against the original scene's folder."""
-    scene_xml, out_xml = Path(scene_xml), Path(out_xml)
+def _medium_element(scene_xml: Path, medium_id, why: str):
+    """(tree, the particlemap element of ``medium_id``) of ``scene_xml``, parsed for a copy;
+    AnimateError saying ``why`` the copy is needed where Python's parser or the search fails."""
     try:
         tree = ET.parse(scene_xml)
     except ET.ParseError as e:  # stricter than Mitsuba's parser: '--' inside a comment, say
         raise AnimateError(
-            f"{scene_xml}: reloading the scene per frame needs well-formed XML, "
-            f"which Python's parser does not find here: {e}"
+            f"{scene_xml}: {why} needs well-formed XML, which Python's parser does not find here: {e}"
         ) from None
-    root = tree.getroot()
-    elems = [e for e in root.iter("medium") if e.get("type") == "particlemap"]
+    elems = [e for e in tree.getroot().iter("medium") if e.get("type") == "particlemap"]
     pick = [e for e in elems if e.get("id") == medium_id] or (elems if len(elems) == 1 else [])
     if len(pick) != 1:
         raise AnimateError(
             f"{scene_xml}: cannot find the particlemap element of medium "
             f"{medium_id!r} in the XML (found {len(elems)} particlemap elements)"
         )
-    el = pick[0]
+    return tree, pick[0]
+
+
+def _write_copy(tree, scene_xml: Path, out_xml: Path) -> Path:
+    # Relative paths of the copy still resolve against the original scene's folder.
+    tree.getroot().insert(0, ET.Element("path", value=str(scene_xml.resolve().parent)))
+    out_xml.parent.mkdir(parents=True, exist_ok=True)
+    tree.write(out_xml, encoding="utf-8", xml_declaration=True)
+    return out_xml
+
+
+def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
+    """A copy of ``scene_xml`` (for ``load_scene_with_particles``) whose particlemap medium
+    ``medium_id`` reads its particles from the file named by the define ``pm_animate_particles``;
+    relative paths still resolve against the original scene's folder."""
+    scene_xml, out_xml = Path(scene_xml), Path(out_xml)
+    tree, el = _medium_element(scene_xml, medium_id, "reloading the scene per frame")
     for child in list(el):
         if child.get("name") in ("filename", "positions"):
             el.remove(child)
     el.insert(0, ET.Element("string", name="filename", value=f"${PARTICLES_DEFINE}"))
-    root.insert(0, ET.Element("path", value=str(scene_xml.resolve().parent)))
-    out_xml.parent.mkdir(parents=True, exist_ok=True)
-    tree.write(out_xml, encoding="utf-8", xml_declaration=True)
-    return out_xml
+    return _write_copy(tree, scene_xml, out_xml)
+
+
+def write_empty_scene(scene_xml, medium_id, out_xml) -> Path:
+    """A copy of ``scene_xml`` for frames without particles: the particlemap medium
+    ``medium_id`` becomes Mitsuba's ``homogeneous`` medium with sigma_t = 0 (no gas: eq. 4 is 0
+    everywhere), with the same id and phase function, so the shapes and sensors that refer to
+    it render as they would through an empty gas."""
+    scene_xml, out_xml = Path(scene_xml), Path(out_xml)
+    tree, el = _medium_element(scene_xml, medium_id, "rendering a frame without particles")
+    for child in list(el):
+        if child.tag != "phase":
+            el.remove(child)
+    el.set("type", "homogeneous")
+    el.insert(0, ET.Element("float", name="sigma_t", value="0"))
+    return _write_copy(tree, scene_xml, out_xml)
+
+
+def load_empty_scene(scene_xml, medium_id, workdir, defines=None):
+    """``scene_xml`` loaded with no particles in ``medium_id`` (``write_empty_scene``'s copy, in
+    ``workdir``), given the ``defines`` that the copy still uses: Mitsuba refuses a define that
+    nothing reads, and those of the particlemap's own parameters went with it."""
+    import mitsuba as mi
+
+    xml = Path(workdir) / "empty_scene.xml"
+    if not xml.exists():
+        write_empty_scene(scene_xml, medium_id, xml)
+    used = set(re.findall(r"\$(\w+)", xml.read_text()))
+    return mi.load_file(str(xml), **{k: v for k, v in (defines or {}).items() if k in used})
 
 
 def load_scene_with_particles(scene_xml, positions, medium_id, workdir, defines=None):
@@ -520,7 +562,6 @@ class FrameRenderer:
         self.load_seconds = time.perf_counter() - t0
         self.medium = find_particlemap(self.scene, spec.medium, where=spec.scene)
         self.medium_id = self.medium.id()
-        self.neighbors = int(self.medium.density.neighbors)
         self.params = mi.traverse(self.scene)
         has = positions_key(self.params, self.medium) is not None
         if spec.update == "inplace" and not has:
@@ -530,6 +571,7 @@ class FrameRenderer:
             )
         self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
         self._workdir = None
+        self._empty_scene = None  # for frames without particles (_render_empty)
         # --tables auto: only where frames update in place and the scene leaves the default.
         self.tables_key = candidates_key(self.params, self.medium) if self.mode == "inplace" else None
         self.trial = None
@@ -573,11 +615,8 @@ class FrameRenderer:
         from .render import render_passes
 
         n = int(np.asarray(positions).shape[0])
-        if n < self.neighbors:
-            raise AnimateError(
-                f"{n} particles, fewer than the medium's neighbors = {self.neighbors}: "
-                "nothing to render (raise the emitter rate or the pre-roll)"
-            )
+        if n == 0:  # (fewer than neighbors is eq. 4's business: the missing ones are far away)
+            return self._render_empty(seed)
         if self.trial is not None:
             value = self.trial.before()
             if value is not None:  # set with the positions: one rebuild for both
@@ -600,6 +639,32 @@ class FrameRenderer:
             "pid": os.getpid(),
             "table_cells": cells,
             "tables_trial": trial,
+        }
+
+    def _render_empty(self, seed: int) -> dict:
+        """A frame without particles (a gas that has not started or has died away): the scene
+        with Mitsuba's homogeneous medium of sigma_t = 0 in the gas's place
+        (``load_empty_scene``; loaded at the first such frame, its seconds the update's). The
+        gas's scene keeps its last particles; the next frame with some updates it as usual."""
+        from .render import render_passes
+
+        t0 = time.perf_counter()
+        if self._empty_scene is None:
+            self._empty_scene = load_empty_scene(self.spec.scene, self.medium_id, self.workdir, self.defines)
+        t_update = time.perf_counter() - t0
+        r = render_passes(self._empty_scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        return {
+            "pixels": r.pixels,
+            "channels": r.channels,
+            "spp": r.spp,
+            "integrator": " ".join(str(self._empty_scene.integrator()).split()),
+            "update_seconds": t_update,
+            "render_seconds": r.seconds,
+            "mode": "empty",
+            "particles": 0,
+            "pid": os.getpid(),
+            "table_cells": 0,
+            "tables_trial": None,
         }
 
 
@@ -805,7 +870,6 @@ def animate(
             raise AnimateError(f"{scene}: failed to load:\n{load_error(e)}") from None
         gas = find_particlemap(gas_scene, medium, where=str(scene))
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
-    neighbors = int(gas.density.neighbors)
     start = initial_positions(gas)
     where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
     settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user, where)
@@ -983,12 +1047,6 @@ def animate(
             t_step = time.perf_counter() - t0
             if f in done:
                 continue
-            if st.count < neighbors:
-                raise AnimateError(
-                    f"frame {f} (t = {st.time:g} s): {st.count} particles, fewer than "
-                    f"the medium's neighbors = {neighbors}: raise the emitter rate "
-                    "or the pre-roll"
-                )
             pos = st.positions_f32()
             if local:
                 r = renderer.render(pos, seed + f)
