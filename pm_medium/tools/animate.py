@@ -611,60 +611,44 @@ class FrameRenderer:
         return time.perf_counter() - t0
 
     def render(self, positions, seed: int) -> dict:
-        """A frame: pixels (H, W, C) float32, channels, integrator, update and render seconds."""
+        """A frame: pixels (H, W, C) float32, channels, integrator, update and render seconds.
+
+        A frame without particles (a gas that has not started or has died away) renders the
+        scene with Mitsuba's homogeneous medium of sigma_t = 0 in the gas's place
+        (``load_empty_scene``; loaded at the first such frame, its seconds the update's); the
+        gas's scene keeps its last particles, and the next frame with some updates it as usual.
+        (Fewer than ``neighbors`` is eq. 4's business: the missing ones are infinitely far.)
+        """
         from .render import render_passes
 
         n = int(np.asarray(positions).shape[0])
-        if n == 0:  # (fewer than neighbors is eq. 4's business: the missing ones are far away)
-            return self._render_empty(seed)
-        if self.trial is not None:
-            value = self.trial.before()
-            if value is not None:  # set with the positions: one rebuild for both
-                self.params[self.tables_key] = value
-        t_update = self.set_positions(positions)
-        r = render_passes(self.scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
-        cells = int(self.medium.density.table_cells)
-        trial = None
-        if self.trial is not None:
-            trial = self.trial.after(t_update + r.seconds, cells, n)
+        trial = self.trial if n else None
+        if not n:
+            t0 = time.perf_counter()
+            if self._empty_scene is None:
+                self._empty_scene = load_empty_scene(self.spec.scene, self.medium_id, self.workdir, self.defines)
+            scene, mode, t_update = self._empty_scene, "empty", time.perf_counter() - t0
+        else:
+            if trial is not None:
+                value = trial.before()
+                if value is not None:  # set with the positions: one rebuild for both
+                    self.params[self.tables_key] = value
+            t_update = self.set_positions(positions)
+            scene, mode = self.scene, self.mode
+        r = render_passes(scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        cells = int(self.medium.density.table_cells) if n else 0
         return {
             "pixels": r.pixels,
             "channels": r.channels,
             "spp": r.spp,
-            "integrator": " ".join(str(self.scene.integrator()).split()),
+            "integrator": " ".join(str(scene.integrator()).split()),
             "update_seconds": t_update,
             "render_seconds": r.seconds,
-            "mode": self.mode,
+            "mode": mode,
             "particles": n,
             "pid": os.getpid(),
             "table_cells": cells,
-            "tables_trial": trial,
-        }
-
-    def _render_empty(self, seed: int) -> dict:
-        """A frame without particles (a gas that has not started or has died away): the scene
-        with Mitsuba's homogeneous medium of sigma_t = 0 in the gas's place
-        (``load_empty_scene``; loaded at the first such frame, its seconds the update's). The
-        gas's scene keeps its last particles; the next frame with some updates it as usual."""
-        from .render import render_passes
-
-        t0 = time.perf_counter()
-        if self._empty_scene is None:
-            self._empty_scene = load_empty_scene(self.spec.scene, self.medium_id, self.workdir, self.defines)
-        t_update = time.perf_counter() - t0
-        r = render_passes(self._empty_scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
-        return {
-            "pixels": r.pixels,
-            "channels": r.channels,
-            "spp": r.spp,
-            "integrator": " ".join(str(self._empty_scene.integrator()).split()),
-            "update_seconds": t_update,
-            "render_seconds": r.seconds,
-            "mode": "empty",
-            "particles": 0,
-            "pid": os.getpid(),
-            "table_cells": 0,
-            "tables_trial": None,
+            "tables_trial": None if trial is None else trial.after(t_update + r.seconds, cells, n),
         }
 
 
