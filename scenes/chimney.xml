@@ -8,6 +8,7 @@
     <default name="res" value="256"/>
     <default name="k2" value="50"/>
     <default name="scale" value="10"/>
+    <!-- pmvolpath or volpath (they take max_depth; lowalbedo does not) -->
     <default name="integrator" value="pmvolpath"/>
     <default name="max_depth" value="6"/>
 

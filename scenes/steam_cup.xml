@@ -11,6 +11,8 @@
     <!-- the camera: -D fov=9 -D target=x,y,z frames a close-up (scripts/bench_compare.py) -->
     <default name="k2" value="80"/>
     <default name="scale" value="12"/>
+    <!-- pmvolpath, volpath or prbvolpath (they take max_depth); lowalbedo takes no max_depth and
+         shades surfaces by direct light only, which the marble's glass needs more than -->
     <default name="integrator" value="pmvolpath"/>
     <default name="max_depth" value="8"/>
 
