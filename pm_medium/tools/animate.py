@@ -571,7 +571,7 @@ class FrameRenderer:
             )
         self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
         self._workdir = None
-        self._empty_scene = None  # for frames without particles (_render_empty)
+        self._empty_scene = None  # for frames without particles (see render)
         # --tables auto: only where frames update in place and the scene leaves the default.
         self.tables_key = candidates_key(self.params, self.medium) if self.mode == "inplace" else None
         self.trial = None
