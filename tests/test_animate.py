@@ -164,6 +164,29 @@ def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
                 assert np.abs(img - ENV).max() > 0.05  # the gas is in view
 
 
+def test_empty_scene_keeps_the_gas_id_phase_and_defines(tmp_path):
+    """The stand-in for frames without particles: Mitsuba's homogeneous medium with sigma_t = 0
+    under the particlemap's id, its phase function kept, loaded with the scene's defines, also
+    when one of them (k2 here) was read only by the particlemap (Mitsuba refuses unread ones)."""
+    gas = GAS.replace('value="30"', 'value="$k2"').replace(
+        "</medium>", '<phase type="hg"><float name="g" value="0.4"/></phase></medium>'
+    )
+    xml = tmp_path / "k2.xml"
+    xml.write_text(
+        SCENE.replace(
+            '<default name="res" value="16"/>', '<default name="res" value="16"/>\n    <default name="k2" value="30"/>'
+        ).format(medium=gas)
+    )
+    np.save(tmp_path / "gas.npy", np.zeros((10, 3), np.float32))
+    mi.load_file(str(xml), k2="40", res="8")  # the scene itself reads k2
+    scene = anim.load_empty_scene(xml, "gas", tmp_path / "work", {"k2": "40", "res": "8"})
+    med = scene.shapes()[0].interior_medium()
+    assert med.id() == "gas" and med.is_homogeneous()
+    phase = str(med.phase_function())
+    assert "HGPhaseFunction" in phase and "0.4" in phase, phase
+    assert list(scene.sensors()[0].film().crop_size()) == [8, 8]  # the other defines still apply
+
+
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):
     out, _, frames = reference
     st = State.load(out / "states" / "state_00002.npz")
