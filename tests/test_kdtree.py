@@ -536,13 +536,14 @@ def test_knn_single_particle():
     assert np.all(np.isinf(ek))
 
 
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("n", [3, 10])
-def test_knn_k_beyond_the_particle_count(n):
+def test_knn_k_beyond_the_particle_count(n, layout):
     """k = 8 and 32 of 3 or 10 particles, bounded and not, in every call path, against cKDTree
     (which pads with inf); ``nearest`` of n + 5 gives the n in order, then NONE at inf."""
     rng = np.random.default_rng(n)
     p = uniform(rng, n)
-    pm = ParticleMap(p)
+    pm = ParticleMap(p, layout=layout)
     q = np.concatenate([p, rng.uniform(-1.2, 1.2, (200, 3))]).astype(np.float32)
     for k in (8, 32):
         for r in (math.inf, 0.7):
