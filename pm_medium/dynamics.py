@@ -132,7 +132,7 @@ def _finite_array(where: str, name: str, value, shape_tail: tuple) -> np.ndarray
             f"{where}: '{name}' must have shape (N, {', '.join(map(str, shape_tail))})".replace(", )", ")")
             + f", got {a.shape}"
         )
-    bad = ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+    bad = ~np.isfinite(a).all(axis=tuple(range(1, a.ndim)))  # (a reshape fails on 0 rows)
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(

@@ -162,6 +162,12 @@ def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
                 np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
             else:
                 assert np.abs(img - ENV).max() > 0.05  # the gas is in view
+    # Resumed from its last state, which holds no particle (loading it failed on 0 rows).
+    more = run(scene_dir, tmp_path / "dies", frames=FRAMES + 1, sim=dies)
+    assert more.rendered == [FRAMES] and more.skipped == list(range(FRAMES))
+    img, _, hdr = read_exr(tmp_path / "dies" / f"frame_{FRAMES:05d}.exr")
+    assert hdr["particles"] == 0
+    np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
 
 
 def test_empty_scene_keeps_the_gas_id_phase_and_defines(tmp_path):

@@ -105,6 +105,28 @@ def test_state_file_holds_everything(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # written through a temporary name, renamed
 
 
+def test_a_state_without_particles_saves_loads_and_steps(tmp_path):
+    """A gas that has died away: its state round-trips through a file, and a simulation resumed
+    from it goes on (its emitter, here, brings new particles)."""
+    dyn = Dynamics(lifetime=0.25, emitters=[Emitter(rate=0)])
+    sim = Simulation(dyn, initial=np.zeros((50, 3)))
+    sim.step(0.5)
+    assert sim.state.count == 0
+    sim.save(tmp_path / "empty.npz")
+    back = State.load(tmp_path / "empty.npz")
+    same_state(sim.state, back)
+    assert back.positions.shape == (0, 3) and back.ages.shape == (0,)
+    again = Simulation.resume(dyn, tmp_path / "empty.npz")
+    again.step(0.5)
+    assert again.state.count == 0
+    lit = Dynamics(lifetime=0.25, emitters=[Emitter(rate=400)])
+    sim = Simulation(lit, initial=np.zeros((0, 3)))
+    sim.save(tmp_path / "start.npz")
+    resumed = Simulation.resume(lit, tmp_path / "start.npz")
+    resumed.step(0.1)
+    assert resumed.state.count > 0
+
+
 def test_resume_with_other_settings_is_refused(tmp_path):
     run(plume(1), 3).save(tmp_path / "s.npz")
     with pytest.raises(ValueError, match=r"other dynamics settings \(differing: drag\)"):
