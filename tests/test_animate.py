@@ -432,6 +432,9 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
     [
         (["--frames", "0", "--dt", "0.1"], "--frames must be an integer >= 1, got 0"),
         (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
+        # (a bare TypeError from Mitsuba's render, and seeds above 2^31 - 1 from the EXR header)
+        (["--frames", "2", "--dt", "0.1", "--seed", "-1"], "--seed must be an integer in [0, 2147483646]"),
+        (["--frames", "3", "--dt", "0.1", "--seed", "2147483646"], "--seed must be an integer in [0, 2147483645]"),
         (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
         (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
         (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),

@@ -274,9 +274,10 @@ def test_bad_seed_film_and_output(scene_dir, tmp_path, mitsuba_variant, capsys):
     """User errors are one line naming the option and the value, before any render (they were
     tracebacks from mi.sample_tea_32, mkdir, os.replace and Dr.Jit's kernel)."""
     eg = str(scene_dir / "eg99.xml")
-    for seed in ("-5", str(2**32)):
+    # 2^31 .. 2^32 - 1 rendered, then the EXR header's signed 32-bit int refused the seed
+    for seed in ("-5", str(2**31), str(2**32)):
         assert cli.main([eg, "-m", mitsuba_variant, "--seed", seed, "-q"]) == 2
-        assert f"--seed must be in [0, 2^32 - 1], got {seed}" in capsys.readouterr().err
+        assert f"--seed must be an integer in [0, 2147483647], got {seed}" in capsys.readouterr().err
     (tmp_path / "d.exr").mkdir()
     assert cli.main([eg, "-m", mitsuba_variant, "-o", str(tmp_path / "d.exr"), "-q"]) == 2
     assert "d.exr: is a folder" in capsys.readouterr().err

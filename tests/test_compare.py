@@ -385,6 +385,7 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         ([s, "--integrator", "lowalbedo"], "lowalbedo's sigmoid mode renders only particlemap"),
         ([s, "--integrator", "nosuch"], "--integrator 'nosuch'"),
         ([s, "--integrator", "volpath:max_depth"], "is not key=value"),
+        ([s, "--seed", "-2"], "--seed must be an integer in [0, 2147483646]"),
         ([str(nogas)], "needs exactly one particlemap medium"),
         ([str(tmp_path / "none.xml")], "scene file not found"),
     ]

@@ -84,7 +84,7 @@ from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
 from ..media.particlemap import AUTO_CANDIDATES
-from .cli import add_variant_defines, description, load_error
+from .cli import add_variant_defines, description, load_error, seed_problem
 
 __all__ = [
     "AnimateError",
@@ -823,6 +823,9 @@ def animate(
     out = Path(out)
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
         raise AnimateError(f"--frames must be an integer >= 1, got {frames!r}")
+    problem = seed_problem(seed, int(frames))  # frame f renders with seed + f
+    if problem:
+        raise AnimateError(problem)
     try:
         dt = check_dt(dt, "--dt")
     except ValueError as e:

@@ -17,6 +17,7 @@ same image on every run (``--passes 1`` is one ``mi.render``).
 from __future__ import annotations
 
 import argparse
+import numbers
 import re
 import sys
 import time
@@ -105,6 +106,20 @@ def parse_passes(text: str):
     if n < 1:
         raise argparse.ArgumentTypeError(f"expects a positive integer or 'auto', got {text!r}")
     return n
+
+
+SEED_MAX = 2**31 - 1  # Mitsuba's seeds are 32-bit unsigned, the EXR header's ints signed
+
+
+def seed_problem(seed, count: int = 1, name: str = "--seed"):
+    """None, or why the renders' seeds ``seed`` .. ``seed + count - 1`` cannot all be used: each
+    must be an integer in [0, ``SEED_MAX``] (Mitsuba refuses negative seeds with a bare
+    TypeError, and a frame's header could not hold one above)."""
+    top = SEED_MAX - (int(count) - 1)
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed <= top:
+        more = f" (its {count} renders take {name} + 0 to + {count - 1})" if count > 1 else ""
+        return f"{name} must be an integer in [0, {top}]{more}, got {seed!r}"
+    return None
 
 
 def render_attributes(scene_file, variant, spp, seed, integrator, defines, seconds, pass_spp=None) -> dict:
@@ -205,8 +220,9 @@ def main(argv=None) -> int:
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
 
-    if not 0 <= args.seed < 2**32:  # Mitsuba's sampler seeds are 32-bit
-        print(f"pm-render: --seed must be in [0, 2^32 - 1], got {args.seed}", file=sys.stderr)
+    problem = seed_problem(args.seed)
+    if problem:
+        print(f"pm-render: {problem}", file=sys.stderr)
         return 2
     # As Mitsuba's hdrfilm does: the file takes the format's extension (-o a.png writes a.exr,
     # and the PNG preview beside it).

@@ -60,7 +60,16 @@ import numpy as np
 from .._env import source_digest
 from .._io import atomic_open, atomic_path
 from . import metrics as M
-from .cli import add_variant_defines, load_error, parse_defines, parse_passes, preview, render_error, use_variant
+from .cli import (
+    add_variant_defines,
+    load_error,
+    parse_defines,
+    parse_passes,
+    preview,
+    render_error,
+    seed_problem,
+    use_variant,
+)
 from .exr import read_exr, write_exr
 from .render import nonfinite_hint, render_passes
 
@@ -602,11 +611,14 @@ def _main(argv=None) -> int:
     if spp_list is None:
         spp_list = [int(sensor.sampler().sample_count())] if regression else [16, 64, 256]
     ref_spp = args.reference_spp or 4 * max(spp_list)
-    out = args.output or Path(f"{args.scene.stem}_compare")
-    out.mkdir(parents=True, exist_ok=True)
+    problem = seed_problem(args.seed, 2)
+    if problem:
+        raise UsageError(problem)
     seeds = (args.seed, args.seed + 1)
     if set(seeds) & set(REFERENCE_SEEDS):
         raise UsageError(f"--seed {args.seed} collides with the reference's seeds {REFERENCE_SEEDS}")
+    out = args.output or Path(f"{args.scene.stem}_compare")
+    out.mkdir(parents=True, exist_ok=True)
 
     settings = {
         "scene": _file_id(args.scene),
