@@ -443,6 +443,25 @@ def test_auto_passes_plan(scene_dir, mitsuba_variant, monkeypatch):
     assert r.pass_spp == [2, 21]
 
 
+def test_no_pass_holds_more_than_max_pass_samples(scene_dir, mitsuba_variant, monkeypatch):
+    """However many passes are asked for (one included, as pm-animate asks), no pass holds more
+    than MAX_PASS_SAMPLES samples; within it the plan is as asked. (Mitsuba 3.9 rendered a pass
+    of 2^32 - 16 samples black: the real cap, 2^31, is too many to render in a test.)"""
+    from pm_medium.tools import render as R
+
+    pm_medium.register()
+    scene = mi.load_file(str(scene_dir / "eg99.xml"), res="8")
+    assert R.render_passes(scene, 20, passes=1, progress=False).pass_spp == [20]
+    monkeypatch.setattr(R, "MAX_PASS_SAMPLES", 64 * 6)  # six spp of an 8x8 film
+    assert R.render_passes(scene, 20, passes=1, progress=False).pass_spp == [5, 5, 5, 5]
+    assert R.render_passes(scene, 20, passes=5, progress=False).pass_spp == [4, 4, 4, 4, 4]
+    assert R.render_passes(scene, 6, passes=1, progress=False).pass_spp == [6]
+    monkeypatch.setattr(R, "PROBE_SAMPLES", 64 * 2)
+    for target in (1e-9, 1e9):  # auto mode, on a slow machine and on a fast one
+        r = R.render_passes(scene, 23, progress=False, target_seconds=target)
+        assert sum(r.pass_spp) == 23 and max(r.pass_spp) <= 6 and len(set(r.pass_spp)) <= 3, r.pass_spp
+
+
 def test_passes_leave_the_scenes_sample_count(scene_dir, mitsuba_variant):
     """A render in passes leaves the sensor's sampler at the scene's own count (Mitsuba's
     ``mi.render(spp=n)`` sets it to n): the sampler reads 16 again, and a second render without

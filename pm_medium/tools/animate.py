@@ -16,7 +16,8 @@ emitters, wind, buoyancy, buoyancy_decay, drag, lifetime, bounds, turbulence) an
 unless the medium has a ``to_world``).
 
 Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--seed + f`` and
-``--spp`` samples in one pass. FRAMES/ gets ``frame_00000.exr`` (linear float32, the render
+``--spp`` samples in one pass (more only where pixels x spp exceeds 2^31, see
+``pm_medium.tools.render``). FRAMES/ gets ``frame_00000.exr`` (linear float32, the render
 settings, the frame, its time, the particle count and the dynamics settings in the header) and
 ``frame_00000.png`` per frame, ``states/state_00000.npz`` per frame (``pm_medium.dynamics.State``:
 inspect, re-render or resume from it), ``run.json`` (the settings of the run), ``frames.log``

@@ -25,6 +25,10 @@ depends only on N, for renders to be remade bit for bit.
 Pass seeds: pass 0 uses ``seed``; pass i > 0 uses ``pass_seed(seed, i)``, a hash in
 [2**20, 2**31) that no small seed a user or ``pm-compare`` picks can equal, so the passes of
 renders with different seeds never share samples.
+
+No pass holds more than ``MAX_PASS_SAMPLES`` (2^31) samples, pixels times spp: near 2^32
+Mitsuba 3.9 renders garbage. A render that would needs more passes than asked for, one pass
+included (a 3840x2160 frame at 512 spp takes two).
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ import numpy as np
 PROBE_SAMPLES = 1 << 18
 #: Seconds of work per pass aimed at in auto mode ("a few seconds").
 TARGET_SECONDS = 3.0
+#: Samples (pixels x spp) a pass may hold, whatever ``passes`` asks: Mitsuba 3.9's LLVM render of
+#: a 4x4 film at 268,435,455 spp (2^32 - 16 samples) came back black in 0.1 s, and from 2^32 on
+#: Mitsuba splits the render itself; 2^31 rendered correctly (8.4 s). Passes that would hold
+#: more are split further (deterministically: the plan depends on spp, the film and ``passes``).
+MAX_PASS_SAMPLES = 1 << 31
 
 
 def pass_seed(seed: int, i: int) -> int:
@@ -181,13 +190,14 @@ def render_passes(
     if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1:
         raise ValueError(f"spp={spp!r} must be an integer >= 1")
     spp = int(spp)
+    w, h = scene.sensors()[sensor].film().crop_size()
+    most = max(1, MAX_PASS_SAMPLES // max(1, int(w) * int(h)))  # spp a pass may hold
     if passes is not None:
         if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not (1 <= passes <= spp):
             raise ValueError(f"passes={passes!r} must be an integer in [1, spp={spp}]")
-        plan = split_samples(spp, int(passes))
+        plan = split_samples(spp, max(int(passes), -(-spp // most)))
     else:
-        w, h = scene.sensors()[sensor].film().crop_size()
-        probe = int(min(spp, max(1, PROBE_SAMPLES // max(1, int(w) * int(h)))))
+        probe = int(min(spp, most, max(1, PROBE_SAMPLES // max(1, int(w) * int(h)))))
         plan = [probe] if probe == spp else None  # the rest is planned after the probe
 
     bar = None
@@ -226,8 +236,8 @@ def render_passes(
                 bar.update(n)
             if plan is None:  # the probe is done: plan the rest from its time per sample
                 rest = spp - n
-                per_pass = max(n, int(target_seconds * n / max(dt, 1e-9)))
-                count = max(1, rest // per_pass)  # each pass >= per_pass >= the probe
+                per_pass = min(most, max(n, int(target_seconds * n / max(dt, 1e-9))))
+                count = max(1, rest // per_pass, -(-rest // most))  # each pass >= per_pass >= the probe
                 plan = [n] + split_samples(rest, count)
             i += 1
     finally:
