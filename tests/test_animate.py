@@ -430,7 +430,8 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--frames", "0", "--dt", "0.1"], "--frames must be an integer >= 1, got 0"),
+        (["--frames", "0", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 0"),
+        (["--frames", "100000000000", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 100000000000"),
         (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
         # (a bare TypeError from Mitsuba's render, and seeds above 2^31 - 1 from the EXR header)
         (["--frames", "2", "--dt", "0.1", "--seed", "-1"], "--seed must be an integer in [0, 2147483646]"),

@@ -104,6 +104,9 @@ __all__ = [
 
 PROG = "pm-animate"
 CONNECT_TIMEOUT = "20s"  # how long --scheduler ADDRESS may take to answer
+# More frames than any animation needs (11.6 hours at 24 per second); a count like 1e11 would
+# spend hours looking for the frame files of a previous run before the first frame.
+MAX_FRAMES = 1_000_000
 #: Settings of the run besides the ``Dynamics`` fields.
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
@@ -822,8 +825,8 @@ def animate(
 
     scene = Path(scene)
     out = Path(out)
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise AnimateError(f"--frames must be an integer >= 1, got {frames!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= MAX_FRAMES:
+        raise AnimateError(f"--frames must be an integer in [1, {MAX_FRAMES}], got {frames!r}")
     problem = seed_problem(seed, int(frames))  # frame f renders with seed + f
     if problem:
         raise AnimateError(problem)
@@ -1122,7 +1125,7 @@ def _parser():
     ap = argparse.ArgumentParser(prog=PROG, description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
     ap.add_argument("-o", "--output", type=Path, required=True, help="folder for the frames")
-    ap.add_argument("--frames", type=int, required=True, help="number of frames (>= 1)")
+    ap.add_argument("--frames", type=int, required=True, help="number of frames (1 to 1000000)")
     ap.add_argument("--dt", type=float, required=True, help="seconds between frames (> 0)")
     ap.add_argument("--sim", type=Path, help="dynamics settings (.json or .toml)")
     ap.add_argument("--source", type=_point, metavar="X,Y,Z", help="start empty, with an emitter at this point")
