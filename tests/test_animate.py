@@ -459,7 +459,13 @@ def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
         ({"emitters": [{"rate": -3}]}, "emitters[0]: parameter 'rate' = -3 must be >= 0"),
         ({"drag": "fast"}, "parameter 'drag' = 'fast' must be a number"),
         ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
-        ({"substeps": 0}, "setting 'substeps' = 0 must be an integer >= 1"),
+        ({"substeps": 0}, "setting 'substeps' = 0 must be an integer in [1, 10000]"),
+        ({"substeps": 10**9}, "setting 'substeps' = 1000000000 must be an integer in [1, 10000]"),
+        # (5e5 steps, about an hour before frame 0 with nothing shown; --dt 1e-9 ran on until stopped)
+        (
+            {"preroll": 5.0, "substeps": 10000},
+            "'preroll' = 5 s in steps of --dt / substeps = 1e-05 s takes 5e+05 steps",
+        ),
         ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
         # (it asked numpy for 298 GiB and ended in a MemoryError traceback)
         ({"emitters": [{"rate": 1e12}]}, "emitter 0: parameter 'rate' = 1e+12 emits about 1e+11 particles"),

@@ -107,6 +107,8 @@ CONNECT_TIMEOUT = "20s"  # how long --scheduler ADDRESS may take to answer
 # More frames than any animation needs (11.6 hours at 24 per second); a count like 1e11 would
 # spend hours looking for the frame files of a previous run before the first frame.
 MAX_FRAMES = 1_000_000
+MAX_SUBSTEPS = 10_000  # simulation steps per frame
+MAX_PREROLL_STEPS = 100_000  # steps of the pre-roll (the chimney's takes 120)
 #: Settings of the run besides the ``Dynamics`` fields.
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
@@ -405,8 +407,8 @@ def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
     if isinstance(pre, bool) or not isinstance(pre, (int, float)) or not (math.isfinite(pre) and pre >= 0):
         raise AnimateError(f"{where}: setting 'preroll' = {pre!r} must be a number >= 0 (seconds)")
     sub = out["substeps"]
-    if isinstance(sub, bool) or not isinstance(sub, int) or sub < 1:
-        raise AnimateError(f"{where}: setting 'substeps' = {sub!r} must be an integer >= 1")
+    if isinstance(sub, bool) or not isinstance(sub, int) or not 1 <= sub <= MAX_SUBSTEPS:
+        raise AnimateError(f"{where}: setting 'substeps' = {sub!r} must be an integer in [1, {MAX_SUBSTEPS}]")
     try:
         dyn = dynamics_of(out)
     except ValueError as e:
@@ -865,10 +867,17 @@ def animate(
     where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
     settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user, where)
     dyn = dynamics_of(settings)
+    step = dt / int(settings["substeps"])
     try:  # here, before the output folder is touched, not at the first step
-        dyn.check_step(dt / int(settings["substeps"]))
+        dyn.check_step(step)
     except ValueError as e:
         raise AnimateError(f"{where}: {e}") from None
+    pre_steps = math.ceil(settings["preroll"] / step - 1e-9) if settings["preroll"] > 0 else 0
+    if pre_steps > MAX_PREROLL_STEPS:  # (it would run for hours before frame 0, showing nothing)
+        raise AnimateError(
+            f"{where}: setting 'preroll' = {settings['preroll']:g} s in steps of --dt / substeps = {step:g} s "
+            f"takes {pre_steps:.3g} steps, more than {MAX_PREROLL_STEPS}: use a larger --dt or a shorter pre-roll"
+        )
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
     if not local:
