@@ -432,6 +432,7 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
     [
         (["--frames", "0", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 0"),
         (["--frames", "100000000000", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 100000000000"),
+        (["--frames", "2", "--dt", "0.1", "-D", "res=50000"], "the film is 50000x50000 = 2,500,000,000 pixels"),
         (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
         # (a bare TypeError from Mitsuba's render, and seeds above 2^31 - 1 from the EXR header)
         (["--frames", "2", "--dt", "0.1", "--seed", "-1"], "--seed must be an integer in [0, 2147483646]"),
@@ -444,6 +445,7 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
 def test_bad_arguments(scene_dir, tmp_path, capsys, args, message):
     assert cli(scene_dir, tmp_path, *args) == 2
     assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
 def test_scene_without_particlemap(scene_dir, tmp_path, capsys):

@@ -274,6 +274,8 @@ def test_bad_seed_film_and_output(scene_dir, tmp_path, mitsuba_variant, capsys):
     """User errors are one line naming the option and the value, before any render (they were
     tracebacks from mi.sample_tea_32, mkdir, os.replace and Dr.Jit's kernel)."""
     eg = str(scene_dir / "eg99.xml")
+    assert cli.main([eg, "-m", mitsuba_variant, "-D", "res=50000", "-o", str(tmp_path / "big.exr"), "-q"]) == 2
+    assert "the film is 50000x50000 = 2,500,000,000 pixels, more than the 2^31" in capsys.readouterr().err
     # 2^31 .. 2^32 - 1 rendered, then the EXR header's signed 32-bit int refused the seed
     for seed in ("-5", str(2**31), str(2**32)):
         assert cli.main([eg, "-m", mitsuba_variant, "--seed", seed, "-q"]) == 2

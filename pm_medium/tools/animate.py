@@ -86,6 +86,7 @@ from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
 from ..media.particlemap import AUTO_CANDIDATES
 from .cli import add_variant_defines, description, load_error, seed_problem
+from .render import MAX_PASS_SAMPLES
 
 __all__ = [
     "AnimateError",
@@ -880,6 +881,11 @@ def animate(
         )
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
+    if film[0] * film[1] > MAX_PASS_SAMPLES:  # here, not at frame 0's render
+        raise AnimateError(
+            f"{scene}: the film is {film[0]}x{film[1]} = {film[0] * film[1]:,} pixels, more than the 2^31 "
+            "samples a render pass may hold"
+        )
     if not local:
         del gas_scene, gas
     run = {

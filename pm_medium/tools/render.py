@@ -191,6 +191,10 @@ def render_passes(
         raise ValueError(f"spp={spp!r} must be an integer >= 1")
     spp = int(spp)
     w, h = scene.sensors()[sensor].film().crop_size()
+    if int(w) * int(h) > MAX_PASS_SAMPLES:  # (not even one sample per pixel fits a pass)
+        raise ValueError(
+            f"the film is {w}x{h} = {int(w) * int(h):,} pixels, more than the 2^31 samples a render pass may hold"
+        )
     most = max(1, MAX_PASS_SAMPLES // max(1, int(w) * int(h)))  # spp a pass may hold
     if passes is not None:
         if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not (1 <= passes <= spp):
