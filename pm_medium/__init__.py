@@ -23,7 +23,7 @@ def register() -> None:
 
 
 def load_dict(scene: dict, **kwargs):
-    """``mi.load_dict`` with the plugins registered; numpy ``positions`` are accepted."""
+    """``mi.load_dict`` with the plugins registered; numpy (or nested-list) ``positions`` are accepted."""
     from .plugins import load_dict as _load_dict
 
     return _load_dict(scene, **kwargs)

@@ -32,7 +32,8 @@ def register() -> None:
 
 
 def load_dict(scene: dict, **kwargs):
-    """``mi.load_dict`` that also accepts numpy arrays for ``positions`` (converted to TensorXf).
+    """``mi.load_dict`` that also accepts numpy arrays (and nested lists) for ``positions``,
+    validated and converted to TensorXf.
 
     A parameter whose value is None is refused with a ValueError naming it: Mitsuba 3.9.1's own
     ``load_dict`` crashes the process on one (a segmentation fault)."""
@@ -47,7 +48,7 @@ def load_dict(scene: dict, **kwargs):
             for k, v in node.items():
                 if v is None:
                     raise ValueError(f"load_dict: parameter {k!r} {place} is None: give a value or leave it out")
-                if k == "positions" and isinstance(v, np.ndarray):
+                if k == "positions" and isinstance(v, (np.ndarray, list, tuple)):
                     # Checked before float32: a cast would read strings, bools and complex
                     # numbers, and turn values beyond float32 into inf.
                     out[k] = mi.TensorXf(validate_positions(v, source=f"load_dict: parameter 'positions' {place}"))

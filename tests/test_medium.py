@@ -342,6 +342,17 @@ def test_load_dict_checks_numpy_positions_before_float32(bad, problem):
         pm_medium.load_dict({"type": "scene", "gas": {"type": "particlemap", "positions": bad}})
 
 
+def test_load_dict_takes_nested_lists_of_positions():
+    """Positions as a list of [x, y, z] lists (Mitsuba's own load_dict refused them) load as the
+    same array does; a ragged list is the same error naming the parameter."""
+    lists = SMALL.astype(np.float64).tolist()
+    a = pm_medium.load_dict({"type": "particlemap", "positions": lists})
+    b = pm_medium.load_dict({"type": "particlemap", "positions": SMALL})
+    np.testing.assert_array_equal(a.particle_map.positions_numpy(), b.particle_map.positions_numpy())
+    with pytest.raises(ValueError, match=r"load_dict: parameter 'positions' of 'particlemap' at the top: "):
+        pm_medium.load_dict({"type": "particlemap", "positions": [[0, 0, 0], [1, 2]]})
+
+
 def test_bad_to_world():
     """A to_world the particles cannot follow is refused at load, naming it: a projective matrix
     (its last row was dropped silently), NaN entries, and a scale that takes particles past
