@@ -227,6 +227,13 @@ def _is_number(text: str) -> bool:
     return True
 
 
+def _spaced_numbers(field: str) -> bool:
+    """Whether ``field`` is several numbers separated by whitespace ("1 2 3": a row written
+    with spaces, not commas, which must be neither a header nor a silent misread)."""
+    parts = field.split()
+    return len(parts) > 1 and all(_is_number(x) for x in parts)
+
+
 def _read_csv(p: Path, name: str) -> np.ndarray:
     try:
         text = p.read_text(encoding="utf-8-sig")  # -sig: a spreadsheet's BOM would break line 1
@@ -239,7 +246,7 @@ def _read_csv(p: Path, name: str) -> np.ndarray:
     # A header is a first line with no numeric field at all; "1,2,oops" is a bad data row instead,
     # so a typo in row 1 is reported rather than silently skipped as a "header".
     header = [f.strip().strip("\"'").lower() for f in lines[first].split(",")]
-    has_header = not any(_is_number(f) for f in header)
+    has_header = not any(_is_number(f) or _spaced_numbers(f) for f in header)
     start = first + 1 if has_header else first
     body = lines[start:]
     if not any(line.strip() for line in body):
@@ -266,7 +273,8 @@ def _diagnose_csv(lines: list[str], start: int, exc: Exception) -> str:
             ncols = len(fields)
         for j, field in enumerate(fields, 1):
             if not _is_number(field):
-                return f"line {i + 1}, column {j}: {field.strip()!r} is not a number (line: {line!r})"
+                hint = "; CSV fields are separated by commas, these by spaces" if _spaced_numbers(field) else ""
+                return f"line {i + 1}, column {j}: {field.strip()!r} is not a number{hint} (line: {line!r})"
         if len(fields) != ncols:
             return f"line {i + 1} has {len(fields)} columns, but earlier rows have {ncols} (line: {line!r})"
     return f"cannot parse CSV: {exc}"

@@ -280,6 +280,14 @@ def test_second_header_line_is_an_error(tmp_path):
     assert str(path) in msg and "line 2, column 1" in msg and "'px'" in msg
 
 
+def test_space_separated_csv_is_an_error_on_its_first_line(tmp_path):
+    """Rows written with spaces are neither a header (line 1 was skipped as one, and a one-line
+    file read as having a header but no data) nor numbers: the error says so at line 1."""
+    for text in ("0 0 0\n1 1 1\n", "0.5 1 2\n"):
+        path, msg = text_file_error(tmp_path, "spaces.csv", text)
+        assert str(path) in msg and "line 1, column 1" in msg and "separated by commas, these by spaces" in msg
+
+
 def test_csv_ragged_rows(tmp_path):
     path, msg = text_file_error(tmp_path, "ragged.csv", "1,2,3\n4,5,6\n7,8\n")
     assert str(path) in msg and "line 3 has 2 columns" in msg
