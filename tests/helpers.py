@@ -9,9 +9,12 @@ statistics are in ``render_stats``.
 from __future__ import annotations
 
 import gc
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import drjit as dr
@@ -224,3 +227,26 @@ def traced(run):
         dr.set_flag(dr.JitFlag.KernelHistory, old)
     ir = lambda k: k["ir"].getvalue() if hasattr(k["ir"], "getvalue") else str(k["ir"])  # noqa: E731
     return out, [(k["operation_count"], ir(k)) for k in hist]
+
+
+# -- interrupts --------------------------------------------------------------------------------
+
+
+def interrupting_render(monkeypatch, after: int):
+    """mi.render that sends this process SIGINT while its ``after``-th call (0-based) runs, as
+    Ctrl-C during a render does; returns the list of calls that ran to their end."""
+    done = []
+    render = mi.render
+
+    def fake(*args, **kwargs):
+        if len(done) == after:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # Python runs the SIGINT handler here
+        # With Python's default handler, the KeyboardInterrupt it raised was lost in this render
+        # (which also resets the integrator's should_stop): the test failed, DID NOT RAISE.
+        img = render(*args, **kwargs)
+        done.append(kwargs.get("seed"))
+        return img
+
+    monkeypatch.setattr(mi, "render", fake)
+    return done

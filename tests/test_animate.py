@@ -43,6 +43,8 @@ from pm_medium.dynamics import State
 from pm_medium.tools import animate as anim
 from pm_medium.tools.exr import read_exr
 
+from helpers import interrupting_render
+
 pytestmark = [
     pytest.mark.usefixtures("registered"),
     pytest.mark.filterwarnings("ignore:particlemap medium .* exposes no 'positions'"),
@@ -335,6 +337,24 @@ def test_resume_after_kill(reference, scene_dir, tmp_path):
     assert {n: _stat(out / n) for n in before} == before  # finished frames untouched
     assert not [p for d in (out, out / "states") for p in d.glob(".*tmp*")]
     for a, b in zip(frames, frames_of(out)):
+        assert np.array_equal(a, b)
+
+
+def test_ctrl_c_during_a_frame_stops_the_run_and_it_resumes(reference, scene_dir, tmp_path, monkeypatch, capsys):
+    """Ctrl-C while frame 2 renders: pm-animate exits 130 with frames 0 and 1 written and
+    nothing of frame 2; the same command then finishes the run, every frame equal to the
+    uninterrupted run's. (It went on rendering every frame: Mitsuba's render lost the signal.)"""
+    _, _, frames = reference
+    done = interrupting_render(monkeypatch, after=2)
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT), "--no-preview") == 130
+    assert "interrupted; run the same command again to resume" in capsys.readouterr().err
+    assert len(done) == 3 and sorted(p.name for p in tmp_path.glob("o/frame_*.exr")) == [
+        "frame_00000.exr",
+        "frame_00001.exr",
+    ]
+    monkeypatch.undo()
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT)) == 0
+    for a, b in zip(frames, frames_of(tmp_path / "o")):
         assert np.array_equal(a, b)
 
 

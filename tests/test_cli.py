@@ -12,6 +12,8 @@ import pytest
 import pm_medium
 from pm_medium.tools import cli, demo, exr
 
+from helpers import interrupting_render
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -322,6 +324,25 @@ def render_calls(monkeypatch):
 
     monkeypatch.setattr(mi, "render", spy)
     return seen
+
+
+def test_ctrl_c_during_a_render_stops_the_command(scene_dir, tmp_path, mitsuba_variant, monkeypatch, capsys):
+    """A Ctrl-C that comes while mi.render runs is kept until it returns, then raised: the render
+    itself ends (it would anyway: Mitsuba's JIT kernel does not stop), and pm-render exits 130
+    writing nothing. (Mitsuba 3.9's own handler cancelled the integrator, and the interrupt was
+    lost in 2 of 3 tries: pm-animate went on rendering frames.)"""
+    from pm_medium.tools import render as R
+
+    pm_medium.register()
+    done = interrupting_render(monkeypatch, after=1)
+    scene = mi.load_file(str(scene_dir / "eg99.xml"), res="8")
+    with pytest.raises(KeyboardInterrupt):
+        R.render_passes(scene, 8, passes=4, progress=False)
+    assert len(done) == 2  # the interrupted pass finished, and no pass after it began
+    done = interrupting_render(monkeypatch, after=0)
+    out = tmp_path / "i.exr"
+    assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-D", "res=8", "-o", str(out), "-q"]) == 130
+    assert "pm-render: interrupted; nothing written" in capsys.readouterr().err and not out.exists()
 
 
 def test_passes_average_independent_renders(scene_dir, mitsuba_variant, render_calls, capsys):

@@ -201,6 +201,14 @@ def use_variant(variant, error=RuntimeError) -> str:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C: a line, not a traceback
+        print("\npm-render: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pm-render", description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
     ap.add_argument(
@@ -276,6 +284,9 @@ def main(argv=None) -> int:
         return 2
     try:
         r = render_passes(scene, spp, passes=args.passes, seed=args.seed, progress=not args.quiet, desc=args.scene.name)
+    except KeyboardInterrupt:
+        print(f"\npm-render: interrupted; nothing written to {out}", file=sys.stderr)
+        return 130
     except (ValueError, RuntimeError) as e:  # an integrator's check of the scene, or Mitsuba's
         print(f"pm-render: {args.scene}: render failed:\n{render_error(e)}", file=sys.stderr)
         return 1

@@ -458,6 +458,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # outside the renders (loading, voxelising, the charts)
+        print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
 
 
 def _parser():

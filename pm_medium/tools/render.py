@@ -33,8 +33,11 @@ included (a 3840x2160 frame at 512 spp takes two).
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -153,6 +156,34 @@ def nonfinite_hint(scene, sensor=0) -> str:
     )
 
 
+@contextmanager
+def _interrupts_kept():
+    """Around ``mi.render``: a Ctrl-C that arrives during it is kept (the list yielded gets the
+    signal) instead of lost, for the caller to raise once the render returns.
+
+    Mitsuba 3.9's render installs its own SIGINT handler ("Received interrupt signal, winding
+    down.."), which cancels the integrator, puts the previous handler back and raises the
+    signal again; the JIT kernel finishes anyway and ``mi.render`` returns a complete image.
+    With Python's default handler there, the KeyboardInterrupt it raised in the middle of the
+    render's Python callbacks was lost, and ``should_stop()`` read False when the signal came
+    before the render reset it: pm-animate went on rendering frames after Ctrl-C (2 of 3 tries
+    here). Only in the main thread (signal handlers can be set nowhere else), and not where
+    SIGINT is ignored (a background job)."""
+    got = []
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.getsignal(signal.SIGINT)
+        if previous is signal.SIG_IGN or previous is None:
+            previous = None
+        else:
+            signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield got
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
 def render_passes(
     scene,
     spp=None,
@@ -224,8 +255,11 @@ def render_passes(
                 n = plan[i]
             s = pass_seed(seed, i)
             t0 = time.perf_counter()
-            img = mi.render(scene, integrator=integrator, sensor=sensor, spp=n, seed=s)
-            pixels, names = film_output(scene, np.asarray(img), sensor)  # waits for the kernel
+            with _interrupts_kept() as interrupted:
+                img = mi.render(scene, integrator=integrator, sensor=sensor, spp=n, seed=s)
+                pixels, names = film_output(scene, np.asarray(img), sensor)  # waits for the kernel
+            if interrupted or (integrator or scene.integrator()).should_stop():
+                raise KeyboardInterrupt
             dt = time.perf_counter() - t0
             out.pass_spp.append(n)
             out.pass_seeds.append(s)

@@ -118,6 +118,9 @@ def main(argv=None) -> int:
     except _Fail as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return e.code
+    except KeyboardInterrupt:  # Ctrl-C: a line, not a traceback
+        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        return 130
 
 
 def _main(argv=None) -> int:
