@@ -358,6 +358,29 @@ def test_ctrl_c_during_a_frame_stops_the_run_and_it_resumes(reference, scene_dir
         assert np.array_equal(a, b)
 
 
+def test_a_frame_with_nan_pixels_is_an_error_and_not_written(scene_dir, tmp_path, monkeypatch, capsys):
+    """A render with a NaN pixel (here put there by a wrapped render_passes) stops the run with
+    a message naming the frame, and no file of that frame is written; the frames before it
+    are kept. (pm-animate wrote such frames; pm-render and pm-compare refused them.)"""
+    from pm_medium.tools import render as R
+
+    real = R.render_passes
+    calls = []
+
+    def nan_on_second(*args, **kwargs):
+        r = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            r.pixels = r.pixels.copy()
+            r.pixels[3, 4, 1] = np.nan
+        return r
+
+    monkeypatch.setattr(R, "render_passes", nan_on_second)
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT)) == 2
+    assert "frame 1: 1 non-finite pixel values in the render; nothing written" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "o").glob("frame_*")) == ["frame_00000.exr", "frame_00000.png"]
+
+
 def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path):
     from dask.distributed import Client, LocalCluster
 

@@ -626,7 +626,7 @@ class FrameRenderer:
         gas's scene keeps its last particles, and the next frame with some updates it as usual.
         (Fewer than ``neighbors`` is eq. 4's business: the missing ones are infinitely far.)
         """
-        from .render import render_passes
+        from .render import nonfinite_hint, render_passes
 
         n = int(np.asarray(positions).shape[0])
         trial = self.trial if n else None
@@ -643,6 +643,9 @@ class FrameRenderer:
             t_update = self.set_positions(positions)
             scene, mode = self.scene, self.mode
         r = render_passes(scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        bad = int(np.count_nonzero(~np.isfinite(r.pixels)))
+        if bad:  # never a frame file with NaN or Inf in it, as pm-render writes none
+            raise AnimateError(f"{bad} non-finite pixel values in the render{nonfinite_hint(scene)}; nothing written")
         cells = int(self.medium.density.table_cells) if n else 0
         return {
             "pixels": r.pixels,
@@ -1021,8 +1024,8 @@ def animate(
                 f, st_time, t_step = pending.pop(fut)
                 try:
                     r = fut.result()
-                except AnimateError:
-                    raise
+                except AnimateError as e:
+                    raise AnimateError(f"frame {f}: {e}") from None
                 except Exception as e:
                     raise AnimateError(f"frame {f}: rendering failed on a worker: {type(e).__name__}: {e}") from e
                 write_frame(f, r, st_time, t_step)
@@ -1055,7 +1058,10 @@ def animate(
                 continue
             pos = st.positions_f32()
             if local:
-                r = renderer.render(pos, seed + f)
+                try:
+                    r = renderer.render(pos, seed + f)
+                except AnimateError as e:
+                    raise AnimateError(f"frame {f}: {e}") from None
                 write_frame(f, r, st.time, t_step)
                 if bar is not None:
                     bar.set_postfix_str(f"{r['particles']} particles", refresh=False)
