@@ -130,6 +130,27 @@ def test_files_and_headers(reference):
     assert iio.imread(out / "preview.gif").shape[:3] == (FRAMES, 16, 16)
 
 
+def test_preview_frames_are_averaged_down(tmp_path, monkeypatch):
+    """Frames larger than PREVIEW_SIZE go into the GIF averaged over f x f blocks (f the least
+    that fits), checked by hand on a gradient; smaller frames go in as they are."""
+    import imageio.v3 as iio
+
+    monkeypatch.setattr(anim, "PREVIEW_SIZE", 16)
+    img = np.zeros((24, 40, 3), np.uint8)
+    img[..., 0] = np.arange(40, dtype=np.uint8)[None, :] * 6  # red: 6 per column
+    img[..., 2] = 200
+    small = anim._preview_frame(img)  # f = ceil(40 / 16) = 3: 8 x 13 blocks
+    assert small.shape == (8, 13, 3)
+    np.testing.assert_array_equal(small[0, :, 0], [6 * (3 * j + 1) for j in range(13)])  # block means
+    assert np.all(small[..., 2] == 200)
+    np.testing.assert_array_equal(anim._preview_frame(img[:16, :16]), img[:16, :16])
+    for f in range(3):  # (frames that differ: a GIF writer merges equal ones)
+        img[..., 1] = 50 * f
+        iio.imwrite(tmp_path / f"frame_{f:05d}.png", img)
+    gif = anim.write_preview(tmp_path, 3, 0.1)
+    assert iio.imread(gif).shape[:3] == (3, 8, 13)
+
+
 def test_same_seed_same_frames(reference, scene_dir, tmp_path):
     out, _, frames = reference
     run(scene_dir, tmp_path)

@@ -21,9 +21,10 @@ Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--see
 settings, the frame, its time, the particle count and the dynamics settings in the header) and
 ``frame_00000.png`` per frame, ``states/state_00000.npz`` per frame (``pm_medium.dynamics.State``:
 inspect, re-render or resume from it), ``run.json`` (the settings of the run), ``frames.log``
-(one JSON line per frame written) and, once every frame is there, ``preview.gif``. Each EXR's
-header also holds the frame's step, update and render seconds; at the end the command prints
-their medians and the map update's share of the frame (``timing_summary``).
+(one JSON line per frame written) and, once every frame is there, ``preview.gif`` (at most
+``PREVIEW_SIZE``, 512, pixels on a side). Each EXR's header also holds the frame's step, update
+and render seconds; at the end the command prints their medians and the map update's share of
+the frame (``timing_summary``).
 
 Interrupted (Ctrl-C, a kill), the same command resumes: the simulation continues from the last
 saved state (bit for bit the uninterrupted run) and only missing frames are rendered. Every file
@@ -722,14 +723,31 @@ def write_json_atomic(path: Path, obj) -> None:
     _atomic(path, lambda p: p.write_text(json.dumps(obj, indent=2, sort_keys=True)))
 
 
+PREVIEW_SIZE = 512  # the preview's longest side at most (pixels): frames are averaged down
+
+
+def _preview_frame(img: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 ``img`` averaged over f x f blocks, f the least integer that brings its
+    longest side to ``PREVIEW_SIZE`` or below (1: as it is)."""
+    h, w = img.shape[:2]
+    f = -(-max(h, w) // PREVIEW_SIZE)
+    if f <= 1:
+        return img
+    img = img[: h // f * f, : w // f * f].astype(np.float32)
+    small = img.reshape(h // f, f, w // f, f, img.shape[2]).mean(axis=(1, 3))
+    return np.clip(np.rint(small), 0, 255).astype(np.uint8)
+
+
 def write_preview(out: Path, frames: int, dt: float) -> Path | None:
-    """``preview.gif`` of the frames' PNGs (imageio), written atomically; None without PNGs."""
+    """``preview.gif`` of the frames' PNGs (imageio), at most ``PREVIEW_SIZE`` pixels on a side
+    (a full 1920x1080 frame takes 6 MB in the stack, and the GIF grows with it), written
+    atomically; None without PNGs."""
     import imageio.v3 as iio
 
     pngs = [out / f"{frame_name(f)}.png" for f in range(frames)]
     if not all(p.exists() for p in pngs):
         return None
-    images = np.stack([iio.imread(p)[..., :3] for p in pngs])
+    images = np.stack([_preview_frame(iio.imread(p)[..., :3]) for p in pngs])
     dest = out / "preview.gif"
     ms = max(20, round(1000 * dt / 10) * 10)  # GIF delays are in 1/100 s
     _atomic(dest, lambda p: iio.imwrite(p, images, duration=ms, loop=0))
