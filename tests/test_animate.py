@@ -402,6 +402,23 @@ def test_a_frame_with_nan_pixels_is_an_error_and_not_written(scene_dir, tmp_path
     assert sorted(p.name for p in (tmp_path / "o").glob("frame_*")) == ["frame_00000.exr", "frame_00000.png"]
 
 
+def test_a_second_run_into_the_same_folder_is_refused(scene_dir, tmp_path, capsys):
+    """While a run holds its folder (the lock another process would hold; here taken in this
+    one), a second run there is refused naming the holder, before it removes any of the
+    first one's temporary files as stale; once the lock is let go, the run goes ahead."""
+    out = tmp_path / "o"
+    out.mkdir()
+    held = anim.lock_folder(out)
+    tmp = out / ".frame_00000.exr.1234.abcd.tmp"  # a frame the first run is writing
+    tmp.write_bytes(b"partial")
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", str(DT)) == 2
+    assert f"-o {out}: another pm-animate run (pid {os.getpid()}) is writing there" in capsys.readouterr().err
+    assert tmp.exists() and not (out / "run.json").exists()
+    held.close()
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", str(DT)) == 0
+    assert not tmp.exists() and (out / "frame_00001.exr").exists()
+
+
 def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path):
     from dask.distributed import Client, LocalCluster
 

@@ -798,6 +798,36 @@ def _check_run(out: Path, run: dict) -> None:
         )
 
 
+LOCK_NAME = ".pm-animate.lock"
+
+
+def lock_folder(out: Path):
+    """An exclusive lock on ``out`` for this run (``out``/.pm-animate.lock, held until the
+    returned file is closed; the system drops it when a killed process dies), or AnimateError
+    naming the process that holds it. A run owns its folder: a second one would render the
+    same frames and delete the first one's temporary files as stale. None where ``fcntl`` is
+    missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    fh = open(out / LOCK_NAME, "a+")  # held for the run: the caller closes it
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "unknown"
+        fh.close()
+        raise AnimateError(
+            f"-o {out}: another pm-animate run (pid {holder}) is writing there; let it finish, or use another folder"
+        ) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
 def remove_stale_temporaries(out: Path) -> list:
     """Delete the hidden temporary files (``.NAME.PID.RANDOM.tmp...``) a killed run left in
     ``out`` and ``out/states``: a run owns its folder, so none of them is being written."""
@@ -924,7 +954,7 @@ def animate(
         "frames": int(frames),
     }
     # An existing cluster is reached before anything is written: a wrong address leaves no folder.
-    own_client = None
+    own_client = lock = None
     if not local and client is None and scheduler:
         client = own_client = _connect(scheduler, workers)[0]
     try:
@@ -933,6 +963,7 @@ def animate(
             (out / "states").mkdir(exist_ok=True)
         except OSError as e:
             raise AnimateError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
+        lock = lock_folder(out)
         _check_run(out, run)
         remove_stale_temporaries(out)
         old_frames = 0
@@ -955,6 +986,8 @@ def animate(
     except BaseException:
         if own_client is not None:
             own_client.close()
+        if lock is not None:
+            lock.close()
         raise
 
     def write_frame(f, r, st_time, t_step):
@@ -1104,6 +1137,9 @@ def animate(
                 harvest(block=False)
         if not local:
             harvest(block=True)
+        result.rendered.sort()
+        if preview:
+            result.preview = write_preview(out, frames, dt)
     finally:
         if bar is not None:
             bar.close()
@@ -1112,9 +1148,8 @@ def animate(
             own_cluster.close()
         if own_client is not None:
             own_client.close()
-    result.rendered.sort()
-    if preview:
-        result.preview = write_preview(out, frames, dt)
+        if lock is not None:
+            lock.close()
     return result
 
 
