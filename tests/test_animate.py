@@ -419,6 +419,19 @@ def test_a_second_run_into_the_same_folder_is_refused(scene_dir, tmp_path, capsy
     assert not tmp.exists() and (out / "frame_00001.exr").exists()
 
 
+def test_a_folder_without_locks_runs_unlocked(tmp_path, monkeypatch):
+    """Where the file system cannot lock (ENOLCK: some network mounts), the run goes on without
+    the lock instead of taking that for another run."""
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    assert anim.lock_folder(tmp_path) is None
+
+
 def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path):
     from dask.distributed import Client, LocalCluster
 

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import errno
 import hashlib
 import json
 import math
@@ -814,7 +815,10 @@ def lock_folder(out: Path):
     fh = open(out / LOCK_NAME, "a+")  # held for the run: the caller closes it
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except OSError as e:
+        if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):  # a file system without
+            fh.close()  # locks (some network mounts): run unlocked rather than refuse
+            return None
         fh.seek(0)
         holder = fh.read().strip() or "unknown"
         fh.close()
