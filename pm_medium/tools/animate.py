@@ -30,7 +30,8 @@ Interrupted (Ctrl-C, a kill), the same command resumes: the simulation continues
 saved state (bit for bit the uninterrupted run) and only missing frames are rendered. Every file
 is written to a temporary name and renamed, so a frame's EXR appears only when complete; a frame
 whose EXR exists is never rendered or written again. A run with other settings in the same
-folder is refused (``--frames`` may grow).
+folder is refused (``--frames`` may grow), and so is a second run while one is writing there
+(``lock_folder``).
 
 Rendering: by default on a Dask ``LocalCluster`` with one single-threaded worker process per
 core (``--workers N`` to choose; each worker loads the scene once and takes the particles of a
