@@ -576,6 +576,21 @@ def test_bad_settings(scene_dir, tmp_path, capsys, sim, message):
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+def test_a_run_that_cannot_fit_in_memory_is_refused(scene_dir, tmp_path, capsys, monkeypatch):
+    """Emitters whose particles cannot fit this machine's memory (made 64 MiB here) are refused
+    before anything is written, by hand: 1e6/s over the run's 0.4 s (shorter than the 10 s
+    lifetime) plus the 800 initial particles is 400,800 particles, 0.2 GiB at 550 bytes each.
+    (A rate of 2e7/s on the chimney asked for 39 GiB on this 24 GiB machine.)"""
+    monkeypatch.setattr(anim, "physical_memory", lambda: 64 * 2**20)
+    f = tmp_path / "sim.json"
+    f.write_text(json.dumps({"lifetime": 10.0, "emitters": [{"rate": 1e6}]}))
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT), "--sim", str(f)) == 2
+    err = capsys.readouterr().err
+    assert "(rate 1e+06 particles/s in all, over 0.4 s: the lifetime, or the run if shorter)" in err
+    assert "make about 4.01e+05 particles, about 0.205 GiB" in err and "more than this machine's 0.0625 GiB" in err
+    assert not (tmp_path / "o").exists()
+
+
 def test_unreadable_sim_file_and_output(scene_dir, tmp_path, capsys):
     """A binary --sim file and an -o that cannot be made are one-line errors naming them."""
     sim = tmp_path / "sim.toml"
