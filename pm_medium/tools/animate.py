@@ -116,6 +116,7 @@ MAX_PREROLL_STEPS = 100_000  # steps of the pre-roll (the chimney's takes 120)
 # Peak memory per particle of a frame in one process (the simulation's step and the particle
 # map's update): 563 and 540 bytes measured on the plume at 2M and 6M particles.
 BYTES_PER_PARTICLE = 550
+SIMULATION_BYTES_PER_PARTICLE = 330  # the step alone (326 and 318 bytes): the client of a cluster
 #: Settings of the run besides the ``Dynamics`` fields.
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
@@ -938,7 +939,9 @@ def animate(
             f"{where}: setting 'preroll' = {settings['preroll']:g} s in steps of --dt / substeps = {step:g} s "
             f"takes {pre_steps:.3g} steps, more than {MAX_PREROLL_STEPS}: use a larger --dt or a shorter pre-roll"
         )
-    _check_memory(dyn, settings, len(start), frames, dt, where)
+    # (With --scheduler, on another machine's cluster, only the simulation runs here.)
+    per = SIMULATION_BYTES_PER_PARTICLE if scheduler else BYTES_PER_PARTICLE
+    _check_memory(dyn, settings, len(start), frames, dt, where, per)
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
     if film[0] * film[1] > MAX_PASS_SAMPLES:  # here, not at frame 0's render
@@ -1170,23 +1173,23 @@ def physical_memory() -> int | None:
         return None
 
 
-def _check_memory(dyn: Dynamics, settings: dict, initial: int, frames: int, dt: float, where: str) -> None:
+def _check_memory(dyn: Dynamics, settings: dict, initial: int, frames: int, dt: float, where: str, per: int) -> None:
     """AnimateError when the particles the run will hold at its most, expected from the
     emitters (their rates over the lifetime, or over the run where that is shorter) and the
-    initial ones, need more than this machine's memory at ``BYTES_PER_PARTICLE``: the run
-    would be killed by the system mid-way, not stopped with a message. Particles leaving the
-    bounds only lower the count, so a run refused here could not have fitted."""
+    initial ones, need more than this machine's memory at ``per`` bytes each: the run would be
+    killed by the system mid-way, not stopped with a message. Particles leaving the bounds
+    only lower the count, so a run refused here could not have fitted."""
     memory = physical_memory()
     rate = sum(float(e.rate) for e in dyn.emitters)
     if not memory or rate <= 0.0:
         return
     span = min(float(dyn.lifetime), float(settings["preroll"]) + frames * dt)
     count = (initial if settings["initial"] == "scene" else 0) + rate * span
-    if count * BYTES_PER_PARTICLE > memory:
+    if count * per > memory:
         raise AnimateError(
             f"{where}: the emitters (rate {rate:g} particles/s in all, over {span:g} s: the lifetime, or the "
-            f"run if shorter) make about {count:.3g} particles, about {count * BYTES_PER_PARTICLE / 2**30:.3g} GiB "
-            f"at the {BYTES_PER_PARTICLE} bytes a particle takes in a frame (simulation and particle map), more "
+            f"run if shorter) make about {count:.3g} particles, about {count * per / 2**30:.3g} GiB "
+            f"at the {per} bytes a particle takes here in a frame (measured), more "
             f"than this machine's {memory / 2**30:.3g} GiB: lower the rate or the lifetime"
         )
 
