@@ -41,6 +41,7 @@ import pytest
 
 from pm_medium.dynamics import State
 from pm_medium.tools import animate as anim
+from pm_medium.tools import render as render_module
 from pm_medium.tools.exr import read_exr
 
 from helpers import interrupting_render
@@ -581,7 +582,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused(scene_dir, tmp_path, capsys,
     before anything is written, by hand: 1e6/s over the run's 0.4 s (shorter than the 10 s
     lifetime) plus the 800 initial particles is 400,800 particles, 0.2 GiB at 550 bytes each.
     (A rate of 2e7/s on the chimney asked for 39 GiB on this 24 GiB machine.)"""
-    monkeypatch.setattr(anim, "physical_memory", lambda: 64 * 2**20)
+    monkeypatch.setattr(render_module, "physical_memory", lambda: 64 * 2**20)
     f = tmp_path / "sim.json"
     f.write_text(json.dumps({"lifetime": 10.0, "emitters": [{"rate": 1e6}]}))
     assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT), "--sim", str(f)) == 2
@@ -589,6 +590,9 @@ def test_a_run_that_cannot_fit_in_memory_is_refused(scene_dir, tmp_path, capsys,
     assert "(rate 1e+06 particles/s in all, over 0.4 s: the lifetime, or the run if shorter)" in err
     assert "make about 4.01e+05 particles, about 0.205 GiB" in err and "more than this machine's 0.0625 GiB" in err
     assert not (tmp_path / "o").exists()
+    # The film too: 16x16 pixels at 40 bytes is 10 KiB; a 2000x2000 one (153 MiB) does not fit.
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", str(DT), "-D", "res=2000") == 2
+    assert "the film is 2000x2000 = 4,000,000 pixels, at least 0.149 GiB to render" in capsys.readouterr().err
 
 
 def test_unreadable_sim_file_and_output(scene_dir, tmp_path, capsys):

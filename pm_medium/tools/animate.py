@@ -88,8 +88,9 @@ from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from ..media import describe_media, particlemap_media
 from ..media.particlemap import AUTO_CANDIDATES
+from . import render as _render
 from .cli import add_variant_defines, description, load_error, seed_problem
-from .render import MAX_PASS_SAMPLES
+from .render import film_problem
 
 __all__ = [
     "AnimateError",
@@ -944,11 +945,9 @@ def animate(
     _check_memory(dyn, settings, len(start), frames, dt, where, per)
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
-    if film[0] * film[1] > MAX_PASS_SAMPLES:  # here, not at frame 0's render
-        raise AnimateError(
-            f"{scene}: the film is {film[0]}x{film[1]} = {film[0] * film[1]:,} pixels, more than the 2^31 "
-            "samples a render pass may hold"
-        )
+    problem = film_problem(*film)
+    if problem:  # here, not at frame 0's render
+        raise AnimateError(f"{scene}: {problem}")
     if not local:
         del gas_scene, gas
     run = {
@@ -1165,21 +1164,13 @@ def animate(
     return result
 
 
-def physical_memory() -> int | None:
-    """This machine's physical memory in bytes, or None where the system does not say."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, ValueError, OSError):
-        return None
-
-
 def _check_memory(dyn: Dynamics, settings: dict, initial: int, frames: int, dt: float, where: str, per: int) -> None:
     """AnimateError when the particles the run will hold at its most, expected from the
     emitters (their rates over the lifetime, or over the run where that is shorter) and the
     initial ones, need more than this machine's memory at ``per`` bytes each: the run would be
     killed by the system mid-way, not stopped with a message. Particles leaving the bounds
     only lower the count, so a run refused here could not have fitted."""
-    memory = physical_memory()
+    memory = _render.physical_memory()
     rate = sum(float(e.rate) for e in dyn.emitters)
     if not memory or rate <= 0.0:
         return

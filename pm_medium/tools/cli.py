@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from .exr import write_exr
-from .render import MAX_PASS_SAMPLES, film_output, nonfinite_hint, render_passes
+from .render import film_output, film_problem, nonfinite_hint, render_passes
 
 __all__ = [
     "default_variant",
@@ -267,12 +267,9 @@ def _main(argv=None) -> int:
     if min(size) < 1:
         print(f"pm-render: {args.scene}: the film is {size[0]}x{size[1]} pixels: nothing to render", file=sys.stderr)
         return 2
-    if size[0] * size[1] > MAX_PASS_SAMPLES:  # before Mitsuba allocates it
-        print(
-            f"pm-render: {args.scene}: the film is {size[0]}x{size[1]} = {size[0] * size[1]:,} pixels, more than "
-            "the 2^31 samples a render pass may hold",
-            file=sys.stderr,
-        )
+    problem = film_problem(*size)
+    if problem:  # before Mitsuba allocates it
+        print(f"pm-render: {args.scene}: {problem}", file=sys.stderr)
         return 2
     spp = args.spp or scene.sensors()[0].sampler().sample_count()
     if args.passes is not None and args.passes > spp:

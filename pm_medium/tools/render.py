@@ -33,6 +33,7 @@ included (a 3840x2160 frame at 512 spp takes two).
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -51,6 +52,33 @@ TARGET_SECONDS = 3.0
 #: Mitsuba splits the render itself; 2^31 rendered correctly (8.4 s). Passes that would hold
 #: more are split further (deterministically: the plan depends on spp, the film and ``passes``).
 MAX_PASS_SAMPLES = 1 << 31
+#: Bytes a render takes per film pixel, at least: Mitsuba's film and output (29-33 measured,
+#: chimney under pmvolpath at 2048^2 and 4096^2, 1 spp) and the pixels' float32 copy here.
+FILM_BYTES_PER_PIXEL = 40
+
+
+def physical_memory() -> int | None:
+    """This machine's physical memory in bytes, or None where the system does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def film_problem(width: int, height: int) -> str | None:
+    """None, or why a film of ``width`` x ``height`` pixels cannot be rendered here: more
+    pixels than a pass may hold (``MAX_PASS_SAMPLES``), or more memory than the machine has
+    at ``FILM_BYTES_PER_PIXEL`` (the system would kill the render mid-way)."""
+    pixels = int(width) * int(height)
+    if pixels > MAX_PASS_SAMPLES:  # (not even one sample per pixel fits a pass)
+        return f"the film is {width}x{height} = {pixels:,} pixels, more than the 2^31 samples a render pass may hold"
+    memory = physical_memory()
+    if memory and pixels * FILM_BYTES_PER_PIXEL > memory:
+        return (
+            f"the film is {width}x{height} = {pixels:,} pixels, at least {pixels * FILM_BYTES_PER_PIXEL / 2**30:.3g} "
+            f"GiB to render ({FILM_BYTES_PER_PIXEL} bytes a pixel), more than this machine's {memory / 2**30:.3g} GiB"
+        )
+    return None
 
 
 def pass_seed(seed: int, i: int) -> int:
@@ -222,10 +250,9 @@ def render_passes(
         raise ValueError(f"spp={spp!r} must be an integer >= 1")
     spp = int(spp)
     w, h = scene.sensors()[sensor].film().crop_size()
-    if int(w) * int(h) > MAX_PASS_SAMPLES:  # (not even one sample per pixel fits a pass)
-        raise ValueError(
-            f"the film is {w}x{h} = {int(w) * int(h):,} pixels, more than the 2^31 samples a render pass may hold"
-        )
+    problem = film_problem(w, h)
+    if problem:
+        raise ValueError(problem)
     most = max(1, MAX_PASS_SAMPLES // max(1, int(w) * int(h)))  # spp a pass may hold
     if passes is not None:
         if isinstance(passes, bool) or not isinstance(passes, (int, np.integer)) or not (1 <= passes <= spp):
