@@ -199,6 +199,16 @@ def candidates_ok(value, neighbors: int) -> bool:
     return value in (AUTO_CANDIDATES, 0) or neighbors <= value <= MAX_CANDIDATES
 
 
+def candidates_setting(value: int):
+    """The density's ``candidates`` setting for a parameter value: None for -1 (the default)."""
+    return None if value == AUTO_CANDIDATES else int(value)
+
+
+def candidates_param(setting) -> int:
+    """The parameter value (as traversed) of a density setting: -1 for None (the default)."""
+    return AUTO_CANDIDATES if setting is None else int(setting)
+
+
 def candidates_rule(neighbors: int) -> str:
     return f"must be -1 (the default), 0 (no tables) or in [neighbors={neighbors}, {MAX_CANDIDATES}]"
 
@@ -263,7 +273,7 @@ def read_parameters(props) -> dict:
     cand = prm.integer("candidates", AUTO_CANDIDATES)
     if not candidates_ok(cand, nb):
         prm.fail("candidates", cand, candidates_rule(nb))
-    out["candidates"] = None if cand == AUTO_CANDIDATES else cand
+    out["candidates"] = candidates_setting(cand)
     out["to_world"] = None  # else its (4, 4) float64 matrix
     if "to_world" in prm:
         m = np.array(props["to_world"].matrix, dtype=np.float64).reshape(4, 4)
@@ -398,9 +408,8 @@ def medium_class():
             self._positions = None  # the traversed tensor, made when first read (``positions``)
             self._to_world = p["to_world"]
             self._scale_ok = p["scale"]  # the last valid values, restored after a bad update
-            cand = p["candidates"]
             # Traversed, so an Int32 that params write into in place (a Python int would not be).
-            self._candidates = mi.Int32(AUTO_CANDIDATES if cand is None else cand)
+            self._candidates = mi.Int32(candidates_param(p["candidates"]))
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
             self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
@@ -534,8 +543,7 @@ def medium_class():
                     self._settings = settings
                     if moved:
                         mi.set_property(self.positions, mi.TensorXf(self._built))
-                    old = settings["candidates"]
-                    mi.set_property(self._candidates, mi.Int32(AUTO_CANDIDATES if old is None else old))
+                    mi.set_property(self._candidates, mi.Int32(candidates_param(settings["candidates"])))
                     self._restore_scale_albedo()  # (an update may bring them too)
                     raise
             self._check_scale_albedo()
@@ -553,7 +561,7 @@ def medium_class():
                     f"{self._where}: parameter 'candidates' = {v.tolist()!r} {candidates_rule(nb)}; "
                     "the previous value is kept"
                 )
-            return None if int(v[0]) == AUTO_CANDIDATES else int(v[0])
+            return candidates_setting(int(v[0]))
 
         def _check_scale_albedo(self):
             # mi.traverse writes into self.scale and self.albedo in place, so they are checked
