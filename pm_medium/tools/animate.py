@@ -90,7 +90,6 @@ from ..media import describe_media, particlemap_media
 from ..media.particlemap import AUTO_CANDIDATES
 from . import render as _render
 from .cli import add_variant_defines, description, load_error, seed_problem
-from .render import film_problem
 
 __all__ = [
     "AnimateError",
@@ -634,8 +633,6 @@ class FrameRenderer:
         gas's scene keeps its last particles, and the next frame with some updates it as usual.
         (Fewer than ``neighbors`` is eq. 4's business: the missing ones are infinitely far.)
         """
-        from .render import nonfinite_hint, render_passes
-
         n = int(np.asarray(positions).shape[0])
         trial = self.trial if n else None
         if not n:
@@ -650,10 +647,11 @@ class FrameRenderer:
                     self.params[self.tables_key] = value
             t_update = self.set_positions(positions)
             scene, mode = self.scene, self.mode
-        r = render_passes(scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
+        r = _render.render_passes(scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
         bad = int(np.count_nonzero(~np.isfinite(r.pixels)))
         if bad:  # never a frame file with NaN or Inf in it, as pm-render writes none
-            raise AnimateError(f"{bad} non-finite pixel values in the render{nonfinite_hint(scene)}; nothing written")
+            hint = _render.nonfinite_hint(scene)
+            raise AnimateError(f"{bad} non-finite pixel values in the render{hint}; nothing written")
         cells = int(self.medium.density.table_cells) if n else 0
         return {
             "pixels": r.pixels,
@@ -945,7 +943,7 @@ def animate(
     _check_memory(dyn, settings, len(start), frames, dt, where, per)
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
-    problem = film_problem(*film)
+    problem = _render.film_problem(*film)
     if problem:  # here, not at frame 0's render
         raise AnimateError(f"{scene}: {problem}")
     if not local:
@@ -965,7 +963,13 @@ def animate(
         "frames": int(frames),
     }
     # An existing cluster is reached before anything is written: a wrong address leaves no folder.
-    own_client = lock = None
+    own_client = lock = own_cluster = None
+
+    def release():  # what this run opened, on any way out
+        for held in (own_client, own_cluster, lock):
+            if held is not None:
+                held.close()
+
     if not local and client is None and scheduler:
         client = own_client = _connect(scheduler, workers)[0]
     try:
@@ -995,10 +999,7 @@ def animate(
         substeps = int(settings["substeps"])
         log = out / "frames.log"
     except BaseException:
-        if own_client is not None:
-            own_client.close()
-        if lock is not None:
-            lock.close()
+        release()
         raise
 
     def write_frame(f, r, st_time, t_step):
@@ -1056,7 +1057,6 @@ def animate(
 
         bar = tqdm(total=frames, initial=len(done), unit="frame", desc=scene.name, file=sys.stderr, dynamic_ncols=True)
 
-    own_cluster = None
     try:
         if not local and client is None:
             client, own_cluster = _connect(scheduler, workers)
@@ -1155,12 +1155,8 @@ def animate(
         if bar is not None:
             bar.close()
         if own_cluster is not None:
-            client.close()
-            own_cluster.close()
-        if own_client is not None:
-            own_client.close()
-        if lock is not None:
-            lock.close()
+            client.close()  # (the client of our own LocalCluster, before the cluster)
+        release()
     return result
 
 
