@@ -600,9 +600,11 @@ def bench_case(name, n, res, spp, args, integrator):
             + ", ".join(f"{w} {row[f'misses_{w}']} ({row[f'compile_{w}']:.2f})" for w in competitors),
             flush=True,
         )
-    parts = rebuild_parts(pos)
+    pmap, grid = standalone_map(pos)
+    parts = rebuild_parts(pos, pmap, grid)
     print("  " + parts_line(parts), flush=True)
-    queries = rebuild_queries(pos)
+    queries = rebuild_queries(pos, pmap, grid)
+    del pmap, grid
     print("  " + queries_line(queries), flush=True)
     timed = rows[1:]
     # The share depends on the frame's cost: the last frame again at SPP_FACTOR x the spp (a
@@ -766,15 +768,23 @@ def bench_sweep(n, res, spp, settings, integrator, updates: int = 3) -> dict:
     return {"particles": n, "res": res, "spp": spp, "updates": updates, "rows": rows, "fastest": best["params"]}
 
 
-def rebuild_parts(positions, repeats: int = 3) -> dict:
-    """Seconds (best of ``repeats``) of the rebuild's parts, built standalone from ``positions``
-    as the medium builds them: the kd-tree (with upload), the bound grid, the candidate tables
-    (including the sample that decides whether to build them) and their count."""
-    from pm_medium.density import BoundGrid, CandidateTable, default_candidates
+def standalone_map(positions):
+    """(``ParticleMap``, ``BoundGrid``) of ``positions`` as the medium builds them (8 neighbours,
+    the benchmark's k2, w1 = 0.5), for ``rebuild_parts`` and ``rebuild_queries``."""
+    from pm_medium.density import BoundGrid
     from pm_medium.kdtree import ParticleMap
 
     pmap = ParticleMap(positions)
-    grid = BoundGrid(pmap, 8, K2, 0.5)
+    return pmap, BoundGrid(pmap, 8, K2, 0.5)
+
+
+def rebuild_parts(positions, pmap, grid, repeats: int = 3) -> dict:
+    """Seconds (best of ``repeats``) of the rebuild's parts, built standalone from ``positions``
+    as the medium builds them: the kd-tree (with upload), the bound grid, the candidate tables
+    (including the sample that decides whether to build them) and their count. ``pmap``,
+    ``grid``: ``standalone_map`` of ``positions``, the ones the grid and tables are built on."""
+    from pm_medium.density import BoundGrid, CandidateTable, default_candidates
+    from pm_medium.kdtree import ParticleMap
 
     best, res = harness.best_of(
         {
@@ -788,12 +798,13 @@ def rebuild_parts(positions, repeats: int = 3) -> dict:
     return best | {"table cells": table.cells if table else 0}
 
 
-def rebuild_queries(positions, repeats: int = 3) -> dict:
+def rebuild_queries(positions, pmap, grid, repeats: int = 3) -> dict:
     """Seconds (best of ``repeats``) of the rebuild's two kNN passes, ours against pykdtree and
     scipy's cKDTree (all cores) asked the same: 8 nearest at the centres of the bound grid's
     queried cells within its query reach, and K + 1 = 49 nearest at the centres of the busy
     cells (those that get a table) within the tables' largest reach (ours reach each cell's
-    own). Their trees are built before the clock; the points are the same float32 centres."""
+    own). Their trees are built before the clock; the points are the same float32 centres.
+    ``pmap``, ``grid``: ``standalone_map`` of ``positions``."""
     import drjit as dr
     import mitsuba as mi
     from pykdtree.kdtree import KDTree
@@ -801,12 +812,9 @@ def rebuild_queries(positions, repeats: int = 3) -> dict:
 
     from pm_medium._gather import hardware_gathers
     from pm_medium._memory import aligned_array
-    from pm_medium.density import BoundGrid, default_candidates
-    from pm_medium.density.candidates import busy_cells, centre_keys
-    from pm_medium.kdtree import ParticleMap
+    from pm_medium.density import default_candidates
+    from pm_medium.density.candidates import _reach, busy_cells, centre_keys
 
-    pmap = ParticleMap(positions)
-    grid = BoundGrid(pmap, 8, K2, 0.5)
     K = default_candidates(8)
     near = aligned_array(mi.UInt32, grid.queried_cells(pmap))
     busy = busy_cells(grid)
@@ -814,7 +822,7 @@ def rebuild_queries(positions, repeats: int = 3) -> dict:
     dr.eval(pts, pts_busy)
     host = [np.stack([np.asarray(c) for c in p], 1) for p in (pts, pts_busy)]
     reach8 = grid.query_reach
-    reach49 = float((grid.search_of(busy).astype(np.float64) + grid.half_diagonal).max()) * (1 + 1e-5)
+    reach49 = float(_reach(grid, busy).max())  # the tables' walks' own reach
     far = dr.opaque(mi.Float, reach8)
 
     def ours_8nn():
