@@ -590,6 +590,20 @@ def test_a_run_that_cannot_fit_in_memory_is_refused(scene_dir, tmp_path, capsys,
     assert "(rate 1e+06 particles/s in all, over 0.4 s: the lifetime, or the run if shorter)" in err
     assert "make about 4.01e+05 particles, about 0.205 GiB" in err and "more than this machine's 0.0625 GiB" in err
     assert not (tmp_path / "o").exists()
+    # On a LocalCluster each worker holds its own map: 1e5/s gives 40,800 particles, 21 MiB at
+    # 550 bytes in one process (it fits), but 330 + 3 x 300 = 1230 bytes with 3 workers is 48 MiB
+    # and with 4 workers 1530 bytes, 60 MiB (they fit), with 5 workers 1830 bytes, 71 MiB (no).
+    f.write_text(json.dumps({"lifetime": 10.0, "emitters": [{"rate": 1e5}]}))
+    base = [str(scene_dir / "gas.xml"), "-o", str(tmp_path / "o"), "-q", "-m", mi.variant(), "--sim", str(f)]
+    base += ["--frames", str(FRAMES), "--dt", str(DT)]
+    assert anim.main([*base, "--workers", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "about 4.08e+04 particles, about 0.0695 GiB at 1830 bytes a particle in a frame" in err
+    assert "the simulation's 330 and 300 in each of 5 local Dask workers" in err
+    assert not (tmp_path / "o").exists()
+    monkeypatch.setattr(anim, "_connect", lambda *a: pytest.fail("the check comes before the cluster"))
+    with pytest.raises(pytest.fail.Exception, match="the check comes before the cluster"):
+        anim.main([*base, "--workers", "4"])  # it passed the check: it went on to start the cluster
     # The film too: 16x16 pixels at 40 bytes is 10 KiB; a 2000x2000 one (153 MiB) does not fit.
     assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", str(DT), "-D", "res=2000") == 2
     assert "the film is 2000x2000 = 4,000,000 pixels, at least 0.149 GiB to render" in capsys.readouterr().err

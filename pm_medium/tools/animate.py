@@ -117,6 +117,9 @@ MAX_PREROLL_STEPS = 100_000  # steps of the pre-roll (the chimney's takes 120)
 # map's update): 563 and 540 bytes measured on the plume at 2M and 6M particles.
 BYTES_PER_PARTICLE = 550
 SIMULATION_BYTES_PER_PARTICLE = 330  # the step alone (326 and 318 bytes): the client of a cluster
+# What each worker of a LocalCluster adds: its scene's map, rebuilt in place per task (peak over
+# the worker's imports, 341 and 331 bytes at 2M and 6M particles, with 36 bytes of inputs held).
+WORKER_BYTES_PER_PARTICLE = 300
 #: Settings of the run besides the ``Dynamics`` fields.
 RUN_KEYS = ("initial", "initial_ages", "preroll", "substeps")
 #: The define the fallback's scene copy reads the particle file from.
@@ -938,9 +941,15 @@ def animate(
             f"{where}: setting 'preroll' = {settings['preroll']:g} s in steps of --dt / substeps = {step:g} s "
             f"takes {pre_steps:.3g} steps, more than {MAX_PREROLL_STEPS}: use a larger --dt or a shorter pre-roll"
         )
-    # (With --scheduler, on another machine's cluster, only the simulation runs here.)
-    per = SIMULATION_BYTES_PER_PARTICLE if scheduler else BYTES_PER_PARTICLE
-    _check_memory(dyn, settings, len(start), frames, dt, where, per)
+    _check_memory(
+        dyn,
+        settings,
+        len(start),
+        frames,
+        dt,
+        where,
+        *_bytes_per_particle(local, bool(scheduler) or client is not None, workers),
+    )
     scene_spp = int(gas_scene.sensors()[0].sampler().sample_count())
     film = [int(v) for v in gas_scene.sensors()[0].film().crop_size()]
     problem = _render.film_problem(*film)
@@ -1160,12 +1169,31 @@ def animate(
     return result
 
 
-def _check_memory(dyn: Dynamics, settings: dict, initial: int, frames: int, dt: float, where: str, per: int) -> None:
+def _bytes_per_particle(local: bool, remote, workers: int):
+    """(bytes, how): the memory a particle takes on this machine in a frame, and how that adds
+    up. In this process, the step and the map's update (``BYTES_PER_PARTICLE``); with a cluster
+    elsewhere (``remote``), the step alone (its workers' memory is theirs); with our own
+    LocalCluster, the step here and the map in each of its ``workers`` processes."""
+    if local:
+        return BYTES_PER_PARTICLE, "in this process"
+    if remote:
+        return SIMULATION_BYTES_PER_PARTICLE, "for the simulation here"
+    per = SIMULATION_BYTES_PER_PARTICLE + workers * WORKER_BYTES_PER_PARTICLE
+    return per, (
+        f"here: the simulation's {SIMULATION_BYTES_PER_PARTICLE} and {WORKER_BYTES_PER_PARTICLE} in each of "
+        f"{workers} local Dask workers; fewer --workers, or --local, take less"
+    )
+
+
+def _check_memory(
+    dyn: Dynamics, settings: dict, initial: int, frames: int, dt: float, where: str, per: int, how: str
+) -> None:
     """AnimateError when the particles the run will hold at its most, expected from the
     emitters (their rates over the lifetime, or over the run where that is shorter) and the
-    initial ones, need more than this machine's memory at ``per`` bytes each: the run would be
-    killed by the system mid-way, not stopped with a message. Particles leaving the bounds
-    only lower the count, so a run refused here could not have fitted."""
+    initial ones, need more than this machine's memory at ``per`` bytes each (``how``: where
+    they are held, ``_bytes_per_particle``): the run would be killed by the system mid-way, not
+    stopped with a message. Particles leaving the bounds only lower the count, so a run refused
+    here could not have fitted."""
     memory = _render.physical_memory()
     rate = sum(float(e.rate) for e in dyn.emitters)
     if not memory or rate <= 0.0:
@@ -1176,7 +1204,7 @@ def _check_memory(dyn: Dynamics, settings: dict, initial: int, frames: int, dt: 
         raise AnimateError(
             f"{where}: the emitters (rate {rate:g} particles/s in all, over {span:g} s: the lifetime, or the "
             f"run if shorter) make about {count:.3g} particles, about {count * per / 2**30:.3g} GiB "
-            f"at the {per} bytes a particle takes here in a frame (measured), more "
+            f"at {per} bytes a particle in a frame (measured; {how}), more "
             f"than this machine's {memory / 2**30:.3g} GiB: lower the rate or the lifetime"
         )
 
