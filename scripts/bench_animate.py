@@ -285,13 +285,13 @@ class ParticleMapFrames:
     def __init__(self, positions, res, spp, integrator, **params):
         import mitsuba as mi
 
-        from pm_medium.tools import animate
+        from pm_medium.tools import frames
 
         self.res, self.spp, self.integrator, self.params_ = res, spp, integrator, params
         self.medium = mi.load_dict(pm_medium_dict(positions, **params))
         self.scene = mi.load_dict(scene_dict(self.medium, res, spp, integrator))
         self.params = mi.traverse(self.scene)
-        self.inplace = animate.positions_key(self.params, self.medium) is not None
+        self.inplace = frames.positions_key(self.params, self.medium) is not None
         self.mode = "in place (mi.traverse positions)" if self.inplace else "rebuilt (mi.load_dict medium)"
 
     def rebuild(self, positions) -> tuple[float, float]:
@@ -299,11 +299,11 @@ class ParticleMapFrames:
         import drjit as dr
         import mitsuba as mi
 
-        from pm_medium.tools import animate
+        from pm_medium.tools import frames
 
         t0 = time.perf_counter()
         if self.inplace:
-            animate.update_positions(self.scene, self.medium, positions, self.params)
+            frames.update_positions(self.scene, self.medium, positions, self.params)
             dr.sync_thread()
             return time.perf_counter() - t0, 0.0
         self.medium = None

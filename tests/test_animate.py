@@ -41,6 +41,7 @@ import pytest
 
 from pm_medium.dynamics import State
 from pm_medium.tools import animate as anim
+from pm_medium.tools import frames as fr
 from pm_medium.tools import render as render_module
 from pm_medium.tools.exr import read_exr
 
@@ -209,7 +210,7 @@ def test_empty_scene_keeps_the_gas_id_phase_and_defines(tmp_path):
     )
     np.save(tmp_path / "gas.npy", np.zeros((10, 3), np.float32))
     mi.load_file(str(xml), k2="40", res="8")  # the scene itself reads k2
-    scene = anim.load_empty_scene(xml, "gas", tmp_path / "work", {"k2": "40", "res": "8"})
+    scene = fr.load_empty_scene(xml, "gas", tmp_path / "work", {"k2": "40", "res": "8"})
     med = scene.shapes()[0].interior_medium()
     assert med.id() == "gas" and med.is_homogeneous()
     phase = str(med.phase_function())
@@ -220,14 +221,14 @@ def test_empty_scene_keeps_the_gas_id_phase_and_defines(tmp_path):
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):
     out, _, frames = reference
     st = State.load(out / "states" / "state_00002.npz")
-    scene = anim.load_scene_with_particles(scene_dir / "gas.xml", st.positions_f32(), "gas", tmp_path)
+    scene = fr.load_scene_with_particles(scene_dir / "gas.xml", st.positions_f32(), "gas", tmp_path)
     img = np.asarray(mi.render(scene, seed=2, spp=2))
     assert np.array_equal(img, frames[2])
 
 
 def _has_positions(scene_dir) -> bool:
     scene = mi.load_file(str(scene_dir / "gas.xml"))
-    return anim.positions_key(mi.traverse(scene), anim.find_particlemap(scene)) is not None
+    return fr.positions_key(mi.traverse(scene), fr.find_particlemap(scene)) is not None
 
 
 @pytest.fixture
@@ -250,18 +251,18 @@ def test_inplace_update_equals_fresh_load(scene_dir, tmp_path, kernel_history):
     import drjit as dr
 
     scene = mi.load_file(str(scene_dir / "gas.xml"))
-    medium = anim.find_particlemap(scene)
+    medium = fr.find_particlemap(scene)
     rng = np.random.default_rng(3)
     params = None
     for n in (900, 650):  # the count changes between frames
         pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
-        params = anim.update_positions(scene, medium, pos, params)
+        params = fr.update_positions(scene, medium, pos, params)
         dr.kernel_history()  # clear
         img = np.asarray(mi.render(scene, seed=5, spp=2))
         history = dr.kernel_history()
         assert any(k.get("type") == dr.KernelType.JIT for k in history), "no kernel recorded"
         compiled = [k for k in history if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
-        fresh = anim.load_scene_with_particles(scene_dir / "gas.xml", pos, "gas", tmp_path / str(n))
+        fresh = fr.load_scene_with_particles(scene_dir / "gas.xml", pos, "gas", tmp_path / str(n))
         assert np.array_equal(img, np.asarray(mi.render(fresh, seed=5, spp=2)))
         # The fresh scene's medium must be gone before the next render: volpath's symbolic call
         # dispatches over every live medium, and one more instance is another kernel.
@@ -289,7 +290,7 @@ def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
     import drjit as dr
 
     scene = mi.load_file(str(scene_dir / "gas.xml"))
-    medium = anim.find_particlemap(scene)
+    medium = fr.find_particlemap(scene)
     integ = mi.load_dict({"type": integrator})
     rng = np.random.default_rng(8)
     params, kernels, updates = None, [], []
@@ -302,7 +303,7 @@ def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
     for f, n in enumerate((1500, 1100, 2040, 1300, 1800, 1030, 1700)):
         pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
         dr.kernel_history()  # clear
-        params = anim.update_positions(scene, medium, pos, params)
+        params = fr.update_positions(scene, medium, pos, params)
         dr.sync_thread()
         updates.append(jit_hashes())  # the rebuild's own kernels: tree, bound grid, tables
         np.asarray(mi.render(scene, integrator=integ, seed=f + 1, spp=1))
@@ -452,7 +453,7 @@ def test_dask_two_workers_render_the_same_frames(reference, scene_dir, tmp_path)
     assert {n for pid, n in threads.values() if pid in rendered} == {1}, (threads, rendered)
     assert sorted(e["frame"] for e in log) == list(range(FRAMES))
     assert all(e["worker_pid"] != os.getpid() for e in log)  # rendered on the workers
-    assert anim._dask_worker_threads() is None  # outside a worker: Dr.Jit's default is left alone
+    assert fr._dask_worker_threads() is None  # outside a worker: Dr.Jit's default is left alone
 
 
 def test_cli_renders_on_an_existing_scheduler(reference, scene_dir, tmp_path):
@@ -659,7 +660,7 @@ def test_table_trial_by_hand():
         ((3.0, 1.0, 3.0, 0.9), "without", 3, [None, None, 0, None, None, None]),
     ]
     for times, kept, at, values in cases:
-        trial, got, reports = anim.TableTrial(), [], []
+        trial, got, reports = fr.TableTrial(), [], []
         for secs in (*times, 0.5, 0.5):
             got.append(trial.before())
             reports.append(trial.after(secs, table_cells=100, particles=1000))
@@ -667,7 +668,7 @@ def test_table_trial_by_hand():
         want = {"kept": kept, "with": 1.0, "without": times[at], "frames_without": at - 1}
         want.update(compiled=at == 2, particles=1000)
         assert reports == [want if f == at else None for f in range(6)], times
-    trial = anim.TableTrial()
+    trial = fr.TableTrial()
     assert trial.after(1.0, table_cells=0, particles=1000) is None
     assert [(trial.before(), trial.after(1.0, 0, 1000)) for _ in range(5)] == [(None, None)] * 5 and not trial.active
 
@@ -677,7 +678,7 @@ def test_table_trial_tries_again_when_the_gas_changes():
     count then; beyond, one frame each way is timed again (both ways' kernels compiled by
     then), and a renderer whose first frame built no tables tries once the gas has grown and
     the default builds them (its first frame with tables compiles, so it is not timed)."""
-    trial = anim.TableTrial()
+    trial = fr.TableTrial()
     # frame: (seconds, table cells the frame had, particles) -> (value set before it, report)
     steps = [
         ((3.0, 100, 1000), (None, None)),
@@ -694,7 +695,7 @@ def test_table_trial_tries_again_when_the_gas_changes():
         assert (r or {}).get("kept") == kept, (secs, cells, n, r)
     want = {"kept": "without", "with": 1.5, "without": 1.0, "frames_without": 1, "compiled": False, "particles": 1300}
     assert r == want
-    trial = anim.TableTrial()  # a gas too small for tables at first
+    trial = fr.TableTrial()  # a gas too small for tables at first
     seq = [(0.5, 0, 100), (0.5, 0, 110), (0.5, 0, 200), (2.0, 80, 200), (1.0, 80, 200), (3.0, 0, 200)]
     got = []
     for secs, cells, n in seq:
