@@ -199,6 +199,19 @@ class Emitter:
             raise ValueError(f"{w}: parameter 'normal' = {list(n)!r} must not be zero")
         set_(self, "normal", n)
 
+    def extent(self) -> np.ndarray:
+        """(3,) half extents of a box around the region (world units): the box's own, a sphere's
+        radius, a disk's radius times the sine of its normal's angle to each axis, 0 for a point."""
+        if self.shape == "point":
+            return np.zeros(3)
+        if self.shape == "box":
+            return np.asarray(self.size, np.float64)
+        if self.shape == "sphere":
+            return np.full(3, float(self.size))
+        n = np.asarray(self.normal, np.float64)
+        n = n / np.linalg.norm(n)
+        return float(self.size) * np.sqrt(np.maximum(0.0, 1.0 - n * n))
+
     def sample(self, rng: np.random.Generator, n: int):
         """``n`` positions in the region and their initial velocities, (n, 3) float64 each."""
         c = np.asarray(self.center)
@@ -377,7 +390,8 @@ class Dynamics:
     buoyancy_decay: rate (1/s) at which buoyancy fades with age (a cooling gas), >= 0.
     drag: rate (1/s) at which a particle's own velocity relaxes to the flow's, >= 0.
     lifetime: age (s) at which a particle is removed, > 0 (inf: never).
-    bounds: None, or ((x, y, z), (x, y, z)), the box outside which particles are removed.
+    bounds: None, or ((x, y, z), (x, y, z)), the box outside which particles are removed (an
+        emitter whose whole region lies outside it is refused: it would emit nothing that stays).
     turbulence: ``CurlNoise`` (or a dict of its fields).
     """
 
@@ -430,6 +444,18 @@ class Dynamics:
                     "corner must not exceed the upper one"
                 )
             set_(self, "bounds", (lo, hi))
+            for i, e in enumerate(self.emitters):
+                # Particles emitted outside the bounds are removed in the step that makes them,
+                # so such an emitter would leave the frames empty without a word.
+                c, r = np.asarray(e.center), e.extent()
+                if e.rate > 0 and (np.any(c + r < lo) or np.any(c - r > hi)):
+                    box = ", ".join("[" + ", ".join(f"{v:.6g}" for v in corner) + "]" for corner in (lo, hi))
+                    raise ValueError(
+                        f"emitters[{i}]: its region (a {e.shape} at center "
+                        f"[{', '.join(f'{v:.6g}' for v in e.center)}]) lies outside parameter 'bounds' = "
+                        f"[{box}], outside which particles are removed: every particle it emits would be "
+                        "removed at once (move it inside, or widen 'bounds')"
+                    )
         t = self.turbulence
         if isinstance(t, dict):
             _check_keys("turbulence", t, CurlNoise.__dataclass_fields__)

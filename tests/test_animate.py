@@ -536,6 +536,12 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
         (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
         (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
         (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),
+        # (every frame rendered empty: its particles left the null shape's box in the step that made them)
+        (
+            ["--frames", "2", "--dt", "0.1", "--source", "100,100,100"],
+            "--source 100,100,100: emitters[0]: its region (a disk at center [100, 100, 100]) lies outside "
+            "parameter 'bounds'",
+        ),
     ],
 )
 def test_bad_arguments(scene_dir, tmp_path, capsys, args, message):
@@ -555,6 +561,7 @@ def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
     [
         ({"lifetime": 0}, "parameter 'lifetime' = 0 must be > 0"),
         ({"emitters": [{"rate": -3}]}, "emitters[0]: parameter 'rate' = -3 must be >= 0"),
+        ({"emitters": [{"center": [50, 0, 0]}]}, "emitters[0]: its region (a disk at center [50, 0, 0]) lies outside"),
         ({"drag": "fast"}, "parameter 'drag' = 'fast' must be a number"),
         ({"gravity": [0, -9.8, 0]}, "unknown setting 'gravity'"),
         ({"substeps": 0}, "setting 'substeps' = 0 must be an integer in [1, 10000]"),

@@ -186,6 +186,36 @@ def test_bounds_remove_particles_that_leave():
     assert sim.state.count == 1 and sim.state.positions[0, 0] == pytest.approx(0.1)
 
 
+def test_emitter_extent_holds_its_samples():
+    """``extent`` is a box around each region, by hand, and no sample falls outside it."""
+    ems = [
+        Emitter(shape="box", size=(0.1, 0.2, 0.3)),
+        Emitter(shape="sphere", size=0.5),
+        Emitter(shape="disk", size=1.0, normal=(1, 0, 0)),  # in the y-z plane: (0, 1, 1)
+        Emitter(shape="disk", size=2.0, normal=(1, 1, 0)),  # sin 45 deg = sqrt(1/2) off x and y
+        Emitter(shape="point", center=(1, 2, 3)),
+    ]
+    h = math.sqrt(0.5)
+    expect = [(0.1, 0.2, 0.3), (0.5,) * 3, (0, 1, 1), (2 * h, 2 * h, 2), (0, 0, 0)]
+    rng = np.random.default_rng(0)
+    for e, x in zip(ems, expect):
+        np.testing.assert_allclose(e.extent(), x, atol=1e-12)
+        pos, _ = e.sample(rng, 2000)
+        assert np.all(np.abs(pos - np.asarray(e.center)) <= e.extent() + 1e-12), e.shape
+
+
+def test_emitters_that_touch_the_bounds_or_emit_nothing_are_allowed():
+    """Only an emitter whose whole region lies outside the bounds is refused: one straddling
+    their face emits (its inner half stays), and one with rate 0 emits nothing anyway."""
+    box = [[-1, -1, -1], [1, 1, 1]]
+    # About 1000 emitted, a fifth of the disk's area inside (x <= 1): about 200 stay.
+    straddling = Dynamics(emitters=[{"center": [1.05, 0, 0], "size": 0.1, "rate": 1e6}], bounds=box, drag=0)
+    sim = Simulation(straddling)
+    sim.step(1e-3)
+    assert 50 < sim.state.count < 500 and np.all(sim.state.positions[:, 0] <= 1.0)
+    Dynamics(emitters=[{"center": [5, 0, 0], "rate": 0.0}], bounds=box)
+
+
 def test_emitter_rate_is_poisson():
     # No lifetime: the count after T seconds is Poisson(rate T) = Poisson(2000), sd 44.7.
     rate, steps, dt = 500.0, 80, 0.05
@@ -339,6 +369,12 @@ def test_drift_follows_the_ode():
             r"'initial positions' has 1 rows with NaN or inf; the first is row 1",
         ),
         (lambda: Emitter(shape="cone"), r"'shape' = 'cone' is not one of box, sphere, disk, point"),
+        # (it ran, and every frame was empty: each particle was removed in the step that made it)
+        (
+            lambda: Dynamics(emitters=[{"rate": 10.0}, {"center": [5, 0, 0], "rate": 1.0}], bounds=[[-1] * 3, [1] * 3]),
+            r"emitters\[1\]: its region \(a disk at center \[5, 0, 0\]\) lies outside parameter 'bounds' = "
+            r"\[\[-1, -1, -1\], \[1, 1, 1\]\]",
+        ),
     ],
 )
 def test_bad_input_names_parameter_and_value(make, message):

@@ -221,9 +221,10 @@ def read_sim_file(path) -> dict:
     return data
 
 
-def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
+def resolve_settings(defaults: dict, user: dict | None, where="--sim", emitters_from=None) -> dict:
     """``defaults`` overridden by ``user``: keys replace (``emitters`` as a whole list),
-    ``turbulence`` merges field by field. Validated: ValueError naming the parameter."""
+    ``turbulence`` merges field by field. Validated: AnimateError naming ``where`` and the
+    parameter (``emitters_from``, when given, for the default emitters: ``--source X,Y,Z``)."""
     out = json.loads(json.dumps(defaults))
     user = user or {}
     known = set(Dynamics.__dataclass_fields__) | set(RUN_KEYS)
@@ -251,7 +252,8 @@ def resolve_settings(defaults: dict, user: dict | None, where="--sim") -> dict:
     try:
         dyn = dynamics_of(out)
     except ValueError as e:
-        raise AnimateError(f"{where}: {e}") from None
+        own = emitters_from and "emitters" not in user and str(e).startswith("emitters[")
+        raise AnimateError(f"{emitters_from if own else where}: {e}") from None
     out.update(json.loads(dyn.to_json()))  # normalised (vectors as lists, inf as "inf")
     return out
 
@@ -488,7 +490,9 @@ def animate(
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
     start = initial_positions(gas)
     where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
-    settings = resolve_settings(default_settings(start, medium_bounds(gas_scene, gas), source), user, where)
+    defaults = default_settings(start, medium_bounds(gas_scene, gas), source)
+    from_source = None if source is None else f"--source {','.join(f'{float(v):g}' for v in source)}"
+    settings = resolve_settings(defaults, user, where, emitters_from=from_source)
     dyn = dynamics_of(settings)
     step = dt / int(settings["substeps"])
     try:  # here, before the output folder is touched, not at the first step
