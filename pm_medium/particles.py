@@ -58,20 +58,23 @@ def column_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def validate_positions(array, source: str = "positions", copy: bool = True) -> np.ndarray:
+def validate_positions(array, source: str = "positions", copy: bool = True, allow_empty: bool = False) -> np.ndarray:
     """Check particle positions and return them as a new C-contiguous float32 array.
 
     Parameters
     ----------
     array:
-        Array-like of shape ``(N, 3)``, N >= 1: x, y, z positions in scene units. Any real numeric
-        dtype (float16/32/64, integers) is accepted and converted to float32.
+        Array-like of shape ``(N, 3)``, N >= 1 (0 with ``allow_empty``): x, y, z positions in
+        scene units. Any real numeric dtype (float16/32/64, integers) is accepted and converted
+        to float32.
     source:
         Where the data came from (a file path, a variable name); it starts every error message.
     copy:
         False: return ``array`` itself where it already is a C-contiguous float32 numpy array
         (for callers that only read it, such as the kd-tree build: 12 bytes per particle less
         to write).
+    allow_empty:
+        True: N = 0 is valid (an empty gas, as the ``particlemap`` medium takes one).
 
     Returns
     -------
@@ -98,6 +101,8 @@ def validate_positions(array, source: str = "positions", copy: bool = True) -> n
         raise ValueError(f"{source}: expected an array of shape (N, 3), found shape {arr.shape}{hint}")
     n = arr.shape[0]
     if n == 0:
+        if allow_empty:
+            return np.zeros((0, 3), np.float32)
         raise ValueError(f"{source}: contains zero particles (shape {arr.shape}); at least one is needed")
 
     bad = None if _sum_is_finite(arr) else ~np.isfinite(arr).all(axis=1)
@@ -124,7 +129,7 @@ def validate_positions(array, source: str = "positions", copy: bool = True) -> n
     return out
 
 
-def load_particles(path: str | os.PathLike) -> np.ndarray:
+def load_particles(path: str | os.PathLike, allow_empty: bool = False) -> np.ndarray:
     """Read particle positions from a ``.npy``, ``.npz``, ``.ply`` or ``.csv`` file.
 
     Parameters
@@ -132,6 +137,10 @@ def load_particles(path: str | os.PathLike) -> np.ndarray:
     path:
         File path (``str`` or ``os.PathLike``); the format is chosen by its extension,
         case-insensitively. See the module docstring for what each format must contain.
+    allow_empty:
+        True: a file of zero particles (an array of shape (0, 3), a PLY of no vertices, a CSV
+        with a header line and no rows) gives shape (0, 3); a CSV with nothing in it at all
+        stays an error (it may be a file whose writing failed).
 
     Returns
     -------
@@ -157,7 +166,10 @@ def load_particles(path: str | os.PathLike) -> np.ndarray:
     if ext not in readers:
         what = f"unknown extension {p.suffix!r}" if ext else "no file extension"
         raise ValueError(f"{name}: {what}; supported particle formats: {', '.join(SUPPORTED_EXTENSIONS)}")
-    return validate_positions(readers[ext](p, name), source=name)
+    data = readers[ext](p, name)
+    if ext == ".csv" and len(data) == 0 and not allow_empty:
+        raise ValueError(f"{name}: contains zero particles (the CSV has a header line but no data rows)")
+    return validate_positions(data, source=name, allow_empty=allow_empty)
 
 
 def _read_npy(p: Path, name: str) -> np.ndarray:
@@ -250,7 +262,7 @@ def _read_csv(p: Path, name: str) -> np.ndarray:
     start = first + 1 if has_header else first
     body = lines[start:]
     if not any(line.strip() for line in body):
-        raise ValueError(f"{name}: contains zero particles (the CSV has a header line but no data rows)")
+        return np.zeros((0, 3))  # (load_particles says whether zero particles will do)
     try:
         data = np.loadtxt(body, delimiter=",", comments=None, dtype=np.float64, ndmin=2)
     except ValueError as exc:

@@ -51,7 +51,8 @@ def load_dict(scene: dict, **kwargs):
                 if k == "positions" and isinstance(v, (np.ndarray, list, tuple)):
                     # Checked before float32: a cast would read strings, bools and complex
                     # numbers, and turn values beyond float32 into inf.
-                    out[k] = mi.TensorXf(validate_positions(v, source=f"load_dict: parameter 'positions' {place}"))
+                    where = f"load_dict: parameter 'positions' {place}"
+                    out[k] = mi.TensorXf(validate_positions(v, source=where, allow_empty=True))
                 else:
                     out[k] = convert(v, f"{path}.{k}" if path else str(k))
             return out

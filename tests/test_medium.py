@@ -445,6 +445,99 @@ def test_positions_update_equals_fresh_load(gas, integrator):
         np.testing.assert_array_equal(got, fresh, err_msg=f"update {i}")
 
 
+EMPTY = np.zeros((0, 3), np.float32)
+# Integrators that render an empty gas: Mitsuba's volpath, ours, and the paper's in both modes.
+EMPTY_INTEGRATORS = {
+    "volpath": {"type": "volpath", "max_depth": 16},
+    "pmvolpath": {"type": "pmvolpath", "max_depth": 16},
+    "lowalbedo": {"type": "lowalbedo"},
+    "lowalbedo beer": {"type": "lowalbedo", "attenuation": "beer"},
+}
+
+
+@pytest.mark.parametrize("integrator", list(EMPTY_INTEGRATORS))
+def test_empty_gas_renders_as_no_gas(gas, integrator):
+    """A gas of zero particles, loaded so or reached by an in-place update, renders as no gas:
+    the camera sees the constant emitter through the null cube, 0.5 in every pixel (its
+    structures' stand-in particle sits at the origin, in view, and shows nowhere). Its sigma_t
+    and cylinder counts are 0 there, the majorant 0; the particles given back render the image
+    of a fresh load of them, bit for bit."""
+    scene_int = mi.load_dict(EMPTY_INTEGRATORS[integrator])
+    empty = pm_medium.load_dict(plain_scene(EMPTY, spp=4))
+    med = empty.shapes()[0].interior_medium()
+    assert med.n_particles == 0 and "particles = 0" in str(med)
+    np.testing.assert_allclose(render_checked(empty, integrator=scene_int, seed=1), 0.5, rtol=1e-6)
+
+    scene = pm_medium.load_dict(plain_scene(gas, spp=4))
+    med = scene.shapes()[0].interior_medium()
+    params = mi.traverse(scene)
+    params["gas.positions"] = mi.TensorXf(EMPTY)
+    params.update()
+    assert med.n_particles == 0 and params["gas.positions"].shape == (0, 3)
+    np.testing.assert_allclose(render_checked(scene, integrator=scene_int, seed=1), 0.5, rtol=1e-6)
+    at = np.concatenate([np.zeros((1, 3), np.float32), gas[:63]])
+    assert not np.any(np.asarray(med.sigma_t(mi.Point3f(*(at[:, a] for a in range(3))))))
+    assert float(np.asarray(med.majorant)[0]) == 0.0
+    ray = mi.Ray3f(mi.Point3f(-2.0, 0.0, 0.0), mi.Vector3f(1.0, 0.0, 0.0))
+    assert int(np.asarray(med.count_in_cylinder(ray, 0.0, 4.0, 0.5))[0]) == 0  # through the stand-in
+    params["gas.positions"] = mi.TensorXf(gas)
+    params.update()
+    assert med.n_particles == len(gas)
+    fresh = pm_medium.load_dict(plain_scene(gas, spp=4))
+    np.testing.assert_array_equal(
+        render_checked(scene, integrator=scene_int, seed=2), render_checked(fresh, integrator=scene_int, seed=2)
+    )
+
+
+def test_empty_gas_over_a_lit_floor_equals_mitsubas_empty_medium():
+    """Shadow rays through an empty gas: a diffuse floor under the sun, seen and lit through the
+    null cube, renders with volpath exactly as it does with Mitsuba's homogeneous medium of
+    sigma_t = 0 in the cube (both media have majorant 0, so the samples are drawn alike)."""
+
+    def scene(interior):
+        return {
+            "type": "scene",
+            "integrator": {"type": "volpath", "max_depth": 8},
+            "sensor": perspective([0, 1.5, 3.0], [0, -0.5, 0], 16, 8),
+            "sun": directional_emitter([0.3, -1, -0.5], 2.0),
+            "env": constant_emitter(0.2),
+            "floor": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, -1.2, 0]).rotate([1, 0, 0], -90).scale(3),
+                "bsdf": {"type": "diffuse"},
+            },
+            "cube": null_cube(interior),
+        }
+
+    ours = render_checked(pm_medium.load_dict(scene({"type": "particlemap", "positions": EMPTY})), seed=5)
+    theirs = render_checked(mi.load_dict(scene({"type": "homogeneous", "sigma_t": 0.0})), seed=5)
+    assert ours.max() > 0.3  # the lit floor is in view
+    np.testing.assert_array_equal(ours, theirs)
+
+
+def test_empty_particle_files_load_as_an_empty_gas(tmp_path):
+    """From an XML scene, through Mitsuba's parser: an .npy of shape (0, 3), an .npz state of
+    no particles, a PLY of no vertices and a CSV with only its header are empty gases; a CSV
+    with nothing in it at all stays an error (a file whose writing failed, perhaps)."""
+    np.save(tmp_path / "e.npy", EMPTY)
+    np.savez(tmp_path / "e.npz", positions=EMPTY)
+    (tmp_path / "e.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    (tmp_path / "e.csv").write_text("x,y,z\n")
+    (tmp_path / "blank.csv").write_text("")
+    xml = """<scene version="3.0.0"><medium type="particlemap" id="gas">
+        <string name="filename" value="{}"/></medium>
+        <shape type="cube"><bsdf type="null"/><ref name="interior" id="gas"/></shape></scene>"""
+    for name in ("e.npy", "e.npz", "e.ply", "e.csv"):
+        scene = mi.load_string(xml.format(tmp_path / name))
+        assert scene.shapes()[0].interior_medium().n_particles == 0, name
+    with pytest.raises(
+        Exception, match=r"parameter 'filename' = .*blank.csv.*contains zero particles \(the CSV file is empty"
+    ):
+        mi.load_string(xml.format(tmp_path / "blank.csv"))
+
+
 def test_default_radius_follows_the_particles(gas):
     """The cylinder radius lowalbedo counts with by default is the particles' median
     nearest-neighbour distance over every (n // 4096)-th node's particle (cKDTree over all of

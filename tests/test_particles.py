@@ -224,6 +224,24 @@ def test_zero_particles(tmp_path, fmt):
     assert str(path) in msg and "zero particles" in msg
 
 
+@pytest.mark.parametrize("fmt", ["npy", "npz", "ply-binary-le", "ply-ascii", "csv-header"])
+def test_zero_particles_allowed(tmp_path, fmt):
+    """With allow_empty (the particlemap medium's: an empty gas), a file of no particles reads as
+    shape (0, 3) float32; a CSV with nothing in it at all stays an error."""
+    ext, write = WRITERS[fmt]
+    path = tmp_path / f"empty{ext}"
+    write(path, np.zeros((0, 3), np.float32))
+    got = load_particles(path, allow_empty=True)
+    assert got.shape == (0, 3) and got.dtype == np.float32
+    blank = tmp_path / "blank.csv"
+    blank.write_text("\n")
+    with pytest.raises(ValueError, match=r"zero particles \(the CSV file is empty\)"):
+        load_particles(blank, allow_empty=True)
+    assert validate_positions(np.zeros((0, 3)), allow_empty=True).shape == (0, 3)
+    with pytest.raises(ValueError, match=r"expected an array of shape \(N, 3\), found shape \(0, 2\)"):
+        validate_positions(np.zeros((0, 2)), allow_empty=True)  # the shape is still checked
+
+
 def test_zero_particles_empty_csv(tmp_path):
     path = tmp_path / "blank.csv"
     path.write_text("\n  \n")

@@ -237,16 +237,19 @@ class ParticleMapTracked(TrackedMedium):
         bg = medium.bound_grid
         super().__init__(medium, _majorants_of(bg, int(factor)), bg.bbox.min, bg.bbox.max)
 
+    # sigma_scale, not scale: it is 0 for an empty gas, whose bound grid is a stand-in's.
     def scale(self):
-        return self.medium.scale
+        return self.medium.sigma_scale
 
     def bound(self, p, active):
         lo, hi = self.medium.bound_grid.point_bounds(p, active)
-        return self.medium.scale * lo, self.medium.scale * hi
+        s = self.medium.sigma_scale
+        return s * lo, s * hi
 
     def refine(self, p, lower, upper, active):
         lo, hi = self.medium.bound_grid.stencil_bounds(p, active)
-        return dr.maximum(lower, self.medium.scale * lo), dr.minimum(upper, self.medium.scale * hi)
+        s = self.medium.sigma_scale
+        return dr.maximum(lower, s * lo), dr.minimum(upper, s * hi)
 
     def sigma_t(self, p, active):
         return self.medium.sigma_t(p, active)

@@ -35,14 +35,14 @@ Particle map medium (:monosp:`particlemap`)
    - |string|
    - Particle file (``.npy``, ``.npz`` with ``positions``, ``.ply``, ``.csv``), resolved like
      Mitsuba's own file names (relative to the scene file). Exactly one of ``filename`` and
-     ``positions``.
+     ``positions``. A file of zero particles is an empty gas (below).
 
  * - positions
    - |tensor|
    - (N, 3) particle positions from Python (``mi.TensorXf``; ``pm_medium.load_dict`` also takes
      a numpy array). Exposed also for a scene loaded from a file: set new positions through
      ``mi.traverse`` and ``params.update()`` and the tree, bound grid and tables are rebuilt (the
-     particle count may change; bad positions raise and keep the old ones). The exposed
+     particle count may change, to 0 as well; bad positions raise and keep the old ones). The exposed
      (N, 3) tensor is made on the device at the first ``mi.traverse`` (12 bytes per particle;
      until then the tree's copy of the points is the only one there).
    - |exposed|
@@ -152,10 +152,17 @@ offset at M is more than a tenth of the shorter of the falloff length 1/k2 and t
 path at the majorant (a gas far from the origin, or an optically thick one). A null shape that
 encloses the medium's whole box cuts nothing: outside the box eq. 4 is below 1e-4 of its peak.
 
+A gas of no particles (an empty file or ``positions`` of shape (0, 3): a puff not yet emitted,
+or one that has died away) has sigma_t = 0 everywhere and renders as if the medium were not
+there. Its structures are those of one stand-in particle at the world's origin, so kernels
+trace as they do for any gas, and ``sigma_scale`` (the factor from eq. 4 to sigma_t: ``scale``,
+0 for an empty gas), ``majorant`` and ``count_in_cylinder`` are 0.
+
 Integrators reach the medium through its public interface (used by ``lowalbedo``):
 ``sigma_t(p, active, thinned, sample)``, ``majorant``, ``count_in_cylinder(ray, t_min, t_max,
 radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``bbox``,
-``albedo``, ``scale``, ``particle_map``, ``density`` and ``nbytes``.
+``albedo``, ``scale``, ``sigma_scale``, ``n_particles``, ``particle_map``, ``density`` and
+``nbytes``.
 
 .. tabs::
 
@@ -187,6 +194,7 @@ radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``
 """
 
 LOOKUP_MODES = ("thinned", "exact", "nogrid", "naive")
+_STAND_IN = np.zeros((1, 3), np.float32)  # the structures of an empty gas: one particle at the origin
 # The density's search for each lookup mode; thinning is the medium's choice on top of "grid".
 _SEARCH = {"thinned": "grid", "exact": "grid", "nogrid": "nogrid", "naive": "naive"}
 
@@ -231,7 +239,7 @@ def read_parameters(props) -> dict:
         out["source"] = str(resolved)
         where = f"{prm.where}: parameter 'filename' = {fname!r}"
         try:
-            out["positions"] = load_particles(resolved)
+            out["positions"] = load_particles(resolved, allow_empty=True)
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"{where}: no such particle file, beside the scene or on Mitsuba's search path"
@@ -244,7 +252,7 @@ def read_parameters(props) -> dict:
     else:
         pos = props["positions"]
         out["source"] = "positions"
-        out["positions"] = validate_positions(np.asarray(pos), source="particlemap 'positions'")
+        out["positions"] = validate_positions(np.asarray(pos), source="particlemap 'positions'", allow_empty=True)
 
     out["neighbors"] = nb = prm.integer("neighbors", 8)
     if nb < 1 or nb > MAX_K:
@@ -422,7 +430,10 @@ def medium_class():
             ``positions`` is the medium's from here on: callers pass ``validate_positions``'s
             fresh copy, kept as it is (a second copy cost 5 ms per rebuild at 1M)."""
             st = self._settings
-            world = _to_world(positions, self._to_world, self._where)
+            # An empty gas is built on a stand-in particle (the structures need one) that
+            # sigma_scale = 0 and the masked counts keep out of every result.
+            empty = len(positions) == 0
+            world = _STAND_IN if empty else _to_world(positions, self._to_world, self._where)
             # Before any build: the padded box, in float64, and whether float32 resolves it.
             pad = negligible_radius(st["k2"], EPS)
             lo, hi = column_bounds(world)
@@ -449,6 +460,9 @@ def medium_class():
                 density.max_bound,
             )
             self.particle_map, self.density = pmap, density
+            self.n_particles = 0 if empty else pmap.n
+            self._gas = dr.opaque(mi.Float, 0.0 if empty else 1.0)  # opaque: no new kernel for an empty gas
+            self._has_gas = dr.opaque(mi.Bool, not empty)
             # The host copy the traversed tensor is made from (``positions``) and restored from
             # after a bad update: a numpy array, not a view of the device tensor (on LLVM, that
             # would keep a device array alive).
@@ -502,7 +516,7 @@ def medium_class():
                 rho = self.density.eval_thinned(p, active, sample)
             else:
                 rho = self.density.eval(p, active)
-            return self.scale * rho
+            return self.sigma_scale * rho
 
         @property
         def majorant(self):
@@ -514,7 +528,8 @@ def medium_class():
             axis with ray parameter in [t_min, t_max] (``mi.UInt32``): the paper's range search.
             ``ray.d`` must be unit length."""
             r = self.default_radius if radius is None else radius
-            return self.particle_map.count_in_cylinder(ray.o, ray.d, t_min, t_max, r, active)
+            count = self.particle_map.count_in_cylinder(ray.o, ray.d, t_min, t_max, r, active)
+            return dr.select(self._has_gas, count, 0)  # (an empty gas's stand-in is no particle)
 
         def ray_interval(self, ray):
             """(hit, t_near, t_far) of the line of ``ray`` through the medium's box, unclipped,
@@ -536,7 +551,8 @@ def medium_class():
                         self._settings["candidates"] = self._candidates_value()
                     if moved:
                         where = f"{self._where}: parameter 'positions'"
-                        self._build(validate_positions(np.asarray(self.positions), source=where), "positions")
+                        fresh = validate_positions(np.asarray(self.positions), source=where, allow_empty=True)
+                        self._build(fresh, "positions")
                     else:
                         self._build(self._built, "positions")  # (validated when they came)
                 except Exception:  # any failure, not only the checks': a bad update loses nothing
@@ -547,9 +563,10 @@ def medium_class():
                     self._restore_scale_albedo()  # (an update may bring them too)
                     raise
             self._check_scale_albedo()
-            # max_bound as a literal would make this product a new width-1 kernel every frame.
-            self._majorant = self.scale * dr.opaque(mi.Float, self.density.max_bound)
-            dr.make_opaque(self.scale, self._majorant, self.albedo)
+            # Opaque, as max_bound: literals would make these products new width-1 kernels every frame.
+            self.sigma_scale = self.scale * self._gas
+            self._majorant = self.sigma_scale * dr.opaque(mi.Float, self.density.max_bound)
+            dr.make_opaque(self.scale, self.sigma_scale, self._majorant, self.albedo)
             self._warn_surface_offset()
 
         def _candidates_value(self):
@@ -603,6 +620,8 @@ def medium_class():
             # see (measured, tests/test_stability.py: a slab at scale 1e4 cut by its null cube's
             # face came out at 0.59 of the closed form, Mitsuba's homogeneous medium at 0.43).
             # Warn when the offset is a tenth of a falloff length or of a mean free path.
+            if not self.n_particles:  # (no gas for a surface to cut)
+                return
             k2 = self.density.k2
             sigma_max = float(np.asarray(self._majorant).ravel()[0])
             lo, hi = self.bbox.min, self.bbox.max
@@ -658,7 +677,7 @@ def medium_class():
         def to_string(self):
             d = self.density
             return (
-                f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.particle_map.n},\n"
+                f"ParticleMapMedium[\n  source = {self.source},\n  particles = {self.n_particles},\n"
                 f"  neighbors = {d.neighbors}, k2 = {d.k2}, w1 = {d.w1},\n"
                 f"  scale = {self.scale[0]}, majorant = {self._majorant[0]},\n"
                 f"  lookup = {self.lookup}, tree = {self.particle_map.layout}, bbox = {self.bbox},\n"
