@@ -170,9 +170,9 @@ ENV = np.array([0.4, 0.45, 0.5], np.float32)  # the scene's constant emitter: al
 def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
     """A gas that dies away (ages from 0, a lifetime of 2.5 steps, no emitter) and one that
     starts empty (an emitter, no pre-roll): the frames without particles render through an
-    empty gas (Mitsuba's homogeneous medium of sigma_t = 0 in its place), so with nothing else
-    in view every pixel is the constant emitter's radiance; frames with particles show them.
-    Both runs end, writing every frame (they stopped at the first empty frame before)."""
+    empty gas (the medium given zero particles in place), so with nothing else in view every
+    pixel is the constant emitter's radiance; frames with particles show them. Both runs end,
+    writing every frame (they stopped at the first empty frame before)."""
     dies = {"initial": "scene", "initial_ages": "zero", "lifetime": 0.25, "emitters": [], "preroll": 0.0}
     r = run(scene_dir, tmp_path / "dies", sim=dies)
     starts = {"initial": "none", "preroll": 0.0, "emitters": [{"center": [0, -0.3, 0], "size": 0.2, "rate": 4000}]}
@@ -182,40 +182,34 @@ def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
         for f in range(FRAMES):
             img, _, hdr = read_exr(out / f"frame_{f:05d}.exr")
             assert (hdr["particles"] == 0) == (f in empty), (f, hdr["particles"])
-            assert (hdr["update"] == "empty") == (f in empty)
+            assert hdr["update"] == "inplace"
             if f in empty:
                 np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
             else:
                 assert np.abs(img - ENV).max() > 0.05  # the gas is in view
+    # A scene whose particle file is empty: sized by its null cube, fed by the emitter alone.
+    empty_dir = tmp_path / "empty_scene"
+    empty_dir.mkdir()
+    (empty_dir / "gas.xml").write_text((scene_dir / "gas.xml").read_text())
+    np.save(empty_dir / "gas.npy", np.zeros((0, 3), np.float32))
+    e = run(empty_dir, tmp_path / "fed", sim=starts)
+    assert e.rendered == list(range(FRAMES))
+    for f in range(FRAMES):
+        img, _, hdr = read_exr(tmp_path / "fed" / f"frame_{f:05d}.exr")
+        assert (hdr["particles"] == 0) == (f == 0)
+        if f == 0:
+            np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
+        else:
+            assert np.abs(img - ENV).max() > 0.05
+    with pytest.raises(anim.AnimateError, match=r"nothing to animate: the gas starts with no particles"):
+        run(empty_dir, tmp_path / "nothing")  # (no emitter with a rate: every frame the same empty gas)
+    assert not (tmp_path / "nothing").exists()
     # Resumed from its last state, which holds no particle (loading it failed on 0 rows).
     more = run(scene_dir, tmp_path / "dies", frames=FRAMES + 1, sim=dies)
     assert more.rendered == [FRAMES] and more.skipped == list(range(FRAMES))
     img, _, hdr = read_exr(tmp_path / "dies" / f"frame_{FRAMES:05d}.exr")
     assert hdr["particles"] == 0
     np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
-
-
-def test_empty_scene_keeps_the_gas_id_phase_and_defines(tmp_path):
-    """The stand-in for frames without particles: Mitsuba's homogeneous medium with sigma_t = 0
-    under the particlemap's id, its phase function kept, loaded with the scene's defines, also
-    when one of them (k2 here) was read only by the particlemap (Mitsuba refuses unread ones)."""
-    gas = GAS.replace('value="30"', 'value="$k2"').replace(
-        "</medium>", '<phase type="hg"><float name="g" value="0.4"/></phase></medium>'
-    )
-    xml = tmp_path / "k2.xml"
-    xml.write_text(
-        SCENE.replace(
-            '<default name="res" value="16"/>', '<default name="res" value="16"/>\n    <default name="k2" value="30"/>'
-        ).format(medium=gas)
-    )
-    np.save(tmp_path / "gas.npy", np.zeros((10, 3), np.float32))
-    mi.load_file(str(xml), k2="40", res="8")  # the scene itself reads k2
-    scene = fr.load_empty_scene(xml, "gas", tmp_path / "work", {"k2": "40", "res": "8"})
-    med = scene.shapes()[0].interior_medium()
-    assert med.id() == "gas" and med.is_homogeneous()
-    phase = str(med.phase_function())
-    assert "HGPhaseFunction" in phase and "0.4" in phase, phase
-    assert list(scene.sensors()[0].film().crop_size()) == [8, 8]  # the other defines still apply
 
 
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):

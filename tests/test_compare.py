@@ -371,6 +371,9 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
     from pm_medium.tools.exr import write_exr
 
     write_exr(small, np.zeros((4, 4, 3), np.float32))
+    (tmp_path / "empty").mkdir()  # the same scene, its gas emptied: it loads, but has nothing to compare
+    (tmp_path / "empty" / "tiny.xml").write_text(tiny.read_text())
+    np.save(tmp_path / "empty" / "gas.npy", np.zeros((0, 3), np.float32))
     s = str(tiny)
     cases = [
         ([s, "--spp-list", "0,4"], "--spp-list: 0 is out of range"),
@@ -387,6 +390,7 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         ([s, "--integrator", "volpath:max_depth"], "is not key=value"),
         ([s, "--seed", "-2"], "--seed must be an integer in [0, 2147483646]"),
         ([str(nogas)], "needs exactly one particlemap medium"),
+        ([str(tmp_path / "empty" / "tiny.xml")], "its particlemap medium holds no particles: nothing to compare"),
         ([str(tmp_path / "none.xml")], "scene file not found"),
     ]
     for argv, words in cases:

@@ -297,8 +297,14 @@ def test_pm_voxelize_errors_name_file_parameter_and_value(tmp_path, capsys):
     (tmp_path / "nogas.xml").write_text("""<scene version="3.0.0">
         <medium type="homogeneous" id="fog"/><shape type="sphere"><ref name="interior" id="fog"/>
         <bsdf type="null"/></shape></scene>""")
+    np.save(tmp_path / "empty.npy", np.zeros((0, 3), np.float32))  # (an empty gas loads, as a medium)
+    (tmp_path / "empty.xml").write_text("""<scene version="3.0.0">
+        <medium type="particlemap" id="gas"><string name="filename" value="empty.npy"/></medium>
+        <shape type="cube"><ref name="interior" id="gas"/><bsdf type="null"/></shape></scene>""")
     gas, vol = str(tmp_path / "gas.npy"), str(tmp_path / "o.vol")
     cases = [
+        ([str(tmp_path / "empty.npy")], 2, ["empty.npy: contains zero particles", "nothing to voxelise"]),
+        ([str(tmp_path / "empty.xml")], 2, ["empty.xml: its particlemap medium holds no particles"]),
         ([gas, "-D", "k2=-1"], 2, ["gas.npy", "'k2' = -1.0", "> 0"]),
         ([gas, "-D", "k2=abc"], 2, ["-D k2=abc", "must be a number"]),
         ([gas, "-D", "neighbors=2.5"], 2, ["neighbors", "integer"]),

@@ -161,6 +161,9 @@ def test_bad_arguments_are_named(pts, medium, tmp_path):
         pm_medium.voxelize(pts, 8, neighbors=8, k2=30)
     with pytest.raises(ValueError, match="k2 given, but the medium brings its own"):
         pm_medium.voxelize(medium, 8, k2=10)
+    empty = pm_medium.load_dict({"type": "particlemap", "positions": np.zeros((0, 3), np.float32)})
+    with pytest.raises(ValueError, match="the particlemap medium holds no particles: nothing to voxelise"):
+        pm_medium.voxelize(empty, 8)  # (its density is a stand-in particle's)
     for bad in (0, -3, 5000, 2.5, True, (4, 4), (4, 0, 4), "8"):
         with pytest.raises(ValueError, match="resolution="):
             pm_medium.voxelize(medium, bad)

@@ -45,9 +45,9 @@ mi.TensorXf(positions); params.update()`` (``update_positions``), when the mediu
 ``positions``; with a medium that does not, each frame reloads the scene with the particles
 written to a file (``load_scene_with_particles``), with a warning. The count may fall below the
 medium's ``neighbors`` (eq. 4 then takes the missing ones as infinitely far) and to none: a
-frame without particles (a gas not yet emitted, or died away) renders the scene with Mitsuba's
-``homogeneous`` medium of sigma_t = 0 in the gas's place (``load_empty_scene``), its header's
-``update`` reading ``empty``.
+frame without particles (a gas not yet emitted, or died away) is an empty gas, which the medium
+renders as no gas at all. A scene whose gas holds no particles is sized by its null shape's
+box, and needs an emitter with a rate (``--sim``).
 
 Candidate tables (``--tables``): whether the medium's tables repay their build depends on the
 frame (the 100k chimney's take 0.15-0.2 s a frame here, save about 2 s of a 960x960, 16-spp
@@ -148,8 +148,13 @@ def default_settings(positions, bounds=None, source=None) -> dict:
     in [0, lifetime), so the gas renews itself gradually. ``bounds``: the null shape's box
     (particles leaving it are removed). With ``source`` (x, y, z): the same speeds and rate,
     the emitter disk there (radius H / 20), no initial particles, one lifetime of pre-roll.
+    An empty gas is sized by ``bounds`` instead, and its emitter's rate is 0.
     """
-    p = np.asarray(positions, np.float64)
+    p = np.asarray(positions, np.float64).reshape(-1, 3)
+    if not len(p):  # an empty gas: sized by its null shape's box, its corners as the gas
+        if bounds is None:
+            raise AnimateError("the scene's gas has no particles, and no shape holds it: nothing sizes the defaults")
+        p = np.asarray(bounds, np.float64)
     lo, hi = p.min(axis=0), p.max(axis=0)
     height = float(hi[1] - lo[1]) or float(np.max(hi - lo)) or 1.0
     rise = height / 4.0
@@ -168,7 +173,7 @@ def default_settings(positions, bounds=None, source=None) -> dict:
         "center": [float(v) for v in centre],
         "size": radius,
         "normal": [0.0, 1.0, 0.0],
-        "rate": len(p) / lifetime,
+        "rate": len(np.asarray(positions).reshape(-1, 3)) / lifetime,  # (0 for an empty gas)
         "velocity": [0.0, rise, 0.0],
         "jitter": 0.1 * rise,
     }
@@ -494,6 +499,12 @@ def animate(
     from_source = None if source is None else f"--source {','.join(f'{float(v):g}' for v in source)}"
     settings = resolve_settings(defaults, user, where, emitters_from=from_source)
     dyn = dynamics_of(settings)
+    if (settings["initial"] == "none" or not len(start)) and not any(e.rate > 0 for e in dyn.emitters):
+        raise AnimateError(  # (every frame would be the same empty gas)
+            f"{scene}: nothing to animate: the gas starts with no particles (the scene's hold none, or "
+            f"setting 'initial' = 'none') and no emitter has a rate > 0; give one in {where} (or --source X,Y,Z "
+            "with particles in the scene to size it)"
+        )
     step = dt / int(settings["substeps"])
     try:  # here, before the output folder is touched, not at the first step
         dyn.check_step(step)

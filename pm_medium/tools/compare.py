@@ -590,6 +590,8 @@ def _main(argv=None) -> int:
     if len(media) != 1:
         raise UsageError(f"{args.scene}: needs exactly one particlemap medium to compare, found {len(media)}")
     medium = media[0]
+    if not medium.n_particles:
+        raise UsageError(f"{args.scene}: its particlemap medium holds no particles: nothing to compare")
     if integ_dict is not None:
         try:
             integrator = mi.load_dict(integ_dict)

@@ -5,10 +5,8 @@ Dask task on a worker (``render_task``): ``FrameRenderer`` loads the scene once,
 gives its ``particlemap`` medium the frame's particles in place (``mi.traverse``'s
 ``positions`` and ``params.update()``: ``update_positions``), or, for a medium that exposes no
 ``positions``, reloads a copy of the scene that reads them from a file (``write_reload_scene``,
-``load_scene_with_particles``), and renders. A frame without particles renders a copy in which
-Mitsuba's ``homogeneous`` medium with sigma_t = 0 takes the gas's place (``load_empty_scene``).
-``TableTrial`` times frames with and without candidate tables and keeps the cheaper
-(``--tables auto``).
+``load_scene_with_particles``), and renders. ``TableTrial`` times frames with and without
+candidate tables and keeps the cheaper (``--tables auto``).
 """
 
 from __future__ import annotations
@@ -17,7 +15,6 @@ import atexit
 import hashlib
 import json
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -39,7 +36,6 @@ __all__ = [
     "RenderSpec",
     "TableTrial",
     "find_particlemap",
-    "load_empty_scene",
     "load_scene_with_particles",
     "positions_key",
     "render_task",
@@ -87,7 +83,9 @@ def initial_positions(medium) -> np.ndarray:
 
     src = getattr(medium, "source", "positions")
     if src != "positions" and Path(src).is_file():
-        return load_particles(src)
+        return load_particles(src, allow_empty=True)
+    if not medium.n_particles:  # (an empty gas's map holds a stand-in)
+        return np.zeros((0, 3), np.float32)
     pm = medium.particle_map
     pos = np.empty((pm.n, 3), np.float32)
     pos[pm.perm] = pm.positions_numpy()
@@ -181,34 +179,6 @@ def write_reload_scene(scene_xml, medium_id, out_xml) -> Path:
             el.remove(child)
     el.insert(0, ET.Element("string", name="filename", value=f"${PARTICLES_DEFINE}"))
     return _write_copy(tree, scene_xml, out_xml)
-
-
-def write_empty_scene(scene_xml, medium_id, out_xml) -> Path:
-    """A copy of ``scene_xml`` for frames without particles: the particlemap medium
-    ``medium_id`` becomes Mitsuba's ``homogeneous`` medium with sigma_t = 0 (no gas: eq. 4 is 0
-    everywhere), with the same id and phase function, so the shapes and sensors that refer to
-    it render as they would through an empty gas."""
-    scene_xml, out_xml = Path(scene_xml), Path(out_xml)
-    tree, el = _medium_element(scene_xml, medium_id, "rendering a frame without particles")
-    for child in list(el):
-        if child.tag != "phase":
-            el.remove(child)
-    el.set("type", "homogeneous")
-    el.insert(0, ET.Element("float", name="sigma_t", value="0"))
-    return _write_copy(tree, scene_xml, out_xml)
-
-
-def load_empty_scene(scene_xml, medium_id, workdir, defines=None):
-    """``scene_xml`` loaded with no particles in ``medium_id`` (``write_empty_scene``'s copy, in
-    ``workdir``), given the ``defines`` that the copy still uses: Mitsuba refuses a define that
-    nothing reads, and those of the particlemap's own parameters went with it."""
-    import mitsuba as mi
-
-    xml = Path(workdir) / "empty_scene.xml"
-    if not xml.exists():
-        write_empty_scene(scene_xml, medium_id, xml)
-    used = set(re.findall(r"\$(\w+)", xml.read_text()))
-    return mi.load_file(str(xml), **{k: v for k, v in (defines or {}).items() if k in used})
 
 
 def load_scene_with_particles(scene_xml, positions, medium_id, workdir, defines=None):
@@ -382,7 +352,6 @@ class FrameRenderer:
             )
         self.mode = "inplace" if (spec.update == "inplace" or (spec.update == "auto" and has)) else "reload"
         self._workdir = None
-        self._empty_scene = None  # for frames without particles (see render)
         # --tables auto: only where frames update in place and the scene leaves the default.
         self.tables_key = candidates_key(self.params, self.medium) if self.mode == "inplace" else None
         self.trial = None
@@ -424,26 +393,18 @@ class FrameRenderer:
     def render(self, positions, seed: int) -> dict:
         """A frame: pixels (H, W, C) float32, channels, integrator, update and render seconds.
 
-        A frame without particles (a gas that has not started or has died away) renders the
-        scene with Mitsuba's homogeneous medium of sigma_t = 0 in the gas's place
-        (``load_empty_scene``; loaded at the first such frame, its seconds the update's); the
-        gas's scene keeps its last particles, and the next frame with some updates it as usual.
-        (Fewer than ``neighbors`` is eq. 4's business: the missing ones are infinitely far.)
+        A frame without particles (a gas that has not started or has died away) is an empty
+        gas, which the medium renders as no gas at all; the trial leaves it out. (Fewer than
+        ``neighbors`` is eq. 4's business: the missing ones are infinitely far.)
         """
         n = int(np.asarray(positions).shape[0])
         trial = self.trial if n else None
-        if not n:
-            t0 = time.perf_counter()
-            if self._empty_scene is None:
-                self._empty_scene = load_empty_scene(self.spec.scene, self.medium_id, self.workdir, self.defines)
-            scene, mode, t_update = self._empty_scene, "empty", time.perf_counter() - t0
-        else:
-            if trial is not None:
-                value = trial.before()
-                if value is not None:  # set with the positions: one rebuild for both
-                    self.params[self.tables_key] = value
-            t_update = self.set_positions(positions)
-            scene, mode = self.scene, self.mode
+        if trial is not None:
+            value = trial.before()
+            if value is not None:  # set with the positions: one rebuild for both
+                self.params[self.tables_key] = value
+        t_update = self.set_positions(positions)
+        scene, mode = self.scene, self.mode
         r = _render.render_passes(scene, self.spec.spp, passes=1, seed=int(seed), progress=False)
         bad = int(np.count_nonzero(~np.isfinite(r.pixels)))
         if bad:  # never a frame file with NaN or Inf in it, as pm-render writes none

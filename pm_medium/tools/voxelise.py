@@ -278,6 +278,9 @@ def voxelize(
         if density is None:
             density = source
         else:
+            if getattr(source, "n_particles", 1) == 0:  # (its density is a stand-in's)
+                where = f" {source.id()!r}" if source.id() else ""
+                raise ValueError(f"voxelize: the particlemap medium{where} holds no particles: nothing to voxelise")
             scale = float(np.asarray(source.scale).ravel()[0])
             albedo = tuple(float(a) for a in np.asarray(source.albedo, np.float64).ravel())
             albedo = albedo * 3 if len(albedo) == 1 else albedo
@@ -600,6 +603,8 @@ def voxelize_scene(
             f"(found {len(elems)} in the XML, {len(media)} loaded)"
         )
     old, medium = elems[0], media[0]
+    if not medium.n_particles:
+        raise ValueError(f"{scene_xml}: its particlemap medium holds no particles: nothing to voxelise")
 
     vox = voxelize(medium, resolution, progress=progress)
     vox.source = str(scene_xml)

@@ -192,6 +192,8 @@ def _main(argv=None) -> int:
     else:
         medium, phase = _particle_medium(src, defines)
         t_load = time.perf_counter() - t0
+        if not medium.n_particles:
+            raise _Fail(f"{src}: contains zero particles: an empty gas has nothing to voxelise")
         try:
             vox = voxelize(medium, res, progress=progress)
         except ValueError as e:
