@@ -212,6 +212,28 @@ def test_frames_without_particles_render_an_empty_gas(scene_dir, tmp_path):
     np.testing.assert_allclose(img, np.broadcast_to(ENV, img.shape), rtol=1e-6)
 
 
+def test_bounds_follow_the_mediums_to_world(reference, scene_dir, tmp_path):
+    """The default bounds (the null cube's box, world coordinates) are taken into the particles'
+    own: a scene whose particles are stored at half size, with a to_world that doubles them (the
+    same gas in the world), runs the reference's simulation at half size, bit for bit (powers of
+    two), and renders its frames. Before, the world box was applied to the half-size coordinates."""
+    out, _, frames = reference
+    half = tmp_path / "half"
+    half.mkdir()
+    np.save(half / "gas.npy", np.load(scene_dir / "gas.npy") / np.float32(2))
+    doubled = '<transform name="to_world"><scale value="2"/></transform><float name="k2"'
+    scaled = GAS.replace('<float name="k2"', doubled)
+    (half / "gas.xml").write_text(SCENE.format(medium=scaled))
+    r = run(half, tmp_path / "o")
+    assert r.settings["bounds"] == [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]]  # the cube [-1, 1]^3, halved
+    for f in range(FRAMES):
+        a = State.load(out / "states" / f"state_{f:05d}.npz").positions
+        b = State.load(tmp_path / "o" / "states" / f"state_{f:05d}.npz").positions
+        np.testing.assert_array_equal(a, 2 * b)
+    for a, b in zip(frames, frames_of(tmp_path / "o")):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):
     out, _, frames = reference
     st = State.load(out / "states" / "state_00002.npz")

@@ -161,8 +161,8 @@ trace as they do for any gas, and ``sigma_scale`` (the factor from eq. 4 to sigm
 Integrators reach the medium through its public interface (used by ``lowalbedo``):
 ``sigma_t(p, active, thinned, sample)``, ``majorant``, ``count_in_cylinder(ray, t_min, t_max,
 radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``bbox``,
-``albedo``, ``scale``, ``sigma_scale``, ``n_particles``, ``particle_map``, ``density`` and
-``nbytes``.
+``albedo``, ``scale``, ``sigma_scale``, ``n_particles``, ``to_world``, ``particle_map``,
+``density`` and ``nbytes``.
 
 .. tabs::
 
@@ -480,6 +480,12 @@ def medium_class():
         def bound_grid(self):
             """The ``BoundGrid`` of eq. 4 (local majorants of rho, world units)."""
             return self.density.grid
+
+        @property
+        def to_world(self):
+            """The (4, 4) float64 numpy matrix from the particles' own coordinates to the world's
+            (the parameter ``to_world``), or None where they are the world's."""
+            return None if self._to_world is None else self._to_world.copy()
 
         @property
         def nbytes(self) -> int:

@@ -13,7 +13,8 @@ emitter there feeds it (after a pre-roll of one particle lifetime, so frame 0 sh
 emitters, wind, buoyancy, buoyancy_decay, drag, lifetime, bounds, turbulence) and ``initial``
 ("scene" or "none"), ``initial_ages`` ("uniform" or "zero"), ``preroll`` (seconds), ``substeps``
 (simulation steps per frame). Coordinates are those of the medium's particle file (the world's,
-unless the medium has a ``to_world``).
+unless the medium has a ``to_world``; the default bounds, its null shape's box, are taken back
+through it), and y is up in them.
 
 Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--seed + f`` and
 ``--spp`` samples in one pass (more only where pixels x spp exceeds 2^31, see

@@ -93,7 +93,9 @@ def initial_positions(medium) -> np.ndarray:
 
 
 def medium_bounds(scene, medium):
-    """The box of the shapes whose interior is ``medium`` (lower, upper corner), or None."""
+    """The box of the shapes whose interior is ``medium`` (lower, upper corner), or None: in the
+    particles' own coordinates, as the simulation moves them (through the inverse of the medium's
+    ``to_world``, where it has one: the box around the world box's corners taken back)."""
     boxes = [
         s.bbox() for s in scene.shapes() if s.interior_medium() is not None and s.interior_medium().id() == medium.id()
     ]
@@ -101,6 +103,15 @@ def medium_bounds(scene, medium):
         return None
     lo = np.min([np.array(b.min) for b in boxes], axis=0)
     hi = np.max([np.array(b.max) for b in boxes], axis=0)
+    m = getattr(medium, "to_world", None)
+    if m is not None:
+        try:
+            inv = np.linalg.inv(m)
+        except np.linalg.LinAlgError:  # (a flat to_world: no box of own coordinates maps to it)
+            return None
+        corners = np.array([[(lo, hi)[(i >> a) & 1][a] for a in range(3)] for i in range(8)], np.float64)
+        own = corners @ inv[:3, :3].T + inv[:3, 3]
+        lo, hi = own.min(axis=0), own.max(axis=0)
     return [[float(v) for v in lo], [float(v) for v in hi]]
 
 
