@@ -39,6 +39,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
+import pm_medium
 from pm_medium.dynamics import State
 from pm_medium.tools import animate as anim
 from pm_medium.tools import frames as fr
@@ -232,6 +233,15 @@ def test_bounds_follow_the_mediums_to_world(reference, scene_dir, tmp_path):
         np.testing.assert_array_equal(a, 2 * b)
     for a, b in zip(frames, frames_of(tmp_path / "o")):
         np.testing.assert_array_equal(a, b)
+
+
+def test_initial_positions_are_the_particles_own():
+    """A medium given positions (no file to read) and a to_world: its initial particles are the
+    ones given, in their order and own coordinates (the tree's are the world's, doubled here)."""
+    pts = np.random.default_rng(5).normal(size=(50, 3)).astype(np.float32)
+    m = pm_medium.load_dict({"type": "particlemap", "positions": pts, "to_world": mi.ScalarTransform4f().scale(2.0)})
+    np.testing.assert_array_equal(fr.initial_positions(m), pts)
+    assert fr.initial_positions(pm_medium.load_dict({"type": "particlemap", "positions": pts[:0]})).shape == (0, 3)
 
 
 def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):

@@ -77,19 +77,16 @@ def find_particlemap(scene, medium_id=None, where="scene"):
 
 
 def initial_positions(medium) -> np.ndarray:
-    """The medium's particles as (N, 3) float32, in its particle file's coordinates and order
-    (the tree's positions, world coordinates, for a medium given ``positions``)."""
+    """The medium's particles as (N, 3) float32, in their own coordinates (before ``to_world``)
+    and order: its particle file's, read anew (the file's own values, which the medium's float32
+    copy equals), or, where that file is gone or the medium was given ``positions``, the copy it
+    holds."""
     from ..particles import load_particles
 
     src = getattr(medium, "source", "positions")
     if src != "positions" and Path(src).is_file():
         return load_particles(src, allow_empty=True)
-    if not medium.n_particles:  # (an empty gas's map holds a stand-in)
-        return np.zeros((0, 3), np.float32)
-    pm = medium.particle_map
-    pos = np.empty((pm.n, 3), np.float32)
-    pos[pm.perm] = pm.positions_numpy()
-    return pos
+    return np.array(medium.positions, np.float32).reshape(-1, 3)
 
 
 def medium_bounds(scene, medium):
