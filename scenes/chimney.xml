@@ -2,8 +2,12 @@
 <!-- Smoke from a chimney in a breeze: the paper's time-step loop as an animation, made by
      pm-animate with the settings of chimney.toml (the command is in that file: 96 frames at 24 per
      second). chimney.npy (100 000 particles) is that run's frame 0 (the positions of
-     states/state_00000.npz), so the scene also renders as a still with pm-render. -->
+     states/state_00000.npz), so the scene also renders as a still with pm-render. Any frame of a
+     run re-renders from its state, the same image at the same settings (seed: pm-animate's
+     seed + the frame), or a better one with more:
+     pm-render scenes/chimney.xml -D particles=out/chimney/states/state_00037.npz -D res=960 -->
 <scene version="3.0.0">
+    <default name="particles" value="chimney.npy"/>
     <default name="spp" value="16"/>
     <default name="res" value="256"/>
     <default name="k2" value="50"/>
@@ -32,7 +36,7 @@
     </sensor>
 
     <medium type="particlemap" id="smoke">
-        <string name="filename" value="chimney.npy"/>
+        <string name="filename" value="$particles"/>
         <float name="k2" value="$k2"/>
         <float name="scale" value="$scale"/>
         <rgb name="albedo" value="0.6, 0.6, 0.62"/>

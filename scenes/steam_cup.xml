@@ -2,8 +2,10 @@
 <!-- Steam rising from a cup of tea on a wooden table, under an area light, beside a glass marble
      filled with a tinted homogeneous medium (a second medium, seen through a dielectric).
      Particles: scripts/make_particles.py (steam.npy, 60 000). Render:
-     pm-render scenes/steam_cup.xml  (-D integrator=volpath, -D spp=64, -D k2=60 ...) -->
+     pm-render scenes/steam_cup.xml  (-D integrator=volpath, -D spp=64, -D k2=60 ...);
+     -D particles=FILE renders other particles (a state of pm-animate's, say) in the steam's place. -->
 <scene version="3.0.0">
+    <default name="particles" value="steam.npy"/>
     <default name="spp" value="16"/>
     <default name="res" value="256"/>
     <default name="fov" value="36"/>
@@ -36,7 +38,7 @@
     </sensor>
 
     <medium type="particlemap" id="steam">
-        <string name="filename" value="steam.npy"/>
+        <string name="filename" value="$particles"/>
         <float name="k2" value="$k2"/>
         <integer name="neighbors" value="8"/>
         <float name="w1" value="0.5"/>

@@ -252,6 +252,36 @@ def test_frame_rerenders_from_its_state(reference, scene_dir, tmp_path):
     assert np.array_equal(img, frames[2])
 
 
+def test_frame_rerenders_from_its_state_with_pm_render(scene_dir, tmp_path, monkeypatch):
+    """As the shipped animation scenes allow: a scene whose particle file is a define renders a
+    frame's state with pm-render (-D particles=STATE, the frame's seed, --seed + f), the frame's
+    image bit for bit; the path relative to the working folder, as a user types it."""
+    from pm_medium.tools import cli as render_cli
+
+    (tmp_path / "gas.npy").write_bytes((scene_dir / "gas.npy").read_bytes())
+    xml = tmp_path / "defined.xml"
+    xml.write_text(
+        SCENE.replace(
+            '<default name="spp" value="2"/>',
+            '<default name="spp" value="2"/><default name="particles" value="gas.npy"/>',
+        ).format(medium=GAS.replace('value="gas.npy"', 'value="$particles"'))
+    )
+    base = ["-m", mi.variant(), "-q"]
+    assert (
+        anim.main(
+            [str(xml), "-o", str(tmp_path / "run"), "--frames", "3", "--dt", str(DT), "--seed", "4", "--local", *base]
+        )
+        == 0
+    )
+    monkeypatch.chdir(tmp_path)
+    state = Path("run") / "states" / "state_00002.npz"
+    argv = [str(xml), "-D", f"particles={state}", "--seed", "6", "--passes", "1", "-o", str(tmp_path / "again.exr")]
+    assert render_cli.main(argv + base) == 0
+    np.testing.assert_array_equal(
+        read_exr(tmp_path / "again.exr")[0], read_exr(tmp_path / "run" / "frame_00002.exr")[0]
+    )
+
+
 def _has_positions(scene_dir) -> bool:
     scene = mi.load_file(str(scene_dir / "gas.xml"))
     return fr.positions_key(mi.traverse(scene), fr.find_particlemap(scene)) is not None
