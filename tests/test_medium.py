@@ -396,6 +396,8 @@ def test_bad_sources(tmp_path):
     missing = tmp_path / "no_such_particles.npy"
     with pytest.raises(Exception, match=r"parameter 'filename' = '[^']*no_such_particles.npy': no such particle file"):
         pm_medium.load_dict({"type": "particlemap", "filename": str(missing)})
+    with pytest.raises(Exception, match=r"parameter 'filename' = '' is empty: it must name a particle file"):
+        pm_medium.load_dict({"type": "particlemap", "filename": ""})  # (it resolved to a folder)
     np.save(tmp_path / "flat.npy", SMALL[:, :2])
     with pytest.raises(Exception, match=r"parameter 'filename' = '[^']*flat.npy': expected .*\(N, 3\)"):
         pm_medium.load_dict({"type": "particlemap", "filename": str(tmp_path / "flat.npy")})

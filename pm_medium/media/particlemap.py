@@ -235,6 +235,8 @@ def read_parameters(props) -> dict:
     out = {}
     if has_file:
         fname = str(props["filename"])
+        if not fname.strip():  # (it would resolve to the scene's folder)
+            prm.fail("filename", fname, "is empty: it must name a particle file")
         resolved = Path(str(mi.file_resolver().resolve(fname)))
         out["source"] = str(resolved)
         where = f"{prm.where}: parameter 'filename' = {fname!r}"
