@@ -194,9 +194,9 @@ radius, active)``, ``default_radius``, ``ray_interval(ray)``, ``bound_grid``, ``
 """
 
 LOOKUP_MODES = ("thinned", "exact", "nogrid", "naive")
-_STAND_IN = np.zeros((1, 3), np.float32)  # the structures of an empty gas: one particle at the origin
 # The density's search for each lookup mode; thinning is the medium's choice on top of "grid".
 _SEARCH = {"thinned": "grid", "exact": "grid", "nogrid": "nogrid", "naive": "naive"}
+_STAND_IN = np.zeros((1, 3), np.float32)  # the structures of an empty gas: one particle at the origin
 
 
 AUTO_CANDIDATES = -1  # 'candidates' for the default: tables of 48 where a sample says they pay
