@@ -448,9 +448,11 @@ def test_positions_update_equals_fresh_load(gas, integrator):
 
 
 EMPTY = np.zeros((0, 3), np.float32)
-# Integrators that render an empty gas: Mitsuba's volpath, ours, and the paper's in both modes.
+# Integrators that render an empty gas: Mitsuba's volumetric ones, ours, the paper's in both modes.
 EMPTY_INTEGRATORS = {
     "volpath": {"type": "volpath", "max_depth": 16},
+    "volpathmis": {"type": "volpathmis", "max_depth": 16},
+    "prbvolpath": {"type": "prbvolpath", "max_depth": 16},
     "pmvolpath": {"type": "pmvolpath", "max_depth": 16},
     "lowalbedo": {"type": "lowalbedo"},
     "lowalbedo beer": {"type": "lowalbedo", "attenuation": "beer"},
