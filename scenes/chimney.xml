@@ -3,8 +3,8 @@
      pm-animate with the settings of chimney.toml (the command is in that file: 96 frames at 24 per
      second). chimney.npy (100 000 particles) is that run's frame 0 (the positions of
      states/state_00000.npz), so the scene also renders as a still with pm-render. Any frame of a
-     run re-renders from its state, the same image at the same settings (seed: pm-animate's
-     seed + the frame), or a better one with more:
+     run re-renders from its state, the same image at the same settings (with passes 1 and the
+     seed pm-animate's seed + the frame), or a better one with more:
      pm-render scenes/chimney.xml -D particles=out/chimney/states/state_00037.npz -D res=960 -->
 <scene version="3.0.0">
     <default name="particles" value="chimney.npy"/>
