@@ -910,8 +910,8 @@ def main(argv=None) -> int:
         else f"on {workers} Dask workers"
     )
     msg = (
-        f"{PROG}: {args.scene.name}: {len(r.rendered)} frames rendered {where} in {secs:.1f} s"
-        f"{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
+        f"{PROG}: {args.scene.name}: {len(r.rendered)} frame{'' if len(r.rendered) == 1 else 's'} rendered "
+        f"{where} in {secs:.1f} s{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
         f"{f', preview {r.preview}' if r.preview else ''}"
     )
     print(msg)
