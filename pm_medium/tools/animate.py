@@ -909,10 +909,11 @@ def main(argv=None) -> int:
         if args.scheduler
         else f"on {workers} Dask workers"
     )
+    n, old = len(r.rendered), len(r.skipped)
+    there = f" ({old} {'was' if old == 1 else 'were'} already there)" if old else ""
     msg = (
-        f"{PROG}: {args.scene.name}: {len(r.rendered)} frame{'' if len(r.rendered) == 1 else 's'} rendered "
-        f"{where} in {secs:.1f} s{f' ({len(r.skipped)} were already there)' if r.skipped else ''}; frames in {r.out}"
-        f"{f', preview {r.preview}' if r.preview else ''}"
+        f"{PROG}: {args.scene.name}: {n} frame{'' if n == 1 else 's'} rendered {where} in {secs:.1f} s{there}; "
+        f"frames in {r.out}{f', preview {r.preview}' if r.preview else ''}"
     )
     print(msg)
     if r.timings:
