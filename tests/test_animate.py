@@ -235,6 +235,30 @@ def test_bounds_follow_the_mediums_to_world(reference, scene_dir, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_defaults_rise_along_the_worlds_up(reference, scene_dir, tmp_path):
+    """Particles stored z-up (as Blender writes them) under a to_world that turns their +z to the
+    world's +y: the default dynamics rise along their z, the world's up, as the reference run's
+    rise along y (not along their own y, sideways in the world). The particles' own velocities
+    (buoyancy, drag, the emitter's) do not see the turbulence, which is not the reference's (its
+    modes are fixed in the particles' coordinates), so their mean is the reference's, turned:
+    about 0.21 up at every frame, within 5%, and under 2% of that across."""
+    out, _, _ = reference
+    zup = tmp_path / "zup"
+    zup.mkdir()
+    w = np.load(scene_dir / "gas.npy")
+    np.save(zup / "gas.npy", np.stack([w[:, 0], -w[:, 2], w[:, 1]], 1))  # world (x, y, z) = own (x, z, -y)
+    turn = '<transform name="to_world"><rotate x="1" angle="-90"/></transform><float name="k2"'
+    (zup / "gas.xml").write_text(SCENE.format(medium=GAS.replace('<float name="k2"', turn)))
+    r = run(zup, tmp_path / "o")
+    np.testing.assert_allclose(r.settings["emitters"][0]["normal"], [0, 0, 1], atol=1e-12)
+    for f in range(FRAMES):
+        name = f"state_{f:05d}.npz"
+        ref = State.load(out / "states" / name).velocities.mean(0)
+        own = State.load(tmp_path / "o" / "states" / name).velocities.mean(0)
+        assert ref[1] > 0.1 and abs(own[2] - ref[1]) < 0.05 * ref[1], (f, own, ref)
+        assert abs(own[0]) < 0.02 * ref[1] and abs(own[1]) < 0.02 * ref[1], (f, own, ref)
+
+
 def test_initial_positions_are_the_particles_own():
     """A medium given positions (no file to read) and a to_world: its initial particles are the
     ones given, in their order and own coordinates (the tree's are the world's, doubled here)."""

@@ -13,8 +13,8 @@ emitter there feeds it (after a pre-roll of one particle lifetime, so frame 0 sh
 emitters, wind, buoyancy, buoyancy_decay, drag, lifetime, bounds, turbulence) and ``initial``
 ("scene" or "none"), ``initial_ages`` ("uniform" or "zero"), ``preroll`` (seconds), ``substeps``
 (simulation steps per frame). Coordinates are those of the medium's particle file (the world's,
-unless the medium has a ``to_world``; the default bounds, its null shape's box, are taken back
-through it), and y is up in them.
+unless the medium has a ``to_world``; the defaults' bounds, its null shape's box, and their
+up, the world's +y, are taken back through it).
 
 Frame f shows the state at time ``preroll + f * dt``, rendered with seed ``--seed + f`` and
 ``--spp`` samples in one pass (more only where pixels x spp exceeds 2^31, see
@@ -95,6 +95,7 @@ from .frames import (  # (the frame's pieces, re-exported: pm_medium.tools.anima
     positions_key,
     render_task,
     update_positions,
+    world_up,
 )
 
 __all__ = [
@@ -138,10 +139,11 @@ TABLE_TRIAL_MIN_FRAMES = 8
 # -- settings --------------------------------------------------------------------------------
 
 
-def default_settings(positions, bounds=None, source=None) -> dict:
+def default_settings(positions, bounds=None, source=None, up=(0.0, 1.0, 0.0)) -> dict:
     """Settings for steam rising from ``positions`` (or, with ``source``, from that point).
 
-    Sized by the gas's height H (its extent along y, the up axis): it rises at H / 4 per second
+    Sized by the gas's height H (its extent along ``up``, the world's up in the particles'
+    coordinates: y, unless the medium's ``to_world`` turns them): it rises at H / 4 per second
     (drag 2/s, buoyancy twice that), particles live 4 s, turbulence of half the rise speed at
     wavelengths up to H / 2, the emitter a disk at the gas's base (the middle of its lowest
     tenth, radius their RMS distance from that middle) rising at the same speed, at the rate
@@ -156,16 +158,22 @@ def default_settings(positions, bounds=None, source=None) -> dict:
         if bounds is None:
             raise AnimateError("the scene's gas has no particles, and no shape holds it: nothing sizes the defaults")
         p = np.asarray(bounds, np.float64)
-    lo, hi = p.min(axis=0), p.max(axis=0)
-    height = float(hi[1] - lo[1]) or float(np.max(hi - lo)) or 1.0
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    # Heights along u (for u = y, exactly the y column: the other terms are exact zeros).
+    h = p[:, 0] * u[0] + p[:, 1] * u[1] + p[:, 2] * u[2]
+    low = float(h.min())
+    height = float(h.max() - low) or float(np.max(p.max(axis=0) - p.min(axis=0))) or 1.0
     rise = height / 4.0
     lifetime = 4.0
     drag = 2.0
-    base = p[p[:, 1] <= lo[1] + 0.1 * height]
+    base = p[h <= low + 0.1 * height]
     centre = base.mean(axis=0)
-    radius = float(np.sqrt(np.mean((base[:, 0] - centre[0]) ** 2 + (base[:, 2] - centre[2]) ** 2)))
+    d = base - centre
+    d -= (d[:, 0] * u[0] + d[:, 1] * u[1] + d[:, 2] * u[2])[:, None] * u  # across u only
+    radius = float(np.sqrt(np.mean(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)))
     radius = radius or 0.05 * height
-    centre[1] = lo[1]
+    centre = centre - float(centre @ u) * u + low * u  # moved down to the lowest height
+    along = [float(v) for v in u]
     initial, preroll = "scene", 0.0
     if source is not None:
         centre, radius, initial, preroll = np.asarray(source, np.float64), height / 20.0, "none", lifetime
@@ -173,16 +181,16 @@ def default_settings(positions, bounds=None, source=None) -> dict:
         "shape": "disk",
         "center": [float(v) for v in centre],
         "size": radius,
-        "normal": [0.0, 1.0, 0.0],
+        "normal": along,
         "rate": len(np.asarray(positions).reshape(-1, 3)) / lifetime,  # (0 for an empty gas)
-        "velocity": [0.0, rise, 0.0],
+        "velocity": [rise * v for v in along],
         "jitter": 0.1 * rise,
     }
     return {
         "seed": 0,
         "emitters": [emitter],
         "wind": [0.0, 0.0, 0.0],
-        "buoyancy": [0.0, rise * drag, 0.0],
+        "buoyancy": [rise * drag * v for v in along],
         "buoyancy_decay": 0.0,
         "drag": drag,
         "lifetime": lifetime,
@@ -496,7 +504,7 @@ def animate(
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
     start = initial_positions(gas)
     where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
-    defaults = default_settings(start, medium_bounds(gas_scene, gas), source)
+    defaults = default_settings(start, medium_bounds(gas_scene, gas), source, world_up(gas) or (0.0, 1.0, 0.0))
     from_source = None if source is None else f"--source {','.join(f'{float(v):g}' for v in source)}"
     settings = resolve_settings(defaults, user, where, emitters_from=from_source)
     dyn = dynamics_of(settings)

@@ -112,6 +112,21 @@ def medium_bounds(scene, medium):
     return [[float(v) for v in lo], [float(v) for v in hi]]
 
 
+def world_up(medium):
+    """The world's up (+y) as a unit direction in ``medium``'s particle coordinates: y itself,
+    unless its ``to_world`` turns or shears them (then the direction it maps to +y; None for a
+    ``to_world`` that flattens space, which has no inverse)."""
+    m = getattr(medium, "to_world", None)
+    if m is None:
+        return (0.0, 1.0, 0.0)
+    try:
+        v = np.linalg.solve(np.asarray(m, np.float64)[:3, :3], [0.0, 1.0, 0.0])
+    except np.linalg.LinAlgError:
+        return None
+    v = v / np.linalg.norm(v)
+    return tuple(float(c) for c in v)
+
+
 def positions_key(params, medium):
     """The ``mi.traverse`` key of ``medium``'s ``positions``, or None when it has none."""
     exact = f"{medium.id()}.positions"
