@@ -154,7 +154,8 @@ def default_settings(positions, bounds=None, source=None, up=(0.0, 1.0, 0.0)) ->
     An empty gas is sized by ``bounds`` instead, and its emitter's rate is 0.
     """
     p = np.asarray(positions, np.float64).reshape(-1, 3)
-    if not len(p):  # an empty gas: sized by its null shape's box, its corners as the gas
+    n = len(p)
+    if not n:  # an empty gas: sized by its null shape's box, its corners as the gas
         if bounds is None:
             raise AnimateError("the scene's gas has no particles, and no shape holds it: nothing sizes the defaults")
         p = np.asarray(bounds, np.float64)
@@ -182,7 +183,7 @@ def default_settings(positions, bounds=None, source=None, up=(0.0, 1.0, 0.0)) ->
         "center": [float(v) for v in centre],
         "size": radius,
         "normal": along,
-        "rate": len(np.asarray(positions).reshape(-1, 3)) / lifetime,  # (0 for an empty gas)
+        "rate": n / lifetime,  # (0 for an empty gas)
         "velocity": [rise * v for v in along],
         "jitter": 0.1 * rise,
     }

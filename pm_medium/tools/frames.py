@@ -89,41 +89,43 @@ def initial_positions(medium) -> np.ndarray:
     return np.array(medium.positions, np.float32).reshape(-1, 3)
 
 
+def _from_world(medium):
+    """(4, 4) float64: the inverse of ``medium``'s ``to_world``, from world coordinates to its
+    particles' (the identity without one); None for a ``to_world`` that flattens space."""
+    m = getattr(medium, "to_world", None)
+    if m is None:
+        return np.eye(4)
+    try:
+        return np.linalg.inv(np.asarray(m, np.float64))
+    except np.linalg.LinAlgError:
+        return None
+
+
 def medium_bounds(scene, medium):
     """The box of the shapes whose interior is ``medium`` (lower, upper corner), or None: in the
-    particles' own coordinates, as the simulation moves them (through the inverse of the medium's
-    ``to_world``, where it has one: the box around the world box's corners taken back)."""
+    particles' own coordinates, as the simulation moves them (the box around the world box's
+    corners taken back through the medium's ``to_world``; None where that has no inverse)."""
     boxes = [
         s.bbox() for s in scene.shapes() if s.interior_medium() is not None and s.interior_medium().id() == medium.id()
     ]
-    if not boxes:
+    inv = _from_world(medium)
+    if not boxes or inv is None:
         return None
     lo = np.min([np.array(b.min) for b in boxes], axis=0)
     hi = np.max([np.array(b.max) for b in boxes], axis=0)
-    m = getattr(medium, "to_world", None)
-    if m is not None:
-        try:
-            inv = np.linalg.inv(m)
-        except np.linalg.LinAlgError:  # (a flat to_world: no box of own coordinates maps to it)
-            return None
-        corners = np.array([[(lo, hi)[(i >> a) & 1][a] for a in range(3)] for i in range(8)], np.float64)
-        own = corners @ inv[:3, :3].T + inv[:3, 3]
-        lo, hi = own.min(axis=0), own.max(axis=0)
-    return [[float(v) for v in lo], [float(v) for v in hi]]
+    corners = np.array([[(lo, hi)[(i >> a) & 1][a] for a in range(3)] for i in range(8)], np.float64)
+    own = corners @ inv[:3, :3].T + inv[:3, 3]
+    return [[float(v) for v in own.min(axis=0)], [float(v) for v in own.max(axis=0)]]
 
 
 def world_up(medium):
     """The world's up (+y) as a unit direction in ``medium``'s particle coordinates: y itself,
-    unless its ``to_world`` turns or shears them (then the direction it maps to +y; None for a
-    ``to_world`` that flattens space, which has no inverse)."""
-    m = getattr(medium, "to_world", None)
-    if m is None:
-        return (0.0, 1.0, 0.0)
-    try:
-        v = np.linalg.solve(np.asarray(m, np.float64)[:3, :3], [0.0, 1.0, 0.0])
-    except np.linalg.LinAlgError:
+    unless its ``to_world`` turns or shears them (then the direction it maps to +y); None where
+    the ``to_world`` has no inverse."""
+    inv = _from_world(medium)
+    if inv is None:
         return None
-    v = v / np.linalg.norm(v)
+    v = inv[:3, 1] / np.linalg.norm(inv[:3, 1])  # (the inverse's linear part applied to +y)
     return tuple(float(c) for c in v)
 
 
