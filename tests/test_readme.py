@@ -13,6 +13,7 @@ from pm_medium.tools.exr import read_exr
 
 ROOT = Path(__file__).resolve().parents[1]
 MARK = "<!-- tests/test_readme.py runs this block as it stands -->"
+MARK_SCENE = "<!-- tests/test_readme.py runs this block (with the scene's res and spp made small) -->"
 
 
 def readme_block(mark: str) -> str:
@@ -22,6 +23,19 @@ def readme_block(mark: str) -> str:
     m = re.match(r"\s*```python\n(.*?)\n```", text.split(mark, 1)[1], re.S)
     assert m, f"README.md: no ```python block right after {mark!r}"
     return m.group(1)
+
+
+def test_readme_scene_block_runs(monkeypatch, mitsuba_variant):
+    monkeypatch.chdir(ROOT)
+    load_file = mi.load_file
+    # The block renders scenes/spiral.xml at its 256x256, 16 spp three times; 32x32, 2 spp here.
+    monkeypatch.setattr(mi, "load_file", lambda path, **kw: load_file(path, **({"res": 32, "spp": 2} | kw)))
+    ns: dict = {}
+    exec(compile(readme_block(MARK_SCENE), "README.md", "exec"), ns)
+    for name in ("image", "fast", "paper"):
+        img = np.asarray(ns[name])
+        assert img.shape == (32, 32, 3) and np.isfinite(img).all(), name
+        assert img.mean() > 0, name  # lit by an environment: nothing renders black
 
 
 def test_readme_loop_runs_and_writes_what_a_fresh_load_renders(tmp_path, monkeypatch, mitsuba_variant):
