@@ -7,7 +7,7 @@ so renders are bit for bit repeatable whatever the thread count):
 - the same settings give the same frames and states bit for bit (a second run);
 - a frame re-rendered from its saved state in a freshly loaded scene equals the frame;
 - the in-place update (``mi.traverse``, ``<id>.positions``, ``params.update()``) equals a fresh
-  load; skipped, saying so, while the particlemap medium has no ``positions`` parameter;
+  load;
 - a run killed with SIGKILL mid-animation and run again: every frame there once (frames.log),
   the frames finished before the kill untouched (same inode and mtime), no temporary files
   left, and the frames equal the uninterrupted run's;
@@ -306,11 +306,6 @@ def test_frame_rerenders_from_its_state_with_pm_render(scene_dir, tmp_path, monk
     )
 
 
-def _has_positions(scene_dir) -> bool:
-    scene = mi.load_file(str(scene_dir / "gas.xml"))
-    return fr.positions_key(mi.traverse(scene), fr.find_particlemap(scene)) is not None
-
-
 @pytest.fixture
 def kernel_history():
     """Dr.Jit records launched kernels (``dr.kernel_history()``) only with this flag on."""
@@ -323,11 +318,6 @@ def kernel_history():
 
 
 def test_inplace_update_equals_fresh_load(scene_dir, tmp_path, kernel_history):
-    if not _has_positions(scene_dir):
-        pytest.skip(
-            "NOT TESTED: the particlemap medium exposes no 'positions' parameter to "
-            "mi.traverse yet; pm-animate reloads the scene per frame until it does"
-        )
     import drjit as dr
 
     scene = mi.load_file(str(scene_dir / "gas.xml"))
