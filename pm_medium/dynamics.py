@@ -1,7 +1,7 @@
 """Particle dynamics for the paper's time-step loop (its section 2, steps 1-2): emit particles,
-move them, age them, remove them. Vectorised over particles (numpy, and the turbulence's sums
-over modes as one Dr.Jit kernel on the CPU), seeded and deterministic; no grid solver and no
-pressure projection.
+move them, age them, remove them. Vectorised over particles (the move, turbulence included, as
+one Dr.Jit kernel on the CPU; emission and removal in numpy), seeded and deterministic; no grid
+solver and no pressure projection.
 
 The model, per particle (position x, velocity v, age a; world units and seconds)::
 
@@ -30,9 +30,10 @@ Order is kept (survivors in order, then the new ones, emitter by emitter), every
 comes from one ``numpy.random.Generator`` (PCG64) seeded by ``seed``, and the turbulence modes
 from a second stream of the same seed; sums over modes are written out per mode, elementwise
 (no BLAS), so the result of a step depends only on the state and the settings, bit for bit,
-whatever the particle count. (Those sums run as one kernel of Dr.Jit's LLVM backend, float64,
-whatever the Mitsuba variant; where that backend cannot run, numpy computes them, the same
-operations with numpy's sine and cosine, which differ from Dr.Jit's by an ulp or so.) A state
+whatever the particle count. (Step 1 runs as one kernel of Dr.Jit's LLVM backend, float64,
+whatever the Mitsuba variant, the same operations and bits as numpy's passes around a kernel of
+the sums; where that backend cannot run, numpy computes it all, with numpy's sine and cosine,
+which differ from Dr.Jit's by an ulp or so.) A state
 saved to ``.npz`` (``State.save``: positions, velocities, ages, the generator's state, time,
 step count, the settings) and loaded again (``Simulation.resume``) continues exactly as the
 uninterrupted run on the same machine.
@@ -350,22 +351,28 @@ class CurlField:
 
     def _sum_modes_drjit(self, what: str, x, t: float) -> np.ndarray:
         """``_sum_modes`` as one Dr.Jit kernel (LLVM backend, float64): the same operations per
-        particle in the same order, fused, 8x faster than numpy's passes at 1M particles. The
-        modes' constants and the time are opaque (kernel parameters), so every step reuses one
+        particle in the same order, fused, 8x faster than numpy's passes at 1M particles."""
+        out = self.sums_jit(what, [aligned_array(dr.llvm.Float64, x[:, a]) for a in range(3)], t)
+        dr.eval(out)
+        return np.stack([np.asarray(o) for o in out], axis=1)
+
+    def sums_jit(self, what: str, X, t: float) -> list:
+        """``_sum_modes`` traced, not evaluated: X, the points' three coordinates as
+        ``dr.llvm.Float64`` arrays (numpy columns through ``aligned_array``: else a kernel per
+        alignment) -> the three sums, for callers that fuse more into the kernel. The modes'
+        constants and the time are opaque (kernel parameters), so every step reuses one
         compiled kernel."""
         F = dr.llvm.Float64
         if self._opaque is None:
             self._opaque = {n: [[dr.opaque(F, float(v)) for v in row] for row in getattr(self, n)] for n in "kac"}
         _, f, name = self._SUMS[what]
         k, w = self._opaque["k"], self._opaque[name]
-        X = [aligned_array(F, x[:, a]) for a in range(3)]  # aligned: else a kernel per alignment
-        out = [dr.zeros(F, len(x)) for _ in range(3)]
+        out = [dr.zeros(F, dr.width(X[0])) for _ in range(3)]
         for i in range(len(k)):
             shift = dr.opaque(F, float(self.phase[i] + self.omega[i] * t))
             v = f(X[0] * k[i][0] + X[1] * k[i][1] + X[2] * k[i][2] + shift)
             out = [o + v * wa for o, wa in zip(out, w[i])]
-        dr.eval(out)
-        return np.stack([np.asarray(o) for o in out], axis=1)
+        return out
 
     def potential(self, x, t: float) -> np.ndarray:
         """The vector potential psi at points ``x`` (N, 3) and time ``t``."""
@@ -685,18 +692,63 @@ class Simulation:
         """The flow u(x, t) = wind + curl noise at points ``x`` (N, 3)."""
         return self.field.velocity(x, t) + np.asarray(self.dynamics.wind)
 
-    def step(self, dt) -> State:
-        """Advance the state by ``dt`` seconds (> 0); returns the new state (also ``state``)."""
-        dt = check_dt(dt)
-        d, s = self.dynamics, self.state
-        x, v, age, t = s.positions, s.velocities, s.ages, s.time
-        with np.errstate(over="ignore", invalid="ignore"):  # non-finite results are caught below
-            # 1. move. v' = b(a) - c v, exactly over the step, b at the mid-step age.
+    def _move(self, x, v, age, t: float, dt: float):
+        """Step 1 of ``step`` in numpy: (positions, velocities) (N, 3) after ``dt`` seconds.
+        v' = b(a) - c v exactly over the step (b at the mid-step age); x by the midpoint rule on
+        the flow, plus the mean of the old and new v."""
+        d = self.dynamics
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite results are caught after
             b = self.buoyancy(age + 0.5 * dt)
             v_new = v * math.exp(-d.drag * dt) + b * float(_relax(d.drag, dt))
             v_mean = 0.5 * (v + v_new)
             x_mid = x + (0.5 * dt) * (self.flow(x, t) + v)
             x_new = x + dt * (self.flow(x_mid, t + 0.5 * dt) + v_mean)
+        return x_new, v_new
+
+    def _move_drjit(self, x, v, age, t: float, dt: float):
+        """``_move`` as one Dr.Jit kernel (LLVM backend, float64), the turbulence's sums
+        (``CurlField.sums_jit``) fused in: the same operations per particle in the same order as
+        numpy's passes around two kernels of sums did, with the same bits (float64 adds and
+        multiplies round alike; the buoyancy's fade is numpy's), and a particle moves as it does
+        alone. The 1M plume's step 0.59x the time (0.09 s against 0.15 s). The settings, dt and
+        the time are opaque: every step reuses one compiled kernel."""
+        F = dr.llvm.Float64
+        d, f = self.dynamics, self.field
+
+        def col(a):  # (N, 3) numpy -> three aligned columns
+            return [aligned_array(F, a[:, i]) for i in range(3)]
+
+        def c(value):
+            return dr.opaque(F, float(value))
+
+        def flow(X, time):
+            u = f.sums_jit("velocity", X, time) if f.active else [dr.zeros(F, dr.width(X[0]))] * 3
+            return [ui + c(w) for ui, w in zip(u, d.wind)]
+
+        X, V = col(x), col(v)
+        b = [c(bi) for bi in d.buoyancy]
+        if d.buoyancy_decay > 0:  # numpy's exponential, as ``buoyancy``: the same bits as ``_move``
+            fade = aligned_array(F, np.exp(-d.buoyancy_decay * (age + 0.5 * dt)))
+            b = [bi * fade for bi in b]
+        decay, relax = c(math.exp(-d.drag * dt)), c(_relax(d.drag, dt))
+        V_new = [vi * decay + bi * relax for vi, bi in zip(V, b)]
+        half, step = c(0.5 * dt), c(dt)
+        X_mid = [xi + half * (ui + vi) for xi, ui, vi in zip(X, flow(X, t), V)]
+        u_mid = flow(X_mid, t + 0.5 * dt)
+        X_new = [xi + step * (ui + 0.5 * (vi + wi)) for xi, ui, vi, wi in zip(X, u_mid, V, V_new)]
+        dr.eval(X_new, V_new)
+        return tuple(np.stack([np.asarray(a) for a in cols], axis=1) for cols in (X_new, V_new))
+
+    def step(self, dt) -> State:
+        """Advance the state by ``dt`` seconds (> 0); returns the new state (also ``state``)."""
+        dt = check_dt(dt)
+        d, s = self.dynamics, self.state
+        x, v, age, t = s.positions, s.velocities, s.ages, s.time
+        # 1. move.
+        if self.field.backend == "drjit" and len(x):
+            x_new, v_new = self._move_drjit(x, v, age, t, dt)
+        else:
+            x_new, v_new = self._move(x, v, age, t, dt)
         age_new = age + dt
         # 2. emit, each particle born at a uniform time within the step.
         parts_x, parts_v, parts_a = [x_new], [v_new], [age_new]

@@ -321,6 +321,42 @@ def test_drjit_mode_sums_equal_numpys_and_compile_once():
         CurlField(settings_, np.random.default_rng(5), backend="cupy")
 
 
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},  # the plume: turbulence, no fade
+        {"buoyancy_decay": 0.7, "wind": (0.2, 0.0, -0.1)},  # the buoyancy fading with age (numpy's exp)
+        {"turbulence": CurlNoise(amplitude=0.0), "drag": 0.0},  # no turbulence: the wind alone; no drag
+    ],
+)
+def test_fused_move_is_numpys_passes_bit_for_bit(kw):
+    """A step's move as one Dr.Jit kernel (the default where its LLVM backend runs) against the
+    same move as numpy passes around the Dr.Jit sums of the modes: the same float64 operations
+    per particle, so the same bits, at several particle counts, times and step lengths; and
+    one compiled kernel serves them all."""
+    import drjit as dr
+
+    sim = Simulation(plume(4, **kw))
+    assert sim.field.backend == "drjit"  # LLVM >= 16 here (dev.sh)
+    rng = np.random.default_rng(11)
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        hashes = []
+        for n, t, dt in ((4000, 0.0, DT), (1234, 0.81, 0.013), (9001, 3.5, 0.25)):
+            x, v = rng.uniform(-1, 1, (n, 3)), rng.normal(0, 0.3, (n, 3))
+            age = rng.uniform(0, 2, n)
+            dr.kernel_history()  # clear
+            fused = sim._move_drjit(x, v, age, t, dt)
+            hashes.append(frozenset(str(k["hash"]) for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT))
+            passes = sim._move(x, v, age, t, dt)
+            for a, b in zip(fused, passes):
+                np.testing.assert_array_equal(a, b)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    assert hashes[0] and all(h == hashes[0] for h in hashes), hashes
+
+
 def test_drift_follows_the_ode():
     # No flow: v' = b - c v from v(0) = 0, so y(t) = (b/c) t - (b/c^2) (1 - e^{-ct}).
     b, c = 0.8, 2.0
