@@ -474,6 +474,61 @@ def test_a_frame_with_nan_pixels_is_an_error_and_not_written(scene_dir, tmp_path
     assert sorted(p.name for p in (tmp_path / "o").glob("frame_*")) == ["frame_00000.exr", "frame_00000.png"]
 
 
+def test_a_state_that_cannot_be_written_stops_the_run_naming_it(reference, scene_dir, tmp_path, monkeypatch, capsys):
+    """A state write that fails (here the disk "full" at frame 2's state) stops the run with a
+    message naming the state's file instead of a traceback; the states and frames before it
+    are kept whole, and the same command then finishes the run with the uninterrupted run's
+    frames. (It ended in a traceback.)"""
+    import errno
+
+    from pm_medium.dynamics import State
+
+    real = State.save
+
+    def full_at_frame_2(self, path):
+        if Path(path).name == "state_00002.npz":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, path)
+
+    monkeypatch.setattr(State, "save", full_at_frame_2)
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT), "--no-preview") == 2
+    err = capsys.readouterr().err
+    assert "state_00002.npz: cannot write the simulation's state (No space left on device)" in err
+    assert "Traceback" not in err
+    o = tmp_path / "o"
+    assert sorted(p.name for p in (o / "states").iterdir()) == ["state_00000.npz", "state_00001.npz"]
+    assert sorted(p.name for p in o.glob("frame_*.exr")) == ["frame_00000.exr", "frame_00001.exr"]
+    assert not list(o.rglob(".*tmp*"))
+    monkeypatch.undo()
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT)) == 0
+    for a, b in zip(reference[2], frames_of(o)):
+        assert np.array_equal(a, b)
+
+
+def test_a_frame_that_cannot_be_written_stops_the_run_naming_it(reference, scene_dir, tmp_path, monkeypatch, capsys):
+    """A frame's PNG that cannot be written (the disk "full" at frame 1) stops the run with a
+    message naming the file, not a traceback; the same command then finishes the run."""
+    import errno
+
+    real = anim.write_png
+
+    def full_at_frame_1(path, *args):
+        if Path(path).name == "frame_00001.png":
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *args)
+
+    monkeypatch.setattr(anim, "write_png", full_at_frame_1)
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT), "--no-preview") == 2
+    err = capsys.readouterr().err
+    assert "frame_00001.png: No space left on device; run the same command again to resume" in err
+    assert "Traceback" not in err
+    monkeypatch.undo()
+    assert cli(scene_dir, tmp_path, "--frames", str(FRAMES), "--dt", str(DT)) == 0
+    for a, b in zip(reference[2], frames_of(tmp_path / "o")):
+        assert np.array_equal(a, b)
+    assert (tmp_path / "o" / "frame_00001.png").exists()
+
+
 def test_a_second_run_into_the_same_folder_is_refused(scene_dir, tmp_path, capsys):
     """While a run holds its folder (the lock another process would hold; here taken in this
     one), a second run there is refused naming the holder, before it removes any of the

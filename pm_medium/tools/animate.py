@@ -707,7 +707,12 @@ def animate(
                         sim = Simulation.resume(dyn, state_path(out, last))
                     for _ in range(substeps):
                         sim.step(dt / substeps)
-                sim.save(state_path(out, f))
+                try:
+                    sim.save(state_path(out, f))
+                except OSError as e:  # (a full disk: a message naming the file, not a traceback)
+                    raise AnimateError(
+                        f"{state_path(out, f)}: cannot write the simulation's state ({e.strerror or e})"
+                    ) from None
                 st = sim.state
             t_step = time.perf_counter() - t0
             if f in done:
@@ -906,6 +911,10 @@ def main(argv=None) -> int:
         )
     except (AnimateError, ValueError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # writing a frame or a log (a full disk): the file and why, not a traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"{PROG}: error: {where}{e.strerror or e}; run the same command again to resume", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
