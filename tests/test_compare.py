@@ -397,6 +397,10 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         assert compare.main(argv + ["-o", str(tmp_path / "o"), "-q"]) == 2, argv
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err, (argv, err)
+    # An output folder that cannot be made (under a file): named, no traceback.
+    assert compare.main([s, "-o", str(small / "o"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"-o {small / 'o'}: cannot make the folder (Not a directory)" in err and "Traceback" not in err
     # lowalbedo is fine where no grid is rendered (regression mode).
     assert (
         compare.main(

@@ -458,6 +458,10 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # writing a result (a full disk): the file and why, not a traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"{PROG}: {where}{e.strerror or e}; run the same command again to resume", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:  # outside the renders (loading, voxelising, the charts)
         print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
@@ -623,7 +627,10 @@ def _main(argv=None) -> int:
     if set(seeds) & set(REFERENCE_SEEDS):
         raise UsageError(f"--seed {args.seed} collides with the reference's seeds {REFERENCE_SEEDS}")
     out = args.output or Path(f"{args.scene.stem}_compare")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
 
     settings = {
         "scene": _file_id(args.scene),
