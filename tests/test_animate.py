@@ -120,6 +120,9 @@ def test_files_and_headers(reference):
         assert hdr["time"] == pytest.approx(f * DT) and hdr["dt"] == pytest.approx(DT)
         st = State.load(out / "states" / f"state_{f:05d}.npz")
         assert hdr["particles"] == st.count > 700
+        # The step and the state file's writing, timed apart (the frame's own cost and pm-animate's)
+        assert hdr["step_seconds"] > 0 and hdr["state_seconds"] > 0
+        assert hdr["state_seconds"] == pytest.approx(r.timings[f]["state"], rel=1e-6)  # (a float32 header)
         settings = json.loads(hdr["dynamics"])
         assert settings["initial"] == "scene" and settings["bounds"] == [[-1, -1, -1], [1, 1, 1]]
         assert (out / f"frame_{f:05d}.png").stat().st_size > 0
@@ -759,14 +762,18 @@ def test_timing_summary_by_hand():
     """Medians over the frames after the first (it compiles), and the update's share of
     step + update + render, worked out by hand."""
     t = {
-        0: {"step": 1.0, "update": 1.0, "render": 100.0},
-        1: {"step": 0.1, "update": 0.5, "render": 2.0},
-        2: {"step": 0.3, "update": 0.7, "render": 4.0},
-        3: {"step": 0.2, "update": 0.6, "render": 3.0},
+        0: {"step": 1.0, "update": 1.0, "render": 100.0, "state": 9.0},
+        1: {"step": 0.1, "update": 0.5, "render": 2.0, "state": 0.05},
+        2: {"step": 0.3, "update": 0.7, "render": 4.0, "state": 0.02},
+        3: {"step": 0.2, "update": 0.6, "render": 3.0, "state": 0.03},
     }
     line = anim.timing_summary(t)
-    # medians 0.2, 0.6, 3.0: the update is 0.6 / 3.8 = 15.8% of the frame
-    assert line == "per frame (median of 3): step 0.200 s, map update 0.600 s (15.8% of the frame), render 3.00 s"
+    # medians 0.2, 0.6, 3.0 (and 0.03 for the state file, outside the frame): the update is
+    # 0.6 / 3.8 = 15.8% of the frame
+    assert line == (
+        "per frame (median of 3): step 0.200 s, map update 0.600 s (15.8% of the frame), render 3.00 s; "
+        "state file 0.030 s"
+    )
     assert "(median of 1): step 1.000 s, map update 1.000 s (1.0% of the frame)" in anim.timing_summary({0: t[0]})
 
 

@@ -610,6 +610,7 @@ def animate(
                 "update": r["mode"],
                 "update_seconds": float(r["update_seconds"]),
                 "step_seconds": float(t_step),
+                "state_seconds": float(state_seconds.get(f, 0.0)),
                 "table_cells": int(r.get("table_cells", 0)),
             }
         )
@@ -637,6 +638,7 @@ def animate(
         result.rendered.append(int(f))
         result.timings[int(f)] = {
             "step": t_step,
+            "state": state_seconds.get(f, 0.0),
             "update": r["update_seconds"],
             "render": r["render_seconds"],
             "particles": r["particles"],
@@ -693,6 +695,7 @@ def animate(
 
         last = _contiguous_states(out)
         sim = None
+        state_seconds = {}  # frame -> seconds writing its state (frames whose state was written)
         for f in range(frames):
             t0 = time.perf_counter()
             if f <= last:
@@ -707,14 +710,18 @@ def animate(
                         sim = Simulation.resume(dyn, state_path(out, last))
                     for _ in range(substeps):
                         sim.step(dt / substeps)
+                t1 = time.perf_counter()
                 try:
                     sim.save(state_path(out, f))
                 except OSError as e:  # (a full disk: a message naming the file, not a traceback)
                     raise AnimateError(
                         f"{state_path(out, f)}: cannot write the simulation's state ({e.strerror or e})"
                     ) from None
+                # Timed apart from the step: at 1M particles the 56 MB file took 0.25 s here,
+                # 3x the step, and read as the simulation's cost.
+                state_seconds[f] = time.perf_counter() - t1
                 st = sim.state
-            t_step = time.perf_counter() - t0
+            t_step = (t1 if f in state_seconds else time.perf_counter()) - t0
             if f in done:
                 continue
             pos = st.positions_f32()
@@ -947,15 +954,16 @@ def main(argv=None) -> int:
 
 def timing_summary(timings: dict) -> str:
     """One line of per-frame medians from ``AnimationResult.timings`` (seconds): the step, the
-    map's update (its share of step + update + render: the paper's loop per frame) and the
-    render. The first frame this run rendered compiles the kernels, so it is left out where
-    later frames exist."""
+    map's update (its share of step + update + render: the paper's loop per frame), the
+    render, and writing the state file (pm-animate's own cost, outside the paper's loop). The
+    first frame this run rendered compiles the kernels, so it is left out where later frames
+    exist."""
     rows = [t for f, t in sorted(timings.items()) if f > min(timings)] or list(timings.values())
-    med = {k: statistics.median(float(t[k]) for t in rows) for k in ("step", "update", "render")}
+    med = {k: statistics.median(float(t.get(k, 0.0)) for t in rows) for k in ("step", "update", "render", "state")}
     share = med["update"] / max(med["step"] + med["update"] + med["render"], 1e-12)
     return (
         f"per frame (median of {len(rows)}): step {med['step']:.3f} s, map update {med['update']:.3f} s "
-        f"({100 * share:.1f}% of the frame), render {med['render']:.2f} s"
+        f"({100 * share:.1f}% of the frame), render {med['render']:.2f} s; state file {med['state']:.3f} s"
     )
 
 
