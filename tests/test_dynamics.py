@@ -357,6 +357,22 @@ def test_fused_move_is_numpys_passes_bit_for_bit(kw):
     assert hashes[0] and all(h == hashes[0] for h in hashes), hashes
 
 
+def test_a_simulation_without_drjit_steps_as_with_it():
+    """Where Dr.Jit's LLVM backend cannot run, a step is numpy's throughout (``CurlField``'s
+    numpy sums, ``Simulation._move``): the same particles, to numpy's cosine against Dr.Jit's
+    (an ulp or so a step), after 30 steps of the plume with a fading buoyancy."""
+    jit, ref = Simulation(plume(6, buoyancy_decay=0.5)), Simulation(plume(6, buoyancy_decay=0.5))
+    ref.field.backend = "numpy"  # as CurlField picks where llvm_usable() is False
+    for _ in range(30):
+        jit.step(DT)
+        ref.step(DT)
+    a, b = jit.state, ref.state
+    assert a.count == b.count > 1000 and np.array_equal(a.ages, b.ages)
+    np.testing.assert_allclose(a.positions, b.positions, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.velocities, b.velocities, rtol=0, atol=1e-12)
+    assert not np.array_equal(a.positions, b.positions)  # the two paths did run: their cosines differ
+
+
 def test_drift_follows_the_ode():
     # No flow: v' = b - c v from v(0) = 0, so y(t) = (b/c) t - (b/c^2) (1 - e^{-ct}).
     b, c = 0.8, 2.0
