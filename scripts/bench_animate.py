@@ -84,7 +84,10 @@ It costs 6-8 min at 100k and 10-14 min at 1M here, so it is not on by default.
 
 Writes ``docs/bench_animate.json`` and ``docs/bench_animate.png``, prints a table and the
 targets: the map's rebuild under 5% of the particle map's frame time at 100k and at 1M, the
-rebuild at 1M under 1 s, and the tree build within 1.5x of pykdtree's.
+rebuild at 1M under 1 s, and the tree build within 1.5x of pykdtree's. The chart's third panel
+puts the rebuild's share against the frame's render time: the frames measured and the curve of
+the case's rebuild, with the render from which the share is below 5%. ``--replot JSON`` draws
+the chart of an earlier run's JSON again, measuring nothing.
 
 Usage::
 
@@ -1095,9 +1098,57 @@ def grid_stack(m: dict, voxelise: str, load: str, render: str) -> list:
     return [(label, m[key]) for label, key in parts + [("grid load", load), ("render", render)]]
 
 
+def share_panel(ax, cases):
+    """The rebuild's share of the frame against what the frame's render costs, per case: the
+    frames measured (the benchmark's, at 4x its spp, at the full-size frame) and the curve
+    rebuild / (step + rebuild + render) of the case's median step and rebuild, which do not
+    depend on the frame, with the target's 5%: a frame whose render costs more than where a
+    curve crosses it meets the target."""
+    tones = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    for c, tone in zip(cases, tones):
+        m = c["median"]
+        fixed = m["step"] + m["rebuild"] + m["scene"]
+        points = [(m["render_pm"], c["rebuild_share"], f"{c['res']}^2, {c['spp']} spp")]
+        fc = c.get("frame_cost")
+        if fc:
+            points.append((fc["render_seconds"], fc["rebuild_share"], f"{c['res']}^2, {fc['spp']} spp"))
+        hd = c.get("hd_frame")
+        if hd:
+            points.append(
+                (hd["pm"]["render_seconds"], hd["rebuild_share"], f"{hd['width']}x{hd['height']}, {hd['spp']} spp")
+            )
+        xs = [p[0] for p in points]
+        ax.scatter(xs, [100 * p[1] for p in points], color=tone, zorder=3, label=f"{c['case']}: measured")
+        for x, y, text in points:
+            ax.annotate(text, (x, 100 * y), textcoords="offset points", xytext=(4, 4), fontsize=6, color=tone)
+        r = np.geomspace(0.5 * min(xs), 4 * max(xs), 64)
+        ax.plot(r, 100 * m["rebuild"] / (fixed + r), color=tone, lw=1, alpha=0.7, label=f"{c['case']}: its rebuild")
+        cross = m["rebuild"] / 0.05 - fixed  # the render at which the share is 5%
+        ax.axvline(cross, color=tone, ls=":", lw=0.8)
+        ax.text(
+            cross,
+            0.02,
+            f" {c['case']}: 5% from a {cross:.1f} s render",
+            rotation=90,
+            fontsize=6,
+            color=tone,
+            va="bottom",
+            transform=ax.get_xaxis_transform(),
+        )
+    ax.axhline(5, color="black", ls="--", lw=0.8, label="target: 5%")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_ylim(0.3, 100)
+    ax.set_xlabel("render seconds of the frame", fontsize=8)
+    ax.set_ylabel("rebuild, % of step + rebuild + render")
+    ax.set_title("the rebuild's share against the frame's size", fontsize=9)
+    ax.legend(fontsize=6, loc="upper right")
+
+
 def plot(cases, dask, info, path: Path, trees=(), sweeps=()):
     plt = harness.pyplot()
-    panels = len(cases) + (1 if dask else 0) + (1 if trees else 0) + len(sweeps)
+    shares = [c for c in cases if c.get("frame_cost") or c.get("hd_frame")]
+    panels = len(cases) + (1 if shares else 0) + (1 if dask else 0) + (1 if trees else 0) + len(sweeps)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 4.2), squeeze=False)
     colours = {
         "step": "#999999",
@@ -1137,8 +1188,11 @@ def plot(cases, dask, info, path: Path, trees=(), sweeps=()):
         top = max(sum(v for _, v in parts) for parts in stacks.values())
         ax.set_ylim(0, 1.45 * top)
         ax.legend(fontsize=7, ncol=3, loc="upper center")
+    if shares:
+        share_panel(axes[0][len(cases)], shares)
+    first = len(cases) + (1 if shares else 0)  # the Dask and tree panels, if any, come after
     if dask:
-        ax = axes[0][len(cases)]  # the tree panel, if any, comes after it
+        ax = axes[0][first]
         vals = [dask["local_seconds"] / dask["frames"], dask["dask_seconds"] / dask["frames"]]
         bars = ax.bar([0, 1], vals, 0.6, color=["#7f7f7f", "#9467bd"])
         ax.bar_label(bars, labels=[f"{v:.2f} s" for v in vals], fontsize=8)
@@ -1146,7 +1200,7 @@ def plot(cases, dask, info, path: Path, trees=(), sweeps=()):
         ax.set_ylabel("seconds per frame (wall)")
         ax.set_title(f"pm-animate, {dask['particles']:,} particles: {dask['speedup']:.2f}x", fontsize=9)
     if trees:
-        ax = axes[0][len(cases) + (1 if dask else 0)]
+        ax = axes[0][first + (1 if dask else 0)]
         names = list(trees[0]["seconds"])
         tones = {"ours": "#1f77b4", "pykdtree": "#ff7f0e", "cKDTree": "#7f7f7f"}
         series = [(k, [t["seconds"][k] for t in trees], tones.get(k)) for k in names]
@@ -1248,7 +1302,25 @@ def main(argv=None):
     ap.add_argument("--dask-frames", type=int, default=None, help="default 16 (quick 4)")
     ap.add_argument("--dask-res", type=int, default=None, help="default 128 (quick 32)")
     ap.add_argument("--dask-spp", type=int, default=None, help="default 8 (quick 2)")
+    ap.add_argument(
+        "--replot",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="draw the chart of an earlier run's bench_animate.json into --out, measuring nothing",
+    )
     args = ap.parse_args(argv)
+    if args.replot is not None:
+        try:
+            d = json.loads(args.replot.read_text())
+            cases, sweeps = d["cases"], [w for w in (d.get("sweep"), d.get("sweep_1m")) if w]
+            args.out.mkdir(parents=True, exist_ok=True)
+            out_png = args.out / "bench_animate.png"
+            plot(cases, d.get("dask"), d["machine"], out_png, d.get("tree_build") or (), sweeps)
+        except (OSError, ValueError, KeyError) as e:
+            ap.error(f"--replot {args.replot}: {e}")
+        print(f"wrote {out_png} from {args.replot}")
+        return 0
     q = args.quick
     pick = lambda v, full, quick: v if v is not None else (quick if q else full)  # noqa: E731
     args.frames = pick(args.frames, 5, 2)  # 3 left the median to the first frames after warm-up
