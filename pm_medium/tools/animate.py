@@ -83,7 +83,7 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from . import render as _render
-from .cli import add_variant_defines, description, load_error, seed_problem
+from .cli import add_variant_defines, description, folder_problem, load_error, os_error_text, seed_problem
 from .frames import (  # (the frame's pieces, re-exported: pm_medium.tools.animate's API before they moved)
     AnimateError,
     FrameRenderer,
@@ -567,11 +567,9 @@ def animate(
     if not local and client is None and scheduler:
         client = own_client = _connect(scheduler, workers)[0]
     try:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "states").mkdir(exist_ok=True)
-        except OSError as e:
-            raise AnimateError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
+        problem = folder_problem(out) or folder_problem(out / "states")
+        if problem:
+            raise AnimateError(problem)
         lock = lock_folder(out)
         _check_run(out, run)
         remove_stale_temporaries(out)
@@ -920,8 +918,7 @@ def main(argv=None) -> int:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # writing a frame or a log (a full disk): the file and why, not a traceback
-        where = f"{e.filename}: " if e.filename else ""
-        print(f"{PROG}: error: {where}{e.strerror or e}; run the same command again to resume", file=sys.stderr)
+        print(f"{PROG}: error: {os_error_text(e)}; run the same command again to resume", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)

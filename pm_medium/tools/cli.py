@@ -95,6 +95,20 @@ def output_problem(out: Path) -> str | None:
     return None
 
 
+def folder_problem(folder: Path) -> str | None:
+    """Why the output folder ``folder`` (``-o``) cannot be made, or None; makes it."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return f"-o {folder}: cannot make the folder ({e.strerror or e})"
+    return None
+
+
+def os_error_text(e: OSError) -> str:
+    """An OSError met while writing (a full disk) as one line: its file, if it names one, and why."""
+    return f"{e.filename}: {e.strerror or e}" if e.filename else str(e.strerror or e)
+
+
 def parse_passes(text: str):
     """``--passes``: a positive integer, or ``auto`` (returned as None)."""
     if text == "auto":

@@ -62,7 +62,9 @@ from .._io import atomic_open, atomic_path
 from . import metrics as M
 from .cli import (
     add_variant_defines,
+    folder_problem,
     load_error,
+    os_error_text,
     parse_defines,
     parse_passes,
     preview,
@@ -459,8 +461,7 @@ def main(argv=None) -> int:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # writing a result (a full disk): the file and why, not a traceback
-        where = f"{e.filename}: " if e.filename else ""
-        print(f"{PROG}: {where}{e.strerror or e}; run the same command again to resume", file=sys.stderr)
+        print(f"{PROG}: {os_error_text(e)}; run the same command again to resume", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # outside the renders (loading, voxelising, the charts)
         print(f"\n{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
@@ -627,10 +628,9 @@ def _main(argv=None) -> int:
     if set(seeds) & set(REFERENCE_SEEDS):
         raise UsageError(f"--seed {args.seed} collides with the reference's seeds {REFERENCE_SEEDS}")
     out = args.output or Path(f"{args.scene.stem}_compare")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"-o {out}: cannot make the folder ({e.strerror or e})") from None
+    problem = folder_problem(out)
+    if problem:
+        raise UsageError(problem)
 
     settings = {
         "scene": _file_id(args.scene),
