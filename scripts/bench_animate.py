@@ -1105,6 +1105,7 @@ def share_panel(ax, cases):
     depend on the frame, with the target's 5%: a frame whose render costs more than where a
     curve crosses it meets the target."""
     tones = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    pct = 100 * TARGET_REBUILD_SHARE
     for c, tone in zip(cases, tones):
         m = c["median"]
         fixed = m["step"] + m["rebuild"] + m["scene"]
@@ -1123,19 +1124,19 @@ def share_panel(ax, cases):
             ax.annotate(text, (x, 100 * y), textcoords="offset points", xytext=(4, 4), fontsize=6, color=tone)
         r = np.geomspace(0.5 * min(xs), 4 * max(xs), 64)
         ax.plot(r, 100 * m["rebuild"] / (fixed + r), color=tone, lw=1, alpha=0.7, label=f"{c['case']}: its rebuild")
-        cross = m["rebuild"] / 0.05 - fixed  # the render at which the share is 5%
+        cross = m["rebuild"] / TARGET_REBUILD_SHARE - fixed  # the render at which the share is the target
         ax.axvline(cross, color=tone, ls=":", lw=0.8)
         ax.text(
             cross,
             0.02,
-            f" {c['case']}: 5% from a {cross:.1f} s render",
+            f" {c['case']}: {pct:g}% from a {cross:.1f} s render",
             rotation=90,
             fontsize=6,
             color=tone,
             va="bottom",
             transform=ax.get_xaxis_transform(),
         )
-    ax.axhline(5, color="black", ls="--", lw=0.8, label="target: 5%")
+    ax.axhline(pct, color="black", ls="--", lw=0.8, label=f"target: {pct:g}%")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_ylim(0.3, 100)
