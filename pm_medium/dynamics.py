@@ -598,6 +598,22 @@ class State:
 # -- the simulation --------------------------------------------------------------------------
 
 
+def _take_join(parts: list, idx: list) -> np.ndarray:
+    """The rows ``idx[i]`` (None: all) of each of ``parts`` (arrays alike but in length), joined
+    in order into one new array: one copy, where a join and then a take made two (take: 3.5x
+    faster than a boolean index on (N, 3) rows)."""
+    counts = [len(p) if i is None else len(i) for p, i in zip(parts, idx)]
+    out = np.empty((sum(counts),) + parts[0].shape[1:], parts[0].dtype)
+    at = 0
+    for p, i, n in zip(parts, idx, counts):
+        if i is None:
+            out[at : at + n] = p
+        else:
+            np.take(p, i, axis=0, out=out[at : at + n], mode="clip")  # (in range; "raise" buffers out)
+        at += n
+    return out
+
+
 class Simulation:
     """A particle system under ``Dynamics``: ``step(dt)`` advances ``state``.
 
@@ -739,6 +755,17 @@ class Simulation:
         dr.eval(X_new, V_new)
         return tuple(np.stack([np.asarray(a) for a in cols], axis=1) for cols in (X_new, V_new))
 
+    def _keep(self, x, age):
+        """Which of the particles at ``x`` ((n, 3)) with ``age`` ((n,)) stay: younger than the
+        lifetime, inside the bounds (if any); (n,) bool, or None when all stay."""
+        d = self.dynamics
+        keep = age < d.lifetime
+        if d.bounds is not None:
+            lo, hi = np.asarray(d.bounds[0]), np.asarray(d.bounds[1])
+            for a in range(3):  # by columns: numpy's reductions across (N, 3) rows are slow
+                keep &= (x[:, a] >= lo[a]) & (x[:, a] <= hi[a])
+        return None if keep.all() else keep
+
     def step(self, dt) -> State:
         """Advance the state by ``dt`` seconds (> 0); returns the new state (also ``state``)."""
         dt = check_dt(dt)
@@ -762,16 +789,12 @@ class Simulation:
             parts_x.append(px + pv * pa[:, None])
             parts_v.append(pv)
             parts_a.append(pa)
-        x_new, v_new, age_new = (np.concatenate(p) for p in (parts_x, parts_v, parts_a))
-        # 3. remove.
-        keep = age_new < d.lifetime
-        if d.bounds is not None:
-            lo, hi = np.asarray(d.bounds[0]), np.asarray(d.bounds[1])
-            for a in range(3):  # by columns: numpy's reductions across (N, 3) rows are slow
-                keep &= (x_new[:, a] >= lo[a]) & (x_new[:, a] <= hi[a])
-        if not keep.all():  # (take: 3.5x faster than a boolean index on (N, 3) rows)
-            idx = np.flatnonzero(keep)
-            x_new, v_new, age_new = (a.take(idx, axis=0) for a in (x_new, v_new, age_new))
+        # 3. remove, then join: each part's survivors are taken straight into the new arrays
+        # (one copy of each; joining first and then taking copied the moved particles twice).
+        keeps = [self._keep(px, pa) for px, pa in zip(parts_x, parts_a)]
+        if len(parts_x) > 1 or keeps[0] is not None:  # (else the moved arrays are the new state)
+            idx = [None if k is None else np.flatnonzero(k) for k in keeps]
+            x_new, v_new, age_new = (_take_join(p, idx) for p in (parts_x, parts_v, parts_a))
         # Rows are scanned only when a sum says something is not finite (NaN and Inf propagate).
         fine = _sum_is_finite(x_new) and _sum_is_finite(v_new)
         ok = None if fine else np.isfinite(x_new).all(axis=1) & np.isfinite(v_new).all(axis=1)
