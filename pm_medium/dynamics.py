@@ -48,6 +48,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -199,6 +200,7 @@ class Emitter:
         if not any(n):
             raise ValueError(f"{w}: parameter 'normal' = {list(n)!r} must not be zero")
         set_(self, "normal", n)
+        set_(self, "_axis", _unit(n))  # (any length: 1e-200 and 1e200 too, whose squares under- or overflow)
 
     def extent(self) -> np.ndarray:
         """(3,) half extents of a box around the region (world units): the box's own, a sphere's
@@ -209,8 +211,7 @@ class Emitter:
             return np.asarray(self.size, np.float64)
         if self.shape == "sphere":
             return np.full(3, float(self.size))
-        n = np.asarray(self.normal, np.float64)
-        n = n / np.linalg.norm(n)
+        n = self._axis
         return float(self.size) * np.sqrt(np.maximum(0.0, 1.0 - n * n))
 
     def sample(self, rng: np.random.Generator, n: int):
@@ -225,7 +226,7 @@ class Emitter:
             d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
             pos = c + self.size * np.cbrt(rng.uniform(0.0, 1.0, n))[:, None] * d
         else:  # disk
-            e1, e2 = _basis(np.asarray(self.normal))
+            e1, e2 = _basis(self._axis)
             r = self.size * np.sqrt(rng.uniform(0.0, 1.0, n))
             phi = rng.uniform(0.0, 2.0 * math.pi, n)
             pos = c + (r * np.cos(phi))[:, None] * e1 + (r * np.sin(phi))[:, None] * e2
@@ -240,6 +241,24 @@ class Emitter:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+# Dr.Jit's float64 sin and cos reduce their argument well to about 1e9 and return values far
+# outside [-1, 1] beyond (cos(1e10) = -4.6e126 in Dr.Jit 1.5): arguments past REDUCE_FROM (a
+# particle that far off has run away) are reduced by 2 pi here first, in two parts, and the
+# result is clipped, so that the flow stays bounded. Below it the argument is not touched: the
+# same bits as before.
+REDUCE_FROM = 1e8
+_TWO_PI_HI = 6.283185307179586  # float64(2 pi), and the rest of 2 pi below it
+_TWO_PI_LO = 2.4492935982947064e-16
+
+
+def _reduced(a):
+    """Dr.Jit float64 ``a``, or where |a| > ``REDUCE_FROM``, a - 2 pi round(a / 2 pi) clipped to
+    [-4, 4] (beyond about 1e15 float64 no longer resolves the phase at all)."""
+    q = dr.round(a * (1.0 / _TWO_PI_HI))
+    r = dr.clip(dr.fma(-q, _TWO_PI_LO, dr.fma(-q, _TWO_PI_HI, a)), -4.0, 4.0)
+    return dr.select(dr.abs(a) > REDUCE_FROM, r, a)
+
+
 def _relax(c: float, t):
     """(1 - exp(-c t)) / c, accurate for any c >= 0 (t at c = 0)."""
     t = np.asarray(t, np.float64)
@@ -249,9 +268,20 @@ def _relax(c: float, t):
     return np.where(ct < 1e-8, t * (1.0 - 0.5 * ct), exact)
 
 
+def _unit(v) -> np.ndarray:
+    """``v`` (3,) finite, not zero, scaled to unit length. Where its squares would under- or
+    overflow float64 (a length beyond 1e+-150), its largest component divides it first."""
+    v = np.asarray(v, np.float64)
+    with np.errstate(over="ignore", under="ignore"):  # (caught below)
+        length = float(np.linalg.norm(v))
+    if not 1e-150 < length < 1e150:
+        v = v / np.abs(v).max()
+        length = float(np.linalg.norm(v))
+    return v / length
+
+
 def _basis(n: np.ndarray):
-    """Two unit vectors orthogonal to ``n`` and to each other."""
-    n = n / np.linalg.norm(n)
+    """Two unit vectors orthogonal to the unit vector ``n`` and to each other."""
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
@@ -370,7 +400,7 @@ class CurlField:
         out = [dr.zeros(F, dr.width(X[0])) for _ in range(3)]
         for i in range(len(k)):
             shift = dr.opaque(F, float(self.phase[i] + self.omega[i] * t))
-            v = f(X[0] * k[i][0] + X[1] * k[i][1] + X[2] * k[i][2] + shift)
+            v = f(_reduced(X[0] * k[i][0] + X[1] * k[i][1] + X[2] * k[i][2] + shift))
             out = [o + v * wa for o, wa in zip(out, w[i])]
         return out
 
@@ -419,6 +449,8 @@ class Dynamics:
         ems = self.emitters
         if isinstance(ems, (Emitter, dict)):
             ems = (ems,)
+        if not isinstance(ems, (list, tuple)):
+            raise ValueError(f"{w}: parameter 'emitters' = {ems!r} must be a list of emitters (Emitter or dict)")
         out = []
         for i, e in enumerate(ems):
             if isinstance(e, dict):
@@ -530,8 +562,18 @@ class State:
         return int(self.positions.shape[0])
 
     def positions_f32(self) -> np.ndarray:
-        """Positions as the (N, 3) float32 array a particlemap medium takes."""
-        return np.ascontiguousarray(self.positions, dtype=np.float32)
+        """Positions as the (N, 3) float32 array a particlemap medium takes; FloatingPointError
+        naming the first particle beyond float32's range (a simulation that ran away)."""
+        with np.errstate(over="ignore"):  # (reported below)
+            out = np.ascontiguousarray(self.positions, dtype=np.float32)
+        if not _sum_is_finite(out):
+            i = int(np.flatnonzero(~np.isfinite(out).all(axis=1))[0])
+            raise FloatingPointError(
+                f"dynamics: at step {self.steps} (t = {self.time:g} s) particle {i} is at "
+                f"{self.positions[i].tolist()}, beyond float32's range, which a particlemap medium holds; "
+                "use a smaller dt or milder settings"
+            )
+        return out
 
     def copy(self) -> State:
         rng = np.random.Generator(np.random.PCG64())
@@ -562,7 +604,10 @@ class State:
         """Read a state written by ``save``; ValueError naming the file when it is not one."""
         path = Path(os.fspath(path))
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):  # (a .npy under the name: an array)
+                raise ValueError("an array, not an .npz archive of one")
+            with z:
                 missing = {
                     "version",
                     "positions",
@@ -580,8 +625,8 @@ class State:
                 pos, vel, age = z["positions"], z["velocities"], z["ages"]
                 t, steps = float(z["time"]), int(z["steps"])
                 rng_state, settings = json.loads(str(z["rng_state"])), str(z["settings"])
-        except (OSError, ValueError, KeyError) as e:
-            raise ValueError(f"{path}: not a pm_medium simulation state: {e}") from None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # (cut short, or not one)
+            raise ValueError(f"{path}: not a pm_medium simulation state: {e or type(e).__name__}") from None
         where = f"{path}"
         pos = _finite_array(where, "positions", pos, (3,))
         vel = _finite_array(where, "velocities", vel, (3,))
@@ -591,7 +636,12 @@ class State:
                 f"{path}: positions, velocities and ages differ in length ({len(pos)}, {len(vel)}, {len(age)})"
             )
         rng = np.random.Generator(np.random.PCG64())
-        rng.bit_generator.state = rng_state
+        try:
+            rng.bit_generator.state = rng_state
+        except (TypeError, ValueError, KeyError) as e:
+            raise ValueError(
+                f"{path}: not a pm_medium simulation state: its generator state is not PCG64's ({e})"
+            ) from None
         return cls(pos, vel, age, t, steps, rng, settings)
 
 
@@ -628,6 +678,8 @@ class Simulation:
     def __init__(self, dynamics: Dynamics, initial=None, initial_velocities=None, initial_ages=None):
         if isinstance(dynamics, dict):
             dynamics = Dynamics.from_dict(dynamics)
+        if not isinstance(dynamics, Dynamics):
+            raise TypeError(f"simulation: 'dynamics' = {dynamics!r} must be a Dynamics or a dict of its settings")
         self.dynamics = d = dynamics
         ss = np.random.SeedSequence(d.seed)
         stream, modes = ss.spawn(2)

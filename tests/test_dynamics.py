@@ -134,6 +134,20 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="bad.npz: not a pm_medium simulation state"):
         State.load(tmp_path / "bad.npz")
+    # A state cut short (a full disk, a copy stopped), an array saved under the name, an empty
+    # file: each was a traceback of its own (BadZipFile, TypeError, EOFError).
+    whole = (tmp_path / "s.npz").read_bytes()
+    np.save(tmp_path / "array.npy", np.zeros((4, 3)))
+    for name, data in (
+        ("cut.npz", whole[: len(whole) // 2]),
+        ("array.npz", (tmp_path / "array.npy").read_bytes()),
+        ("empty.npz", b""),
+    ):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ValueError, match=f"{name}: not a pm_medium simulation state"):
+            State.load(tmp_path / name)
+        with pytest.raises(ValueError, match=f"{name}: not a pm_medium simulation state"):
+            Simulation.resume(plume(1), tmp_path / name)
 
 
 @settings(max_examples=25, deadline=None)
@@ -432,6 +446,72 @@ def test_drift_follows_the_ode():
 def test_bad_input_names_parameter_and_value(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_wrong_types_name_the_parameter():
+    """(``emitters = 5`` in a --sim file ended in "'int' object is not iterable", and
+    ``Simulation(5)`` in "no attribute 'seed'".)"""
+    for bad in (5, None, "disk"):
+        with pytest.raises(ValueError, match=rf"parameter 'emitters' = {bad!r} must be a list of emitters"):
+            Dynamics(emitters=bad)
+    for bad in (5, None):
+        with pytest.raises(TypeError, match=rf"simulation: 'dynamics' = {bad!r} must be a Dynamics"):
+            Simulation(bad)
+
+
+@pytest.mark.parametrize("normal", [(1e-200, 0, 0), (1e200, 1e200, 0), (0, 3e-310, 0), (2, 1, 0)])
+def test_a_disks_normal_may_have_any_length(normal):
+    """A disk's normal is any non-zero vector: lengths whose squares under- or overflow float64
+    (1e-200, 1e200) made NaN particles and a misleading "use a smaller dt"; against a unit
+    normal computed by hand, in extended steps (the vector over its largest component)."""
+    n = np.asarray(normal, np.float64)
+    m = n / np.abs(n).max()
+    unit = m / math.sqrt(float(m @ m))
+    em = Emitter(shape="disk", size=0.2, normal=normal, rate=500)
+    pos, _ = em.sample(np.random.default_rng(0), 400)
+    assert np.isfinite(pos).all()
+    assert np.abs(pos @ unit).max() < 1e-15  # in the disk's plane, through the centre
+    assert np.sqrt((pos**2).sum(1)).max() <= 0.2 * (1 + 1e-12)
+    np.testing.assert_allclose(em.extent(), 0.2 * np.sqrt(1 - unit**2), rtol=1e-12, atol=1e-15)
+    sim = Simulation(Dynamics(emitters=[em]))
+    sim.step(DT)
+    assert sim.state.count > 0 and np.isfinite(sim.state.positions).all()
+
+
+@pytest.mark.parametrize("backend", CurlField.BACKENDS)
+def test_turbulence_far_away_stays_bounded_and_right(backend):
+    """Dr.Jit 1.5's float64 cosine is right to about 1e9 and returns values like -4.6e126
+    beyond (checked below), so particles run far off got huge velocities from the curl noise.
+    Past ``REDUCE_FROM`` the argument is reduced by 2 pi first: the flow there equals numpy's
+    (whose cosine reduces exactly) to 1e-12 of its bound up to 1e13, and stays within the bound
+    sum_m |c_m| everywhere, up to 1e300."""
+    import drjit as dr
+
+    from pm_medium.dynamics import REDUCE_FROM
+
+    assert abs(float(dr.cos(dr.llvm.Float64(1e10))[0])) > 1  # the defect this guards against
+    field = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=8), np.random.default_rng(3), backend=backend)
+    exact = CurlField(CurlNoise(amplitude=0.5, scale=0.7, modes=8), np.random.default_rng(3), backend="numpy")
+    bound = np.abs(field.c).sum(axis=0)
+    rng = np.random.default_rng(4)
+    for r in (10.0, 0.5 * REDUCE_FROM, 2 * REDUCE_FROM, 1e10, 1e13):
+        x = r * rng.uniform(0.5, 1.0, (2000, 3)) * rng.choice([-1, 1], (2000, 3))
+        np.testing.assert_allclose(field.velocity(x, 0.3), exact.velocity(x, 0.3), rtol=0, atol=1e-12 * bound.max())
+    for r in (1e16, 1e100, 1e300):
+        u = field.velocity(r * rng.uniform(0.5, 1.0, (2000, 3)), 0.3)
+        assert np.isfinite(u).all() and (np.abs(u) <= bound * (1 + 1e-12)).all()
+
+
+def test_positions_beyond_float32_are_an_error_naming_a_particle():
+    """A float64 state the float32 medium cannot hold (finite, beyond 3.4e38) is an error
+    naming the particle, not an array of inf that the medium reports as NaN or Inf rows."""
+    sim = Simulation(Dynamics(buoyancy=(0, 1e300, 0), drag=0.0), initial=np.zeros((3, 3)))
+    sim.step(1.0)
+    assert np.isfinite(sim.state.positions).all()
+    message = r"at step 1 \(t = 1 s\) particle 0 is at \[0.0, 5e\+299, 0.0\], beyond"
+    with pytest.raises(FloatingPointError, match=message):
+        sim.state.positions_f32()
+    assert run(plume(1), 2).state.positions_f32().dtype == np.float32
 
 
 def test_emission_beyond_what_a_step_can_hold_is_refused_losing_nothing():
