@@ -29,6 +29,7 @@ import gc
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -613,6 +614,12 @@ def test_unreachable_scheduler_writes_nothing(scene_dir, tmp_path, capsys, monke
     assert anim.main([*args, "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert "--scheduler tcp://127.0.0.1:9: cannot connect" in capsys.readouterr().err
     assert not out.exists()
+    # An address Dask cannot parse: its ValueError was a traceback. (The half-made Client that
+    # Dask leaves after it, collected during a later LocalCluster's start, hung this suite in
+    # test_dask_worker_killed_mid_run: the address is now checked before any Client is made.)
+    assert anim.main([*args, "--scheduler", "nonsense"]) == 2
+    assert "--scheduler nonsense: not a scheduler address (missing port number" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_dask_worker_killed_mid_run(reference, scene_dir, tmp_path):
@@ -657,6 +664,8 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
         (["--frames", "0", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 0"),
         (["--frames", "100000000000", "--dt", "0.1"], "--frames must be an integer in [1, 1000000], got 100000000000"),
         (["--frames", "2", "--dt", "0.1", "-D", "res=50000"], "the film is 50000x50000 = 2,500,000,000 pixels"),
+        # (a Dr.Jit traceback at frame 0's render, after the folder and frame 0's state were written)
+        (["--frames", "2", "--dt", "0.1", "-D", "res=0"], "gas.xml: the film is 0x0 pixels: nothing to render"),
         (["--frames", "2", "--dt", "-0.1"], "--dt = -0.1 must be > 0"),
         # (a bare TypeError from Mitsuba's render, and seeds above 2^31 - 1 from the EXR header)
         (["--frames", "2", "--dt", "0.1", "--seed", "-1"], "--seed must be an integer in [0, 2147483646]"),
@@ -700,6 +709,8 @@ def test_scene_without_particlemap(scene_dir, tmp_path, capsys):
             "'preroll' = 5 s in steps of --dt / substeps = 1e-05 s takes 5e+05 steps",
         ),
         ({"initial": "cloud"}, "setting 'initial' = 'cloud' must be 'scene' or 'none'"),
+        # (a TypeError traceback: 'int' object is not iterable)
+        ({"emitters": 5}, "parameter 'emitters' = 5 must be a list of emitters"),
         # (it asked numpy for 298 GiB and ended in a MemoryError traceback)
         ({"emitters": [{"rate": 1e12}]}, "emitter 0: parameter 'rate' = 1e+12 emits about 1e+11 particles"),
     ],
@@ -912,6 +923,60 @@ def test_cli_reports_the_table_trial(scene_dir, tmp_path, capsys):
         r"( \(compiling its kernels\))?; kept (with|without) them at \d+ particles \(renderer \d+\)",
         line,
     ), line
+
+
+def test_an_empty_output_path_is_refused(scene_dir, tmp_path, capsys, monkeypatch):
+    """``-o ""`` (an unset variable) was taken as the working directory and filled it."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit):
+        anim.main([str(scene_dir / "gas.xml"), "-o", "", "--local", "-q", "--frames", "2", "--dt", "0.1"])
+    assert "argument -o/--output: '' is an empty path" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_defaults_that_do_not_fit_the_scene_name_it_not_sim(scene_dir, tmp_path, capsys):
+    """With no --sim, the settings pm-animate draws from the scene are the scene's: a gas turned
+    out of its null shape (so the default emitter, at the gas's base, lies outside the shape's
+    bounds) is reported against the scene, not against a --sim never given."""
+    turned = GAS.replace("</medium>", '<transform name="to_world"><translate x="5"/></transform></medium>')
+    (tmp_path / "gas.npy").write_bytes((scene_dir / "gas.npy").read_bytes())
+    (tmp_path / "turned.xml").write_text(SCENE.format(medium=turned))
+    assert cli(tmp_path, tmp_path, "--frames", "2", "--dt", "0.1", scene="turned.xml") == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'turned.xml'}: the dynamics drawn from its gas (no --sim given): emitters[0]:" in err
+    assert "--sim:" not in err
+
+
+def test_a_runaway_simulation_stops_the_run_naming_the_frame(scene_dir, tmp_path, capsys):
+    """A step whose particles leave float32's range (buoyancy 1e300 here: the float64 state stays
+    finite) stops the run at that frame with a message (it was a traceback), the frames before
+    it kept; likewise wind of 1e37, where Dr.Jit's cosine went to 1e126 before REDUCE_FROM."""
+    for sim, message in (
+        ({"bounds": None, "buoyancy": [0, 1e300, 0], "drag": 0}, "beyond float32's range"),
+        ({"bounds": None, "wind": [1e37, 0, 0]}, "beyond"),
+    ):
+        f = tmp_path / "sim.json"
+        f.write_text(json.dumps(sim))
+        out = tmp_path / "o"
+        assert cli(scene_dir, tmp_path, "--frames", "3", "--dt", "0.1", "--sim", str(f)) == 2
+        err = capsys.readouterr().err
+        assert "pm-animate: error: frame 1: " in err and message in err and "Traceback" not in err
+        assert (out / "frame_00000.exr").exists() and not (out / "frame_00001.exr").exists()
+        shutil.rmtree(out)
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "null", '{"frames": "ten"}', "\x93NUMPY"])
+def test_a_run_file_that_is_not_ours_is_refused(scene_dir, tmp_path, capsys, text):
+    """An -o folder whose run.json is not a pm-animate run (another tool's, or damaged) is
+    refused naming it; a list or null ended in an AttributeError traceback."""
+    (tmp_path / "o").mkdir()
+    data = text.encode("latin-1").decode("unicode_escape").encode("latin-1")
+    (tmp_path / "o" / "run.json").write_bytes(data)
+    assert cli(scene_dir, tmp_path, "--frames", "2", "--dt", "0.1") == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'o' / 'run.json'}: " in err and "use another -o" in err
+    assert (tmp_path / "o" / "run.json").read_bytes() == data  # kept as it was, and no frame made
+    assert not list((tmp_path / "o").rglob("*_0000*"))
 
 
 def test_folder_of_another_run_is_refused(reference, scene_dir, capsys):

@@ -282,9 +282,12 @@ def test_bad_seed_film_and_output(scene_dir, tmp_path, mitsuba_variant, capsys):
     for seed in ("-5", str(2**31), str(2**32)):
         assert cli.main([eg, "-m", mitsuba_variant, "--seed", seed, "-q"]) == 2
         assert f"--seed must be an integer in [0, 2147483647], got {seed}" in capsys.readouterr().err
-    (tmp_path / "d.exr").mkdir()
-    assert cli.main([eg, "-m", mitsuba_variant, "-o", str(tmp_path / "d.exr"), "-q"]) == 2
-    assert "d.exr: is a folder" in capsys.readouterr().err
+    (tmp_path / "d" / "eg99.exr").mkdir(parents=True)  # (-o d writes d/eg99.exr, here a folder)
+    assert cli.main([eg, "-m", mitsuba_variant, "-o", str(tmp_path / "d"), "-q"]) == 2
+    assert "eg99.exr: is a folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # (-o "" was a traceback from Path.with_suffix)
+        cli.main([eg, "-m", mitsuba_variant, "-o", "", "-q"])
+    assert "argument -o/--output: '' is an empty path" in capsys.readouterr().err
     blocked = tmp_path / "file"
     blocked.write_text("")
     assert cli.main([eg, "-m", mitsuba_variant, "-o", str(blocked / "a.exr"), "-q"]) == 2
@@ -300,6 +303,22 @@ def test_output_takes_the_exr_extension(scene_dir, tmp_path, mitsuba_variant):
     assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-o", str(out), "--spp", "1", "-q"]) == 0
     assert read_exr(tmp_path / "a.exr").shape[-1] >= 3
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_output_into_a_folder(scene_dir, tmp_path, mitsuba_variant, monkeypatch):
+    """-o FOLDER (one that exists, or a path ending in /, or .) writes SCENE.exr and its PNG in
+    it; Mitsuba's own -o, and ours before, wrote FOLDER.exr beside it."""
+    (tmp_path / "old").mkdir()
+    monkeypatch.chdir(tmp_path)
+    for given, folder in (
+        (str(tmp_path / "old"), tmp_path / "old"),
+        (f"{tmp_path / 'new'}/", tmp_path / "new"),
+        (".", tmp_path),
+    ):
+        assert cli.main([str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-o", given, "--spp", "1", "-q"]) == 0
+        assert read_exr(folder / "eg99.exr").shape[-1] >= 3 and (folder / "eg99.png").is_file()
+        (folder / "eg99.exr").unlink()
+    assert not list(tmp_path.glob("*.exr.*")) and not (tmp_path / "old.exr").exists()
 
 
 def test_demo_describes_particle_maps(capsys, mitsuba_variant):

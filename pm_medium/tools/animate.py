@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import gc
 import hashlib
 import json
 import math
@@ -83,7 +84,7 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from . import render as _render
-from .cli import add_variant_defines, description, folder_problem, load_error, os_error_text, seed_problem
+from .cli import add_variant_defines, description, folder_problem, load_error, os_error_text, path_arg, seed_problem
 from .frames import (  # (the frame's pieces, re-exported: pm_medium.tools.animate's API before they moved)
     AnimateError,
     FrameRenderer,
@@ -208,7 +209,7 @@ def read_sim_file(path) -> dict:
     """The settings table of a ``--sim`` file: JSON (``.json``) or TOML (``.toml``)."""
     path = Path(path)
     if not path.is_file():
-        raise AnimateError(f"--sim {path}: no such file")
+        raise AnimateError(f"--sim {path}: {'a folder, not a settings file' if path.is_dir() else 'no such file'}")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
@@ -372,8 +373,11 @@ def _check_run(out: Path, run: dict) -> None:
         return
     try:
         old = json.loads(path.read_text())
-    except ValueError as e:
+    except (ValueError, OSError) as e:  # (UnicodeDecodeError is a ValueError)
         raise AnimateError(f"{path}: unreadable ({e}); use another -o") from None
+    frames = old.get("frames") if isinstance(old, dict) else None
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:  # (another tool's run.json)
+        raise AnimateError(f"{path}: not a pm-animate run (no frame count in it); use another -o")
     a, b = _identity(old), _identity(run)
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
@@ -505,14 +509,17 @@ def animate(
     spec = RenderSpec(spec.scene, spec.defines, variant, gas.id(), spp, update, tables=tables)
     start = initial_positions(gas)
     where = f"--sim {sim}" if isinstance(sim, (str, os.PathLike)) else "--sim"
+    if sim is None:  # (errors in the defaults are the scene's, not a --sim the user never gave)
+        where = f"{scene}: the dynamics drawn from its gas (no --sim given)"
     defaults = default_settings(start, medium_bounds(gas_scene, gas), source, world_up(gas) or (0.0, 1.0, 0.0))
     from_source = None if source is None else f"--source {','.join(f'{float(v):g}' for v in source)}"
     settings = resolve_settings(defaults, user, where, emitters_from=from_source)
     dyn = dynamics_of(settings)
     if (settings["initial"] == "none" or not len(start)) and not any(e.rate > 0 for e in dyn.emitters):
+        advice = "--sim" if sim is None else where
         raise AnimateError(  # (every frame would be the same empty gas)
             f"{scene}: nothing to animate: the gas starts with no particles (the scene's hold none, or "
-            f"setting 'initial' = 'none') and no emitter has a rate > 0; give one in {where} (or --source X,Y,Z "
+            f"setting 'initial' = 'none') and no emitter has a rate > 0; give one in {advice} (or --source X,Y,Z "
             "with particles in the scene to size it)"
         )
     step = dt / int(settings["substeps"])
@@ -575,7 +582,7 @@ def animate(
         remove_stale_temporaries(out)
         old_frames = 0
         if (out / "run.json").exists():
-            old_frames = int(json.loads((out / "run.json").read_text()).get("frames", 0))
+            old_frames = json.loads((out / "run.json").read_text())["frames"]  # (checked by _check_run)
         write_json_atomic(out / "run.json", {**run, "frames": max(int(frames), old_frames)})
 
         done = {f for f in range(frames) if (out / f"{frame_name(f)}.exr").exists()}
@@ -701,13 +708,16 @@ def animate(
                     continue
                 st = State.load(state_path(out, f))
             else:
-                if sim is None and last < 0:
-                    sim = _start(dyn, settings, start, dt / substeps)
-                else:
-                    if sim is None:
-                        sim = Simulation.resume(dyn, state_path(out, last))
-                    for _ in range(substeps):
-                        sim.step(dt / substeps)
+                try:
+                    if sim is None and last < 0:
+                        sim = _start(dyn, settings, start, dt / substeps)
+                    else:
+                        if sim is None:
+                            sim = Simulation.resume(dyn, state_path(out, last))
+                        for _ in range(substeps):
+                            sim.step(dt / substeps)
+                except FloatingPointError as e:  # a runaway simulation: the frames before it stay
+                    raise AnimateError(f"frame {f}: {e} ({where})") from None
                 t1 = time.perf_counter()
                 try:
                     sim.save(state_path(out, f))
@@ -722,11 +732,14 @@ def animate(
             t_step = (t1 if f in state_seconds else time.perf_counter()) - t0
             if f in done:
                 continue
-            pos = st.positions_f32()
+            try:
+                pos = st.positions_f32()
+            except FloatingPointError as e:
+                raise AnimateError(f"frame {f}: {e} ({where})") from None
             if local:
                 try:
                     r = renderer.render(pos, seed + f)
-                except AnimateError as e:
+                except (AnimateError, ValueError) as e:  # (the medium's check of the new particles)
                     raise AnimateError(f"frame {f}: {e}") from None
                 write_frame(f, r, st.time, t_step)
                 if bar is not None:
@@ -821,10 +834,24 @@ def _connect(scheduler, workers):
     except ImportError as e:
         raise AnimateError(f"rendering on Dask needs dask[distributed] ({e}); or use --local") from None
     if scheduler:
+        from distributed.comm.addressing import parse_address, parse_host_port
+
+        try:  # before any Client: one that fails to start is left to the garbage collector (below)
+            scheme, location = parse_address(scheduler)
+            if scheme in ("tcp", "tls", "ws", "wss"):
+                parse_host_port(location)  # (these need a port)
+        except ValueError as e:
+            raise AnimateError(f"--scheduler {scheduler}: not a scheduler address ({e})") from None
         try:
             return Client(scheduler, timeout=CONNECT_TIMEOUT), None
-        except (OSError, TimeoutError) as e:
-            raise AnimateError(f"--scheduler {scheduler}: cannot connect: {e}") from None
+        except (OSError, TimeoutError, ValueError) as e:
+            failure = f"--scheduler {scheduler}: cannot connect: {e}"
+        # A Client that failed to start is garbage in a reference cycle. Collected later, inside
+        # another Client's or cluster's start, its close() waits on a lock distributed's loop
+        # runners share, which that start holds: the process hung (a LocalCluster after an
+        # unparsable address, in the test suite). Collected here, no such lock is held.
+        gc.collect()
+        raise AnimateError(failure)
     import logging
 
     cluster = LocalCluster(
@@ -849,7 +876,7 @@ def _point(text: str):
 def _parser():
     ap = argparse.ArgumentParser(prog=PROG, description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
-    ap.add_argument("-o", "--output", type=Path, required=True, help="folder for the frames")
+    ap.add_argument("-o", "--output", type=path_arg, required=True, help="folder for the frames")
     ap.add_argument("--frames", type=int, required=True, help="number of frames (1 to 1000000)")
     ap.add_argument("--dt", type=float, required=True, help="seconds between frames (> 0)")
     ap.add_argument("--sim", type=Path, help="dynamics settings (.json or .toml)")
@@ -929,7 +956,7 @@ def main(argv=None) -> int:
         if workers == 0 and not args.scheduler
         else f"on {args.scheduler}"
         if args.scheduler
-        else f"on {workers} Dask workers"
+        else f"on {workers} Dask worker{'' if workers == 1 else 's'}"
     )
     n, old = len(r.rendered), len(r.skipped)
     there = f" ({old} {'was' if old == 1 else 'were'} already there)" if old else ""

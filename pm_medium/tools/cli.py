@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import numbers
+import os
 import re
 import sys
 import time
@@ -82,6 +83,32 @@ def render_error(e: BaseException) -> str:
     while e.__cause__ is not None:
         e = e.__cause__
     return f"{type(e).__name__}: {e}"
+
+
+def nonempty(text: str) -> str:
+    """An ``-o`` path as given (argparse type): an empty one (``-o ""``, ``-o "$UNSET"``) is
+    refused, not taken as the working directory."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is an empty path")
+    return text
+
+
+def path_arg(text: str) -> Path:
+    """``nonempty``, as a Path."""
+    return Path(nonempty(text))
+
+
+def render_output(scene: Path, output: str | None) -> Path:
+    """pm-render's .exr for ``-o output``: ``output`` with its extension made .exr, as Mitsuba
+    does; in ``output`` as SCENE.exr when it is a folder (one that exists, or a path ending in a
+    separator, ``.`` and ``..`` included: Mitsuba would write ``folder.exr`` beside it). Without
+    ``-o``, SCENE.exr beside the scene."""
+    if output is None:
+        return scene.with_suffix(".exr")
+    path = Path(output)
+    if output.endswith(("/", os.sep)) or path.name in ("", ".", "..") or path.is_dir():
+        return path / scene.with_suffix(".exr").name
+    return path.with_suffix(".exr")
 
 
 def output_problem(out: Path) -> str | None:
@@ -226,7 +253,11 @@ def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pm-render", description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml)")
     ap.add_argument(
-        "-o", "--output", type=Path, help="output .exr, the extension made .exr as Mitsuba does (default: SCENE.exr)"
+        "-o",
+        "--output",
+        type=nonempty,
+        help="output .exr, the extension made .exr as Mitsuba does, or a folder (an existing one, or ending in /) "
+        "to write SCENE.exr in (default: SCENE.exr beside the scene)",
     )
     add_variant_defines(ap)
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides the scene)")
@@ -248,7 +279,7 @@ def _main(argv=None) -> int:
         return 2
     # As Mitsuba's hdrfilm does: the file takes the format's extension (-o a.png writes a.exr,
     # and the PNG preview beside it).
-    out = (args.output or args.scene).with_suffix(".exr")
+    out = render_output(args.scene, args.output)
     problem = output_problem(out)
     if problem:  # before loading and rendering, not after
         print(f"pm-render: -o {out}: {problem}", file=sys.stderr)
@@ -278,9 +309,6 @@ def _main(argv=None) -> int:
         print(f"pm-render: --spp must be >= 1, got {args.spp}", file=sys.stderr)
         return 2
     size = [int(v) for v in scene.sensors()[0].film().size()]
-    if min(size) < 1:
-        print(f"pm-render: {args.scene}: the film is {size[0]}x{size[1]} pixels: nothing to render", file=sys.stderr)
-        return 2
     problem = film_problem(*size)
     if problem:  # before Mitsuba allocates it
         print(f"pm-render: {args.scene}: {problem}", file=sys.stderr)

@@ -67,6 +67,7 @@ from .cli import (
     os_error_text,
     parse_defines,
     parse_passes,
+    path_arg,
     preview,
     render_error,
     seed_problem,
@@ -479,7 +480,7 @@ def _parser():
     ap.add_argument(
         "-o",
         "--output",
-        type=Path,
+        type=path_arg,
         default=None,
         help="output folder (default: SCENE_compare in the working directory)",
     )

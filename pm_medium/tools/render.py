@@ -66,10 +66,12 @@ def physical_memory() -> int | None:
 
 
 def film_problem(width: int, height: int) -> str | None:
-    """None, or why a film of ``width`` x ``height`` pixels cannot be rendered here: more
-    pixels than a pass may hold (``MAX_PASS_SAMPLES``), or more memory than the machine has
+    """None, or why a film of ``width`` x ``height`` pixels cannot be rendered here: no pixels,
+    more than a pass may hold (``MAX_PASS_SAMPLES``), or more memory than the machine has
     at ``FILM_BYTES_PER_PIXEL`` (the system would kill the render mid-way)."""
     pixels = int(width) * int(height)
+    if min(int(width), int(height)) < 1:
+        return f"the film is {width}x{height} pixels: nothing to render"
     if pixels > MAX_PASS_SAMPLES:  # (not even one sample per pixel fits a pass)
         return f"the film is {width}x{height} = {pixels:,} pixels, more than the 2^31 samples a render pass may hold"
     memory = physical_memory()

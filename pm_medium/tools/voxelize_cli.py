@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import add_variant_defines, load_error, output_problem, parse_defines, use_variant
+from .cli import add_variant_defines, load_error, output_problem, parse_defines, path_arg, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -139,7 +139,7 @@ def _main(argv=None) -> int:
     ap.add_argument(
         "-o",
         "--output",
-        type=Path,
+        type=path_arg,
         default=None,
         metavar="OUT.vol",
         help="grid file (default: INPUT_grid<res>.vol beside the input)",
