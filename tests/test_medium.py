@@ -303,6 +303,11 @@ BAD = [
     ({"tree": "small"}, r"'tree' = 'small' is not one of fast, compact"),
     # A string's characters were read as channels ('101' -> (1, 0, 1)).
     ({"albedo": "101"}, r"'albedo' = '101' must be a float or an RGB value, not a string"),
+    # (refused as "a float or an RGB value", though the documentation said "or spectrum")
+    (
+        {"albedo": {"type": "spectrum", "value": [(400.0, 0.1), (700.0, 0.9)]}},
+        r"'albedo' = .* must be a float, an RGB value or a uniform spectrum \(one that varies with wavelength",
+    ),
     # A mean free path below float32's steps at the box's coordinates: trackers cannot advance
     # rays (16x16 at 1 spp took 43 s at 1e8; at 1e12 a render did not end).
     ({"scale": 1e12}, r"'scale' = 1e\+12 gives the gas a majorant sigma_t of .* float32 steps"),
@@ -410,6 +415,9 @@ def test_bad_sources(tmp_path):
 def test_good_rgb_albedo_accepted():
     med = medium(SMALL, albedo={"type": "rgb", "value": [0.5, 0.2, 1.0]})
     assert np.allclose(np.asarray(med.albedo).ravel(), [0.5, 0.2, 1.0])
+    # A uniform <spectrum> is its value (it was refused).
+    med = medium(SMALL, albedo={"type": "spectrum", "value": 0.35})
+    assert np.allclose(np.asarray(med.albedo).ravel(), [0.35] * 3)
 
 
 # -- 4. scene parameters ----------------------------------------------------------------------------

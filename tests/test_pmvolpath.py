@@ -544,6 +544,58 @@ assert abs(0.8 * b.mean() - a.mean()) > 5 * se  # the check has power
     run_python(code, variant)
 
 
+@pytest.mark.parametrize("variant", ["llvm_ad_spectral", "llvm_ad_mono"])
+def test_a_coloured_albedo_in_other_variants_is_mitsubas(variant):
+    """An RGB albedo in a spectral or mono variant is what Mitsuba makes of its own media's
+    <rgb> albedo (it was averaged to a grey there): the medium's albedo equals Mitsuba's srgb
+    texture at the same wavelengths, and in single-scattering renders (max_depth 2, emitters
+    hidden: every path scatters once, weighted by the albedo; the same seed) the image with the
+    coloured albedo over the one with albedo 1 matches the same ratio for Mitsuba's homogeneous
+    medium, per channel within 0.01 (they differ by noise through the media's different
+    densities: measured 0.002 at most, on ratios near 0.05, 0.5 and 0.95), far from the grey
+    0.5 of before."""
+    code = """
+import sys, numpy as np, drjit as dr, mitsuba as mi
+mi.set_variant(sys.argv[2])
+sys.path.insert(0, sys.argv[1])
+import pm_medium
+from helpers import blobs
+pm_medium.register()
+rgb = [0.05, 0.5, 0.95]
+T = mi.ScalarTransform4f
+gas = mi.TensorXf(blobs(77, 2000))
+pm = pm_medium.load_dict({'type': 'particlemap', 'positions': gas, 'albedo': {'type': 'rgb', 'value': rgb}})
+tex = mi.load_dict({'type': 'srgb', 'color': rgb})
+si = dr.zeros(mi.SurfaceInteraction3f, 4)
+si.wavelengths = mi.Spectrum(410.0, 480.0, 560.0, 690.0) if mi.is_spectral else si.wavelengths
+mei = dr.zeros(mi.MediumInteraction3f, 4)
+mei.wavelengths = si.wavelengths
+np.testing.assert_allclose(np.asarray(pm.albedo_at(si.wavelengths)), np.asarray(tex.eval(si)), rtol=1e-6)
+def image(medium):
+    integrator = {'type': 'volpath', 'max_depth': 2, 'hide_emitters': True}
+    film = {'type': 'hdrfilm', 'width': 16, 'height': 16, 'pixel_format': 'rgb', 'rfilter': {'type': 'box'}}
+    eye = T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0])
+    scene = pm_medium.load_dict({'type': 'scene', 'integrator': integrator,
+        'sensor': {'type': 'perspective', 'fov': 40, 'to_world': eye,
+                   'sampler': {'type': 'independent', 'sample_count': 64}, 'film': film},
+        'gas': medium,
+        'cube': {'type': 'cube', 'bsdf': {'type': 'null'}, 'interior': {'type': 'ref', 'id': 'gas'}},
+        'env': {'type': 'constant'}})
+    img = np.asarray(mi.render(scene, seed=3), np.float64)
+    assert np.isfinite(img).all()
+    return img.reshape(-1, img.shape[-1]).sum(0)
+ratios = []
+for make in (lambda a: {'type': 'particlemap', 'positions': gas, 'scale': 20.0, 'albedo': a},
+             lambda a: {'type': 'homogeneous', 'sigma_t': 1.0, 'albedo': a}):
+    ratios.append(image(make({'type': 'rgb', 'value': rgb})) / image(make(1.0)))
+print('RATIOS', ratios[0].tolist(), ratios[1].tolist())
+np.testing.assert_allclose(ratios[0], ratios[1], rtol=0, atol=0.01)
+assert np.ptp(ratios[1]) > 0.3 or not mi.is_spectral  # (the check has power: far from grey)
+"""
+    out = run_python(code, variant)
+    assert "RATIOS" in out, out
+
+
 def test_polarized_variant_is_refused_at_load():
     """In a polarized variant pmvolpath is refused when it loads, naming the variant and the way
     out (it used to fail inside the first render with a Dr.Jit type error); Mitsuba's volpath and

@@ -255,7 +255,7 @@ class ParticleMapTracked(TrackedMedium):
         return self.medium.sigma_t(p, active)
 
     def albedo(self, mei, active):
-        return mi.Spectrum(self.medium.albedo)
+        return mi.Spectrum(self.medium.albedo_at(mei.wavelengths))
 
 
 _GRID_RE = re.compile(

@@ -78,8 +78,11 @@ Particle map medium (:monosp:`particlemap`)
    - |exposed|
 
  * - albedo
-   - |float| or |spectrum|
-   - Single-scattering albedo in [0, 1]: sigma_s = albedo * sigma_t (Default: 0.75).
+   - |float| or |rgb|
+   - Single-scattering albedo in [0, 1]: sigma_s = albedo * sigma_t; a uniform
+     ``<spectrum value="a"/>`` is the float a. An RGB value is upsampled to a spectrum in
+     spectral variants and taken as its luminance in mono ones, as Mitsuba's own media take an
+     ``<rgb>`` albedo (Default: 0.75).
    - |exposed|
 
  * - majorant_resolution
@@ -267,6 +270,15 @@ def read_parameters(props) -> dict:
     alb = props["albedo"] if "albedo" in prm else 0.75
     if isinstance(alb, str):  # (its characters would be read as channels)
         prm.fail("albedo", alb, "must be a float or an RGB value, not a string (<float> or <rgb>)")
+    if hasattr(alb, "is_uniform") and hasattr(alb, "values"):  # a <spectrum>
+        if not alb.is_uniform():
+            prm.fail(
+                "albedo",
+                alb,
+                "must be a float, an RGB value or a uniform spectrum (one that varies with "
+                "wavelength is not supported: give an <rgb>)",
+            )
+        alb = float(alb.values[0])
     if isinstance(alb, (int, float)) and not isinstance(alb, bool):
         alb = [float(alb)] * 3
     elif isinstance(alb, mi.Texture) or not hasattr(alb, "__len__"):
@@ -422,8 +434,10 @@ def medium_class():
             self._candidates = mi.Int32(candidates_param(p["candidates"]))
             self._build(p["positions"], p["source"])
             self.scale = mi.Float(p["scale"])
-            self.albedo = mi.Color3f(*p["albedo"]) if _is_rgb() else mi.UnpolarizedSpectrum(sum(p["albedo"]) / 3)
-            self._albedo_ok = np.asarray(self.albedo, np.float64).ravel().tolist()  # per channel
+            # RGB in every variant, as Mitsuba's <rgb> albedo is: ``albedo_at`` turns it into the
+            # variant's spectrum (an averaged grey in spectral variants, once, lost the colour).
+            self.albedo = mi.Color3f(*p["albedo"])
+            self._albedo_ok = list(p["albedo"])
             self.parameters_changed()
 
         def _build(self, positions, source):
@@ -575,6 +589,7 @@ def medium_class():
             self.sigma_scale = self.scale * self._gas
             self._majorant = self.sigma_scale * dr.opaque(mi.Float, self.density.max_bound)
             dr.make_opaque(self.scale, self.sigma_scale, self._majorant, self.albedo)
+            self._albedo_model = _albedo_model(self._albedo_ok)
             self._warn_surface_offset()
 
         def _candidates_value(self):
@@ -675,8 +690,19 @@ def medium_class():
             # 0 / 0 = NaN. A tiny sigma_t there (sigma_n unchanged: the same decisions) makes
             # that weight the albedo.
             sigma_t = dr.select(sigma_t > 0.0, sigma_t, _TINY_SIGMA_T)
-            sigma_s = self.albedo * sigma_t
+            sigma_s = self.albedo_at(mei.wavelengths) * sigma_t
             return sigma_s, sigma_n, sigma_t
+
+        def albedo_at(self, wavelengths):
+            """The single-scattering albedo (``mi.UnpolarizedSpectrum``) at ``wavelengths``
+            (nm; ignored in RGB and mono variants), as Mitsuba's ``srgb`` texture, which an
+            ``<rgb>`` albedo of its own media becomes, evaluates ``albedo``: the RGB value
+            itself, its spectral upsampling, or its luminance."""
+            if _is_rgb():
+                return mi.UnpolarizedSpectrum(self.albedo)
+            if mi.is_spectral:
+                return mi.srgb_model_eval(self._albedo_model, wavelengths)
+            return mi.UnpolarizedSpectrum(self._albedo_model)
 
         @gc_paused  # called while Mitsuba traces a kernel: see pm_medium._trace
         def intersect_aabb(self, ray):
@@ -697,3 +723,15 @@ def medium_class():
 
 def _is_rgb():
     return "rgb" in mi.variant()
+
+
+def _albedo_model(rgb):
+    """What ``albedo_at`` evaluates for the RGB albedo ``rgb`` (3 floats in [0, 1]): in
+    spectral variants the coefficients of Mitsuba's sRGB spectral upsampling, in mono ones the
+    luminance, opaque (a new albedo is no new kernel); None in RGB variants."""
+    if _is_rgb():
+        return None
+    rgb = mi.ScalarColor3f(*rgb)
+    model = mi.Color3f(mi.srgb_model_fetch(rgb)) if mi.is_spectral else mi.Float(mi.luminance(rgb))
+    dr.make_opaque(model)
+    return model
