@@ -318,6 +318,9 @@ def test_pm_voxelize_errors_name_file_parameter_and_value(tmp_path, capsys):
         ([gas, "-o", str(tmp_path / "o.raw")], 2, ["o.raw", "must end in .vol"]),
         ([gas, "--xml", gas], 2, ["would overwrite the input"]),
         ([gas, "-o", str(tmp_path / "gas.npy" / "o.vol")], 2, ["cannot make its folder"]),
+        # (an XML with id="" that did not load)
+        ([gas, "--id", ""], 2, ["--id '': a medium id must be a non-empty name without spaces"]),
+        ([gas, "--id", "my gas"], 2, ["--id 'my gas'"]),
     ]
     for argv, rc, words in cases:
         extra = [] if "-o" in argv else ["-o", vol]
@@ -334,3 +337,27 @@ def test_pm_voxelize_errors_name_file_parameter_and_value(tmp_path, capsys):
         voxelize_cli.main([gas, "--resolution", "0"])
     assert "--resolution" in capsys.readouterr().err
     assert not (tmp_path / "o.vol").exists()
+
+
+@pytest.mark.parametrize("fails", ["vol", "xml"])
+def test_cli_write_errors_are_named_and_leave_no_half_result(tmp_path, capsys, monkeypatch, fails):
+    """A grid or XML that cannot be written (a full disk) is a message naming the file, not a
+    traceback, and a grid whose XML failed is removed: no .vol without the XML that uses it
+    (an XML it could not write once left the grid behind)."""
+    import errno
+
+    from pm_medium.tools import voxelise
+
+    pm_medium.register()
+    np.save(tmp_path / "gas.npy", _particles(400))
+    vol, xml = tmp_path / "o.vol", tmp_path / "o.xml"
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(vol if fails == "vol" else xml))
+
+    monkeypatch.setattr(voxelise, "write_vol" if fails == "vol" else "_write_xml_atomic", full)
+    argv = [str(tmp_path / "gas.npy"), "-o", str(vol), "--resolution", "8", "-q"]
+    assert voxelize_cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert f"cannot write {vol if fails == 'vol' else xml}: No space left on device" in err and "Traceback" not in err
+    assert not vol.exists() and not xml.exists()

@@ -558,7 +558,9 @@ def write_medium_xml(
     if shape:
         root.append(
             ET.Comment(
-                " the box the gas fills (an invisible null cube): delete it to put the medium in your own shape "
+                " the box the gas fills (an invisible null cube): delete it to put the medium in your own shape"
+                " (but Mitsuba 3.9's volpath renders a dense grid, scale times its largest value about 400 or more,"
+                " too dark or black in a shape larger than the grid's box: keep this one for such grids) "
             )
         )
         cube = ET.SubElement(root, "shape", type="cube", id=f"{medium_id}_box")

@@ -163,6 +163,8 @@ def _main(argv=None) -> int:
     vol = args.output or src.with_name(f"{src.stem}_grid{tag}.vol")
     if vol.suffix.lower() != ".vol":
         raise _Fail(f"-o {vol}: the grid file must end in .vol (Mitsuba's gridvolume format)")
+    if not args.id or any(c.isspace() for c in args.id):  # (the XML would not load)
+        raise _Fail(f"--id {args.id!r}: a medium id must be a non-empty name without spaces")
     xml = args.xml or vol.with_suffix(".xml")
     if xml.resolve() == src.resolve():
         raise _Fail(f"--xml {xml} would overwrite the input: choose another -o or --xml")
@@ -171,13 +173,24 @@ def _main(argv=None) -> int:
         if problem:
             raise _Fail(f"{f}: {problem}")
 
-    import mitsuba as mi
-
     use_variant(args.variant, _Fail)
-    from .voxelise import voxelize, voxelize_scene, write_medium_xml
 
     progress = False if args.quiet else None
     t0 = time.perf_counter()
+    new_vol = not vol.exists()
+    try:
+        return _voxelise(args, src, is_scene, res, vol, xml, defines, progress, t0)
+    except OSError as e:  # a full disk, a folder that takes no files: named, and no half result left
+        if new_vol:
+            vol.unlink(missing_ok=True)  # (a grid this run wrote, whose XML it could not write)
+        raise _Fail(f"cannot write {e.filename or vol}: {e.strerror or e}", code=1) from None
+
+
+def _voxelise(args, src, is_scene, res, vol, xml, defines, progress, t0) -> int:
+    import mitsuba as mi
+
+    from .voxelise import voxelize, voxelize_scene, write_medium_xml
+
     if is_scene:
         try:
             scene = mi.load_file(str(src), **defines)
