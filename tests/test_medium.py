@@ -311,6 +311,12 @@ BAD = [
     # A mean free path below float32's steps at the box's coordinates: trackers cannot advance
     # rays (16x16 at 1 spp took 43 s at 1e8; at 1e12 a render did not end).
     ({"scale": 1e12}, r"'scale' = 1e\+12 gives the gas a majorant sigma_t of .* float32 steps"),
+    # The same where eq. 4's falloff makes the box: 'k2' is named (it blamed the scale, and
+    # advised moving a gas already at the origin).
+    (
+        {"k2": 1e-4, "scale": 40.0},
+        r"'k2' = 0\.0001 pads the gas's box by R = ln\(1e4\)/k2 = 9\.21e\+04 .* a larger 'k2'",
+    ),
 ]
 
 

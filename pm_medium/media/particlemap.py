@@ -374,6 +374,15 @@ def check_tracking(where: str, lo, hi, k2: float, scale: float, max_bound: float
     M, u, _ = float32_resolution(lo, hi, k2)
     steps = 1.0 / (sigma_max * u)
     if not steps >= MIN_FREE_PATH_STEPS:
+        pad = negligible_radius(k2, EPS)
+        if pad > 0.5 * M:  # the box is mostly eq. 4's falloff: k2, not the scale, is what to change
+            raise ValueError(
+                f"{where}: parameter 'k2' = {k2:g} pads the gas's box by R = ln(1e4)/k2 = {pad:.3g} world "
+                f"units (outside R eq. 4 is below 1e-4 of its peak), to |coordinate| up to {M:.6g}, where "
+                f"float32 steps of {u:.3g} leave the mean free path at 'scale' = {scale:g} ({1.0 / sigma_max:.3g}) "
+                f"only {steps:.3g} steps, below the {MIN_FREE_PATH_STEPS:g} in which tracking can advance rays "
+                "(a render would not end). Use a larger 'k2' (a shorter falloff), or a smaller 'scale'"
+            )
         raise ValueError(
             f"{where}: parameter 'scale' = {scale:g} gives the gas a majorant sigma_t of "
             f"{sigma_max:.3g} (inverse world units), a mean free path of {1.0 / sigma_max:.3g} world "
