@@ -612,3 +612,27 @@ def test_non_finite_pixels_are_refused_and_explained(tmp_path, mitsuba_variant, 
         compare._check_finite(np.array([0.5, np.inf]), "grid32 at 4 spp (seed 0)", scene)
     assert str(e.value).startswith("1 non-finite pixel values in grid32 at 4 spp (seed 0)")
     assert ("volpath and volpathmis" in str(e.value)) == (sampler == "stratified")
+
+
+def test_warnings_print_as_one_line_naming_the_command(scene_dir, tmp_path, mitsuba_variant, monkeypatch, capsys):
+    """A warning during a command (the medium's surface-offset warning, say) prints as
+    'pm-render: warning: ...', not with the file, line and source line of the pm_medium code
+    that raised it; Python's own display is back afterwards."""
+    import warnings
+
+    real = cli.render_passes
+
+    def warning_render(*args, **kwargs):
+        warnings.warn("the gas is far from the origin", UserWarning, stacklevel=2)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cli, "render_passes", warning_render)
+    before = warnings.showwarning
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        argv = [str(scene_dir / "eg99.xml"), "-m", mitsuba_variant, "-o", str(tmp_path / "a.exr"), "--spp", "1", "-q"]
+        assert cli.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "pm-render: warning: the gas is far from the origin\n" in err
+    assert ".py:" not in err and "UserWarning" not in err
+    assert warnings.showwarning is before

@@ -261,3 +261,26 @@ def test_new_file_follows_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "m.exr").stat().st_mode & 0o777 == 0o640
+
+
+def test_a_failed_write_names_the_file_asked_for(tmp_path):
+    """A write that fails part way (a full disk: write() and flush() name no file) or a
+    temporary file that cannot be made (its folder is missing) raise OSError naming the file
+    the caller asked for, not nothing or the hidden temporary name (pm-compare said only "No
+    space left on device", pm-voxelize named '/proc/.a.1066....tmp.vol'), and leave nothing."""
+    import errno
+
+    from pm_medium._io import atomic_open
+
+    path = tmp_path / "result.json"
+    with pytest.raises(OSError) as info:
+        with atomic_open(path, "w") as fh:
+            fh.write("{}")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert (info.value.errno, info.value.filename) == (errno.ENOSPC, str(path))
+    assert not list(tmp_path.iterdir())
+    missing = tmp_path / "no" / "result.json"
+    with pytest.raises(OSError) as info:
+        with atomic_open(missing, "w"):
+            pass
+    assert (info.value.errno, info.value.filename) == (errno.ENOENT, str(missing))

@@ -84,7 +84,16 @@ import numpy as np
 from .._io import atomic_path
 from ..dynamics import Dynamics, Simulation, State, check_dt
 from . import render as _render
-from .cli import add_variant_defines, description, folder_problem, load_error, os_error_text, path_arg, seed_problem
+from .cli import (
+    add_variant_defines,
+    description,
+    folder_problem,
+    load_error,
+    os_error_text,
+    path_arg,
+    plain_warnings,
+    seed_problem,
+)
 from .frames import (  # (the frame's pieces, re-exported: pm_medium.tools.animate's API before they moved)
     AnimateError,
     FrameRenderer,
@@ -912,6 +921,7 @@ def _parser():
     return ap
 
 
+@plain_warnings(PROG)
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from .cli import parse_defines

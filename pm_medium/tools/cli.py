@@ -17,11 +17,13 @@ same image on every run (``--passes 1`` is one ``mi.render``).
 from __future__ import annotations
 
 import argparse
+import functools
 import numbers
 import os
 import re
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from .exr import write_exr
@@ -83,6 +85,32 @@ def render_error(e: BaseException) -> str:
     while e.__cause__ is not None:
         e = e.__cause__
     return f"{type(e).__name__}: {e}"
+
+
+def plain_warnings(prog: str):
+    """Decorator for a command's ``main``: while it runs, a warning prints as one line,
+    ``PROG: warning: message``, instead of Python's file, line number and source line of the
+    pm_medium code that raised it, which tell a user nothing. Restored afterwards (tests call
+    ``main`` in their own process); ``warnings.catch_warnings(record=True)`` inside still
+    records."""
+
+    def wrap(main):
+        @functools.wraps(main)
+        def run(*args, **kwargs):
+            old = warnings.showwarning
+
+            def show(message, category, filename, lineno, file=None, line=None):
+                print(f"{prog}: warning: {message}", file=file or sys.stderr)
+
+            warnings.showwarning = show
+            try:
+                return main(*args, **kwargs)
+            finally:
+                warnings.showwarning = old
+
+        return run
+
+    return wrap
 
 
 def nonempty(text: str) -> str:
@@ -241,6 +269,7 @@ def use_variant(variant, error=RuntimeError) -> str:
     return variant
 
 
+@plain_warnings("pm-render")
 def main(argv=None) -> int:
     try:
         return _main(argv)

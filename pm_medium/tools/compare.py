@@ -68,6 +68,7 @@ from .cli import (
     parse_defines,
     parse_passes,
     path_arg,
+    plain_warnings,
     preview,
     render_error,
     seed_problem,
@@ -455,6 +456,7 @@ def _colour(pixels, names):
     return pixels, list(names)
 
 
+@plain_warnings(PROG)
 def main(argv=None) -> int:
     try:
         return _main(argv)

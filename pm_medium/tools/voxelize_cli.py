@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .cli import add_variant_defines, load_error, output_problem, parse_defines, path_arg, use_variant
+from .cli import add_variant_defines, load_error, output_problem, parse_defines, path_arg, plain_warnings, use_variant
 
 PROG = "pm-voxelize"
 #: -D parameters for a particle file, and how each is read; the rest of the particlemap plugin's.
@@ -112,6 +112,7 @@ def plugin_message(e: Exception) -> str:
     return msg if sep and name.endswith(("Error", "Exception")) else last
 
 
+@plain_warnings(PROG)
 def main(argv=None) -> int:
     try:
         return _main(argv)
