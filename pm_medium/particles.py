@@ -226,9 +226,47 @@ def _read_ply(p: Path, name: str) -> np.ndarray:
             f"{name}: PLY vertex propert{'y' if len(lists) == 1 else 'ies'} "
             f"{', '.join(lists)} must be scalar, not list properties"
         )
+    extra = _ply_rows_beyond(p, ply)
+    if extra:
+        raise ValueError(
+            f"{name}: PLY holds {extra} beyond the {', '.join(f'{e.count} {e.name}' for e in ply.elements)} "
+            "its header declares: the count in 'element vertex N' does not match the data"
+        )
     data = vertex.data
     # Stack as float64 so mixed property types (e.g. double x, float y) are all kept exactly.
     return np.stack([np.asarray(data[c], dtype=np.float64) for c in "xyz"], axis=1)
+
+
+def _ply_rows_beyond(p: Path, ply) -> str | None:
+    """What a PLY file holds after the rows its header declares ("3 more rows", "12 more
+    bytes"), or None: plyfile reads the declared counts and drops the rest unseen (trailing
+    whitespace aside). Binary files with list properties (faces) are not checked."""
+    with open(p, "rb") as fh:
+        head = fh.read(1 << 16)
+        end = head.find(b"end_header")
+        if end < 0:
+            return None
+        body = end + head[end:].find(b"\n") + 1
+        size = os.fstat(fh.fileno()).st_size
+        if ply.text:
+            fh.seek(body)
+            rows = sum(1 for line in fh if line.strip())
+            declared = sum(e.count for e in ply.elements)
+            return f"{rows - declared} more row{'s' if rows - declared > 1 else ''}" if rows > declared else None
+        if any(isinstance(q, _ply_list_type()) for e in ply.elements for q in e.properties):
+            return None
+        expected = body + sum(e.count * sum(np.dtype(q.dtype()).itemsize for q in e.properties) for e in ply.elements)
+        if size <= expected:
+            return None
+        fh.seek(expected)
+        rest = fh.read(min(size - expected, 1 << 16))
+        return None if not rest.strip() and size - expected <= len(rest) else f"{size - expected} more bytes"
+
+
+def _ply_list_type():
+    from plyfile import PlyListProperty
+
+    return PlyListProperty
 
 
 def _is_number(text: str) -> bool:

@@ -332,6 +332,22 @@ def test_ply_vertex_without_z(tmp_path):
     assert str(path) in msg and "lacks property z" in msg and "x, y, w" in msg
 
 
+@pytest.mark.parametrize("text, byte_order", [(True, "="), (False, "<"), (False, ">")])
+def test_ply_with_more_rows_than_declared_is_an_error(tmp_path, text, byte_order):
+    """A PLY whose data holds more vertices than 'element vertex N' says (a count not updated
+    after an edit) is refused naming the file: plyfile read the first N and dropped the rest
+    unseen. Trailing blank lines (ascii) or newlines (binary) are not data."""
+    path = tmp_path / "more.ply"
+    write_ply(path, POINTS, text=text, byte_order=byte_order)
+    whole = path.read_bytes()
+    path.write_bytes(whole + b"\n\n")
+    np.testing.assert_array_equal(load_particles(path), POINTS)
+    path.write_bytes(whole + (b"1 2 3\n4 5 6\n" if text else whole[-24:]))
+    msg = load_error(path)
+    more = "2 more rows" if text else "24 more bytes"
+    assert str(path) in msg and f"PLY holds {more} beyond the {len(POINTS)} vertex its header declares" in msg
+
+
 def test_ply_list_property(tmp_path):
     path = tmp_path / "list.ply"
     v = np.empty(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "O")])
