@@ -131,6 +131,14 @@ SPP_FACTOR = 4  # the share measured again at this many times the spp (frame_cos
 # -- the gas ---------------------------------------------------------------------------------
 
 
+def spp_text(spp: float) -> str:
+    """The spp at which the rebuild's share would be the target, from a fit linear in spp; past
+    1e5 (quick runs' tiny frames gave 3e10) the fit says no more than that."""
+    if spp <= 0:  # (the render's fixed overhead alone takes the share below the target)
+        return "any spp"
+    return f"about {spp:.0f} spp" if spp <= 1e5 else "over 100000 spp (beyond the linear fit)"
+
+
 def plume_settings(n: int, seed: int = 0) -> dict:
     """The benchmark's dynamics settings (a ``Dynamics.from_dict`` table) for about n particles."""
     rise = 0.55
@@ -651,7 +659,7 @@ def bench_case(name, n, res, spp, args, integrator):
     print(
         f"  at {big} spp the render takes {t_big:.2f} s and the rebuild is "
         f"{100 * frame_cost['rebuild_share']:.1f}% of the frame; it would be "
-        f"{100 * TARGET_REBUILD_SHARE:.0f}% at about {frame_cost['spp_for_target_share']:.0f} spp "
+        f"{100 * TARGET_REBUILD_SHARE:.0f}% at {spp_text(frame_cost['spp_for_target_share'])} "
         f"({res}x{res}; linear in spp, from {spp} and {big})",
         flush=True,
     )
@@ -981,7 +989,7 @@ def targets(cases, trees=()):
                 share < TARGET_REBUILD_SHARE,
                 f"{100 * share:.1f}% ({c['median']['rebuild']:.3f} s of {c['median']['pm_total']:.2f} s; "
                 f"{100 * c['frame_cost']['rebuild_share']:.1f}% at {c['frame_cost']['spp']} spp, the "
-                f"target at about {c['frame_cost']['spp_for_target_share']:.0f} spp{pk_note})",
+                f"target at {spp_text(c['frame_cost']['spp_for_target_share'])}{pk_note})",
                 scene=c["case"],
                 value=share,
             )

@@ -48,7 +48,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--no-render", action="store_true", help="only describe the particle maps")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the demo render")
-    ap.add_argument("-o", "--output", type=Path, default=Path("out/spiral.exr"))
+    ap.add_argument(
+        "-o", "--output", type=Path, default=Path("out/spiral.exr"), help="output .exr (default: out/spiral.exr)"
+    )
     args = ap.parse_args(argv)
     from .cli import default_variant
     from .cli import main as render_main
