@@ -208,7 +208,7 @@ def integrator_class():
             and, in beer mode, every heterogeneous medium over a one-channel axis-aligned grid
             (the paper's texture-based competitor, so that both render the same way)."""
             found = []
-            for m in scene_media(scene):
+            for m in scene_media(scene, getattr(self, "render_sensor", None)):
                 if isinstance(m, medium_cls):
                     found.append(ParticleMapTracked(m, MAJORANT_FACTOR))  # majorants built once
                 elif self.mode == "beer":
@@ -459,6 +459,7 @@ def integrator_class():
             L = mi.Spectrum(0.0)
             T = mi.Float(1.0)
             seg = mi.UInt32(0)
+            stopped = mi.Bool(False)  # by a surface that is not a medium boundary
             while active:
                 si = scene.ray_intersect(ray, active)
                 for tm in media:  # a Python loop over the scene's few media, unrolled at trace time
@@ -475,6 +476,7 @@ def integrator_class():
                     seen &= False
                 L[seen] = L + T * emitter.eval(si, seen)
                 opaque = final & si.is_valid()
+                stopped |= opaque
                 if opaque:
                     L[opaque] = L + T * self.direct_surface(scene, sampler, si, ray, medium, opaque)
                 crossing = null & si.is_medium_transition()
@@ -482,7 +484,11 @@ def integrator_class():
                 ray[null] = si.spawn_ray(ray.d)
                 seg += 1
                 active &= null & (seg <= self.max_segments) & (T > 0.0)  # crossed seg null surfaces
-            return L, mi.Bool(True), []
+            # The film's alpha as volpath's: a sample is valid where a surface stopped it or, with
+            # the gas's opacity 1 - T as its probability, the gas did (volpath: where a path
+            # scattered). Drawn last, so the radiance's samples are as they were.
+            valid = stopped | (sampler.next_1d() < 1.0 - T)
+            return L, valid, []
 
         def to_string(self):
             return (

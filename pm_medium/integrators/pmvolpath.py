@@ -164,7 +164,7 @@ def integrator_class():
             Nothing is kept between traces: the integrator holds no medium of any scene.
             """
             tracked, other = [], False
-            for m in scene_media(scene):
+            for m in scene_media(scene, getattr(self, "render_sensor", None)):
                 if isinstance(m, medium_cls):
                     tracked.append(ParticleMapTracked(m, self.factor))
                     continue

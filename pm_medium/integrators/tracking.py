@@ -81,8 +81,14 @@ def render_with_hardware_gathers(self, scene, sensor=0, seed=0, spp=0, develop=T
     (``pm_medium._gather``): the 100k plume under ``pmvolpath`` rendered 1.15-1.22x faster on
     Zen 3, the image the same. (The base render calls back into the override once; the inner
     context finds the feature set and leaves it.)"""
-    with hardware_gathers():
-        return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+    # A sensor given apart from the scene may sit in a medium no shape of the scene refers to:
+    # ``sample`` finds its media through this (``scene_media``'s ``sensor``).
+    self.render_sensor = sensor if isinstance(sensor, mi.Sensor) else None
+    try:
+        with hardware_gathers():
+            return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+    finally:
+        self.render_sensor = None
 
 
 def _pool_max(values: np.ndarray, factor: int) -> np.ndarray:

@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 
-def scene_media(scene) -> list:
-    """Every distinct medium a path can be in: shape interiors and exteriors, and sensor media."""
+def scene_media(scene, sensor=None) -> list:
+    """Every distinct medium a path can be in: shape interiors and exteriors (also of shapes in
+    instanced shape groups), the scene's sensors' media and ``sensor``'s (one given to
+    ``mi.render`` apart from the scene)."""
+    import mitsuba as mi
+
     found = []
+    instanced = False
     for s in scene.shapes():
         found += [s.interior_medium(), s.exterior_medium()]
-    found += [sensor.get_medium() for sensor in scene.sensors()]
+        instanced |= s.class_name() == "Instance"
+    found += [s.get_medium() for s in scene.sensors()]
+    if sensor is not None:
+        found.append(sensor.get_medium())
+    if instanced:  # (a shape group's shapes are not among scene.shapes(); mi.traverse reaches them)
+        found += [v[2] for v in mi.traverse(scene).properties.values() if isinstance(v[2], mi.Medium)]
     out = []
     for m in found:
         if m is not None and all(m is not o for o in out):

@@ -677,6 +677,7 @@ def medium_class():
                 )
 
         def traverse(self, callback):
+            mi.Medium.traverse(self, callback)  # (the phase function, as Mitsuba's own media expose it)
             callback.put("scale", self.scale, mi.ParamFlags.NonDifferentiable)
             callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
             # (N, 3) in the particles' own coordinates (to_world applies); N may change.
