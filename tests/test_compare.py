@@ -184,6 +184,22 @@ TINY = """<scene version="3.0.0">
 </scene>
 """
 ARGS = ["--resolutions", "8,16", "--spp-list", "2,8", "--reference-spp", "32", "-q"]
+# A second particlemap medium, the first's twin (Mitsuba's loader then hands back one object for
+# both, so the loaded scene shows one medium where the XML holds two), in a cube of its own.
+TWO_MEDIA_TAIL = """    <medium type="particlemap" id="gas2">
+        <string name="filename" value="gas.npy"/>
+        <float name="k2" value="40"/>
+        <float name="scale" value="$scale"/>
+        <rgb name="albedo" value="0.8, 0.8, 0.8"/>
+        <phase type="hg"><float name="g" value="0.3"/></phase>
+    </medium>
+    <shape type="cube">
+        <transform name="to_world"><scale value="0.6"/><translate x="1.5"/></transform>
+        <bsdf type="null"/>
+        <ref name="interior" id="gas2"/>
+    </shape>
+</scene>
+"""
 
 
 @pytest.fixture(scope="module")
@@ -371,6 +387,11 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
     from pm_medium.tools.exr import write_exr
 
     write_exr(small, np.zeros((4, 4, 3), np.float32))
+    # (an all-black reference: HDR-FLIP aborted the process, exit 134; and two media in one scene)
+    black = tmp_path / "black.exr"
+    write_exr(black, np.zeros((16, 16, 3), np.float32))
+    two = tiny.parent / "two.xml"  # (beside gas.npy)
+    two.write_text(tiny.read_text().replace("</scene>", TWO_MEDIA_TAIL))
     (tmp_path / "empty").mkdir()  # the same scene, its gas emptied: it loads, but has nothing to compare
     (tmp_path / "empty" / "tiny.xml").write_text(tiny.read_text())
     np.save(tmp_path / "empty" / "gas.npy", np.zeros((0, 3), np.float32))
@@ -388,6 +409,9 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         ([s, "--integrator", "lowalbedo"], "lowalbedo's sigmoid mode renders only particlemap"),
         ([s, "--integrator", "nosuch"], "--integrator 'nosuch'"),
         ([s, "--integrator", "volpath:max_depth"], "is not key=value"),
+        # (the last one silently won)
+        ([s, "--integrator", "volpath:max_depth=2,max_depth=8"], "'max_depth' is given twice"),
+        ([s, "--reference", str(black)], "the given reference is black (no pixel above 0)"),
         ([s, "--seed", "-2"], "--seed must be an integer in [0, 2147483646]"),
         ([str(nogas)], "needs exactly one particlemap medium"),
         ([str(tmp_path / "empty" / "tiny.xml")], "its particlemap medium holds no particles: nothing to compare"),
@@ -397,6 +421,21 @@ def test_bad_flags_and_inputs(tiny, tmp_path, full, capsys):
         assert compare.main(argv + ["-o", str(tmp_path / "o"), "-q"]) == 2, argv
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err, (argv, err)
+    assert not (tmp_path / "o" / "runs").exists() or not any((tmp_path / "o" / "runs").rglob("*.exr"))
+    # A given reference with NaN or Inf pixels: exit 3 (non-finite), before anything renders (it
+    # rendered everything, then failed in a TypeError writing the diff's header).
+    for value in (np.nan, np.inf):
+        bad = np.asarray(read_exr(full[0] / "reference.exr")[0][..., :3], np.float32).copy()
+        bad[3, 5, 1] = value
+        write_exr(tmp_path / "bad.exr", bad)
+        assert compare.main([s, "--reference", str(tmp_path / "bad.exr"), "-o", str(tmp_path / "b"), "-q"]) == 3
+        err = capsys.readouterr().err
+        assert "bad.exr: 1 non-finite pixel values in the given reference" in err and "Traceback" not in err
+        assert not (tmp_path / "b" / "runs").exists() or not any((tmp_path / "b" / "runs").rglob("*.exr"))
+    # Two particlemap media: the voxeliser's refusal, as a usage error (it was a traceback, exit 1).
+    assert compare.main([str(two), "--resolutions", "8", "--spp-list", "2", "-o", str(tmp_path / "t"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "exactly one particlemap medium" in err and "Traceback" not in err
     # An output folder that cannot be made (under a file): named, no traceback.
     assert compare.main([s, "-o", str(small / "o"), "-q"]) == 2
     err = capsys.readouterr().err

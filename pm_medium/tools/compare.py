@@ -163,6 +163,8 @@ def parse_integrator(spec):
         k, sep, v = part.partition("=")
         if not sep or not k.strip():
             raise UsageError(f"--integrator {spec!r}: {part!r} is not key=value")
+        if k.strip() in d:  # (the last one silently won)
+            raise UsageError(f"--integrator {spec!r}: {k.strip()!r} is given twice")
         d[k.strip()] = _typed(v.strip())
     return d
 
@@ -463,6 +465,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
+    except _NonFinite as e:  # (a given reference's; renders' are caught where they run)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 3
     except OSError as e:  # writing a result (a full disk): the file and why, not a traceback
         print(f"{PROG}: {os_error_text(e)}; run the same command again to resume", file=sys.stderr)
         return 2
@@ -674,6 +679,10 @@ def _main(argv=None) -> int:
             raise UsageError(
                 f"{args.reference}: channels {', '.join(ref_names)}, but the scene renders {', '.join(want)}"
             )
+        bad = int(np.count_nonzero(~np.isfinite(ref)))
+        if bad:  # (it rendered everything, then failed writing the diff header)
+            raise _NonFinite(f"{args.reference}: {bad} non-finite pixel values in the given reference")
+        _check_lit(ref, f"{args.reference}: the given reference")
 
     # -- the methods: the particle map and one voxelised scene per resolution ---------------
     methods = {
@@ -703,9 +712,12 @@ def _main(argv=None) -> int:
         rec_path = grid_dir / f"{name}.json"
         rec = None if args.force else _read_json(rec_path)
         if rec is None or not xml.is_file() or not Path(rec.get("vol", "")).is_file():
-            vox = voxelize_scene(
-                args.scene, xml, res, defines=defines, scene=scene, progress=None if not quiet else False
-            )
+            try:
+                vox = voxelize_scene(
+                    args.scene, xml, res, defines=defines, scene=scene, progress=None if not quiet else False
+                )
+            except ValueError as e:  # (the scene's own refusal: two particlemap media, say)
+                raise UsageError(str(e)) from None
             rec = {
                 "xml": str(xml),
                 "vol": str(xml.with_suffix(".vol")),
@@ -890,6 +902,8 @@ def _main(argv=None) -> int:
 
     # -- metrics per configuration ----------------------------------------------------------------
     configs = []
+    if args.reference is None:
+        _check_lit(ref, f"{args.scene}: its reference render ({ref_path})")
     flip_params = M.flip_parameters(_rgbish(ref))
     for m, mt in methods.items():
         for spp in spp_list:
@@ -1017,6 +1031,14 @@ def _main(argv=None) -> int:
 
 class _NonFinite(Exception):
     pass
+
+
+def _check_lit(ref, what):
+    """UsageError unless ``ref`` has a pixel above 0: relative errors divide by it, and HDR-FLIP
+    aborts the process on an image with no light ("Start exposure must be smaller than stop
+    exposure!", a core dump)."""
+    if not np.nanmax(ref, initial=0.0) > 0.0:
+        raise UsageError(f"{what} is black (no pixel above 0): there is nothing to compare against")
 
 
 def _check_finite(pixels, what, scene):
