@@ -184,8 +184,8 @@ TINY = """<scene version="3.0.0">
 </scene>
 """
 ARGS = ["--resolutions", "8,16", "--spp-list", "2,8", "--reference-spp", "32", "-q"]
-# A second particlemap medium, the first's twin (Mitsuba's loader then hands back one object for
-# both, so the loaded scene shows one medium where the XML holds two), in a cube of its own.
+# A second particlemap medium, the first's twin, in a cube of its own: Mitsuba 3.9's loaded
+# scene then shows one particlemap medium where the XML holds two (measured, stop 46).
 TWO_MEDIA_TAIL = """    <medium type="particlemap" id="gas2">
         <string name="filename" value="gas.npy"/>
         <float name="k2" value="40"/>
