@@ -186,13 +186,10 @@ TINY = """<scene version="3.0.0">
 ARGS = ["--resolutions", "8,16", "--spp-list", "2,8", "--reference-spp", "32", "-q"]
 # A second particlemap medium, the first's twin, in a cube of its own: Mitsuba 3.9's loaded
 # scene then shows one particlemap medium where the XML holds two (measured, stop 46).
-TWO_MEDIA_TAIL = """    <medium type="particlemap" id="gas2">
-        <string name="filename" value="gas.npy"/>
-        <float name="k2" value="40"/>
-        <float name="scale" value="$scale"/>
-        <rgb name="albedo" value="0.8, 0.8, 0.8"/>
-        <phase type="hg"><float name="g" value="0.3"/></phase>
-    </medium>
+_MEDIUM = TINY[TINY.index("    <medium") : TINY.index("</medium>") + len("</medium>")]
+TWO_MEDIA_TAIL = (
+    _MEDIUM.replace('id="gas"', 'id="gas2"')
+    + """
     <shape type="cube">
         <transform name="to_world"><scale value="0.6"/><translate x="1.5"/></transform>
         <bsdf type="null"/>
@@ -200,6 +197,7 @@ TWO_MEDIA_TAIL = """    <medium type="particlemap" id="gas2">
     </shape>
 </scene>
 """
+)
 
 
 @pytest.fixture(scope="module")
