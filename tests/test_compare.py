@@ -285,6 +285,11 @@ def test_compare_resumes_without_rendering(full, tiny, renders, capsys):
     assert renders == []  # every run and the reference are on disk
     after = json.loads((out / "results.json").read_text())
     assert [c["metrics"] for c in after["configurations"]] == [c["metrics"] for c in before["configurations"]]
+    # The times too, setup included (the scene's load was measured again, and every equal-time
+    # figure moved with it).
+    assert [c["total_seconds"] for c in after["configurations"]] == [
+        c["total_seconds"] for c in before["configurations"]
+    ]
     assert "At equal time" in capsys.readouterr().out
 
 

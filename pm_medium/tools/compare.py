@@ -684,6 +684,16 @@ def _main(argv=None) -> int:
             raise _NonFinite(f"{args.reference}: {bad} non-finite pixel values in the given reference")
         _check_lit(ref, f"{args.reference}: the given reference")
 
+    # The scene's load (the particle map's build) is every method's setup. A resumed run takes
+    # its renders' times from the cache, so it takes the load time from the run that rendered
+    # them too: measured again, it moved every equal-time figure (1.08 s of setup read 0.54 s).
+    setup_path = out / "runs" / f"setup_{key}.json"  # (beside the runs folder: its files are the runs)
+    stored = None if args.force else _read_json(setup_path)
+    if stored and isinstance(stored.get("pm_load_seconds"), (int, float)):
+        pm_load = float(stored["pm_load_seconds"])
+    else:
+        _write_json(setup_path, {"pm_load_seconds": pm_load})
+
     # -- the methods: the particle map and one voxelised scene per resolution ---------------
     methods = {
         PM: {
