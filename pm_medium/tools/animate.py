@@ -372,14 +372,16 @@ def _identity(run: dict) -> dict:
     return {k: v for k, v in run.items() if k not in ("frames", "created")}
 
 
-def _check_run(out: Path, run: dict) -> None:
+def _check_run(out: Path, run: dict) -> int:
+    """The frame count of the run already in ``out`` (0 when there is none), after checking
+    that it is this run (AnimateError naming what differs, or why it is not one)."""
     path = out / "run.json"
     if not path.exists():
         if any(out.glob("frame_*.exr")) or any((out / "states").glob("state_*.npz")):
             raise AnimateError(
                 f"{out}: holds frames or states but no run.json: not a pm-animate folder of this run; use another -o"
             )
-        return
+        return 0
     try:
         old = json.loads(path.read_text())
     except (ValueError, OSError) as e:  # (UnicodeDecodeError is a ValueError)
@@ -394,6 +396,7 @@ def _check_run(out: Path, run: dict) -> None:
             f"{out}: holds a run with other settings (differing: {', '.join(diff)}); "
             "use another -o to start a new animation"
         )
+    return frames
 
 
 LOCK_NAME = ".pm-animate.lock"
@@ -587,11 +590,8 @@ def animate(
         if problem:
             raise AnimateError(problem)
         lock = lock_folder(out)
-        _check_run(out, run)
+        old_frames = _check_run(out, run)
         remove_stale_temporaries(out)
-        old_frames = 0
-        if (out / "run.json").exists():
-            old_frames = json.loads((out / "run.json").read_text())["frames"]  # (checked by _check_run)
         write_json_atomic(out / "run.json", {**run, "frames": max(int(frames), old_frames)})
 
         done = {f for f in range(frames) if (out / f"{frame_name(f)}.exr").exists()}
