@@ -241,6 +241,8 @@ def _ply_rows_beyond(p: Path, ply) -> str | None:
     """What a PLY file holds after the rows its header declares ("3 more rows", "12 more
     bytes"), or None: plyfile reads the declared counts and drops the rest unseen (trailing
     whitespace aside). Binary files with list properties (faces) are not checked."""
+    from plyfile import PlyListProperty
+
     with open(p, "rb") as fh:
         head = fh.read(1 << 16)
         end = head.find(b"end_header")
@@ -253,7 +255,7 @@ def _ply_rows_beyond(p: Path, ply) -> str | None:
             rows = sum(1 for line in fh if line.strip())
             declared = sum(e.count for e in ply.elements)
             return f"{rows - declared} more row{'s' if rows - declared > 1 else ''}" if rows > declared else None
-        if any(isinstance(q, _ply_list_type()) for e in ply.elements for q in e.properties):
+        if any(isinstance(q, PlyListProperty) for e in ply.elements for q in e.properties):
             return None
         expected = body + sum(e.count * sum(np.dtype(q.dtype()).itemsize for q in e.properties) for e in ply.elements)
         if size <= expected:
@@ -261,12 +263,6 @@ def _ply_rows_beyond(p: Path, ply) -> str | None:
         fh.seek(expected)
         rest = fh.read(min(size - expected, 1 << 16))
         return None if not rest.strip() and size - expected <= len(rest) else f"{size - expected} more bytes"
-
-
-def _ply_list_type():
-    from plyfile import PlyListProperty
-
-    return PlyListProperty
 
 
 def _is_number(text: str) -> bool:
