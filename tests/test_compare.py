@@ -152,6 +152,77 @@ def test_split_rejects_mismatched_images():
         M.squared_split(ref, ref[:-1], ref)
 
 
+# -- readings: who wins at equal time and error, and where it is a tie ---------------------------
+
+
+def _config(method, spp, seconds, err, se):
+    m = {"value": err, "se": se, "noise": err / 2, "noise_se": se, "bias": 0.0, "bias_se": se}
+    return {"method": method, "spp": spp, "render_seconds": seconds, "metrics": {"relmse": m}}
+
+
+def _readings(pm, grid):
+    """Readings of the map's runs ``pm`` and one grid's runs ``grid``, (spp, seconds, relMSE, se)."""
+    configs = [_config("particlemap", *r) for r in pm] + [_config("grid_32", *r) for r in grid]
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}}
+    return compare.readings(configs, methods, "relmse", "render")
+
+
+def test_readings_name_a_winner_only_beyond_noise_and_timing():
+    # The grid's errors at 1 s, interpolated log-log between (0.5 s, 0.1) and (2 s, 0.05), by
+    # hand: 0.1 * (0.05 / 0.1) ** (log(2) / log(4)) = 0.0707; at 1.1 s (its time 10% longer, in
+    # its favour) 0.0660; the map's 0.01 +- 0.001 is far below: the map wins outright.
+    r = _readings([(8, 1.0, 0.01, 0.001)], [(4, 0.5, 0.1, 0.005), (16, 2.0, 0.05, 0.003)])
+    row = r["equal_time"][0]
+    assert row["grids"]["grid_32"] == pytest.approx(0.1 * 0.5**0.5)
+    assert row["most_accurate"] == "particlemap" and row["tied"] == []
+    assert r["tie"] == {"z": compare.TIE_Z, "time_factor": compare.TIME_TOLERANCE}
+    # Equal error: the grid never reaches 0.01 within its runs, so the map is the fastest.
+    assert r["equal_error"][0]["fastest"] == "particlemap" and r["equal_error"][0]["tied"] == []
+
+    # The case a fresh session met: the map at 8 spp in 0.26 s, relMSE 0.030; the grid's 8-spp
+    # run 0.04 s slower with relMSE 0.028. The interpolated 0.0333 at 0.26 s reads "map more
+    # accurate", but at 0.286 s (10% longer) the grid's line gives 0.0297: within noise of the
+    # map's, a tie, with the point estimates' winner named first.
+    r = _readings([(8, 0.26, 0.030, 0.003)], [(4, 0.16, 0.06, 0.006), (8, 0.30, 0.028, 0.003)])
+    row = r["equal_time"][0]
+    assert row["grids"]["grid_32"] > 0.030
+    assert row["most_accurate"] is None and row["tied"] == ["particlemap", "grid_32"]
+    text = _printed(r)
+    assert "a tie within 2 standard errors and 10% of time: particlemap, grid_32" in text
+
+    # Same times, errors 0.010 and 0.012 with standard errors 0.004: 0.002 apart against
+    # 2 * hypot(0.004, 0.004) = 0.0113, a tie; with standard errors 0.0004 (0.00113) the map wins.
+    grid = [(4, 0.5, 0.012, 0.004), (16, 2.0, 0.012, 0.004)]
+    assert _readings([(8, 1.0, 0.010, 0.004)], grid)["equal_time"][0]["tied"] == ["particlemap", "grid_32"]
+    grid = [(4, 0.5, 0.012, 0.0004), (16, 2.0, 0.012, 0.0004)]
+    assert _readings([(8, 1.0, 0.010, 0.0004)], grid)["equal_time"][0]["most_accurate"] == "particlemap"
+
+    # A grid that wins by far is named, at equal time and at equal error.
+    r = _readings([(8, 1.0, 0.05, 0.002)], [(4, 0.5, 0.01, 0.001), (16, 2.0, 0.004, 0.0005)])
+    assert r["equal_time"][0]["most_accurate"] == "grid_32"
+    assert r["equal_error"][0]["fastest"] == "grid_32"
+
+
+def test_equal_error_ties_within_the_time_factor():
+    # The grid reaches the map's 0.02 where the map does, at 1.0 s (by hand: from (0.5 s, 0.04) to
+    # (2 s, 0.01) its error falls as 1 / t, so 0.02 at 0.5 * 2 s): a tie, whatever the noise; a
+    # grid that needs 2x the time loses outright, even with its time 10% shorter.
+    r = _readings([(8, 1.0, 0.02, 0.0001)], [(4, 0.5, 0.04, 0.0001), (16, 2.0, 0.01, 0.0001)])
+    row = r["equal_error"][0]
+    assert row["grids"]["grid_32"] == pytest.approx(1.0)
+    assert row["fastest"] is None and set(row["tied"]) == {"particlemap", "grid_32"}
+    r = _readings([(8, 1.0, 0.02, 0.0001)], [(4, 2.0, 0.04, 0.0001), (16, 8.0, 0.01, 0.0001)])
+    assert r["equal_error"][0]["fastest"] == "particlemap" and r["equal_error"][0]["tied"] == []
+
+
+def _printed(r) -> str:
+    import io
+
+    buf = io.StringIO()
+    compare.print_readings(r, {"particlemap": {}, "grid_32": {"resolution_arg": 32}}, out=buf)
+    return buf.getvalue()
+
+
 # -- pm-compare end to end on a tiny scene --------------------------------------------------------
 
 TINY = """<scene version="3.0.0">

@@ -35,7 +35,8 @@ Output, in OUT (default SCENE_compare/ in the working directory):
     runs/, grids/       every render (EXR + JSON record) and voxelisation, keyed by settings:
                         a rerun (after an interrupt, or with more spp) does only what is missing
 Readings, printed and in the JSON: at equal time which method is more accurate, at equal error
-which is faster, and the coarsest grid whose bias is below its noise at each spp.
+which is faster (or a tie, where the difference is within 2 standard errors and 10% of time:
+``readings``), and the coarsest grid whose bias is below its noise at each spp.
 
 Regression mode (``--threshold relmse=0.01``, repeatable, any of ``metrics.METRICS``): renders
 only the particle map (unless ``--resolutions`` is given) at the scene's spp (or ``--spp``), and
@@ -267,12 +268,77 @@ def pareto(points):
     return sorted(out, key=lambda i: points[i][0])
 
 
+#: Readings call two methods a tie unless they differ by more than TIE_Z standard errors of the
+#: difference of their errors (block standard errors, as the metrics report them) ...
+TIE_Z = 2.0
+#: ... with a grid's time off from the map's by this factor: each configuration's time is one
+#: render, and repeated timings in one run spread by about this much on the shared machines here
+#: (bench_tree's paired rounds: quartiles 0.94-1.07). A fresh session found the map read "most
+#: accurate" at 8 spp over a grid whose own 8-spp run was 0.04 s slower and less noisy.
+TIME_TOLERANCE = 1.10
+
+
+def _se_key(key: str) -> str:
+    """The key of a metric figure's standard error in ``metrics.split``'s groups."""
+    return "se" if key == "value" else f"{key}_se"
+
+
+def _along(points, x):
+    """(y, se) at x on the log-log polyline through ``points`` ((x, y, se) tuples), x clamped
+    into their range (the ``TIME_TOLERANCE`` band may reach past a method's last run: that run
+    stands in); se the larger relative standard error of the two points around x, times y
+    (None where one is unknown). (None, None) without points."""
+    pts = sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0)
+    if not pts:
+        return None, None
+    x = min(max(x, pts[0][0]), pts[-1][0])
+    y = _loglog([p[0] for p in pts], [p[1] for p in pts], x)
+    near = [p for p in pts if p[0] <= x][-1:] + [p for p in pts if p[0] >= x][:1]
+    rel = [p[2] / p[1] if p[2] is not None else None for p in near]
+    return y, (None if None in rel else max(rel) * y)
+
+
+def _z_apart(a, b):
+    """Whether error ``a`` is below error ``b`` by more than TIE_Z standard errors of the
+    difference; ``a``, ``b``: (error, se) with se None when unknown (then the errors alone)."""
+    (ea, sa), (eb, sb) = a, b
+    if ea is None or eb is None:
+        return eb is None and ea is not None
+    spread = math.hypot(sa or 0.0, sb or 0.0)
+    return eb - ea > TIE_Z * spread
+
+
+def _decide(point, beats, names):
+    """(winner, tied): the candidate with the best point estimate (``point``: name -> figure,
+    lower is better), kept as the winner only if ``beats(winner, other)`` holds for every other;
+    else None and the candidates that it does not beat, the point winner first."""
+    best = min(names, key=lambda k: point[k])
+    tied = [best] + [o for o in names if o != best and not beats(best, o)]
+    return (best, []) if len(tied) == 1 else (None, tied)
+
+
 def readings(configs, methods, metric: str, time_key: str) -> dict:
-    """The printed answers: equal time, equal error, coarsest grid within noise, Pareto front."""
+    """The printed answers: equal time, equal error, coarsest grid within noise, Pareto front.
+
+    At equal time and at equal error a method is named only where it wins by more than noise
+    and timing allow (``TIE_Z``, ``TIME_TOLERANCE``). The map's run sets the reading's time and
+    error; each grid's time may be off from it by the factor TIME_TOLERANCE. At equal time the
+    winner's error, at its least favourable time, must be below each other's, at theirs, by
+    TIE_Z standard errors of the difference; at equal error its time to an error TIE_Z standard
+    errors below the map's must be shorter than each other's to one TIE_Z above, each time moved
+    by the factor against the winner. Otherwise the row names the tie (``tied``, the point
+    estimates' winner first) and ``most_accurate`` / ``fastest`` are None.
+    """
+    group, key = M.METRICS[metric]
+    sek = _se_key(key)
 
     def err(c):
-        v = c["metrics"][M.METRICS[metric][0]][M.METRICS[metric][1]]
+        v = c["metrics"][group][key]
         return None if v is None else max(float(v), 0.0) or None
+
+    def se(c):
+        v = c["metrics"][group].get(sek)
+        return None if v is None else float(v)
 
     by_method = {}
     for c in configs:
@@ -281,6 +347,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     out = {
         "metric": metric,
         "time": time_key,
+        "tie": {"z": TIE_Z, "time_factor": TIME_TOLERANCE},
         "equal_time": [],
         "equal_error": [],
         "coarsest_grid_within_noise": {},
@@ -292,6 +359,8 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         {"method": configs[i]["method"], "spp": configs[i]["spp"], "seconds": pts[i][0], metric: pts[i][1]}
         for i in pareto(pts)
     ]
+    lines = {g: [(x[tk], err(x), se(x)) for x in by_method.get(g, [])] for g in grids}
+    f = TIME_TOLERANCE
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = c[tk], err(c)
         row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}}
@@ -300,17 +369,41 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
             row["grids"][g] = _loglog([x[tk] for x in gc], [err(x) for x in gc], t)
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
         cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}}
-        # None when no grid has a run this fast (or slow) to compare with.
-        row["most_accurate"] = min(cands, key=lambda k: cands[k]) if e is not None and len(cands) > 1 else None
+        row["most_accurate"], row["tied"] = None, []
+        if e is not None and len(cands) > 1:  # (None: no grid has a run this fast, or slow)
+
+            def at(m, factor, t=t, e=e, c=c):  # (error, se) of method m at time t * factor
+                return (e, se(c)) if m == PM else _along(lines[m], t * factor)
+
+            row["most_accurate"], row["tied"] = _decide(cands, lambda w, o: _z_apart(at(w, 1 / f), at(o, f)), cands)
         out["equal_time"].append(row)
         row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}}
         for g in grids:
             gc = by_method.get(g, [])
             row2["grids"][g] = None if e is None else _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], e)
         cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}}
-        row2["fastest"] = min(cands, key=lambda k: cands[k])
+        row2["fastest"], row2["tied"] = min(cands, key=lambda k: cands[k]), []
+        if e is not None and len(cands) > 1:
+            s_pm = se(c) or 0.0
+
+            def reach(m, sign, factor, t=t, e=e, s_pm=s_pm, cands=cands):
+                # m's time to an error TIE_Z standard errors (the map's and m's there) above
+                # (sign +1: easier, sooner) or below (-1) the map's, times ``factor``; None: never.
+                if m == PM:
+                    return t  # (the reading's time: the other methods' move against it)
+                _, s_m = _along(lines[m], cands[m])
+                target = e + sign * TIE_Z * math.hypot(s_pm, s_m or 0.0)
+                if target <= 0:
+                    return None
+                r = _time_to_reach([p[0] for p in lines[m]], [p[1] for p in lines[m]], target)
+                return None if r is None else r * factor
+
+            def quicker(w, o):  # w's slowest time beats o's quickest
+                tw, to = reach(w, -1, f), reach(o, +1, 1 / f)
+                return tw is not None and (to is None or tw < to)
+
+            row2["fastest"], row2["tied"] = _decide(cands, quicker, cands)
         out["equal_error"].append(row2)
-    group = M.METRICS[metric][0]
     for spp in sorted({c["spp"] for c in configs}):
         ok = None
         for g in sorted(grids, key=lambda g: methods[g]["resolution_arg"]):
@@ -321,6 +414,14 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         if grids:
             out["coarsest_grid_within_noise"][str(spp)] = ok
     return out
+
+
+def _tie_text(tied, r) -> str:
+    tie = r.get("tie") or {"z": TIE_Z, "time_factor": TIME_TOLERANCE}
+    return (
+        f"a tie within {tie['z']:g} standard errors and {100 * (tie['time_factor'] - 1):.0f}% of time: "
+        f"{', '.join(tied)} (the point estimates favour {tied[0]})"
+    )
 
 
 def print_readings(r: dict, methods: dict, out=None) -> None:
@@ -348,6 +449,8 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
             + (
                 f"most accurate: {row['most_accurate']}"
                 if row["most_accurate"]
+                else _tie_text(row["tied"], r)
+                if row.get("tied")
                 else "no grid was measured at this time"
             ),
             file=out,
@@ -360,7 +463,7 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
         )
         print(
             f"  {metric} {f(row[metric])} (particle map {row['spp']} spp, {f(row[PM])} s): "
-            f"{gs} -> fastest: {row['fastest']}",
+            f"{gs} -> " + (f"fastest: {row['fastest']}" if row["fastest"] else _tie_text(row["tied"], r)),
             file=out,
         )
     print(f"Coarsest grid whose bias is below its noise ({M.METRICS[metric][0]}):", file=out)
