@@ -7,6 +7,9 @@ Writes float32 ``(N, 3)`` ``.npy`` files (scene units, y up, roughly inside [-1,
 * ``smoke_trails.npy``  ~100 000 particles: a few turbulent smoke plumes rising along +y (Fig. 2)
 * ``eg99.npy``          exactly 8 200 particles spelling "EG 99" in the x-y plane (Fig. 3)
 * ``steam.npy``         60 000 particles: steam rising from a cup of tea (``scenes/steam_cup.xml``)
+* ``chimney.npy``       ~100 000 particles: smoke from a chimney, pm-animate's frame 0 of
+                        ``scenes/chimney.xml`` with ``scenes/chimney.toml`` at ``--dt 1/24`` (the
+                        simulation's own seed, from the .toml; needs pm_medium and Mitsuba)
 
 Usage::
 
@@ -171,8 +174,50 @@ def steam(n: int = 60_000, rng: np.random.Generator | None = None, wisps: int = 
     return pts.astype(np.float32)
 
 
+def chimney(rng: np.random.Generator | None = None) -> np.ndarray:
+    """Smoke from a chimney: frame 0 of ``pm-animate scenes/chimney.xml --sim scenes/chimney.toml
+    --dt 1/24``, run here (its one-lifetime pre-roll from an empty gas, a 8x8 render that is
+    thrown away). ``rng`` is unused: the simulation draws from the .toml's seed.
+
+    The scene's own particle file is replaced by a one-particle stand-in, so this works when
+    ``chimney.npy`` is missing (the run starts empty, ``initial = "none"``, and the .toml sets
+    every setting the gas would size).
+
+    Returns an ``(N, 3)`` float32 array of positions in scene units (y up), N about 100 000.
+    """
+    import tempfile
+
+    from pm_medium.dynamics import State
+    from pm_medium.tools.animate import animate
+
+    scenes = Path(__file__).resolve().parent.parent / "scenes"
+    with tempfile.TemporaryDirectory() as tmp:
+        stand_in = Path(tmp) / "stand_in.npy"
+        np.save(stand_in, np.array([[1.0, 2.6, 0.0]], np.float32))
+        defines = {"particles": str(stand_in), "res": "8", "spp": "1"}
+        run = Path(tmp) / "run"
+        animate(
+            scenes / "chimney.xml",
+            run,
+            1,
+            1.0 / 24.0,
+            sim=scenes / "chimney.toml",
+            defines=defines,
+            workers=0,
+            progress=False,
+            preview=False,
+        )
+        return State.load(run / "states" / "state_00000.npz").positions_f32()
+
+
 # name -> (generator, stream index); the index is fixed so each set's output is independent of others.
-SETS = {"spiral": (spiral, 0), "smoke_trails": (smoke_trails, 1), "eg99": (eg99, 2), "steam": (steam, 3)}
+SETS = {
+    "spiral": (spiral, 0),
+    "smoke_trails": (smoke_trails, 1),
+    "eg99": (eg99, 2),
+    "steam": (steam, 3),
+    "chimney": (chimney, 4),
+}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -671,6 +671,7 @@ def cli(scene_dir, tmp_path, *extra, scene="gas.xml"):
         (["--frames", "2", "--dt", "0.1", "--seed", "-1"], "--seed must be an integer in [0, 2147483646]"),
         (["--frames", "3", "--dt", "0.1", "--seed", "2147483646"], "--seed must be an integer in [0, 2147483645]"),
         (["--frames", "2", "--dt", "nan"], "--dt = nan must be finite"),
+        (["--frames", "2", "--dt=-1/24"], "--dt = -0.041666666666666664 must be > 0"),
         (["--frames", "2", "--dt", "0.1", "--spp", "0"], "--spp must be an integer >= 1, got 0"),
         (["--frames", "2", "--dt", "0.1", "--medium", "smoke"], "no particlemap medium with id 'smoke'"),
         # (every frame rendered empty: its particles left the null shape's box in the step that made them)
@@ -685,6 +686,38 @@ def test_bad_arguments(scene_dir, tmp_path, capsys, args, message):
     assert cli(scene_dir, tmp_path, *args) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # refused before anything is written
+
+
+def test_dt_as_a_fraction_is_the_exact_quotient():
+    # 1/24 is the float 1 / 24, which the rounded 0.0416667 (the README's command until stop 46)
+    # was not; the chimney's frames are made at 1 / 24.
+    assert anim._parser().parse_args(["s.xml", "-o", "o", "--frames", "1", "--dt", "1/24"]).dt == 1.0 / 24.0
+    assert anim._parser().parse_args(["s.xml", "-o", "o", "--frames", "1", "--dt", "0.25"]).dt == 0.25
+
+
+@pytest.mark.parametrize("dt", ["1/0", "1/24/2", "one"])
+def test_dt_that_is_no_number_is_a_usage_error(scene_dir, tmp_path, capsys, dt):
+    with pytest.raises(SystemExit) as e:  # (argparse's usage error)
+        cli(scene_dir, tmp_path, "--frames", "2", "--dt", dt)
+    assert e.value.code == 2
+    assert f"--dt: '{dt}' is not a number of seconds or a fraction such as 1/24" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_make_particles_remakes_the_chimney_asset():
+    """scenes/chimney.npy is pm-animate's frame 0 of the chimney scene at --dt 1/24: made again
+    from the scene and its .toml, it must be the committed file bit for bit (a change to the
+    dynamics that moves it must remake it: ``python scripts/make_particles.py --only chimney``)."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("make_particles", root / "scripts" / "make_particles.py")
+    mp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mp)
+    made = mp.chimney()
+    committed = np.load(root / "scenes" / "chimney.npy")
+    assert made.dtype == committed.dtype == np.float32
+    assert made.shape == committed.shape and np.array_equal(made, committed)
 
 
 def test_scene_without_particlemap(scene_dir, tmp_path, capsys):

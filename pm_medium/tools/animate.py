@@ -882,12 +882,24 @@ def _point(text: str):
     return v
 
 
+def _seconds(text: str) -> float:
+    """--dt's seconds: a number (0.04) or a fraction of two (1/24: exactly the float 1 / 24, as
+    a rounded 0.0416667 is not; a run at that dt drifts from one at 1 / 24 by 1e-5 by frame 0)."""
+    num, slash, den = text.partition("/")
+    try:
+        return float(num) / float(den) if slash else float(text)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds or a fraction such as 1/24") from None
+
+
 def _parser():
     ap = argparse.ArgumentParser(prog=PROG, description=description(__doc__))
     ap.add_argument("scene", type=Path, help="Mitsuba scene file (.xml) with a particlemap medium")
     ap.add_argument("-o", "--output", type=path_arg, required=True, help="folder for the frames")
     ap.add_argument("--frames", type=int, required=True, help="number of frames (1 to 1000000)")
-    ap.add_argument("--dt", type=float, required=True, help="seconds between frames (> 0)")
+    ap.add_argument(
+        "--dt", type=_seconds, required=True, help="seconds between frames (> 0): a number, or a fraction as 1/24"
+    )
     ap.add_argument("--sim", type=Path, help="dynamics settings (.json or .toml)")
     ap.add_argument("--source", type=_point, metavar="X,Y,Z", help="start empty, with an emitter at this point")
     ap.add_argument("--medium", help="id of the particlemap medium (when the scene has several)")
