@@ -284,18 +284,49 @@ def _se_key(key: str) -> str:
 
 
 def _along(points, x):
-    """(y, se) at x on the log-log polyline through ``points`` ((x, y, se) tuples), x clamped
-    into their range (the ``TIME_TOLERANCE`` band may reach past a method's last run: that run
-    stands in); se the larger relative standard error of the two points around x, times y
-    (None where one is unknown). (None, None) without points."""
+    """(y, se) at x on the log-log polyline through ``points`` ((x, y, se) tuples), extended
+    past its ends along its end segments (the ``TIME_TOLERANCE`` band may reach past a method's
+    first or last run; one point stands for itself); se the larger relative standard error of
+    the two points around x (the end point's outside), times y (None where one is unknown).
+    (None, None) without points."""
     pts = sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0)
     if not pts:
         return None, None
-    x = min(max(x, pts[0][0]), pts[-1][0])
-    y = _loglog([p[0] for p in pts], [p[1] for p in pts], x)
-    near = [p for p in pts if p[0] <= x][-1:] + [p for p in pts if p[0] >= x][:1]
+    if len(pts) == 1:
+        near = pts
+        y = pts[0][1]
+    else:
+        i = 0 if x < pts[0][0] else len(pts) - 2 if x > pts[-1][0] else None
+        if i is None:
+            y = _loglog([p[0] for p in pts], [p[1] for p in pts], x)
+            near = [p for p in pts if p[0] <= x][-1:] + [p for p in pts if p[0] >= x][:1]
+        else:
+            (x0, y0, _), (x1, y1, _) = pts[i], pts[i + 1]
+            y = (
+                y0
+                if x1 == x0
+                else math.exp(
+                    math.log(y0) + (math.log(x) - math.log(x0)) / (math.log(x1) - math.log(x0)) * math.log(y1 / y0)
+                )
+            )
+            near = [pts[0] if i == 0 else pts[-1]]
     rel = [p[2] / p[1] if p[2] is not None else None for p in near]
     return y, (None if None in rel else max(rel) * y)
+
+
+def _reach_time(points, target):
+    """The time a method's (time, error) line reaches ``target``: measured (``_time_to_reach``),
+    else past its last run along its last segment where that still falls (a tie band's target
+    lies a few standard errors beyond the runs); None where it does not fall."""
+    pts = sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0)
+    r = _time_to_reach([p[0] for p in pts], [p[1] for p in pts], target)
+    if r is not None or len(pts) < 2 or target <= 0:
+        return r
+    (t0, e0), (t1, e1) = pts[-2][:2], pts[-1][:2]
+    if not (e1 < e0 and t1 > t0):
+        return None
+    slope = math.log(e1 / e0) / math.log(t1 / t0)
+    return t1 * (target / e1) ** (1 / slope)
 
 
 def _z_apart(a, b):
@@ -326,8 +357,11 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     winner's error, at its least favourable time, must be below each other's, at theirs, by
     TIE_Z standard errors of the difference; at equal error its time to an error TIE_Z standard
     errors below the map's must be shorter than each other's to one TIE_Z above, each time moved
-    by the factor against the winner. Otherwise the row names the tie (``tied``, the point
-    estimates' winner first) and ``most_accurate`` / ``fastest`` are None.
+    by the factor against the winner. The band's reads extend each method's line past its runs
+    along its end segments (``_along``, ``_reach_time``): a grid whose last run reaches the
+    map's error in a tenth of its time is not tied with the map because its line stops there.
+    Otherwise the row names the tie (``tied``, the point estimates' winner first) and
+    ``most_accurate`` / ``fastest`` are None.
     """
     group, key = M.METRICS[metric]
     sek = _se_key(key)
@@ -395,7 +429,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 target = e + sign * TIE_Z * math.hypot(s_pm, s_m or 0.0)
                 if target <= 0:
                     return None
-                r = _time_to_reach([p[0] for p in lines[m]], [p[1] for p in lines[m]], target)
+                r = _reach_time(lines[m], target)
                 return None if r is None else r * factor
 
             def quicker(w, o):  # w's slowest time beats o's quickest
