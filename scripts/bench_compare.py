@@ -36,8 +36,14 @@ memory table, the printed summary), one chart per case ``bench_compare_CASE.png`
 render against render seconds, log-log, one line per method, the Pareto front circled; a panel
 per framing x integrator) and ``bench_compare_memory.png`` (memory against grid resolution:
 grids as resolution^3 x 4 bytes and as voxelised, the particle maps as lines at their bytes;
-and the maps' bytes against particle count), and prints a summary table. Where a grid wins, it
-says so in a "GRID WINS" list.
+and the maps' bytes against particle count), and prints a summary table. Every reading names a
+winner only beyond pm-compare's tie band (``compare.TIE_Z`` = 2 standard errors of relMSE,
+``compare.TIME_TOLERANCE`` = 10% of time), the modelled figures included (their standard error
+the relative one of the run they scale from); the tallies count, at the map's highest spp and
+over every spp, the readings a grid wins, the map wins and the ties, and the "GRID WINS" and
+"MAP WINS" lists say where. ``--reread JSON`` renders nothing: it reads a run's kept figures
+again with this code's readings and rewrites its JSON (with a ``reread`` entry), table and
+charts.
 
 Size and time (2 shared cores): the full run is 30 pm-compare runs, each 4 methods x 3 spp x 2
 seeds plus a 256-spp reference at 64x64; measured from an empty cache: 7.8 min on a Zen 3 EPYC
@@ -390,29 +396,116 @@ def _model_time(cs, error, tk):
     return (top["setup_seconds"] if tk == "total" else 0.0) + a + b * spp
 
 
+class _Grid:
+    """One grid's error and time on a time axis: measured (pm-compare's log-log line through
+    its runs) where its runs span the time or error in question, else the noise/bias model of
+    ``_model_error`` / ``_model_time``; with standard errors, for the tie band."""
+
+    def __init__(self, cs, tk):
+        from pm_medium.tools import compare
+
+        self.c, self.cs, self.tk = compare, cs, tk
+        key = f"{tk}_seconds"
+        self.line = [(c[key], c["metrics"]["relmse"]["value"], c["metrics"]["relmse"]["se"]) for c in cs]
+        top = max(cs, key=lambda c: c["spp"])["metrics"]["relmse"]
+        # the model's figures take the relative standard error of the run they scale from
+        self.rel_se = (top["se"] / top["value"]) if top["value"] and top["se"] is not None else None
+        ts = [p[0] for p in self.line]
+        self.span = (min(ts), max(ts))
+
+    def error_at(self, seconds):
+        """(relMSE, standard error) at ``seconds``; (None, None) where not even the model has one."""
+        if self.span[0] <= seconds <= self.span[1]:
+            return self.c._along(self.line, seconds)
+        v = _model_error(self.cs, seconds, self.tk)
+        return (None, None) if v is None else (v, None if self.rel_se is None else self.rel_se * v)
+
+    def se_at_error(self, error):
+        """Standard error of this grid's relMSE where it reaches ``error``."""
+        t = self.time_to(error)
+        if t is not None and self.span[0] <= t <= self.span[1]:
+            return self.c._along(self.line, t)[1]
+        return None if self.rel_se is None else self.rel_se * error
+
+    def time_to(self, error):
+        """Seconds to reach relMSE ``error``: measured, else modelled; None where it never does."""
+        t = self.c._time_to_reach([p[0] for p in self.line], [p[1] for p in self.line], error)
+        return t if t is not None else _model_time(self.cs, error, self.tk)
+
+
+def _decide_time(e, se_pm, t, grids, cands):
+    """(winner, tied) at equal time, as pm-compare decides it (compare.TIE_Z,
+    compare.TIME_TOLERANCE): the map's run (relMSE ``e`` +- ``se_pm`` at ``t`` seconds) is the
+    anchor, each grid's error read at the time moved against the winner by the factor."""
+    from pm_medium.tools import compare
+
+    f = compare.TIME_TOLERANCE
+
+    def at(m, factor):
+        return (e, se_pm) if m == PM else grids[m].error_at(t * factor)
+
+    return compare._decide(cands, lambda w, o: compare._z_apart(at(w, 1 / f), at(o, f)), cands)
+
+
+def _decide_error(e, se_pm, t, grids, cands):
+    """(winner, tied) at equal error (relMSE ``e`` +- ``se_pm``, the map's, reached in ``t``
+    seconds): the winner's time to an error TIE_Z standard errors below ``e`` must beat each
+    other's to one TIE_Z above, each time moved by TIME_TOLERANCE against the winner."""
+    from pm_medium.tools import compare
+
+    f = compare.TIME_TOLERANCE
+
+    def reach(m, sign, factor):
+        if m == PM:
+            return t
+        g = grids[m]
+        target = e + sign * compare.TIE_Z * math.hypot(se_pm or 0.0, g.se_at_error(e) or 0.0)
+        r = g.time_to(target) if target > 0 else None
+        return None if r is None else r * factor
+
+    def quicker(w, o):
+        tw, to = reach(w, -1, f), reach(o, +1, 1 / f)
+        return tw is not None and (to is None or tw < to)
+
+    return compare._decide(cands, quicker, cands)
+
+
 def summarise(cell: dict) -> dict:
     """The answers for the table, from pm-compare's readings (relMSE), each reading in two
     versions: ``measured`` (pm-compare's: interpolated along each grid's measured runs, None
     outside them) and ``model`` (where a grid's measured runs do not span the time or error in
-    question: the noise/bias model of ``_model_error`` / ``_model_time``)."""
+    question: the noise/bias model of ``_model_error`` / ``_model_time``). Both name a winner
+    only beyond pm-compare's tie band (``compare.TIE_Z`` standard errors, ``TIME_TOLERANCE``
+    of time); else the winner is None and ``tied*`` lists the tie, the point estimate first."""
     out = {}
     by = {}
     for c in cell["configurations"]:
         by.setdefault(c["method"], []).append(c)
+    pm_runs = {c["spp"]: c for c in by.get(PM, [])}
     for tk, r in cell["readings"].items():
+        grids = {g: _Grid(cs, tk) for g, cs in by.items() if g != PM}
         rows = []
         for row in r["equal_time"]:
             model = {g: _model_error(by[g], row["seconds"], tk) for g, v in row["grids"].items() if v is None}
             cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
+            se_pm = pm_runs[row["spp"]]["metrics"]["relmse"]["se"]
+            win, tied = (
+                _decide_time(row[PM], se_pm, row["seconds"], grids, cands)
+                if row[PM] is not None and len(cands) > 1
+                else (min(cands, key=cands.get) if cands else None, [])
+            )
             rows.append(
                 {
                     "spp": row["spp"],
                     "seconds": row["seconds"],
                     "map_relmse": row[PM],
+                    "map_relmse_se": se_pm,
                     "grids_relmse": row["grids"],
                     "grids_relmse_model": model,
                     "most_accurate": row["most_accurate"],
-                    "most_accurate_model": min(cands, key=cands.get) if cands else None,
+                    "tied": row.get("tied", []),
+                    "most_accurate_model": win,
+                    "tied_model": tied,
                     "model_used": bool(model),
                 }
             )
@@ -421,15 +514,24 @@ def summarise(cell: dict) -> dict:
         for row in r["equal_error"]:
             model = {g: _model_time(by[g], row["relmse"], tk) for g, v in row["grids"].items() if v is None}
             cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
+            se_pm = pm_runs[row["spp"]]["metrics"]["relmse"]["se"]
+            win, tied = (
+                _decide_error(row["relmse"], se_pm, row[PM], grids, cands)
+                if row["relmse"] is not None and len(cands) > 1
+                else (min(cands, key=cands.get) if cands else None, [])
+            )
             rows.append(
                 {
                     "spp": row["spp"],
                     "map_relmse": row["relmse"],
+                    "map_relmse_se": se_pm,
                     "map_seconds": row[PM],
                     "grids_seconds": row["grids"],
                     "grids_seconds_model": model,
                     "fastest": row["fastest"],
-                    "fastest_model": min(cands, key=cands.get) if cands else None,
+                    "tied": row.get("tied", []),
+                    "fastest_model": win,
+                    "tied_model": tied,
                     "model_used": bool(model),
                 }
             )
@@ -456,11 +558,59 @@ def summarise(cell: dict) -> dict:
 
 
 def _winners(rows, key) -> str:
-    return ",".join((short(r[key]) if r[key] else "-") + ("*" if r["model_used"] else "") for r in rows)
+    """Per row the winner ('X'; where grids tie among themselves but beat the map beyond the
+    band, the point estimates' choice of them), '~X' where the map is within the band of the
+    others (X the point estimates' choice), '-' for none; '*': the model gave a grid's figure."""
+
+    def one(r):
+        v = verdict(r, key)
+        name = "-" if v is None else ("~" if v == "tie" else "") + short(winner(r, key))
+        return name + ("*" if r["model_used"] else "")
+
+    return ",".join(one(r) for r in rows)
 
 
-def summary_rows(cells) -> tuple[list, list]:
-    rows, wins = [], []
+def winner(row: dict, key: str) -> str | None:
+    """The row's winner, or its point estimates' choice where it is a tie."""
+    return row[key] or (row.get("tied_model") or [None])[0]
+
+
+def verdict(row: dict, key: str) -> str | None:
+    """'grid', 'map' or 'tie' for one summary row (``key``: most_accurate_model or
+    fastest_model): 'grid' where a grid beats the map beyond the tie band (grids may tie among
+    themselves), 'tie' where the map is within it; None where nothing was compared."""
+    if row[key]:
+        return "map" if row[key] == PM else "grid"
+    tied = row.get("tied_model") or []
+    if not tied:
+        return None
+    return "tie" if PM in tied else "grid"
+
+
+def tally(cells) -> dict:
+    """Counts of the readings (cell x time axis x equal time / equal error) at the map's
+    highest spp and over every spp: how many a grid wins beyond the tie band, the map wins,
+    or tie."""
+    out = {}
+    for scope in ("top_spp", "all_spp"):
+        for tk in ("render", "total"):
+            n = {"grid": 0, "map": 0, "tie": 0}
+            for c in cells:
+                if c.get("status") != "ok":
+                    continue
+                s = c["summary"]
+                for part, key in (("equal_time", "most_accurate_model"), ("equal_error", "fastest_model")):
+                    rows = s[f"{part}_{tk}"]
+                    for r in rows[-1:] if scope == "top_spp" else rows:
+                        v = verdict(r, key)
+                        if v:
+                            n[v] += 1
+            out.setdefault(scope, {})[tk] = n
+    return out
+
+
+def summary_rows(cells) -> tuple[list, list, list]:
+    rows, wins, map_wins = [], [], []
     for c in cells:
         if c.get("status") != "ok":
             rows.append([c["case"], c["framing"], c["integrator"], c.get("status", "")[:60]])
@@ -498,38 +648,68 @@ def summary_rows(cells) -> tuple[list, list]:
             line = grid_wins(s, tk)
             if line:
                 wins.append(f"{where}, {tk} time: {line}")
-    return rows, wins
+            line = grid_wins(s, tk, side="map")
+            if line:
+                map_wins.append(f"{where}, {tk} time: {line}")
+    return rows, wins, map_wins
 
 
-def grid_wins(s: dict, tk: str) -> str:
-    """Where a grid beats the map on time axis ``tk``, in one line ('' where it never does):
-    the spp of the map's readings it wins, and the figures at the highest of them."""
+def grid_wins(s: dict, tk: str, side: str = "grid") -> str:
+    """Where a grid (``side`` 'grid') or the map ('map') wins on time axis ``tk`` beyond the
+    tie band, in one line ('' where it never does): the spp of the map's readings it wins, and
+    the figures at the highest of them (against the best of the others by point estimate)."""
     parts = []
-    et = [r for r in s[f"equal_time_{tk}"] if r["most_accurate_model"] not in (PM, None)]
+    et = [r for r in s[f"equal_time_{tk}"] if verdict(r, "most_accurate_model") == side]
     if et:
         r = et[-1]
-        g = r["most_accurate_model"]
-        v = r["grids_relmse"].get(g)
-        star = "" if v is not None else "*"
-        v = v if v is not None else r["grids_relmse_model"][g]
-        parts.append(
-            f"at equal time a grid is more accurate at {','.join(str(x['spp']) for x in et)}"
-            f" spp of the map (at {r['spp']}: {short(g)}{star} relMSE {v:.3g} vs the "
-            f"map's {r['map_relmse']:.3g}, {r['map_relmse'] / v:.2f}x lower)"
-        )
-    ee = [r for r in s[f"equal_error_{tk}"] if r["fastest_model"] not in (PM, None)]
+        vals = {g: (v if v is not None else r["grids_relmse_model"].get(g)) for g, v in r["grids_relmse"].items()}
+        vals = {g: v for g, v in vals.items() if v is not None}
+        g = winner(r, "most_accurate_model") if side == "grid" else (min(vals, key=vals.get) if vals else None)
+        star = "" if r["grids_relmse"].get(g) is not None else "*"
+        v = vals.get(g)
+        if g is None:
+            parts.append(
+                f"at equal time the map is more accurate at {','.join(str(x['spp']) for x in et)} spp "
+                "(no grid has an image in its time)"
+            )
+        elif side == "grid":
+            parts.append(
+                f"at equal time a grid is more accurate at {','.join(str(x['spp']) for x in et)}"
+                f" spp of the map (at {r['spp']}: {short(g)}{star} relMSE {v:.3g} vs the "
+                f"map's {r['map_relmse']:.3g}, {r['map_relmse'] / v:.2f}x lower)"
+            )
+        else:
+            parts.append(
+                f"at equal time the map is more accurate at {','.join(str(x['spp']) for x in et)}"
+                f" spp (at {r['spp']}: relMSE {r['map_relmse']:.3g} vs {short(g)}{star}'s "
+                f"{v:.3g}, {v / r['map_relmse']:.2f}x lower)"
+            )
+    ee = [r for r in s[f"equal_error_{tk}"] if verdict(r, "fastest_model") == side]
     if ee:
         r = ee[-1]
-        g = r["fastest_model"]
-        v = r["grids_seconds"].get(g)
-        star = "" if v is not None else "*"
-        v = v if v is not None else r["grids_seconds_model"][g]
-        ratio = r["map_seconds"] / v
-        parts.append(
-            f"at equal error a grid is faster at {','.join(str(x['spp']) for x in ee)}"
-            f" spp of the map (at {r['spp']}: {short(g)}{star} {v:.3g} s vs the map's "
-            f"{r['map_seconds']:.3g} s, {ratio:.2f}x" + (", within 10%: a tie" if ratio < 1.1 else "") + ")"
-        )
+        vals = {g: (v if v is not None else r["grids_seconds_model"].get(g)) for g, v in r["grids_seconds"].items()}
+        vals = {g: v for g, v in vals.items() if v is not None}
+        g = winner(r, "fastest_model") if side == "grid" else (min(vals, key=vals.get) if vals else None)
+        if g is None:
+            parts.append(
+                f"at equal error the map is faster at {','.join(str(x['spp']) for x in ee)} spp "
+                "(no grid reaches its error)"
+            )
+        else:
+            star = "" if r["grids_seconds"].get(g) is not None else "*"
+            v = vals[g]
+            if side == "grid":
+                parts.append(
+                    f"at equal error a grid is faster at {','.join(str(x['spp']) for x in ee)}"
+                    f" spp of the map (at {r['spp']}: {short(g)}{star} {v:.3g} s vs the map's "
+                    f"{r['map_seconds']:.3g} s, {r['map_seconds'] / v:.2f}x)"
+                )
+            else:
+                parts.append(
+                    f"at equal error the map is faster at {','.join(str(x['spp']) for x in ee)}"
+                    f" spp (at {r['spp']}: {r['map_seconds']:.3g} s vs {short(g)}{star}'s "
+                    f"{v:.3g} s, {v / r['map_seconds']:.2f}x)"
+                )
     return "; ".join(parts)
 
 
@@ -562,13 +742,24 @@ SUMMARY_COLUMNS = [
     ("z<2", -6),
     ("memory map vs grid", -20),
 ]
+
+
+def compare_tie_text() -> str:
+    """pm-compare's tie band in words."""
+    from pm_medium.tools import compare
+
+    return f"{compare.TIE_Z:g} standard errors and {100 * (compare.TIME_TOLERANCE - 1):.0f}% of time"
+
+
 SUMMARY_LEGEND = (
     "map spp: the particle map's spp of each reading; vox/px: grid voxel size over the pixel "
     "footprint at the gas, per resolution; eqT: the most accurate method at the time of the map "
     "at each spp, eqE: the fastest to reach the map's relMSE at each spp (render time, or "
     "total = load + voxelise + render); '*': a grid's runs did not span that time or error and "
     "its figure comes from its measured noise and bias (noise ~ 1/spp, render time affine in spp; the JSON "
-    "keeps both readings); within noise: coarsest "
+    "keeps both readings); a grid is named where it beats the map beyond pm-compare's tie band (2 standard "
+    "errors of relMSE, 10% of time; other grids may tie with it), '~X' where the map is within the band, X "
+    "the point estimates' choice; within noise: coarsest "
     "grid whose relMSE bias is below its noise, per spp; needs: that at the highest spp; z<2: the "
     "coarsest grid whose relMSE bias is not significant at the highest spp (bias / its standard "
     "error below 2); memory: "
@@ -806,6 +997,120 @@ def write_json(path: Path, obj) -> None:
     path.write_text(_dumps(_rounded(obj)) + "\n")
 
 
+# -- writing -----------------------------------------------------------------------------------------
+
+
+def report(cells, info, settings, runtime, out_dir, command, cases, extra=None) -> None:
+    """Print the summary table and the tallies, write bench_compare.json and the charts."""
+    rows, wins, map_wins = summary_rows(cells)
+    counts = tally(cells)
+    mem = memory_table(cells)
+    print()
+    print(harness.table(SUMMARY_COLUMNS, rows))
+    print(SUMMARY_LEGEND)
+    print("\nMemory (particle map: tree + bound grid + tables; grid: cells x 4 bytes):")
+    for m in mem:
+        gs = ", ".join(
+            f"{g} {_size(v['bytes'])}" for g, v in sorted(m["grids"].items(), key=lambda kv: kv[1]["resolution_arg"])
+        )
+        print(
+            f"  {m['case']:<10} {m['particles']:>7,} particles: map {_size(m['map_bytes'])} "
+            f"(tree {_size(m['tree_bytes'])}), equal to a {m['break_even_resolution']:.0f}^3 "
+            f"grid; {gs}"
+        )
+    checks = [
+        f"{c['case']} {c['framing']} {c['integrator']}: the map's own relMSE bias "
+        f"z = {z:.1f} at the top spp (expected ~0: check the reference)"
+        for c in cells
+        if c.get("status") == "ok"
+        for m, z in c["summary"]["relmse_bias_z_at_top_spp"].items()
+        if m == PM and z is not None and z > 3
+    ]
+    for line in checks:
+        print("warning: " + line)
+    band = f"beyond {compare_tie_text()}"
+    for scope, what in (("top_spp", "at the map's highest spp"), ("all_spp", "over every spp")):
+        n = counts[scope]
+        print(
+            f"\nReadings {what} (cell x time axis x equal time / equal error), {band}: "
+            + "; ".join(
+                f"{tk} time: a grid wins {v['grid']}, the map {v['map']}, ties {v['tie']}" for tk, v in n.items()
+            )
+        )
+    for title, lines in (("GRID WINS", wins), ("MAP WINS", map_wins)):
+        if lines:
+            n = f"{len(lines)} of {2 * len(cells)} cell x time-axis readings"
+            print(f"\n{title} ({n}; '*': from the noise/bias model):")
+            for w in lines:
+                print("  " + w)
+        else:
+            print(f"\n{title}: none beyond the tie band.")
+
+    result = {
+        "benchmark": "bench_compare",
+        "command": command,
+        "machine": info,
+        "settings": settings,
+        "runtime_seconds": runtime,
+        "interrupted": False,
+        **(extra or {}),
+        "cells": cells,
+        "memory": mem,
+        "summary": {
+            "columns": [t for t, _ in SUMMARY_COLUMNS],
+            "rows": rows,
+            "legend": SUMMARY_LEGEND,
+            "grid_wins": wins,
+            "map_wins": map_wins,
+            "tally": counts,
+            "warnings": checks,
+        },
+    }
+    paths = [out_dir / "bench_compare.json"]
+    write_json(paths[0], result)
+    for case_name in cases:
+        cc = [c for c in cells if c["case"] == case_name]
+        if cc:
+            p = out_dir / f"bench_compare_{case_name}.png"
+            chart_case(p, case_name, cc, info, settings)
+            paths.append(p)
+    if mem:
+        paths.append(out_dir / "bench_compare_memory.png")
+        chart_memory(paths[-1], mem, info)
+    harness.finish(runtime, paths)
+
+
+def reread(path: Path, out_dir: Path, argv, ap) -> int:
+    """``--reread``: recompute every cell's readings and summary from the figures a run kept
+    (configurations and methods; pm-compare's ``readings`` on both time axes) and report them
+    as that run's, with ``reread`` naming this code's commit. Nothing renders."""
+    from pm_medium.tools import compare
+
+    try:
+        d = json.loads(path.read_text())
+        cells = d["cells"]
+        settings, info = d["settings"], d["machine"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        ap.error(f"--reread {path}: not a bench_compare JSON ({e})")
+    for cell in cells:
+        if cell.get("status") != "ok":
+            continue
+        cell["readings"] = {
+            tk: compare.readings(cell["configurations"], cell["methods"], "relmse", tk) for tk in ("render", "total")
+        }
+        cell["summary"] = summarise(cell)
+        cell["readings"] = {
+            tk: {k: v for k, v in r.items() if k not in ("equal_time", "equal_error")}
+            for tk, r in cell["readings"].items()
+        }
+    cases = list(dict.fromkeys(c["case"] for c in cells))
+    extra = {"reread": {"command": harness.command_line(argv), "git": harness.git_describe(), "from": _rel(path)}}
+    print(f"bench_compare: {len(cells)} cells of {_rel(path)} (run at {info.get('git')}) read again")
+    harness.setup(settings.get("variant", "llvm_ad_rgb"))
+    report(cells, info, settings, d["runtime_seconds"], out_dir, d["command"], cases, extra)
+    return 0
+
+
 # -- main ------------------------------------------------------------------------------------------
 
 
@@ -826,7 +1131,16 @@ def main(argv=None) -> int:
     ap.add_argument("--integrators", nargs="+", choices=list(INTEGRATORS), default=None)
     ap.add_argument("--cache", type=Path, default=harness.ROOT / "out" / "bench_compare")
     ap.add_argument("-v", "--verbose", action="store_true", help="show pm-compare's output")
+    ap.add_argument(
+        "--reread",
+        type=Path,
+        metavar="JSON",
+        help="render nothing: read a bench_compare.json's measured figures again with this code's "
+        "readings (tie band, noise/bias model), and rewrite its JSON, table and charts under --out",
+    )
     args = ap.parse_args(argv)
+    if args.reread is not None:
+        return reread(args.reread, args.out or args.reread.parent, argv, ap)
     base = QUICK if args.quick else FULL
     cache = args.cache / "quick" if args.quick else args.cache
     cfg = {
@@ -877,8 +1191,6 @@ def main(argv=None) -> int:
     if interrupted:  # keep the docs of the last whole run
         return 130
 
-    rows, wins = summary_rows(cells)
-    mem = memory_table(cells)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.items()}
     settings["cache"] = _rel(cache)
     settings.update(
@@ -895,71 +1207,8 @@ def main(argv=None) -> int:
             "total": "pm-compare's total: map load (+ voxelise + grid scene load) + render",
         },
     )
-    print()
-    print(harness.table(SUMMARY_COLUMNS, rows))
-    print(SUMMARY_LEGEND)
-    print("\nMemory (particle map: tree + bound grid + tables; grid: cells x 4 bytes):")
-    for m in mem:
-        gs = ", ".join(
-            f"{g} {_size(v['bytes'])}" for g, v in sorted(m["grids"].items(), key=lambda kv: kv[1]["resolution_arg"])
-        )
-        print(
-            f"  {m['case']:<10} {m['particles']:>7,} particles: map {_size(m['map_bytes'])} "
-            f"(tree {_size(m['tree_bytes'])}), equal to a {m['break_even_resolution']:.0f}^3 "
-            f"grid; {gs}"
-        )
-    checks = [
-        f"{c['case']} {c['framing']} {c['integrator']}: the map's own relMSE bias "
-        f"z = {z:.1f} at the top spp (expected ~0: check the reference)"
-        for c in cells
-        if c.get("status") == "ok"
-        for m, z in c["summary"]["relmse_bias_z_at_top_spp"].items()
-        if m == PM and z is not None and z > 3
-    ]
-    for line in checks:
-        print("warning: " + line)
-    if wins:
-        print(
-            f"\nGRID WINS ({len(wins)} of {2 * len(cells)} cell x time-axis readings; '*': from the noise/bias model):"
-        )
-        for w in wins:
-            print("  " + w)
-    else:
-        print(
-            "\nThe grid wins nowhere: at every measured point the particle map is the more "
-            "accurate at equal time and the faster at equal error."
-        )
-
-    result = {
-        "benchmark": "bench_compare",
-        "command": harness.command_line(argv),
-        "machine": info,
-        "settings": settings,
-        "runtime_seconds": runtime,
-        "interrupted": interrupted,
-        "cells": cells,
-        "memory": mem,
-        "summary": {
-            "columns": [t for t, _ in SUMMARY_COLUMNS],
-            "rows": rows,
-            "legend": SUMMARY_LEGEND,
-            "grid_wins": wins,
-            "warnings": checks,
-        },
-    }
-    paths = [out_dir / "bench_compare.json"]
-    write_json(paths[0], result)
-    for case_name in cases:
-        cc = [c for c in cells if c["case"] == case_name]
-        if cc:
-            p = out_dir / f"bench_compare_{case_name}.png"
-            chart_case(p, case_name, cc, info, settings)
-            paths.append(p)
-    if mem:
-        paths.append(out_dir / "bench_compare_memory.png")
-        chart_memory(paths[-1], mem, info)
-    harness.finish(runtime, paths)
-    return 130 if interrupted else 0
+    report(cells, info, settings, runtime, out_dir, harness.command_line(argv), cases)
+    return 0
 
 
 if __name__ == "__main__":

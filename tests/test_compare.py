@@ -4,6 +4,8 @@ the tool end to end on a tiny scene (files, JSON, chart, resume, regression exit
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,6 +215,84 @@ def test_equal_error_ties_within_the_time_factor():
     assert row["fastest"] is None and set(row["tied"]) == {"particlemap", "grid_32"}
     r = _readings([(8, 1.0, 0.02, 0.0001)], [(4, 2.0, 0.04, 0.0001), (16, 8.0, 0.01, 0.0001)])
     assert r["equal_error"][0]["fastest"] == "particlemap" and r["equal_error"][0]["tied"] == []
+
+
+def test_a_far_faster_grid_is_not_tied_because_its_line_ends():
+    # A fresh reading of bench_compare's eg99 close-up: the grid's last run reaches the map's
+    # relMSE in a tenth of the map's time, but the band's target (2 standard errors below) lies
+    # past that run. By hand: the grid's error falls as 1 / t, (0.5 s, 0.04) to (1 s, 0.02); the
+    # map's 0.02 +- 0.0002 at 10 s; target 0.02 - 2 * hypot(0.0002, 0.0002) = 0.019434, reached
+    # along the last segment at 1 s * 0.02 / 0.019434 = 1.029 s, times 1.1 = 1.13 s, well
+    # before 10 s: the grid wins. (Its line stopping at 1 s read "a tie" with the map before.)
+    grid = [(4, 0.5, 0.04, 0.0004), (8, 1.0, 0.02, 0.0002)]
+    r = _readings([(8, 10.0, 0.02, 0.0002)], grid)
+    row = r["equal_error"][0]
+    assert row["grids"]["grid_32"] == pytest.approx(1.0)
+    assert row["fastest"] == "grid_32" and row["tied"] == []
+    assert compare._reach_time([(0.5, 0.04, None), (1.0, 0.02, None)], 0.019434) == pytest.approx(1.0291, rel=1e-4)
+    # A line that stops falling (a bias floor) is not carried past its runs.
+    assert compare._reach_time([(0.5, 0.02, None), (1.0, 0.02, None)], 0.019) is None
+    # The error at a time past either end follows the end segment: 1 / t, so 0.016 at 1.25 s and
+    # 0.05 at 0.4 s; the standard error keeps the end run's relative one (1%).
+    y, se = compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 1.25)
+    assert y == pytest.approx(0.016) and se == pytest.approx(0.00016)
+    assert compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 0.4)[0] == pytest.approx(0.05)
+
+
+def _bench_compare(monkeypatch):
+    import importlib.util
+
+    scripts = Path(__file__).resolve().parent.parent / "scripts"
+    monkeypatch.syspath_prepend(str(scripts))
+    spec = importlib.util.spec_from_file_location("bench_compare", scripts / "bench_compare.py")
+    bc = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_compare", bc)  # (its dataclasses look themselves up)
+    spec.loader.exec_module(bc)
+    return bc
+
+
+def _cell(pm, grids):
+    """A bench_compare cell from (spp, seconds, relMSE, se) runs of the map and of each grid."""
+    configs = []
+    for method, runs in {"particlemap": pm, **grids}.items():
+        for spp, t, e, se in runs:
+            m = {"value": e, "se": se, "noise": e, "noise_se": se, "bias": 0.0, "bias_se": se, "reference": 0.0}
+            configs.append(
+                {"method": method, "spp": spp, "render_seconds": t, "setup_seconds": 0.0, "total_seconds": t}
+                | {"metrics": {"relmse": m}, "relmse_bias_z": 0.0}
+            )
+    methods = {"particlemap": {"memory_bytes": 1}} | {
+        g: {"resolution_arg": int(g[4:]), "memory_bytes": 1} for g in grids
+    }
+    cell = {"configurations": configs, "methods": methods}
+    cell["readings"] = {"render": compare.readings(configs, methods, "relmse", "render")}
+    return cell
+
+
+def test_bench_compare_counts_a_tie_among_grids_as_a_grid_win(monkeypatch):
+    # Two grids 5% apart in time (within the 10% band: tied with each other), both 20x below
+    # the map's relMSE at its time (error ~ 1 / t: 0.004 at 0.5 s, so 0.001 at 2 s, against the
+    # map's 0.02 +- 0.0002): the grids beat the map beyond the band, and the reading counts for
+    # the grids, named by the point estimates' choice without the tie mark.
+    bc = _bench_compare(monkeypatch)
+    a = [(4, 0.5, 0.004, 0.00004), (64, 8.0, 0.00025, 0.0000025)]
+    b = [(s, t * 1.05, e, se) for s, t, e, se in a]
+    cell = _cell([(16, 2.0, 0.02, 0.0002)], {"grid32": a, "grid64": b})
+    s = bc.summarise(cell)
+    row = s["equal_time_render"][0]
+    assert row["most_accurate_model"] is None and row["tied_model"] == ["grid32", "grid64"]
+    assert bc.verdict(row, "most_accurate_model") == "grid"
+    assert bc._winners(s["equal_time_render"], "most_accurate_model") == "g32"
+    assert bc.verdict(s["equal_error_render"][0], "fastest_model") == "grid"
+    # The map as accurate as the grids at its time (0.001 +- 0.0002 against 0.001): a tie that
+    # includes the map, marked '~'.
+    cell = _cell([(16, 2.0, 0.001, 0.0002)], {"grid32": a, "grid64": b})
+    s = bc.summarise(cell)
+    row = s["equal_time_render"][0]
+    assert "particlemap" in row["tied_model"] and bc.verdict(row, "most_accurate_model") == "tie"
+    assert bc._winners(s["equal_time_render"], "most_accurate_model").startswith("~")
+    counts = bc.tally([{"status": "ok", "summary": s | {"equal_time_total": [], "equal_error_total": []}}])
+    assert counts["top_spp"]["render"]["tie"] >= 1 and counts["top_spp"]["render"]["map"] == 0
 
 
 def _printed(r) -> str:
