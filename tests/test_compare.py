@@ -3,6 +3,7 @@ the tool end to end on a tiny scene (files, JSON, chart, resume, regression exit
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 from pathlib import Path
@@ -237,6 +238,24 @@ def test_a_far_faster_grid_is_not_tied_because_its_line_ends():
     y, se = compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 1.25)
     assert y == pytest.approx(0.016) and se == pytest.approx(0.00016)
     assert compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 0.4)[0] == pytest.approx(0.05)
+
+
+def test_grids_tied_among_themselves_are_said_to_beat_the_map():
+    # Two grids 5% apart in time (a tie between them within the 10% band), each with relMSE
+    # 0.001 at the map's 2 s against the map's 0.02 +- 0.0002: no single winner, but the map is
+    # beaten beyond the band, and the printed line says so.
+    a = [(4, 0.5, 0.004, 0.00004), (64, 8.0, 0.00025, 0.0000025)]
+    runs = {"grid_32": a, "grid_64": [(s, t * 1.05, e, se) for s, t, e, se in a]}
+    configs = [_config("particlemap", 16, 2.0, 0.02, 0.0002)]
+    configs += [_config(g, *r) for g, rs in runs.items() for r in rs]
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
+    r = compare.readings(configs, methods, "relmse", "render")
+    row = r["equal_time"][0]
+    assert row["most_accurate"] is None and row["tied"] == ["grid_32", "grid_64"]
+    buf = io.StringIO()
+    compare.print_readings(r, methods, out=buf)
+    text = buf.getvalue()
+    assert "grid_32, grid_64 (the point estimates favour grid_32); each beats the particlemap beyond it" in text
 
 
 def _bench_compare(monkeypatch):

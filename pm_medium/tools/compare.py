@@ -452,10 +452,13 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
 
 def _tie_text(tied, r) -> str:
     tie = r.get("tie") or {"z": TIE_Z, "time_factor": TIME_TOLERANCE}
-    return (
+    text = (
         f"a tie within {tie['z']:g} standard errors and {100 * (tie['time_factor'] - 1):.0f}% of time: "
         f"{', '.join(tied)} (the point estimates favour {tied[0]})"
     )
+    # Grids tied among themselves have each beaten the map beyond the band: say so, or the
+    # line would read as no winner over the map.
+    return text if PM in tied else f"{text}; each beats the {PM} beyond it"
 
 
 def print_readings(r: dict, methods: dict, out=None) -> None:
