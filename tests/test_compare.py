@@ -159,7 +159,7 @@ def test_split_rejects_mismatched_images():
 
 
 def _config(method, spp, seconds, err, se):
-    m = {"value": err, "se": se, "noise": err / 2, "noise_se": se, "bias": 0.0, "bias_se": se}
+    m = {"value": err, "se": se, "noise": err, "noise_se": se, "bias": 0.0, "bias_se": se}  # (all noise)
     return {"method": method, "spp": spp, "render_seconds": seconds, "metrics": {"relmse": m}}
 
 
@@ -218,26 +218,64 @@ def test_equal_error_ties_within_the_time_factor():
     assert r["equal_error"][0]["fastest"] == "particlemap" and r["equal_error"][0]["tied"] == []
 
 
-def test_a_far_faster_grid_is_not_tied_because_its_line_ends():
+def test_a_far_faster_grid_is_not_tied_because_its_runs_end():
     # A fresh reading of bench_compare's eg99 close-up: the grid's last run reaches the map's
     # relMSE in a tenth of the map's time, but the band's target (2 standard errors below) lies
-    # past that run. By hand: the grid's error falls as 1 / t, (0.5 s, 0.04) to (1 s, 0.02); the
-    # map's 0.02 +- 0.0002 at 10 s; target 0.02 - 2 * hypot(0.0002, 0.0002) = 0.019434, reached
-    # along the last segment at 1 s * 0.02 / 0.019434 = 1.029 s, times 1.1 = 1.13 s, well
-    # before 10 s: the grid wins. (Its line stopping at 1 s read "a tie" with the map before.)
+    # past that run. By hand: the grid's last run, 8 spp in 1 s, relMSE 0.02 +- 0.0002, all
+    # noise; the map's 0.02 +- 0.0002 at 10 s; target 0.02 - 2 * hypot(0.0002, 0.0002) =
+    # 0.019434, reached past the run by its noise at 8 * 0.02 / 0.019434 = 8.23 spp, 1.029 s;
+    # times 1.1 = 1.13 s, well before 10 s: the grid wins. (Its runs ending at 1 s read "a tie"
+    # with the map at stop 47.)
     grid = [(4, 0.5, 0.04, 0.0004), (8, 1.0, 0.02, 0.0002)]
     r = _readings([(8, 10.0, 0.02, 0.0002)], grid)
     row = r["equal_error"][0]
     assert row["grids"]["grid_32"] == pytest.approx(1.0)
     assert row["fastest"] == "grid_32" and row["tied"] == []
-    assert compare._reach_time([(0.5, 0.04, None), (1.0, 0.02, None)], 0.019434) == pytest.approx(1.0291, rel=1e-4)
-    # A line that stops falling (a bias floor) is not carried past its runs.
-    assert compare._reach_time([(0.5, 0.02, None), (1.0, 0.02, None)], 0.019) is None
-    # The error at a time past either end follows the end segment: 1 / t, so 0.016 at 1.25 s and
-    # 0.05 at 0.4 s; the standard error keeps the end run's relative one (1%).
-    y, se = compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 1.25)
-    assert y == pytest.approx(0.016) and se == pytest.approx(0.00016)
-    assert compare._along([(0.5, 0.04, 0.0004), (1.0, 0.02, 0.0002)], 0.4)[0] == pytest.approx(0.05)
+    runs = [_config("grid_32", *g) for g in grid]
+    assert compare._past_runs(runs, 0.019434, "render_seconds", "relmse", "value") == pytest.approx(1.0291, rel=1e-4)
+    # A bias (or the reference's noise) at or above the target: never.
+    runs[-1]["metrics"]["relmse"] |= {"noise": 0.001, "bias": 0.019}
+    assert compare._past_runs(runs, 0.019, "render_seconds", "relmse", "value") is None
+
+
+def test_timing_noise_in_a_grid_line_is_no_winner():
+    # A fresh session's eg99 run at total time, where set-up dominates: the grid's 8-spp run
+    # took 0.4103 s (relMSE 0.0210), its 2-spp run 0.4113 s (0.0905), its 32-spp run 0.430 s
+    # (0.0076). Read over the band's times around the map's 0.4235 s (0.385-0.466 s) its line
+    # runs from 0.0905 to 0.0076: its worst, 0.0905, is not below the map's 0.0221 +- 0.0042, so
+    # a tie, though its point estimate at 0.4235 s (0.018) is lower. (Extending its rising
+    # first segment backwards read 4e-18 there.)
+    grid = [(8, 0.4103, 0.0210, 0.0038), (2, 0.4113, 0.0905, 0.0172), (32, 0.430, 0.0076, 0.00136)]
+    row = _readings([(8, 0.4235, 0.0221, 0.0042)], grid)["equal_time"][0]
+    assert row["grids"]["grid_32"] < 0.0221
+    assert row["most_accurate"] is None and row["tied"] == ["grid_32", "particlemap"]
+    # A grid whose runs start 0.5% after the map's time is compared, at its nearest run: its
+    # 0.0210 +- 0.0038 against the map's 0.0929 +- 0.0172 (2 * hypot = 0.035 apart at least).
+    grid = [(8, 0.410, 0.0210, 0.0038), (32, 0.6, 0.005, 0.001)]
+    r = _readings([(2, 0.408, 0.0929, 0.0172)], grid)
+    row = r["equal_time"][0]
+    assert row["grids"]["grid_32"] == 0.0210 and row["grid_nearest_run"]["grid_32"] == 0.410
+    assert row["most_accurate"] == "grid_32"
+    assert "grid_32 0.021 (its run at 0.41 s)" in _printed(r)
+
+
+def test_a_grid_whose_runs_stop_within_noise_of_the_error_is_still_compared():
+    # A fresh session's beer run: the map's 0.00481 +- 0.0011 at 0.3615 s; grid_32's last run
+    # 0.00488 +- 0.00111 at 0.355 s, just above it, reaches it past its runs by its noise at
+    # 0.355 * 0.00488 / 0.00481 = 0.3602 s; grid_64 reaches it along its runs near 0.41 s. All
+    # three within the band (grid_32's time to 2 standard errors below the map's error is
+    # 1.01 s): a tie of the three, where grid_32 was left out and grid_64 named fastest before.
+    configs = [_config("particlemap", 32, 0.3615, 0.00481, 0.0011)]
+    configs += [_config("grid_32", *g) for g in [(8, 0.2, 0.02, 0.004), (32, 0.355, 0.00488, 0.00111)]]
+    configs += [_config("grid_64", *g) for g in [(8, 0.25, 0.018, 0.0035), (32, 0.43, 0.0045, 0.001)]]
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
+    r = compare.readings(configs, methods, "relmse", "render")
+    row = r["equal_error"][0]
+    assert row["grids"]["grid_32"] is None
+    assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.355 * 0.00488 / 0.00481)
+    assert row["fastest"] is None and row["tied"][0] == "grid_32"
+    assert set(row["tied"]) == {"grid_32", "particlemap", "grid_64"}
+    assert "grid_32 0.36 s past its runs (its noise ~ 1/spp)" in _printed(r)
 
 
 def test_grids_tied_among_themselves_are_said_to_beat_the_map():

@@ -284,49 +284,52 @@ def _se_key(key: str) -> str:
 
 
 def _along(points, x):
-    """(y, se) at x on the log-log polyline through ``points`` ((x, y, se) tuples), extended
-    past its ends along its end segments (the ``TIME_TOLERANCE`` band may reach past a method's
-    first or last run; one point stands for itself); se the larger relative standard error of
-    the two points around x (the end point's outside), times y (None where one is unknown).
-    (None, None) without points."""
+    """(y, se) at x on the log-log polyline through ``points`` ((x, y, se) tuples), x clamped
+    into their range; se the larger relative standard error of the two points around x, times
+    y (None where one is unknown). (None, None) without points."""
     pts = sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0)
     if not pts:
         return None, None
-    if len(pts) == 1:
-        near = pts
-        y = pts[0][1]
-    else:
-        i = 0 if x < pts[0][0] else len(pts) - 2 if x > pts[-1][0] else None
-        if i is None:
-            y = _loglog([p[0] for p in pts], [p[1] for p in pts], x)
-            near = [p for p in pts if p[0] <= x][-1:] + [p for p in pts if p[0] >= x][:1]
-        else:
-            (x0, y0, _), (x1, y1, _) = pts[i], pts[i + 1]
-            y = (
-                y0
-                if x1 == x0
-                else math.exp(
-                    math.log(y0) + (math.log(x) - math.log(x0)) / (math.log(x1) - math.log(x0)) * math.log(y1 / y0)
-                )
-            )
-            near = [pts[0] if i == 0 else pts[-1]]
+    x = min(max(x, pts[0][0]), pts[-1][0])
+    y = _loglog([p[0] for p in pts], [p[1] for p in pts], x)
+    near = [p for p in pts if p[0] <= x][-1:] + [p for p in pts if p[0] >= x][:1]
     rel = [p[2] / p[1] if p[2] is not None else None for p in near]
     return y, (None if None in rel else max(rel) * y)
 
 
-def _reach_time(points, target):
-    """The time a method's (time, error) line reaches ``target``: measured (``_time_to_reach``),
-    else past its last run along its last segment where that still falls (a tie band's target
-    lies a few standard errors beyond the runs); None where it does not fall."""
+def _window(points, lo, hi):
+    """The (y, se) a method's line takes over the times [lo, hi] where its runs span them: at
+    both ends of that overlap and at every run inside it (the polyline's extremes lie there,
+    whichever way timing noise bends it); [] where its runs lie wholly outside [lo, hi]."""
     pts = sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0)
-    r = _time_to_reach([p[0] for p in pts], [p[1] for p in pts], target)
-    if r is not None or len(pts) < 2 or target <= 0:
-        return r
-    (t0, e0), (t1, e1) = pts[-2][:2], pts[-1][:2]
-    if not (e1 < e0 and t1 > t0):
+    if not pts:
+        return []
+    a, b = max(lo, pts[0][0]), min(hi, pts[-1][0])
+    if a > b:
+        return []
+    return [_along(pts, a), _along(pts, b)] + [(p[1], p[2]) for p in pts if a <= p[0] <= b]
+
+
+def _past_runs(cs, target, time_key: str, group: str, key: str):
+    """Seconds a method would take to reach error ``target`` below its runs, from its run of
+    the most spp: its noise part falls as 1 / spp, its bias and the reference's noise stay, its
+    render time grows in proportion to spp (an overestimate where a fixed cost is in it) and its
+    set-up stays. None where the floor is at or above ``target``, and for metrics without that
+    split (FLIP; noise or bias alone)."""
+    if key != "value" or group not in ("relmse", "rmse") or not cs or target <= 0:
         return None
-    slope = math.log(e1 / e0) / math.log(t1 / t0)
-    return t1 * (target / e1) ** (1 / slope)
+    top = max(cs, key=lambda c: c["spp"])
+    m = top["metrics"][group]
+    if group == "relmse":  # relMSE = noise + bias^2 + the reference's noise
+        noise, room = m.get("noise"), target - max(m.get("bias") or 0.0, 0.0) - (m.get("reference") or 0.0)
+    else:  # RMSE^2 = noise^2 + bias^2 + reference^2
+        noise = None if m.get("noise") is None else m["noise"] ** 2
+        room = target**2 - max(m.get("bias2") or 0.0, 0.0) - (m.get("reference") or 0.0) ** 2
+    if not noise or room <= 0:
+        return None
+    render = top.get("render_seconds", top.get(time_key))
+    setup = top.get(time_key, 0.0) - render if time_key != "render_seconds" else 0.0
+    return setup + render * max(noise / room, 1.0)
 
 
 def _z_apart(a, b):
@@ -353,15 +356,16 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
 
     At equal time and at equal error a method is named only where it wins by more than noise
     and timing allow (``TIE_Z``, ``TIME_TOLERANCE``). The map's run sets the reading's time and
-    error; each grid's time may be off from it by the factor TIME_TOLERANCE. At equal time the
-    winner's error, at its least favourable time, must be below each other's, at theirs, by
-    TIE_Z standard errors of the difference; at equal error its time to an error TIE_Z standard
-    errors below the map's must be shorter than each other's to one TIE_Z above, each time moved
-    by the factor against the winner. The band's reads extend each method's line past its runs
-    along its end segments (``_along``, ``_reach_time``): a grid whose last run reaches the
-    map's error in a tenth of its time is not tied with the map because its line stops there.
-    Otherwise the row names the tie (``tied``, the point estimates' winner first) and
-    ``most_accurate`` / ``fastest`` are None.
+    error; each grid's time may be off from it by the factor TIME_TOLERANCE = f, one render's
+    timing spread. At equal time (the map's t) each grid's line is read over the times [t / f,
+    t f] where its runs span them (``_window``; a grid whose runs all lie outside is not compared): the
+    winner's highest error there must be below each other's lowest by TIE_Z standard errors of
+    the difference. At equal error (the map's e) the winner's time to an error TIE_Z standard
+    errors below e, times f, must be shorter than each other's to one TIE_Z above, over f;
+    times are read along each grid's runs, or past its last run by its own noise
+    (``_past_runs``: noise ~ 1 / spp, its bias a floor), never by extending a line whose slope
+    is timing noise. Otherwise the row names the tie (``tied``, the point estimates' winner
+    first) and ``most_accurate`` / ``fastest`` are None.
     """
     group, key = M.METRICS[metric]
     sek = _se_key(key)
@@ -397,25 +401,44 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     f = TIME_TOLERANCE
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = c[tk], err(c)
-        row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}}
+        # Equal time: each grid's error at the map's time t, read along its runs; a grid whose
+        # runs stop short of t (or start past it) but within the band reads its nearest run.
+        row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}, "grid_nearest_run": {}}
         for g in grids:
-            gc = by_method.get(g, [])
-            row["grids"][g] = _loglog([x[tk] for x in gc], [err(x) for x in gc], t)
+            gc, ln = by_method.get(g, []), lines[g]
+            v = _loglog([x[tk] for x in gc], [err(x) for x in gc], t)
+            if v is None and _window(ln, t / f, t * f):
+                near = min((p for p in ln if p[1]), key=lambda p: abs(math.log(p[0] / t)))
+                v, row["grid_nearest_run"][g] = near[1], near[0]
+            row["grids"][g] = v
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
         cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}}
         row["most_accurate"], row["tied"] = None, []
-        if e is not None and len(cands) > 1:  # (None: no grid has a run this fast, or slow)
+        if e is not None and len(cands) > 1:  # (None: no grid has a run within the band)
 
-            def at(m, factor, t=t, e=e, c=c):  # (error, se) of method m at time t * factor
-                return (e, se(c)) if m == PM else _along(lines[m], t * factor)
+            def worst(m, t=t, e=e, c=c):  # m's highest (error, se) over the band's times
+                return (e, se(c)) if m == PM else max(_window(lines[m], t / f, t * f), key=lambda ys: ys[0])
 
-            row["most_accurate"], row["tied"] = _decide(cands, lambda w, o: _z_apart(at(w, 1 / f), at(o, f)), cands)
+            def best(m, t=t, e=e, c=c):  # ... and its lowest
+                return (e, se(c)) if m == PM else min(_window(lines[m], t / f, t * f), key=lambda ys: ys[0])
+
+            row["most_accurate"], row["tied"] = _decide(cands, lambda w, o: _z_apart(worst(w), best(o)), cands)
         out["equal_time"].append(row)
-        row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}}
+        # Equal error: each grid's time to the map's error e along its runs, or past its last
+        # run by its noise (``_past_runs``) where its runs stop above e.
+        row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}, "grids_past_runs": {}}
+
+        def time_to(m, target):
+            gc = by_method.get(m, [])
+            r = _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], target)
+            return (r, False) if r is not None else (_past_runs(gc, target, tk, group, key), True)
+
         for g in grids:
-            gc = by_method.get(g, [])
-            row2["grids"][g] = None if e is None else _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], e)
-        cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}}
+            v, past = (None, False) if e is None else time_to(g, e)
+            row2["grids"][g] = None if past else v
+            if past and v is not None:
+                row2["grids_past_runs"][g] = v
+        cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}, **row2["grids_past_runs"]}
         row2["fastest"], row2["tied"] = min(cands, key=lambda k: cands[k]), []
         if e is not None and len(cands) > 1:
             s_pm = se(c) or 0.0
@@ -425,11 +448,10 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 # (sign +1: easier, sooner) or below (-1) the map's, times ``factor``; None: never.
                 if m == PM:
                     return t  # (the reading's time: the other methods' move against it)
-                _, s_m = _along(lines[m], cands[m])
-                target = e + sign * TIE_Z * math.hypot(s_pm, s_m or 0.0)
-                if target <= 0:
-                    return None
-                r = _reach_time(lines[m], target)
+                y, s = _along(lines[m], cands[m])  # (clamped: past its runs, its last run's)
+                s_m = s / y * e if s is not None and y else 0.0  # (its relative se, at e)
+                target = e + sign * TIE_Z * math.hypot(s_pm, s_m)
+                r, _ = time_to(m, target) if target > 0 else (None, False)
                 return None if r is None else r * factor
 
             def quicker(w, o):  # w's slowest time beats o's quickest
@@ -470,16 +492,18 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
 
     if not any(m != PM for m in methods):
         return
+    pct = f"{100 * ((r.get('tie') or {}).get('time_factor', TIME_TOLERANCE) - 1):.0f}%"
     print(f"\nAt equal time ({r['time']} seconds; {metric} interpolated log-log along each grid's line):", file=out)
     for row in r["equal_time"]:
-        gs = ", ".join(
-            f"{g} {f(v)}"
-            if v is not None
-            else f"{g} - (its runs take {f(row['grid_seconds'][g][0])}-{f(row['grid_seconds'][g][1])} s)"
-            if row["grid_seconds"].get(g)
-            else f"{g} -"
-            for g, v in row["grids"].items()
-        )
+        near = row.get("grid_nearest_run", {})
+
+        def one(g, v, row=row, near=near):
+            if v is not None:
+                return f"{g} {f(v)}" + (f" (its run at {f(near[g])} s)" if g in near else "")
+            span = row["grid_seconds"].get(g)
+            return f"{g} - (its runs take {f(span[0])}-{f(span[1])} s)" if span else f"{g} -"
+
+        gs = ", ".join(one(g, v) for g, v in row["grids"].items())
         print(
             f"  {f(row['seconds'])} {unit} (particle map at {row['spp']} spp): particle map "
             f"{f(row[PM])}; {gs} -> "
@@ -488,14 +512,19 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
                 if row["most_accurate"]
                 else _tie_text(row["tied"], r)
                 if row.get("tied")
-                else "no grid was measured at this time"
+                else f"no grid has a run within {pct} of this time"
             ),
             file=out,
         )
     print(f"At equal error (time for each grid to reach the particle map's {metric}):", file=out)
     for row in r["equal_error"]:
+        past = row.get("grids_past_runs", {})
         gs = ", ".join(
-            f"{g} {f(v)} s" if v is not None else f"{g} never (within the measured spp)"
+            f"{g} {f(v)} s"
+            if v is not None
+            else f"{g} {f(past[g])} s past its runs (its noise ~ 1/spp)"
+            if g in past
+            else f"{g} never (its bias stays above)"
             for g, v in row["grids"].items()
         )
         print(
