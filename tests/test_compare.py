@@ -249,6 +249,11 @@ def test_timing_noise_in_a_grid_line_is_no_winner():
     row = _readings([(8, 0.4235, 0.0221, 0.0042)], grid)["equal_time"][0]
     assert row["grids"]["grid_32"] < 0.0221
     assert row["most_accurate"] is None and row["tied"] == ["grid_32", "particlemap"]
+    # Every run within 5% of the others' time (0.4103-0.430 s): the printout says the time
+    # axis is mostly noise here.
+    r = _readings([(8, 0.4235, 0.0221, 0.0042)], grid)
+    assert r["time_spread"] == pytest.approx(0.430 / 0.4103)
+    assert "lies within 5% of the others' (within the band's 10% either way)" in _printed(r)
     # A grid whose runs start 0.5% after the map's time is compared, at its nearest run: its
     # 0.0210 +- 0.0038 against the map's 0.0929 +- 0.0172 (2 * hypot = 0.035 apart at least).
     grid = [(8, 0.410, 0.0210, 0.0038), (32, 0.6, 0.005, 0.001)]

@@ -393,6 +393,10 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     }
     tk = f"{time_key}_seconds"
     pts = [(c[tk], err(c)) for c in configs]
+    # The longest run's time over the shortest: within the band squared, set-up (or overhead)
+    # swamps the renders and the readings can only be ties (print_readings says so).
+    times = [t for t, _ in pts if t > 0]
+    out["time_spread"] = max(times) / min(times) if times else None
     out["pareto_front"] = [
         {"method": configs[i]["method"], "spp": configs[i]["spp"], "seconds": pts[i][0], metric: pts[i][1]}
         for i in pareto(pts)
@@ -530,6 +534,14 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
         print(
             f"  {metric} {f(row[metric])} (particle map {row['spp']} spp, {f(row[PM])} s): "
             f"{gs} -> " + (f"fastest: {row['fastest']}" if row["fastest"] else _tie_text(row["tied"], r)),
+            file=out,
+        )
+    spread, fac = r.get("time_spread"), (r.get("tie") or {}).get("time_factor", TIME_TOLERANCE)
+    if spread is not None and spread < fac * fac:
+        print(
+            f"  note: every run's {r['time']} time lies within {100 * (spread - 1):.0f}% of the others' "
+            f"(within the band's {pct} either way): the time axis is mostly timing noise here"
+            + ("; --time render reads the renders alone" if r["time"] == "total" else "; use more spp or pixels"),
             file=out,
         )
     print(f"Coarsest grid whose bias is below its noise ({M.METRICS[metric][0]}):", file=out)
