@@ -240,20 +240,24 @@ def test_a_far_faster_grid_is_not_tied_because_its_runs_end():
 
 def test_timing_noise_in_a_grid_line_is_no_winner():
     # A fresh session's eg99 run at total time, where set-up dominates: the grid's 8-spp run
-    # took 0.4103 s (relMSE 0.0210), its 2-spp run 0.4113 s (0.0905), its 32-spp run 0.430 s
-    # (0.0076). Read over the band's times around the map's 0.4235 s (0.385-0.466 s) its line
-    # runs from 0.0905 to 0.0076: its worst, 0.0905, is not below the map's 0.0221 +- 0.0042, so
-    # a tie, though its point estimate at 0.4235 s (0.018) is lower. (Extending its rising
-    # first segment backwards read 4e-18 there.)
+    # took 0.4103 s (relMSE 0.0210), its 2-spp run 0.4113 s (0.0905: slower and worse, timing
+    # noise, left out of its line), its 32-spp run 0.430 s (0.0076). Over the band's times
+    # around the map's 0.4235 s (0.385-0.466 s) its line runs from 0.0210 to 0.0076: its worst,
+    # 0.0210, is not below the map's 0.0221 +- 0.0042, so a tie, though its point estimate at
+    # 0.4235 s (0.0106) is lower. (Extending the rising segment backwards read 4e-18 there.)
     grid = [(8, 0.4103, 0.0210, 0.0038), (2, 0.4113, 0.0905, 0.0172), (32, 0.430, 0.0076, 0.00136)]
     row = _readings([(8, 0.4235, 0.0221, 0.0042)], grid)["equal_time"][0]
-    assert row["grids"]["grid_32"] < 0.0221
+    assert row["grids"]["grid_32"] == pytest.approx(0.0106, rel=0.01)
     assert row["most_accurate"] is None and row["tied"] == ["grid_32", "particlemap"]
-    # Every run within 5% of the others' time (0.4103-0.430 s): the printout says the time
-    # axis is mostly noise here.
+    # The grid's runs from 2 to 32 spp all within 5% of each other's time (0.4103-0.430 s):
+    # the printout says its time axis is mostly noise.
     r = _readings([(8, 0.4235, 0.0221, 0.0042)], grid)
-    assert r["time_spread"] == pytest.approx(0.430 / 0.4103)
-    assert "lies within 5% of the others' (within the band's 10% either way)" in _printed(r)
+    assert r["time_spread"]["grid_32"] == pytest.approx(0.430 / 0.4103)
+    assert "note: grid_32: all runs, whatever their spp, within 10% or so" in _printed(r)
+    assert compare._envelope([(1.0, 0.02, 0.1), (1.01, 0.09, 0.1), (1.2, 0.008, 0.1)]) == [
+        (1.0, 0.02, 0.1),
+        (1.2, 0.008, 0.1),
+    ]
     # A grid whose runs start 0.5% after the map's time is compared, at its nearest run: its
     # 0.0210 +- 0.0038 against the map's 0.0929 +- 0.0172 (2 * hypot = 0.035 apart at least).
     grid = [(8, 0.410, 0.0210, 0.0038), (32, 0.6, 0.005, 0.001)]

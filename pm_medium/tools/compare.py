@@ -297,6 +297,17 @@ def _along(points, x):
     return y, (None if None in rel else max(rel) * y)
 
 
+def _envelope(points):
+    """A method's runs ((t, e, se) tuples) in time order, less those a quicker run of its own
+    beats in error: what it reaches within time T can only fall with T, and a slower run with
+    more error (fewer spp timed slower, where set-up swamps the renders) is timing noise."""
+    out = []
+    for p in sorted(p for p in points if p[0] > 0 and p[1] is not None and p[1] > 0):
+        if not out or p[1] <= out[-1][1]:
+            out.append(p)
+    return out
+
+
 def _window(points, lo, hi):
     """The (y, se) a method's line takes over the times [lo, hi] where its runs span them: at
     both ends of that overlap and at every run inside it (the polyline's extremes lie there,
@@ -357,7 +368,8 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     At equal time and at equal error a method is named only where it wins by more than noise
     and timing allow (``TIE_Z``, ``TIME_TOLERANCE``). The map's run sets the reading's time and
     error; each grid's time may be off from it by the factor TIME_TOLERANCE = f, one render's
-    timing spread. At equal time (the map's t) each grid's line is read over the times [t / f,
+    timing spread. A grid's line runs through its runs in time order, less any that a quicker
+    run of its own beats (``_envelope``). At equal time (the map's t) it is read over the times [t / f,
     t f] where its runs span them (``_window``; a grid whose runs all lie outside is not compared): the
     winner's highest error there must be below each other's lowest by TIE_Z standard errors of
     the difference. At equal error (the map's e) the winner's time to an error TIE_Z standard
@@ -393,15 +405,19 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     }
     tk = f"{time_key}_seconds"
     pts = [(c[tk], err(c)) for c in configs]
-    # The longest run's time over the shortest: within the band squared, set-up (or overhead)
-    # swamps the renders and the readings can only be ties (print_readings says so).
-    times = [t for t, _ in pts if t > 0]
-    out["time_spread"] = max(times) / min(times) if times else None
+    # Per method, its slowest run's time over its quickest: within the band squared, set-up
+    # (or overhead) swamps its renders and its readings can hardly be more than ties
+    # (print_readings says so).
+    out["time_spread"] = {
+        m: max(c[tk] for c in cs) / min(c[tk] for c in cs)
+        for m, cs in by_method.items()
+        if len(cs) > 1 and min(c[tk] for c in cs) > 0
+    }
     out["pareto_front"] = [
         {"method": configs[i]["method"], "spp": configs[i]["spp"], "seconds": pts[i][0], metric: pts[i][1]}
         for i in pareto(pts)
     ]
-    lines = {g: [(x[tk], err(x), se(x)) for x in by_method.get(g, [])] for g in grids}
+    lines = {g: _envelope([(x[tk], err(x), se(x)) for x in by_method.get(g, [])]) for g in grids}
     f = TIME_TOLERANCE
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = c[tk], err(c)
@@ -410,9 +426,9 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}, "grid_nearest_run": {}}
         for g in grids:
             gc, ln = by_method.get(g, []), lines[g]
-            v = _loglog([x[tk] for x in gc], [err(x) for x in gc], t)
+            v = _loglog([p[0] for p in ln], [p[1] for p in ln], t)
             if v is None and _window(ln, t / f, t * f):
-                near = min((p for p in ln if p[1]), key=lambda p: abs(math.log(p[0] / t)))
+                near = min(ln, key=lambda p: abs(math.log(p[0] / t)))
                 v, row["grid_nearest_run"][g] = near[1], near[0]
             row["grids"][g] = v
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
@@ -433,9 +449,9 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}, "grids_past_runs": {}}
 
         def time_to(m, target):
-            gc = by_method.get(m, [])
-            r = _time_to_reach([x[tk] for x in gc], [err(x) for x in gc], target)
-            return (r, False) if r is not None else (_past_runs(gc, target, tk, group, key), True)
+            ln = lines[m]
+            r = _time_to_reach([p[0] for p in ln], [p[1] for p in ln], target)
+            return (r, False) if r is not None else (_past_runs(by_method.get(m, []), target, tk, group, key), True)
 
         for g in grids:
             v, past = (None, False) if e is None else time_to(g, e)
@@ -536,11 +552,12 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
             f"{gs} -> " + (f"fastest: {row['fastest']}" if row["fastest"] else _tie_text(row["tied"], r)),
             file=out,
         )
-    spread, fac = r.get("time_spread"), (r.get("tie") or {}).get("time_factor", TIME_TOLERANCE)
-    if spread is not None and spread < fac * fac:
+    fac = (r.get("tie") or {}).get("time_factor", TIME_TOLERANCE)
+    swamped = [m for m, v in (r.get("time_spread") or {}).items() if v < fac * fac]
+    if swamped:
         print(
-            f"  note: every run's {r['time']} time lies within {100 * (spread - 1):.0f}% of the others' "
-            f"(within the band's {pct} either way): the time axis is mostly timing noise here"
+            f"  note: {', '.join(swamped)}: all runs, whatever their spp, within {pct} or so of each other's "
+            f"{r['time']} time: set-up swamps the renders, and this time axis is mostly timing noise"
             + ("; --time render reads the renders alone" if r["time"] == "total" else "; use more spp or pixels"),
             file=out,
         )
