@@ -877,9 +877,8 @@ def _main(argv=None) -> int:
             raise UsageError(
                 f"{args.reference}: channels {', '.join(ref_names)}, but the scene renders {', '.join(want)}"
             )
-        bad = int(np.count_nonzero(~np.isfinite(ref)))
-        if bad:  # (it rendered everything, then failed writing the diff header)
-            raise _NonFinite(f"{args.reference}: {bad} non-finite pixel values in the given reference")
+        # (it rendered everything, then failed writing the diff header)
+        _check_finite(ref, "the given reference", where=f"{args.reference}: ")
         _check_lit(ref, f"{args.reference}: the given reference")
 
     # The scene's load (the particle map's build) is every method's setup. A resumed run takes
@@ -1249,10 +1248,13 @@ def _check_lit(ref, what):
         raise UsageError(f"{what} is black (no pixel above 0): there is nothing to compare against")
 
 
-def _check_finite(pixels, what, scene):
+def _check_finite(pixels, what, scene=None, where=""):
+    """_NonFinite naming ``what`` (after ``where``, a file) where ``pixels`` hold NaN or Inf; a
+    ``scene`` that rendered them adds the hint on its media (a file given by the user has none)."""
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:
-        raise _NonFinite(f"{bad} non-finite pixel values in {what}{nonfinite_hint(scene)}")
+        hint = "" if scene is None else nonfinite_hint(scene)
+        raise _NonFinite(f"{where}{bad} non-finite pixel values in {what}{hint}")
 
 
 def _passes(passes, spp):
