@@ -287,6 +287,28 @@ def test_a_grid_whose_runs_stop_within_noise_of_the_error_is_still_compared():
     assert "grid_32 0.36 s past its runs (its noise ~ 1/spp)" in _printed(r)
 
 
+def test_a_grid_whose_runs_all_end_before_the_maps_time_is_read_past_them():
+    # A fresh session's random case: grid_32's runs (0.5 s, 0.01; 0.85 s, 0.005, all noise)
+    # end before the band's times around the map's 1.0 s (0.909-1.1 s); unread, the map was
+    # "most accurate" at equal time (over grid_64) while grid_32 was "fastest" at equal error.
+    # Read past its last run by its noise: 0.005 * 0.85 / 1.0 = 0.00425 at 1.0 s, and at worst
+    # 0.005 * 0.85 / 0.909 = 0.00468 +- 5%: beyond 2 standard errors below the map's 0.02 +-
+    # 0.001 and grid_64's best in the band (0.0449 at 1.1 s): grid_32 at both.
+    configs = [_config("particlemap", 8, 1.0, 0.02, 0.001)]
+    configs += [_config("grid_32", *g) for g in [(4, 0.5, 0.01, 0.0005), (8, 0.85, 0.005, 0.00025)]]
+    configs += [_config("grid_64", *g) for g in [(4, 0.95, 0.05, 0.0025), (8, 1.9, 0.03, 0.0015)]]
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
+    r = compare.readings(configs, methods, "relmse", "render")
+    row = r["equal_time"][0]
+    assert row["grids"]["grid_32"] is None
+    assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.005 * 0.85)
+    assert row["most_accurate"] == "grid_32"
+    assert r["equal_error"][0]["fastest"] == "grid_32"
+    assert "grid_32 0.00425 past its runs (its noise ~ 1/spp)" in _printed(r)
+    v, se = compare._error_past_runs(configs[1:3], 1.7, "render_seconds", "relmse", "value")
+    assert v == pytest.approx(0.0025) and se == pytest.approx(0.000125)  # twice the time, half the noise
+
+
 def test_grids_tied_among_themselves_are_said_to_beat_the_map():
     # Two grids 5% apart in time (a tie between them within the 10% band), each with relMSE
     # 0.001 at the map's 2 s against the map's 0.02 +- 0.0002: no single winner, but the map is

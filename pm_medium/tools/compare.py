@@ -321,26 +321,54 @@ def _window(points, lo, hi):
     return [_along(pts, a), _along(pts, b)] + [(p[1], p[2]) for p in pts if a <= p[0] <= b]
 
 
-def _past_runs(cs, target, time_key: str, group: str, key: str):
-    """Seconds a method would take to reach error ``target`` below its runs, from its run of
-    the most spp: its noise part falls as 1 / spp, its bias and the reference's noise stay, its
-    render time grows in proportion to spp (an overestimate where a fixed cost is in it) and its
-    set-up stays. None where the floor is at or above ``target``, and for metrics without that
-    split (FLIP; noise or bias alone)."""
-    if key != "value" or group not in ("relmse", "rmse") or not cs or target <= 0:
+def _noise_split(cs, time_key: str, group: str, key: str):
+    """A method's run of the most spp as (noise, floor, set-up s, render s, relative se), for
+    reading it past its runs: the noise part falls as 1 / spp, the floor (its bias and the
+    reference's noise) stays, render time grows in proportion to spp (an overestimate of the
+    time where a fixed cost is in it), set-up stays. Noise and floor in relMSE units (RMSE
+    squared for rmse). None for metrics without that split (FLIP; noise or bias alone)."""
+    if key != "value" or group not in ("relmse", "rmse") or not cs:
         return None
     top = max(cs, key=lambda c: c["spp"])
     m = top["metrics"][group]
-    if group == "relmse":  # relMSE = noise + bias^2 + the reference's noise
-        noise, room = m.get("noise"), target - max(m.get("bias") or 0.0, 0.0) - (m.get("reference") or 0.0)
-    else:  # RMSE^2 = noise^2 + bias^2 + reference^2
-        noise = None if m.get("noise") is None else m["noise"] ** 2
-        room = target**2 - max(m.get("bias2") or 0.0, 0.0) - (m.get("reference") or 0.0) ** 2
-    if not noise or room <= 0:
+    if m.get("noise") is None or not m.get("value"):
         return None
+    if group == "relmse":  # relMSE = noise + bias^2 + the reference's noise
+        noise, floor = m["noise"], max(m.get("bias") or 0.0, 0.0) + (m.get("reference") or 0.0)
+    else:  # RMSE^2 = noise^2 + bias^2 + reference^2
+        noise, floor = m["noise"] ** 2, max(m.get("bias2") or 0.0, 0.0) + (m.get("reference") or 0.0) ** 2
     render = top.get("render_seconds", top.get(time_key))
     setup = top.get(time_key, 0.0) - render if time_key != "render_seconds" else 0.0
+    rel = m["se"] / m["value"] if m.get("se") is not None else None
+    return noise, floor, setup, render, rel
+
+
+def _past_runs(cs, target, time_key: str, group: str, key: str):
+    """Seconds a method would take to reach error ``target`` below its runs (``_noise_split``);
+    None where its floor is at or above ``target`` or the metric has no split."""
+    split = _noise_split(cs, time_key, group, key)
+    if split is None or target <= 0:
+        return None
+    noise, floor, setup, render, _ = split
+    room = (target if group == "relmse" else target**2) - floor
+    if noise <= 0 or room <= 0:
+        return None
     return setup + render * max(noise / room, 1.0)
+
+
+def _error_past_runs(cs, seconds, time_key: str, group: str, key: str):
+    """(error, se) a method would reach in ``seconds``, past its last run (``_noise_split``; se
+    the run's relative one); (None, None) before that run's time or without a split."""
+    split = _noise_split(cs, time_key, group, key)
+    if split is None:
+        return None, None
+    noise, floor, setup, render, rel = split
+    k = (seconds - setup) / render if render > 0 else 0.0
+    if k < 1.0:
+        return None, None
+    v = floor + noise / k
+    v = v if group == "relmse" else math.sqrt(v)
+    return v, (None if rel is None else rel * v)
 
 
 def _z_apart(a, b):
@@ -369,15 +397,18 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     and timing allow (``TIE_Z``, ``TIME_TOLERANCE``). The map's run sets the reading's time and
     error; each grid's time may be off from it by the factor TIME_TOLERANCE = f, one render's
     timing spread. A grid's line runs through its runs in time order, less any that a quicker
-    run of its own beats (``_envelope``). At equal time (the map's t) it is read over the times [t / f,
-    t f] where its runs span them (``_window``; a grid whose runs all lie outside is not compared): the
-    winner's highest error there must be below each other's lowest by TIE_Z standard errors of
-    the difference. At equal error (the map's e) the winner's time to an error TIE_Z standard
-    errors below e, times f, must be shorter than each other's to one TIE_Z above, over f;
-    times are read along each grid's runs, or past its last run by its own noise
-    (``_past_runs``: noise ~ 1 / spp, its bias a floor), never by extending a line whose slope
-    is timing noise. Otherwise the row names the tie (``tied``, the point estimates' winner
-    first) and ``most_accurate`` / ``fastest`` are None.
+    run of its own beats (``_envelope``), and goes on past its last run only by its own noise
+    (``_noise_split``: noise ~ 1 / spp, its bias and the reference's noise a floor, render time
+    ~ spp), never by extending a segment whose slope may be timing noise. At equal time (the
+    map's t) each grid is read over the times [t / f, t f] (``_window``, ``_error_past_runs``;
+    a grid whose runs all start after t f is not compared, and one whose runs start within the
+    band reads its first where t comes before it): the winner's highest error there must be
+    below each other's lowest by TIE_Z standard errors of the difference. At equal error (the
+    map's e) the winner's time to an error TIE_Z standard errors below e, times f, must be
+    shorter than each other's to one TIE_Z above, over f (``_past_runs`` past the runs).
+    Otherwise the row names the tie (``tied``, the point estimates' winner first) and
+    ``most_accurate`` / ``fastest`` are None; ``grids_past_runs`` holds the figures read past
+    a grid's runs, apart from the measured ``grids``.
     """
     group, key = M.METRICS[metric]
     sek = _se_key(key)
@@ -419,28 +450,44 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     ]
     lines = {g: _envelope([(x[tk], err(x), se(x)) for x in by_method.get(g, [])]) for g in grids}
     f = TIME_TOLERANCE
+
+    def error_past(m, seconds):  # (error, se) of grid m at ``seconds`` past its last run
+        return _error_past_runs(by_method.get(m, []), seconds, tk, group, key)
+
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = c[tk], err(c)
         # Equal time: each grid's error at the map's time t, read along its runs; a grid whose
-        # runs stop short of t (or start past it) but within the band reads its nearest run.
+        # runs start past t but within the band reads its first, one whose runs end before t
+        # reads on past its last by its noise (``_error_past_runs``).
         row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}, "grid_nearest_run": {}}
+        row["grids_past_runs"] = {}
+
+        def reads(m, t=t):  # m's (error, se) readings over the band's times [t / f, t f]
+            ln = lines[m]
+            rs = _window(ln, t / f, t * f)
+            if ln and t * f > ln[-1][0]:  # the band runs on past its last run
+                rs += [v for v in (error_past(m, max(t / f, ln[-1][0])), error_past(m, t * f)) if v[0] is not None]
+            return rs
+
         for g in grids:
             gc, ln = by_method.get(g, []), lines[g]
             v = _loglog([p[0] for p in ln], [p[1] for p in ln], t)
-            if v is None and _window(ln, t / f, t * f):
+            if v is None and ln and t > ln[-1][0] and error_past(g, t)[0] is not None:
+                row["grids_past_runs"][g] = error_past(g, t)[0]
+            elif v is None and _window(ln, t / f, t * f):
                 near = min(ln, key=lambda p: abs(math.log(p[0] / t)))
                 v, row["grid_nearest_run"][g] = near[1], near[0]
             row["grids"][g] = v
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
-        cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}}
+        cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}, **row["grids_past_runs"]}
         row["most_accurate"], row["tied"] = None, []
-        if e is not None and len(cands) > 1:  # (None: no grid has a run within the band)
+        if e is not None and len(cands) > 1:  # (None: no grid has an image in the band's times)
 
-            def worst(m, t=t, e=e, c=c):  # m's highest (error, se) over the band's times
-                return (e, se(c)) if m == PM else max(_window(lines[m], t / f, t * f), key=lambda ys: ys[0])
+            def worst(m, e=e, c=c):  # m's highest (error, se) over the band's times
+                return (e, se(c)) if m == PM else max(reads(m), key=lambda ys: ys[0])
 
-            def best(m, t=t, e=e, c=c):  # ... and its lowest
-                return (e, se(c)) if m == PM else min(_window(lines[m], t / f, t * f), key=lambda ys: ys[0])
+            def best(m, e=e, c=c):  # ... and its lowest
+                return (e, se(c)) if m == PM else min(reads(m), key=lambda ys: ys[0])
 
             row["most_accurate"], row["tied"] = _decide(cands, lambda w, o: _z_apart(worst(w), best(o)), cands)
         out["equal_time"].append(row)
@@ -520,6 +567,8 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
         def one(g, v, row=row, near=near):
             if v is not None:
                 return f"{g} {f(v)}" + (f" (its run at {f(near[g])} s)" if g in near else "")
+            if g in row.get("grids_past_runs", {}):
+                return f"{g} {f(row['grids_past_runs'][g])} past its runs (its noise ~ 1/spp)"
             span = row["grid_seconds"].get(g)
             return f"{g} - (its runs take {f(span[0])}-{f(span[1])} s)" if span else f"{g} -"
 
