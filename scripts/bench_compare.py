@@ -433,21 +433,22 @@ class _Grid:
         return t if t is not None else _model_time(self.cs, error, self.tk)
 
 
-def _decide_time(e, se_pm, t, grids, cands):
+def _decide_time(e, se_pm, t, grids, cands, shared=0.0):
     """(winner, tied) at equal time, as pm-compare decides it (compare.TIE_Z,
     compare.TIME_TOLERANCE): the map's run (relMSE ``e`` +- ``se_pm`` at ``t`` seconds) is the
-    anchor, each grid's error read at the time moved against the winner by the factor."""
+    anchor, each grid's error read at the time moved against the winner by the factor, on the
+    part of ``t`` past the ``shared`` seconds (the scene's load, on the total axis)."""
     from pm_medium.tools import compare
 
     f = compare.TIME_TOLERANCE
 
     def at(m, factor):
-        return (e, se_pm) if m == PM else grids[m].error_at(t * factor)
+        return (e, se_pm) if m == PM else grids[m].error_at(shared + (t - shared) * factor)
 
     return compare._decide(cands, lambda w, o: compare._z_apart(at(w, 1 / f), at(o, f)), cands)
 
 
-def _decide_error(e, se_pm, t, grids, cands):
+def _decide_error(e, se_pm, t, grids, cands, shared=0.0):
     """(winner, tied) at equal error (relMSE ``e`` +- ``se_pm``, the map's, reached in ``t``
     seconds): the winner's time to an error TIE_Z standard errors below ``e`` must beat each
     other's to one TIE_Z above, each time moved by TIME_TOLERANCE against the winner."""
@@ -461,7 +462,12 @@ def _decide_error(e, se_pm, t, grids, cands):
         g = grids[m]
         target = e + sign * compare.TIE_Z * math.hypot(se_pm or 0.0, g.se_at_error(e) or 0.0)
         r = g.time_to(target) if target > 0 else None
-        return None if r is None else r * factor
+        if sign > 0 and r is not None and target >= min(g.line)[1]:  # (min: its quickest run)
+            # Reached by its first run already: its runs only bound the time from above; the
+            # model's fewer spp (a rival's quickest, as pm-compare's _before_runs).
+            m_t = _model_time(g.cs, target, g.tk)
+            r = r if m_t is None else min(r, m_t)
+        return None if r is None else shared + (r - shared) * factor
 
     def quicker(w, o):
         tw, to = reach(w, -1, f), reach(o, +1, 1 / f)
@@ -484,13 +490,14 @@ def summarise(cell: dict) -> dict:
     pm_runs = {c["spp"]: c for c in by.get(PM, [])}
     for tk, r in cell["readings"].items():
         grids = {g: _Grid(cs, tk) for g, cs in by.items() if g != PM}
+        shared = float(r.get("shared_seconds") or 0.0)  # (pm-compare's: the load, on the total axis)
         rows = []
         for row in r["equal_time"]:
             model = {g: _model_error(by[g], row["seconds"], tk) for g, v in row["grids"].items() if v is None}
             cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
             se_pm = pm_runs[row["spp"]]["metrics"]["relmse"]["se"]
             win, tied = (
-                _decide_time(row[PM], se_pm, row["seconds"], grids, cands)
+                _decide_time(row[PM], se_pm, row["seconds"], grids, cands, shared)
                 if row[PM] is not None and len(cands) > 1
                 else (min(cands, key=cands.get) if cands else None, [])
             )
@@ -516,7 +523,7 @@ def summarise(cell: dict) -> dict:
             cands = {k: v for k, v in {PM: row[PM], **row["grids"], **model}.items() if v is not None}
             se_pm = pm_runs[row["spp"]]["metrics"]["relmse"]["se"]
             win, tied = (
-                _decide_error(row["relmse"], se_pm, row[PM], grids, cands)
+                _decide_error(row["relmse"], se_pm, row[PM], grids, cands, shared)
                 if row["relmse"] is not None and len(cands) > 1
                 else (min(cands, key=cands.get) if cands else None, [])
             )
@@ -537,6 +544,7 @@ def summarise(cell: dict) -> dict:
             )
         out[f"equal_error_{tk}"] = rows
         out[f"pareto_front_{tk}"] = [f"{short(p['method'])}@{p['spp']}" for p in r["pareto_front"]]
+        out[f"shared_seconds_{tk}"] = shared
     within = cell["readings"]["render"]["coarsest_grid_within_noise"]
     out["coarsest_grid_within_noise"] = within
     top = str(max(int(s) for s in within)) if within else None
@@ -698,17 +706,23 @@ def grid_wins(s: dict, tk: str, side: str = "grid") -> str:
         else:
             star = "" if r["grids_seconds"].get(g) is not None else "*"
             v = vals[g]
+            sh = s.get(f"shared_seconds_{tk}") or 0.0
+            mine, theirs = (v, r["map_seconds"]) if side == "grid" else (r["map_seconds"], v)
+            ratio = f"{theirs / mine:.2f}x"
+            if sh and mine > sh and theirs > sh:  # the band's own ratio: past the shared load
+                past = (theirs - sh) / (mine - sh)
+                ratio += f"; {mine - sh:.3g} s vs {theirs - sh:.3g} s past the {sh:.3g} s load all share, {past:.2f}x"
             if side == "grid":
                 parts.append(
                     f"at equal error a grid is faster at {','.join(str(x['spp']) for x in ee)}"
                     f" spp of the map (at {r['spp']}: {short(g)}{star} {v:.3g} s vs the map's "
-                    f"{r['map_seconds']:.3g} s, {r['map_seconds'] / v:.2f}x)"
+                    f"{r['map_seconds']:.3g} s, {ratio})"
                 )
             else:
                 parts.append(
                     f"at equal error the map is faster at {','.join(str(x['spp']) for x in ee)}"
                     f" spp (at {r['spp']}: {r['map_seconds']:.3g} s vs {short(g)}{star}'s "
-                    f"{v:.3g} s, {v / r['map_seconds']:.2f}x)"
+                    f"{v:.3g} s, {ratio})"
                 )
     return "; ".join(parts)
 

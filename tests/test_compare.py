@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -307,6 +308,57 @@ def test_a_grid_whose_runs_all_end_before_the_maps_time_is_read_past_them():
     assert "grid_32 0.00425 past its runs (its noise ~ 1/spp)" in _printed(r)
     v, se = compare._error_past_runs(configs[1:3], 1.7, "render_seconds", "relmse", "value")
     assert v == pytest.approx(0.0025) and se == pytest.approx(0.000125)  # twice the time, half the noise
+
+
+def test_the_shared_load_is_taken_out_of_the_band():
+    # Total time where the scene's load (0.9 s, in every total) swamps the renders: the map's
+    # 8-spp run 1.0 s in all (0.1 s of render), relMSE 0.08 +- 0.004; the grid's set-up 0.93 s
+    # (the load and 0.03 s of voxelising), its 1-spp run 0.95 s (0.09), its 16-spp run 0.96 s
+    # (0.0044 +- 0.00005, all noise). With 10% on the whole 1.0 s the grid's 1-spp run falls in
+    # the band and reads a tie. On the 0.1 s not shared the band is 0.091-0.11 s, past the
+    # grid's runs (0.05, 0.06 s): read on by its noise, 0.0044 * 0.03 / (0.091 - 0.03) = 0.00217
+    # at worst, far below the map's 0.08: the grid wins.
+    def run(method, spp, setup, render, e, se):
+        c = _config(method, spp, render, e, se)
+        return c | {"setup_seconds": setup, "total_seconds": setup + render}
+
+    configs = [run("particlemap", 8, 0.9, 0.1, 0.08, 0.004)]
+    configs += [run("grid_32", 1, 0.93, 0.02, 0.09, 0.009), run("grid_32", 16, 0.93, 0.03, 0.0044, 0.00005)]
+    methods = {"particlemap": {"load_seconds": 0.9}, "grid_32": {"resolution_arg": 32}}
+    r = compare.readings(configs, methods, "relmse", "total")
+    assert r["shared_seconds"] == 0.9
+    row = r["equal_time"][0]
+    assert row["seconds"] == 1.0 and row["most_accurate"] == "grid_32"
+    assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.0044 * 0.03 / 0.07)
+    # Equal error: 0.08 reached between its runs, log-log on the unshared 0.05 and 0.06 s.
+    reach = 0.9 + 0.05 * 1.2 ** (math.log(0.08 / 0.09) / math.log(0.0044 / 0.09))
+    assert r["equal_error"][0]["fastest"] == "grid_32"
+    assert r["equal_error"][0]["grids"]["grid_32"] == pytest.approx(reach)
+    # Without the load recorded (nothing known to be shared): the tie.
+    r = compare.readings(configs, {"particlemap": {}, "grid_32": {"resolution_arg": 32}}, "relmse", "total")
+    assert r["shared_seconds"] == 0.0 and r["equal_time"][0]["most_accurate"] is None
+
+
+def test_a_rival_reached_by_its_first_run_may_be_quicker_still():
+    # bench_compare's smoke (k2 = 30) at total time: the map's 4-spp run 2.367 s of shared load
+    # + 0.088 s, relMSE 0.0548 +- 0.0067; the grid's set-up 2.394 s, its 4-spp run 0.070 s more
+    # (0.0433 +- 0.005), already below the map's error + 2 standard errors (0.0548 + 2 *
+    # hypot(0.0067, 0.1155 * 0.0548) = 0.0732). Its first run only bounds its time from above:
+    # by its noise 4 * 0.0433 / 0.0732 = 2.37 spp would do, 2.394 + 0.070 * 0.5915 = 2.435 s,
+    # 0.068 s past the load, 0.062 s over the band's 1.1, against the map's 0.088 s: a tie, where
+    # the first run's 0.097 s / 1.1 = 0.0882 s read "the map is faster" by 0.2 ms.
+    def run(method, spp, setup, render, e, se):
+        return _config(method, spp, render, e, se) | {"setup_seconds": setup, "total_seconds": setup + render}
+
+    configs = [run("particlemap", 4, 2.367, 0.088, 0.0548, 0.0067)]
+    configs += [run("particlemap", 16, 2.367, 0.186, 0.0131, 0.0015)]
+    configs += [run("grid_32", 4, 2.394, 0.070, 0.0433, 0.005), run("grid_32", 16, 2.394, 0.142, 0.0111, 0.0012)]
+    methods = {"particlemap": {"load_seconds": 2.367}, "grid_32": {"resolution_arg": 32}}
+    row = compare.readings(configs, methods, "relmse", "total")["equal_error"][0]
+    assert row["grids"]["grid_32"] == pytest.approx(2.464)  # (its first run: the point estimate)
+    assert row["fastest"] is None and row["tied"] == ["particlemap", "grid_32"]
+    b = compare._before_runs(configs[2:], 0.0732, "total_seconds", "relmse", "value")
+    assert b == pytest.approx(2.394 + 0.070 * 0.0433 / 0.0732)
 
 
 def test_grids_tied_among_themselves_are_said_to_beat_the_map():

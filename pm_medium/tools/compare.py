@@ -321,7 +321,7 @@ def _window(points, lo, hi):
     return [_along(pts, a), _along(pts, b)] + [(p[1], p[2]) for p in pts if a <= p[0] <= b]
 
 
-def _noise_split(cs, time_key: str, group: str, key: str):
+def _noise_split(cs, time_key: str, group: str, key: str, run=max):
     """A method's run of the most spp as (noise, floor, set-up s, render s, relative se), for
     reading it past its runs: the noise part falls as 1 / spp, the floor (its bias and the
     reference's noise) stays, render time grows in proportion to spp (an overestimate of the
@@ -329,7 +329,7 @@ def _noise_split(cs, time_key: str, group: str, key: str):
     squared for rmse). None for metrics without that split (FLIP; noise or bias alone)."""
     if key != "value" or group not in ("relmse", "rmse") or not cs:
         return None
-    top = max(cs, key=lambda c: c["spp"])
+    top = run(cs, key=lambda c: c["spp"])  # (``run=min``: the run of the fewest spp)
     m = top["metrics"][group]
     if m.get("noise") is None or not m.get("value"):
         return None
@@ -354,6 +354,21 @@ def _past_runs(cs, target, time_key: str, group: str, key: str):
     if noise <= 0 or room <= 0:
         return None
     return setup + render * max(noise / room, 1.0)
+
+
+def _before_runs(cs, target, time_key: str, group: str, key: str):
+    """Seconds a method might take to reach error ``target`` above what its first run (of the
+    fewest spp) reached, by that run's noise: fewer spp, at least one (``_noise_split``). The
+    quickest a rival could be, for the tie band; None without a split."""
+    split = _noise_split(cs, time_key, group, key, run=min)
+    if split is None or target <= 0:
+        return None
+    noise, floor, setup, render, _ = split
+    room = (target if group == "relmse" else target**2) - floor
+    if noise <= 0 or room <= 0:
+        return None
+    spp = min(c["spp"] for c in cs)
+    return setup + render * min(max(noise / room, 1.0 / spp), 1.0)
 
 
 def _error_past_runs(cs, seconds, time_key: str, group: str, key: str):
@@ -396,8 +411,10 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     At equal time and at equal error a method is named only where it wins by more than noise
     and timing allow (``TIE_Z``, ``TIME_TOLERANCE``). The map's run sets the reading's time and
     error; each grid's time may be off from it by the factor TIME_TOLERANCE = f, one render's
-    timing spread. A grid's line runs through its runs in time order, less any that a quicker
-    run of its own beats (``_envelope``), and goes on past its last run only by its own noise
+    timing spread, on the part of the time not every run shares (on the total axis, less the
+    scene's load: ``shared_seconds``; the band and the lines work on that part). A grid's
+    line runs through its runs in time order, less any that a quicker run of its own beats
+    (``_envelope``), and goes on past its last run only by its own noise
     (``_noise_split``: noise ~ 1 / spp, its bias and the reference's noise a floor, render time
     ~ spp), never by extending a segment whose slope may be timing noise. At equal time (the
     map's t) each grid is read over the times [t / f, t f] (``_window``, ``_error_past_runs``;
@@ -436,30 +453,39 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     }
     tk = f"{time_key}_seconds"
     pts = [(c[tk], err(c)) for c in configs]
-    # Per method, its slowest run's time over its quickest: within the band squared, set-up
-    # (or overhead) swamps its renders and its readings can hardly be more than ties
-    # (print_readings says so).
-    out["time_spread"] = {
-        m: max(c[tk] for c in cs) / min(c[tk] for c in cs)
-        for m, cs in by_method.items()
-        if len(cs) > 1 and min(c[tk] for c in cs) > 0
-    }
     out["pareto_front"] = [
         {"method": configs[i]["method"], "spp": configs[i]["spp"], "seconds": pts[i][0], metric: pts[i][1]}
         for i in pareto(pts)
     ]
-    lines = {g: _envelope([(x[tk], err(x), se(x)) for x in by_method.get(g, [])]) for g in grids}
+    # The band and the lines work on times less the seconds every run shares: the scene's load,
+    # measured once and in every total (each grid's set-up starts from it). Timing noise is in
+    # the rest, so the factor applies to that, and a load that swamps tiny renders does not
+    # widen the band over them. Times stored and printed are the axis's own.
+    shift = float((methods.get(PM) or {}).get("load_seconds") or 0.0) if time_key == "total" else 0.0
+    shift = shift if configs and all(c[tk] - shift > 0 for c in configs) else 0.0
+    out["shared_seconds"] = shift
+
+    def T(c):  # a run's time less the shared seconds
+        return c[tk] - shift
+
+    # Per method, its slowest run's time over its quickest: within the band squared, set-up
+    # (or overhead) swamps its renders and its readings can hardly be more than ties
+    # (print_readings says so).
+    out["time_spread"] = {
+        m: max(T(c) for c in cs) / min(T(c) for c in cs) for m, cs in by_method.items() if len(cs) > 1
+    }
+    lines = {g: _envelope([(T(x), err(x), se(x)) for x in by_method.get(g, [])]) for g in grids}
     f = TIME_TOLERANCE
 
-    def error_past(m, seconds):  # (error, se) of grid m at ``seconds`` past its last run
-        return _error_past_runs(by_method.get(m, []), seconds, tk, group, key)
+    def error_past(m, seconds):  # (error, se) of grid m at (shifted) ``seconds`` past its last run
+        return _error_past_runs(by_method.get(m, []), seconds + shift, tk, group, key)
 
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
-        t, e = c[tk], err(c)
+        t, e = T(c), err(c)
         # Equal time: each grid's error at the map's time t, read along its runs; a grid whose
         # runs start past t but within the band reads its first, one whose runs end before t
         # reads on past its last by its noise (``_error_past_runs``).
-        row = {"spp": c["spp"], "seconds": t, PM: e, "grids": {}, "grid_seconds": {}, "grid_nearest_run": {}}
+        row = {"spp": c["spp"], "seconds": c[tk], PM: e, "grids": {}, "grid_seconds": {}, "grid_nearest_run": {}}
         row["grids_past_runs"] = {}
 
         def reads(m, t=t):  # m's (error, se) readings over the band's times [t / f, t f]
@@ -476,7 +502,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 row["grids_past_runs"][g] = error_past(g, t)[0]
             elif v is None and _window(ln, t / f, t * f):
                 near = min(ln, key=lambda p: abs(math.log(p[0] / t)))
-                v, row["grid_nearest_run"][g] = near[1], near[0]
+                v, row["grid_nearest_run"][g] = near[1], near[0] + shift
             row["grids"][g] = v
             row["grid_seconds"][g] = [min(x[tk] for x in gc), max(x[tk] for x in gc)] if gc else None
         cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}, **row["grids_past_runs"]}
@@ -493,19 +519,25 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         out["equal_time"].append(row)
         # Equal error: each grid's time to the map's error e along its runs, or past its last
         # run by its noise (``_past_runs``) where its runs stop above e.
-        row2 = {"spp": c["spp"], metric: e, PM: t, "grids": {}, "grids_past_runs": {}}
+        row2 = {"spp": c["spp"], metric: e, PM: c[tk], "grids": {}, "grids_past_runs": {}}
 
-        def time_to(m, target):
+        def time_to(m, target):  # (shifted seconds or None, whether read past its runs)
             ln = lines[m]
             r = _time_to_reach([p[0] for p in ln], [p[1] for p in ln], target)
-            return (r, False) if r is not None else (_past_runs(by_method.get(m, []), target, tk, group, key), True)
+            if r is not None:
+                return r, False
+            r = _past_runs(by_method.get(m, []), target, tk, group, key)
+            return (None if r is None else r - shift), True
 
+        reached = {}
         for g in grids:
             v, past = (None, False) if e is None else time_to(g, e)
-            row2["grids"][g] = None if past else v
+            row2["grids"][g] = None if past or v is None else v + shift
             if past and v is not None:
-                row2["grids_past_runs"][g] = v
-        cands = {PM: t, **{g: v for g, v in row2["grids"].items() if v is not None}, **row2["grids_past_runs"]}
+                row2["grids_past_runs"][g] = v + shift
+            if v is not None:
+                reached[g] = v
+        cands = {PM: t, **reached}
         row2["fastest"], row2["tied"] = min(cands, key=lambda k: cands[k]), []
         if e is not None and len(cands) > 1:
             s_pm = se(c) or 0.0
@@ -519,6 +551,11 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 s_m = s / y * e if s is not None and y else 0.0  # (its relative se, at e)
                 target = e + sign * TIE_Z * math.hypot(s_pm, s_m)
                 r, _ = time_to(m, target) if target > 0 else (None, False)
+                if sign > 0 and r is not None and lines[m] and target >= lines[m][0][1]:
+                    # Reached by its first run already: its runs only bound the time from above;
+                    # fewer spp would do, as its noise says (a rival's quickest).
+                    b = _before_runs(by_method.get(m, []), target, tk, group, key)
+                    r = r if b is None else min(r, b - shift)
                 return None if r is None else r * factor
 
             def quicker(w, o):  # w's slowest time beats o's quickest
