@@ -322,11 +322,12 @@ def _window(points, lo, hi):
 
 
 def _noise_split(cs, time_key: str, group: str, key: str, run=max):
-    """A method's run of the most spp as (noise, floor, set-up s, render s, relative se), for
-    reading it past its runs: the noise part falls as 1 / spp, the floor (its bias and the
-    reference's noise) stays, render time grows in proportion to spp (an overestimate of the
-    time where a fixed cost is in it), set-up stays. Noise and floor in relMSE units (RMSE
-    squared for rmse). None for metrics without that split (FLIP; noise or bias alone)."""
+    """A method's run of the most spp (``run=min``: the fewest) as (noise, floor, set-up s,
+    render s, relative se), for reading it past its runs: the noise part falls as 1 / spp,
+    the floor (its bias and the reference's noise) stays, render time grows in proportion to
+    spp (an overestimate of the time where a fixed cost is in it), set-up stays. Noise and
+    floor in relMSE units (RMSE squared for rmse). None for metrics without that split (FLIP;
+    noise or bias alone)."""
     if key != "value" or group not in ("relmse", "rmse") or not cs:
         return None
     top = run(cs, key=lambda c: c["spp"])  # (``run=min``: the run of the fewest spp)
@@ -343,32 +344,34 @@ def _noise_split(cs, time_key: str, group: str, key: str, run=max):
     return noise, floor, setup, render, rel
 
 
-def _past_runs(cs, target, time_key: str, group: str, key: str):
-    """Seconds a method would take to reach error ``target`` below its runs (``_noise_split``);
-    None where its floor is at or above ``target`` or the metric has no split."""
-    split = _noise_split(cs, time_key, group, key)
+def _spp_factor(split, target, group: str):
+    """The factor on a run's spp that takes its error to ``target`` (``_noise_split``'s
+    ``split``): noise / (target - floor), in relMSE units; None where the floor is at or above
+    ``target`` or there is no split."""
     if split is None or target <= 0:
         return None
-    noise, floor, setup, render, _ = split
+    noise, floor = split[0], split[1]
     room = (target if group == "relmse" else target**2) - floor
-    if noise <= 0 or room <= 0:
-        return None
-    return setup + render * max(noise / room, 1.0)
+    return noise / room if noise > 0 and room > 0 else None
+
+
+def _past_runs(cs, target, time_key: str, group: str, key: str):
+    """Seconds a method would take to reach error ``target`` below its runs, from its run of
+    the most spp (``_noise_split``); None where its floor is at or above ``target``."""
+    split = _noise_split(cs, time_key, group, key)
+    k = _spp_factor(split, target, group)
+    return None if k is None else split[2] + split[3] * max(k, 1.0)
 
 
 def _before_runs(cs, target, time_key: str, group: str, key: str):
     """Seconds a method might take to reach error ``target`` above what its first run (of the
-    fewest spp) reached, by that run's noise: fewer spp, at least one (``_noise_split``). The
-    quickest a rival could be, for the tie band; None without a split."""
+    fewest spp) reached, by that run's noise: fewer spp, at least one. The quickest a rival
+    could be, for the tie band; None without a split."""
     split = _noise_split(cs, time_key, group, key, run=min)
-    if split is None or target <= 0:
+    k = _spp_factor(split, target, group)
+    if k is None:
         return None
-    noise, floor, setup, render, _ = split
-    room = (target if group == "relmse" else target**2) - floor
-    if noise <= 0 or room <= 0:
-        return None
-    spp = min(c["spp"] for c in cs)
-    return setup + render * min(max(noise / room, 1.0 / spp), 1.0)
+    return split[2] + split[3] * min(max(k, 1.0 / min(c["spp"] for c in cs)), 1.0)
 
 
 def _error_past_runs(cs, seconds, time_key: str, group: str, key: str):
