@@ -171,6 +171,14 @@ def _readings(pm, grid):
     return compare.readings(configs, methods, "relmse", "render")
 
 
+def _readings2(pm, grid_32, grid_64):
+    """Readings of the map's runs and two grids' runs, each (spp, seconds, relMSE, se)."""
+    configs = [_config("particlemap", *r) for r in pm]
+    configs += [_config(g, *r) for g, runs in (("grid_32", grid_32), ("grid_64", grid_64)) for r in runs]
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
+    return compare.readings(configs, methods, "relmse", "render")
+
+
 def test_readings_name_a_winner_only_beyond_noise_and_timing():
     # The grid's errors at 1 s, interpolated log-log between (0.5 s, 0.1) and (2 s, 0.05), by
     # hand: 0.1 * (0.05 / 0.1) ** (log(2) / log(4)) = 0.0707; at 1.1 s (its time 10% longer, in
@@ -275,11 +283,11 @@ def test_a_grid_whose_runs_stop_within_noise_of_the_error_is_still_compared():
     # 0.355 * 0.00488 / 0.00481 = 0.3602 s; grid_64 reaches it along its runs near 0.41 s. All
     # three within the band (grid_32's time to 2 standard errors below the map's error is
     # 1.01 s): a tie of the three, where grid_32 was left out and grid_64 named fastest before.
-    configs = [_config("particlemap", 32, 0.3615, 0.00481, 0.0011)]
-    configs += [_config("grid_32", *g) for g in [(8, 0.2, 0.02, 0.004), (32, 0.355, 0.00488, 0.00111)]]
-    configs += [_config("grid_64", *g) for g in [(8, 0.25, 0.018, 0.0035), (32, 0.43, 0.0045, 0.001)]]
-    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
-    r = compare.readings(configs, methods, "relmse", "render")
+    r = _readings2(
+        [(32, 0.3615, 0.00481, 0.0011)],
+        [(8, 0.2, 0.02, 0.004), (32, 0.355, 0.00488, 0.00111)],
+        [(8, 0.25, 0.018, 0.0035), (32, 0.43, 0.0045, 0.001)],
+    )
     row = r["equal_error"][0]
     assert row["grids"]["grid_32"] is None
     assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.355 * 0.00488 / 0.00481)
@@ -295,18 +303,16 @@ def test_a_grid_whose_runs_all_end_before_the_maps_time_is_read_past_them():
     # Read past its last run by its noise: 0.005 * 0.85 / 1.0 = 0.00425 at 1.0 s, and at worst
     # 0.005 * 0.85 / 0.909 = 0.00468 +- 5%: beyond 2 standard errors below the map's 0.02 +-
     # 0.001 and grid_64's best in the band (0.0449 at 1.1 s): grid_32 at both.
-    configs = [_config("particlemap", 8, 1.0, 0.02, 0.001)]
-    configs += [_config("grid_32", *g) for g in [(4, 0.5, 0.01, 0.0005), (8, 0.85, 0.005, 0.00025)]]
-    configs += [_config("grid_64", *g) for g in [(4, 0.95, 0.05, 0.0025), (8, 1.9, 0.03, 0.0015)]]
-    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
-    r = compare.readings(configs, methods, "relmse", "render")
+    grid_32 = [(4, 0.5, 0.01, 0.0005), (8, 0.85, 0.005, 0.00025)]
+    r = _readings2([(8, 1.0, 0.02, 0.001)], grid_32, [(4, 0.95, 0.05, 0.0025), (8, 1.9, 0.03, 0.0015)])
     row = r["equal_time"][0]
     assert row["grids"]["grid_32"] is None
     assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.005 * 0.85)
     assert row["most_accurate"] == "grid_32"
     assert r["equal_error"][0]["fastest"] == "grid_32"
     assert "grid_32 0.00425 past its runs (its noise ~ 1/spp)" in _printed(r)
-    v, se = compare._error_past_runs(configs[1:3], 1.7, "render_seconds", "relmse", "value")
+    runs = [_config("grid_32", *g) for g in grid_32]
+    v, se = compare._error_past_runs(runs, 1.7, "render_seconds", "relmse", "value")
     assert v == pytest.approx(0.0025) and se == pytest.approx(0.000125)  # twice the time, half the noise
 
 
