@@ -316,6 +316,18 @@ def test_a_grid_whose_runs_all_end_before_the_maps_time_is_read_past_them():
     assert v == pytest.approx(0.0025) and se == pytest.approx(0.000125)  # twice the time, half the noise
 
 
+def test_a_grid_is_read_past_the_end_of_its_own_line():
+    # A third session's fuzz: the grid's 4-spp run (0.2791 s, 0.1056) is slower and worse than
+    # its 2-spp run (0.1714 s, 0.0874 +- 0.00087), so its line ends at the 2-spp run; its noise
+    # model must start there, not at the dropped 4-spp run (past the map's 0.2713 s, which left
+    # the grid unread). From the 2-spp run, all noise: 0.0874 * 0.1714 / 0.2713 = 0.0552 at the
+    # map's time, 0.0607 at worst (0.2466 s), far below the map's 0.319 +- 0.016: the grid wins.
+    r = _readings([(1, 0.2713, 0.319, 0.016)], [(2, 0.1714, 0.0874, 0.00087), (4, 0.2791, 0.1056, 0.001)])
+    row = r["equal_time"][0]
+    assert row["grids_past_runs"]["grid_32"] == pytest.approx(0.0874 * 0.1714 / 0.2713)
+    assert row["most_accurate"] == "grid_32"
+
+
 def test_the_shared_load_is_taken_out_of_the_band():
     # Total time where the scene's load (0.9 s, in every total) swamps the renders: the map's
     # 8-spp run 1.0 s in all (0.1 s of render), relMSE 0.08 +- 0.004; the grid's set-up 0.93 s

@@ -322,7 +322,8 @@ def _window(points, lo, hi):
 
 
 def _noise_split(cs, time_key: str, group: str, key: str, run=max):
-    """A method's run of the most spp (``run=min``: the fewest) as (noise, floor, set-up s,
+    """A method's run of the most spp (``run=min``: the fewest; ``readings`` passes the one run
+    at an end of a grid's line) as (noise, floor, set-up s,
     render s, relative se), for reading it past its runs: the noise part falls as 1 / spp,
     the floor (its bias and the reference's noise) stays, render time grows in proportion to
     spp (an overestimate of the time where a fixed cost is in it), set-up stays. Noise and
@@ -477,11 +478,17 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     out["time_spread"] = {
         m: max(T(c) for c in cs) / min(T(c) for c in cs) for m, cs in by_method.items() if len(cs) > 1
     }
-    lines = {g: _envelope([(T(x), err(x), se(x)) for x in by_method.get(g, [])]) for g in grids}
+    # (t, error, se, index of the run): the index finds the runs at the line's two ends, which
+    # anchor its noise model past them (not the run of the most spp, which the line may drop).
+    lines = {g: _envelope([(T(x), err(x), se(x), i) for i, x in enumerate(by_method.get(g, []))]) for g in grids}
     f = TIME_TOLERANCE
 
+    def end_run(m, end):  # [the run at the line's first (end 0) or last (-1) point], or []
+        ln = lines[m]
+        return [by_method[m][ln[end][3]]] if ln else []
+
     def error_past(m, seconds):  # (error, se) of grid m at (shifted) ``seconds`` past its last run
-        return _error_past_runs(by_method.get(m, []), seconds + shift, tk, group, key)
+        return _error_past_runs(end_run(m, -1), seconds + shift, tk, group, key)
 
     for c in sorted(by_method.get(PM, []), key=lambda c: c["spp"]):
         t, e = T(c), err(c)
@@ -529,7 +536,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
             r = _time_to_reach([p[0] for p in ln], [p[1] for p in ln], target)
             if r is not None:
                 return r, False
-            r = _past_runs(by_method.get(m, []), target, tk, group, key)
+            r = _past_runs(end_run(m, -1), target, tk, group, key)
             return (None if r is None else r - shift), True
 
         reached = {}
@@ -557,7 +564,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 if sign > 0 and r is not None and lines[m] and target >= lines[m][0][1]:
                     # Reached by its first run already: its runs only bound the time from above;
                     # fewer spp would do, as its noise says (a rival's quickest).
-                    b = _before_runs(by_method.get(m, []), target, tk, group, key)
+                    b = _before_runs(end_run(m, 0), target, tk, group, key)
                     r = r if b is None else min(r, b - shift)
                 return None if r is None else r * factor
 
