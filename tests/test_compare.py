@@ -362,9 +362,12 @@ def test_a_rival_reached_by_its_first_run_may_be_quicker_still():
     # + 0.088 s, relMSE 0.0548 +- 0.0067; the grid's set-up 2.394 s, its 4-spp run 0.070 s more
     # (0.0433 +- 0.005), already below the map's error + 2 standard errors (0.0548 + 2 *
     # hypot(0.0067, 0.1155 * 0.0548) = 0.0732). Its first run only bounds its time from above:
-    # by its noise 4 * 0.0433 / 0.0732 = 2.37 spp would do, 2.394 + 0.070 * 0.5915 = 2.435 s,
-    # 0.068 s past the load, 0.062 s over the band's 1.1, against the map's 0.088 s: a tie, where
-    # the first run's 0.097 s / 1.1 = 0.0882 s read "the map is faster" by 0.2 ms.
+    # by its noise 4 * 0.0433 / 0.0732 = 2.37 spp would do, and its render time, affine through
+    # its 4- and 16-spp runs (0.006 s a sample over 0.046 s), 0.070 - 0.006 * (4 - 2.37) =
+    # 0.060 s: 2.454 s, 0.087 s past the load, 0.079 s over the band's 1.1, against the map's
+    # 0.088 s: a tie, where the first run's 0.097 s / 1.1 = 0.0882 s read "the map is faster" by
+    # 0.2 ms. (In proportion to spp, 1 spp would have cost 0.0175 s: no overhead, a rival made
+    # quicker than it can be.)
     def run(method, spp, setup, render, e, se):
         return _config(method, spp, render, e, se) | {"setup_seconds": setup, "total_seconds": setup + render}
 
@@ -376,6 +379,9 @@ def test_a_rival_reached_by_its_first_run_may_be_quicker_still():
     assert row["grids"]["grid_32"] == pytest.approx(2.464)  # (its first run: the point estimate)
     assert row["fastest"] is None and row["tied"] == ["particlemap", "grid_32"]
     b = compare._before_runs(configs[2:], 0.0732, "total_seconds", "relmse", "value")
+    assert b == pytest.approx(2.394 + 0.070 - (0.072 / 12) * (4 - 4 * 0.0433 / 0.0732))
+    # One run only: in proportion to spp.
+    b = compare._before_runs(configs[2:3], 0.0732, "total_seconds", "relmse", "value")
     assert b == pytest.approx(2.394 + 0.070 * 0.0433 / 0.0732)
 
 

@@ -366,13 +366,26 @@ def _past_runs(cs, target, time_key: str, group: str, key: str):
 
 def _before_runs(cs, target, time_key: str, group: str, key: str):
     """Seconds a method might take to reach error ``target`` above what its first run (of the
-    fewest spp) reached, by that run's noise: fewer spp, at least one. The quickest a rival
-    could be, for the tie band; None without a split."""
+    fewest spp in ``cs``) reached, by that run's noise: fewer spp, at least one. Render time
+    is affine in spp through that run and the next of ``cs`` with more spp where they give a
+    rising line with a fixed part >= 0 (the per-render overhead fewer spp do not save), else
+    proportional. The quickest a rival could be, for the tie band; None without a split."""
     split = _noise_split(cs, time_key, group, key, run=min)
     k = _spp_factor(split, target, group)
     if k is None:
         return None
-    return split[2] + split[3] * min(max(k, 1.0 / min(c["spp"] for c in cs)), 1.0)
+    first = min(cs, key=lambda c: c["spp"])
+    spp = first["spp"]
+    n = min(max(k * spp, 1.0), spp)  # the spp that would do
+    render = split[3]
+    more = [c for c in cs if c["spp"] > spp]
+    if more:
+        nxt = min(more, key=lambda c: c["spp"])
+        r2 = nxt.get("render_seconds", render)
+        slope = (r2 - render) / (nxt["spp"] - spp)
+        if slope > 0 and render - slope * spp >= 0:
+            return split[2] + render - slope * (spp - n)
+    return split[2] + render * n / spp
 
 
 def _error_past_runs(cs, seconds, time_key: str, group: str, key: str):
@@ -483,9 +496,9 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     lines = {g: _envelope([(T(x), err(x), se(x), i) for i, x in enumerate(by_method.get(g, []))]) for g in grids}
     f = TIME_TOLERANCE
 
-    def end_run(m, end):  # [the run at the line's first (end 0) or last (-1) point], or []
+    def end_run(m, end):  # [the run at the line's point ``end`` (0, 1: first, second; -1: last)], or []
         ln = lines[m]
-        return [by_method[m][ln[end][3]]] if ln else []
+        return [by_method[m][ln[end][3]]] if len(ln) > end >= -len(ln) else []
 
     def error_past(m, seconds):  # (error, se) of grid m at (shifted) ``seconds`` past its last run
         return _error_past_runs(end_run(m, -1), seconds + shift, tk, group, key)
@@ -564,7 +577,7 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                 if sign > 0 and r is not None and lines[m] and target >= lines[m][0][1]:
                     # Reached by its first run already: its runs only bound the time from above;
                     # fewer spp would do, as its noise says (a rival's quickest).
-                    b = _before_runs(end_run(m, 0), target, tk, group, key)
+                    b = _before_runs(end_run(m, 0) + end_run(m, 1), target, tk, group, key)
                     r = r if b is None else min(r, b - shift)
                 return None if r is None else r * factor
 
