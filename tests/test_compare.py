@@ -385,6 +385,25 @@ def test_a_rival_reached_by_its_first_run_may_be_quicker_still():
     assert b == pytest.approx(2.394 + 0.070 * 0.0433 / 0.0732)
 
 
+def test_a_tie_leaves_out_a_rival_the_others_beat_by_far():
+    # The third session's fuzz: grid_64 reaches the map's 0.01 +- 0.0005 in 3.3 s (its 16-spp
+    # run), against the map's 4.7 s, but its bias holds it at 0.0095: 2 standard errors below
+    # the map's error it never gets, so it can beat no one. grid_32 needs 40 s * 3 = 120 s (its
+    # last run, 0.03, all noise). The tie is grid_64 and the map; grid_32, which the map beats
+    # by far (its 98 s / 1.1 to 0.0122 against 4.7 s), is left out of it, where before every
+    # rival the point winner could not beat was "tied", however slow.
+    r = _readings2([(8, 4.7, 0.01, 0.0005)], [(4, 10.0, 0.1, 0.01), (16, 40.0, 0.03, 0.003)], [])
+    configs = [_config("particlemap", 8, 4.7, 0.01, 0.0005)]
+    configs += [_config("grid_32", *g) for g in [(4, 10.0, 0.1, 0.01), (16, 40.0, 0.03, 0.003)]]
+    configs += [_config("grid_64", *g) for g in [(4, 1.0, 0.03, 0.003), (16, 3.3, 0.01, 0.0005)]]
+    configs[-1]["metrics"]["relmse"] |= {"noise": 0.0005, "bias": 0.0095}
+    methods = {"particlemap": {}, "grid_32": {"resolution_arg": 32}, "grid_64": {"resolution_arg": 64}}
+    row = compare.readings(configs, methods, "relmse", "render")["equal_error"][0]
+    assert row["grids"]["grid_64"] == pytest.approx(3.3) and row["grids_past_runs"]["grid_32"] == pytest.approx(120)
+    assert row["fastest"] is None and row["tied"] == ["grid_64", "particlemap"]
+    assert r["equal_error"][0]["fastest"] == "particlemap"  # (grid_32 alone: the map, outright)
+
+
 def test_grids_tied_among_themselves_are_said_to_beat_the_map():
     # Two grids 5% apart in time (a tie between them within the 10% band), each with relMSE
     # 0.001 at the map's 2 s against the map's 0.02 +- 0.0002: no single winner, but the map is

@@ -416,10 +416,14 @@ def _z_apart(a, b):
 def _decide(point, beats, names):
     """(winner, tied): the candidate with the best point estimate (``point``: name -> figure,
     lower is better), kept as the winner only if ``beats(winner, other)`` holds for every other;
-    else None and the candidates that it does not beat, the point winner first."""
+    else None and the tie: the point winner first, then every candidate that no other beats
+    (a point winner that can beat no one, its error at its floor, say, does not keep in the tie
+    a rival that the others beat by far)."""
     best = min(names, key=lambda k: point[k])
-    tied = [best] + [o for o in names if o != best and not beats(best, o)]
-    return (best, []) if len(tied) == 1 else (None, tied)
+    if all(beats(best, o) for o in names if o != best):
+        return best, []
+    tied = [best] + [o for o in names if o != best and not any(beats(w, o) for w in names if w != o)]
+    return None, tied
 
 
 def readings(configs, methods, metric: str, time_key: str) -> dict:
