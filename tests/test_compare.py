@@ -61,6 +61,23 @@ def test_split_recovers_known_noise_and_bias():
     assert truth["bias2"] > 3 * np.std(est["bias2"])  # the bias is really measured here
 
 
+def test_sixteen_blocks_still_give_calibrated_errors():
+    """At 32x32, the fewest 8x8 blocks (16), the bias^2 standard error still describes its
+    spread: z sd 1.04 measured over 1,500 trials with no bias (1.14 with noise correlated over
+    3 pixels), and 1.9% of |z| beyond 2.5, as a t distribution of 15 degrees of freedom puts
+    2.5% there. Here 400 trials: the sd's own standard error is about 0.04, the bounds 6 of
+    them wide. (Stop 46 read -2.5 standard errors once at this size: chance, no block floor.)"""
+    rng = np.random.default_rng(6)
+    ref, _ = _truth(32, 32)
+    assert M.block_size(32, 32) == 8
+    z = []
+    for _ in range(400):
+        r = M.squared_split(ref + rng.normal(0, 0.05, ref.shape), ref + rng.normal(0, 0.05, ref.shape), ref)
+        z.append(r["bias2"] / r["bias2_se"])
+    assert 0.85 < np.std(z) < 1.3 and abs(np.mean(z)) < 0.2
+    assert np.mean(np.abs(z) > 2.5) < 0.06
+
+
 def test_reference_halves_take_the_reference_noise_off():
     """A noisy reference made of two halves: its variance is estimated and taken off the bias,
     which a single reference image would show as bias instead."""
