@@ -87,8 +87,10 @@ Particle map medium (:monosp:`particlemap`)
 
  * - majorant_resolution
    - |int|
-   - Cells along the longest axis of the bound grid, 1..512 (Default: about 3.5 N^(1/3),
-     between 32 and 128).
+   - Cells along the longest axis of the bound grid, 1..512. Finer cells bound eq. 4 more
+     tightly and render faster, but cost more to build (at every update in an animation): on
+     the 100k-particle chimney 160 made 960x960, 16-spp frames 0.86x as long as 128 did, and
+     256x256 ones 1.26x as long (Default: about 3.5 N^(1/3), between 32 and 128).
 
  * - candidates
    - |int|
