@@ -864,6 +864,21 @@ def chart_case(path: Path, case_name: str, cells, info, settings) -> None:
                     zorder=5,
                 )
                 handles.setdefault("Pareto front (render time)", h)
+            s_ = cell.get("summary") or {}
+            if s_.get("equal_time_render"):  # the readings (render time), per map spp, in a corner
+                ax.text(
+                    0.98,
+                    0.97,
+                    f"eqT {_winners(s_['equal_time_render'], 'most_accurate_model')}\n"
+                    f"eqE {_winners(s_['equal_error_render'], 'fastest_model')}",
+                    transform=ax.transAxes,
+                    fontsize=6,
+                    family="monospace",
+                    ha="right",
+                    va="top",
+                    color="0.2",
+                    bbox={"facecolor": "white", "edgecolor": "0.8", "alpha": 0.85, "pad": 1.5},
+                )
             ax.set_xscale("log")
             ax.set_yscale("log")
             _log_axis(ax.xaxis, [p[0] for p in pts])
@@ -888,6 +903,14 @@ def chart_case(path: Path, case_name: str, cells, info, settings) -> None:
         ncol=min(4, len(handles)),
         fontsize=6.5,
         frameon=False,
+    )
+    fig.text(
+        0.01,
+        0.005,
+        "corner: the readings at the map's spp (render time), eqT most accurate at equal time, eqE fastest at "
+        "equal error; X: beyond pm-compare's tie band, ~X: a tie with the map, *: from the noise/bias model",
+        fontsize=5.5,
+        color="0.3",
     )
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     harness.save_figure(fig, path, dpi=80)
