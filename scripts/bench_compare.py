@@ -758,13 +758,6 @@ SUMMARY_COLUMNS = [
 ]
 
 
-def compare_tie_text() -> str:
-    """pm-compare's tie band in words."""
-    from pm_medium.tools import compare
-
-    return f"{compare.TIE_Z:g} standard errors and {100 * (compare.TIME_TOLERANCE - 1):.0f}% of time"
-
-
 SUMMARY_LEGEND = (
     "map spp: the particle map's spp of each reading; vox/px: grid voxel size over the pixel "
     "footprint at the gas, per resolution; eqT: the most accurate method at the time of the map "
@@ -1065,7 +1058,9 @@ def report(cells, info, settings, runtime, out_dir, command, cases, extra=None) 
     ]
     for line in checks:
         print("warning: " + line)
-    band = f"beyond {compare_tie_text()}"
+    from pm_medium.tools import compare
+
+    band = f"beyond {compare.band_text()}"
     for scope, what in (("top_spp", "at the map's highest spp"), ("all_spp", "over every spp")):
         n = counts[scope]
         print(

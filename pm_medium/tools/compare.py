@@ -323,12 +323,11 @@ def _window(points, lo, hi):
 
 def _noise_split(cs, time_key: str, group: str, key: str, run=max):
     """A method's run of the most spp (``run=min``: the fewest; ``readings`` passes the one run
-    at an end of a grid's line) as (noise, floor, set-up s,
-    render s, relative se), for reading it past its runs: the noise part falls as 1 / spp,
-    the floor (its bias and the reference's noise) stays, render time grows in proportion to
-    spp (an overestimate of the time where a fixed cost is in it), set-up stays. Noise and
-    floor in relMSE units (RMSE squared for rmse). None for metrics without that split (FLIP;
-    noise or bias alone)."""
+    at an end of a grid's line) as (noise, floor, set-up s, render s, relative se), for reading
+    it past its runs: the noise part falls as 1 / spp, the floor (its bias and the reference's
+    noise) stays, render time grows in proportion to spp (an overestimate of the time where a
+    fixed cost is in it), set-up stays. Noise and floor in relMSE units (RMSE squared for
+    rmse). None for metrics without that split (FLIP; noise or bias alone)."""
     if key != "value" or group not in ("relmse", "rmse") or not cs:
         return None
     top = run(cs, key=lambda c: c["spp"])  # (``run=min``: the run of the fewest spp)
@@ -525,8 +524,9 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         for g in grids:
             gc, ln = by_method.get(g, []), lines[g]
             v = _loglog([p[0] for p in ln], [p[1] for p in ln], t)
-            if v is None and ln and t > ln[-1][0] and error_past(g, t)[0] is not None:
-                row["grids_past_runs"][g] = error_past(g, t)[0]
+            past = error_past(g, t)[0] if v is None and ln and t > ln[-1][0] else None
+            if past is not None:
+                row["grids_past_runs"][g] = past
             elif v is None and _window(ln, t / f, t * f):
                 near = min(ln, key=lambda p: abs(math.log(p[0] / t)))
                 v, row["grid_nearest_run"][g] = near[1], near[0] + shift
@@ -535,14 +535,13 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
         cands = {PM: e, **{g: v for g, v in row["grids"].items() if v is not None}, **row["grids_past_runs"]}
         row["most_accurate"], row["tied"] = None, []
         if e is not None and len(cands) > 1:  # (None: no grid has an image in the band's times)
-
-            def worst(m, e=e, c=c):  # m's highest (error, se) over the band's times
-                return (e, se(c)) if m == PM else max(reads(m), key=lambda ys: ys[0])
-
-            def best(m, e=e, c=c):  # ... and its lowest
-                return (e, se(c)) if m == PM else min(reads(m), key=lambda ys: ys[0])
-
-            row["most_accurate"], row["tied"] = _decide(cands, lambda w, o: _z_apart(worst(w), best(o)), cands)
+            # Each candidate's highest and lowest (error, se) over the band's times; the map's own.
+            rs = {m: [(e, se(c))] if m == PM else reads(m) for m in cands}
+            worst = {m: max(v, key=lambda ys: ys[0]) for m, v in rs.items()}
+            best = {m: min(v, key=lambda ys: ys[0]) for m, v in rs.items()}
+            row["most_accurate"], row["tied"] = _decide(
+                cands, lambda w, o, worst=worst, best=best: _z_apart(worst[w], best[o]), cands
+            )
         out["equal_time"].append(row)
         # Equal error: each grid's time to the map's error e along its runs, or past its last
         # run by its noise (``_past_runs``) where its runs stop above e.
@@ -585,8 +584,11 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
                     r = r if b is None else min(r, b - shift)
                 return None if r is None else r * factor
 
-            def quicker(w, o):  # w's slowest time beats o's quickest
-                tw, to = reach(w, -1, f), reach(o, +1, 1 / f)
+            slowest = {m: reach(m, -1, f) for m in cands}  # (a winner's least favourable time)
+            quickest = {m: reach(m, +1, 1 / f) for m in cands}  # (a rival's most favourable)
+
+            def quicker(w, o, slowest=slowest, quickest=quickest):  # w's slowest beats o's quickest
+                tw, to = slowest[w], quickest[o]
                 return tw is not None and (to is None or tw < to)
 
             row2["fastest"], row2["tied"] = _decide(cands, quicker, cands)
@@ -603,12 +605,19 @@ def readings(configs, methods, metric: str, time_key: str) -> dict:
     return out
 
 
+def band(r=None) -> dict:
+    """The tie band of readings ``r`` (``{"z", "time_factor"}``; this module's without)."""
+    return (r or {}).get("tie") or {"z": TIE_Z, "time_factor": TIME_TOLERANCE}
+
+
+def band_text(r=None) -> str:
+    """The tie band in words: '2 standard errors and 10% of time'."""
+    tie = band(r)
+    return f"{tie['z']:g} standard errors and {100 * (tie['time_factor'] - 1):.0f}% of time"
+
+
 def _tie_text(tied, r) -> str:
-    tie = r.get("tie") or {"z": TIE_Z, "time_factor": TIME_TOLERANCE}
-    text = (
-        f"a tie within {tie['z']:g} standard errors and {100 * (tie['time_factor'] - 1):.0f}% of time: "
-        f"{', '.join(tied)} (the point estimates favour {tied[0]})"
-    )
+    text = f"a tie within {band_text(r)}: {', '.join(tied)} (the point estimates favour {tied[0]})"
     # Grids tied among themselves have each beaten the map beyond the band: say so, or the
     # line would read as no winner over the map.
     return text if PM in tied else f"{text}; each beats the {PM} beyond it"
@@ -623,7 +632,8 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
 
     if not any(m != PM for m in methods):
         return
-    pct = f"{100 * ((r.get('tie') or {}).get('time_factor', TIME_TOLERANCE) - 1):.0f}%"
+    fac = band(r)["time_factor"]
+    pct = f"{100 * (fac - 1):.0f}%"
     print(f"\nAt equal time ({r['time']} seconds; {metric} interpolated log-log along each grid's line):", file=out)
     for row in r["equal_time"]:
         near = row.get("grid_nearest_run", {})
@@ -665,7 +675,6 @@ def print_readings(r: dict, methods: dict, out=None) -> None:
             f"{gs} -> " + (f"fastest: {row['fastest']}" if row["fastest"] else _tie_text(row["tied"], r)),
             file=out,
         )
-    fac = (r.get("tie") or {}).get("time_factor", TIME_TOLERANCE)
     swamped = [m for m, v in (r.get("time_spread") or {}).items() if v < fac * fac]
     if swamped:
         print(
