@@ -359,8 +359,10 @@ def test_cells_far_from_gas_search_nothing(monkeypatch, k2):
 def test_queried_cells_are_those_near_the_gas(k2, res):
     """The cells the build queries (``queried_cells``) hold every cell with a particle within
     R + h of its centre (cKDTree): the others are given "none found" unqueried. And only cells
-    with one within R + h + 3 h (a cell's own extent, as the occupancy grid resolves it), where
-    a box dilation by R + h kept cells up to sqrt(3) (R + h) away."""
+    with one within R + h + 2 h, the most by which the distance to the nearest occupied cell's
+    box understates the distance to its particle (a box dilation by R + h kept cells up to
+    sqrt(3) (R + h) away; gaps half a cell short, up to R + h + 3 h), and some beyond R + 1.5 h:
+    the rule is no tighter than that."""
     from scipy.spatial import cKDTree
 
     gas = blobs(7, 1500, k=3, sigma=0.04)
@@ -375,7 +377,9 @@ def test_queried_cells_are_those_near_the_gas(k2, res):
     near = d < reach
     assert 0.1 * grid.size < near.sum() < 0.9 * grid.size  # the gas leaves part of its box empty
     assert np.all(keep[near])
-    assert np.all(d[keep] <= reach * (1 + 1e-4) + 3.0 * grid.half_diagonal + 1e-6)
+    slack = grid._slack() + 1e-6  # float32 rounding of cells and centres
+    assert np.all(d[keep] <= reach + 2.0 * grid.half_diagonal + slack)
+    assert (d[keep] > reach + 1.5 * grid.half_diagonal).any()
 
 
 def test_bricks_hold_every_searching_cell(monkeypatch):

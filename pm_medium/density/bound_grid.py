@@ -60,6 +60,7 @@ BRICK_SHIFT = 2  # words are stored in bricks of 4^3 cells ...
 BRICK = 1 << BRICK_SHIFT
 UNIFORM = 1 << 31  # ... and a brick whose cells all skip the search is its index entry alone
 UP = 1.0 + 1e-5  # float32 slack on upper bounds (rounding must never take them below the truth)
+CELL_SLACK = 1e-3  # of a cell, and 8 float32 ulps of the box: more than rounding may put a particle outside its cell
 
 
 def default_resolution(n_particles: int) -> int:
@@ -73,10 +74,11 @@ def default_resolution(n_particles: int) -> int:
 
 def _gaps(n: int, size: float, r2: float) -> list:
     """(o, gap^2) for cells o = 1, 2, ... apart along an axis of ``n`` cells of ``size``, while
-    the gap between them, (o - 1) ``size``, is within reach (gap^2 <= ``r2``); float32 gaps."""
+    the gap from one's centre to the other's side, (o - 1/2) ``size``, is within reach
+    (gap^2 <= ``r2``); float32 gaps."""
     out = []
     for o in range(1, n):
-        gap2 = ((o - 1) * size) ** 2
+        gap2 = ((o - 0.5) * size) ** 2
         if gap2 > r2:
             break
         out.append((o, np.float32(gap2)))
@@ -295,14 +297,18 @@ class BoundGrid:
     def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
         """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
 
-        A particle in cell o is at least sum_a ((|c_a - o_a| - 1) cell_a)^2 (per-axis gaps
-        clamped at 0; squared) from the centre of cell c: half a cell closer than its box, so
-        that a particle that float32 rounding put one cell off still counts. The least of that
-        over the occupied cells is a separable minimum, one pass per axis (an exact distance
+        A particle in cell o is at least sqrt(sum_a (max(|c_a - o_a| - 1/2, 0) cell_a)^2) from
+        the centre of cell c (the distance to o's box), less a slack (``_slack``: float32
+        rounding may count a particle in a cell it lies just outside). The least of that over
+        the occupied cells is a separable minimum, one pass per axis (an exact distance
         transform of the occupancy under that metric). Against dilating the occupied cells by a
         box of ``reach`` (whose corners lie sqrt(3) ``reach`` away), 23% fewer kNN queries on the
         benchmarks' plume at 100k and 1M, for 0.02 s more here: the grid's build 1.03-1.12x
         faster at 100k and 1.12-1.13x at 1M (median of 5, two runs; words bit for bit the same).
+        Gaps half a cell shorter (until stop 49) queried 2.5-60% more cells (the chimney 262k
+        instead of 243k) for the same words, bit for bit on seven gases: the cells now left out
+        are those whose query found none within reach (far ones, quickly: the chimney's update
+        0.99x the time, within noise).
         The x pass reads the occupancy's rows directly (``_row_gaps``), the y and z passes run
         in slabs side by side (``_in_slabs``): on the chimney's 944k cells 0.43-0.48x the time of
         two slice passes per offset and axis (0.18-0.20 s to 0.08 s of its 1.7 s rebuild; the
@@ -313,13 +319,23 @@ class BoundGrid:
         hits = dr.zeros(mi.UInt32, self.size)
         dr.scatter(hits, 1, idx)
         occ = np.asarray(hits).reshape(rz, ry, rx) != 0
+        reach += self._slack()
         r2 = reach * reach
         # Squared distances in float32 (empty cells at 4 r2, beyond any threshold): x, then y,
         # then z, each pass adding its axis' gap to the last one's.
         d2 = _row_gaps(occ, float(self.cell[0]), r2)
         for axis, size in ((1, self.cell[1]), (0, self.cell[2])):
             d2 = _in_slabs(lambda part, axis=axis, size=size: _min_plus(part, axis, float(size), r2), d2, 1 - axis)
-        return (d2 <= np.float32(r2 * (1.0 + 1e-4))).reshape(-1)  # flat index, x fastest
+        return (d2 <= np.float32(r2)).reshape(-1)  # flat index, x fastest
+
+    def _slack(self) -> float:
+        """World units (float64): more than float32 rounding may take a particle outside the
+        box of the cell it is counted in (``cell_index``) or a centre from its place:
+        ``CELL_SLACK`` of the smallest cell side, 8 float32 ulps of the box's largest
+        |coordinate| and 2^-20 of its longest side."""
+        lo, hi = np.asarray(self.bbox.min, np.float64), np.asarray(self.bbox.max, np.float64)
+        ulp = float(np.spacing(np.float32(np.abs(np.concatenate([lo, hi])).max())))
+        return CELL_SLACK * float(self.cell.min()) + 8.0 * ulp + float((hi - lo).max()) * 2.0**-20
 
     @property
     def upper_np(self) -> np.ndarray:
