@@ -358,7 +358,8 @@ def test_inplace_update_equals_fresh_load(scene_dir, tmp_path, kernel_history):
 # The tree's build has a few kernels more in deeper trees: a relabelling every fifth level, and
 # scans by subtree size (32-bit fields below 512 particles, 64-bit below 2^20, pairs above). So
 # the counts here share one depth (1024 to 2047 particles: levels 0-10), and a map that grows
-# past such a threshold compiles those kernels once, not per frame.
+# past such a threshold compiles those kernels once, not per frame. So, too, do the bound grid's
+# kNN queries, reordered from ``SORT_MIN_WIDTH`` (2^14) queried cells on: every map here has more.
 @pytest.mark.parametrize("integrator", ["pmvolpath", "volpath", "lowalbedo"])
 def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
     import drjit as dr
@@ -374,7 +375,7 @@ def test_inplace_updates_reuse_kernels(scene_dir, integrator, kernel_history):
         assert jit, "no kernel recorded: is JitFlag.KernelHistory on?"
         return frozenset(str(k["hash"]) for k in jit)
 
-    for f, n in enumerate((1500, 1100, 2040, 1300, 1800, 1030, 1700)):
+    for f, n in enumerate((1500, 1100, 2040, 1300, 1800, 1130, 1700)):
         pos = (rng.normal(0, 0.2, (n, 3)) + [0.1, 0, 0]).astype(np.float32)
         dr.kernel_history()  # clear
         params = fr.update_positions(scene, medium, pos, params)

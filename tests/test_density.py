@@ -357,8 +357,9 @@ def test_cells_far_from_gas_search_nothing(monkeypatch, k2):
 
 @pytest.mark.parametrize("k2, res", [(15.0, 40), (30.0, 64), (60.0, 33)])
 def test_queried_cells_are_those_near_the_gas(k2, res):
-    """The cells the build queries (``queried_cells``) hold every cell with a particle within
-    R + h of its centre (cKDTree): the others are given "none found" unqueried. And only cells
+    """The cells the build queries or puts in the far halo (``split_cells``), two disjoint
+    sets, hold every cell with a particle within R + h of its centre (cKDTree): the others are
+    given "none found" unqueried. And only cells
     with one within R + h + 2 h, the most by which the distance to the nearest occupied cell's
     box understates the distance to its particle (a box dilation by R + h kept cells up to
     sqrt(3) (R + h) away; gaps half a cell short, up to R + h + 3 h), and some beyond R + 1.5 h:
@@ -370,8 +371,11 @@ def test_queried_cells_are_those_near_the_gas(k2, res):
     grid = dens.grid
     reach = grid.query_reach
     assert reach >= grid.radius + grid.half_diagonal
+    queried, halo, _ = grid.split_cells(dens.pmap)
+    np.testing.assert_array_equal(queried, grid.queried_cells(dens.pmap))
+    assert len(np.intersect1d(queried, halo)) == 0
     keep = np.zeros(grid.size, bool)
-    keep[grid.queried_cells(dens.pmap)] = True
+    keep[queried] = keep[halo] = True
     centres = grid.centres(np.arange(grid.size)).astype(np.float64)
     d, _ = cKDTree(dens.pmap.positions_numpy().astype(np.float64)).query(centres, k=1)
     near = d < reach
@@ -380,6 +384,53 @@ def test_queried_cells_are_those_near_the_gas(k2, res):
     slack = grid._slack() + 1e-6  # float32 rounding of cells and centres
     assert np.all(d[keep] <= reach + 2.0 * grid.half_diagonal + slack)
     assert (d[keep] > reach + 1.5 * grid.half_diagonal).any()
+
+
+@pytest.mark.parametrize("k, k2, res", [(8, 30.0, 64), (3, 60.0, 45), (20, 13.0, 40)])
+def test_the_far_halo_bounds_eq4_without_a_query(monkeypatch, k, k2, res):
+    """Far halo cells (``split_cells``: no kNN at their centres) exist on a gas with empty
+    space, and their words hold lower ends only: both codes at most the centre's nearest
+    distance by cKDTree, so U bounds eq. 4 (float64, cKDTree) at random points of those cells,
+    and at most ``HALO_BOUND`` (up to the codes' quantum); lookups there search R, so the
+    medium's density equals the reference lookup's (``lookup`` "nogrid") at those points.
+    Against the grid without a halo (``HALO_BOUND`` = 0): the same cells search (those whose
+    query may skip them stay queried), the other cells' words are the same, and the sum of the
+    bounds rises by less than ``HALO_SHARE``, the budget (measured: 0.21-0.42%)."""
+    from scipy.spatial import cKDTree
+
+    from pm_medium.density import bound_grid as bg
+
+    seen = dense_words(monkeypatch)
+    gas = blobs(5, 1200, k=3, sigma=0.05)
+    kw = dict(neighbors=k, k2=k2, majorant_resolution=res)
+    med = medium(gas, **kw)
+    grid = med.density.grid
+    _, halo, lo = grid.split_cells(med.density.pmap)
+    assert len(halo) > 0.01 * grid.size
+    d, _ = cKDTree(gas.astype(np.float64)).query(grid.centres(halo).astype(np.float64), k=1)
+    assert np.all(lo <= d)
+    dn_lo, dk_lo, searches = decode_words(grid, seen[-1])
+    assert np.all(dn_lo[halo] <= d) and np.all(dk_lo[halo] <= d)
+    assert np.all(grid.search_np[halo] == np.float32(grid.radius))
+    upper = grid.upper_np[halo]
+    assert upper.max() <= bg.HALO_BOUND * np.exp(k2 * grid._q) * (1 + 1e-4)
+    rng = np.random.default_rng(4)
+    pick = rng.choice(halo, 20000)
+    pts = (grid.centres(pick) + (rng.random((len(pick), 3)) - 0.5) * grid.cell).astype(np.float32)
+    rho = eq4_reference(gas, pts, k, k2, 0.5)
+    assert np.all(rho <= grid.upper_np[pick].astype(np.float64)), (rho - grid.upper_np[pick]).max()
+    got = med.density.eval_numpy(pts)
+    want = medium(gas, lookup="nogrid", **kw).density.eval_numpy(pts)
+    np.testing.assert_array_equal(got, want)
+    monkeypatch.setattr(bg, "HALO_BOUND", 0.0)
+    plain = medium(gas, **kw).density.grid
+    assert len(plain.split_cells(med.density.pmap)[1]) == 0
+    np.testing.assert_array_equal(plain.search_np > 0, searches)
+    others = np.ones(grid.size, bool)
+    others[halo] = False
+    np.testing.assert_array_equal(seen[0][others], seen[-1][others])  # med's, plain's
+    with_halo, without = (float(g.upper_np[searches].astype(np.float64).sum()) for g in (grid, plain))
+    assert without < with_halo < without * (1.0 + bg.HALO_SHARE), with_halo / without - 1.0
 
 
 def test_bricks_hold_every_searching_cell(monkeypatch):
@@ -445,14 +496,19 @@ def test_cell_codes_bracket_the_centres_distances(monkeypatch, k, k2):
     decode them, and "none within R + h" reads as the top code. Tolerance: 2e-6 world units,
     float32 rounding of centres and distances near 1 (a code one off errs by q, 100x more).
     The words as built: stored in bricks, they stay so where lookups search
-    (test_bricks_hold_every_searching_cell)."""
+    (test_bricks_hold_every_searching_cell). The far halo's cells hold lower ends only
+    (test_the_far_halo_bounds_eq4_without_a_query)."""
     from scipy.spatial import cKDTree
 
     from pm_medium.density.bound_grid import QMAX
 
     seen = dense_words(monkeypatch)
     gas = blobs(5, 1200, k=3, sigma=0.05)
-    grid = medium(gas, neighbors=k, k2=k2).density.grid
+    dens = medium(gas, neighbors=k, k2=k2).density
+    grid = dens.grid
+    exact = np.ones(grid.size, bool)
+    exact[grid.split_cells(dens.pmap)[1]] = False
+    assert (~exact).sum() > 0.01 * grid.size
     centres = grid.centres(np.arange(grid.size)).astype(np.float64)
     d, _ = cKDTree(gas.astype(np.float64)).query(centres, k=k)
     d = d.reshape(len(centres), -1)
@@ -461,12 +517,12 @@ def test_cell_codes_bracket_the_centres_distances(monkeypatch, k, k2):
     q, far, tol = grid._q, grid._q * QMAX, 2e-6
     assert q * k2 < 0.05  # fine codes: a one-off code would exceed tol many times over
     for lo, true in ((dn_lo, d[:, 0]), (dk_lo, d[:, -1])):
-        inner = true < far - tol
-        assert inner.sum() > 0.3 * grid.size and (~inner).sum() > 0.1 * grid.size
+        inner = exact & (true < far - tol)
+        assert inner.sum() > 0.1 * grid.size and (~inner).sum() > 0.1 * grid.size
         assert np.all(lo[inner] <= true[inner] + tol)
         assert np.all(true[inner] < lo[inner] + q + tol)
-        assert np.all(lo[true > far + tol] >= far * (1 - 1e-6))  # the top code
-    inner = d[:, -1] < far - q - tol
+        assert np.all(lo[exact & (true > far + tol)] >= far * (1 - 1e-6))  # the top code
+    inner = exact & (d[:, -1] < far - q - tol)
     assert np.all(d[inner, -1] < dk_hi[inner] + tol)
 
 

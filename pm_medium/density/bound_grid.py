@@ -23,6 +23,14 @@ search radius are recomputed at each lookup instead of read. (Measured against 1
 unrestricted start nodes, 8 bytes per cell, on the plume at 100k and 1M particles and the steam
 cup: render times within noise; 8-bit codes with 16-bit start nodes were 5-10% slower.)
 
+The far halo: most cells within R + h of a particle lie in the padding around the gas, where
+eq. 4 is small. There the occupancy alone (the distance from a cell's centre to the nearest
+occupied cell's box, a lower end of its nearest distance) bounds eq. 4 over the cell, up to
+e^(2 k2 h) more loosely; the cells where that bound is lowest, as many as keep their bounds' sum
+within ``HALO_SHARE`` of a lower end of the grid's, take it as both codes instead of a kNN at
+their centres. Their start value ``HALO`` says they have no upper ends: lookups there search R
+from the root (``split_cells``).
+
 Without candidate tables, where the grid is most of the medium's memory, the words are stored
 in bricks of 4^3 cells behind a brick index of one word per brick, as a sparse voxel grid is
 (``store_in_bricks``): about half a padded box's cells are so far from the gas that no lookup
@@ -54,12 +62,15 @@ CODE_BITS = 9  # the centre's two distances are stored as 9-bit codes of [0, far
 QMAX = (1 << CODE_BITS) - 1
 START_SHIFT = 2 * CODE_BITS  # the start node fills the word's top 32 - 18 = 14 bits
 NO_SEARCH = (1 << (32 - START_SHIFT)) - 1  # start value: the bound is negligible, no search
-START_LIMIT = NO_SEARCH  # start nodes are below it: the tree's top 14 levels (heap order)
+HALO = NO_SEARCH - 1  # start value: a far halo cell (codes are lower ends only; lookups search R)
+START_LIMIT = HALO  # start nodes are below it: the tree's top 14 levels (heap order) less one node
 NO_SEARCH_WORD = NO_SEARCH << START_SHIFT  # the start bits of a word where no lookup searches
 BRICK_SHIFT = 2  # words are stored in bricks of 4^3 cells ...
 BRICK = 1 << BRICK_SHIFT
 UNIFORM = 1 << 31  # ... and a brick whose cells all skip the search is its index entry alone
 UP = 1.0 + 1e-5  # float32 slack on upper bounds (rounding must never take them below the truth)
+HALO_BOUND = 1e-2  # the far halo: cells whose occupancy bound of eq. 4 is at most this (of its peak) ...
+HALO_SHARE = 0.02  # ... and whose bounds add up to at most this share of a lower end of the grid's
 CELL_SLACK = 1e-3  # of a cell, and 8 float32 ulps of the box: more than rounding may put a particle outside its cell
 
 
@@ -86,7 +97,7 @@ def _gaps(n: int, size: float, r2: float) -> list:
 
 
 def _row_gaps(occ: np.ndarray, size: float, r2: float) -> np.ndarray:
-    """The x pass of ``_maybe_near`` on the occupancy ``occ`` ((rz, ry, rx) bool): per cell,
+    """The x pass of ``_near_gaps`` on the occupancy ``occ`` ((rz, ry, rx) bool): per cell,
     the squared gap to the nearest occupied cell of its row (0 in an occupied one, 4 ``r2``
     where none is within reach), float32.
 
@@ -106,7 +117,7 @@ def _row_gaps(occ: np.ndarray, size: float, r2: float) -> np.ndarray:
 
 
 def _min_plus(d2: np.ndarray, axis: int, size: float, r2: float) -> np.ndarray:
-    """One pass of ``_maybe_near`` along ``axis``: per cell, the least of d2 at a cell o apart
+    """One pass of ``_near_gaps`` along ``axis``: per cell, the least of d2 at a cell o apart
     along the axis plus that gap squared (``_gaps``), float32."""
     out = d2.copy()
     tmp = np.empty_like(d2)  # reused: a fresh temporary per offset cost page faults
@@ -188,8 +199,9 @@ class BoundGrid:
         h = self.half_diagonal * RADIUS_MARGIN
         far = self.query_reach
         # Only cells that may have a particle within R + h of their centre need the query; the
-        # others get the answer it would give (none found).
-        near = self.queried_cells(pmap)
+        # others get the answer it would give (none found), and the far halo's codes come from
+        # the occupancy alone (``split_cells``).
+        near, halo, halo_lo = self.split_cells(pmap)
         self._q = far / QMAX
         self._far = dr.opaque(mi.Float, far)
         self._qd = dr.opaque(mi.Float, self._q)
@@ -200,7 +212,14 @@ class BoundGrid:
             dr.eval(dn_near, dk_near)
         # The rest of the build runs on the device, in the float32 arithmetic lookups use; only
         # the cell words stay (U and the search radius are decoded from them where needed).
-        self._cells, upper = self._finish(pmap, aligned_array(mi.UInt32, near), dn_near, dk_near)
+        self._cells, upper = self._finish(
+            pmap,
+            aligned_array(mi.UInt32, near),
+            dn_near,
+            dk_near,
+            aligned_array(mi.UInt32, halo if len(halo) else np.zeros(1, np.uint32)),
+            aligned_array(mi.Float, halo_lo if len(halo) else np.full(1, np.inf, np.float32)),
+        )
         self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
         self._index = None  # dense until ``store_in_bricks``
 
@@ -239,13 +258,22 @@ class BoundGrid:
         dr.eval(index, stored)
         return index, stored
 
-    def _finish(self, pmap: ParticleMap, near, dn_near, dk_near):
+    def _finish(self, pmap: ParticleMap, near, dn_near, dk_near, halo, halo_lo):
         """(cell words, U) of every cell, on the device, from the kNN at the centres of cells
-        ``near`` (``mi.UInt32``; other cells have no particle within R + h)."""
+        ``near`` (``mi.UInt32``) and, for the far halo's cells ``halo`` (``mi.UInt32``), a lower
+        end ``halo_lo`` (``mi.Float``; inf: a stand-in, no cell) of the nearest distance at
+        their centres; other cells have no particle within R + h."""
         far, q = self._far, self._qd
         # No neighbour within R + h of c means none within R of any x in the cell: that term is
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
         dn, dk = (dr.zeros(mi.Float, self.size) + far for _ in range(2))
+        # In the halo d_k(c) >= d_nearest(c) >= lo: codes of lo for both keep U above eq. 4.
+        # (Scattered with or without a halo, so that frames reuse one kernel: without one, a
+        # stand-in at cell 0 writes "none found" and no flag, before the queried cells' answers.)
+        in_halo = dr.zeros(mi.Bool, self.size)
+        dr.scatter(dn, dr.minimum(halo_lo, far), halo)
+        dr.scatter(dk, dr.minimum(halo_lo, far), halo)
+        dr.scatter(in_halo, halo_lo < dr.inf, halo)
         dr.scatter(dn, dr.minimum(dn_near, far), near)
         dr.scatter(dk, dr.minimum(dk_near, far), near)
 
@@ -266,12 +294,14 @@ class BoundGrid:
         # with no particle within R + h of the centre (U = eps * UP there, up to rounding).
         live = (qn < QMAX) & (upper > self._no_search_bound)
         search = dr.select(live, dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN), 0.0)
+        search = dr.select(live & in_halo, self.radius, search)  # no upper end of d_k there
         dr.eval(qn, qk, upper, search)
         # Start node per live cell: the deepest subtree (within the top 14 levels, to fit the
         # word) holding every particle within the search radius of any point of the cell, so
         # searches skip the tree's top levels. Boxes are grown by a float32 slack, outwards.
-        ids = dr.compress(live)
-        start = dr.zeros(mi.UInt32, self.size) + NO_SEARCH
+        # The far halo's lookups (few: its bounds are low) start at the root.
+        ids = dr.compress(live & ~in_halo)
+        start = dr.select(live & in_halo, HALO, dr.zeros(mi.UInt32, self.size) + NO_SEARCH)
         if dr.width(ids):  # (no live cell at all: width-0 arrays would mix with width-1 ones)
             c = self.centre_points(ids)
             grow = dr.gather(mi.Float, search, ids) * (RADIUS_MARGIN * (1.0 + 1e-5)) + 0.5 * self._cell
@@ -292,10 +322,62 @@ class BoundGrid:
     def queried_cells(self, pmap: ParticleMap) -> np.ndarray:
         """(M,) uint32 numpy, ascending: the flat indices of the cells whose centres the build
         asks for their nearest particles (within ``query_reach``); recomputed from ``pmap``."""
-        return np.nonzero(self._maybe_near(pmap, self.query_reach))[0].astype(np.uint32)
+        return self.split_cells(pmap)[0]
+
+    def split_cells(self, pmap: ParticleMap):
+        """The cells that may have a particle within ``query_reach`` of their centre, in two
+        parts (flat indices, uint32 numpy, ascending; recomputed from ``pmap``):
+
+        - queried: the build's kNN at their centres gives their codes;
+        - halo, with ``lo`` ((H,) float32, world units): the far halo, whose codes are ``lo``,
+          the distance from the centre to the nearest occupied cell's box (``_near_gaps``),
+          a lower end of both distances there.
+
+        The halo takes the cells where ``lo``'s bound of eq. 4 over the cell, density(lo - h,
+        lo - h), is lowest (at most ``HALO_BOUND``), as many as keep its sum within
+        ``HALO_SHARE`` of a lower end of the sum of every cell's bound, w1 e^(-k2 (lo + h))
+        each (the nearest particle lies in that box, at most 2h beyond ``lo``). So the halo adds
+        at most that share to the sum of the grid's bounds, which lowalbedo's points and the
+        trackers' tentative collisions follow. Cells whose bound is within e^(2 k2 h) of
+        ``eps`` stay queried: their query may find them negligible (no search).
+
+        On the chimney (100k particles, 128 cells) the halo holds 63k of the 243k cells within
+        reach, the same cells are live, and the sum of the bounds is 0.31% higher: the grid's
+        build 0.8x the time and the in-place update 0.90-0.91x (medians of paired rounds, 20
+        and 40), renders under pmvolpath 0.99x and 1.01x at 320x320 and 480x480 (within
+        noise). Every cell up to ``HALO_BOUND`` in the halo, with no budget, made its sum 3.3x
+        the exact one there; on a sparse gas, where the halo outweighs the gas (three
+        particles, k2 = 10), that raised the grid's sum 10% and lowalbedo's transmittance
+        estimate (beer) read an rms z of 1.84 against volpath's (0.90 without a halo; 0.89
+        with the budget). Lookups in the halo find the same neighbours, searching R from the
+        root.
+        """
+        reach, slack = self.query_reach, self._slack()
+        d2 = self._near_gaps(pmap, reach)
+        cells = np.nonzero(d2 <= np.float32((reach + slack) ** 2))[0].astype(np.uint32)
+        lo = np.maximum(np.sqrt(d2[cells].astype(np.float64)) - slack, 0.0)
+        h = self.half_diagonal * RADIUS_MARGIN
+        # Both terms of eq. 4 at lo - h: its bound over the cell is e^(-k2 (lo - h)).
+        bound = np.exp(-self.k2 * np.maximum(lo - h, 0.0)) * UP
+        budget = HALO_SHARE * self.w1 * float(np.sum(np.exp(-self.k2 * (lo + h + slack))))
+        floor = self.eps * np.exp(2.0 * self.k2 * h)
+        # The lowest bounds first, in bins of lo of a thousandth of R + h (taken whole, so the
+        # sum stays within the budget; one pass instead of a sort).
+        cand = (bound > floor) & (bound <= HALO_BOUND)
+        bins = np.minimum((lo * (1024.0 / reach)).astype(np.int64), 1023)
+        per_bin = np.bincount(bins[cand], weights=bound[cand], minlength=1024)[::-1]  # farthest first
+        n_bins = int(np.searchsorted(np.cumsum(per_bin), budget, side="right"))
+        take = cand & (bins >= 1024 - n_bins)
+        return cells[~take], cells[take], lo[take].astype(np.float32)
 
     def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
-        """(cells,) bool, False only where no particle lies within ``reach`` of the centre.
+        """(cells,) bool, False only where no particle lies within ``reach`` of the centre."""
+        return self._near_gaps(pmap, reach) <= np.float32((reach + self._slack()) ** 2)
+
+    def _near_gaps(self, pmap: ParticleMap, reach: float) -> np.ndarray:
+        """(cells,) float32, flat (x fastest): per cell, the squared distance from its centre to
+        the nearest occupied cell's box where that is within ``reach`` plus the slack (else
+        more than that squared).
 
         A particle in cell o is at least sqrt(sum_a (max(|c_a - o_a| - 1/2, 0) cell_a)^2) from
         the centre of cell c (the distance to o's box), less a slack (``_slack``: float32
@@ -326,7 +408,7 @@ class BoundGrid:
         d2 = _row_gaps(occ, float(self.cell[0]), r2)
         for axis, size in ((1, self.cell[1]), (0, self.cell[2])):
             d2 = _in_slabs(lambda part, axis=axis, size=size: _min_plus(part, axis, float(size), r2), d2, 1 - axis)
-        return (d2 <= np.float32(r2)).reshape(-1)  # flat index, x fastest
+        return d2.reshape(-1)
 
     def _slack(self) -> float:
         """World units (float64): more than float32 rounding may take a particle outside the
@@ -479,6 +561,7 @@ class BoundGrid:
     def _radius(self, dk_hi, start):
         """The search radius from the N-th distance's upper end and the start node's flag."""
         search = dr.minimum(self.radius, (dk_hi + self._hd) * RADIUS_MARGIN)
+        search = dr.select(start == HALO, self.radius, search)  # the far halo: no upper end
         return dr.select(start == NO_SEARCH, 0.0, search)
 
     def _cell_bound(self, dn_lo, dk_lo):
@@ -506,7 +589,7 @@ class BoundGrid:
     def start_of(rec):
         """The kd-tree node (``mi.UInt32``) where searches start in cells whose words are ``rec``."""
         start = rec >> START_SHIFT
-        return dr.select(start == NO_SEARCH, 0, start)
+        return dr.select(start >= HALO, 0, start)  # the far halo and skipped cells: the root
 
     def point_bounds(self, p, active=True):
         """(lower, upper) bounds of eq. 4 at world points ``p`` (``mi.Float`` each; 0 outside
@@ -528,7 +611,7 @@ class BoundGrid:
         lower = density(
             dr.select(near < radius, near, dr.inf), dr.select(kth < radius, kth, dr.inf), self.k2, self.w1
         ) * (1.0 - 1e-5)
-        lower = dr.select(dk_lo < self._far, lower, 0.0)
+        lower = dr.select((dk_lo < self._far) & (start != HALO), lower, 0.0)  # the halo: no upper ends
         return dr.select(active, lower, 0.0), dr.select(active, upper * UP, 0.0)
 
     def stencil_bounds(self, p, active=True):
@@ -561,7 +644,7 @@ class BoundGrid:
                     c = dr.clip(c, 0, self._res - 1)
                     w = self._word(c, self._flat(c), ok)
                     qn, qk = w & QMAX, (w >> CODE_BITS) & QMAX
-                    own_codes = ok & ((w >> START_SHIFT) != NO_SEARCH)
+                    own_codes = ok & ((w >> START_SHIFT) < HALO)  # exact codes, not the halo's
                     r = self._reach(p, self._centre_of(c))
                     dn_lo = dr.select(ok, dr.maximum(dn_lo, mi.Float(qn) * self._qd - r), dn_lo)
                     dk_lo = dr.select(ok, dr.maximum(dk_lo, mi.Float(qk) * self._qd - r), dk_lo)
