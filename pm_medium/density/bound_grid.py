@@ -130,14 +130,14 @@ def _min_plus(d2: np.ndarray, axis: int, size: float, r2: float) -> np.ndarray:
     return out
 
 
-def _in_slabs(fn, a: np.ndarray, axis: int) -> np.ndarray:
+def _in_slabs(fn, a: np.ndarray, axis: int, dtype=None) -> np.ndarray:
     """``fn`` applied to slabs of ``a`` along ``axis`` in as many threads as Dr.Jit uses
-    (numpy's ufuncs release the GIL), the results put together; ``fn`` must treat slabs along
-    that axis independently."""
+    (numpy's ufuncs release the GIL), the results (of ``dtype``; None: ``a``'s) put together;
+    ``fn`` must treat slabs along that axis independently."""
     threads = max(1, min(dr.thread_count(), 16))
     if threads == 1 or a.size < 1 << 16 or a.shape[axis] < threads:
         return fn(a)
-    out = np.empty_like(a)
+    out = np.empty(a.shape, dtype or a.dtype)
     cuts = np.linspace(0, a.shape[axis], threads + 1).astype(int)
     slabs = [
         tuple(slice(c0, c1) if d == axis else slice(None) for d in range(a.ndim)) for c0, c1 in zip(cuts, cuts[1:])
@@ -405,7 +405,7 @@ class BoundGrid:
         r2 = reach * reach
         # Squared distances in float32 (empty cells at 4 r2, beyond any threshold): x, then y,
         # then z, each pass adding its axis' gap to the last one's.
-        d2 = _row_gaps(occ, float(self.cell[0]), r2)
+        d2 = _in_slabs(lambda part: _row_gaps(part, float(self.cell[0]), r2), occ, 0, np.float32)
         for axis, size in ((1, self.cell[1]), (0, self.cell[2])):
             d2 = _in_slabs(lambda part, axis=axis, size=size: _min_plus(part, axis, float(size), r2), d2, 1 - axis)
         return d2.reshape(-1)
