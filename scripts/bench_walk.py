@@ -75,8 +75,7 @@ def query_cases(n: int, which, layout: str = "fast") -> dict:
         return run
 
     if "grid" in which:
-        far = grid.radius + grid.half_diagonal * (1.0 + 1e-4)
-        centres = grid.centre_points(np.nonzero(grid._maybe_near(pm, far))[0].astype(np.uint32))
+        centres = grid.centre_points(grid.queried_cells(pm))  # the build's own queries
         dr.eval(centres)
 
         out[f"grid 8-NN {tag}"] = knn8(centres, grid._far)

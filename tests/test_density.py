@@ -433,6 +433,53 @@ def test_the_far_halo_bounds_eq4_without_a_query(monkeypatch, k, k2, res):
     assert without < with_halo < without * (1.0 + bg.HALO_SHARE), with_halo / without - 1.0
 
 
+def test_grids_with_no_one_or_many_halo_cells_share_their_kernels(monkeypatch):
+    """A frame's bound grid compiles nothing new whatever its far halo holds (none, one cell,
+    thousands): the halo's arrays are at least two wide, since Dr.Jit compiles width-1 arrays
+    as broadcasts (a review at stop 49 found 3 kernels more for a halo of none or one cell). The
+    kernels' hashes compared, as in test_inplace_updates_reuse_kernels. Each grid still bounds
+    eq. 4 at its halo cells' centres (cKDTree)."""
+    from scipy.spatial import cKDTree
+
+    from pm_medium.density import bound_grid as bg
+    from pm_medium.kdtree import ParticleMap
+
+    gas = blobs(1, 3000)
+    pmap = ParticleMap(gas)
+    split = bg.BoundGrid.split_cells
+
+    def one_cell(self, pm):
+        q, h, lo = split(self, pm)
+        return np.sort(np.concatenate([q, h[1:]])), h[:1], lo[:1]
+
+    def build(halo):
+        monkeypatch.setattr(bg, "HALO_BOUND", 0.0 if halo == "none" else 1e-2)
+        monkeypatch.setattr(bg.BoundGrid, "split_cells", one_cell if halo == "one" else split)
+        old = dr.flag(dr.JitFlag.KernelHistory)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()  # clear
+            grid = bg.BoundGrid(pmap, 8, 30.0, 0.5, 64)
+            dr.sync_thread()
+            hashes = frozenset(str(k["hash"]) for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT)
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, old)
+        halo_cells = grid.split_cells(pmap)[1] if halo != "one" else split(grid, pmap)[1][:1]
+        return grid, hashes, halo_cells
+
+    build("many")  # compile
+    seen = {}
+    for halo in ("many", "none", "one", "many"):
+        grid, hashes, cells = build(halo)
+        assert (len(cells) > 1000) if halo == "many" else (len(cells) == (halo == "one"))
+        seen.setdefault(halo, hashes)
+        if len(cells):
+            d, _ = cKDTree(gas.astype(np.float64)).query(grid.centres(cells).astype(np.float64), k=8)
+            rho = 0.5 * np.exp(-30.0 * d[:, 0]) + 0.5 * np.exp(-30.0 * d[:, -1])  # eq. 4, w1 = 0.5
+            assert np.all(rho <= grid.upper_np[cells])
+    assert seen["none"] == seen["many"] and seen["one"] == seen["many"], [len(h ^ seen["many"]) for h in seen.values()]
+
+
 def test_bricks_hold_every_searching_cell(monkeypatch):
     """The bricked grid answers as the dense one it was built from: the same word in every
     cell where lookups search; elsewhere no search, and codes no larger than the cell's own

@@ -212,13 +212,17 @@ class BoundGrid:
             dr.eval(dn_near, dk_near)
         # The rest of the build runs on the device, in the float32 arithmetic lookups use; only
         # the cell words stay (U and the search radius are decoded from them where needed).
+        if len(halo) < 2:  # stand-ins (lo = inf, at a cell of no halo): see ``_finish``
+            stand = np.uint32(1 if len(halo) and halo[0] == 0 else 0)
+            halo = np.concatenate([halo, np.full(2 - len(halo), stand, np.uint32)])
+            halo_lo = np.concatenate([halo_lo, np.full(2 - len(halo_lo), np.inf, np.float32)])
         self._cells, upper = self._finish(
             pmap,
             aligned_array(mi.UInt32, near),
             dn_near,
             dk_near,
-            aligned_array(mi.UInt32, halo if len(halo) else np.zeros(1, np.uint32)),
-            aligned_array(mi.Float, halo_lo if len(halo) else np.full(1, np.inf, np.float32)),
+            aligned_array(mi.UInt32, halo),
+            aligned_array(mi.Float, halo_lo),
         )
         self.max_bound = float(dr.max(upper)[0]) if self.size else 0.0
         self._index = None  # dense until ``store_in_bricks``
@@ -268,8 +272,10 @@ class BoundGrid:
         # at most its weight * eps there, and counting it so keeps U above the *true* density.
         dn, dk = (dr.zeros(mi.Float, self.size) + far for _ in range(2))
         # In the halo d_k(c) >= d_nearest(c) >= lo: codes of lo for both keep U above eq. 4.
-        # (Scattered with or without a halo, so that frames reuse one kernel: without one, a
-        # stand-in at cell 0 writes "none found" and no flag, before the queried cells' answers.)
+        # (Scattered with or without a halo, at least two wide, so that frames reuse one set
+        # of kernels: Dr.Jit compiles width-1 arrays as broadcasts. A stand-in, lo = inf at a
+        # cell outside the halo, writes "none found" and no flag, before the queried cells'
+        # answers.)
         in_halo = dr.zeros(mi.Bool, self.size)
         dr.scatter(dn, dr.minimum(halo_lo, far), halo)
         dr.scatter(dk, dr.minimum(halo_lo, far), halo)
@@ -337,8 +343,9 @@ class BoundGrid:
         lo - h), is lowest (at most ``HALO_BOUND``), as many as keep its sum within
         ``HALO_SHARE`` of a lower end of the sum of every cell's bound, w1 e^(-k2 (lo + h))
         each (the nearest particle lies in that box, at most 2h beyond ``lo``). So the halo adds
-        at most that share to the sum of the grid's bounds, which lowalbedo's points and the
-        trackers' tentative collisions follow. Cells whose bound is within e^(2 k2 h) of
+        about that share at most to the sum of the grid's bounds, which lowalbedo's points and
+        the trackers' tentative collisions follow (its codes round ``lo`` down by up to a
+        quantum: up to 1% more on the review's 17 gases). Cells whose bound is within e^(2 k2 h) of
         ``eps`` stay queried: their query may find them negligible (no search).
 
         On the chimney (100k particles, 128 cells) the halo holds 63k of the 243k cells within
@@ -369,10 +376,6 @@ class BoundGrid:
         n_bins = int(np.searchsorted(np.cumsum(per_bin), budget, side="right"))
         take = cand & (bins >= 1024 - n_bins)
         return cells[~take], cells[take], lo[take].astype(np.float32)
-
-    def _maybe_near(self, pmap: ParticleMap, reach: float) -> np.ndarray:
-        """(cells,) bool, False only where no particle lies within ``reach`` of the centre."""
-        return self._near_gaps(pmap, reach) <= np.float32((reach + self._slack()) ** 2)
 
     def _near_gaps(self, pmap: ParticleMap, reach: float) -> np.ndarray:
         """(cells,) float32, flat (x fastest): per cell, the squared distance from its centre to
