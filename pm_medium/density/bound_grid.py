@@ -364,9 +364,11 @@ class BoundGrid:
         cells = np.nonzero(d2 <= np.float32((reach + slack) ** 2))[0].astype(np.uint32)
         lo = np.maximum(np.sqrt(d2[cells].astype(np.float64)) - slack, 0.0)
         h = self.half_diagonal * RADIUS_MARGIN
-        # Both terms of eq. 4 at lo - h: its bound over the cell is e^(-k2 (lo - h)).
-        bound = np.exp(-self.k2 * np.maximum(lo - h, 0.0)) * UP
-        budget = HALO_SHARE * self.w1 * float(np.sum(np.exp(-self.k2 * (lo + h + slack))))
+        x = np.maximum(lo - h, 0.0)
+        bound = density(x, x, self.k2, self.w1) * UP  # both distances at lo - h: eq. 4's bound over the cell
+        # Eq. 4 with the nearest particle at the far side of its box and no k-th term: a lower
+        # end of every cell's bound.
+        budget = HALO_SHARE * float(np.sum(density(lo + h + slack, np.inf, self.k2, self.w1)))
         floor = self.eps * np.exp(2.0 * self.k2 * h)
         # The lowest bounds first, in bins of lo of a thousandth of R + h (taken whole, so the
         # sum stays within the budget; one pass instead of a sort).
